@@ -1,0 +1,1 @@
+"""Code generators: each turns a derived :class:`vigen.scheme.Scheme` into source text."""

@@ -1,0 +1,64 @@
+"""Shared helpers for printing kernels: stable symbol names and common subexpressions."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import sympy as sp
+
+from ..discrete import H, Kernel, Symbols
+
+
+@dataclass(frozen=True)
+class Block:
+    """One kernel block after CSE: ``temps`` then ``outputs`` (tag -> expressions)."""
+
+    inputs: dict[str, tuple[sp.Symbol, ...]]
+    temps: list[tuple[sp.Symbol, sp.Expr]]
+    outputs: dict[str, list[sp.Expr]]
+
+
+def cse_block(outputs: dict[str, Sequence[sp.Expr]], inputs: dict[str, tuple[sp.Symbol, ...]],
+              rename: dict[sp.Symbol, sp.Symbol], prefix: str = "t") -> Block:
+    """Common-subexpression elimination over every output of a block, in a fixed order.
+
+    Tags are taken in sorted order and ``sp.cse(order='canonical')`` keeps the result
+    independent of hash seeds; ``rename`` maps model symbols (parameters, h) to the
+    names the generated code uses.
+    """
+    tags = sorted(outputs)
+    flat: list[sp.Expr] = []
+    for t in tags:
+        flat.extend(e.xreplace(rename) for e in outputs[t])
+    temps, reduced = sp.cse(flat, symbols=sp.numbered_symbols(prefix), order="canonical")
+    out: dict[str, list[sp.Expr]] = {}
+    k = 0
+    for t in tags:
+        size = len(outputs[t])
+        out[t] = list(reduced[k:k + size])
+        k += size
+    return Block(inputs, list(temps), out)
+
+
+def agent_inputs(kernel: Kernel, sy: Symbols) -> dict[str, tuple[sp.Symbol, ...]]:
+    return {role: sy.agent[role] for role in kernel.roles}
+
+
+def edge_inputs(kernel: Kernel, sy: Symbols) -> dict[str, tuple[sp.Symbol, ...]]:
+    out: dict[str, tuple[sp.Symbol, ...]] = {}
+    for role in kernel.roles:
+        if role in sy.edge_i:
+            out[role + "_i"] = sy.edge_i[role]
+            out[role + "_j"] = sy.edge_j[role]
+    return out
+
+
+def rename_map(sy: Symbols, agent_prefix: str, edge_prefix: str, step_name: str) -> dict[sp.Symbol, sp.Symbol]:
+    """Model symbols -> names safe in generated code (user names cannot collide)."""
+    ren: dict[sp.Symbol, sp.Symbol] = {H: sp.Symbol(step_name)}
+    for p in sy.agent_params:
+        ren[p] = sp.Symbol(agent_prefix + str(p))
+    for p in sy.edge_params:
+        ren[p] = sp.Symbol(edge_prefix + str(p))
+    return ren

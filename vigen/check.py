@@ -1,0 +1,64 @@
+"""``vigen check``: generated steppers are fresh (same bytes) and correct (same numbers).
+
+One golden mechanism: every stepper folder under a directory is regenerated in memory
+from the ``spec.yaml`` it holds; any byte that differs is reported as a unified diff.
+Each stepper is then imported (and, for C, compiled) and checked against the
+hand-written reference (:mod:`vigen.verify`).
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .build import generate_from_folder
+from .runtime import load
+from .verify import Report, verify
+
+
+@dataclass
+class CheckResult:
+    folder: Path
+    diffs: list[str] = field(default_factory=list)
+    reports: list[Report] = field(default_factory=list)
+    failures: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.diffs and not self.failures
+
+
+def stepper_folders(root: Path) -> list[Path]:
+    """Every folder under ``root`` (or ``root`` itself) holding a manifest.json."""
+    root = Path(root)
+    if (root / "manifest.json").is_file():
+        return [root]
+    return sorted(p.parent for p in root.glob("*/manifest.json"))
+
+
+def _diff(name: str, old: bytes | None, new: bytes | None) -> str:
+    a = [] if old is None else old.decode("utf-8", "replace").splitlines(keepends=True)
+    b = [] if new is None else new.decode("utf-8", "replace").splitlines(keepends=True)
+    return "".join(difflib.unified_diff(a, b, f"{name} (on disk)", f"{name} (rebuilt)", n=2))
+
+
+def check_folder(folder: Path, backends: tuple[str, ...] = ("python", "c"), steps: int = 200) -> CheckResult:
+    result = CheckResult(folder)
+    art = generate_from_folder(folder)
+    on_disk = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
+    for name in sorted(set(on_disk) | set(art.files)):
+        old, new = on_disk.get(name), art.files.get(name)
+        if old != new:
+            result.diffs.append(_diff(name, old, new) or f"{name}: differs\n")
+    if result.diffs:
+        return result
+    for backend in backends:
+        if backend == "c" and f"{art.name}.c" not in art.files:
+            continue
+        stepper = load(folder, backend=backend)
+        report = verify(stepper, art.spec, steps=steps)
+        result.reports.append(report)
+        if not report.ok():
+            result.failures.append(f"verification failed: {report.line()}")
+    return result

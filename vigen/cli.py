@@ -1,0 +1,120 @@
+"""The ``vigen`` command: build, check (and more as they come).
+
+Exit status: 0 on success, 2 on bad input (a spec, a usage error: one message, no
+traceback), 1 on any other failure. ``--debug`` shows tracebacks.
+"""
+
+from __future__ import annotations
+
+import sys
+import traceback
+from collections.abc import Callable
+from functools import wraps
+from pathlib import Path
+from typing import Any, TypeVar
+
+import click
+
+from .errors import SpecError, SpecErrors, UserError, VigenError
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _run(debug: bool, fn: Callable[[], int | None]) -> None:
+    try:
+        code = fn() or 0
+    except UserError as exc:
+        if debug:
+            traceback.print_exc()
+        # Spec errors already start with FILE:LINE; other input errors get a prefix.
+        click.echo(str(exc) if isinstance(exc, (SpecError, SpecErrors)) else f"vigen: {exc}", err=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        click.echo("vigen: interrupted; nothing was changed", err=True)
+        sys.exit(130)
+    except VigenError as exc:
+        if debug:
+            traceback.print_exc()
+        click.echo(f"vigen: {exc}", err=True)
+        sys.exit(1)
+    except Exception as exc:  # an internal failure: still one line unless --debug
+        if debug:
+            traceback.print_exc()
+        click.echo(f"vigen: internal error: {type(exc).__name__}: {exc} (run with --debug for details)",
+                   err=True)
+        sys.exit(1)
+    sys.exit(code)
+
+
+def guarded(fn: F) -> F:
+    @wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> None:
+        debug = bool(click.get_current_context().find_root().params.get("debug"))
+        _run(debug, lambda: fn(*args, **kwargs))
+
+    return wrapper  # type: ignore[return-value]
+
+
+class _Group(click.Group):
+    """Usage errors exit 2 (click's default) with one message; keep that."""
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--debug", is_flag=True, help="Show tracebacks on failure.")
+@click.version_option(package_name="vigen")
+def main(debug: bool) -> None:
+    """vigen: symbolic generator of forced variational integrators for formations."""
+
+
+@main.command()
+@click.argument("spec", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("-o", "--out", default="generated", show_default=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Folder that receives OUT/<name>/.")
+@guarded
+def build(spec: Path, out: Path) -> int:
+    """Derive, classify and generate the stepper of SPEC into OUT/<name>/."""
+    from .build import build as do_build
+
+    art = do_build(spec, out, warn=lambda w: click.echo(f"warning: {w}", err=True))
+    click.echo(f"{art.name}: {art.scheme.reason}")
+    click.echo(f"{art.name}: expected order {art.scheme.order}; wrote {Path(out) / art.name}/ "
+               f"({', '.join(sorted(art.files))})")
+    return 0
+
+
+@main.command()
+@click.argument("folder", required=False, default="generated", type=click.Path(path_type=Path))
+@click.option("--backend", "backends", multiple=True, type=click.Choice(["python", "c"]),
+              help="Backends to verify (default: every backend the folder has).")
+@click.option("--steps", default=200, show_default=True, help="Steps of the numeric verification.")
+@guarded
+def check(folder: Path, backends: tuple[str, ...], steps: int) -> int:
+    """Rebuild every stepper under FOLDER and fail on any byte difference or wrong number."""
+    from .check import check_folder, stepper_folders
+
+    if not folder.exists():
+        raise UserError(f"{folder}: no such folder")
+    folders = stepper_folders(folder)
+    if not folders:
+        raise UserError(f"{folder}: no stepper folders (no */manifest.json)")
+    bad = 0
+    for f in folders:
+        res = check_folder(f, backends or ("python", "c"), steps=steps)
+        for d in res.diffs:
+            click.echo(d, err=True)
+        for r in res.reports:
+            click.echo(("ok    " if r.ok() else "FAIL  ") + r.line())
+        for msg in res.failures:
+            click.echo(f"{f}: {msg}", err=True)
+        if res.diffs:
+            click.echo(f"STALE {f}: generated files differ from a rebuild of its spec.yaml", err=True)
+        bad += not res.ok
+    if bad:
+        click.echo(f"vigen check: {bad} of {len(folders)} stepper folders failed", err=True)
+        return 1
+    click.echo(f"vigen check: {len(folders)} stepper folders fresh and verified")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

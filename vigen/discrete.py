@@ -1,0 +1,297 @@
+"""Discrete mechanics: the discrete Lagrangian, the discrete forces and the forced
+discrete Euler-Lagrange equations, derived once per agent and once per edge.
+
+On ``[t_k, t_k + h]`` the path is the linear interpolant ``x(tau) = (1-tau) x0 + tau x1``
+with velocity ``v = (x1 - x0)/h``. With quadrature nodes ``tau_m`` and weights ``w_m``
+(MATH.md section 2):
+
+    D1 L_d(x0, x1) = h sum_m w_m [(1 - tau_m) dL/dq(x_m, v) - (1/h) dL/dv(x_m, v)]
+    D2 L_d(x0, x1) = h sum_m w_m [   tau_m    dL/dq(x_m, v) + (1/h) dL/dv(x_m, v)]
+    F_d^-(x0, x1)  = h sum_m w_m (1 - tau_m) F(x_m, v)
+    F_d^+(x0, x1)  = h sum_m w_m    tau_m    F(x_m, v)
+
+(the Lagrangian rule for the D L_d terms, the force rule for F_d^±) and the discrete
+Legendre transforms (MATH.md section 3)
+
+    p^-(x0, x1) = -D1 L_d(x0, x1) - F_d^-(x0, x1),   p^+(x0, x1) = D2 L_d(x0, x1) + F_d^+(x0, x1).
+
+The forced DEL equation ``D2 L_d(q_{k-1},q_k) + D1 L_d(q_k,q_{k+1}) + F_d^+ + F_d^- = 0``
+is exactly ``p^-(q_k, q_{k+1}) = p^+(q_{k-1}, q_k)``, and the Legendre start solves
+``p^-(q_0, q_1) = M v_0``: one equation, ``p^-(q, q_next) = p``, serves both.
+
+Each quantity is a sum over agents and edges, so it is derived for one generic agent
+(a :class:`Kernel` block in that agent's own rows) and one generic edge (blocks that
+land in the rows of i and of j) and assembled over the graph by the backends.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from fractions import Fraction
+
+import sympy as sp
+
+from .model import Model, vector_symbols
+from .quadrature import QuadratureRule
+
+H = sp.Symbol("h", positive=True)
+"""The time step; kept symbolic so that the equations can be expanded in h."""
+
+ROLES = ("q_prev", "q", "q_next")
+"""Names of the three consecutive states q_{k-1}, q_k, q_{k+1}."""
+
+
+def rational(x: Fraction) -> sp.Rational:
+    return sp.Rational(x.numerator, x.denominator)
+
+
+@dataclass(frozen=True)
+class Kernel:
+    """A per-agent and per-edge symbolic kernel over some of the states in ``ROLES``.
+
+    ``agent_out[c]`` is component c of the agent's own contribution (rows of agent i);
+    ``edge_out['i'][c]`` / ``edge_out['j'][c]`` the contribution of edge (i, j) to the
+    rows of i and of j. Jacobian kernels use the tags 'ii', 'ij', 'ji', 'jj' for the
+    four n x n blocks (flattened row-major) and the agent tag 'aa'.
+    Symbols: ``agent_state[role]`` (n symbols), ``edge_state[role]`` = (i-side, j-side).
+    """
+
+    name: str
+    roles: tuple[str, ...]
+    agent_out: dict[str, tuple[sp.Expr, ...]]
+    edge_out: dict[str, tuple[sp.Expr, ...]]
+
+
+@dataclass(frozen=True)
+class Symbols:
+    """The state symbols shared by every kernel of one scheme."""
+
+    dim: int
+    agent: dict[str, tuple[sp.Symbol, ...]]
+    edge_i: dict[str, tuple[sp.Symbol, ...]]
+    edge_j: dict[str, tuple[sp.Symbol, ...]]
+    agent_params: tuple[sp.Symbol, ...]
+    edge_params: tuple[sp.Symbol, ...]
+
+
+def make_symbols(model: Model) -> Symbols:
+    n = model.dim
+    short = {"q_prev": "qp", "q": "qc", "q_next": "qn"}
+    agent = {r: tuple(vector_symbols(short[r], n)) for r in ROLES}
+    agent["v0"] = tuple(vector_symbols("v0", n))
+    edge_i = {r: tuple(vector_symbols(short[r] + "i", n)) for r in ROLES}
+    edge_j = {r: tuple(vector_symbols(short[r] + "j", n)) for r in ROLES}
+    return Symbols(n, agent, edge_i, edge_j, model.agent.params, model.edge.params)
+
+
+def _grad(expr: sp.Expr, xs: sp.Matrix) -> sp.Matrix:
+    return sp.Matrix([sp.diff(expr, x) for x in xs])
+
+
+def _interp(x0: sp.Matrix, x1: sp.Matrix, tau: sp.Rational) -> sp.Matrix:
+    if tau == 0:
+        return x0
+    if tau == 1:
+        return x1
+    return (1 - tau) * x0 + tau * x1
+
+
+@dataclass(frozen=True)
+class Transforms:
+    """``p^-`` and ``p^+`` of one interval ``(x0, x1)``, agent block and edge blocks."""
+
+    agent_minus: sp.Matrix
+    agent_plus: sp.Matrix
+    edge_minus_i: sp.Matrix
+    edge_minus_j: sp.Matrix
+    edge_plus_i: sp.Matrix
+    edge_plus_j: sp.Matrix
+
+
+def legendre_transforms(model: Model, lag: QuadratureRule, frc: QuadratureRule,
+                        x0a: sp.Matrix, x1a: sp.Matrix,
+                        x0i: sp.Matrix, x1i: sp.Matrix, x0j: sp.Matrix, x1j: sp.Matrix) -> Transforms:
+    """p^-(x0, x1) and p^+(x0, x1) for the interval, per agent and per edge (module docstring)."""
+    ag, ed = model.agent, model.edge
+    n = model.dim
+    # Continuous gradients, derived once and then evaluated at the quadrature nodes.
+    Lq, Lv = _grad(ag.lagrangian, ag.q), _grad(ag.lagrangian, ag.v)
+    Vqi, Vqj = _grad(ed.potential, ed.qi), _grad(ed.potential, ed.qj)
+    fi, fj = ed.force_i, ed.force_j()
+
+    def at_agent(expr: sp.Matrix, tau: sp.Rational) -> sp.Matrix:
+        x, v = _interp(x0a, x1a, tau), (x1a - x0a) / H
+        sub = {ag.q[a]: x[a] for a in range(n)} | {ag.v[a]: v[a] for a in range(n)}
+        return expr.xreplace(sub)
+
+    def at_edge(expr: sp.Matrix, tau: sp.Rational) -> sp.Matrix:
+        xi, xj = _interp(x0i, x1i, tau), _interp(x0j, x1j, tau)
+        vi, vj = (x1i - x0i) / H, (x1j - x0j) / H
+        sub = {}
+        for a in range(n):
+            sub |= {ed.qi[a]: xi[a], ed.qj[a]: xj[a], ed.vi[a]: vi[a], ed.vj[a]: vj[a]}
+        return expr.xreplace(sub)
+
+    z = sp.zeros(n, 1)
+    a_m, a_p, mi, mj, pi, pj = z, z, z, z, z, z
+    for tau_f, w_f in zip(lag.nodes, lag.weights):
+        tau, w = rational(tau_f), rational(w_f)
+        lq, lv = at_agent(Lq, tau), at_agent(Lv, tau)
+        # -D1 L_d and D2 L_d of the agent's own Lagrangian.
+        a_m = a_m - H * w * (1 - tau) * lq + w * lv
+        a_p = a_p + H * w * tau * lq + w * lv
+        # The edge Lagrangian is -V: dL/dq_i = -dV/dq_i, no velocity dependence.
+        gi, gj = at_edge(Vqi, tau), at_edge(Vqj, tau)
+        mi = mi + H * w * (1 - tau) * gi
+        mj = mj + H * w * (1 - tau) * gj
+        pi = pi - H * w * tau * gi
+        pj = pj - H * w * tau * gj
+    agent_force = ag.force
+    for tau_f, w_f in zip(frc.nodes, frc.weights):
+        tau, w = rational(tau_f), rational(w_f)
+        if any(c != 0 for c in agent_force):
+            fa = at_agent(agent_force, tau)
+            a_m = a_m - H * w * (1 - tau) * fa
+            a_p = a_p + H * w * tau * fa
+        if any(c != 0 for c in fi):
+            ffi, ffj = at_edge(fi, tau), at_edge(fj, tau)
+            mi = mi - H * w * (1 - tau) * ffi
+            mj = mj - H * w * (1 - tau) * ffj
+            pi = pi + H * w * tau * ffi
+            pj = pj + H * w * tau * ffj
+    return Transforms(a_m, a_p, mi, mj, pi, pj)
+
+
+@dataclass(frozen=True)
+class DiscreteSystem:
+    """Every kernel a backend needs, derived for one generic agent and one generic edge.
+
+    - ``p_minus``  over (q, q_next):  p^-(q_k, q_{k+1})
+    - ``p_plus``   over (q_prev, q):  p^+(q_{k-1}, q_k)  (the momentum ``momentum`` reports)
+    - ``jacobian`` over (q, q_next):  d p^-(q_k, q_{k+1}) / d q_{k+1}  (blocks)
+    - ``residual`` over all three:    R = D2 L_d + D1 L_d + F_d^+ + F_d^- = p^+ - p^-
+    - ``energy``   over (q, q_next):  per-agent discrete energy E_{k,i} (MATH.md section 5)
+    """
+
+    model: Model
+    lagrangian_rule: QuadratureRule
+    force_rule: QuadratureRule
+    symbols: Symbols
+    p_minus: Kernel
+    p_plus: Kernel
+    jacobian: Kernel
+    residual: Kernel
+    energy: Kernel
+    energy_paper: Kernel
+    p_initial: Kernel
+
+    def kernels(self) -> tuple[Kernel, ...]:
+        return (self.p_minus, self.p_plus, self.jacobian, self.residual, self.energy,
+                self.energy_paper, self.p_initial)
+
+    def explicit_kernels(self) -> tuple[Kernel, Kernel]:
+        """The two kernels of an explicit update, p^- being affine in q_{k+1}:
+
+        - ``step_rhs``  over (q_prev, q): p^+(q_{k-1}, q_k) - p^-(q_k, 0)
+        - ``start_rhs`` over (q):         -p^-(q_0, 0)   (add the initial momentum p_0)
+
+        so that ``q_{k+1} = B^{-1} step_rhs`` and ``q_1 = B^{-1} (p_0 + start_rhs)``.
+        """
+        zero = {s: sp.Integer(0) for t in (self.symbols.agent, self.symbols.edge_i, self.symbols.edge_j)
+                for s in t["q_next"]}
+
+        def z(xs: tuple[sp.Expr, ...]) -> tuple[sp.Expr, ...]:
+            return tuple(x.xreplace(zero) for x in xs)
+
+        pm, pp = self.p_minus, self.p_plus
+        step_rhs = Kernel(
+            "step_rhs", ("q_prev", "q"),
+            {"i": tuple(a - b for a, b in zip(pp.agent_out["i"], z(pm.agent_out["i"])))},
+            {t: tuple(a - b for a, b in zip(pp.edge_out[t], z(pm.edge_out[t]))) for t in ("i", "j")})
+        start_rhs = Kernel(
+            "start_rhs", ("q",), {"i": tuple(-x for x in z(pm.agent_out["i"]))},
+            {t: tuple(-x for x in z(pm.edge_out[t])) for t in ("i", "j")})
+        return step_rhs, start_rhs
+
+
+def _tup(m: sp.Matrix) -> tuple[sp.Expr, ...]:
+    return tuple(m[k] for k in range(m.shape[0]))
+
+
+def _jac(f: sp.Matrix, xs: tuple[sp.Symbol, ...]) -> tuple[sp.Expr, ...]:
+    """Row-major flattening of df/dx."""
+    return tuple(sp.diff(f[r], x) for r in range(f.shape[0]) for x in xs)
+
+
+def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule) -> DiscreteSystem:
+    """Derive every kernel of the forced variational integrator (module docstring)."""
+    sy = make_symbols(model)
+    col = sp.Matrix
+    A, Ei, Ej = sy.agent, sy.edge_i, sy.edge_j
+    nxt = legendre_transforms(model, lag, frc, col(A["q"]), col(A["q_next"]),
+                              col(Ei["q"]), col(Ei["q_next"]), col(Ej["q"]), col(Ej["q_next"]))
+    prv = legendre_transforms(model, lag, frc, col(A["q_prev"]), col(A["q"]),
+                              col(Ei["q_prev"]), col(Ei["q"]), col(Ej["q_prev"]), col(Ej["q"]))
+    p_minus = Kernel("p_minus", ("q", "q_next"), {"i": _tup(nxt.agent_minus)},
+                     {"i": _tup(nxt.edge_minus_i), "j": _tup(nxt.edge_minus_j)})
+    p_plus = Kernel("p_plus", ("q_prev", "q"), {"i": _tup(prv.agent_plus)},
+                    {"i": _tup(prv.edge_plus_i), "j": _tup(prv.edge_plus_j)})
+    jacobian = Kernel(
+        "jacobian", ("q", "q_next"), {"aa": _jac(nxt.agent_minus, A["q_next"])},
+        {"ii": _jac(nxt.edge_minus_i, Ei["q_next"]), "ij": _jac(nxt.edge_minus_i, Ej["q_next"]),
+         "ji": _jac(nxt.edge_minus_j, Ei["q_next"]), "jj": _jac(nxt.edge_minus_j, Ej["q_next"])},
+    )
+    residual = Kernel(
+        "residual", ROLES, {"i": _tup(prv.agent_plus - nxt.agent_minus)},
+        {"i": _tup(prv.edge_plus_i - nxt.edge_minus_i), "j": _tup(prv.edge_plus_j - nxt.edge_minus_j)},
+    )
+    energy, energy_paper = _energy_kernels(model, sy)
+    # p_0 = dL/dv(q_0, v_0): the momentum the Legendre start matches.
+    ag = model.agent
+    sub = {ag.q[a]: A["q"][a] for a in range(model.dim)} | {ag.v[a]: A["v0"][a] for a in range(model.dim)}
+    p_initial = Kernel("p_initial", ("q", "v0"),
+                       {"i": _tup(_grad(ag.lagrangian, ag.v).xreplace(sub))}, {})
+    return DiscreteSystem(model, lag, frc, sy, p_minus, p_plus, jacobian, residual, energy,
+                          energy_paper, p_initial)
+
+
+def _energy_kernels(model: Model, sy: Symbols) -> tuple[Kernel, Kernel]:
+    """Per-agent discrete energy over (q_k, q_{k+1}), v_k = (q_{k+1} - q_k)/h.
+
+    Default (MATH.md section 5), consistent with the trapezoidal rule:
+        E_{k,i} = (1/2)[e_i(q_k, v_k) + e_i(q_{k+1}, v_k)] + 1/2 sum_{j in N_i} 1/2 (V_ij(q_k) + V_ij(q_{k+1}))
+    with the agent's energy function e_i = v . dL_i/dv - L_i (= 1/2 m_i |v|^2 by default);
+    each edge's potential is shared equally by its two agents, so the total counts it once.
+
+    The paper's printed definition (MATH.md section 6, item 5), kept to reproduce its plots:
+        E^paper_{k,i} = 1/(2h) |q_{k+1,i} - q_{k,i}|^2 + h/4 sum_{j in N_i} (|q_{k,ij}|^2 - d_ij^2)^2
+                      = h (1/2 |v_k|^2 + sum_{j in N_i} V_ij(q_k))   (unit mass; for other
+    masses the kinetic term carries m_i and for other potentials V_ij replaces the quartic).
+    """
+    ag, ed = model.agent, model.edge
+    n = model.dim
+    A, Ei, Ej = sy.agent, sy.edge_i, sy.edge_j
+    x0, x1 = sp.Matrix(A["q"]), sp.Matrix(A["q_next"])
+    v = (x1 - x0) / H
+    e_fun = sum((ag.v[a] * sp.diff(ag.lagrangian, ag.v[a]) for a in range(n)), sp.Integer(0)) - ag.lagrangian
+
+    def e_at(x: sp.Matrix) -> sp.Expr:
+        sub = {ag.q[a]: x[a] for a in range(n)} | {ag.v[a]: v[a] for a in range(n)}
+        return e_fun.xreplace(sub)
+
+    def V_at(role: str) -> sp.Expr:
+        sub = {}
+        for a in range(n):
+            sub |= {ed.qi[a]: Ei[role][a], ed.qj[a]: Ej[role][a]}
+        return ed.potential.xreplace(sub)
+
+    kin = (e_at(x0) + e_at(x1)) / 2
+    if kin.free_symbols.isdisjoint(set(ag.q)) and e_at(x0) == e_at(x1):
+        kin = e_at(x0)
+    shared = (V_at("q") + V_at("q_next")) / 4
+    energy = Kernel("energy", ("q", "q_next"), {"i": (kin,)}, {"i": (shared,), "j": (shared,)})
+    paper_kin = H * e_at(x0)
+    paper_pot = H * V_at("q")
+    energy_paper = Kernel("energy_paper", ("q", "q_next"), {"i": (paper_kin,)},
+                          {"i": (paper_pot,), "j": (paper_pot,)})
+    return energy, energy_paper

@@ -1,0 +1,211 @@
+"""Continuous model: one agent kernel and one edge kernel, in SymPy.
+
+The Lagrangian of the formation is a sum of per-agent and per-edge terms,
+
+    L(q, qdot) = sum_i L_i(q_i, v_i)  -  sum_{(i,j) in E} V_ij(q_i, q_j),
+
+and the non-conservative forces are per agent, ``F_i^a(q_i, v_i)``, and per edge:
+edge (i, j) pushes agent i with ``f(q_i, q_j, v_i, v_j)`` and agent j with
+``f(q_j, q_i, v_j, v_i)`` (the same parameters). Only *one* symbolic agent and one
+symbolic edge exist here, whatever the number of agents: their parameters (masses,
+distances, gains, ...) are symbols whose numeric values are arrays in the generated code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import sympy as sp
+
+from .errors import UserError
+from .spec_model import AgentTerm, Expression, Parameter, Spec
+
+Vector = sp.Matrix
+
+
+def vector_symbols(prefix: str, dim: int) -> Vector:
+    """Column vector of real symbols ``prefix0 .. prefix{dim-1}``."""
+    return sp.Matrix([sp.Symbol(f"{prefix}{a}", real=True) for a in range(dim)])
+
+
+def dot(a: Vector, b: Vector) -> sp.Expr:
+    return sum((a[k] * b[k] for k in range(a.shape[0])), sp.Integer(0))
+
+
+@dataclass(frozen=True)
+class AgentModel:
+    """``L_i(q, v)`` and ``F_i(q, v)`` for one generic agent.
+
+    ``params`` are the per-agent parameter symbols, the mass ``m`` first; ``values``
+    their numbers, one tuple per parameter with one value per agent.
+    """
+
+    q: Vector
+    v: Vector
+    lagrangian: sp.Expr
+    force: Vector
+    params: tuple[sp.Symbol, ...]
+    values: tuple[tuple[float, ...], ...]
+    lagrangian_text: str
+    force_text: str | None
+
+
+@dataclass(frozen=True)
+class EdgeModel:
+    """``V(q_i, q_j)`` and ``f(q_i, q_j, v_i, v_j)`` for one generic edge (i, j).
+
+    ``params`` are per-edge parameter symbols and ``values`` one tuple per parameter
+    with one value per edge. ``potential_text``/``force_text`` describe the terms
+    (for messages and equations.md); ``None`` when the term is absent.
+    """
+
+    qi: Vector
+    qj: Vector
+    vi: Vector
+    vj: Vector
+    potential: sp.Expr
+    force_i: Vector
+    params: tuple[sp.Symbol, ...]
+    values: tuple[tuple[float, ...], ...]
+    potential_text: str | None
+    force_text: str | None
+
+    def force_j(self) -> Vector:
+        """The force on agent j: ``f`` with the roles of i and j swapped."""
+        swap = {}
+        for a in range(self.qi.shape[0]):
+            swap[self.qi[a]] = self.qj[a]
+            swap[self.qj[a]] = self.qi[a]
+            swap[self.vi[a]] = self.vj[a]
+            swap[self.vj[a]] = self.vi[a]
+        return self.force_i.xreplace(swap)
+
+
+@dataclass(frozen=True)
+class Model:
+    dim: int
+    agents: int
+    edges: tuple[tuple[int, int], ...]
+    agent: AgentModel
+    edge: EdgeModel
+
+    @property
+    def has_edge_force(self) -> bool:
+        return any(c != 0 for c in self.edge.force_i)
+
+    @property
+    def has_agent_force(self) -> bool:
+        return any(c != 0 for c in self.agent.force)
+
+
+def _param_symbols(params: tuple[Parameter, ...], taken: set[str]) -> tuple[list[sp.Symbol], list[tuple[float, ...]]]:
+    symbols, values = [], []
+    for p in params:
+        if p.name in taken:
+            raise UserError(f"parameter {p.name!r} clashes with a model variable")
+        symbols.append(sp.Symbol(p.name, real=True))
+        values.append(p.values)
+    return symbols, values
+
+
+def _parse(expr: Expression, spec: Spec, variables: dict[str, object], params: list[sp.Symbol],
+           shape: str) -> sp.Expr | sp.Matrix:
+    from .expr import parse_expression  # the whitelist parser: no eval, no sympify
+
+    return parse_expression(expr, variables, {str(p): p for p in params},  # type: ignore[arg-type]
+                            shape=shape, dim=spec.dimension, file=spec.source)  # type: ignore[call-arg]
+
+
+def build_model(spec: Spec) -> Model:
+    """The continuous agent and edge kernels of ``spec`` (MATH.md section 1, or the
+    user's expressions)."""
+    n = spec.dimension
+    q, v = vector_symbols("q", n), vector_symbols("v", n)
+    m = sp.Symbol("m", positive=True)
+
+    agent_params = [m]
+    agent_values: list[tuple[float, ...]] = [spec.masses]
+    agent_vars: dict[str, object] = {"q": q, "v": v, "m": m}
+
+    def agent_term(term: AgentTerm, shape: str) -> sp.Expr | sp.Matrix:
+        syms, vals = _param_symbols(term.parameters, set(agent_vars) | {str(p) for p in agent_params})
+        agent_params.extend(syms)
+        agent_values.extend(vals)
+        return _parse(term.expr, spec, agent_vars, agent_params, shape)
+
+    if spec.lagrangian is not None:
+        lagrangian = agent_term(spec.lagrangian, "scalar")
+        lagrangian_text = spec.lagrangian.expr.text
+    else:
+        lagrangian = m * dot(v, v) / 2
+        lagrangian_text = "m/2 |v|^2"
+    if spec.agent_force is not None:
+        agent_force = agent_term(spec.agent_force, "vector")
+        agent_force_text: str | None = spec.agent_force.expr.text
+    else:
+        agent_force = sp.zeros(n, 1)
+        agent_force_text = None
+
+    qi, qj = vector_symbols("qi", n), vector_symbols("qj", n)
+    vi, vj = vector_symbols("vi", n), vector_symbols("vj", n)
+    r = qi - qj
+    edge_vars: dict[str, object] = {"q_i": qi, "q_j": qj, "v_i": vi, "v_j": vj, "r": r}
+    edge_params: list[sp.Symbol] = []
+    edge_values: list[tuple[float, ...]] = []
+
+    pot = spec.potential
+    potential_text: str | None
+    if pot.kind == "distance":
+        d = sp.Symbol("d", positive=True)
+        edge_params.append(d)
+        edge_values.append(pot.distances)
+        potential = (dot(r, r) - d**2) ** 2 / 4
+        potential_text = "1/4 (|q_i - q_j|^2 - d^2)^2"
+    elif pot.kind == "expression":
+        assert pot.expr is not None
+        syms, vals = _param_symbols(pot.parameters, set(edge_vars))
+        edge_params.extend(syms)
+        edge_values.extend(vals)
+        potential = _parse(pot.expr, spec, edge_vars, edge_params, "scalar")
+        potential_text = pot.expr.text
+    else:
+        potential = sp.Integer(0)
+        potential_text = None
+
+    frc = spec.force
+    force_text: str | None
+    if frc.kind == "consensus":
+        w = sp.Symbol("w", positive=True)
+        edge_params.append(w)
+        edge_values.append(frc.gains)
+        force_i = -w * (vi - vj)
+        force_text = "-w (v_i - v_j)"
+    elif frc.kind == "expression":
+        assert frc.expr is not None
+        taken = set(edge_vars) | {str(p) for p in edge_params}
+        known = dict(zip((str(p) for p in edge_params), edge_values))
+        new = []
+        for p in frc.parameters:
+            if p.name not in known:
+                new.append(p)
+            elif known[p.name] != p.values:
+                raise UserError(f"{spec.source}: force.parameters.{p.name}: also a potential "
+                                "parameter with other values; expected one name per meaning")
+        syms, vals = _param_symbols(tuple(new), taken)
+        edge_params.extend(syms)
+        edge_values.extend(vals)
+        force_i = _parse(frc.expr, spec, edge_vars, edge_params, "vector")
+        force_text = frc.expr.text
+    else:
+        force_i = sp.zeros(n, 1)
+        force_text = None
+
+    return Model(
+        dim=n,
+        agents=spec.agents,
+        edges=spec.edges,
+        agent=AgentModel(q, v, lagrangian, sp.Matrix(agent_force), tuple(agent_params),
+                         tuple(agent_values), lagrangian_text, agent_force_text),
+        edge=EdgeModel(qi, qj, vi, vj, potential, sp.Matrix(force_i), tuple(edge_params),
+                       tuple(edge_values), potential_text, force_text),
+    )

@@ -1,0 +1,175 @@
+"""Scheme class, derived from the equations (MATH.md section 4), and the expected order.
+
+The update solves ``p^-(q_k, q_{k+1}) = p`` for ``q_{k+1}``. Write ``B = dp^-/dq_{k+1}``:
+
+- ``explicit-local``:  p^- is affine in q_{k+1} with a constant B that is block diagonal
+  per agent: ``q_{k+1,i} = B_ii^{-1} (p_i - p_i^-(q_k, 0))``, each agent needs only its
+  neighbours' current and previous states.
+- ``explicit-global``: affine with a constant B that couples neighbours: one constant
+  linear solve, factored once.
+- ``implicit``: B depends on the state (or p^- is not affine): Newton on the residual.
+
+When every n x n block of B is a multiple of the identity, ``B = B_s ⊗ I_n`` and a single
+s x s factor serves all n coordinates (``kronecker``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+import sympy as sp
+
+from .discrete import H, DiscreteSystem, Kernel, derive, legendre_transforms, make_symbols
+from .model import Model
+from .quadrature import QuadratureRule
+from .spec_model import Start
+
+
+class SchemeClass(str, Enum):
+    EXPLICIT_LOCAL = "explicit-local"
+    EXPLICIT_GLOBAL = "explicit-global"
+    IMPLICIT = "implicit"
+
+
+@dataclass(frozen=True)
+class Scheme:
+    """What the backends generate, with the derived facts about it.
+
+    ``reason`` is one sentence saying why the class is what it is.
+    ``kronecker`` says that B = B_s ⊗ I_n. ``order`` is the expected global order of
+    accuracy with this start.
+    """
+
+    system: DiscreteSystem
+    scheme_class: SchemeClass
+    reason: str
+    kronecker: bool
+    order: int
+    start: Start
+
+    @property
+    def explicit(self) -> bool:
+        return self.scheme_class is not SchemeClass.IMPLICIT
+
+
+def _state_symbols(system: DiscreteSystem) -> set[sp.Symbol]:
+    sy = system.symbols
+    out: set[sp.Symbol] = set()
+    for table in (sy.agent, sy.edge_i, sy.edge_j):
+        for syms in table.values():
+            out |= set(syms)
+    return out
+
+
+def _constant(exprs: tuple[sp.Expr, ...], state: set[sp.Symbol]) -> bool:
+    return all(e.free_symbols.isdisjoint(state) for e in exprs)
+
+
+def _scalar_identity(block: tuple[sp.Expr, ...], n: int) -> bool:
+    """True when the row-major n x n block is c * I_n."""
+    diag = block[0]
+    for r in range(n):
+        for c in range(n):
+            e = block[r * n + c]
+            if r == c and sp.simplify(e - diag) != 0:
+                return False
+            if r != c and e != 0:
+                return False
+    return True
+
+
+def _term_nonaffine(model: Model, lag: QuadratureRule, frc: QuadratureRule) -> list[str]:
+    """Which terms of p^- make it non-affine in q_{k+1} (for the implicit reason)."""
+    names: list[str] = []
+    sy = make_symbols(model)
+    col = sp.Matrix
+    A, Ei, Ej = sy.agent, sy.edge_i, sy.edge_j
+    nexts = set(A["q_next"]) | set(Ei["q_next"]) | set(Ej["q_next"])
+    state = set(A["q"]) | set(Ei["q"]) | set(Ej["q"]) | nexts
+
+    def bad(m: sp.Matrix) -> bool:
+        for e in m:
+            for x in nexts:
+                if not sp.diff(e, x).free_symbols.isdisjoint(state):
+                    return True
+        return False
+
+    parts = {
+        "the kinetic term (agent Lagrangian)": (True, False, False),
+        "the potential": (False, True, False),
+        "the forces": (False, False, True),
+    }
+    from dataclasses import replace
+
+    for label, (keep_l, keep_v, keep_f) in parts.items():
+        ag = replace(model.agent, lagrangian=model.agent.lagrangian if keep_l else sp.Integer(0),
+                     force=model.agent.force if keep_f else sp.zeros(model.dim, 1))
+        ed = replace(model.edge, potential=model.edge.potential if keep_v else sp.Integer(0),
+                     force_i=model.edge.force_i if keep_f else sp.zeros(model.dim, 1))
+        t = legendre_transforms(replace(model, agent=ag, edge=ed), lag, frc,
+                                col(A["q"]), col(A["q_next"]), col(Ei["q"]), col(Ei["q_next"]),
+                                col(Ej["q"]), col(Ej["q_next"]))
+        if bad(t.agent_minus) or bad(t.edge_minus_i) or bad(t.edge_minus_j):
+            names.append(label)
+    return names
+
+
+def _interior(rule: QuadratureRule) -> str:
+    inner = [str(t) for t in rule.nodes if 0 < t < 1]
+    return ", ".join(inner) if inner else "1"
+
+
+def expected_order(lag: QuadratureRule, frc: QuadratureRule, forced: bool, start: Start) -> int:
+    """Global order: 2 when the discrete Lagrangian (and, if there are forces, the force
+    rule) is symmetric under tau -> 1 - tau and the start is the Legendre one; else 1.
+
+    The linear interpolant caps every rule at order 2, symmetric rules reach it, and
+    ``q_1 = q_0 + h v_0`` costs an order (MATH.md section 3). Verified by measurement in
+    the tests.
+    """
+    sym = lag.symmetric and (frc.symmetric or not forced)
+    if start is Start.EULER:
+        return 1
+    return 2 if sym and lag.consistent and (frc.consistent or not forced) else 1
+
+
+def classify(system: DiscreteSystem, start: Start) -> Scheme:
+    """Derive the scheme class from ``B = dp^-/dq_{k+1}`` (module docstring)."""
+    n = system.model.dim
+    state = _state_symbols(system)
+    jac = system.jacobian
+    blocks_const = _constant(jac.agent_out["aa"], state) and all(
+        _constant(b, state) for b in jac.edge_out.values())
+    lag, frc = system.lagrangian_rule, system.force_rule
+    forced = system.model.has_edge_force or system.model.has_agent_force
+    order = expected_order(lag, frc, forced, start)
+    kron = all(_scalar_identity(b, n) for b in [jac.agent_out["aa"], *jac.edge_out.values()])
+
+    if not blocks_const:
+        culprits = _term_nonaffine(system.model, lag, frc)
+        where = []
+        for c in culprits:
+            rule = frc if c == "the forces" else lag
+            where.append(f"{c} under the {rule.name} rule (node tau = {_interior(rule)}) depends "
+                         "nonlinearly on q_{k+1}")
+        reason = "implicit: " + ("; ".join(where) if where else "dp^-/dq_{k+1} depends on the state")
+        return Scheme(system, SchemeClass.IMPLICIT, reason, kron, order, start)
+
+    coupled = any(any(e != 0 for e in jac.edge_out[t]) for t in ("ij", "ji"))
+    if coupled:
+        reason = (f"explicit-global: p^- is affine in q_{{k+1}} with a constant matrix, but the "
+                  f"{frc.name} force rule evaluates the edge force with v_k = (q_{{k+1}} - q_k)/h, "
+                  "coupling q_{k+1} of neighbours: one constant linear solve, factored once")
+        return Scheme(system, SchemeClass.EXPLICIT_GLOBAL, reason, kron, order, start)
+    reason = ("explicit-local: p^- is affine in q_{k+1} with a constant block-diagonal matrix, "
+              "so each agent's q_{k+1} needs only its own and its neighbours' q_k, q_{k-1}")
+    return Scheme(system, SchemeClass.EXPLICIT_LOCAL, reason, kron, order, start)
+
+
+def derive_scheme(model: Model, lag: QuadratureRule, frc: QuadratureRule, start: Start) -> Scheme:
+    """Derive the discrete system for ``model`` with these rules and classify it."""
+    return classify(derive(model, lag, frc), start)
+
+
+__all__ = ["H", "Kernel", "Scheme", "SchemeClass", "classify", "derive_scheme", "expected_order"]

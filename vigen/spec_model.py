@@ -1,0 +1,144 @@
+"""The validated, normalized spec: frozen value types handed to the symbolic stages.
+
+Produced by :func:`vigen.spec.load_spec` (which owns parsing and validation); nothing
+downstream reads YAML. Every per-edge quantity is expanded to one value per edge, in
+the order of ``edges``; every per-agent quantity to one value per agent.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+
+from .quadrature import QuadratureRule
+
+
+class Start(str, Enum):
+    """How q_1 is obtained from (q_0, v_0)."""
+
+    LEGENDRE = "legendre"  # solve p_0 = p_0^-(q_0, q_1), p_0 = M v_0 (second order)
+    EULER = "euler"        # q_1 = q_0 + h v_0, as in the paper (first order)
+
+
+class EnergyDefinition(str, Enum):
+    """Which discrete energy ``energy(q, q_next)`` reports."""
+
+    DISCRETE = "discrete"  # MATH.md section 5
+    PAPER = "paper"        # the paper's printed definition (scaled by h, potential twice)
+
+
+@dataclass(frozen=True)
+class Expression:
+    """An expression written by the user, kept as text with where it came from.
+
+    It is parsed by :mod:`vigen.expr` (a whitelist parser), never evaluated.
+    ``path`` is the field path (``potential.expr``) and ``line`` the 1-based spec line.
+    """
+
+    text: str
+    path: str
+    line: int | None
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """A named numeric parameter of an expression, one value per edge (or per agent)."""
+
+    name: str
+    values: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class Potential:
+    """Pairwise potential V_ij(q_i, q_j), summed once per edge.
+
+    kind ``distance``: V_ij = 1/4 (|q_i - q_j|^2 - d_ij^2)^2 with ``distances``;
+    kind ``expression``: ``expr`` in r = q_i - q_j, q_i, q_j and ``parameters``;
+    kind ``none``: V = 0.
+    """
+
+    kind: str
+    distances: tuple[float, ...] = ()
+    expr: Expression | None = None
+    parameters: tuple[Parameter, ...] = ()
+
+
+@dataclass(frozen=True)
+class Force:
+    """Force on agent i from edge (i, j); agent j gets it with i and j swapped.
+
+    kind ``consensus``: f_ij = -w_ij (v_i - v_j) with ``gains``;
+    kind ``expression``: vector ``expr`` in q_i, q_j, v_i, v_j, r and ``parameters``;
+    kind ``none``: no edge force.
+    """
+
+    kind: str
+    gains: tuple[float, ...] = ()
+    expr: Expression | None = None
+    parameters: tuple[Parameter, ...] = ()
+
+
+@dataclass(frozen=True)
+class AgentTerm:
+    """A per-agent expression in q, v (and the agent's mass ``m``) with per-agent parameters.
+
+    Used for ``agent_force`` (a vector) and ``lagrangian`` (a scalar replacing
+    1/2 m |v|^2).
+    """
+
+    expr: Expression
+    parameters: tuple[Parameter, ...] = ()
+
+
+@dataclass(frozen=True)
+class Newton:
+    """Stopping rule of the Newton solve of implicit schemes.
+
+    Converged when ``max|R| <= tolerance * (1 + max|p|)`` (residual scaled by the
+    momentum) or the update ``max|dq| <= tolerance * (1 + max|q|)``; failure after
+    ``max_iterations``.
+    """
+
+    tolerance: float = 1e-12
+    max_iterations: int = 50
+
+
+@dataclass(frozen=True)
+class Discretization:
+    step: float
+    lagrangian: QuadratureRule
+    force: QuadratureRule
+    start: Start = Start.LEGENDRE
+    newton: Newton = Newton()
+    allow_inconsistent: bool = False
+    preset: str | None = None          # e.g. "paper-eq20"
+    energy: EnergyDefinition = EnergyDefinition.DISCRETE
+
+
+@dataclass(frozen=True)
+class Initial:
+    positions: tuple[tuple[float, ...], ...]   # shape (s, n)
+    velocities: tuple[tuple[float, ...], ...]  # shape (s, n)
+
+
+@dataclass(frozen=True)
+class Spec:
+    """A validated spec. ``masses`` has one entry per agent, the per-edge tuples one per edge."""
+
+    name: str
+    dimension: int
+    masses: tuple[float, ...]
+    edges: tuple[tuple[int, int], ...]
+    potential: Potential
+    force: Force
+    discretization: Discretization
+    agent_force: AgentTerm | None = None
+    lagrangian: AgentTerm | None = None
+    initial: Initial | None = None
+    horizon: float | None = None
+    source: str = "<spec>"
+    warnings: tuple[str, ...] = field(default=(), compare=False)
+
+    @property
+    def agents(self) -> int:
+        return len(self.masses)

@@ -1,0 +1,131 @@
+"""Check a generated stepper against the hand-written reference, in numbers.
+
+The reference (:mod:`vigen.reference`) is written by hand from MATH.md: it does not
+use the SymPy derivation. For the built-in model it is the reference's own
+:class:`~vigen.reference.Formation`; for expression-valued models the continuous
+gradients come from the parsed expressions (the discrete mechanics is still the
+reference's own), so the derivation of the discrete equations is checked either way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import reference as ref
+from .errors import CheckFailure
+from .runtime import Stepper
+from .spec_model import Spec
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Report:
+    """Measured agreement of a stepper with the reference over ``steps`` steps.
+
+    ``one_step``: max over k of |step(q_{k-1}, q_k) - q_{k+1}| / max|q| along the
+    reference trajectory (no amplification of round-off);
+    ``start``: the same for q_1; ``trajectory``: max relative difference of the whole
+    simulated trajectory; ``momentum_drift``: max |sum_i p_k,i - sum_i p_1,i| / max|p|
+    of the stepper's own trajectory (None when external forces act).
+    """
+
+    name: str
+    backend: str
+    steps: int
+    one_step: float
+    start: float
+    trajectory: float
+    momentum_drift: float | None
+
+    def ok(self, one_step_tol: float = 1e-10, trajectory_tol: float = 1e-8,
+           momentum_tol: float = 1e-10) -> bool:
+        good = self.one_step <= one_step_tol and self.start <= one_step_tol and self.trajectory <= trajectory_tol
+        return good and (self.momentum_drift is None or self.momentum_drift <= momentum_tol)
+
+    def line(self) -> str:
+        mom = "n/a" if self.momentum_drift is None else f"{self.momentum_drift:.1e}"
+        return (f"{self.name} [{self.backend}]: {self.steps} steps, one-step {self.one_step:.1e}, "
+                f"start {self.start:.1e}, trajectory {self.trajectory:.1e}, momentum drift {mom}")
+
+
+def formation_of(spec: Spec) -> ref.Formation:
+    """The reference's model for a spec with the built-in potential and force."""
+    m = len(spec.edges)
+    d = spec.potential.distances if spec.potential.kind == "distance" else (1.0,) * m
+    w = spec.force.gains if spec.force.kind == "consensus" else (1.0,) * m
+    return ref.Formation.build(spec.masses, np.array(spec.edges, dtype=np.int64).reshape(-1, 2), d, w,
+                               spec.dimension)
+
+
+def reference_integrator(spec: Spec) -> ref.ResidualVI:
+    """The hand-written residual-based integrator with the spec's model and rules."""
+    d = spec.discretization
+    builtin = spec.potential.kind in ("distance", "none") and spec.force.kind in ("consensus", "none")
+    if builtin and spec.agent_force is None and spec.lagrangian is None:
+        f = formation_of(spec)
+        zero = np.zeros((spec.agents, spec.dimension))
+
+        def grad_v(q: Array) -> Array:
+            return f.grad_potential(q) if spec.potential.kind == "distance" else zero.copy()
+
+        def hess_v(q: Array) -> Array:
+            return f.hess_potential(q) if spec.potential.kind == "distance" else np.zeros((q.size, q.size))
+
+        def force(q: Array, v: Array) -> Array:
+            return f.force(q, v) if spec.force.kind == "consensus" else zero.copy()
+
+        def force_jac(q: Array, v: Array) -> tuple[Array, Array]:
+            if spec.force.kind == "consensus":
+                return f.force_jac(q, v)
+            return np.zeros((q.size, q.size)), np.zeros((q.size, q.size))
+
+        return ref.ResidualVI(np.asarray(spec.masses, dtype=np.float64), grad_v, force, float(d.step),
+                              d.lagrangian, d.force, hess_V=hess_v, force_jac=force_jac)
+    from .reference_expr import expression_callables
+
+    grad_v2, force2 = expression_callables(spec)
+    return ref.ResidualVI(np.asarray(spec.masses, dtype=np.float64), grad_v2, force2, float(d.step),
+                          d.lagrangian, d.force)
+
+
+def initial_data(spec: Spec, seed: int = 7) -> tuple[Array, Array]:
+    """The spec's initial data, or a fixed pseudo-random configuration when it has none."""
+    if spec.initial is not None:
+        return (np.array(spec.initial.positions, dtype=np.float64),
+                np.array(spec.initial.velocities, dtype=np.float64))
+    rng = np.random.default_rng(seed)
+    scale = max(spec.potential.distances) if spec.potential.distances else 1.0
+    q0 = rng.normal(size=(spec.agents, spec.dimension)) * scale
+    v0 = rng.normal(size=(spec.agents, spec.dimension))
+    return q0, v0
+
+
+def verify(stepper: Stepper, spec: Spec, steps: int = 200) -> Report:
+    """Compare ``stepper`` with the reference on the spec's initial data."""
+    q0, v0 = initial_data(spec)
+    integ = reference_integrator(spec)
+    start = spec.discretization.start.value
+    traj_ref = integ.run(q0, v0, steps, start=start)  # type: ignore[arg-type]
+    scale = float(np.max(np.abs(traj_ref)))
+    one = 0.0
+    for k in range(1, steps):
+        one = max(one, float(np.max(np.abs(stepper.step(traj_ref[k - 1], traj_ref[k]) - traj_ref[k + 1]))))
+    first = float(np.max(np.abs(stepper.start(q0, v0) - traj_ref[1])))
+    traj = stepper.simulate(q0, v0, steps)
+    whole = float(np.max(np.abs(traj - traj_ref))) / scale
+    drift: float | None = None
+    if spec.agent_force is None and spec.lagrangian is None:
+        totals = np.array([stepper.momentum(traj[k - 1], traj[k]).sum(axis=0) for k in range(1, steps + 1)])
+        pscale = max(1.0, float(np.max(np.abs([stepper.momentum(traj[k - 1], traj[k])
+                                               for k in range(1, steps + 1)]))))
+        drift = float(np.max(np.abs(totals - totals[0]))) / pscale
+    return Report(spec.name, stepper.backend, steps, one / scale, first / scale, whole, drift)
+
+
+def require(report: Report) -> None:
+    if not report.ok():
+        raise CheckFailure(f"verification failed: {report.line()}")
