@@ -1,0 +1,891 @@
+"""A whitelist parser for the model expressions users write in a spec.
+
+Spec files are untrusted input, so expressions are never handed to ``eval``,
+``exec``, ``sympify``, ``parse_expr`` or Python's ``ast``/``compile``. Instead the
+text goes through a small tokenizer and a recursive-descent parser of its own that
+knows only this grammar::
+
+    expr    := term (('+' | '-') term)*
+    term    := unary (('*' | '/') unary)*
+    unary   := ('+' | '-') unary | power
+    power   := postfix ('**' unary)?            # right-associative; -x**2 = -(x**2)
+    postfix := atom ('[' INTEGER ']')*
+    atom    := NUMBER | NAME | NAME '(' expr (',' expr)* ')' | '(' expr ')'
+
+Names are the variables and parameters handed in by the caller, the constant ``pi``
+and the functions ``dot``, ``norm``, ``sqrt``, ``exp``, ``log``, ``sin``, ``cos`` and
+``tanh``; nothing else is recognised. The parser builds a small tree of its own, checks
+every limit of :class:`ExprLimits` and the vector/scalar algebra on it, and only then
+constructs SymPy objects, so SymPy never sees an exponent it could blow up on
+(``9**9**9**9`` is rejected before anything is computed). Numbers become exact
+rationals (via :class:`fractions.Fraction` of the literal text), which makes the
+result deterministic.
+
+Every problem raises :class:`vigen.errors.SpecError` naming the offending token and
+its 1-based column in the expression text.
+"""
+
+from __future__ import annotations
+
+import keyword
+import re
+from collections.abc import Collection, Iterable, Mapping
+from dataclasses import dataclass
+from fractions import Fraction
+from typing import Literal, NoReturn, TypeAlias
+
+import sympy
+
+from .errors import SpecError
+from .spec_model import Expression
+
+__all__ = [
+    "FUNCTIONS",
+    "ExprLimits",
+    "parse_expression",
+    "validate_expression_text",
+]
+
+
+@dataclass(frozen=True)
+class ExprLimits:
+    """Bounds on an expression, all checked before any SymPy object is built.
+
+    ``max_digits`` bounds an estimate (an upper bound) of the decimal digits of any
+    number SymPy could form by folding the constants of the expression, and
+    ``max_root_digits`` the same estimate for the base of a fractional power
+    (``sqrt``, ``norm``, ``x**(1/2)``): SymPy tests such numbers for perfect powers,
+    which is slow for long numbers.
+    """
+
+    max_length: int = 2000          # characters of text
+    max_depth: int = 50             # nesting of parentheses, calls, unary signs, powers
+    max_tokens: int = 2000
+    max_exponent: int = 64          # |p| and q of a constant exponent p/q after '**'
+    max_literal_digits: int = 40    # digits of a numeric literal's mantissa
+    max_literal_exponent: int = 50  # |e| of the decimal exponent in 1.5e-3
+    max_digits: int = 4000
+    max_root_digits: int = 200
+
+    def __post_init__(self) -> None:
+        for name, value in vars(self).items():
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"ExprLimits.{name} must be a positive integer, got {value!r}")
+
+
+#: The functions an expression may call, with their number of arguments.
+FUNCTIONS: Mapping[str, int] = {
+    "cos": 1,
+    "dot": 2,
+    "exp": 1,
+    "log": 1,
+    "norm": 1,
+    "sin": 1,
+    "sqrt": 1,
+    "tanh": 1,
+}
+_SCALAR_FUNCTIONS = ("cos", "exp", "log", "sin", "sqrt", "tanh")
+_CONSTANTS = ("pi",)
+
+Kind = Literal["scalar", "vector", "unknown"]
+Value: TypeAlias = "sympy.Expr | tuple[sympy.Expr, ...]"   # a vector is a tuple of components
+
+
+# --------------------------------------------------------------------------- errors
+
+
+class _Where:
+    """Where an expression came from; turns a problem text into a SpecError."""
+
+    def __init__(self, expr: Expression, file: str) -> None:
+        self.file = file
+        self.line = expr.line
+        self.path = expr.path
+
+    def fail(self, problem: str) -> NoReturn:
+        raise SpecError(self.file, self.line, self.path, problem)
+
+
+def _show(text: str, limit: int = 24) -> str:
+    """A token quoted for a message, shortened when long."""
+    if len(text) > limit:
+        text = text[:limit] + "..."
+    return repr(text)
+
+
+# ------------------------------------------------------------------------ tokenizer
+
+
+@dataclass(frozen=True)
+class _Token:
+    kind: Literal["num", "name", "op", "end"]
+    text: str
+    col: int   # 1-based column of the first character
+
+
+_NUMBER = re.compile(r"(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
+_WHITESPACE = " \t\r\n"
+_SINGLE_OPS = "+-*/()[],"
+_QUOTES = "'\"`"
+
+
+def _tokenize(text: str, where: _Where, limits: ExprLimits) -> list[_Token]:
+    tokens: list[_Token] = []
+    i = 0
+    n = len(text)
+    while i < n:
+        c = text[i]
+        col = i + 1
+        if c in _WHITESPACE:
+            i += 1
+            continue
+        if len(tokens) >= limits.max_tokens:
+            where.fail(f"expression has too many tokens (more than {limits.max_tokens}) "
+                       f"at column {col}")
+        if ord(c) > 127:
+            where.fail(f"non-ASCII character U+{ord(c):04X} at column {col} is not allowed "
+                       "(expressions use plain ASCII letters, digits and operators)")
+        if c.isdigit() or (c == "." and i + 1 < n and text[i + 1].isdigit()):
+            m = _NUMBER.match(text, i)
+            assert m is not None
+            end = m.end()
+            if end < n and (text[end].isalnum() or text[end] in "_."):
+                j = end
+                while j < n and (text[j].isalnum() or text[j] in "_."):
+                    j += 1
+                where.fail(f"malformed number {_show(text[i:j])} at column {col}")
+            tokens.append(_Token("num", m.group(), col))
+            i = end
+            continue
+        if c.isalpha() or c == "_":
+            m = _NAME.match(text, i)
+            assert m is not None
+            word = m.group()
+            if word.startswith("__"):
+                where.fail(f"{_show(word)} at column {col} is not allowed "
+                           "(names starting with '__' are reserved)")
+            if keyword.iskeyword(word) or keyword.issoftkeyword(word):
+                where.fail(f"{_show(word)} at column {col} is not allowed "
+                           "(it is a reserved word)")
+            tokens.append(_Token("name", word, col))
+            i = m.end()
+            continue
+        if c == "*" and text.startswith("**", i):
+            tokens.append(_Token("op", "**", col))
+            i += 2
+            continue
+        if c in _SINGLE_OPS:
+            tokens.append(_Token("op", c, col))
+            i += 1
+            continue
+        if c == "^":
+            where.fail(f"'^' at column {col} is not allowed; use ** for powers")
+        if c == ".":
+            if tokens and (tokens[-1].kind == "name" or tokens[-1].text in (")", "]")):
+                where.fail(f"attribute access ('.' at column {col}) is not allowed")
+            where.fail(f"unexpected '.' at column {col}")
+        if c in _QUOTES:
+            where.fail(f"strings are not allowed ({c!r} at column {col})")
+        if c in ";=":
+            where.fail(f"{c!r} at column {col} is not allowed")
+        if c.isprintable():
+            where.fail(f"unexpected {c!r} at column {col}")
+        where.fail(f"unexpected character U+{ord(c):04X} at column {col}")
+    tokens.append(_Token("end", "", n + 1))
+    return tokens
+
+
+# ----------------------------------------------------------------------- syntax tree
+
+
+@dataclass(frozen=True)
+class _Num:
+    value: Fraction
+    col: int
+
+
+@dataclass(frozen=True)
+class _Name:
+    name: str
+    col: int
+
+
+@dataclass(frozen=True)
+class _Unary:
+    op: str          # '+' or '-'
+    operand: _Node
+    col: int
+
+
+@dataclass(frozen=True)
+class _Chain:
+    """``a op b op c ...`` of one precedence level: '+'/'-' or '*'/'/'.
+
+    The first item's operator is '+' (sums) or '*' (products) and its column that of
+    the first operand; keeping chains flat keeps the tree shallow.
+    """
+
+    kind: Literal["sum", "product"]
+    items: tuple[tuple[str, int, _Node], ...]   # (operator, operator column, operand)
+
+
+@dataclass(frozen=True)
+class _Pow:
+    base: _Node
+    exponent: Fraction
+    col: int         # column of '**'
+
+
+@dataclass(frozen=True)
+class _Call:
+    func: str
+    args: tuple[_Node, ...]
+    col: int
+
+
+@dataclass(frozen=True)
+class _Index:
+    base: _Node
+    index: int
+    col: int         # column of '['
+
+
+_Node: TypeAlias = "_Num | _Name | _Unary | _Chain | _Pow | _Call | _Index"
+
+
+def _first_col(node: _Node) -> int:
+    if isinstance(node, _Chain):
+        return node.items[0][1]
+    if isinstance(node, (_Pow, _Index)):
+        return _first_col(node.base)
+    return node.col
+
+
+# --------------------------------------------------------------------------- parser
+
+
+class _Parser:
+    def __init__(self, text: str, tokens: list[_Token], where: _Where,
+                 limits: ExprLimits) -> None:
+        self.text = text
+        self.tokens = tokens
+        self.pos = 0
+        self.where = where
+        self.limits = limits
+        self.depth = 0
+
+    # helpers
+    def peek(self) -> _Token:
+        return self.tokens[self.pos]
+
+    def next(self) -> _Token:
+        tok = self.tokens[self.pos]
+        if tok.kind != "end":
+            self.pos += 1
+        return tok
+
+    def is_op(self, text: str) -> bool:
+        tok = self.peek()
+        return tok.kind == "op" and tok.text == text
+
+    def enter(self, tok: _Token) -> None:
+        self.depth += 1
+        if self.depth > self.limits.max_depth:
+            self.where.fail(f"expression is nested too deeply (more than "
+                            f"{self.limits.max_depth} levels) at column {tok.col}")
+
+    def leave(self) -> None:
+        self.depth -= 1
+
+    def unexpected(self, tok: _Token, expected: str) -> NoReturn:
+        if tok.kind == "end":
+            self.where.fail(f"unexpected end of expression at column {tok.col}; "
+                            f"expected {expected}")
+        if tok.text == ",":
+            self.where.fail(f"unexpected ',' at column {tok.col} "
+                            "(commas only separate function arguments)")
+        if tok.text in "[]":
+            self.where.fail(f"unexpected {tok.text!r} at column {tok.col} "
+                            "(brackets are only for components, like r[0])")
+        self.where.fail(f"unexpected {_show(tok.text)} at column {tok.col}; "
+                        f"expected {expected}")
+
+    def expect(self, text: str, opener: _Token | None = None) -> _Token:
+        tok = self.peek()
+        if tok.kind == "op" and tok.text == text:
+            return self.next()
+        if opener is not None and tok.kind == "end":
+            self.where.fail(f"missing {text!r} for {opener.text!r} at column {opener.col}")
+        self.unexpected(tok, repr(text))
+
+    # grammar
+    def parse(self) -> _Node:
+        tok = self.peek()
+        if tok.kind == "end":
+            self.where.fail("empty expression")
+        node = self.expr()
+        tok = self.peek()
+        if tok.kind == "op" and tok.text == ")":
+            self.where.fail(f"unmatched ')' at column {tok.col}")
+        if tok.kind != "end":
+            self.unexpected(tok, "an operator or the end of the expression")
+        return node
+
+    def expr(self) -> _Node:
+        first = self.peek()
+        items: list[tuple[str, int, _Node]] = [("+", first.col, self.term())]
+        while self.is_op("+") or self.is_op("-"):
+            op = self.next()
+            items.append((op.text, op.col, self.term()))
+        if len(items) == 1:
+            return items[0][2]
+        return _Chain("sum", tuple(items))
+
+    def term(self) -> _Node:
+        first = self.peek()
+        items: list[tuple[str, int, _Node]] = [("*", first.col, self.unary())]
+        while self.is_op("*") or self.is_op("/"):
+            op = self.next()
+            items.append((op.text, op.col, self.unary()))
+        if len(items) == 1:
+            return items[0][2]
+        return _Chain("product", tuple(items))
+
+    def unary(self) -> _Node:
+        tok = self.peek()
+        if tok.kind == "op" and tok.text in "+-":
+            self.next()
+            self.enter(tok)
+            operand = self.unary()
+            self.leave()
+            return _Unary(tok.text, operand, tok.col)
+        return self.power()
+
+    def power(self) -> _Node:
+        base = self.postfix()
+        if not self.is_op("**"):
+            return base
+        op = self.next()
+        self.enter(op)
+        rhs_tok = self.peek()
+        rhs = self.unary()
+        self.leave()
+        last = self.tokens[self.pos - 1]
+        source = self.text[rhs_tok.col - 1:last.col - 1 + len(last.text)]
+        return _Pow(base, self.exponent(rhs, rhs_tok, source), op.col)
+
+    def exponent(self, node: _Node, tok: _Token, source: str) -> Fraction:
+        value = _constant_value(node)
+        lim = self.limits.max_exponent
+        if value is None:
+            self.where.fail(f"the exponent {_show(source)} at column {tok.col} must be a "
+                            "constant number "
+                            f"(an integer or a fraction p/q with |p|, q <= {lim}); "
+                            "write exp(b*log(a)) for a general power")
+        if abs(value.numerator) > lim:
+            self.where.fail(f"exponent {value} at column {tok.col} is too large "
+                            f"(at most {lim} in absolute value)")
+        if value.denominator > lim:
+            self.where.fail(f"exponent {value} at column {tok.col} has too large a "
+                            f"denominator (at most {lim})")
+        return value
+
+    def postfix(self) -> _Node:
+        node = self.atom()
+        while self.is_op("["):
+            bracket = self.next()
+            self.enter(bracket)
+            tok = self.next()
+            if tok.kind != "num" or not tok.text.isdigit():
+                self.where.fail(f"the index at column {tok.col} must be a non-negative "
+                                f"integer literal, like r[0]; got {_show(tok.text or 'end')}")
+            if len(tok.text) > self.limits.max_literal_digits:
+                self.where.fail(f"index {_show(tok.text)} at column {tok.col} is too long")
+            self.expect("]", bracket)
+            self.leave()
+            node = _Index(node, int(tok.text), bracket.col)
+        return node
+
+    def atom(self) -> _Node:
+        tok = self.next()
+        if tok.kind == "num":
+            return _Num(self.number(tok), tok.col)
+        if tok.kind == "name":
+            if self.is_op("("):
+                paren = self.next()
+                self.enter(paren)
+                args = [self.expr()]
+                while self.is_op(","):
+                    self.next()
+                    args.append(self.expr())
+                self.expect(")", paren)
+                self.leave()
+                return _Call(tok.text, tuple(args), tok.col)
+            return _Name(tok.text, tok.col)
+        if tok.kind == "op" and tok.text == "(":
+            self.enter(tok)
+            node = self.expr()
+            self.expect(")", tok)
+            self.leave()
+            return node
+        self.unexpected(tok, "a number, a name or '('")
+
+    def number(self, tok: _Token) -> Fraction:
+        text = tok.text.lower()
+        mantissa, _, exp = text.partition("e")
+        digits = sum(ch.isdigit() for ch in mantissa)
+        if digits > self.limits.max_literal_digits:
+            self.where.fail(f"number {_show(tok.text)} at column {tok.col} has too many "
+                            f"digits (at most {self.limits.max_literal_digits})")
+        if exp:
+            exp_digits = exp.lstrip("+-").lstrip("0")
+            if len(exp_digits) > 6 or int(exp_digits or "0") > self.limits.max_literal_exponent:
+                self.where.fail(f"number {_show(tok.text)} at column {tok.col} has too "
+                                f"large an exponent (at most "
+                                f"{self.limits.max_literal_exponent} in absolute value)")
+        return Fraction(tok.text)
+
+
+def _constant_value(node: _Node) -> Fraction | None:
+    """The value of a numeric literal, a signed one, or a quotient of two of them."""
+    if isinstance(node, _Num):
+        return node.value
+    if isinstance(node, _Unary):
+        inner = _constant_value(node.operand)
+        if inner is None:
+            return None
+        return -inner if node.op == "-" else inner
+    if isinstance(node, _Chain) and node.kind == "product" and len(node.items) == 2:
+        (_, _, a), (op, _, b) = node.items
+        if op != "/" or isinstance(a, _Chain) or isinstance(b, _Chain):
+            return None
+        num, den = _constant_value(a), _constant_value(b)
+        if num is None or den is None or den == 0:
+            return None
+        return num / den
+    return None
+
+
+def _parse_tree(expr: Expression, where: _Where, limits: ExprLimits) -> _Node:
+    text = expr.text
+    if not isinstance(text, str):
+        where.fail(f"expected an expression string, got {type(text).__name__}")
+    if len(text) > limits.max_length:
+        where.fail(f"expression is too long ({len(text)} characters; at most "
+                   f"{limits.max_length})")
+    tokens = _tokenize(text, where, limits)
+    try:
+        return _Parser(text, tokens, where, limits).parse()
+    except RecursionError:
+        where.fail("expression is nested too deeply")
+
+
+# ---------------------------------------------------------------- checks (no SymPy)
+
+
+def _digits(n: int) -> int:
+    """Decimal digits of |n| (0 for 0 and 1, so that plain names count nothing)."""
+    n = abs(n)
+    return 0 if n <= 1 else len(str(n))
+
+
+@dataclass(frozen=True)
+class _Info:
+    kind: Kind
+    total: int   # bound on the digits of any number folded from this subtree
+    coeff: int   # bound on the digits of its numeric coefficient c in c*rest
+
+
+def _combine(parts: Iterable[int]) -> int:
+    """Digits bound of a sum or product of numbers with the given digit bounds."""
+    numeric = [p for p in parts if p > 0]
+    return sum(numeric) + max(0, len(numeric) - 1)
+
+
+def _contains_log(node: _Node) -> bool:
+    if isinstance(node, _Call):
+        return node.func == "log" or any(_contains_log(a) for a in node.args)
+    if isinstance(node, _Chain):
+        return any(_contains_log(item) for _, _, item in node.items)
+    if isinstance(node, _Unary):
+        return _contains_log(node.operand)
+    if isinstance(node, (_Pow, _Index)):
+        return _contains_log(node.base)
+    return False
+
+
+class _Checker:
+    """Checks names, the scalar/vector algebra, indices and sizes on the tree.
+
+    ``kinds`` is None when only names are known (early validation); shape checks
+    that need the kind of a name are then skipped.
+    """
+
+    def __init__(self, where: _Where, names: Collection[str],
+                 kinds: Mapping[str, Kind] | None, dim: int | None,
+                 limits: ExprLimits) -> None:
+        self.where = where
+        self.names = names
+        self.kinds = kinds
+        self.dim = dim
+        self.limits = limits
+        self.root_digits = 0
+
+    def fail(self, problem: str) -> NoReturn:
+        self.where.fail(problem)
+
+    def check_digits(self, info: _Info, col: int) -> _Info:
+        if info.total > self.limits.max_digits:
+            self.fail(f"the expression at column {col} is too large: its numbers could "
+                      f"reach about {info.total} digits (at most {self.limits.max_digits})")
+        return info
+
+    def check_root(self, info: _Info, col: int) -> None:
+        # SymPy multiplies the numeric bases of equal roots together (sqrt(a)*sqrt(b)
+        # becomes sqrt(a*b)) and tests them for perfect powers, so the budget is shared
+        # by all the roots of the expression.
+        self.root_digits += info.coeff
+        if self.root_digits > self.limits.max_root_digits:
+            self.fail(f"the root at column {col} brings the numbers under roots to about "
+                      f"{self.root_digits} digits (at most {self.limits.max_root_digits})")
+
+    def check(self, node: _Node) -> _Info:
+        if isinstance(node, _Num):
+            d = _digits(node.value.numerator) + _digits(node.value.denominator)
+            return _Info("scalar", d, d)
+        if isinstance(node, _Name):
+            return self.name(node)
+        if isinstance(node, _Unary):
+            return self.check(node.operand)
+        if isinstance(node, _Chain):
+            return self.chain(node)
+        if isinstance(node, _Pow):
+            return self.power(node)
+        if isinstance(node, _Call):
+            return self.call(node)
+        return self.index(node)
+
+    def name(self, node: _Name) -> _Info:
+        if node.name in self.names:
+            kind: Kind = "unknown" if self.kinds is None else self.kinds[node.name]
+            return _Info(kind, 0, 0)
+        if node.name in _CONSTANTS:
+            return _Info("scalar", 0, 0)
+        if node.name in FUNCTIONS:
+            self.fail(f"{node.name!r} at column {node.col} is a function; call it as "
+                      f"{node.name}(...)")
+        allowed = ", ".join(sorted(set(self.names) | set(_CONSTANTS)))
+        self.fail(f"unknown name {_show(node.name)} at column {node.col}; "
+                  f"expected one of: {allowed}")
+
+    def chain(self, node: _Chain) -> _Info:
+        infos = [self.check(item) for _, _, item in node.items]
+        total = _combine(i.total for i in infos)
+        coeff = _combine(i.coeff for i in infos)
+        if node.kind == "sum":
+            kind = self.sum_kind(node, infos)
+        else:
+            kind = self.product_kind(node, infos)
+        return self.check_digits(_Info(kind, total, coeff), node.items[0][1])
+
+    def sum_kind(self, node: _Chain, infos: list[_Info]) -> Kind:
+        first: Kind | None = None
+        unknown = False
+        for (op, col, _), info in zip(node.items, infos, strict=True):
+            if info.kind == "unknown":
+                unknown = True
+            elif first is None:
+                first = info.kind
+            elif info.kind != first:
+                verb = "add" if op == "+" else "subtract"
+                self.fail(f"cannot {verb} a scalar and a vector ({op!r} at column {col})")
+        if first == "vector":
+            return "vector"
+        if first == "scalar" and not unknown:
+            return "scalar"
+        return "unknown"
+
+    def product_kind(self, node: _Chain, infos: list[_Info]) -> Kind:
+        acc: Kind = infos[0].kind
+        for (op, col, _), info in zip(node.items[1:], infos[1:], strict=True):
+            if op == "/":
+                if info.kind == "vector":
+                    self.fail(f"cannot divide by a vector ('/' at column {col})")
+                if info.kind == "unknown" and acc == "scalar":
+                    acc = "unknown"
+                continue
+            if acc == "vector" and info.kind == "vector":
+                self.fail(f"cannot multiply two vectors ('*' at column {col}); "
+                          "use dot(a, b)")
+            if "vector" in (acc, info.kind):
+                acc = "vector"
+            elif "unknown" in (acc, info.kind):
+                acc = "unknown"
+        return acc
+
+    def power(self, node: _Pow) -> _Info:
+        base = self.check(node.base)
+        if base.kind == "vector":
+            self.fail(f"cannot raise a vector to a power ('**' at column {node.col}); "
+                      "use dot(a, b)")
+        if node.exponent.denominator != 1:
+            self.check_root(base, node.col)
+        factor = max(1, abs(node.exponent.numerator))
+        info = _Info(base.kind, base.total * factor, base.coeff * factor)
+        return self.check_digits(info, node.col)
+
+    def call(self, node: _Call) -> _Info:
+        if node.func not in FUNCTIONS:
+            if node.func in self.names or node.func in _CONSTANTS:
+                self.fail(f"{node.func!r} at column {node.col} is not a function")
+            allowed = ", ".join(sorted(FUNCTIONS))
+            self.fail(f"unknown function {_show(node.func)} at column {node.col}; "
+                      f"expected one of: {allowed}")
+        want = FUNCTIONS[node.func]
+        if len(node.args) != want:
+            plural = "argument" if want == 1 else "arguments"
+            self.fail(f"{node.func}() at column {node.col} takes {want} {plural}, "
+                      f"got {len(node.args)}")
+        infos = [self.check(arg) for arg in node.args]
+        dim = self.dim or 1
+        if node.func in ("dot", "norm"):
+            for k, (arg, info) in enumerate(zip(node.args, infos, strict=True), start=1):
+                if info.kind == "scalar":
+                    which = f"argument {k}" if want > 1 else "its argument"
+                    self.fail(f"{node.func}() at column {node.col} expects vectors, but "
+                              f"{which} (column {_first_col(arg)}) is a scalar")
+            a, b = infos[0], infos[-1]
+            total = _combine([a.total + b.total] * dim)
+            info = _Info("scalar", total, total)
+            if node.func == "norm":
+                self.check_root(info, node.col)
+            return self.check_digits(info, node.col)
+        (arg_info,) = infos
+        if arg_info.kind == "vector":
+            self.fail(f"{node.func}() at column {node.col} expects a scalar, got a "
+                      "vector; use norm(a) or dot(a, b)")
+        if node.func == "sqrt":
+            self.check_root(arg_info, node.col)
+            return _Info("scalar", arg_info.total, arg_info.coeff)
+        if node.func == "exp" and _contains_log(node.args[0]):
+            # SymPy turns exp(c*log(a)) into a**c; c is bounded when built.
+            self.check_root(_Info("scalar", arg_info.total, arg_info.total), node.col)
+            total = arg_info.total * self.limits.max_exponent
+            return self.check_digits(_Info("scalar", total, total), node.col)
+        if node.func == "log":   # log(exp(c)) is c
+            return _Info("scalar", arg_info.total, arg_info.total)
+        # sin, cos, tanh (and exp without log) give at most small numbers like sqrt(3)/2
+        return _Info("scalar", arg_info.total, 1)
+
+    def index(self, node: _Index) -> _Info:
+        base = self.check(node.base)
+        if base.kind == "scalar":
+            self.fail(f"cannot take a component of a scalar ('[' at column {node.col})")
+        if self.dim is not None and node.index >= self.dim:
+            self.fail(f"index {node.index} at column {node.col} is out of range for a "
+                      f"vector of dimension {self.dim} (valid: 0 to {self.dim - 1})")
+        return _Info("scalar", base.total, base.coeff)
+
+
+# ------------------------------------------------------------------------- building
+
+
+class _Builder:
+    def __init__(self, where: _Where, env: Mapping[str, Value], limits: ExprLimits) -> None:
+        self.where = where
+        self.env = env
+        self.limits = limits
+
+    def build(self, node: _Node) -> Value:
+        if isinstance(node, _Num):
+            return sympy.Rational(node.value.numerator, node.value.denominator)
+        if isinstance(node, _Name):
+            if node.name in self.env:
+                return self.env[node.name]
+            return sympy.pi
+        if isinstance(node, _Unary):
+            value = self.build(node.operand)
+            if node.op == "+":
+                return value
+            if isinstance(value, tuple):
+                return tuple(-c for c in value)
+            return -value
+        if isinstance(node, _Chain):
+            return self.chain(node)
+        if isinstance(node, _Pow):
+            base = self.build(node.base)
+            assert not isinstance(base, tuple)
+            if base.is_zero is True and node.exponent < 0:
+                self.where.fail(f"zero raised to a negative power ('**' at column "
+                                f"{node.col})")
+            exponent = sympy.Rational(node.exponent.numerator, node.exponent.denominator)
+            return sympy.Pow(base, exponent)
+        if isinstance(node, _Call):
+            return self.call(node)
+        base = self.build(node.base)
+        assert isinstance(base, tuple)
+        return base[node.index]
+
+    def chain(self, node: _Chain) -> Value:
+        values = [self.build(item) for _, _, item in node.items]
+        if node.kind == "sum":
+            signed: list[Value] = []
+            for (op, _, _), value in zip(node.items, values, strict=True):
+                if op == "-":
+                    value = tuple(-c for c in value) if isinstance(value, tuple) else -value
+                signed.append(value)
+            if isinstance(signed[0], tuple):
+                vectors = [v for v in signed if isinstance(v, tuple)]
+                return tuple(sympy.Add(*parts) for parts in zip(*vectors, strict=True))
+            return sympy.Add(*[v for v in signed if not isinstance(v, tuple)])
+        acc = values[0]
+        for (op, col, _), value in zip(node.items[1:], values[1:], strict=True):
+            if op == "/":
+                assert not isinstance(value, tuple)
+                if value.is_zero is True:
+                    self.where.fail(f"division by zero ('/' at column {col})")
+                acc = tuple(c / value for c in acc) if isinstance(acc, tuple) else acc / value
+            elif isinstance(acc, tuple):
+                assert not isinstance(value, tuple)
+                acc = tuple(c * value for c in acc)
+            elif isinstance(value, tuple):
+                acc = tuple(acc * c for c in value)
+            else:
+                acc = acc * value
+        return acc
+
+    def check_exp(self, arg: sympy.Expr, col: int) -> None:
+        """Bound the powers SymPy makes of exp(c*log(a) + ...): a**c for each such term."""
+        lim = self.limits
+        for term in sympy.Add.make_args(arg):
+            if not term.has(sympy.log):
+                continue
+            c, _ = term.as_coeff_Mul()
+            if not isinstance(c, sympy.Rational):
+                continue
+            p, q = abs(int(c.p)), int(c.q)
+            if p > lim.max_exponent or q > lim.max_exponent:
+                self.where.fail(f"exp() at column {col} multiplies a logarithm by {c}, "
+                                f"which makes a power with too large an exponent (p/q "
+                                f"with |p|, q <= {lim.max_exponent})")
+            digits = sum(_digits(int(r.p)) + _digits(int(r.q))
+                         for lg in term.atoms(sympy.log)
+                         for r in lg.args[0].atoms(sympy.Rational))
+            if digits * max(p, 1) > lim.max_digits:
+                self.where.fail(f"exp() at column {col} makes a power of a number that "
+                                f"could reach about {digits * p} digits "
+                                f"(at most {lim.max_digits})")
+
+    def call(self, node: _Call) -> sympy.Expr:
+        args = [self.build(arg) for arg in node.args]
+        if node.func in ("dot", "norm"):
+            a, b = args[0], args[-1]
+            assert isinstance(a, tuple) and isinstance(b, tuple)
+            dot = sympy.Add(*[x * y for x, y in zip(a, b, strict=True)])
+            return sympy.sqrt(dot) if node.func == "norm" else dot
+        (arg,) = args
+        assert not isinstance(arg, tuple)
+        if node.func == "log" and arg.is_zero is True:
+            self.where.fail(f"log(0) at column {node.col}")
+        if node.func == "exp":
+            self.check_exp(arg, node.col)
+        func = {
+            "cos": sympy.cos,
+            "exp": sympy.exp,
+            "log": sympy.log,
+            "sin": sympy.sin,
+            "sqrt": sympy.sqrt,
+            "tanh": sympy.tanh,
+        }[node.func]
+        result: sympy.Expr = func(arg)
+        return result
+
+
+_UNDEFINED = (sympy.zoo, sympy.nan, sympy.oo, -sympy.oo)
+
+
+# ------------------------------------------------------------------------------ API
+
+
+def validate_expression_text(expr: Expression, allowed_names: Collection[str], *,
+                             file: str = "<spec>", limits: ExprLimits = ExprLimits(),
+                             vector_names: Collection[str] | None = None,
+                             dim: int | None = None) -> None:
+    """Tokenize, parse and check ``expr`` without building any SymPy object.
+
+    ``allowed_names`` are the variables and parameters the expression may use.
+    When ``vector_names`` (the subset of them that are vectors) is given, the
+    scalar/vector algebra is checked too, and with ``dim`` also component indices.
+    Raises :class:`SpecError` on the first problem.
+    """
+    where = _Where(expr, file)
+    tree = _parse_tree(expr, where, limits)
+    names = frozenset(allowed_names)
+    kinds: dict[str, Kind] | None = None
+    if vector_names is not None:
+        vectors = frozenset(vector_names)
+        kinds = {name: ("vector" if name in vectors else "scalar") for name in names}
+    _Checker(where, names, kinds, dim, limits).check(tree)
+
+
+def parse_expression(expr: Expression,
+                     variables: Mapping[str, sympy.MatrixBase | sympy.Expr],
+                     parameters: Mapping[str, sympy.Symbol], *,
+                     shape: Literal["scalar", "vector"], dim: int,
+                     limits: ExprLimits = ExprLimits(),
+                     file: str = "<spec>") -> sympy.Expr | sympy.Matrix:
+    """Parse the user's expression into SymPy, over ``variables`` and ``parameters``.
+
+    ``variables`` map names to column vectors of shape ``(dim, 1)`` or to scalar
+    expressions; ``parameters`` map names to scalar symbols. The result is a scalar
+    ``sympy.Expr`` for ``shape="scalar"`` and a ``(dim, 1)`` ``sympy.Matrix`` for
+    ``shape="vector"``. Any problem in the text raises :class:`SpecError` located by
+    ``file``, ``expr.line`` and ``expr.path``; the problem names the token and its
+    column. Misuse by the caller (bad shapes, overlapping names) raises ValueError.
+    """
+    if not isinstance(dim, int) or dim < 1:
+        raise ValueError(f"dim must be a positive integer, got {dim!r}")
+    if shape not in ("scalar", "vector"):
+        raise ValueError(f"shape must be 'scalar' or 'vector', got {shape!r}")
+    where = _Where(expr, file)
+    env: dict[str, Value] = {}
+    kinds: dict[str, Kind] = {}
+    for name, value in variables.items():
+        if isinstance(value, sympy.MatrixBase):
+            if value.shape != (dim, 1):
+                raise ValueError(f"variable {name!r} has shape {value.shape}, "
+                                 f"expected ({dim}, 1)")
+            env[name] = tuple(value[k, 0] for k in range(dim))
+            kinds[name] = "vector"
+        elif isinstance(value, sympy.Expr):
+            env[name] = value
+            kinds[name] = "scalar"
+        else:
+            raise ValueError(f"variable {name!r} must be a sympy Matrix or Expr, "
+                             f"got {type(value).__name__}")
+    for name, symbol in parameters.items():
+        if name in env:
+            where.fail(f"parameter {name!r} has the same name as a variable")
+        if not isinstance(symbol, sympy.Expr):
+            raise ValueError(f"parameter {name!r} must be a sympy Symbol")
+        env[name] = symbol
+        kinds[name] = "scalar"
+
+    tree = _parse_tree(expr, where, limits)
+    info = _Checker(where, env.keys(), kinds, dim, limits).check(tree)
+    if info.kind != shape:
+        article = "a vector" if info.kind == "vector" else "a scalar"
+        want = f"a vector ({dim} components)" if shape == "vector" else "a scalar"
+        where.fail(f"expected {want} expression, got {article}")
+    try:
+        value = _Builder(where, env, limits).build(tree)
+    except (ZeroDivisionError, RecursionError) as exc:
+        where.fail(f"cannot evaluate the expression ({type(exc).__name__})")
+    parts = value if isinstance(value, tuple) else (value,)
+    for part in parts:
+        if any(part.has(u) for u in _UNDEFINED):
+            where.fail("the expression is undefined (it divides by zero or similar)")
+    if isinstance(value, tuple):
+        return sympy.Matrix(dim, 1, list(value))
+    return value
