@@ -110,8 +110,14 @@ class Transforms:
 
 def legendre_transforms(model: Model, lag: QuadratureRule, frc: QuadratureRule,
                         x0a: sp.Matrix, x1a: sp.Matrix,
-                        x0i: sp.Matrix, x1i: sp.Matrix, x0j: sp.Matrix, x1j: sp.Matrix) -> Transforms:
-    """p^-(x0, x1) and p^+(x0, x1) for the interval, per agent and per edge (module docstring)."""
+                        x0i: sp.Matrix, x1i: sp.Matrix, x0j: sp.Matrix, x1j: sp.Matrix,
+                        pot: QuadratureRule | None = None) -> Transforms:
+    """p^-(x0, x1) and p^+(x0, x1) for the interval, per agent and per edge (module docstring).
+
+    ``lag`` discretizes the agents' Lagrangians, ``pot`` (default: ``lag``) the edge
+    potentials and ``frc`` every force.
+    """
+    pot = lag if pot is None else pot
     ag, ed = model.agent, model.edge
     n = model.dim
     # Continuous gradients, derived once and then evaluated at the quadrature nodes.
@@ -140,6 +146,8 @@ def legendre_transforms(model: Model, lag: QuadratureRule, frc: QuadratureRule,
         # -D1 L_d and D2 L_d of the agent's own Lagrangian.
         a_m = a_m - H * w * (1 - tau) * lq + w * lv
         a_p = a_p + H * w * tau * lq + w * lv
+    for tau_f, w_f in zip(pot.nodes, pot.weights):
+        tau, w = rational(tau_f), rational(w_f)
         # The edge Lagrangian is -V: dL/dq_i = -dV/dq_i, no velocity dependence.
         gi, gj = at_edge(Vqi, tau), at_edge(Vqj, tau)
         mi = mi + H * w * (1 - tau) * gi
@@ -176,6 +184,7 @@ class DiscreteSystem:
     model: Model
     lagrangian_rule: QuadratureRule
     force_rule: QuadratureRule
+    potential_rule: QuadratureRule
     symbols: Symbols
     p_minus: Kernel
     p_plus: Kernel
@@ -213,6 +222,36 @@ class DiscreteSystem:
             {t: tuple(-x for x in z(pm.edge_out[t])) for t in ("i", "j")})
         return step_rhs, start_rhs
 
+    def increment_kernels(self) -> tuple[Kernel, Kernel]:
+        """The two kernels of an explicit update, p^- being affine in q_{k+1}.
+
+        The unknown is the increment ``dq = q_{k+1} - q_k``, not q_{k+1} itself:
+        ``p^-(q_k, q_k + dq) = p^-(q_k, q_k) + B dq``, so
+
+        - ``step_rhs``  over (q_prev, q): p^+(q_{k-1}, q_k) - p^-(q_k, q_k)
+        - ``start_rhs`` over (q):         -p^-(q_0, q_0)   (add the initial momentum p_0)
+
+        and ``q_{k+1} = q_k + B^{-1} step_rhs``, ``q_1 = q_0 + B^{-1} (p_0 + start_rhs)``.
+        Solving for the increment keeps round-off relative to |dq| instead of |q|, which
+        is what keeps the total momentum constant to round-off over long runs.
+        """
+        here = {}
+        for t in (self.symbols.agent, self.symbols.edge_i, self.symbols.edge_j):
+            here |= dict(zip(t["q_next"], t["q"]))
+
+        def z(xs: tuple[sp.Expr, ...]) -> tuple[sp.Expr, ...]:
+            return tuple(x.xreplace(here) for x in xs)
+
+        pm, pp = self.p_minus, self.p_plus
+        step_rhs = Kernel(
+            "step_increment_rhs", ("q_prev", "q"),
+            {"i": tuple(a - b for a, b in zip(pp.agent_out["i"], z(pm.agent_out["i"])))},
+            {t: tuple(a - b for a, b in zip(pp.edge_out[t], z(pm.edge_out[t]))) for t in ("i", "j")})
+        start_rhs = Kernel(
+            "start_increment_rhs", ("q",), {"i": tuple(-x for x in z(pm.agent_out["i"]))},
+            {t: tuple(-x for x in z(pm.edge_out[t])) for t in ("i", "j")})
+        return step_rhs, start_rhs
+
 
 def _tup(m: sp.Matrix) -> tuple[sp.Expr, ...]:
     return tuple(m[k] for k in range(m.shape[0]))
@@ -223,15 +262,20 @@ def _jac(f: sp.Matrix, xs: tuple[sp.Symbol, ...]) -> tuple[sp.Expr, ...]:
     return tuple(sp.diff(f[r], x) for r in range(f.shape[0]) for x in xs)
 
 
-def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule) -> DiscreteSystem:
-    """Derive every kernel of the forced variational integrator (module docstring)."""
+def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule,
+           pot: QuadratureRule | None = None) -> DiscreteSystem:
+    """Derive every kernel of the forced variational integrator (module docstring).
+
+    ``pot`` is the rule for the potential part of L_d (default: the Lagrangian rule).
+    """
+    pot = lag if pot is None else pot
     sy = make_symbols(model)
     col = sp.Matrix
     A, Ei, Ej = sy.agent, sy.edge_i, sy.edge_j
     nxt = legendre_transforms(model, lag, frc, col(A["q"]), col(A["q_next"]),
-                              col(Ei["q"]), col(Ei["q_next"]), col(Ej["q"]), col(Ej["q_next"]))
+                              col(Ei["q"]), col(Ei["q_next"]), col(Ej["q"]), col(Ej["q_next"]), pot)
     prv = legendre_transforms(model, lag, frc, col(A["q_prev"]), col(A["q"]),
-                              col(Ei["q_prev"]), col(Ei["q"]), col(Ej["q_prev"]), col(Ej["q"]))
+                              col(Ei["q_prev"]), col(Ei["q"]), col(Ej["q_prev"]), col(Ej["q"]), pot)
     p_minus = Kernel("p_minus", ("q", "q_next"), {"i": _tup(nxt.agent_minus)},
                      {"i": _tup(nxt.edge_minus_i), "j": _tup(nxt.edge_minus_j)})
     p_plus = Kernel("p_plus", ("q_prev", "q"), {"i": _tup(prv.agent_plus)},
@@ -251,7 +295,7 @@ def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule) -> DiscreteSy
     sub = {ag.q[a]: A["q"][a] for a in range(model.dim)} | {ag.v[a]: A["v0"][a] for a in range(model.dim)}
     p_initial = Kernel("p_initial", ("q", "v0"),
                        {"i": _tup(_grad(ag.lagrangian, ag.v).xreplace(sub))}, {})
-    return DiscreteSystem(model, lag, frc, sy, p_minus, p_plus, jacobian, residual, energy,
+    return DiscreteSystem(model, lag, frc, pot, sy, p_minus, p_plus, jacobian, residual, energy,
                           energy_paper, p_initial)
 
 

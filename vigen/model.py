@@ -112,7 +112,8 @@ def _parse(expr: Expression, spec: Spec, variables: dict[str, object], params: l
            shape: str) -> sp.Expr | sp.Matrix:
     from .expr import parse_expression  # the whitelist parser: no eval, no sympify
 
-    return parse_expression(expr, variables, {str(p): p for p in params},  # type: ignore[arg-type]
+    named = {str(p): p for p in params if str(p) not in variables}  # m is a variable already
+    return parse_expression(expr, variables, named,  # type: ignore[arg-type]
                             shape=shape, dim=spec.dimension, file=spec.source)  # type: ignore[call-arg]
 
 

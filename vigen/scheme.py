@@ -79,7 +79,7 @@ def _scalar_identity(block: tuple[sp.Expr, ...], n: int) -> bool:
     return True
 
 
-def _term_nonaffine(model: Model, lag: QuadratureRule, frc: QuadratureRule) -> list[str]:
+def _term_nonaffine(model: Model, lag: QuadratureRule, frc: QuadratureRule, pot: QuadratureRule) -> list[str]:
     """Which terms of p^- make it non-affine in q_{k+1} (for the implicit reason)."""
     names: list[str] = []
     sy = make_symbols(model)
@@ -109,7 +109,7 @@ def _term_nonaffine(model: Model, lag: QuadratureRule, frc: QuadratureRule) -> l
                      force_i=model.edge.force_i if keep_f else sp.zeros(model.dim, 1))
         t = legendre_transforms(replace(model, agent=ag, edge=ed), lag, frc,
                                 col(A["q"]), col(A["q_next"]), col(Ei["q"]), col(Ei["q_next"]),
-                                col(Ej["q"]), col(Ej["q_next"]))
+                                col(Ej["q"]), col(Ej["q_next"]), pot)
         if bad(t.agent_minus) or bad(t.edge_minus_i) or bad(t.edge_minus_j):
             names.append(label)
     return names
@@ -117,21 +117,27 @@ def _term_nonaffine(model: Model, lag: QuadratureRule, frc: QuadratureRule) -> l
 
 def _interior(rule: QuadratureRule) -> str:
     inner = [str(t) for t in rule.nodes if 0 < t < 1]
-    return ", ".join(inner) if inner else "1"
+    return ", ".join(inner)
 
 
-def expected_order(lag: QuadratureRule, frc: QuadratureRule, forced: bool, start: Start) -> int:
+def expected_order(lag: QuadratureRule, frc: QuadratureRule, forced: bool, start: Start,
+                   pot: QuadratureRule | None = None) -> int:
     """Global order: 2 when the discrete Lagrangian (and, if there are forces, the force
     rule) is symmetric under tau -> 1 - tau and the start is the Legendre one; else 1.
+    An inconsistent rule (weights not summing to 1) gives order 0: the scheme does not
+    converge to the model.
 
     The linear interpolant caps every rule at order 2, symmetric rules reach it, and
     ``q_1 = q_0 + h v_0`` costs an order (MATH.md section 3). Verified by measurement in
     the tests.
     """
-    sym = lag.symmetric and (frc.symmetric or not forced)
+    pot = lag if pot is None else pot
+    if not (lag.consistent and pot.consistent and (frc.consistent or not forced)):
+        return 0
+    sym = lag.symmetric and pot.symmetric and (frc.symmetric or not forced)
     if start is Start.EULER:
         return 1
-    return 2 if sym and lag.consistent and (frc.consistent or not forced) else 1
+    return 2 if sym else 1
 
 
 def classify(system: DiscreteSystem, start: Start) -> Scheme:
@@ -141,18 +147,21 @@ def classify(system: DiscreteSystem, start: Start) -> Scheme:
     jac = system.jacobian
     blocks_const = _constant(jac.agent_out["aa"], state) and all(
         _constant(b, state) for b in jac.edge_out.values())
-    lag, frc = system.lagrangian_rule, system.force_rule
+    lag, frc, pot = system.lagrangian_rule, system.force_rule, system.potential_rule
     forced = system.model.has_edge_force or system.model.has_agent_force
-    order = expected_order(lag, frc, forced, start)
+    order = expected_order(lag, frc, forced, start, pot)
     kron = all(_scalar_identity(b, n) for b in [jac.agent_out["aa"], *jac.edge_out.values()])
 
     if not blocks_const:
-        culprits = _term_nonaffine(system.model, lag, frc)
+        culprits = _term_nonaffine(system.model, lag, frc, pot)
         where = []
         for c in culprits:
-            rule = frc if c == "the forces" else lag
-            where.append(f"{c} under the {rule.name} rule (node tau = {_interior(rule)}) depends "
-                         "nonlinearly on q_{k+1}")
+            rule = {"the forces": frc, "the potential": pot}.get(c, lag)
+            inner = _interior(rule)
+            how = (f"evaluated at tau = {inner} between q_k and q_{{k+1}}" if inner
+                   else "through v_k = (q_{k+1} - q_k)/h")
+            verb = "depend" if c == "the forces" else "depends"
+            where.append(f"{c} under the {rule.name} rule {verb} nonlinearly on q_{{k+1}} ({how})")
         reason = "implicit: " + ("; ".join(where) if where else "dp^-/dq_{k+1} depends on the state")
         return Scheme(system, SchemeClass.IMPLICIT, reason, kron, order, start)
 
@@ -167,9 +176,10 @@ def classify(system: DiscreteSystem, start: Start) -> Scheme:
     return Scheme(system, SchemeClass.EXPLICIT_LOCAL, reason, kron, order, start)
 
 
-def derive_scheme(model: Model, lag: QuadratureRule, frc: QuadratureRule, start: Start) -> Scheme:
+def derive_scheme(model: Model, lag: QuadratureRule, frc: QuadratureRule, start: Start,
+                  pot: QuadratureRule | None = None) -> Scheme:
     """Derive the discrete system for ``model`` with these rules and classify it."""
-    return classify(derive(model, lag, frc), start)
+    return classify(derive(model, lag, frc, pot), start)
 
 
 __all__ = ["H", "Kernel", "Scheme", "SchemeClass", "classify", "derive_scheme", "expected_order"]

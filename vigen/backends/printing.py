@@ -30,7 +30,7 @@ def cse_block(outputs: dict[str, Sequence[sp.Expr]], inputs: dict[str, tuple[sp.
     tags = sorted(outputs)
     flat: list[sp.Expr] = []
     for t in tags:
-        flat.extend(e.xreplace(rename) for e in outputs[t])
+        flat.extend(tidy(e).xreplace(rename) for e in outputs[t])
     temps, reduced = sp.cse(flat, symbols=sp.numbered_symbols(prefix), order="canonical")
     out: dict[str, list[sp.Expr]] = {}
     k = 0
@@ -39,6 +39,25 @@ def cse_block(outputs: dict[str, Sequence[sp.Expr]], inputs: dict[str, tuple[sp.
         out[t] = list(reduced[k:k + size])
         k += size
     return Block(inputs, list(temps), out)
+
+
+def tidy(expr: sp.Expr) -> sp.Expr:
+    """Cancel the step where it divides out, term by term, without expanding anything.
+
+    Velocity terms arrive as ``h w ((x1 - x0)/h - ...)/2``; factoring gives
+    ``w (x1 - x0 - ...)/2`` (fewer operations, no 1/h round-off). Other terms (the
+    potential gradients) are left as derived, so that products of sums are not
+    multiplied out.
+    """
+    terms = []
+    for term in sp.Add.make_args(expr):
+        if H in term.free_symbols and any(
+                H in f.free_symbols for f in sp.Mul.make_args(term) if isinstance(f, sp.Add)):
+            # factor_terms pulls 1/h out of the sum and Mul cancels it; it never expands
+            # powers, which would trade (x1 - x0)^3 for cancelling monomials x1^3/h^2.
+            term = sp.factor_terms(term)
+        terms.append(term)
+    return sp.Add(*terms)
 
 
 def agent_inputs(kernel: Kernel, sy: Symbols) -> dict[str, tuple[sp.Symbol, ...]]:

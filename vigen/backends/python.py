@@ -50,9 +50,16 @@ class PyFunction:
 def _block_function(name: str, block: Block, doc: str, size_name: str) -> PyFunction:
     args = list(block.inputs)
     body: list[str] = []
+    used: set[sp.Basic] = set()
+    for _, expr in block.temps:
+        used |= expr.free_symbols
+    for es in block.outputs.values():
+        for e in es:
+            used |= e.free_symbols
     for role, syms in block.inputs.items():
         for a, s in enumerate(syms):
-            body.append(f"{s} = {role}[:, {a}]")
+            if s in used:  # unpack only the components the block reads
+                body.append(f"{s} = {role}[:, {a}]")
     for sym, expr in block.temps:
         body.append(f"{sym} = {py(expr)}")
     results = []
@@ -62,7 +69,7 @@ def _block_function(name: str, block: Block, doc: str, size_name: str) -> PyFunc
             text = py(e)
             # A component that is a constant (often 0) must still be one value per row.
             if not e.free_symbols or all(str(s).startswith("STEP") for s in e.free_symbols):
-                text = f"np.full({size_name}, {text})"
+                text = f"np.full({size_name}, {text}, dtype=np.float64)"
             comps.append(text)
         results.append("np.column_stack((" + ", ".join(comps) + ("," if len(comps) == 1 else "") + "))")
     # Agent blocks return one array; edge blocks a tuple in sorted tag order.
@@ -99,12 +106,12 @@ def render_context(scheme: Scheme) -> dict[str, object]:
         "energy": "Discrete energy per agent (MATH.md section 5).",
         "energy_paper": "The paper's printed discrete energy per agent, h (T_i + sum_j V_ij).",
         "p_initial": "p_0 = dL/dv(q_0, v_0).",
-        "step_rhs": "p^+(q_{k-1}, q_k) - p^-(q_k, 0): the right-hand side of B q_{k+1} = ...",
-        "start_rhs": "-p^-(q_0, 0): with p_0 the right-hand side of B q_1 = ...",
+        "step_increment_rhs": "p^+(q_{k-1}, q_k) - p^-(q_k, q_k): the right-hand side of B (q_{k+1} - q_k) = ...",
+        "start_increment_rhs": "-p^-(q_0, q_0): with p_0 the right-hand side of B (q_1 - q_0) = ...",
     }
     kernels = list(system.kernels())
     if scheme.explicit:
-        kernels.extend(system.explicit_kernels())
+        kernels.extend(system.increment_kernels())
     functions: list[PyFunction] = []
     has_edge: dict[str, bool] = {}
     for k in kernels:
