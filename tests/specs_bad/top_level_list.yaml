@@ -1,0 +1,3 @@
+# expect: 2:
+- name: paper_triangle
+- dimension: 2

@@ -1,0 +1,2 @@
+# expect: 2:
+paper_triangle

@@ -1,0 +1,95 @@
+"""Ceilings on the size of what vigen accepts, checked before any heavy work.
+
+A spec is untrusted input: a 10^9-agent graph, a billion-laughs YAML file or an
+expression nested a thousand levels deep must fail fast with a clear message
+(exit status 2) instead of exhausting memory or the symbolic engine.
+
+Every ceiling has a default (:data:`DEFAULT_LIMITS`) and can be overridden from the
+environment with :func:`limits_from_env`:
+
+=================  =====================  =======  ====================================
+field              environment variable   default  what it bounds
+=================  =====================  =======  ====================================
+agents             VIGEN_MAX_AGENTS       10000    number of agents s
+edges              VIGEN_MAX_EDGES        100000   number of graph edges
+dimension          VIGEN_MAX_DIMENSION    6        dimension n of each agent's space
+steps              VIGEN_MAX_STEPS        10**8    simulated steps (horizon / step)
+expression_length  VIGEN_MAX_EXPR_LENGTH  2000     characters in one expr
+expression_depth   VIGEN_MAX_EXPR_DEPTH   50       nesting depth of one expression
+exponent           VIGEN_MAX_EXPONENT     64       magnitude of a literal exponent
+spec_bytes         VIGEN_MAX_SPEC_BYTES   1048576  size of a spec file (1 MiB)
+yaml_nodes         VIGEN_MAX_YAML_NODES   200000   YAML nodes (scalars and collections)
+yaml_depth         VIGEN_MAX_YAML_DEPTH   64       nesting depth of YAML collections
+=================  =====================  =======  ====================================
+
+Each variable must hold a positive decimal integer made of digits only (``100000000``;
+``1_000`` or ``10**8`` are refused); anything else is a :class:`UserError`.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+
+from .errors import UserError
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Upper bounds on spec sizes; see the module docstring for the meaning of each field."""
+
+    agents: int = 10_000
+    edges: int = 100_000
+    dimension: int = 6
+    steps: int = 10**8
+    expression_length: int = 2000
+    expression_depth: int = 50
+    exponent: int = 64
+    spec_bytes: int = 1 << 20
+    yaml_nodes: int = 200_000
+    yaml_depth: int = 64
+
+
+DEFAULT_LIMITS = Limits()
+"""The limits used when the caller gives none."""
+
+ENV_VARIABLES: dict[str, str] = {
+    "agents": "VIGEN_MAX_AGENTS",
+    "edges": "VIGEN_MAX_EDGES",
+    "dimension": "VIGEN_MAX_DIMENSION",
+    "steps": "VIGEN_MAX_STEPS",
+    "expression_length": "VIGEN_MAX_EXPR_LENGTH",
+    "expression_depth": "VIGEN_MAX_EXPR_DEPTH",
+    "exponent": "VIGEN_MAX_EXPONENT",
+    "spec_bytes": "VIGEN_MAX_SPEC_BYTES",
+    "yaml_nodes": "VIGEN_MAX_YAML_NODES",
+    "yaml_depth": "VIGEN_MAX_YAML_DEPTH",
+}
+"""Environment variable overriding each field of :class:`Limits`."""
+
+_DIGITS = re.compile(r"[0-9]{1,19}")
+
+if set(ENV_VARIABLES) != {f.name for f in fields(Limits)}:  # keep the table complete
+    raise RuntimeError("ENV_VARIABLES must name every field of Limits")
+
+
+def limits_from_env(environ: Mapping[str, str] | None = None,
+                    base: Limits = DEFAULT_LIMITS) -> Limits:
+    """``base`` with every field whose ``VIGEN_MAX_*`` variable is set replaced by its value.
+
+    ``environ`` defaults to :data:`os.environ`. A value that is not a positive
+    decimal integer raises :class:`UserError` naming the variable.
+    """
+    env = os.environ if environ is None else environ
+    changes: dict[str, int] = {}
+    for name, variable in ENV_VARIABLES.items():
+        raw = env.get(variable)
+        if raw is None:
+            continue
+        text = raw.strip()
+        if not _DIGITS.fullmatch(text) or int(text) < 1:
+            raise UserError(f"{variable}={raw!r}: expected a positive decimal integer")
+        changes[name] = int(text)
+    return replace(base, **changes)
