@@ -19,8 +19,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from . import __version__
+from .backends import c as c_backend
 from .backends.python import render_context
 from .equations import equations_markdown
+from .errors import UserError
 from .model import build_model
 from .scheme import Scheme, derive_scheme
 from .spec import load_spec, normalized_yaml, parse_spec_text
@@ -39,6 +41,7 @@ class Artifacts:
     files: dict[str, bytes]
     scheme: Scheme
     spec: Spec
+    notes: tuple[str, ...] = ()
 
 
 def tool_versions() -> dict[str, str]:
@@ -94,12 +97,11 @@ def generate(spec: Spec) -> Artifacts:
         "spec.yaml": spec_text,
         "equations.md": equations_markdown(spec, scheme),
     }
+    c_skipped: str | None = None
     try:
-        from .backends import c as c_backend
-    except ImportError:  # the C backend is optional at this stage of the pipeline
-        c_backend = None  # type: ignore[assignment]
-    if c_backend is not None:
         files.update(c_backend.generate_c(spec, scheme, preamble(spec, "stepper.c.jinja", spec_sha)))
+    except UserError as exc:  # over a C ceiling: the Python stepper is still built
+        c_skipped = str(exc)
     d = spec.discretization
     encoded = {k: v.encode() for k, v in files.items()}
     manifest = {
@@ -118,12 +120,14 @@ def generate(spec: Spec) -> Artifacts:
             "force": _rule_json(d.force),
         },
         "energy": d.energy.value,
+        "c_backend": "generated" if c_skipped is None else f"skipped: {c_skipped}",
         "spec_sha256": spec_sha,
         "tools": tool_versions(),
         "files": {k: hashlib.sha256(v).hexdigest() for k, v in sorted(encoded.items())},
     }
     encoded["manifest.json"] = (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode()
-    return Artifacts(spec.name, encoded, scheme, spec)
+    notes = () if c_skipped is None else (f"no C stepper: {c_skipped}",)
+    return Artifacts(spec.name, encoded, scheme, spec, notes)
 
 
 def _rule_json(rule: object) -> dict[str, object]:

@@ -77,6 +77,8 @@ def build(spec: Path, out: Path) -> int:
 
     art = do_build(spec, out, warn=lambda w: click.echo(f"warning: {w}", err=True))
     click.echo(f"{art.name}: {art.scheme.reason}")
+    for note in art.notes:
+        click.echo(f"{art.name}: note: {note}", err=True)
     click.echo(f"{art.name}: expected order {art.scheme.order}; wrote {Path(out) / art.name}/ "
                f"({', '.join(sorted(art.files))})")
     return 0

@@ -198,30 +198,6 @@ class DiscreteSystem:
         return (self.p_minus, self.p_plus, self.jacobian, self.residual, self.energy,
                 self.energy_paper, self.p_initial)
 
-    def explicit_kernels(self) -> tuple[Kernel, Kernel]:
-        """The two kernels of an explicit update, p^- being affine in q_{k+1}:
-
-        - ``step_rhs``  over (q_prev, q): p^+(q_{k-1}, q_k) - p^-(q_k, 0)
-        - ``start_rhs`` over (q):         -p^-(q_0, 0)   (add the initial momentum p_0)
-
-        so that ``q_{k+1} = B^{-1} step_rhs`` and ``q_1 = B^{-1} (p_0 + start_rhs)``.
-        """
-        zero = {s: sp.Integer(0) for t in (self.symbols.agent, self.symbols.edge_i, self.symbols.edge_j)
-                for s in t["q_next"]}
-
-        def z(xs: tuple[sp.Expr, ...]) -> tuple[sp.Expr, ...]:
-            return tuple(x.xreplace(zero) for x in xs)
-
-        pm, pp = self.p_minus, self.p_plus
-        step_rhs = Kernel(
-            "step_rhs", ("q_prev", "q"),
-            {"i": tuple(a - b for a, b in zip(pp.agent_out["i"], z(pm.agent_out["i"])))},
-            {t: tuple(a - b for a, b in zip(pp.edge_out[t], z(pm.edge_out[t]))) for t in ("i", "j")})
-        start_rhs = Kernel(
-            "start_rhs", ("q",), {"i": tuple(-x for x in z(pm.agent_out["i"]))},
-            {t: tuple(-x for x in z(pm.edge_out[t])) for t in ("i", "j")})
-        return step_rhs, start_rhs
-
     def increment_kernels(self) -> tuple[Kernel, Kernel]:
         """The two kernels of an explicit update, p^- being affine in q_{k+1}.
 
@@ -318,6 +294,9 @@ def _energy_kernels(model: Model, sy: Symbols) -> tuple[Kernel, Kernel]:
     x0, x1 = sp.Matrix(A["q"]), sp.Matrix(A["q_next"])
     v = (x1 - x0) / H
     e_fun = sum((ag.v[a] * sp.diff(ag.lagrangian, ag.v[a]) for a in range(n)), sp.Integer(0)) - ag.lagrangian
+    if e_fun.is_polynomial(*ag.v):
+        # v.dL/dv - L = m|v|^2 - m|v|^2/2 would cancel in floating point; collect it to m|v|^2/2.
+        e_fun = sp.expand(e_fun)
 
     def e_at(x: sp.Matrix) -> sp.Expr:
         sub = {ag.q[a]: x[a] for a in range(n)} | {ag.v[a]: v[a] for a in range(n)}

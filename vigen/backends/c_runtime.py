@@ -1,0 +1,250 @@
+"""Run a generated C stepper from Python: compile once (cached by content), call via ctypes.
+
+``load_c(folder, manifest)`` compiles ``<name>.c`` into a shared library with
+``$CC`` (or ``gcc``/``cc`` found with :func:`shutil.which`) and
+``-O2 -fPIC -shared -std=c99``. The library is cached in ``$VIGEN_CACHE`` (default
+``~/.cache/vigen``) under the sha256 of the sources, the compiler's identity and the
+flags; it is compiled to a temporary name and renamed into place, and a checksum file
+written after it proves the entry complete, so an interrupted or corrupt entry is
+detected and rebuilt. The compiler is called with an argument list, never a shell.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shlex
+import shutil
+import subprocess
+import tempfile
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..errors import CompilerNotFound, StepFailure, VigenError
+
+FLAGS = ("-O2", "-fPIC", "-shared", "-std=c99")
+"""Flags of the cached shared library."""
+
+OK, NONFINITE, NOT_CONVERGED, BAD_ARGUMENT = 0, 1, 2, 3
+"""Status codes of the generated C (``<NAME>_OK`` ... in the header)."""
+
+Array = NDArray[np.float64]
+_DP = ctypes.POINTER(ctypes.c_double)
+_LP = ctypes.POINTER(ctypes.c_long)
+
+
+def compiler() -> list[str]:
+    """The C compiler command: ``$CC`` (split like a shell word list) or gcc / cc on PATH."""
+    env = os.environ.get("CC", "").strip()
+    if env:
+        words = shlex.split(env)
+        exe = shutil.which(words[0])
+        if exe is None:
+            raise CompilerNotFound(f"CC={env!r}: {words[0]!r} not found on PATH")
+        return [exe, *words[1:]]
+    for cand in ("gcc", "cc", "clang"):
+        exe = shutil.which(cand)
+        if exe is not None:
+            return [exe]
+    raise CompilerNotFound("no C compiler found (set CC, or install gcc) to build the C backend")
+
+
+@lru_cache(maxsize=8)
+def _compiler_identity(command: tuple[str, ...]) -> str:
+    try:
+        out = subprocess.run([*command, "--version"], capture_output=True, text=True, timeout=60, check=False)
+    except OSError as exc:
+        raise CompilerNotFound(f"{command[0]}: cannot run ({exc})") from exc
+    return os.path.realpath(command[0]) + "\n" + out.stdout
+
+
+def cache_dir() -> Path:
+    env = os.environ.get("VIGEN_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "vigen"
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _loadable(lib: Path, check: Path) -> bool:
+    if not (lib.is_file() and check.is_file()):
+        return False
+    try:
+        return check.read_text(encoding="ascii").strip() == _sha256(lib)
+    except (OSError, UnicodeDecodeError):
+        return False
+
+
+def shared_library(folder: Path, name: str, extra_flags: tuple[str, ...] = ()) -> Path:
+    """Path of the compiled ``<name>.c`` of ``folder``, building it if the cache lacks it."""
+    src, hdr = folder / f"{name}.c", folder / f"{name}.h"
+    if not src.is_file() or not hdr.is_file():
+        raise VigenError(f"{folder}: no {name}.c / {name}.h (was the stepper built with the C backend?)")
+    cc = compiler()
+    flags = (*FLAGS, *extra_flags)
+    key = hashlib.sha256()
+    for part in (src.read_bytes(), hdr.read_bytes(), _compiler_identity(tuple(cc)).encode(),
+                 "\0".join(cc).encode(), "\0".join(flags).encode()):
+        key.update(hashlib.sha256(part).digest())
+    digest = key.hexdigest()[:32]
+    root = cache_dir()
+    root.mkdir(parents=True, exist_ok=True)
+    lib = root / f"{name}-{digest}.so"
+    check = root / f"{name}-{digest}.sha256"
+    if _loadable(lib, check):
+        return lib
+    work = Path(tempfile.mkdtemp(prefix=f".{name}-build-", dir=root))
+    try:
+        # Compile exactly the bytes that were hashed.
+        shutil.copyfile(src, work / src.name)
+        shutil.copyfile(hdr, work / hdr.name)
+        out = work / "lib.so"
+        proc = subprocess.run([*cc, *flags, "-o", str(out), str(work / src.name), "-lm"],
+                              capture_output=True, text=True, timeout=600, check=False)
+        if proc.returncode != 0:
+            raise VigenError(f"compiling {src} failed ({cc[0]} exit {proc.returncode}):\n{proc.stderr.strip()}")
+        sha = _sha256(out)
+        os.replace(out, lib)
+        tmp_check = work / "check"
+        tmp_check.write_text(sha + "\n", encoding="ascii")
+        os.replace(tmp_check, check)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return lib
+
+
+class CStepper:
+    """ctypes wrapper of one compiled stepper with the API of the generated Python module."""
+
+    def __init__(self, lib: ctypes.CDLL, name: str, manifest: dict[str, Any]) -> None:
+        self._lib = lib
+        self.NAME = name
+        self.AGENTS = int(manifest["agents"])
+        self.DIM = int(manifest["dimension"])
+        self.STEP = float(manifest["step"])
+        self.EDGES = int(manifest["edges"])
+        self.SCHEME = str(manifest["scheme"])
+        self._size = self.AGENTS * self.DIM
+        f = self._fn
+        self._start = f("start", [_DP, _DP, _DP])
+        self._step = f("step", [_DP, _DP, _DP])
+        self._simulate = f("simulate_status", [_DP, _DP, ctypes.c_long, _DP, _LP])
+        self._batch = f("simulate_batch_status", [ctypes.c_long, _DP, _DP, ctypes.c_long, _DP, _LP, _LP])
+        self._momentum = f("momentum", [_DP, _DP, _DP])
+        self._energy = f("energy", [_DP, _DP, _DP])
+
+    def _fn(self, suffix: str, argtypes: list[Any]) -> Any:
+        fn = getattr(self._lib, f"{self.NAME}_{suffix}")
+        fn.argtypes = argtypes
+        fn.restype = ctypes.c_int
+        return fn
+
+    def _state(self, x: ArrayLike, what: str) -> Array:
+        a = np.ascontiguousarray(x, dtype=np.float64)
+        if a.shape != (self.AGENTS, self.DIM):
+            raise ValueError(f"{what} must have shape ({self.AGENTS}, {self.DIM}), got {a.shape}")
+        return a
+
+    def _states(self, x: ArrayLike, what: str) -> Array:
+        a = np.ascontiguousarray(x, dtype=np.float64)
+        if a.ndim != 3 or a.shape[1:] != (self.AGENTS, self.DIM):
+            raise ValueError(f"{what} must have shape (count, {self.AGENTS}, {self.DIM}), got {a.shape}")
+        return a
+
+    @staticmethod
+    def _ptr(a: Array) -> Any:
+        return a.ctypes.data_as(_DP)
+
+    def _fail(self, status: int, step: int) -> StepFailure:
+        if status == NOT_CONVERGED:
+            return StepFailure(f"{self.NAME}: Newton did not converge computing q_{step}", step=step)
+        if status == BAD_ARGUMENT:
+            return StepFailure(f"{self.NAME}: bad argument", step=step)
+        return StepFailure(f"{self.NAME}: non-finite state at q_{step}", step=step)
+
+    def start(self, q0: ArrayLike, v0: ArrayLike) -> Array:
+        """q_1 from the initial positions q_0 and velocities v_0."""
+        a, b = self._state(q0, "q0"), self._state(v0, "v0")
+        out = np.empty((self.AGENTS, self.DIM))
+        st = self._start(self._ptr(a), self._ptr(b), self._ptr(out))
+        if st != OK:
+            raise self._fail(st, 1)
+        return out
+
+    def step(self, q_prev: ArrayLike, q: ArrayLike) -> Array:
+        """q_{k+1} from (q_{k-1}, q_k)."""
+        a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        out = np.empty((self.AGENTS, self.DIM))
+        st = self._step(self._ptr(a), self._ptr(b), self._ptr(out))
+        if st != OK:
+            raise self._fail(st, -1)
+        return out
+
+    def simulate(self, q0: ArrayLike, v0: ArrayLike, steps: int) -> Array:
+        """Trajectory q_0 .. q_steps, shape (steps + 1, AGENTS, DIM); on failure the
+        StepFailure's ``trajectory`` holds the states before the failing one."""
+        steps = int(steps)
+        if steps < 0:
+            raise ValueError("steps must be >= 0")
+        a, b = self._state(q0, "q0"), self._state(v0, "v0")
+        traj = np.empty((steps + 1, self.AGENTS, self.DIM))
+        failed = ctypes.c_long(0)
+        st = self._simulate(self._ptr(a), self._ptr(b), steps, self._ptr(traj), ctypes.byref(failed))
+        if st != OK:
+            err = self._fail(st, failed.value)
+            err.trajectory = traj[:failed.value].copy()  # type: ignore[attr-defined]
+            raise err
+        return traj
+
+    def simulate_batch(self, q0s: ArrayLike, v0s: ArrayLike, steps: int) -> Array:
+        """q_steps of ``count`` independent runs, shape (count, AGENTS, DIM)."""
+        steps = int(steps)
+        if steps < 0:
+            raise ValueError("steps must be >= 0")
+        a, b = self._states(q0s, "q0s"), self._states(v0s, "v0s")
+        if a.shape != b.shape:
+            raise ValueError(f"q0s and v0s must have the same shape, got {a.shape} and {b.shape}")
+        out = np.empty_like(a)
+        index, failed = ctypes.c_long(-1), ctypes.c_long(0)
+        st = self._batch(a.shape[0], self._ptr(a), self._ptr(b), steps, self._ptr(out),
+                         ctypes.byref(index), ctypes.byref(failed))
+        if st != OK:
+            err = self._fail(st, failed.value)
+            err.args = (f"{err.args[0]} (run {index.value} of the batch)",)
+            err.batch_index = index.value  # type: ignore[attr-defined]
+            raise err
+        return out
+
+    def momentum(self, q_prev: ArrayLike, q: ArrayLike) -> Array:
+        """p_k^+ per agent, shape (AGENTS, DIM)."""
+        a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        out = np.empty((self.AGENTS, self.DIM))
+        self._momentum(self._ptr(a), self._ptr(b), self._ptr(out))
+        return out
+
+    def energy(self, q: ArrayLike, q_next: ArrayLike) -> Array:
+        """Discrete energy per agent, shape (AGENTS,)."""
+        a, b = self._state(q, "q"), self._state(q_next, "q_next")
+        out = np.empty(self.AGENTS)
+        self._energy(self._ptr(a), self._ptr(b), self._ptr(out))
+        return out
+
+
+def load_c(folder: str | Path, manifest: dict[str, Any]) -> CStepper:
+    """Compile (or reuse from the cache) the C stepper in ``folder`` and wrap it."""
+    folder = Path(folder)
+    name = str(manifest["name"])
+    lib_path = shared_library(folder, name)
+    try:
+        lib = ctypes.CDLL(str(lib_path))
+    except OSError:
+        # A cache entry that passed the checksum but does not load: rebuild it once.
+        lib_path.unlink(missing_ok=True)
+        lib = ctypes.CDLL(str(shared_library(folder, name)))
+    return CStepper(lib, name, manifest)
