@@ -77,7 +77,6 @@ discretization:
   start: euler
   newton: {tolerance: 1e-10, max_iterations: 20}
   allow_inconsistent: true
-  preset: paper-eq20
   energy: paper
 """
 
@@ -202,7 +201,21 @@ def test_rich_values() -> None:
     assert disc.force == BUILTIN["simpson"]
     assert disc.start is Start.EULER and disc.energy is EnergyDefinition.PAPER
     assert disc.newton.tolerance == 1e-10 and disc.newton.max_iterations == 20
-    assert disc.allow_inconsistent and disc.preset == "paper-eq20"
+    assert disc.allow_inconsistent and disc.preset is None
+
+
+def test_paper_preset_expands_to_the_printed_scheme() -> None:
+    text = PAPER.replace("  lagrangian: trapezoidal\n  force: trapezoidal\n  start: legendre\n",
+                            "  preset: paper-eq20\n")
+    assert "preset" in text
+    disc = parse(text).discretization
+    assert disc.preset == "paper-eq20" and disc.start is Start.EULER and disc.allow_inconsistent
+    assert disc.lagrangian == BUILTIN["trapezoidal"]
+    assert disc.potential_rule.weights == (Fraction(1, 4), Fraction(1, 4))
+    assert sum(disc.force.weights) == 2
+    assert parse(normalized_yaml(parse(text))) == parse(text)
+    with pytest.raises(SpecError, match=r"discretization.force: is set by discretization.preset"):
+        parse(text.replace("  preset: paper-eq20\n", "  preset: paper-eq20\n  force: right\n"))
 
 
 def test_normalized_text_of_rules_and_lists() -> None:
@@ -302,10 +315,9 @@ discretization: {step: 0.01, lagrangian: trapezoidal, force: trapezoidal}
     assert braced.warnings == ()
 
 
-def test_too_few_edges_for_distances_warns() -> None:
+def test_distances_only_skip_the_rigidity_check() -> None:
     text = PAPER.replace("[[0, 1], [1, 2], [0, 2]]", "[[0, 1], [1, 2]]")
-    spec = parse(text)
-    assert any(w.startswith(f"{F}:5: graph.edges: ") and "rigid" in w for w in spec.warnings)
+    assert parse(text).warnings == ()
 
 
 def test_three_agents_in_3d_rigid_target() -> None:
@@ -544,3 +556,14 @@ def test_limits_defaults_and_env() -> None:
 def test_limits_from_os_environ(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("VIGEN_MAX_EDGES", "7")
     assert limits_from_env().edges == 7
+
+
+def test_complex_mapping_key_rejected() -> None:
+    text = PAPER.replace("  start: legendre\n", "  [0, 1]: legendre\n")
+    assert error_of(text) == (f"{F}:16: a list or mapping used as a mapping key; "
+                              f"expected a plain key")
+
+
+def test_non_string_key_rejected() -> None:
+    text = PAPER.replace("horizon: 10.0\n", "horizon: 10.0\n7: seven\n")
+    assert error_of(text).startswith(f"{F}:21: key integer 7 is not a string; expected one of: name")

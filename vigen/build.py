@@ -64,7 +64,7 @@ def preamble(spec: Spec, template: str, spec_sha: str) -> str:
 def derive(spec: Spec) -> Scheme:
     """Run the symbolic stages for ``spec``."""
     d = spec.discretization
-    return derive_scheme(build_model(spec), d.lagrangian, d.force, d.start)
+    return derive_scheme(build_model(spec), d.lagrangian, d.force, d.start, d.potential_rule)
 
 
 def python_module(spec: Spec, scheme: Scheme, spec_sha: str) -> str:
@@ -117,8 +117,10 @@ def generate(spec: Spec) -> Artifacts:
         "edges": len(spec.edges),
         "rules": {
             "lagrangian": _rule_json(d.lagrangian),
+            "potential": _rule_json(d.potential_rule),
             "force": _rule_json(d.force),
         },
+        "preset": d.preset,
         "energy": d.energy.value,
         "c_backend": "generated" if c_skipped is None else f"skipped: {c_skipped}",
         "spec_sha256": spec_sha,

@@ -47,6 +47,7 @@ def equations_markdown(spec: Spec, scheme: Scheme) -> str:
         "",
         f"- step h = {d.step!r}",
         f"- discrete Lagrangian rule: {d.lagrangian.describe()}",
+        f"- potential rule: {d.potential_rule.describe()}",
         f"- discrete force rule: {d.force.describe()}",
         f"- start: {d.start.value}",
         "",

@@ -85,11 +85,22 @@ RESERVED_NAMES = frozenset(
 PRESETS = ("paper-eq20",)
 """Accepted values of ``discretization.preset``."""
 
+PAPER_EQ20_POTENTIAL = QuadratureRule("paper-eq20-potential", (Fraction(0), Fraction(1)),
+                                      (Fraction(1, 4), Fraction(1, 4)))
+PAPER_EQ20_FORCE = QuadratureRule("paper-eq20-force", (Fraction(0), Fraction(1)), (Fraction(1), Fraction(1)))
+"""``preset: paper-eq20``: the scheme printed as eq. (eqqdiscrete2) of the paper,
+``(I + h Lbar) q_{k+1} = 2 q_k - (I - h Lbar) q_{k-1} - h^2/2 grad V(q_k)`` with
+``q_1 = q_0 + h v_0``. In vigen's terms: the kinetic term by the trapezoidal rule, the
+potential with weights 1/4, 1/4 (summing to 1/2) and the force with weights 1, 1
+(summing to 2), Euler start. It is consistent with ``qddot = -1/2 grad V - 2 Lbar qdot``,
+not with the model (MATH.md section 6)."""
+_PRESET_KEYS = ("lagrangian", "potential", "force", "start", "allow_inconsistent")
+
 _TOP_KEYS = ("name", "dimension", "agents", "graph", "potential", "force", "agent_force",
              "lagrangian", "discretization", "initial", "horizon")
 _TOP_REQUIRED = ("name", "dimension", "agents", "graph", "potential", "force", "discretization")
 _DISC_KEYS = ("step", "lagrangian", "force", "start", "newton", "allow_inconsistent",
-              "preset", "energy")
+              "preset", "energy", "potential")
 _RULE_CHOICES = ", ".join(BUILTIN) + " or {nodes: [...], weights: [...]}"
 
 
@@ -120,6 +131,14 @@ def _is_int(value: Any) -> bool:
 
 def _is_number(value: Any) -> bool:
     return _is_int(value) or isinstance(value, float)
+
+
+def _key_line(m: CommentedMap, key: Any) -> int | None:
+    """1-based line of ``key`` in the round-trip mapping ``m``."""
+    try:
+        return int(m.lc.key(key)[0]) + 1
+    except (KeyError, TypeError, AttributeError):
+        return None
 
 
 class _Checker:
@@ -168,8 +187,9 @@ class _Checker:
         """Check ``m`` has only ``allowed`` keys and all ``required`` ones; True if complete."""
         for key in m:
             if not isinstance(key, str):
-                self.error(path, f"key {_describe(key)} is not a string; expected one of: "
-                                 f"{', '.join(allowed)}")
+                self.errors.append(SpecError(
+                    self.file, _key_line(m, key) or line_of(self.doc, path), format_path(path),
+                    f"key {_describe(key)} is not a string; expected one of: {', '.join(allowed)}"))
             elif key not in allowed:
                 close = difflib.get_close_matches(key, allowed, n=1)
                 hint = f" (did you mean {close[0]!r}?)" if close else ""
@@ -426,7 +446,9 @@ class _Checker:
         good = True
         for key, raw in m.items():
             if not isinstance(key, str):
-                self.error(path, f"parameter name {_describe(key)}; expected an identifier")
+                self.errors.append(SpecError(
+                    self.file, _key_line(m, key) or line_of(self.doc, path), format_path(path),
+                    f"parameter name {_describe(key)}; expected an identifier"))
                 good = False
                 continue
             here = path + (key,)
@@ -638,7 +660,14 @@ class _Checker:
         m = self.mapping(value, path, "discretization: {step, lagrangian, force, ...}")
         if m is None:
             return None
-        complete = self.keys(m, path, _DISC_KEYS, ("step", "lagrangian", "force"))
+        preset_given = "preset" in m
+        complete = self.keys(m, path, _DISC_KEYS, ("step",) if preset_given else ("step", "lagrangian", "force"))
+        if preset_given:
+            for key in _PRESET_KEYS:
+                if key in m:
+                    self.error(path + (key,), "is set by discretization.preset; expected either a preset "
+                               "or explicit rules, not both")
+                    complete = False
         allow = False
         if "allow_inconsistent" in m:
             raw = m["allow_inconsistent"]
@@ -651,6 +680,9 @@ class _Checker:
                 if "step" in m else None)
         lag = self.rule(m["lagrangian"], path + ("lagrangian",), allow) if "lagrangian" in m else None
         frc = self.rule(m["force"], path + ("force",), allow) if "force" in m else None
+        pot = self.rule(m["potential"], path + ("potential",), allow) if "potential" in m else None
+        if "potential" in m and pot is None:
+            complete = False
         start: str | None = Start.LEGENDRE.value
         if "start" in m:
             start = self.choice(m["start"], path + ("start",), [s.value for s in Start], "start")
@@ -664,12 +696,15 @@ class _Checker:
         newton: Newton | None = Newton()
         if "newton" in m:
             newton = self.newton(m["newton"])
+        if preset == "paper-eq20" and complete:
+            lag, pot, frc = BUILTIN["trapezoidal"], PAPER_EQ20_POTENTIAL, PAPER_EQ20_FORCE
+            start, allow = Start.EULER.value, True
         if (not complete or step is None or lag is None or frc is None or start is None
                 or energy is None or newton is None or ("preset" in m and preset is None)):
             return None
         return Discretization(step=step, lagrangian=lag, force=frc, start=Start(start),
                               newton=newton, allow_inconsistent=allow, preset=preset,
-                              energy=EnergyDefinition(energy))
+                              energy=EnergyDefinition(energy), potential=pot)
 
     def initial(self, value: Any, agents: int | None, dim: int | None) -> Initial | None:
         path: Path_ = ("initial",)
@@ -716,19 +751,14 @@ class _Checker:
         With a target configuration p, the rigidity matrix R (one row per edge (i, j):
         ``p_i - p_j`` in the columns of agent i, ``p_j - p_i`` in those of agent j) must
         have rank ``s n - n (n + 1) / 2`` for s >= n + 1 agents, ``s (s - 1) / 2`` for
-        fewer; a lower rank means the shape can flex. With distances only, just the edge
-        count is compared with that rank.
+        fewer; a lower rank means the shape can flex. With distances only there is no
+        configuration to test (finding one is an embedding problem), so nothing is said.
         """
         if agents < 2:
             return
         expected = (agents * dim - dim * (dim + 1) // 2 if agents >= dim + 1
                     else agents * (agents - 1) // 2)
-        if target is None:
-            if len(edges) < expected:
-                self.warn(("graph", "edges"),
-                          f"{len(edges)} edges cannot make a rigid formation of {agents} "
-                          f"agents in R^{dim} (at least {expected} are needed); the distance "
-                          f"potential leaves the shape free to flex")
+        if target is None:  # distances only: no configuration to test
             return
         if agents * dim > 3000:  # a dense SVD beyond this is not worth a warning
             return
@@ -891,15 +921,19 @@ def normalized_yaml(spec: Spec) -> str:
             lines += _term_lines("expression", term.expr, term.parameters)
     disc = spec.discretization
     lines += ["discretization:", f"  step: {_float(disc.step)}"]
-    lines += _rule_lines("lagrangian", disc.lagrangian)
-    lines += _rule_lines("force", disc.force)
-    lines += [f"  start: {disc.start.value}",
-              "  newton:",
-              f"    tolerance: {_float(disc.newton.tolerance)}",
-              f"    max_iterations: {disc.newton.max_iterations}",
-              f"  allow_inconsistent: {'true' if disc.allow_inconsistent else 'false'}"]
-    if disc.preset is not None:
+    if disc.preset is not None:  # the preset fixes the rules, the start and allow_inconsistent
         lines.append(f"  preset: {disc.preset}")
+    else:
+        lines += _rule_lines("lagrangian", disc.lagrangian)
+        if disc.potential is not None:
+            lines += _rule_lines("potential", disc.potential)
+        lines += _rule_lines("force", disc.force)
+        lines.append(f"  start: {disc.start.value}")
+    lines += ["  newton:",
+              f"    tolerance: {_float(disc.newton.tolerance)}",
+              f"    max_iterations: {disc.newton.max_iterations}"]
+    if disc.preset is None:
+        lines.append(f"  allow_inconsistent: {'true' if disc.allow_inconsistent else 'false'}")
     lines.append(f"  energy: {disc.energy.value}")
     if spec.initial is not None:
         lines.append("initial:")

@@ -37,7 +37,7 @@ class Expression:
 
     text: str
     path: str
-    line: int | None
+    line: int | None = field(default=None, compare=False)  # where it was, not what it is
 
 
 @dataclass(frozen=True)
@@ -105,6 +105,14 @@ class Newton:
 
 @dataclass(frozen=True)
 class Discretization:
+    """How the action and the virtual work are discretized.
+
+    ``lagrangian`` is the quadrature rule of the discrete Lagrangian, ``potential`` an
+    optional separate rule for its potential part (default: the same rule), ``force``
+    the rule of the discrete forces. ``preset`` names a documented bundle of these
+    (``paper-eq20``: the scheme printed in the paper).
+    """
+
     step: float
     lagrangian: QuadratureRule
     force: QuadratureRule
@@ -113,10 +121,17 @@ class Discretization:
     allow_inconsistent: bool = False
     preset: str | None = None          # e.g. "paper-eq20"
     energy: EnergyDefinition = EnergyDefinition.DISCRETE
+    potential: QuadratureRule | None = None
+
+    @property
+    def potential_rule(self) -> QuadratureRule:
+        return self.lagrangian if self.potential is None else self.potential
 
 
 @dataclass(frozen=True)
 class Initial:
+    """Initial positions q_0 and velocities v_0, shape (s, n) each."""
+
     positions: tuple[tuple[float, ...], ...]   # shape (s, n)
     velocities: tuple[tuple[float, ...], ...]  # shape (s, n)
 
