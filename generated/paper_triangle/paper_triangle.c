@@ -7,7 +7,7 @@
  *
  * Update: solve p^-(q_k, q_{k+1}) = p^+(q_{k-1}, q_k) for q_{k+1}; start: solve
  * p^-(q_0, q_1) = p_0 = dL/dv(q_0, v_0).
- * p^- is affine in q_{k+1} with a constant matrix B, so q_{k+1} = B^{-1} (p^+(q_{k-1}, q_k) - p^-(q_k, 0)),
+ * p^- is affine in q_{k+1} with a constant matrix B, so q_{k+1} = q_k + B^{-1} (p^+(q_{k-1}, q_k) - p^-(q_k, q_k)),
  * B factored when the stepper was generated.
  *
  * Numeric kernels: CasADi SX code generation, rewritten into static functions.
