@@ -1,9 +1,13 @@
 """Build time against formation size: the symbolic work must not grow with the agents.
 
 Builds the paper triangle and rings of s agents with chords (every third agent linked to
-the one 7 ahead), in-process (`vigen.build.generate`, all backends, nothing written),
-best of a few repeats, and prints each time as a ratio to the triangle's, measured in
-the same run.
+the one 7 ahead) two ways, best of a few repeats, each time printed as a ratio to the
+triangle's measured in the same run:
+
+- ``cli``: ``vigen build`` in a fresh process, as a user runs it (imports, parsing,
+  derivation, Python and C generation, writing the folder);
+- ``warm``: ``vigen.build.generate`` in one process, where SymPy's cache already
+  holds the kernels of earlier builds (the marginal cost of one more build).
 
     python benchmarks/bench_build.py [--repeats 3] [--sizes 30,100,300,1000]
 """
@@ -12,6 +16,8 @@ from __future__ import annotations
 
 import argparse
 import math
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -41,21 +47,34 @@ def best_time(path: Path, repeats: int) -> float:
     return best
 
 
+def cli_time(path: Path, repeats: int, out: Path) -> float:
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "vigen.cli", "build", str(path), "-o", str(out)],
+                       check=True, capture_output=True)
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--sizes", default="30,100,300,1000")
     args = ap.parse_args()
-    base = best_time(ROOT / "examples" / "paper_triangle.yaml", args.repeats)
-    print(f"{'formation':<16}{'agents':>8}{'edges':>8}{'build s':>10}{'ratio':>8}")
-    print(f"{'paper_triangle':<16}{3:>8}{3:>8}{base:>10.3f}{1.0:>8.2f}")
     with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "out"
+        tri = ROOT / "examples" / "paper_triangle.yaml"
+        base_cli, base_warm = cli_time(tri, args.repeats, out), best_time(tri, args.repeats)
+        print(f"{'formation':<16}{'agents':>7}{'edges':>7}{'cli s':>9}{'ratio':>7}{'warm s':>9}{'ratio':>7}")
+        print(f"{'paper_triangle':<16}{3:>7}{3:>7}{base_cli:>9.2f}{1.0:>7.2f}{base_warm:>9.2f}{1.0:>7.2f}")
         for s in (int(x) for x in args.sizes.split(",")):
             path = Path(tmp) / f"ring{s}.yaml"
             path.write_text(ring_spec(s))
-            t = best_time(path, args.repeats)
+            t_cli, t_warm = cli_time(path, args.repeats, out), best_time(path, args.repeats)
             edges = s + len(range(0, s, 3))
-            print(f"{'ring' + str(s):<16}{s:>8}{edges:>8}{t:>10.3f}{t / base:>8.2f}")
+            print(f"{'ring' + str(s):<16}{s:>7}{edges:>7}{t_cli:>9.2f}{t_cli / base_cli:>7.2f}"
+                  f"{t_warm:>9.2f}{t_warm / base_warm:>7.2f}")
 
 
 if __name__ == "__main__":
