@@ -9,7 +9,6 @@ import pytest
 
 from tests.helpers import EXAMPLES, build_and_load
 from vigen import reference as ref
-from vigen.verify import formation_of
 
 STEPS_H = [0.005, 0.0025, 0.00125, 0.000625]
 T = 10.0

@@ -133,7 +133,7 @@ def legendre_transforms(model: Model, lag: QuadratureRule, frc: QuadratureRule,
     def at_edge(expr: sp.Matrix, tau: sp.Rational) -> sp.Matrix:
         xi, xj = _interp(x0i, x1i, tau), _interp(x0j, x1j, tau)
         vi, vj = (x1i - x0i) / H, (x1j - x0j) / H
-        sub = {}
+        sub: dict[sp.Basic, sp.Basic] = {}
         for a in range(n):
             sub |= {ed.qi[a]: xi[a], ed.qj[a]: xj[a], ed.vi[a]: vi[a], ed.vj[a]: vj[a]}
         return expr.xreplace(sub)
@@ -211,7 +211,7 @@ class DiscreteSystem:
         Solving for the increment keeps round-off relative to |dq| instead of |q|, which
         is what keeps the total momentum constant to round-off over long runs.
         """
-        here = {}
+        here: dict[sp.Basic, sp.Basic] = {}
         for t in (self.symbols.agent, self.symbols.edge_i, self.symbols.edge_j):
             here |= dict(zip(t["q_next"], t["q"]))
 
@@ -303,7 +303,7 @@ def _energy_kernels(model: Model, sy: Symbols) -> tuple[Kernel, Kernel]:
         return e_fun.xreplace(sub)
 
     def V_at(role: str) -> sp.Expr:
-        sub = {}
+        sub: dict[sp.Basic, sp.Basic] = {}
         for a in range(n):
             sub |= {ed.qi[a]: Ei[role][a], ed.qj[a]: Ej[role][a]}
         return ed.potential.xreplace(sub)

@@ -16,7 +16,7 @@ def _latex_vector(xs: tuple[sp.Expr, ...]) -> str:
 
 def _kernel_section(k: Kernel, title: str) -> list[str]:
     lines = [f"### {title}", ""]
-    for tag, xs in sorted(k.agent_out.items()):
+    for _tag, xs in sorted(k.agent_out.items()):
         lines += ["Agent i, own rows:", "", "$$", _latex_vector(xs), "$$", ""]
     for tag, xs in sorted(k.edge_out.items()):
         if any(x != 0 for x in xs):

@@ -14,13 +14,13 @@ distances, gains, ...) are symbols whose numeric values are arrays in the genera
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import sympy as sp
+from sympy.matrices.dense import MutableDenseMatrix as Vector  # noqa: E402  (sp.Matrix is an alias mypy cannot use as a type)
 
 from .errors import UserError
 from .spec_model import AgentTerm, Expression, Parameter, Spec
-
-Vector = sp.Matrix
 
 
 def vector_symbols(prefix: str, dim: int) -> Vector:
@@ -109,12 +109,12 @@ def _param_symbols(params: tuple[Parameter, ...], taken: set[str]) -> tuple[list
 
 
 def _parse(expr: Expression, spec: Spec, variables: dict[str, object], params: list[sp.Symbol],
-           shape: str) -> sp.Expr | sp.Matrix:
+           shape: Literal["scalar", "vector"]) -> sp.Expr | sp.Matrix:
     from .expr import parse_expression  # the whitelist parser: no eval, no sympify
 
     named = {str(p): p for p in params if str(p) not in variables}  # m is a variable already
     return parse_expression(expr, variables, named,  # type: ignore[arg-type]
-                            shape=shape, dim=spec.dimension, file=spec.source)  # type: ignore[call-arg]
+                            shape=shape, dim=spec.dimension, file=spec.source)
 
 
 def build_model(spec: Spec) -> Model:
@@ -128,7 +128,7 @@ def build_model(spec: Spec) -> Model:
     agent_values: list[tuple[float, ...]] = [spec.masses]
     agent_vars: dict[str, object] = {"q": q, "v": v, "m": m}
 
-    def agent_term(term: AgentTerm, shape: str) -> sp.Expr | sp.Matrix:
+    def agent_term(term: AgentTerm, shape: Literal["scalar", "vector"]) -> sp.Expr | sp.Matrix:
         syms, vals = _param_symbols(term.parameters, set(agent_vars) | {str(p) for p in agent_params})
         agent_params.extend(syms)
         agent_values.extend(vals)

@@ -20,7 +20,7 @@ from enum import Enum
 
 import sympy as sp
 
-from .discrete import H, DiscreteSystem, Kernel, derive, legendre_transforms, make_symbols
+from .discrete import DiscreteSystem, H, Kernel, derive, legendre_transforms, make_symbols
 from .model import Model
 from .quadrature import QuadratureRule
 from .spec_model import Start

@@ -33,7 +33,7 @@ from __future__ import annotations
 import re
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import replace, dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 

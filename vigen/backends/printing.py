@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import sympy as sp
@@ -19,7 +19,7 @@ class Block:
     outputs: dict[str, list[sp.Expr]]
 
 
-def cse_block(outputs: dict[str, Sequence[sp.Expr]], inputs: dict[str, tuple[sp.Symbol, ...]],
+def cse_block(outputs: Mapping[str, Sequence[sp.Expr]], inputs: dict[str, tuple[sp.Symbol, ...]],
               rename: dict[sp.Symbol, sp.Symbol], prefix: str = "t") -> Block:
     """Common-subexpression elimination over every output of a block, in a fixed order.
 
