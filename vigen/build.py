@@ -21,6 +21,7 @@ from pathlib import Path
 from . import __version__
 from .backends import c as c_backend
 from .backends.python import render_context
+from .consistency import consistency_of
 from .equations import equations_markdown
 from .errors import UserError
 from .model import build_model
@@ -92,6 +93,13 @@ def generate(spec: Spec) -> Artifacts:
     spec_text = normalized_yaml(spec)
     spec_sha = hashlib.sha256(spec_text.encode()).hexdigest()
     scheme = derive(spec)
+    consistency = consistency_of(scheme.system)
+    d = spec.discretization
+    if not consistency.consistent and not d.allow_inconsistent:
+        raise UserError(
+            f"{spec.source}: discretization: the scheme is not consistent with the model; at leading "
+            f"order it solves {consistency.scheme_equation} instead of {consistency.model_equation}; "
+            "expected a consistent rule pair, or discretization.allow_inconsistent: true")
     files: dict[str, str] = {
         f"{spec.name}.py": python_module(spec, scheme, spec_sha),
         "spec.yaml": spec_text,
@@ -102,7 +110,6 @@ def generate(spec: Spec) -> Artifacts:
         files.update(c_backend.generate_c(spec, scheme, preamble(spec, "stepper.c.jinja", spec_sha)))
     except UserError as exc:  # over a C ceiling: the Python stepper is still built
         c_skipped = str(exc)
-    d = spec.discretization
     encoded = {k: v.encode() for k, v in files.items()}
     manifest = {
         "name": spec.name,
@@ -121,6 +128,11 @@ def generate(spec: Spec) -> Artifacts:
             "force": _rule_json(d.force),
         },
         "preset": d.preset,
+        "consistency": {
+            "consistent": consistency.consistent,
+            "equation": consistency.scheme_equation,
+            "order": consistency.order,
+        },
         "energy": d.energy.value,
         "c_backend": "generated" if c_skipped is None else f"skipped: {c_skipped}",
         "spec_sha256": spec_sha,

@@ -118,5 +118,10 @@ def check(folder: Path, backends: tuple[str, ...], steps: int) -> int:
     return 0
 
 
+# simulate and consistency live in their own module; it imports `guarded` from here.
+from .cli_study import register  # noqa: E402
+
+register(main)
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -1,0 +1,47 @@
+"""``vigen simulate`` and ``vigen consistency``, added to the ``vigen`` group by :func:`register`.
+
+Call ``register(main)`` once from :mod:`vigen.cli`; a second call does nothing.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+
+def register(main: click.Group) -> None:
+    """Add the ``simulate`` and ``consistency`` commands to ``main`` (idempotent)."""
+    if "simulate" in main.commands and "consistency" in main.commands:
+        return
+    from .cli import guarded
+
+    @main.command()
+    @click.argument("spec", type=click.Path(dir_okay=False, path_type=Path))
+    @click.option("-o", "--out", default="simulations", show_default=True,
+                  type=click.Path(file_okay=False, path_type=Path), help="Folder that receives OUT/<name>/.")
+    @click.option("--compare", default="euler,rk4,exact", show_default=True,
+                  help="Comma-separated comparisons: euler, rk4, exact (DOP853), or none.")
+    @click.option("--horizon", type=float, default=None, help="Simulated time T (default: the spec's horizon).")
+    @click.option("--backend", type=click.Choice(["python", "c"]), default="python", show_default=True)
+    @click.option("--quiet", is_flag=True, help="No progress bar and no summary.")
+    @guarded
+    def simulate(spec: Path, out: Path, compare: str, horizon: float | None, backend: str, quiet: bool) -> int:
+        """Run the VI of SPEC from its initial data; compare; write simulation.npz and figures."""
+        from .simulate import run_simulation
+
+        run_simulation(spec, out, compare, horizon, backend, quiet)
+        return 0
+
+    @main.command()
+    @click.argument("spec", type=click.Path(dir_okay=False, path_type=Path))
+    @click.option("--strict", is_flag=True, help="Exit 1 when the scheme is not consistent with the model.")
+    @guarded
+    def consistency(spec: Path, strict: bool) -> int:
+        """Taylor-expand the DEL residual of SPEC in h: which equation is the scheme consistent with?"""
+        from .consistency import consistency_report
+        from .spec import load_spec
+
+        report = consistency_report(load_spec(spec))
+        click.echo(report.text())
+        return 1 if strict and not report.consistent else 0
