@@ -67,7 +67,7 @@ def main(debug: bool) -> None:
 
 
 @main.command()
-@click.argument("spec", type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("spec", type=click.Path(path_type=Path))
 @click.option("-o", "--out", default="generated", show_default=True, type=click.Path(file_okay=False, path_type=Path),
               help="Folder that receives OUT/<name>/.")
 @guarded
@@ -86,7 +86,7 @@ def build(spec: Path, out: Path) -> int:
 
 @main.command()
 @click.argument("folder", required=False, default="generated", type=click.Path(path_type=Path))
-@click.option("--backend", "backends", multiple=True, type=click.Choice(["python", "c"]),
+@click.option("--backend", "backends", multiple=True, type=click.Choice(["python", "c", "casadi"]),
               help="Backends to verify (default: every backend the folder has).")
 @click.option("--steps", default=200, show_default=True, help="Steps of the numeric verification.")
 @guarded
@@ -101,7 +101,7 @@ def check(folder: Path, backends: tuple[str, ...], steps: int) -> int:
         raise UserError(f"{folder}: no stepper folders (no */manifest.json)")
     bad = 0
     for f in folders:
-        res = check_folder(f, backends or ("python", "c"), steps=steps)
+        res = check_folder(f, backends or ("python", "c", "casadi"), steps=steps)
         for d in res.diffs:
             click.echo(d, err=True)
         for r in res.reports:

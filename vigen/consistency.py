@@ -368,18 +368,22 @@ def _raw_equation(agent: tuple[sp.Expr, ...], edge: tuple[sp.Expr, ...]) -> str:
 # ------------------------------------------------------------------------ main
 
 
-def consistency_of(system: DiscreteSystem, model: Model | None = None) -> ConsistencyReport:
+def consistency_of(system: DiscreteSystem, model: Model | None = None,
+                   extra_orders: int = EXTRA_ORDERS) -> ConsistencyReport:
     """Expand the DEL residual of ``system`` in h and compare with ``model`` (module docstring).
 
     ``model`` is the continuous model to compare with; default: the one ``system`` was
-    derived from. Works for whatever rules produced ``system``.
+    derived from. Works for whatever rules produced ``system``. ``extra_orders`` powers
+    of h beyond the leading one are expanded to find the order; ``vigen build`` asks
+    for 0 (leading order only: is the scheme consistent, and with what), which is
+    several times cheaper.
     """
     model = model if model is not None else system.model
     n = system.model.dim
     sy = system.symbols
     ci, cj = _Curve.make("i", n), _Curve.make("j", n)
     res = system.residual
-    upto = 1 + EXTRA_ORDERS
+    upto = 1 + extra_orders
     sub_a = _substitution(sy.agent, ci)
     sub_e = _substitution(sy.edge_i, ci) | _substitution(sy.edge_j, cj)
     ser_a = [_series(x.xreplace(sub_a), upto) for x in res.agent_out["i"]]
