@@ -107,11 +107,29 @@ def test_failed_build_leaves_previous_output_intact(tmp_path: Path) -> None:
     assert sorted(p.name for p in (tmp_path / "out").iterdir() if not p.name.startswith(".")) == ["paper_triangle"]
 
 
-def test_interrupted_write_keeps_old_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_interrupted_swap_keeps_old_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from vigen import build as build_mod
 
     target = tmp_path / "stepper"
     build_mod.write_folder(target, {"a.txt": b"old"})
+
+    def interrupted(a: Path, b: Path) -> bool:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(build_mod, "_exchange", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        build_mod.write_folder(target, {"a.txt": b"new"})
+    assert _tree(target) == {"a.txt": b"old"}
+    assert [p.name for p in tmp_path.iterdir() if not p.name.startswith(".")] == ["stepper"]
+
+
+def test_interrupted_fallback_rename_keeps_old_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where no atomic exchange exists, the two-rename fallback still keeps the old folder."""
+    from vigen import build as build_mod
+
+    target = tmp_path / "stepper"
+    build_mod.write_folder(target, {"a.txt": b"old"})
+    monkeypatch.setattr(build_mod, "_exchange", lambda a, b: False)
     real_replace = os.replace
     calls = {"n": 0}
 

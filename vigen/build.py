@@ -8,6 +8,8 @@ The same spec gives the same bytes on every run, whatever ``PYTHONHASHSEED``.
 
 from __future__ import annotations
 
+import ctypes
+import errno
 import fcntl
 import hashlib
 import json
@@ -26,7 +28,7 @@ from .equations import equations_markdown
 from .errors import UserError
 from .model import build_model
 from .scheme import Scheme, derive_scheme
-from .spec import load_spec, normalized_yaml, parse_spec_text
+from .spec import load_spec, normalized_yaml
 from .spec_model import Spec
 from .templating import render
 
@@ -93,7 +95,7 @@ def generate(spec: Spec) -> Artifacts:
     spec_text = normalized_yaml(spec)
     spec_sha = hashlib.sha256(spec_text.encode()).hexdigest()
     scheme = derive(spec)
-    consistency = consistency_of(scheme.system)
+    consistency = consistency_of(scheme.system, extra_orders=0)  # leading order: cheap
     d = spec.discretization
     if not consistency.consistent and not d.allow_inconsistent:
         raise UserError(
@@ -131,7 +133,6 @@ def generate(spec: Spec) -> Artifacts:
         "consistency": {
             "consistent": consistency.consistent,
             "equation": consistency.scheme_equation,
-            "order": consistency.order,
         },
         "energy": d.energy.value,
         "c_backend": "generated" if c_skipped is None else f"skipped: {c_skipped}",
@@ -155,9 +156,12 @@ def _rule_json(rule: object) -> dict[str, object]:
 def write_folder(target: Path, files: dict[str, bytes]) -> None:
     """Write ``files`` into ``target`` so that readers see the old folder or the new one.
 
-    The files go into a temporary sibling folder first, which then replaces ``target``
-    (rename of the old one aside, rename of the new one in, removal of the old one).
-    An interruption at any point leaves either the previous folder or the new one.
+    The files go into a temporary sibling folder first (fsynced), which then takes the
+    place of ``target``: by one atomic exchange (Linux ``renameat2(RENAME_EXCHANGE)``)
+    where the file system offers it, else by moving the old folder aside and the new
+    one in. An interruption at any point, SIGKILL included, leaves the previous folder or
+    the new one; a killed build's hidden ``.<name>.tmp-*``/``.<name>.old-*`` siblings are
+    removed by the next build.
     """
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -167,14 +171,47 @@ def write_folder(target: Path, files: dict[str, bytes]) -> None:
         _swap_in(target, files)
 
 
+_AT_FDCWD = -100
+_RENAME_EXCHANGE = 2
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap the directories ``a`` and ``b``; False where the OS cannot."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    rc = renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE)
+    if rc == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _remove_leftovers(target: Path) -> None:
+    """Remove the temporary siblings of a build that was killed (we hold the lock)."""
+    for p in target.parent.glob(f".{target.name}.*-*"):
+        if p.is_dir() and p.name.startswith((f".{target.name}.tmp-", f".{target.name}.old-")):
+            shutil.rmtree(p, ignore_errors=True)
+
+
 def _swap_in(target: Path, files: dict[str, bytes]) -> None:
+    _remove_leftovers(target)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would hide the stepper from other users
     try:
         for name, data in sorted(files.items()):
             with open(tmp / name, "wb") as fh:
                 fh.write(data)
                 fh.flush()
                 os.fsync(fh.fileno())
+        if target.exists() and _exchange(tmp, target):
+            return  # tmp now holds the old folder; the finally clause removes it
         old = None
         if target.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old-", dir=target.parent))
@@ -210,5 +247,4 @@ def build(spec_path: str | Path, out: str | Path = "generated",
 
 def generate_from_folder(folder: Path) -> Artifacts:
     """Regenerate a stepper folder from the ``spec.yaml`` it holds (for ``vigen check``)."""
-    path = Path(folder) / "spec.yaml"
-    return generate(parse_spec_text(path.read_text(encoding="utf-8"), str(path)))
+    return generate(load_spec(Path(folder) / "spec.yaml"))

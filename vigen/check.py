@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .build import generate_from_folder
+from .errors import UserError
 from .runtime import load
 from .verify import Report, verify
 
@@ -45,7 +46,11 @@ def _diff(name: str, old: bytes | None, new: bytes | None) -> str:
 
 def check_folder(folder: Path, backends: tuple[str, ...] = ("python", "c"), steps: int = 200) -> CheckResult:
     result = CheckResult(folder)
-    art = generate_from_folder(folder)
+    try:
+        art = generate_from_folder(folder)
+    except UserError as exc:  # a broken spec.yaml fails this folder, not the whole check
+        result.failures.append(str(exc))
+        return result
     on_disk = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
     for name in sorted(set(on_disk) | set(art.files)):
         old, new = on_disk.get(name), art.files.get(name)

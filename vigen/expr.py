@@ -37,6 +37,7 @@ from typing import Literal, NoReturn, TypeAlias
 import sympy
 
 from .errors import SpecError
+from .limits import Limits, limits_from_env
 from .spec_model import Expression
 
 __all__ = [
@@ -72,6 +73,19 @@ class ExprLimits:
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"ExprLimits.{name} must be a positive integer, got {value!r}")
 
+    @classmethod
+    def from_limits(cls, limits: Limits) -> ExprLimits:
+        """The expression limits of :class:`vigen.limits.Limits` (length, depth, exponent);
+        a longer text also gets as many tokens."""
+        return cls(max_length=limits.expression_length, max_depth=limits.expression_depth,
+                   max_exponent=limits.exponent,
+                   max_tokens=max(cls.max_tokens, limits.expression_length))
+
+    @classmethod
+    def from_env(cls) -> ExprLimits:
+        """:meth:`from_limits` of :func:`vigen.limits.limits_from_env` (``VIGEN_MAX_*``)."""
+        return cls.from_limits(limits_from_env())
+
 
 #: The functions an expression may call, with their number of arguments.
 FUNCTIONS: Mapping[str, int] = {
@@ -103,7 +117,14 @@ class _Where:
         self.path = expr.path
 
     def fail(self, problem: str) -> NoReturn:
+        if not _SAYS_EXPECTED.search(problem):  # every message ends in what was expected
+            problem = f"{problem}; expected {_GRAMMAR_HINT}"
         raise SpecError(self.file, self.line, self.path, problem)
+
+
+_SAYS_EXPECTED = re.compile(r"(?<!un)expected\b")
+_GRAMMAR_HINT = ("an expression of numbers, names, + - * / **, parentheses, [k] components and "
+                 "the functions cos, dot, exp, log, norm, sin, sqrt, tanh")
 
 
 def _show(text: str, limit: int = 24) -> str:
@@ -293,7 +314,8 @@ class _Parser:
         self.depth += 1
         if self.depth > self.limits.max_depth:
             self.where.fail(f"expression is nested too deeply (more than "
-                            f"{self.limits.max_depth} levels) at column {tok.col}")
+                            f"{self.limits.max_depth} levels) at column {tok.col}; expected "
+                            f"at most {self.limits.max_depth} levels (limit VIGEN_MAX_EXPR_DEPTH)")
 
     def leave(self) -> None:
         self.depth -= 1
@@ -380,15 +402,15 @@ class _Parser:
         lim = self.limits.max_exponent
         if value is None:
             self.where.fail(f"the exponent {_show(source)} at column {tok.col} must be a "
-                            "constant number "
-                            f"(an integer or a fraction p/q with |p|, q <= {lim}); "
-                            "write exp(b*log(a)) for a general power")
+                            f"constant number; expected an integer or a fraction p/q with "
+                            f"|p|, q <= {lim} (limit VIGEN_MAX_EXPONENT), or exp(b*log(a)) "
+                            f"for a general power")
         if abs(value.numerator) > lim:
-            self.where.fail(f"exponent {value} at column {tok.col} is too large "
-                            f"(at most {lim} in absolute value)")
+            self.where.fail(f"exponent {value} at column {tok.col} is too large; expected "
+                            f"at most {lim} in absolute value (limit VIGEN_MAX_EXPONENT)")
         if value.denominator > lim:
             self.where.fail(f"exponent {value} at column {tok.col} has too large a "
-                            f"denominator (at most {lim})")
+                            f"denominator; expected at most {lim} (limit VIGEN_MAX_EXPONENT)")
         return value
 
     def postfix(self) -> _Node:
@@ -472,8 +494,8 @@ def _parse_tree(expr: Expression, where: _Where, limits: ExprLimits) -> _Node:
     if not isinstance(text, str):
         where.fail(f"expected an expression string, got {type(text).__name__}")
     if len(text) > limits.max_length:
-        where.fail(f"expression is too long ({len(text)} characters; at most "
-                   f"{limits.max_length})")
+        where.fail(f"expression is too long ({len(text)} characters); expected at most "
+                   f"{limits.max_length} (limit VIGEN_MAX_EXPR_LENGTH)")
     tokens = _tokenize(text, where, limits)
     try:
         return _Parser(text, tokens, where, limits).parse()
@@ -804,12 +826,42 @@ class _Builder:
 
 _UNDEFINED = (sympy.zoo, sympy.nan, sympy.oo, -sympy.oo)
 
+CONSTANT_MAX = 1e100
+"""Largest magnitude of a constant subexpression (``exp(300)``, ``10**80``). Derivatives
+square and scale constants; this bound keeps every constant of the generated code a
+finite double (a larger one became ``inf`` in the C code, an internal failure)."""
+
+
+def _bad_constant(value: sympy.Expr) -> tuple[sympy.Expr, str] | None:
+    """The first constant subexpression of ``value`` that is not a real number of
+    magnitude at most :data:`CONSTANT_MAX`, and why; None when there is none."""
+    # Innermost first, so exp(exp(exp(1000))) is refused at exp(1000), never evaluated.
+    for arg in value.args:
+        if isinstance(arg, sympy.Expr):
+            found = _bad_constant(arg)
+            if found is not None:
+                return found
+    if not value.is_number:
+        return None
+    too_big = f"larger than {CONSTANT_MAX:.0e} in magnitude"
+    if isinstance(value, sympy.Rational):
+        return (value, too_big) if abs(value) > CONSTANT_MAX else None
+    try:
+        re_part, im_part = sympy.N(value, 17).as_real_imag()
+        if im_part != 0:
+            return value, "not a real number"
+        if not (re_part.is_finite and abs(float(re_part)) <= CONSTANT_MAX):
+            return value, too_big
+    except (OverflowError, ValueError, TypeError):
+        return value, too_big
+    return None
+
 
 # ------------------------------------------------------------------------------ API
 
 
 def validate_expression_text(expr: Expression, allowed_names: Collection[str], *,
-                             file: str = "<spec>", limits: ExprLimits = ExprLimits(),
+                             file: str = "<spec>", limits: ExprLimits | None = None,
                              vector_names: Collection[str] | None = None,
                              dim: int | None = None) -> None:
     """Tokenize, parse and check ``expr`` without building any SymPy object.
@@ -817,8 +869,11 @@ def validate_expression_text(expr: Expression, allowed_names: Collection[str], *
     ``allowed_names`` are the variables and parameters the expression may use.
     When ``vector_names`` (the subset of them that are vectors) is given, the
     scalar/vector algebra is checked too, and with ``dim`` also component indices.
-    Raises :class:`SpecError` on the first problem.
+    Raises :class:`SpecError` on the first problem. ``limits`` defaults to
+    :meth:`ExprLimits.from_env`.
     """
+    if limits is None:
+        limits = ExprLimits.from_env()
     where = _Where(expr, file)
     tree = _parse_tree(expr, where, limits)
     names = frozenset(allowed_names)
@@ -833,7 +888,7 @@ def parse_expression(expr: Expression,
                      variables: Mapping[str, sympy.MatrixBase | sympy.Expr],
                      parameters: Mapping[str, sympy.Symbol], *,
                      shape: Literal["scalar", "vector"], dim: int,
-                     limits: ExprLimits = ExprLimits(),
+                     limits: ExprLimits | None = None,
                      file: str = "<spec>") -> sympy.Expr | sympy.Matrix:
     """Parse the user's expression into SymPy, over ``variables`` and ``parameters``.
 
@@ -843,7 +898,11 @@ def parse_expression(expr: Expression,
     ``shape="vector"``. Any problem in the text raises :class:`SpecError` located by
     ``file``, ``expr.line`` and ``expr.path``; the problem names the token and its
     column. Misuse by the caller (bad shapes, overlapping names) raises ValueError.
+    ``limits`` defaults to :meth:`ExprLimits.from_env` (the ``VIGEN_MAX_EXPR_*`` and
+    ``VIGEN_MAX_EXPONENT`` ceilings of :mod:`vigen.limits`).
     """
+    if limits is None:
+        limits = ExprLimits.from_env()
     if not isinstance(dim, int) or dim < 1:
         raise ValueError(f"dim must be a positive integer, got {dim!r}")
     if shape not in ("scalar", "vector"):
@@ -886,6 +945,10 @@ def parse_expression(expr: Expression,
     for part in parts:
         if any(part.has(u) for u in _UNDEFINED):
             where.fail("the expression is undefined (it divides by zero or similar)")
+        bad = _bad_constant(part)
+        if bad is not None:
+            where.fail(f"the constant {_show(str(bad[0]), 40)} is {bad[1]}; expected real "
+                       f"constants of magnitude at most {CONSTANT_MAX:.0e}")
     if isinstance(value, tuple):
         return sympy.Matrix(dim, 1, list(value))
     return value

@@ -36,7 +36,7 @@ from ruamel.yaml.comments import CommentedMap, CommentedSeq
 from ruamel.yaml.scalarbool import ScalarBoolean
 
 from .errors import SpecError, SpecErrors
-from .limits import DEFAULT_LIMITS, Limits
+from .limits import Limits, limits_from_env
 from .quadrature import BUILTIN, QuadratureRule, custom
 from .spec_model import (
     AgentTerm,
@@ -458,9 +458,11 @@ class _Checker:
                                  f"[A-Za-z_][A-Za-z0-9_]*, at most {NAME_MAX} characters")
                 good = False
                 continue
-            if name in RESERVED_NAMES or keyword.iskeyword(name):
+            if (name in RESERVED_NAMES or keyword.iskeyword(name) or keyword.issoftkeyword(name)
+                    or name.startswith("__")):
                 self.error(here, f"parameter name {name!r} is reserved; expected a name other "
-                                 f"than {', '.join(sorted(RESERVED_NAMES))} or a Python keyword")
+                                 f"than {', '.join(sorted(RESERVED_NAMES))}, a Python keyword "
+                                 f"or a name starting with '__'")
                 good = False
                 continue
             values = self.per_item(raw, here, count, per, "a parameter value")
@@ -826,21 +828,28 @@ def _spec_from_doc(doc: CommentedMap, filename: str, limits: Limits) -> Spec:
     return _Checker(doc, filename, limits).spec()
 
 
-def parse_spec_text(text: str, filename: str, limits: Limits = DEFAULT_LIMITS) -> Spec:
+def parse_spec_text(text: str, filename: str, limits: Limits | None = None) -> Spec:
     """Validate the spec in ``text``; ``filename`` names it in messages and ``Spec.source``.
+
+    ``limits`` defaults to :func:`vigen.limits.limits_from_env` (the defaults with any
+    ``VIGEN_MAX_*`` override), read at call time.
 
     Raises :class:`SpecError` (one problem) or :class:`SpecErrors` (several).
     """
-    return _spec_from_doc(parse_yaml_text(text, filename, limits), filename, limits)
+    lim = limits_from_env() if limits is None else limits
+    return _spec_from_doc(parse_yaml_text(text, filename, lim), filename, lim)
 
 
-def load_spec(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> Spec:
+def load_spec(path: str | Path, limits: Limits | None = None) -> Spec:
     """Read and validate the spec file at ``path`` (at most ``limits.spec_bytes`` bytes).
+
+    ``limits`` defaults to :func:`vigen.limits.limits_from_env`, read at call time.
 
     ``Spec.source`` is ``str(path)``. Raises :class:`SpecError` or :class:`SpecErrors`.
     """
     name = str(path)
-    return _spec_from_doc(load_yaml(path, limits), name, limits)
+    lim = limits_from_env() if limits is None else limits
+    return _spec_from_doc(load_yaml(path, lim), name, lim)
 
 
 # -- normalized YAML ---------------------------------------------------------------------

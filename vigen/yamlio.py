@@ -18,6 +18,7 @@ raised as a :class:`~vigen.errors.SpecError` with file and line.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,9 @@ from .limits import DEFAULT_LIMITS, Limits
 PathPart = str | int
 """One step of a field path: a mapping key or a sequence index."""
 
+_PLAIN_KEY = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_-]{0,63}")
+"""Keys shown as ``.key`` in a field path; any other key is shown as ``['key']``."""
+
 
 def format_path(path: Sequence[PathPart]) -> str:
     """Dotted field path: ``("graph", "edges", 3)`` -> ``graph.edges[3]``."""
@@ -49,6 +53,8 @@ def format_path(path: Sequence[PathPart]) -> str:
     for part in path:
         if isinstance(part, int):
             out += f"[{part}]"
+        elif not _PLAIN_KEY.fullmatch(part):  # a hostile key stays on one quoted line
+            out += f"[{part[:70]!r}]"
         else:
             out += f".{part}" if out else str(part)
     return out
@@ -76,7 +82,8 @@ def read_spec_bytes(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> bytes:
         with open(path, "rb") as handle:
             data = handle.read(limits.spec_bytes + 1)
     except OSError as exc:
-        raise SpecError(name, None, "", f"cannot read the spec: {exc.strerror or exc}") from None
+        raise SpecError(name, None, "", f"cannot read the spec: {exc.strerror or exc}; "
+                        f"expected a readable spec file") from None
     if len(data) > limits.spec_bytes:
         raise SpecError(name, None, "",
                         f"the spec file is larger than {limits.spec_bytes} bytes; "

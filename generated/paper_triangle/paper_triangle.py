@@ -359,21 +359,27 @@ def _state(x, what):
     return a
 
 
+def _which(k):
+    return f"q_{k}" if k >= 0 else "q_{k+1} in step()"
+
+
 def _finite(x, k):
     if not np.all(np.isfinite(x)):
-        raise StepFailure(f"{NAME}: non-finite state at q_{k}", step=k)
+        raise StepFailure(f"{NAME}: non-finite state at {_which(k)}", step=k)
     return x
 
 
 def start(q0, v0):
     """q_1 from the initial positions q_0 and velocities v_0."""
     q0 = _state(q0, "q0")
-    return _finite(_begin(q0, _state(v0, "v0")), 1)
+    with np.errstate(over="ignore", invalid="ignore"):  # a blow-up is reported as StepFailure
+        return _finite(_begin(q0, _state(v0, "v0")), 1)
 
 
 def step(q_prev, q):
     """q_{k+1} from (q_{k-1}, q_k): one forced discrete Euler-Lagrange step."""
-    return _finite(_advance(_state(q_prev, "q_prev"), _state(q, "q"), -1), -1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _finite(_advance(_state(q_prev, "q_prev"), _state(q, "q"), -1), -1)
 
 
 def simulate(q0, v0, steps):
@@ -388,18 +394,20 @@ def simulate(q0, v0, steps):
     traj = np.empty((steps + 1, AGENTS, DIM))
     traj[0] = _state(q0, "q0")
     k = 1
-    try:
-        if steps >= 1:
-            traj[1] = _begin(traj[0], _state(v0, "v0"))
-            if not np.all(np.isfinite(traj[1])):
-                raise StepFailure(f"{NAME}: non-finite state at q_1", step=1)
-        for k in range(2, steps + 1):
-            traj[k] = _advance(traj[k - 2], traj[k - 1], k)
-            if not np.all(np.isfinite(traj[k])):
-                raise StepFailure(f"{NAME}: non-finite state at q_{k}", step=k)
-    except StepFailure as failure:
-        failure.trajectory = traj[:k].copy()
-        raise
+    # A blow-up is reported as StepFailure, without numpy's overflow warnings first.
+    with np.errstate(over="ignore", invalid="ignore"):
+        try:
+            if steps >= 1:
+                traj[1] = _begin(traj[0], _state(v0, "v0"))
+                if not np.all(np.isfinite(traj[1])):
+                    raise StepFailure(f"{NAME}: non-finite state at q_1", step=1)
+            for k in range(2, steps + 1):
+                traj[k] = _advance(traj[k - 2], traj[k - 1], k)
+                if not np.all(np.isfinite(traj[k])):
+                    raise StepFailure(f"{NAME}: non-finite state at q_{k}", step=k)
+        except StepFailure as failure:
+            failure.trajectory = traj[:k].copy()
+            raise
     return traj
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -32,6 +33,9 @@ FLAGS = ("-O2", "-fPIC", "-shared", "-std=c99")
 
 OK, NONFINITE, NOT_CONVERGED, BAD_ARGUMENT = 0, 1, 2, 3
 """Status codes of the generated C (``<NAME>_OK`` ... in the header)."""
+
+_NAME = re.compile(r"[a-z][a-z0-9_]{0,63}")
+"""A stepper name (as ``vigen.spec`` validates it); it becomes a file name in the cache."""
 
 Array = NDArray[np.float64]
 _DP = ctypes.POINTER(ctypes.c_double)
@@ -83,6 +87,9 @@ def _loadable(lib: Path, check: Path) -> bool:
 
 def shared_library(folder: Path, name: str, extra_flags: tuple[str, ...] = ()) -> Path:
     """Path of the compiled ``<name>.c`` of ``folder``, building it if the cache lacks it."""
+    if not _NAME.fullmatch(name):
+        raise VigenError(f"{folder}: stepper name {name[:70]!r} is not a valid name "
+                         f"(expected [a-z][a-z0-9_]*, at most 64 characters)")
     src, hdr = folder / f"{name}.c", folder / f"{name}.h"
     if not src.is_file() or not hdr.is_file():
         raise VigenError(f"{folder}: no {name}.c / {name}.h (was the stepper built with the C backend?)")
@@ -162,11 +169,16 @@ class CStepper:
         return a.ctypes.data_as(_DP)
 
     def _fail(self, status: int, step: int) -> StepFailure:
+        """The error of a nonzero C status; ``step`` is k of q_k, or -1 for ``step()``."""
+        state = "q_{k+1} in step()" if step < 0 else f"q_{step}"
         if status == NOT_CONVERGED:
-            return StepFailure(f"{self.NAME}: Newton did not converge computing q_{step}", step=step)
+            return StepFailure(f"{self.NAME}: Newton did not converge computing {state}", step=step)
         if status == BAD_ARGUMENT:
-            return StepFailure(f"{self.NAME}: bad argument", step=step)
-        return StepFailure(f"{self.NAME}: non-finite state at q_{step}", step=step)
+            return StepFailure(f"{self.NAME}: bad argument (status {status}) computing {state}",
+                               step=step)
+        if status != NONFINITE:
+            return StepFailure(f"{self.NAME}: unknown status {status} computing {state}", step=step)
+        return StepFailure(f"{self.NAME}: non-finite state at {state}", step=step)
 
     def start(self, q0: ArrayLike, v0: ArrayLike) -> Array:
         """q_1 from the initial positions q_0 and velocities v_0."""

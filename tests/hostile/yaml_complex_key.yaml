@@ -1,0 +1,3 @@
+# expect: <file>
+? [a, b]
+: 1

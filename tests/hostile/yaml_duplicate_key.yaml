@@ -1,0 +1,4 @@
+# expect: <file>
+name: a
+dimension: 2
+name: b

@@ -1,0 +1,4 @@
+# expect: <file>
+base: &b {dimension: 2}
+spec:
+  <<: *b

@@ -1,0 +1,2 @@
+# expect: <file>
+name: !!python/object/apply:os.system ["touch /tmp/vigen-hostile-pwned"]

@@ -1,0 +1,4 @@
+# expect: <file>
+%TAG ! tag:example.com,2000:
+---
+name: !x y

@@ -1,0 +1,4 @@
+# expect: <file>
+name: a
+---
+name: b

@@ -1,0 +1,4 @@
+# expect: <file>
+%YAML 1.1
+---
+name: x
