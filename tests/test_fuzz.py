@@ -103,7 +103,10 @@ def mutated(draw: st.DrawFn) -> tuple[str, bool]:
         kind = draw(st.sampled_from(["replace", "delete", "add", "expr", "resize"]))
         if kind == "expr" and base_index == 1:
             where = draw(st.sampled_from([("potential",), ("force",), ("agent_force",)]))
-            text = str(doc[where[0]]["expr"])
+            term = doc.get(where[0])
+            if not isinstance(term, dict) or "expr" not in term:  # an earlier mutation removed it
+                continue
+            text = str(term["expr"])
             pos = draw(st.integers(0, len(text)))
             cut = draw(st.integers(0, 5))
             insert = draw(st.text(alphabet=EXPR_ALPHABET, max_size=6))
