@@ -237,7 +237,9 @@ def test_user_names_cannot_reach_generated_code_unchecked(tmp_path: Path, cache:
     imports = {alias.name for node in ast.walk(tree) if isinstance(node, ast.Import | ast.ImportFrom)
                for alias in node.names}
     modules = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
-    assert imports <= {"numpy", "StepFailure"} and modules <= {"vigen.errors"}, (imports, modules)
+    # numpy, the standard library's math.isfinite, and vigen's error type (optional).
+    assert imports <= {"numpy", "StepFailure", "isfinite"} and modules <= {"vigen.errors", "math"}, (
+        imports, modules)
     top = {t.id for node in tree.body if isinstance(node, ast.Assign) for t in node.targets
            if isinstance(t, ast.Name)}
     assert "np" not in top and top >= {"AGENTS", "STEP"}

@@ -89,3 +89,27 @@ def test_bad_state_shapes_and_nonfinite(tmp_path: Path) -> None:
         stepper.simulate(bad, v0, 10)
     assert info.value.step == 1
     assert info.value.trajectory.shape == (1, 3, 2)  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("spec_path", EXPLICIT_SPECS, ids=lambda p: p.stem)
+def test_scalar_step_equals_vectorized_step(spec_path: Path, tmp_path: Path) -> None:
+    """Small formations step on plain floats; the vectorized kernels give the same numbers."""
+    stepper, spec = build_and_load(spec_path, tmp_path)
+    m = stepper.module
+    assert hasattr(m, "_step_flat")  # these formations are small enough to be unrolled
+    q0, v0 = initial(spec)
+    traj = stepper.simulate(q0, v0, 300)
+    for k in (1, 50, 299):
+        vectorized = traj[k] + m._solve(m._step_increment_rhs(traj[k - 1], traj[k]))
+        assert np.max(np.abs(m._advance(traj[k - 1], traj[k], k + 1) - vectorized)) <= 1e-13 * np.max(np.abs(traj))
+
+
+def test_scalar_step_reports_float_overflow(tmp_path: Path) -> None:
+    """Python floats raise OverflowError where numpy gives inf: still a StepFailure, never a crash."""
+    from vigen.errors import StepFailure
+
+    stepper, spec = build_and_load(EXAMPLES / "paper_triangle.yaml", tmp_path)
+    q0, v0 = initial(spec)
+    with pytest.raises(StepFailure) as info:
+        stepper.simulate(q0 * 1e120, v0, 5)
+    assert info.value.step >= 1

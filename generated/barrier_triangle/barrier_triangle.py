@@ -10,6 +10,8 @@ Arrays are float64 of shape (AGENTS, DIM), agent-major. numpy is the only run-ti
 dependency.
 """
 
+from math import isfinite as _isfinite
+
 import numpy as np
 
 try:

@@ -10,6 +10,8 @@ Arrays are float64 of shape (AGENTS, DIM), agent-major. numpy is the only run-ti
 dependency.
 """
 
+from math import isfinite as _isfinite
+
 import numpy as np
 
 try:
@@ -344,8 +346,83 @@ def _solve(rhs):
     return _B_INVERSE @ rhs
 
 
+# Small formation: the step on plain floats, every agent and edge written out.
+_U_A_m = _A_m.tolist()
+_U_E_d = _E_d.tolist()
+_U_E_w = _E_w.tolist()
+_UB = _B_INVERSE.tolist()
+
+
+def _step_flat(q_prev, q):
+    """q_{k+1} = q_k + B^{-1} (p^+(q_{k-1}, q_k) - p^-(q_k, q_k)) on flat sequences of floats."""
+    (qp0_0, qp0_1, qp1_0, qp1_1, qp2_0, qp2_1,) = q_prev
+    (qc0_0, qc0_1, qc1_0, qc1_1, qc2_0, qc2_1,) = q
+    a_m0 = _U_A_m[0]
+    a_m1 = _U_A_m[1]
+    a_m2 = _U_A_m[2]
+    e_d0 = _U_E_d[0]
+    e_w0 = _U_E_w[0]
+    e_d1 = _U_E_d[1]
+    e_w1 = _U_E_w[1]
+    e_d2 = _U_E_d[2]
+    e_w2 = _U_E_w[2]
+    t0 = STEP**(-1.0)
+    t1 = qc0_0 - qp0_0
+    t2 = -qc1_0
+    t3 = qp1_0 + t1 + t2
+    t4 = (1/2)*e_w0
+    t5 = -qc2_0
+    t6 = qp2_0 + t5
+    t7 = t1 + t6
+    t8 = (1/2)*e_w2
+    t9 = 4*qc0_0
+    t10 = 4*qc1_0
+    t11 = -t10 + t9
+    t12 = qc0_1 - qc1_1
+    t13 = (1/4)*STEP
+    t14 = t13*(-e_d0**2 + t12**2 + (qc0_0 + t2)**2)
+    t15 = -4*qc2_0
+    t16 = t15 + t9
+    t17 = -qc2_1
+    t18 = qc0_1 + t17
+    t19 = t13*(-e_d2**2 + t18**2 + (qc0_0 + t5)**2)
+    t20 = -qp0_1
+    t21 = qp1_1 + t12 + t20
+    t22 = qp2_1 + t18 + t20
+    t23 = 4*qc0_1
+    t24 = 4*qc1_1
+    t25 = t23 - t24
+    t26 = -4*qc2_1
+    t27 = t23 + t26
+    t28 = qc1_0 - qp1_0
+    t29 = t28 + t6
+    t30 = (1/2)*e_w1
+    t31 = t10 + t15
+    t32 = qc1_1 + t17
+    t33 = t13*(-e_d1**2 + t32**2 + (qc1_0 + t5)**2)
+    t34 = -qp1_1
+    t35 = qp2_1 + t32 + t34
+    t36 = t24 + t26
+    r0 = a_m0*t0*t1 - t11*t14 - t16*t19 - t3*t4 - t7*t8
+    r1 = a_m0*t0*(qc0_1 + t20) - t14*t25 - t19*t27 - t21*t4 - t22*t8
+    r2 = a_m1*t0*t28 + t11*t14 - t29*t30 + t3*t4 - t31*t33
+    r3 = a_m1*t0*(qc1_1 + t34) + t14*t25 + t21*t4 - t30*t35 - t33*t36
+    r4 = a_m2*t0*(qc2_0 - qp2_0) + t16*t19 + t29*t30 + t31*t33 + t7*t8
+    r5 = a_m2*t0*(qc2_1 - qp2_1) + t19*t27 + t22*t8 + t30*t35 + t33*t36
+    return (qc0_0 + (_UB[0][0] * r0 + _UB[0][1] * r2 + _UB[0][2] * r4), qc0_1 + (_UB[0][0] * r1 + _UB[0][1] * r3 + _UB[0][2] * r5), qc1_0 + (_UB[1][0] * r0 + _UB[1][1] * r2 + _UB[1][2] * r4), qc1_1 + (_UB[1][0] * r1 + _UB[1][1] * r3 + _UB[1][2] * r5), qc2_0 + (_UB[2][0] * r0 + _UB[2][1] * r2 + _UB[2][2] * r4), qc2_1 + (_UB[2][0] * r1 + _UB[2][1] * r3 + _UB[2][2] * r5),)
+
+
+def _step_floats(a, b):
+    """_step_flat, with float overflow or division by zero (Python raises where numpy
+    gives inf or nan) turned into a non-finite state that the caller reports."""
+    try:
+        return _step_flat(a, b)
+    except (OverflowError, ZeroDivisionError, ValueError):
+        return (float("nan"),) * (AGENTS * DIM)
+
+
 def _advance(q_prev, q, k):
-    return q + _solve(_step_increment_rhs(q_prev, q))
+    return np.array(_step_floats(q_prev.ravel().tolist(), q.ravel().tolist())).reshape(AGENTS, DIM)
 
 
 def _begin(q0, v0):
@@ -401,10 +478,17 @@ def simulate(q0, v0, steps):
                 traj[1] = _begin(traj[0], _state(v0, "v0"))
                 if not np.all(np.isfinite(traj[1])):
                     raise StepFailure(f"{NAME}: non-finite state at q_1", step=1)
-            for k in range(2, steps + 1):
-                traj[k] = _advance(traj[k - 2], traj[k - 1], k)
-                if not np.all(np.isfinite(traj[k])):
-                    raise StepFailure(f"{NAME}: non-finite state at q_{k}", step=k)
+            if steps >= 2:  # floats all the way; one array at the end
+                a, b = traj[0].ravel().tolist(), traj[1].ravel().tolist()
+                rows = [a, b]
+                for k in range(2, steps + 1):
+                    c = _step_floats(a, b)
+                    if not all(map(_isfinite, c)):
+                        traj[2:k] = np.array(rows[2:]).reshape(k - 2, AGENTS, DIM)
+                        raise StepFailure(f"{NAME}: non-finite state at q_{k}", step=k)
+                    rows.append(c)
+                    a, b = b, c
+                traj[2:] = np.array(rows[2:]).reshape(steps - 1, AGENTS, DIM)
         except StepFailure as failure:
             failure.trajectory = traj[:k].copy()
             raise

@@ -16,7 +16,7 @@ from sympy.printing.numpy import NumPyPrinter
 
 from ..discrete import Kernel, Symbols
 from ..scheme import Scheme
-from .printing import Block, agent_inputs, cse_block, edge_inputs, rename_map
+from .printing import Block, agent_inputs, cse_block, edge_inputs, rename_map, tidy
 
 
 class _Printer(NumPyPrinter):
@@ -125,7 +125,9 @@ def render_context(scheme: Scheme) -> dict[str, object]:
         edge_roles = [r for r in k.roles if r != "v0"]
         vector_kernels.append({"name": k.name, "args": list(k.roles), "agent_args": list(k.roles),
                                "edge": has_edge[k.name], "edge_args": edge_roles})
+    unrolled = unrolled_step(scheme)
     return {
+        "unrolled": unrolled,
         "vector_kernels": vector_kernels,
         "agents": model.agents,
         "dim": model.dim,
@@ -142,3 +144,96 @@ def render_context(scheme: Scheme) -> dict[str, object]:
         "order": scheme.order,
         "start": scheme.start.value,
     }
+
+
+# ------------------------------------------------------------ unrolled small formations
+
+UNROLL_MAX_TERMS = 32
+"""Explicit formations with agents + edges up to this get a scalar step (as in C)."""
+UNROLL_MAX_UNKNOWNS = 64
+
+
+@dataclass(frozen=True)
+class Unrolled:
+    """The explicit step of a small formation on plain Python floats.
+
+    ``rhs`` computes ``p^+(q_{k-1}, q_k) - p^-(q_k, q_k)`` component by component with
+    every agent and edge written out (one CSE over the whole formation); the template
+    then applies the factored ``B^{-1}`` and adds ``q_k``. numpy's per-call overhead is
+    what dominates a vectorized step of a 3-agent formation; floats avoid it.
+    """
+
+    body: list[str]
+    params: list[tuple[str, str, int]]  # (local name, module array, index)
+
+
+def unrolled_step(scheme: Scheme) -> Unrolled | None:
+    """The scalar step, or None when the formation is large or the scheme implicit."""
+    system = scheme.system
+    model = system.model
+    s, n, edges = model.agents, model.dim, model.edges
+    if not scheme.explicit or s + len(edges) > UNROLL_MAX_TERMS or s * n > UNROLL_MAX_UNKNOWNS:
+        return None
+    sy = system.symbols
+    kernel, _ = system.increment_kernels()
+    qp = [[sp.Symbol(f"qp{i}_{a}") for a in range(n)] for i in range(s)]
+    qc = [[sp.Symbol(f"qc{i}_{a}") for a in range(n)] for i in range(s)]
+    ren = rename_map(sy, "_A_", "_E_", "STEP")
+    params: list[tuple[str, str, int]] = []
+
+    def agent_par(i: int) -> dict[sp.Basic, sp.Basic]:
+        out: dict[sp.Basic, sp.Basic] = {}
+        for p in sy.agent_params:
+            local = sp.Symbol(f"a_{p}{i}")
+            params.append((str(local), f"_A_{p}", i))
+            out[ren[p]] = local
+        return out
+
+    def edge_par(e: int) -> dict[sp.Basic, sp.Basic]:
+        out: dict[sp.Basic, sp.Basic] = {}
+        for p in sy.edge_params:
+            local = sp.Symbol(f"e_{p}{e}")
+            params.append((str(local), f"_E_{p}", e))
+            out[ren[p]] = local
+        return out
+
+    rhs: list[list[sp.Expr]] = [[sp.Integer(0)] * n for _ in range(s)]
+    for i in range(s):
+        sub = {sy.agent["q_prev"][a]: qp[i][a] for a in range(n)} | {sy.agent["q"][a]: qc[i][a] for a in range(n)}
+        sub |= agent_par(i)
+        for a in range(n):
+            rhs[i][a] += tidy(kernel.agent_out["i"][a]).xreplace(ren).xreplace(sub)
+    for e, (i, j) in enumerate(edges):
+        sub = {}
+        for a in range(n):
+            sub |= {sy.edge_i["q_prev"][a]: qp[i][a], sy.edge_i["q"][a]: qc[i][a],
+                    sy.edge_j["q_prev"][a]: qp[j][a], sy.edge_j["q"][a]: qc[j][a]}
+        sub |= edge_par(e)
+        for a in range(n):
+            rhs[i][a] += tidy(kernel.edge_out["i"][a]).xreplace(ren).xreplace(sub)
+            rhs[j][a] += tidy(kernel.edge_out["j"][a]).xreplace(ren).xreplace(sub)
+    flat = [rhs[i][a] for i in range(s) for a in range(n)]
+    temps, reduced = sp.cse(flat, symbols=sp.numbered_symbols("t"), order="canonical")
+    used: set[sp.Basic] = set()
+    for _, ex in temps:
+        used |= ex.free_symbols
+    for ex in reduced:
+        used |= ex.free_symbols
+    body = [f"({', '.join(str(x) for row in qp for x in row)},) = q_prev",
+            f"({', '.join(str(x) for row in qc for x in row)},) = q"]
+    body += [f"{name} = _U{arr}[{idx}]" for name, arr, idx in params if sp.Symbol(name) in used]
+    body += [f"{t} = {py(ex)}" for t, ex in temps]
+    body += [f"r{k} = {py(ex)}" for k, ex in enumerate(reduced)]
+    # q_{k+1} = q_k + B^{-1} r, with B^{-1} from _factor() as nested lists of floats.
+    out = []
+    for i in range(s):
+        for a in range(n):
+            if scheme.kronecker and scheme.scheme_class.value == "explicit-local":
+                inc = f"_UB[{i}] * r{i * n + a}"
+            elif scheme.kronecker:
+                inc = " + ".join(f"_UB[{i}][{j}] * r{j * n + a}" for j in range(s))
+            else:
+                inc = " + ".join(f"_UB[{i * n + a}][{c}] * r{c}" for c in range(s * n))
+            out.append(f"qc{i}_{a} + ({inc})")
+    body.append("return (" + ", ".join(out) + ",)")
+    return Unrolled(body, params)
