@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .build import generate_from_folder
-from .errors import UserError
+from .errors import CheckFailure, UserError
 from .runtime import load
 from .verify import Report, verify
 
@@ -62,7 +62,11 @@ def check_folder(folder: Path, backends: tuple[str, ...] = ("python", "c"), step
         if backend == "c" and f"{art.name}.c" not in art.files:
             continue
         stepper = load(folder, backend=backend)
-        report = verify(stepper, art.spec, steps=steps)
+        try:
+            report = verify(stepper, art.spec, steps=steps)
+        except CheckFailure as exc:  # the reference cannot check this model
+            result.failures.append(f"[{backend}] {exc}")
+            continue
         result.reports.append(report)
         if not report.ok():
             result.failures.append(f"verification failed: {report.line()}")

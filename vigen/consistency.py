@@ -146,7 +146,21 @@ def _low(e: sp.Expr) -> int:
             return int(e.exp)
         if int(e.exp) > 0:
             return int(e.exp) * _low(e.base)
+    if _composable(e):
+        if _low(_inner(e)) >= 0:
+            return 0  # f(b0 + O(h)) with f analytic at b0 (conservative: may be higher)
     raise _NotPolynomial
+
+
+def _composable(e: sp.Expr) -> bool:
+    """A smooth function of one h-dependent argument: exp, log, sin, ..., or x**c."""
+    if isinstance(e, sp.Pow):
+        return not e.exp.has(H) and e.base.has(H) and e.base != H
+    return isinstance(e, sp.Function) and len(e.args) == 1
+
+
+def _inner(e: sp.Expr) -> sp.Expr:
+    return e.base if isinstance(e, sp.Pow) else e.args[0]
 
 
 class _NotPolynomial(Exception):
@@ -191,7 +205,38 @@ def _truncated(e: sp.Expr, cap: int) -> dict[int, sp.Expr]:
             for m in range(1, k + 1):
                 acc = _times(acc, base, cap - (k - m) * lo)
             return acc
+    if _composable(e) and cap >= 0:
+        return _composed(e, cap)
     raise _NotPolynomial
+
+
+def _composed(e: sp.Expr, cap: int) -> dict[int, sp.Expr]:
+    """``f(b(h))`` for smooth f (1/x, sqrt, exp, ...) and b = b0 + b1 h + ...: the Taylor
+    series ``sum_m f^(m)(b0)/m! (b - b0)^m`` truncated at h^cap.
+
+    This is what keeps ``vigen build`` fast on potentials such as ``k/dot(r, r)``:
+    SymPy's general ``series`` took a minute on them. Needs f analytic at b0 (the
+    caller falls back to ``sp.series`` when b has a pole).
+    """
+    inner = _truncated(_inner(e), cap)
+    if any(p < 0 and c != 0 for p, c in inner.items()):
+        raise _NotPolynomial
+    b0 = inner.get(0, sp.Integer(0))
+    delta = {p: c for p, c in inner.items() if p >= 1}
+    x = sp.Dummy("x")
+    f = e.func(x, e.exp) if isinstance(e, sp.Pow) else e.func(x)
+    out: dict[int, sp.Expr] = {0: f.xreplace({x: b0})}
+    power: dict[int, sp.Expr] = {0: sp.Integer(1)}
+    deriv = f
+    for m in range(1, cap + 1):
+        power = _times(power, delta, cap)
+        if not power:
+            break
+        deriv = sp.diff(deriv, x)
+        coef = deriv.xreplace({x: b0}) / sp.factorial(m)
+        for p, c in power.items():
+            out[p] = out.get(p, sp.Integer(0)) + coef * c
+    return {p: sp.expand(c) for p, c in out.items()}
 
 
 def _times(a: dict[int, sp.Expr], b: dict[int, sp.Expr], cap: int) -> dict[int, sp.Expr]:

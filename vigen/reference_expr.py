@@ -16,6 +16,7 @@ import numpy as np
 import sympy as sp
 from numpy.typing import NDArray
 
+from .errors import CheckFailure
 from .model import build_model
 from .spec_model import Spec
 
@@ -47,6 +48,16 @@ def expression_callables(spec: Spec) -> tuple[Callable[[Array], Array], Callable
     fi, fj = list(ed.force_i), list(ed.force_j())
     edge_fn = _vectorized(grad_i + grad_j + fi + fj, eargs)
     agent_fn = _vectorized(list(ag.force), aargs)
+    # The reference's Lagrangian is sum_i m_i|v_i|^2/2 - V(q): a user agent Lagrangian
+    # L_i = m|v|^2/2 - U_i(q) enters it as the agent potential U_i.
+    m = ag.params[0]
+    extra = sp.expand(ag.lagrangian - m * sum((x**2 for x in ag.v), sp.Integer(0)) / 2)
+    if not extra.free_symbols.isdisjoint(set(ag.v)):
+        raise CheckFailure("the reference integrator needs an agent Lagrangian of the form "
+                           "m*dot(v, v)/2 - U(q); this one cannot be checked against it")
+    agent_grad = [sp.diff(-extra, x) for x in ag.q]
+    has_agent_potential = any(g != 0 for g in agent_grad)
+    agent_grad_fn = _vectorized(agent_grad, aargs)
     eparams = [np.asarray(v, dtype=np.float64) for v in ed.values]
     aparams = [np.asarray(v, dtype=np.float64) for v in ag.values]
 
@@ -63,7 +74,11 @@ def expression_callables(spec: Spec) -> tuple[Callable[[Array], Array], Callable
 
     def grad_v(q: Array) -> Array:
         r = edge_terms(q, np.zeros_like(q))
-        return scatter(r[:n], r[n:2 * n])
+        out = scatter(r[:n], r[n:2 * n])
+        if has_agent_potential:
+            cols = [q[:, a] for a in range(n)] + [np.zeros(s) for _ in range(n)]
+            out += np.column_stack(agent_grad_fn(*cols, *aparams))
+        return out
 
     def force(q: Array, v: Array) -> Array:
         r = edge_terms(q, v)

@@ -65,6 +65,7 @@ def reference_integrator(spec: Spec) -> ref.ResidualVI:
     """The hand-written residual-based integrator with the spec's model and rules."""
     d = spec.discretization
     builtin = spec.potential.kind in ("distance", "none") and spec.force.kind in ("consensus", "none")
+    # (an agent Lagrangian m|v|^2/2 - U(q) goes through expression_callables as U)
     if builtin and spec.agent_force is None and spec.lagrangian is None:
         f = formation_of(spec)
         zero = np.zeros((spec.agents, spec.dimension))
@@ -118,7 +119,7 @@ def verify(stepper: Stepper, spec: Spec, steps: int = 200) -> Report:
     traj = stepper.simulate(q0, v0, steps)
     whole = float(np.max(np.abs(traj - traj_ref))) / scale
     drift: float | None = None
-    if spec.agent_force is None and spec.lagrangian is None:
+    if spec.agent_force is None and spec.lagrangian is None:  # else external forces act
         totals = np.array([stepper.momentum(traj[k - 1], traj[k]).sum(axis=0) for k in range(1, steps + 1)])
         pscale = max(1.0, float(np.max(np.abs([stepper.momentum(traj[k - 1], traj[k])
                                                for k in range(1, steps + 1)]))))
