@@ -55,11 +55,7 @@ def guarded(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
-class _Group(click.Group):
-    """Usage errors exit 2 (click's default) with one message; keep that."""
-
-
-@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--debug", is_flag=True, help="Show tracebacks on failure.")
 @click.version_option(package_name="vigen")
 def main(debug: bool) -> None:

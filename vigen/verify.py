@@ -15,7 +15,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import reference as ref
-from .errors import CheckFailure
 from .runtime import Stepper
 from .spec_model import Spec
 
@@ -125,8 +124,3 @@ def verify(stepper: Stepper, spec: Spec, steps: int = 200) -> Report:
                                                for k in range(1, steps + 1)]))))
         drift = float(np.max(np.abs(totals - totals[0]))) / pscale
     return Report(spec.name, stepper.backend, steps, one / scale, first / scale, whole, drift)
-
-
-def require(report: Report) -> None:
-    if not report.ok():
-        raise CheckFailure(f"verification failed: {report.line()}")

@@ -181,26 +181,19 @@ def unrolled_step(scheme: Scheme) -> Unrolled | None:
     ren = rename_map(sy, "_A_", "_E_", "STEP")
     params: list[tuple[str, str, int]] = []
 
-    def agent_par(i: int) -> dict[sp.Basic, sp.Basic]:
+    def locals_of(symbols: tuple[sp.Symbol, ...], kind: str, index: int) -> dict[sp.Basic, sp.Basic]:
+        """Parameter symbols -> locals ``a_m0`` (agent 0) / ``e_d2`` (edge 2), read from ``_U_A_m[0]``..."""
         out: dict[sp.Basic, sp.Basic] = {}
-        for p in sy.agent_params:
-            local = sp.Symbol(f"a_{p}{i}")
-            params.append((str(local), f"_A_{p}", i))
-            out[ren[p]] = local
-        return out
-
-    def edge_par(e: int) -> dict[sp.Basic, sp.Basic]:
-        out: dict[sp.Basic, sp.Basic] = {}
-        for p in sy.edge_params:
-            local = sp.Symbol(f"e_{p}{e}")
-            params.append((str(local), f"_E_{p}", e))
+        for p in symbols:
+            local = sp.Symbol(f"{kind.lower()}_{p}{index}")
+            params.append((str(local), f"_{kind}_{p}", index))
             out[ren[p]] = local
         return out
 
     rhs: list[list[sp.Expr]] = [[sp.Integer(0)] * n for _ in range(s)]
     for i in range(s):
         sub = {sy.agent["q_prev"][a]: qp[i][a] for a in range(n)} | {sy.agent["q"][a]: qc[i][a] for a in range(n)}
-        sub |= agent_par(i)
+        sub |= locals_of(sy.agent_params, "A", i)
         for a in range(n):
             rhs[i][a] += tidy(kernel.agent_out["i"][a]).xreplace(ren).xreplace(sub)
     for e, (i, j) in enumerate(edges):
@@ -208,7 +201,7 @@ def unrolled_step(scheme: Scheme) -> Unrolled | None:
         for a in range(n):
             sub |= {sy.edge_i["q_prev"][a]: qp[i][a], sy.edge_i["q"][a]: qc[i][a],
                     sy.edge_j["q_prev"][a]: qp[j][a], sy.edge_j["q"][a]: qc[j][a]}
-        sub |= edge_par(e)
+        sub |= locals_of(sy.edge_params, "E", e)
         for a in range(n):
             rhs[i][a] += tidy(kernel.edge_out["i"][a]).xreplace(ren).xreplace(sub)
             rhs[j][a] += tidy(kernel.edge_out["j"][a]).xreplace(ren).xreplace(sub)
