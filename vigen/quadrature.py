@@ -87,6 +87,11 @@ BUILTIN: dict[str, QuadratureRule] = {
 """The five rules of MATH.md section 2, by name."""
 
 
+def builtin(name: str) -> QuadratureRule:
+    """The built-in rule called ``name``; ``KeyError`` if there is none."""
+    return BUILTIN[name]
+
+
 def custom(nodes: list[Fraction], weights: list[Fraction], name: str = "custom") -> QuadratureRule:
     """A user-given rule; consistency is the caller's to check (see ``consistent``)."""
     return QuadratureRule(name, tuple(nodes), tuple(weights))
