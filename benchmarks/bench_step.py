@@ -27,7 +27,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from vigen import reference as ref
-from vigen.backends.c_runtime import FLAGS, compiler, shared_library
+from vigen.backends.c.compile import FLAGS, compiler, shared_library
 from vigen.build import build
 from vigen.runtime import load
 

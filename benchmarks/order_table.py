@@ -9,7 +9,7 @@ but in the asymptotic regime; at ``T = 10`` the first-order pairs need much smal
 steps before their error ratios settle.
 
 The scheme is derived once per pair (:func:`vigen.build.derive`, h stays symbolic) and
-run for every h with the CasADi backend (:class:`vigen.backends.casadi_runtime.CasadiStepper`),
+run for every h with the CasADi backend (:class:`vigen.backends.casadi.runtime.CasadiStepper`),
 which is the same derived equations with the numeric h substituted. The expected order
 is the manifest's ``order`` field (``vigen.build.generate``).
 
@@ -36,7 +36,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from vigen import reference as ref  # noqa: E402
-from vigen.backends.casadi_runtime import CasadiStepper  # noqa: E402
+from vigen.backends.casadi.runtime import CasadiStepper  # noqa: E402
 from vigen.build import generate  # noqa: E402
 from vigen.scheme import Scheme  # noqa: E402
 from vigen.spec import parse_spec_text  # noqa: E402

@@ -18,8 +18,9 @@ from vigen.build import build
 from vigen.runtime import load
 
 ROOT = Path(__file__).resolve().parent.parent
-GCC = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("gcc")
-pytestmark = pytest.mark.skipif(GCC is None, reason="no C compiler")
+# A C compiler is part of the test environment (the README's install says so): its
+# absence fails these tests instead of skipping them.
+GCC = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("gcc") or "gcc"
 STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
 
 TRIANGLE_Q0 = np.array([[5.03, -6.56], [2.02, 2.22], [-2.33, 12.28]])
@@ -283,8 +284,6 @@ def test_sanitizers_and_linking_two_steppers(built: dict[str, Path], tmp_path: P
            "-fno-omit-frame-pointer", *[f"-I{built[n]}" for n in names], str(main),
            *[str(built[n] / f"{n}.c") for n in names], "-o", str(exe), "-lm"]
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
-    if proc.returncode != 0 and "sanitizer" in proc.stderr.lower():
-        pytest.skip(f"sanitizer runtime unavailable: {proc.stderr[:200]}")
     assert proc.returncode == 0, proc.stderr
     run = subprocess.run([str(exe)], capture_output=True, text=True, check=False, timeout=120,
                          env={**os.environ, "ASAN_OPTIONS": "detect_leaks=1", "UBSAN_OPTIONS": "print_stacktrace=1"})
@@ -316,7 +315,7 @@ def test_deterministic_bytes_across_hash_seeds(tmp_path: Path) -> None:
 
 
 def test_cache_detects_corrupt_entry(built: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from vigen.backends import c_runtime
+    from vigen.backends.c import compile as c_runtime
 
     monkeypatch.setenv("VIGEN_CACHE", str(tmp_path / "cache"))
     lib = c_runtime.shared_library(built["paper_triangle"], "paper_triangle")
@@ -330,7 +329,7 @@ def test_cache_detects_corrupt_entry(built: dict[str, Path], tmp_path: Path, mon
 
 
 def test_compiler_not_found(built: dict[str, Path], monkeypatch: pytest.MonkeyPatch) -> None:
-    from vigen.backends import c_runtime
+    from vigen.backends.c import compile as c_runtime
     from vigen.errors import CompilerNotFound
 
     monkeypatch.setenv("CC", "no-such-compiler-vigen")

@@ -14,7 +14,6 @@ from tests.helpers import EXAMPLES
 from vigen import reference as ref
 from vigen.consistency import consistency_of, consistency_report
 from vigen.discrete import derive
-from vigen.errors import SpecError, SpecErrors
 from vigen.model import build_model
 from vigen.quadrature import builtin, custom
 from vigen.spec import load_spec
@@ -97,10 +96,7 @@ def test_paper_eq20(tmp_path: Path, kind: str) -> None:
     from vigen.build import build
 
     path = _spec(tmp_path, PAPER_SPECS[kind], name=f"paper_{kind}")
-    try:
-        spec = load_spec(path)
-    except (SpecError, SpecErrors) as exc:
-        pytest.xfail(f"needs discretization.potential / preset paper-eq20; spec key rejected: {exc}")
+    spec = load_spec(path)
     art = build(path, tmp_path / "gen")
     stepper = vigen.load(tmp_path / "gen" / art.name)
     f = ref.paper_triangle()[0]

@@ -45,7 +45,7 @@ import pytest
 from click.testing import CliRunner
 
 import vigen
-from vigen.backends import c_runtime
+from vigen.backends.c import compile as c_runtime
 from vigen.build import Artifacts, generate, write_folder
 from vigen.cli import main as cli_main
 from vigen.errors import StepFailure, VigenError
@@ -56,7 +56,7 @@ ROOT = Path(__file__).resolve().parent.parent
 HOSTILE = ROOT / "tests" / "hostile"
 PWNED = Path("/tmp/vigen-hostile-pwned")  # what the injection attempts in the corpus would create
 GCC = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("gcc")
-needs_cc = pytest.mark.skipif(GCC is None, reason="no C compiler")
+needs_cc = pytest.mark.usefixtures()  # a C compiler is required: no skip hides a regression
 
 TRIANGLE = (ROOT / "examples" / "paper_triangle.yaml").read_text(encoding="utf-8")
 Q0 = np.array([[5.03, -6.56], [2.02, 2.22], [-2.33, 12.28]])
@@ -143,7 +143,7 @@ ALLOWLIST: dict[tuple[str, str], str] = {
         "lambdify prints and runs contains only SymPy's printing of them, whose symbols are "
         "validated identifiers (spec.IDENT_RE, no keywords, no '__' names) or vigen's own",
     ("vigen/simulate.py", "lambdify"): "same as vigen/reference_expr.py",
-    ("vigen/backends/casadi_sx.py", "sympify"):
+    ("vigen/backends/casadi/sx.py", "sympify"):
         "applied to SymPy expressions (and ints) built by vigen, never to text",
     ("vigen/yamlio.py", "load"):
         "ruamel's round-trip loader, after the event scan refused tags, anchors and aliases",

@@ -12,7 +12,6 @@ from click.testing import CliRunner
 import vigen
 from tests.helpers import EXAMPLES, initial
 from vigen import reference as ref
-from vigen.errors import VigenError
 from vigen.simulate import Progress, edge_length_errors, parse_compare, run_simulation
 from vigen.spec import load_spec
 from vigen.verify import formation_of
@@ -178,13 +177,8 @@ def test_progress_bar() -> None:
 
 
 def test_c_backend(tmp_path: Path) -> None:
-    c_runtime = Path(vigen.__file__).parent / "backends" / "c_runtime.py"
-    if not c_runtime.is_file():
-        pytest.skip("the C backend (vigen/backends/c_runtime.py) is not there yet")
-    try:
-        folder = run_simulation(SPEC, tmp_path, "none", HORIZON, "c", quiet=True)
-    except VigenError as exc:  # e.g. no C compiler on this machine
-        pytest.skip(f"C backend unavailable: {exc}")
+    # A C compiler is part of the test environment: a compile failure must fail here.
+    folder = run_simulation(SPEC, tmp_path, "none", HORIZON, "c", quiet=True)
     with np.load(folder / "simulation.npz") as z:
         q, backend = z["q_vi"], str(z["backend"])
     spec = load_spec(SPEC)

@@ -21,8 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from . import __version__
-from .backends import c as c_backend
-from .backends.python import render_context
+from .backends.c import files as c_backend
+from .backends.python.files import render_context
 from .consistency import consistency_of
 from .equations import equations_markdown
 from .errors import UserError
@@ -74,8 +74,8 @@ def python_module(spec: Spec, scheme: Scheme, spec_sha: str) -> str:
     d = spec.discretization
     ctx = render_context(scheme)
     return render(
-        "stepper.py.jinja",
-        preamble=preamble(spec, "stepper.py.jinja", spec_sha),
+        "python/stepper.py.jinja",
+        preamble=preamble(spec, "python/stepper.py.jinja", spec_sha),
         name=spec.name,
         name_literal=repr(spec.name),
         step=repr(float(d.step)),
@@ -109,7 +109,7 @@ def generate(spec: Spec) -> Artifacts:
     }
     c_skipped: str | None = None
     try:
-        files.update(c_backend.generate_c(spec, scheme, preamble(spec, "stepper.c.jinja", spec_sha)))
+        files.update(c_backend.generate_c(spec, scheme, preamble(spec, "c/stepper.c.jinja", spec_sha)))
     except UserError as exc:  # over a C ceiling: the Python stepper is still built
         c_skipped = str(exc)
     encoded = {k: v.encode() for k, v in files.items()}

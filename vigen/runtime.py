@@ -82,11 +82,11 @@ def load(folder: str | Path, backend: str = "python") -> Stepper:
     if backend == "python":
         return Stepper(load_python_module(folder / f"{name}.py"), backend, folder, manifest)
     if backend == "c":
-        from .backends.c_runtime import load_c
+        from .backends.c.runtime import load_c
 
         return Stepper(load_c(folder, manifest), backend, folder, manifest)
     if backend == "casadi":
-        from .backends.casadi_runtime import load_casadi
+        from .backends.casadi.runtime import load_casadi
 
         return Stepper(load_casadi(folder, manifest), backend, folder, manifest)
     raise UserError(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")

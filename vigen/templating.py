@@ -12,7 +12,7 @@ def template_dir() -> Path:
     """The ``templates/`` folder: inside the installed package, or at the repository top."""
     here = Path(__file__).resolve().parent
     for candidate in (here / "templates", here.parent / "templates"):
-        if (candidate / "stepper.py.jinja").is_file():
+        if (candidate / "python" / "stepper.py.jinja").is_file():
             return candidate
     raise FileNotFoundError("vigen's templates/ folder is missing from this installation")
 

@@ -28,9 +28,9 @@ from fractions import Fraction
 import casadi as ca
 import sympy as sp
 
-from ..discrete import H, Kernel, Symbols
-from ..scheme import Scheme
-from .printing import cse_block
+from ...discrete import H, Kernel, Symbols
+from ...scheme import Scheme
+from ..printing import cse_block
 
 _UNARY: dict[type, Callable[[ca.SX], ca.SX]] = {
     sp.exp: ca.exp,

@@ -37,11 +37,11 @@ from dataclasses import dataclass, replace
 
 import casadi as ca
 
-from ..errors import ImplicitNotSupported, UserError
-from ..scheme import Scheme
-from ..spec_model import Spec
-from ..templating import render
-from .casadi_sx import KernelFunctions, constant_matrix, kernel_functions, sx_step_function
+from ...errors import ImplicitNotSupported, UserError
+from ...scheme import Scheme
+from ...spec_model import Spec
+from ...templating import render
+from ..casadi.sx import KernelFunctions, constant_matrix, kernel_functions, sx_step_function
 
 UNROLL_MAX_TERMS = 32
 """Unroll the whole step into one SX function when agents + edges <= this."""
@@ -453,10 +453,10 @@ def c_context(spec: Spec, scheme: Scheme) -> dict[str, object]:
 def generate_c(spec: Spec, scheme: Scheme, preamble: str) -> dict[str, str]:
     """The stepper's ``<name>.c`` and ``<name>.h`` (module docstring)."""
     ctx = c_context(spec, scheme)
-    header_preamble = preamble.replace("stepper.c.jinja", "stepper.h.jinja")
+    header_preamble = preamble.replace("c/stepper.c.jinja", "c/stepper.h.jinja")
     return {
-        f"{spec.name}.c": render("stepper.c.jinja", preamble=_comment(preamble), **ctx),
-        f"{spec.name}.h": render("stepper.h.jinja", preamble=_comment(header_preamble), **ctx),
+        f"{spec.name}.c": render("c/stepper.c.jinja", preamble=_comment(preamble), **ctx),
+        f"{spec.name}.h": render("c/stepper.h.jinja", preamble=_comment(header_preamble), **ctx),
     }
 
 

@@ -2,7 +2,7 @@
 
 ``load_casadi(folder, manifest)`` reads the folder's ``spec.yaml``, derives the scheme
 again (:func:`vigen.build.derive`) and assembles the per-agent and per-edge kernels
-(:func:`vigen.backends.casadi_sx.kernel_functions`) over the graph into functions of
+(:func:`vigen.backends.casadi.sx.kernel_functions`) over the graph into functions of
 the whole formation. States are flat ``s*n`` columns, agent-major (``q[i*n + a]``).
 
 The functions, exposed as attributes of the returned :class:`CasadiStepper`, are the
@@ -52,9 +52,9 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..errors import StepFailure, VigenError
-from ..scheme import Scheme
-from .casadi_sx import KernelFunctions, constant_matrix, exact_inverse, kernel_functions
+from ...errors import StepFailure, VigenError
+from ...scheme import Scheme
+from .sx import KernelFunctions, constant_matrix, exact_inverse, kernel_functions
 
 Array = NDArray[np.float64]
 
@@ -343,8 +343,8 @@ class CasadiStepper:
 
 def load_casadi(folder: str | Path, manifest: dict[str, Any]) -> CasadiStepper:
     """The stepper of ``folder`` on CasADi, derived again from the folder's ``spec.yaml``."""
-    from ..build import derive
-    from ..spec import parse_spec_text
+    from ...build import derive
+    from ...spec import parse_spec_text
 
     folder = Path(folder)
     path = folder / "spec.yaml"

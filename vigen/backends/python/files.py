@@ -14,9 +14,9 @@ from dataclasses import dataclass
 import sympy as sp
 from sympy.printing.numpy import NumPyPrinter
 
-from ..discrete import Kernel, Symbols
-from ..scheme import Scheme
-from .printing import Block, agent_inputs, cse_block, edge_inputs, rename_map, tidy
+from ...discrete import Kernel, Symbols
+from ...scheme import Scheme
+from ..printing import Block, agent_inputs, cse_block, edge_inputs, rename_map, tidy
 
 
 class _Printer(NumPyPrinter):

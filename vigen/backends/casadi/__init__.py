@@ -1,0 +1,1 @@
+"""The CasADi backend: the whole formation as ``casadi.Function`` objects."""

@@ -1,0 +1,1 @@
+"""The Python backend: a numpy-only module per stepper folder."""
