@@ -26,8 +26,7 @@ from .backends.python.files import render_context
 from .consistency import consistency_of
 from .equations import equations_markdown
 from .errors import UserError
-from .model import build_model
-from .scheme import Scheme, derive_scheme
+from .scheme import Scheme, scheme_for
 from .spec import load_spec, normalized_yaml
 from .spec_model import Spec
 from .templating import render
@@ -64,10 +63,7 @@ def preamble(spec: Spec, template: str, spec_sha: str) -> str:
             f"with templates/{template}. Do not edit: change the spec and run `vigen build`.")
 
 
-def derive(spec: Spec) -> Scheme:
-    """Run the symbolic stages for ``spec``."""
-    d = spec.discretization
-    return derive_scheme(build_model(spec), d.lagrangian, d.force, d.start, d.potential_rule)
+derive = scheme_for  # the name the rest of vigen used before the stages were split
 
 
 def python_module(spec: Spec, scheme: Scheme, spec_sha: str) -> str:

@@ -6,53 +6,12 @@ traceback), 1 on any other failure. ``--debug`` shows tracebacks.
 
 from __future__ import annotations
 
-import sys
-import traceback
-from collections.abc import Callable
-from functools import wraps
 from pathlib import Path
-from typing import Any, TypeVar
 
 import click
 
-from .errors import SpecError, SpecErrors, UserError, VigenError
-
-F = TypeVar("F", bound=Callable[..., Any])
-
-
-def _run(debug: bool, fn: Callable[[], int | None]) -> None:
-    try:
-        code = fn() or 0
-    except UserError as exc:
-        if debug:
-            traceback.print_exc()
-        # Spec errors already start with FILE:LINE; other input errors get a prefix.
-        click.echo(str(exc) if isinstance(exc, (SpecError, SpecErrors)) else f"vigen: {exc}", err=True)
-        sys.exit(2)
-    except KeyboardInterrupt:
-        click.echo("vigen: interrupted; nothing was changed", err=True)
-        sys.exit(130)
-    except VigenError as exc:
-        if debug:
-            traceback.print_exc()
-        click.echo(f"vigen: {exc}", err=True)
-        sys.exit(1)
-    except Exception as exc:  # an internal failure: still one line unless --debug
-        if debug:
-            traceback.print_exc()
-        click.echo(f"vigen: internal error: {type(exc).__name__}: {exc} (run with --debug for details)",
-                   err=True)
-        sys.exit(1)
-    sys.exit(code)
-
-
-def guarded(fn: F) -> F:
-    @wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any) -> None:
-        debug = bool(click.get_current_context().find_root().params.get("debug"))
-        _run(debug, lambda: fn(*args, **kwargs))
-
-    return wrapper  # type: ignore[return-value]
+from .cli_run import guarded
+from .errors import UserError
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -114,7 +73,7 @@ def check(folder: Path, backends: tuple[str, ...], steps: int) -> int:
     return 0
 
 
-# simulate and consistency live in their own module; it imports `guarded` from here.
+# simulate and consistency live in their own module.
 from .cli_study import register  # noqa: E402
 
 register(main)

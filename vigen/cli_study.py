@@ -9,12 +9,13 @@ from pathlib import Path
 
 import click
 
+from .cli_run import guarded
+
 
 def register(main: click.Group) -> None:
     """Add the ``simulate`` and ``consistency`` commands to ``main`` (idempotent)."""
     if "simulate" in main.commands and "consistency" in main.commands:
         return
-    from .cli import guarded
 
     @main.command()
     @click.argument("spec", type=click.Path(dir_okay=False, path_type=Path))

@@ -550,7 +550,7 @@ def consistency_report(spec: Spec) -> ConsistencyReport:
     """Derive the scheme of ``spec`` and check it against the spec's continuous model."""
     from dataclasses import replace
 
-    from .build import derive
+    from .scheme import scheme_for as derive
     from .spec_model import Start
 
     report = consistency_of(derive(spec).system)

@@ -21,9 +21,9 @@ from enum import Enum
 import sympy as sp
 
 from .discrete import DiscreteSystem, H, Kernel, derive, legendre_transforms, make_symbols
-from .model import Model
+from .model import Model, build_model
 from .quadrature import QuadratureRule
-from .spec_model import Start
+from .spec_model import Spec, Start
 
 
 class SchemeClass(str, Enum):
@@ -182,4 +182,10 @@ def derive_scheme(model: Model, lag: QuadratureRule, frc: QuadratureRule, start:
     return classify(derive(model, lag, frc, pot), start)
 
 
-__all__ = ["H", "Kernel", "Scheme", "SchemeClass", "classify", "derive_scheme", "expected_order"]
+def scheme_for(spec: Spec) -> Scheme:
+    """Run the symbolic stages for ``spec``: model, discrete system, scheme class."""
+    d = spec.discretization
+    return derive_scheme(build_model(spec), d.lagrangian, d.force, d.start, d.potential_rule)
+
+
+__all__ = ["H", "Kernel", "Scheme", "SchemeClass", "classify", "derive_scheme", "expected_order", "scheme_for"]

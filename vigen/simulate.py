@@ -326,7 +326,8 @@ def _stepper_folder(spec: Spec, folder: Path) -> DiscreteSystem:
     import hashlib
     import json
 
-    from .build import derive, generate, write_folder
+    from .build import generate, write_folder
+    from .scheme import scheme_for as derive
     from .spec import normalized_yaml
 
     try:

@@ -343,7 +343,7 @@ class CasadiStepper:
 
 def load_casadi(folder: str | Path, manifest: dict[str, Any]) -> CasadiStepper:
     """The stepper of ``folder`` on CasADi, derived again from the folder's ``spec.yaml``."""
-    from ...build import derive
+    from ...scheme import scheme_for as derive
     from ...spec import parse_spec_text
 
     folder = Path(folder)

@@ -1,0 +1,54 @@
+"""How every ``vigen`` command runs: exit status and messages, shared by the command modules.
+
+Exit status: 0 on success, 2 on bad input (a spec, a usage error: one message, no
+traceback), 1 on any other failure, 130 on an interrupt. ``--debug`` shows tracebacks.
+"""
+
+from __future__ import annotations
+
+import sys
+import traceback
+from collections.abc import Callable
+from functools import wraps
+from typing import Any, TypeVar
+
+import click
+
+from .errors import SpecError, SpecErrors, UserError, VigenError
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _run(debug: bool, fn: Callable[[], int | None]) -> None:
+    try:
+        code = fn() or 0
+    except UserError as exc:
+        if debug:
+            traceback.print_exc()
+        # Spec errors already start with FILE:LINE; other input errors get a prefix.
+        click.echo(str(exc) if isinstance(exc, (SpecError, SpecErrors)) else f"vigen: {exc}", err=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        click.echo("vigen: interrupted; nothing was changed", err=True)
+        sys.exit(130)
+    except VigenError as exc:
+        if debug:
+            traceback.print_exc()
+        click.echo(f"vigen: {exc}", err=True)
+        sys.exit(1)
+    except Exception as exc:  # an internal failure: still one line unless --debug
+        if debug:
+            traceback.print_exc()
+        click.echo(f"vigen: internal error: {type(exc).__name__}: {exc} (run with --debug for details)",
+                   err=True)
+        sys.exit(1)
+    sys.exit(code)
+
+
+def guarded(fn: F) -> F:
+    @wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> None:
+        debug = bool(click.get_current_context().find_root().params.get("debug"))
+        _run(debug, lambda: fn(*args, **kwargs))
+
+    return wrapper  # type: ignore[return-value]
