@@ -38,7 +38,7 @@ if str(ROOT) not in sys.path:
 from vigen import reference as ref  # noqa: E402
 from vigen.backends.casadi.runtime import CasadiStepper  # noqa: E402
 from vigen.build import generate  # noqa: E402
-from vigen.scheme import Scheme  # noqa: E402
+from vigen.plan import make_plan  # noqa: E402
 from vigen.spec import parse_spec_text  # noqa: E402
 
 Array = NDArray[np.float64]
@@ -75,13 +75,14 @@ class OrderRow:
         return self.orders[-1]
 
 
-def errors_for(scheme: Scheme, q0: Array, v0: Array, exact: Callable[[Array], Array], horizon: float,
+def errors_for(base: CasadiStepper, q0: Array, v0: Array, exact: Callable[[Array], Array], horizon: float,
                steps: Sequence[int]) -> tuple[float, ...]:
-    """Max position error over ``[0, horizon]`` for each number of steps (CasADi backend)."""
+    """Max position error over ``[0, horizon]`` for each number of steps (CasADi backend,
+    the scheme of ``base`` planned at each step with the Legendre start)."""
     out = []
     for n_steps in steps:
         h = horizon / n_steps
-        stepper = CasadiStepper(scheme, "order", h, "legendre", "discrete", 1e-12, 50)
+        stepper = base.at_step(h, "legendre")
         traj = stepper.simulate(q0, v0, n_steps)
         times: Array = h * np.arange(n_steps + 1, dtype=np.float64)
         truth: Array = np.asarray(exact(times), dtype=np.float64)
@@ -100,7 +101,9 @@ def order_row(lagrangian: str, force: str, horizon: float, steps: Sequence[int],
     spec = parse_spec_text(text, "order_pair.yaml")
     art = generate(spec)
     manifest = json.loads(art.files["manifest.json"])
-    errs = errors_for(art.scheme, q0, v0, exact, horizon, steps)
+    base_stepper = CasadiStepper(make_plan(spec, art.scheme), 1e-12, 50)
+    base_stepper.spec, base_stepper.scheme = spec, art.scheme
+    errs = errors_for(base_stepper, q0, v0, exact, horizon, steps)
     return OrderRow(lagrangian, force, str(manifest["scheme"]), int(manifest["order"]), tuple(steps), errs)
 
 

@@ -100,7 +100,7 @@ def test_scalar_step_equals_vectorized_step(spec_path: Path, tmp_path: Path) -> 
     q0, v0 = initial(spec)
     traj = stepper.simulate(q0, v0, 300)
     for k in (1, 50, 299):
-        vectorized = traj[k] + m._solve(m._step_increment_rhs(traj[k - 1], traj[k]))
+        vectorized = traj[k] + m._solve(m._step_rhs(traj[k - 1], traj[k]))
         assert np.max(np.abs(m._advance(traj[k - 1], traj[k], k + 1) - vectorized)) <= 1e-13 * np.max(np.abs(traj))
 
 

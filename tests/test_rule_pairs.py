@@ -249,8 +249,8 @@ def test_measured_order_matches_manifest(cases: Cases, exact_triangle: Any, lag:
     """log2 of the error ratio of one halving of h on [0, 0.5] (the benchmark's table uses
     four h); the scheme derived for the built pair runs on CasADi at each h."""
     case = cases.get("triangle", lag, frc)
-    scheme = case.stepper("casadi").module.scheme  # derived from the folder's spec.yaml
-    errs = order_table.errors_for(scheme, case.q0, case.v0, exact_triangle, ORDER_HORIZON, ORDER_STEPS)
+    base = case.stepper("casadi").module  # planned from the folder's spec.yaml
+    errs = order_table.errors_for(base, case.q0, case.v0, exact_triangle, ORDER_HORIZON, ORDER_STEPS)
     measured = float(np.log2(errs[0] / errs[1]))
     assert abs(measured - case.manifest["order"]) <= 0.3, f"errors {errs}, measured order {measured:.2f}"
 

@@ -98,12 +98,34 @@ class Model:
         return any(c != 0 for c in self.agent.force)
 
 
+USER_PREFIX = "@"
+"""Prefix of the SymPy names of user parameters.
+
+User names and vigen's own names live in separate namespaces: a parameter the spec
+calls ``qi0`` or ``w`` is ``Symbol("@qi0")`` / ``Symbol("@w")`` here, never the edge
+coordinate ``qi0`` or the consensus gain ``w``. ``@`` is not valid in Python, C or
+LaTeX identifiers, so a user symbol that reached generated code without being renamed
+by the plan (:mod:`vigen.plan`) would fail to compile instead of binding to a wrong name.
+"""
+
+
+def user_symbol(name: str) -> sp.Symbol:
+    """The SymPy symbol of the user parameter ``name`` (see :data:`USER_PREFIX`)."""
+    return sp.Symbol(USER_PREFIX + name, real=True)
+
+
+def display_name(sym: sp.Symbol) -> str:
+    """The name a person reads: the spec's name for a user parameter, else the symbol's."""
+    text = str(sym)
+    return text[len(USER_PREFIX):] if text.startswith(USER_PREFIX) else text
+
+
 def _param_symbols(params: tuple[Parameter, ...], taken: set[str]) -> tuple[list[sp.Symbol], list[tuple[float, ...]]]:
     symbols, values = [], []
     for p in params:
         if p.name in taken:
             raise UserError(f"parameter {p.name!r} clashes with a model variable")
-        symbols.append(sp.Symbol(p.name, real=True))
+        symbols.append(user_symbol(p.name))
         values.append(p.values)
     return symbols, values
 
@@ -112,7 +134,9 @@ def _parse(expr: Expression, spec: Spec, variables: dict[str, object], params: l
            shape: Literal["scalar", "vector"]) -> sp.Expr | sp.Matrix:
     from .expr import parse_expression  # the whitelist parser: no eval, no sympify
 
-    named = {str(p): p for p in params if str(p) not in variables}  # m is a variable already
+    # Only user parameters are reachable by name; the built-in m is a variable already,
+    # and the built-in d and w are not names an expression can use.
+    named = {display_name(p): p for p in params if str(p).startswith(USER_PREFIX)}
     return parse_expression(expr, variables, named,  # type: ignore[arg-type]
                             shape=shape, dim=spec.dimension, file=spec.source)
 
@@ -129,7 +153,7 @@ def build_model(spec: Spec) -> Model:
     agent_vars: dict[str, object] = {"q": q, "v": v, "m": m}
 
     def agent_term(term: AgentTerm, shape: Literal["scalar", "vector"]) -> sp.Expr | sp.Matrix:
-        syms, vals = _param_symbols(term.parameters, set(agent_vars) | {str(p) for p in agent_params})
+        syms, vals = _param_symbols(term.parameters, set(agent_vars) | {display_name(p) for p in agent_params[1:]})
         agent_params.extend(syms)
         agent_values.extend(vals)
         return _parse(term.expr, spec, agent_vars, agent_params, shape)
@@ -183,8 +207,10 @@ def build_model(spec: Spec) -> Model:
         force_text = "-w (v_i - v_j)"
     elif frc.kind == "expression":
         assert frc.expr is not None
-        taken = set(edge_vars) | {str(p) for p in edge_params}
-        known = dict(zip((str(p) for p in edge_params), edge_values))
+        # A force parameter may reuse a potential (user) parameter of the same name and values.
+        user = [(p, v) for p, v in zip(edge_params, edge_values) if str(p).startswith(USER_PREFIX)]
+        taken = set(edge_vars) | {display_name(p) for p, _ in user}
+        known = {display_name(p): v for p, v in user}
         new = []
         for p in frc.parameters:
             if p.name not in known:

@@ -31,34 +31,18 @@ Ceilings: the envelope factor is refused above :data:`FACTOR_MAX_WORK` flops or
 from __future__ import annotations
 
 import re
-from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import casadi as ca
 
-from ...errors import ImplicitNotSupported, UserError
-from ...scheme import Scheme
-from ...spec_model import Spec
+from ...errors import ImplicitNotSupported
+from ...plan import Plan
 from ...templating import render
-from ..casadi.sx import KernelFunctions, constant_matrix, kernel_functions, sx_step_function
+from ..casadi.sx import KernelFunctions, kernel_functions, sx_step_function
 
-UNROLL_MAX_TERMS = 32
-"""Unroll the whole step into one SX function when agents + edges <= this."""
-UNROLL_MAX_UNKNOWNS = 64
-"""... and s * n <= this (the folded B^{-1} costs (s n)^2 or s^2 n multiplications)."""
-FACTOR_MAX_ENTRIES = 2_000_000
-"""Stored off-diagonal entries of the envelope factor (L and U together)."""
-FACTOR_MAX_WORK = 30_000_000
-"""Multiply-adds of the build-time factorization (pure Python)."""
 IMPLICIT_MAX_UNKNOWNS = 128
 """s * n ceiling of the implicit C stepper (dense n s x n s Jacobian on the stack)."""
-PIVOT_RATIO = 1e-12
-"""A pivot smaller than this times the largest entry of its row and column is refused."""
-
-
-class FactorTooLarge(UserError):
-    """The constant matrix of an explicit scheme is too large for the build-time factor."""
 
 
 # ------------------------------------------------------------------ CasADi C text
@@ -165,119 +149,6 @@ def _describe(f: ca.Function) -> str:
 # ------------------------------------------------------------ build-time factor
 
 
-@dataclass(frozen=True)
-class EnvelopeFactor:
-    """``P B P^T = L U`` in envelope storage (``perm[k]`` = original index of row k).
-
-    Row k of L holds columns ``first[k] .. k-1`` at ``l[start[k] ..]`` (unit diagonal);
-    column k of U holds rows ``first[k] .. k-1`` at ``u[start[k] ..]``; ``inv_diag[k]``
-    is ``1 / U[k][k]``.
-    """
-
-    size: int
-    perm: list[int]
-    first: list[int]
-    start: list[int]
-    l: list[float]
-    u: list[float]
-    inv_diag: list[float]
-
-
-def rcm_order(size: int, entries: dict[tuple[int, int], float]) -> list[int]:
-    """Reverse Cuthill-McKee on the symmetrized pattern; ties broken by index."""
-    adj: list[set[int]] = [set() for _ in range(size)]
-    for r, c in entries:
-        if r != c:
-            adj[r].add(c)
-            adj[c].add(r)
-    deg = [len(a) for a in adj]
-    seen = [False] * size
-    order: list[int] = []
-    for root in sorted(range(size), key=lambda v: (deg[v], v)):
-        if seen[root]:
-            continue
-        seen[root] = True
-        queue = deque([root])
-        while queue:
-            v = queue.popleft()
-            order.append(v)
-            for w in sorted(adj[v], key=lambda x: (deg[x], x)):
-                if not seen[w]:
-                    seen[w] = True
-                    queue.append(w)
-    order.reverse()
-    return order
-
-
-def _envelope(size: int, entries: dict[tuple[int, int], float], perm: list[int]) -> list[int]:
-    pos = [0] * size
-    for k, v in enumerate(perm):
-        pos[v] = k
-    first = list(range(size))
-    for r, c in entries:
-        a, b = pos[r], pos[c]
-        hi, lo = max(a, b), min(a, b)
-        first[hi] = min(first[hi], lo)
-    return first
-
-
-def envelope_factor(size: int, entries: dict[tuple[int, int], float]) -> EnvelopeFactor:
-    """Factor B (given by its nonzero entries) once, in a fixed order (module docstring)."""
-    natural = list(range(size))
-    rcm = rcm_order(size, entries)
-    f_nat, f_rcm = _envelope(size, entries, natural), _envelope(size, entries, rcm)
-    stored_nat = sum(k - f for k, f in enumerate(f_nat))
-    stored_rcm = sum(k - f for k, f in enumerate(f_rcm))
-    perm, first = (natural, f_nat) if stored_nat <= stored_rcm else (rcm, f_rcm)
-    stored = min(stored_nat, stored_rcm)
-    work = sum((k - f) * (k - f) for k, f in enumerate(first))
-    if 2 * stored > FACTOR_MAX_ENTRIES or work > FACTOR_MAX_WORK:
-        raise FactorTooLarge(
-            f"the constant matrix B ({size} x {size}) needs an envelope factor with {2 * stored} entries "
-            f"and about {work} multiply-adds, above the C backend's ceilings ({FACTOR_MAX_ENTRIES} entries, "
-            f"{FACTOR_MAX_WORK} operations); use the python backend or a sparser graph")
-    pos = [0] * size
-    for k, orig in enumerate(perm):
-        pos[orig] = k
-    a: dict[tuple[int, int], float] = {(pos[r], pos[c]): v for (r, c), v in entries.items()}
-    rowmax = [0.0] * size
-    for (r, c), v in a.items():
-        rowmax[r] = max(rowmax[r], abs(v))
-        rowmax[c] = max(rowmax[c], abs(v))
-    L: list[list[float]] = []   # L[i][j - first[i]]
-    U: list[list[float]] = []   # U[i][j - first[i]] = U[j][i] (column i of U)
-    diag: list[float] = []
-    for i in range(size):
-        fi = first[i]
-        li = [0.0] * (i - fi)
-        ui = [0.0] * (i - fi)
-        for j in range(fi, i):
-            fj = first[j]
-            k0 = max(fi, fj)
-            # L[i][j] = (A[i][j] - sum_k L[i][k] U[k][j]) / U[j][j]
-            s_l = a.get((i, j), 0.0)
-            s_u = a.get((j, i), 0.0)
-            for k in range(k0, j):
-                s_l -= li[k - fi] * U[j][k - fj]
-                s_u -= L[j][k - fj] * ui[k - fi]
-            li[j - fi] = s_l / diag[j]
-            ui[j - fi] = s_u
-        d = a.get((i, i), 0.0)
-        for k in range(fi, i):
-            d -= li[k - fi] * ui[k - fi]
-        if not abs(d) > PIVOT_RATIO * rowmax[i]:
-            raise FactorTooLarge(f"the constant matrix B is singular or needs pivoting (pivot {d!r} "
-                                 f"at row {perm[i]}); the C backend cannot factor it once")
-        L.append(li)
-        U.append(ui)
-        diag.append(d)
-    start = [0]
-    for i in range(size):
-        start.append(start[-1] + i - first[i])
-    return EnvelopeFactor(size, perm, first, start, [x for row in L for x in row],
-                          [x for row in U for x in row], [1.0 / d for d in diag])
-
-
 # ---------------------------------------------------------------------- rendering
 
 
@@ -308,72 +179,57 @@ class Assembler:
     add: bool
 
 
-def _assembler(name: str, kf: KernelFunctions, width: int, doc: str, has_edge_par: bool,
-               add: bool = False) -> Assembler:
-    roles = list(kf.kernel.roles)
+def _assembler(name: str, kf: KernelFunctions, has_edge_par: bool, add: bool = False) -> Assembler:
+    kp = kf.kernel
+    roles = list(kp.roles)
+    width = kp.width
     params = ", ".join([f"const double *{r}" for r in roles] + ["double *out"])
     a_args = [f"{r} + i * {name.upper()}_DIM" for r in roles]
     a_args += [f"{name}_agent_par[i]", "ca" if add else f"out + i * {width}"]
-    agent_call = f"{name}_k_{kf.kernel.name}_agent({', '.join(a_args)})"
+    agent_call = f"{name}_k_{kp.name}_agent({', '.join(a_args)})"
     edge_call = None
     if kf.edge is not None:
         e_args: list[str] = []
-        for r in roles:
-            if r == "v0":
-                continue
+        for r in kp.edge_roles:
             e_args += [f"{r} + a * {name.upper()}_DIM", f"{r} + b * {name.upper()}_DIM"]
         if has_edge_par:
             e_args.append(f"{name}_edge_par[i]")
         e_args += ["ci", "cj"]
-        edge_call = f"{name}_k_{kf.kernel.name}_edge({', '.join(e_args)})"
-    return Assembler(kf.kernel.name, params, width, agent_call, edge_call, doc, add)
+        edge_call = f"{name}_k_{kp.name}_edge({', '.join(e_args)})"
+    return Assembler(kp.name, params, width, agent_call, edge_call, kp.doc, add)
 
 
-_DOCS = {
-    "step_rhs": "p^+(q_{k-1}, q_k) - p^-(q_k, q_k): the right-hand side of B (q_{k+1} - q_k) = ...",
-    "start_rhs": "-p^-(q_0, q_0): with p_0 the right-hand side of B (q_1 - q_0) = ...",
-    "p_initial": "p_0 = dL/dv(q_0, v_0)",
-    "p_plus": "p^+(q_{k-1}, q_k) = D2 L_d(q_{k-1}, q_k) + F_d^+(q_{k-1}, q_k): the momentum p_k",
-    "p_minus": "p^-(q_k, q_{k+1}) = -D1 L_d(q_k, q_{k+1}) - F_d^-(q_k, q_{k+1})",
-    "energy": "discrete energy per agent (MATH.md section 5)",
-    "energy_paper": "the paper's printed discrete energy per agent, h (T_i + sum_j V_ij)",
-    "jacobian": "blocks of d p^-(q_k, q_{k+1}) / d q_{k+1}, row-major",
-}
+def unsupported(plan: Plan) -> str | None:
+    """Why the C backend cannot build ``plan``, or None."""
+    s, n = plan.agents, plan.dim
+    if not plan.explicit and s * n > IMPLICIT_MAX_UNKNOWNS:
+        return (f"{plan.name}: the implicit C stepper assembles a dense {s * n} x {s * n} Jacobian on the "
+                f"stack; it supports s * n <= {IMPLICIT_MAX_UNKNOWNS} (here {s} x {n}); use the python backend")
+    return None
 
 
-def c_context(spec: Spec, scheme: Scheme) -> dict[str, object]:
-    """Everything the C templates need; every decision is made here."""
-    system = scheme.system
-    model = system.model
-    sy = system.symbols
-    name = spec.name
-    d = spec.discretization
-    step = float(d.step)
-    s, n, n_edges = model.agents, model.dim, len(model.edges)
-    explicit = scheme.explicit
-    if not explicit and s * n > IMPLICIT_MAX_UNKNOWNS:
-        raise ImplicitNotSupported(
-            f"{name}: the implicit C stepper assembles a dense {s * n} x {s * n} Jacobian on the stack; "
-            f"it supports s * n <= {IMPLICIT_MAX_UNKNOWNS} (here {s} x {n}); use the python backend")
-    legendre = d.start.value == "legendre"
-    energy_kernel = system.energy_paper if d.energy.value == "paper" else system.energy
+def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -> dict[str, object]:
+    """Everything the C templates need; every decision is the plan's, this only prints."""
+    name = plan.name
+    s, n, n_edges = plan.agents, plan.dim, len(plan.edges)
+    reason = unsupported(plan)
+    if reason is not None:
+        raise ImplicitNotSupported(reason)
+    explicit = plan.explicit
+    legendre = plan.legendre
+    unrolled = plan.unrolled is not None
+    k = plan.kernels
     if explicit:
         # Increment form: B (q_{k+1} - q_k) = p^+ - p^-(q_k, q_k); keeps momentum to round-off.
-        step_rhs, start_rhs = (replace(k, name=short) for k, short in
-                               zip(system.increment_kernels(), ("step_rhs", "start_rhs")))
-        unrolled = s + n_edges <= UNROLL_MAX_TERMS and s * n <= UNROLL_MAX_UNKNOWNS
         # The unrolled step replaces the looped right-hand side.
-        looped = (([] if unrolled else [step_rhs]) + ([start_rhs] if legendre else [])
-                  + [system.p_plus, energy_kernel])
+        looped = (([] if unrolled else [k["step_rhs"]]) + ([k["start_rhs"]] if legendre else []))
     else:
-        unrolled = False
-        looped = [system.p_minus, system.p_plus, energy_kernel]
+        looped = [k["p_minus"]]
+    looped += [k["p_plus"], k["residual"], k["energy"], k["energy_paper"]]
     if legendre:
-        looped.append(system.p_initial)
-    has_edge_par = bool(sy.edge_params) and n_edges > 0
-    kfs = [kernel_functions(k, sy, step) for k in looped]
-    if n_edges == 0:
-        kfs = [KernelFunctions(kf.kernel, kf.agent, None) for kf in kfs]
+        looped.append(k["p_initial"])
+    has_edge_par = len(plan.edge_params) > 0 and n_edges > 0
+    kfs = [kernel_functions(plan, kp, plan.step) for kp in looped]
     functions: list[ca.Function] = []
     for kf in kfs:
         functions.append(kf.agent)
@@ -381,82 +237,82 @@ def c_context(spec: Spec, scheme: Scheme) -> dict[str, object]:
             functions.append(kf.edge)
     jac_edge = False
     if not explicit:
-        jf = kernel_functions(system.jacobian, sy, step)
+        jf = kernel_functions(plan, k["jacobian"], plan.step)
         functions.append(jf.agent)
-        if jf.edge is not None and n_edges > 0:
+        if jf.edge is not None:
             functions.append(jf.edge)
             jac_edge = True
     if unrolled:
-        functions.append(sx_step_function(scheme, step, "step_full"))
-    assemblers = [_assembler(name, kf, 1 if kf.kernel.name.startswith("energy") else n,
-                             _DOCS[kf.kernel.name], has_edge_par,
-                             add=explicit and kf.kernel.name == "p_initial") for kf in kfs]
-
+        functions.append(sx_step_function(plan, plan.step, "step_full"))
+    assemblers = [_assembler(name, kf, has_edge_par, add=explicit and kf.kernel.name == "p_initial")
+                  for kf in kfs]
     factor = None
-    if explicit:
-        cm = constant_matrix(scheme, step)
-        f = envelope_factor(cm.size, cm.entries)
+    f = plan.solve.factor
+    if f is not None:
+        identity = f.perm == list(range(f.size))
         factor = {
             "size": f.size,
-            "width": n if cm.kronecker else 1,
+            "width": plan.solve.width,
             "offdiag": len(f.l) > 0,
             "stored": len(f.l),
             "perm": _c_array(f.perm, 12, "int"),
-            "identity": f.perm == list(range(f.size)),
+            "identity": identity,
             "first": _c_array(f.first, 12, "int"),
             "start": _c_array(f.start, 12, "int"),
             "l": _c_array(f.l),
             "u": _c_array(f.u),
             "inv_diag": _c_array(f.inv_diag),
-            "kronecker": cm.kronecker,
-            "pk": "k" if f.perm == list(range(f.size)) else f"{name}_lu_perm[k]",
-            "pj": "j" if f.perm == list(range(f.size)) else f"{name}_lu_perm[j]",
+            "kronecker": plan.solve.kronecker,
+            "pk": "k" if identity else f"{name}_lu_perm[k]",
+            "pj": "j" if identity else f"{name}_lu_perm[j]",
         }
-    agent_par = [_c_array([col[i] for col in model.agent.values], 8) for i in range(s)]
-    edge_par = [_c_array([col[e] for col in model.edge.values], 8) for e in range(n_edges)] if has_edge_par else []
+    ap, ep = plan.agent_params, plan.edge_params
+    agent_par = [_c_array(ap.row(i), 8) for i in range(s)]
+    edge_par = [_c_array(ep.row(e), 8) for e in range(n_edges)] if has_edge_par else []
     return {
+        "plan": plan,
         "name": name,
         "NAME": name.upper(),
         "agents": s,
         "dim": n,
         "edge_count": n_edges,
-        "step": _c_double(step),
-        "scheme_class": scheme.scheme_class.value,
-        "reason": scheme.reason,
-        "order": scheme.order,
-        "start": d.start.value,
+        "step": _c_double(plan.step),
+        "scheme_class": plan.scheme_class,
+        "reason": plan.reason,
+        "order": plan.order,
+        "start": plan.start,
         "legendre": legendre,
-        "energy_name": d.energy.value,
-        "energy_kernel": energy_kernel.name,
+        "energy_name": plan.energy,
+        "energy_kernel": plan.energy_kernel,
         "explicit": explicit,
         "unrolled": unrolled,
         "needs_solve": explicit and (legendre or not unrolled),
         "kernels_c": casadi_c(functions, f"{name}_k_"),
-        "agent_param_count": len(sy.agent_params),
-        "agent_param_names": ", ".join(str(p) for p in sy.agent_params),
-        "edge_param_count": len(sy.edge_params),
-        "edge_param_names": ", ".join(str(p) for p in sy.edge_params),
+        "agent_param_count": len(ap),
+        "agent_param_names": ", ".join(f"{c} = {nm}" for c, nm in zip(ap.code, ap.names)),
+        "edge_param_count": len(ep),
+        "edge_param_names": ", ".join(f"{c} = {nm}" for c, nm in zip(ep.code, ep.names)),
         "agent_par": agent_par,
         "edge_par": edge_par,
         "has_edge_par": has_edge_par,
-        "edge_i": _c_array([e[0] for e in model.edges], 12, "int") if n_edges else [],
-        "edge_j": _c_array([e[1] for e in model.edges], 12, "int") if n_edges else [],
+        "edge_i": _c_array([e[0] for e in plan.edges], 12, "int") if n_edges else [],
+        "edge_j": _c_array([e[1] for e in plan.edges], 12, "int") if n_edges else [],
         "has_edges": n_edges > 0,
         "assemblers": assemblers,
         "factor": factor,
         "jac_edge": jac_edge,
-        "newton_tolerance": _c_double(float(d.newton.tolerance)),
-        "newton_max_iterations": int(d.newton.max_iterations),
+        "newton_tolerance": _c_double(float(newton_tolerance)),
+        "newton_max_iterations": int(newton_max_iterations),
     }
 
 
-def generate_c(spec: Spec, scheme: Scheme, preamble: str) -> dict[str, str]:
+def generate_c(plan: Plan, preamble: str, newton_tolerance: float, newton_max_iterations: int) -> dict[str, str]:
     """The stepper's ``<name>.c`` and ``<name>.h`` (module docstring)."""
-    ctx = c_context(spec, scheme)
+    ctx = c_context(plan, newton_tolerance, newton_max_iterations)
     header_preamble = preamble.replace("c/stepper.c.jinja", "c/stepper.h.jinja")
     return {
-        f"{spec.name}.c": render("c/stepper.c.jinja", preamble=_comment(preamble), **ctx),
-        f"{spec.name}.h": render("c/stepper.h.jinja", preamble=_comment(header_preamble), **ctx),
+        f"{plan.name}.c": render("c/stepper.c.jinja", preamble=_comment(preamble), **ctx),
+        f"{plan.name}.h": render("c/stepper.h.jinja", preamble=_comment(header_preamble), **ctx),
     }
 
 

@@ -53,28 +53,21 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ...errors import StepFailure, VigenError
-from ...scheme import Scheme
-from .sx import KernelFunctions, constant_matrix, exact_inverse, kernel_functions
+from ...plan import Plan, make_plan
+from .sx import KernelFunctions, apply_factor, kernel_functions
 
 Array = NDArray[np.float64]
 
-EXACT_INVERSE_MAX = 64
-"""Invert B in exact rationals up to this size (as the C backend does); numpy above."""
-
-
 class _Assembler:
-    """Sums the agent and edge blocks of kernels over the graph, symbolically (SX)."""
+    """Sums the agent and edge blocks of plan kernels over the graph, symbolically (SX)."""
 
-    def __init__(self, scheme: Scheme, step: float) -> None:
-        self.scheme = scheme
-        self.step = step
-        model = scheme.system.model
-        self.s, self.n = model.agents, model.dim
-        self.edges = model.edges
-        self.agent_par = [ca.DM([col[i] for col in model.agent.values]) for i in range(self.s)]
-        sy = scheme.system.symbols
-        self.edge_par = ([ca.DM([col[e] for col in model.edge.values]) for e in range(len(self.edges))]
-                         if sy.edge_params else None)
+    def __init__(self, plan: Plan) -> None:
+        self.plan = plan
+        self.s, self.n = plan.agents, plan.dim
+        self.edges = plan.edges
+        self.agent_par = [ca.DM(list(plan.agent_params.row(i))) for i in range(self.s)]
+        self.edge_par = ([ca.DM(list(plan.edge_params.row(e))) for e in range(len(self.edges))]
+                         if len(plan.edge_params) else None)
 
     def rows(self, x: ca.SX, i: int) -> ca.SX:
         return x[i * self.n:(i + 1) * self.n]
@@ -90,10 +83,9 @@ class _Assembler:
             args = [self.rows(states[r], i) for r in kernel.roles]
             out.append(kf.agent.call([*args, self.agent_par[i]])[0])
         if kf.edge is not None:
-            edge_roles = [r for r in kernel.roles if r in self.scheme.system.symbols.edge_i]
             for e, (i, j) in enumerate(self.edges):
                 eargs: list[ca.SX | ca.DM] = []
-                for r in edge_roles:
+                for r in kernel.edge_roles:
                     eargs += [self.rows(states[r], i), self.rows(states[r], j)]
                 if self.edge_par is not None:
                     eargs.append(self.edge_par[e])
@@ -109,23 +101,14 @@ class _Assembler:
         return ca.Function(name, [states[r] for r in roles], [ca.vertcat(*parts)], list(roles), ["out"])
 
 
-def _inverse_apply(scheme: Scheme, step: float, s: int, n: int) -> Callable[[ca.SX], ca.SX]:
-    """``rhs -> B^{-1} rhs`` for the constant B of an explicit scheme, B^{-1} as numbers.
-
-    With ``B = B_s ⊗ I_n`` the s x s inverse acts on each coordinate; a local scheme has
-    a diagonal B_s (each agent scaled by itself).
-    """
-    cm = constant_matrix(scheme, step)
-    dense = cm.dense()
-    inv = exact_inverse(dense) if cm.size <= EXACT_INVERSE_MAX else np.linalg.inv(np.array(dense)).tolist()
-    inv_dm = ca.sparsify(ca.DM(inv))
+def _factor_apply(plan: Plan) -> Callable[[ca.SX], ca.SX]:
+    """``rhs -> B^{-1} rhs`` for the constant B of an explicit plan: the plan's envelope
+    factor applied by substitution, its numbers folded into the SX graph."""
+    f = plan.solve.factor
+    assert f is not None
 
     def apply(rhs: ca.SX) -> ca.SX:
-        if cm.kronecker:
-            # Columns of the n x s reshape are the agents (agent-major flat state).
-            cols = ca.reshape(rhs, n, s)
-            return ca.reshape(ca.mtimes(cols, inv_dm.T), s * n, 1)
-        return ca.mtimes(inv_dm, rhs)
+        return ca.vertcat(*apply_factor(f, [rhs[k] for k in range(rhs.numel())], plan.solve.width))
 
     return apply
 
@@ -133,36 +116,40 @@ def _inverse_apply(scheme: Scheme, step: float, s: int, n: int) -> Callable[[ca.
 class CasadiStepper:
     """The generated module's API on top of CasADi functions (module docstring)."""
 
-    def __init__(self, scheme: Scheme, name: str, step: float, start: str, energy_kind: str,
-                 tolerance: float, max_iterations: int) -> None:
-        system = scheme.system
-        model = system.model
-        self.scheme = scheme
-        """The derived scheme (h symbolic): a new ``CasadiStepper`` can run it at another step."""
+    def __init__(self, plan: Plan, tolerance: float, max_iterations: int) -> None:
+        self.plan = plan
+        """The plan the functions are built from (:func:`vigen.plan.make_plan`)."""
+        self.spec: Any = None
+        self.scheme: Any = None
+        """Set by :func:`load_casadi`: the spec and derived scheme (h symbolic), so that
+        ``CasadiStepper.at_step`` can plan the same scheme at another step."""
+        name = plan.name
+        start = plan.start
+        energy_kind = plan.energy
         self.NAME = name
-        self.AGENTS = model.agents
-        self.DIM = model.dim
-        self.STEP = float(step)
-        self.SCHEME = scheme.scheme_class.value
-        self.ORDER = scheme.order
+        self.AGENTS = plan.agents
+        self.DIM = plan.dim
+        self.EDGES = len(plan.edges)
+        self.STEP = float(plan.step)
+        self.SCHEME = plan.scheme_class
+        self.ORDER = plan.order
         self.START = start
         self.ENERGY = energy_kind
         self.NEWTON_TOLERANCE = float(tolerance)
         self.NEWTON_MAX_ITERATIONS = int(max_iterations)
         s, n = self.AGENTS, self.DIM
         size = s * n
-        asm = _Assembler(scheme, self.STEP)
-        sy = system.symbols
+        asm = _Assembler(plan)
 
-        def kfun(kernel: Any) -> KernelFunctions:
-            return kernel_functions(kernel, sy, self.STEP, prefix=f"{name}_")
+        def kfun(kernel: str) -> KernelFunctions:
+            return kernel_functions(plan, plan.kernels[kernel], self.STEP, prefix=f"{name}_")
 
-        self.p_minus_function = asm.function("p_minus", kfun(system.p_minus), ("q", "q_next"))
-        self.momentum_function = asm.function("p_plus", kfun(system.p_plus), ("q_prev", "q"))
-        self.residual_function = asm.function("residual", kfun(system.residual), ("q_prev", "q", "q_next"))
-        self.p_initial_function = asm.function("p_initial", kfun(system.p_initial), ("q", "v0"))
-        self.energy_discrete_function = asm.function("energy_discrete", kfun(system.energy), ("q", "q_next"))
-        self.energy_paper_function = asm.function("energy_paper", kfun(system.energy_paper), ("q", "q_next"))
+        self.p_minus_function = asm.function("p_minus", kfun("p_minus"), ("q", "q_next"))
+        self.momentum_function = asm.function("p_plus", kfun("p_plus"), ("q_prev", "q"))
+        self.residual_function = asm.function("residual", kfun("residual"), ("q_prev", "q", "q_next"))
+        self.p_initial_function = asm.function("p_initial", kfun("p_initial"), ("q", "v0"))
+        self.energy_discrete_function = asm.function("energy_discrete", kfun("energy"), ("q", "q_next"))
+        self.energy_paper_function = asm.function("energy_paper", kfun("energy_paper"), ("q", "q_next"))
         self.energy_function = (self.energy_paper_function if energy_kind == "paper"
                                 else self.energy_discrete_function)
 
@@ -171,14 +158,13 @@ class CasadiStepper:
         self._rootfinder: ca.Function | None = None
         self._rootfinder_soft: ca.Function | None = None
         self._unknown: ca.Function | None = None
-        if scheme.explicit:
-            step_rhs, start_rhs = system.increment_kernels()
-            solve = _inverse_apply(scheme, self.STEP, s, n)
-            rhs = ca.vertcat(*asm.assemble(kfun(step_rhs), {"q_prev": qp, "q": qc}))
+        if plan.explicit:
+            solve = _factor_apply(plan)
+            rhs = ca.vertcat(*asm.assemble(kfun("step_rhs"), {"q_prev": qp, "q": qc}))
             self.step_function = ca.Function("step", [qp, qc], [qc + solve(rhs)], ["q_prev", "q"], ["q_next"])
             if start == "legendre":
                 p0 = self.p_initial_function(q0, v0)
-                srhs = ca.vertcat(*asm.assemble(kfun(start_rhs), {"q": q0}))
+                srhs = ca.vertcat(*asm.assemble(kfun("start_rhs"), {"q": q0}))
                 q1 = q0 + solve(p0 + srhs)
             else:
                 q1 = q0 + self.STEP * v0
@@ -217,6 +203,20 @@ class CasadiStepper:
         pair = ca.MX.sym("pair", 2 * size)
         mnext = self.step_function(pair[:size], pair[size:])
         self._pair_step = ca.Function("step_pair", [pair], [ca.vertcat(pair[size:], mnext)], ["pair"], ["pair_next"])
+
+    def at_step(self, step: float, start: str = "legendre") -> CasadiStepper:
+        """The same scheme planned at another step (and start): for convergence studies."""
+        from dataclasses import replace
+
+        from ...spec_model import Start
+
+        if self.spec is None or self.scheme is None:
+            raise VigenError("at_step needs a stepper made by load_casadi")
+        d = self.spec.discretization
+        spec = replace(self.spec, discretization=replace(d, step=float(step), start=Start(start)))
+        other = CasadiStepper(make_plan(spec, self.scheme), self.NEWTON_TOLERANCE, self.NEWTON_MAX_ITERATIONS)
+        other.spec, other.scheme = spec, self.scheme
+        return other
 
     # -------------------------------------------------------------- CasADi forms
 
@@ -341,9 +341,9 @@ class CasadiStepper:
         return self._vec(self.energy_function, self._state(q, "q"), self._state(q_next, "q_next"))[:, 0]
 
 
-def load_casadi(folder: str | Path, manifest: dict[str, Any]) -> CasadiStepper:
-    """The stepper of ``folder`` on CasADi, derived again from the folder's ``spec.yaml``."""
-    from ...scheme import scheme_for as derive
+def load_casadi(folder: str | Path, manifest: Any) -> CasadiStepper:
+    """The stepper of ``folder`` on CasADi, planned again from the folder's ``spec.yaml``."""
+    from ...scheme import scheme_for
     from ...spec import parse_spec_text
 
     folder = Path(folder)
@@ -351,10 +351,12 @@ def load_casadi(folder: str | Path, manifest: dict[str, Any]) -> CasadiStepper:
     if not path.is_file():
         raise VigenError(f"{folder}: no spec.yaml to derive the CasADi stepper from")
     spec = parse_spec_text(path.read_text(encoding="utf-8"), str(path))
-    scheme = derive(spec)
-    if scheme.scheme_class.value != manifest.get("scheme", scheme.scheme_class.value):
-        raise VigenError(f"{folder}: manifest says {manifest['scheme']!r} but spec.yaml derives "
+    scheme = scheme_for(spec)
+    said = manifest.get("scheme") if isinstance(manifest, dict) else getattr(manifest, "scheme", None)
+    if said is not None and scheme.scheme_class.value != said:
+        raise VigenError(f"{folder}: manifest says {said!r} but spec.yaml derives "
                          f"{scheme.scheme_class.value!r}; rebuild the folder")
     d = spec.discretization
-    return CasadiStepper(scheme, spec.name, float(d.step), d.start.value, d.energy.value,
-                         float(d.newton.tolerance), int(d.newton.max_iterations))
+    stepper = CasadiStepper(make_plan(spec, scheme), float(d.newton.tolerance), int(d.newton.max_iterations))
+    stepper.spec, stepper.scheme = spec, scheme  # to plan the same scheme at another step
+    return stepper

@@ -4,33 +4,34 @@ The translation walks the SymPy tree itself (no ``lambdify``, no string round tr
 ``Add`` and ``Mul`` fold their arguments left to right in SymPy's canonical order,
 integer powers become products of squares, ``x**(1/2)`` becomes ``sqrt``; ``h`` is
 replaced by its numeric value so CasADi folds it into the constants. Each kernel block
-first goes through ``sympy.cse(order='canonical')`` (as the Python backend does), so
-the operation order, and hence the generated C, is the same on every run.
+comes from the plan after one ``sympy.cse(order='canonical')`` (the same form the
+Python backend prints), so the operation order, and the generated C, is the same on
+every run.
 
-Public pieces, used by the C code generator and by the CasADi runtime backend:
+Public pieces, used by the C code generator and by the CasADi runtime backend; all of
+them read the plan (:mod:`vigen.plan`), whose blocks are already tidied and CSE'd:
 
 - :func:`to_sx` one expression;
-- :func:`kernel_functions` the agent block and the edge block of a :class:`Kernel`
-  as ``casadi.Function`` objects with one input per role (and ``par``);
-- :func:`constant_matrix` ``B = dp^-/dq_{k+1}`` of an explicit scheme, evaluated in
-  pure Python floats (the Kronecker factor ``B_s`` when ``B = B_s ⊗ I_n``);
+- :func:`kernel_functions` the agent block and the edge block of a plan kernel as
+  ``casadi.Function`` objects with one input per role (and ``par``);
+- :func:`apply_factor` ``B^{-1} rhs`` in SX by substitution with the plan's factor;
 - :func:`sx_step_function` the whole explicit step of a small formation as one SX
-  function, unrolled over the edges, with ``B^{-1}`` folded in as numbers.
+  function (the plan's :class:`~vigen.plan.Unrolled` and its factor, numbers folded in).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 
 import casadi as ca
 import sympy as sp
 
-from ...discrete import H, Kernel, Symbols
-from ...scheme import Scheme
-from ..printing import cse_block
+from ...codeform import Block
+from ...factor import EnvelopeFactor
+from ...plan import STEP_NAME, KernelPlan, Plan
 
 _UNARY: dict[type, Callable[[ca.SX], ca.SX]] = {
     sp.exp: ca.exp,
@@ -129,9 +130,8 @@ def to_sx(expr: sp.Expr, table: dict[sp.Symbol, ca.SX], memo: dict[sp.Expr, ca.S
     return out
 
 
-def block_to_sx(outputs: Mapping[str, Sequence[sp.Expr]], table: dict[sp.Symbol, ca.SX]) -> dict[str, ca.SX]:
-    """Every output of a block (tag -> column SX), through a canonical CSE first."""
-    block = cse_block(dict(outputs), {}, {}, prefix="_cse")
+def block_to_sx(block: Block, table: dict[sp.Symbol, ca.SX]) -> dict[str, ca.SX]:
+    """Every output of a plan block (tag -> column SX), temporaries first."""
     tab = dict(table)
     memo: dict[sp.Expr, ca.SX] = {}
     for sym, e in block.temps:
@@ -142,239 +142,116 @@ def block_to_sx(outputs: Mapping[str, Sequence[sp.Expr]], table: dict[sp.Symbol,
 
 @dataclass(frozen=True)
 class KernelFunctions:
-    """The CasADi functions of one kernel.
+    """The CasADi functions of one plan kernel.
 
     ``agent(role..., par) -> (tag...)`` for one agent, ``par`` being the agent's
     parameter row (mass first); ``edge(role_i, role_j, ..., [par]) -> (tag...)`` for one
-    edge (``None`` when the kernel has no nonzero edge part); ``par`` is present only
-    when the model has edge parameters. Inputs and outputs are named; outputs are in
-    sorted tag order.
+    edge (``None`` when the kernel has no edge part); ``par`` is present only when the
+    model has edge parameters. Inputs and outputs are named; outputs in sorted tag order.
     """
 
-    kernel: Kernel
+    kernel: KernelPlan
     agent: ca.Function
     edge: ca.Function | None
 
-    @property
-    def agent_inputs(self) -> list[str]:
-        return [str(x) for x in self.agent.name_in()]
 
-    @property
-    def edge_inputs(self) -> list[str]:
-        return [] if self.edge is None else [str(x) for x in self.edge.name_in()]
-
-    @property
-    def width(self) -> dict[str, int]:
-        """Number of components of each output tag."""
-        return {t: len(v) for t, v in self.kernel.agent_out.items()} | {
-            t: len(v) for t, v in self.kernel.edge_out.items()}
+def _param_table(plan: Plan, kind: str, par: ca.SX) -> dict[sp.Symbol, ca.SX]:
+    table = plan.agent_params if kind == "agent" else plan.edge_params
+    return {sp.Symbol(code): par[k] for k, code in enumerate(table.code)}
 
 
-def has_edge_part(kernel: Kernel) -> bool:
-    return bool(kernel.edge_out) and any(e != 0 for es in kernel.edge_out.values() for e in es)
-
-
-def kernel_functions(kernel: Kernel, sy: Symbols, step: float, prefix: str = "") -> KernelFunctions:
+def kernel_functions(plan: Plan, kernel: KernelPlan, step: float, prefix: str = "") -> KernelFunctions:
     """CasADi functions for the agent and edge blocks of ``kernel`` with ``h = step``."""
-    n = sy.dim
-    a_par = ca.SX.sym("par", len(sy.agent_params))
-    table: dict[sp.Symbol, ca.SX] = {H: ca.SX(float(step))}
-    for k, p in enumerate(sy.agent_params):
-        table[p] = a_par[k]
+    n = plan.dim
+    a_par = ca.SX.sym("par", len(plan.agent_params))
+    table: dict[sp.Symbol, ca.SX] = {sp.Symbol(STEP_NAME): ca.SX(float(step))} | _param_table(plan, "agent", a_par)
     a_in: list[ca.SX] = []
-    a_names: list[str] = []
-    for role in kernel.roles:
+    for role, syms in kernel.agent.inputs.items():
         x = ca.SX.sym(role, n)
         a_in.append(x)
-        a_names.append(role)
-        for a, s in enumerate(sy.agent[role]):
+        for a, s in enumerate(syms):
             table[s] = x[a]
-    a_out = block_to_sx(kernel.agent_out, table)
+    a_out = block_to_sx(kernel.agent, table)
     agent = ca.Function(f"{prefix}{kernel.name}_agent", [*a_in, a_par], list(a_out.values()),
-                        [*a_names, "par"], list(a_out))
+                        [*kernel.agent.inputs, "par"], list(a_out))
     edge = None
-    if has_edge_part(kernel):
-        e_table: dict[sp.Symbol, ca.SX] = {H: ca.SX(float(step))}
+    if kernel.edge is not None:
+        e_table: dict[sp.Symbol, ca.SX] = {sp.Symbol(STEP_NAME): ca.SX(float(step))}
         e_in: list[ca.SX] = []
-        e_names: list[str] = []
-        for role in kernel.roles:
-            if role not in sy.edge_i:
-                continue
-            for side, syms in (("i", sy.edge_i[role]), ("j", sy.edge_j[role])):
-                x = ca.SX.sym(f"{role}_{side}", n)
-                e_in.append(x)
-                e_names.append(f"{role}_{side}")
-                for a, s in enumerate(syms):
-                    e_table[s] = x[a]
-        if sy.edge_params:
-            e_par = ca.SX.sym("par", len(sy.edge_params))
-            for k, p in enumerate(sy.edge_params):
-                e_table[p] = e_par[k]
+        for name, syms in kernel.edge.inputs.items():
+            x = ca.SX.sym(name, n)
+            e_in.append(x)
+            for a, s in enumerate(syms):
+                e_table[s] = x[a]
+        names = list(kernel.edge.inputs)
+        if len(plan.edge_params):
+            e_par = ca.SX.sym("par", len(plan.edge_params))
+            e_table |= _param_table(plan, "edge", e_par)
             e_in.append(e_par)
-            e_names.append("par")
-        e_out = block_to_sx(kernel.edge_out, e_table)
-        edge = ca.Function(f"{prefix}{kernel.name}_edge", e_in, list(e_out.values()), e_names, list(e_out))
+            names.append("par")
+        e_out = block_to_sx(kernel.edge, e_table)
+        edge = ca.Function(f"{prefix}{kernel.name}_edge", e_in, list(e_out.values()), names, list(e_out))
     return KernelFunctions(kernel, agent, edge)
 
 
-# ----------------------------------------------------------------------- constant B
+# --------------------------------------------------------------- the factor in SX
 
 
-def _evaluator(exprs: Sequence[sp.Expr], params: Sequence[sp.Symbol], state: set[sp.Symbol],
-               step: float) -> Callable[[Sequence[float]], list[float]]:
-    """Pure-Python float evaluation of state-independent expressions of the parameters.
+def apply_factor(f: EnvelopeFactor, rhs: Sequence[ca.SX], width: int) -> list[ca.SX]:
+    """``B^{-1} rhs`` by forward and back substitution with ``f`` (numbers folded in).
 
-    Each expression is evaluated in exact rationals (parameters and h are converted
-    exactly from their floats) and rounded once, so the numbers do not depend on the
-    machine or on the evaluation order.
+    ``rhs`` is the flat agent-major right-hand side; a row of the factor covers
+    ``width`` consecutive entries (an agent's n coordinates under ``B = B_s ⊗ I_n``).
     """
-    zero = {s: sp.Integer(0) for s in state}
-    exprs = [sp.sympify(e).xreplace(zero) for e in exprs]
-    exprs = [e.xreplace({H: sp.Rational(Fraction(step))}) for e in exprs]
-    cache: dict[tuple[float, ...], list[float]] = {}
-
-    def run(values: Sequence[float]) -> list[float]:
-        key = tuple(float(v) for v in values)
-        got = cache.get(key)
-        if got is None:
-            sub = {p: sp.Rational(Fraction(v)) for p, v in zip(params, key, strict=True)}
-            got = [float(e.xreplace(sub)) for e in exprs]
-            cache[key] = got
-        return got
-
-    return run
-
-
-@dataclass(frozen=True)
-class ConstantMatrix:
-    """``B = dp^-/dq_{k+1}`` of an explicit scheme as sparse entries.
-
-    ``size`` is ``s`` when ``kronecker`` (then ``B = B_s ⊗ I_n`` and the entries are
-    those of ``B_s``), else ``s*n`` (agent-major). ``entries[(r, c)]`` in row order.
-    """
-
-    size: int
-    kronecker: bool
-    entries: dict[tuple[int, int], float]
-
-    def dense(self) -> list[list[float]]:
-        out = [[0.0] * self.size for _ in range(self.size)]
-        for (r, c), v in self.entries.items():
-            out[r][c] = v
-        return out
-
-
-def constant_matrix(scheme: Scheme, step: float) -> ConstantMatrix:
-    """Assemble B from the ``jacobian`` kernel: agent blocks 'aa' and, per edge (i, j),
-    'ii', 'ij', 'ji', 'jj' added at (i,i), (i,j), (j,i), (j,j); summed in a fixed order."""
-    system = scheme.system
-    sy = system.symbols
-    model = system.model
-    n = model.dim
-    jac = system.jacobian
-    state: set[sp.Symbol] = set()
-    for t in (sy.agent, sy.edge_i, sy.edge_j):
-        for syms in t.values():
-            state |= set(syms)
-    step = float(step)
-    kron = scheme.kronecker
-    # With B = B_s ⊗ I_n only the (0, 0) entry of each n x n block is needed.
-    pick = [0] if kron else list(range(n * n))
-    a_eval = _evaluator([jac.agent_out["aa"][k] for k in pick], sy.agent_params, state, step)
-    tags = ("ii", "ij", "ji", "jj")
-    e_eval = _evaluator([jac.edge_out[t][k] for t in tags for k in pick], sy.edge_params, state, step)
-    acc: dict[tuple[int, int], Fraction] = {}
-
-    def add(bi: int, bj: int, vals: Sequence[float]) -> None:
-        for idx, k in enumerate(pick):
-            r, c = (bi, bj) if kron else (bi * n + k // n, bj * n + k % n)
-            v = vals[idx]
-            if v != 0.0:
-                acc[(r, c)] = acc.get((r, c), Fraction(0)) + Fraction(v)
-
-    a_values = [tuple(col[i] for col in model.agent.values) for i in range(model.agents)]
-    for i in range(model.agents):
-        add(i, i, a_eval(a_values[i]))
-    width = len(pick)
-    for e, (i, j) in enumerate(model.edges):
-        vals = e_eval(tuple(col[e] for col in model.edge.values))
-        for blk, (bi, bj) in enumerate(((i, i), (i, j), (j, i), (j, j))):
-            add(bi, bj, vals[blk * width:(blk + 1) * width])
-    size = model.agents if kron else model.agents * n
-    entries = {rc: float(v) for rc, v in sorted(acc.items()) if v != 0}
-    return ConstantMatrix(size, kron, entries)
-
-
-def exact_inverse(matrix: list[list[float]]) -> list[list[float]]:
-    """Inverse by Gauss-Jordan in exact rationals, each entry rounded once (small sizes only)."""
-    size = len(matrix)
-    a = [[Fraction(v) for v in row] + [Fraction(int(r == c)) for c in range(size)]
-         for r, row in enumerate(matrix)]
-    for col in range(size):
-        piv = next((r for r in range(col, size) if a[r][col] != 0), None)
-        if piv is None:
-            raise ZeroDivisionError("the constant matrix B is singular")
-        a[col], a[piv] = a[piv], a[col]
-        d = a[col][col]
-        a[col] = [x / d for x in a[col]]
-        for r in range(size):
-            if r != col and a[r][col] != 0:
-                f = a[r][col]
-                a[r] = [x - f * y for x, y in zip(a[r], a[col], strict=True)]
-    return [[float(x) for x in row[size:]] for row in a]
+    rows = [[rhs[f.perm[k] * width + c] for c in range(width)] for k in range(f.size)]
+    for k in range(f.size):
+        for j in range(f.first[k], k):
+            lkj = f.l[f.start[k] + j - f.first[k]]
+            if lkj != 0.0:
+                rows[k] = [a - lkj * b for a, b in zip(rows[k], rows[j], strict=True)]
+    for k in range(f.size - 1, -1, -1):
+        rows[k] = [a * f.inv_diag[k] for a in rows[k]]
+        for j in range(f.first[k], k):
+            ujk = f.u[f.start[k] + j - f.first[k]]
+            if ujk != 0.0:
+                rows[j] = [a - ujk * b for a, b in zip(rows[j], rows[k], strict=True)]
+    out: list[ca.SX] = [ca.SX(0.0)] * (f.size * width)
+    for k in range(f.size):
+        for c in range(width):
+            out[f.perm[k] * width + c] = rows[k][c]
+    return out
 
 
 # ------------------------------------------------------------------ whole-step SX
 
 
-def sx_step_function(scheme: Scheme, step: float, name: str = "step_full") -> ca.Function:
+def sx_step_function(plan: Plan, step: float, name: str = "step_full") -> ca.Function:
     """The whole explicit step ``q_{k+1} = q_k + B^{-1} rhs(q_{k-1}, q_k)`` as one SX function.
 
-    ``rhs = p^+(q_{k-1}, q_k) - p^-(q_k, q_k)`` (the increment form of
-    :meth:`vigen.discrete.DiscreteSystem.increment_kernels`).
-
-    Inputs ``q_prev``, ``q`` and output ``q_next``, each ``s*n`` agent-major; every
-    parameter, h and the entries of ``B^{-1}`` are numbers inside the expression,
-    and the edge kernels are unrolled (meant for small formations).
+    ``rhs = p^+(q_{k-1}, q_k) - p^-(q_k, q_k)`` from the plan's :class:`~vigen.plan.Unrolled`
+    (every agent and edge written out, one CSE), ``B^{-1}`` applied by substitution with
+    the plan's factor; parameters, h and the factor's entries are numbers. Inputs
+    ``q_prev``, ``q`` and output ``q_next``, each ``s*n`` agent-major.
     """
-    if not scheme.explicit:
-        raise ValueError("sx_step_function needs an explicit scheme")
-    system = scheme.system
-    model = system.model
-    sy = system.symbols
-    n, s = model.dim, model.agents
-    step_rhs, _ = system.increment_kernels()
-    kf = kernel_functions(step_rhs, sy, step)
+    un, f = plan.unrolled, plan.solve.factor
+    if un is None or f is None:
+        raise ValueError("sx_step_function needs an explicit plan with an unrolled step")
+    s, n = plan.agents, plan.dim
     qp = ca.SX.sym("q_prev", s * n)
     qc = ca.SX.sym("q", s * n)
-
-    def rows(x: ca.SX, i: int) -> ca.SX:
-        return x[i * n:(i + 1) * n]
-
-    rhs = [ca.SX(n, 1) for _ in range(s)]
+    table: dict[sp.Symbol, ca.SX] = {sp.Symbol(STEP_NAME): ca.SX(float(step))}
     for i in range(s):
-        par = ca.DM([col[i] for col in model.agent.values])
-        rhs[i] = kf.agent(rows(qp, i), rows(qc, i), par)
-    if kf.edge is not None:
-        for e, (i, j) in enumerate(model.edges):
-            args: list[ca.SX | ca.DM] = [rows(qp, i), rows(qp, j), rows(qc, i), rows(qc, j)]
-            if sy.edge_params:
-                args.append(ca.DM([col[e] for col in model.edge.values]))
-            ci, cj = kf.edge(*args)
-            rhs[i] = rhs[i] + ci
-            rhs[j] = rhs[j] + cj
-    flat = ca.vertcat(*rhs)
-    cm = constant_matrix(scheme, step)
-    inv = exact_inverse(cm.dense())
-    out: list[ca.SX] = []
-    for r in range(s * n):
-        if cm.kronecker:
-            i, a = divmod(r, n)
-            terms = [(inv[i][j], flat[j * n + a]) for j in range(s) if inv[i][j] != 0.0]
-        else:
-            terms = [(inv[r][c], flat[c]) for c in range(s * n) if inv[r][c] != 0.0]
-        acc = ca.SX(0.0)
-        for k, (coef, x) in enumerate(terms):
-            acc = coef * x if k == 0 else acc + coef * x
-        out.append(qc[r] + acc)
+        for a in range(n):
+            table[un.qp[i][a]] = qp[i * n + a]
+            table[un.qc[i][a]] = qc[i * n + a]
+    tables = {t.code[k]: t for t in (plan.agent_params, plan.edge_params) for k in range(len(t))}
+    for local, code, index in un.params:
+        t = tables[code]
+        table[sp.Symbol(local)] = ca.SX(float(t.values[t.code.index(code)][index]))
+    memo: dict[sp.Expr, ca.SX] = {}
+    for sym, e in un.temps:
+        table[sym] = to_sx(e, table, memo)
+    rhs = [to_sx(e, table, memo) for e in un.rhs]
+    inc = apply_factor(f, rhs, plan.solve.width)
+    out = [qc[r] + inc[r] for r in range(s * n)]
     return ca.Function(name, [qp, qc], [ca.vertcat(*out)], ["q_prev", "q"], ["q_next"])

@@ -1,22 +1,32 @@
-"""Python backend: the generated module, numpy only at run time.
+"""Python backend: the generated module, numpy only at run time, printed from the plan.
 
-Each kernel becomes two vectorized functions, one over all agents (arrays of shape
-``(s,)`` per component) and one over all edges (``(E,)`` per component), plus an
-assembler that gathers the edge states with index arrays and scatters the edge
+Each kernel of the plan becomes two vectorized functions, one over all agents (arrays
+of shape ``(s,)`` per component) and one over all edges (``(E,)`` per component), plus
+an assembler that gathers the edge states with index arrays and scatters the edge
 contributions back with ``np.add.at``. Nothing is unrolled over agents, so the module
-stays small for large formations.
+stays small for large formations; the constant solve applies the plan's envelope factor
+(``numerics.envelope_solve``, pasted verbatim from :mod:`.numerics`), so memory and work
+per step are linear in the formation. Small explicit formations also get the whole step
+written out on plain floats (the plan's :class:`~vigen.plan.Unrolled`), with the same
+factor applied by substitution.
 """
 
 from __future__ import annotations
 
+import textwrap
 from dataclasses import dataclass
+from pathlib import Path
 
 import sympy as sp
 from sympy.printing.numpy import NumPyPrinter
 
-from ...discrete import Kernel, Symbols
-from ...scheme import Scheme
-from ..printing import Block, agent_inputs, cse_block, edge_inputs, rename_map, tidy
+from ...codeform import Block
+from ...plan import Plan
+from ...templating import render
+
+TEMPLATE = "python/stepper.py.jinja"
+LINE = 96
+"""Generated lines are wrapped to stay under about 100 characters."""
 
 
 class _Printer(NumPyPrinter):
@@ -37,9 +47,35 @@ def py(expr: sp.Expr) -> str:
     return _PRINTER.doprint(expr)
 
 
+def assign(target: str, text: str, indent: int = 0) -> list[str]:
+    """``target = text`` as lines of at most about :data:`LINE` characters.
+
+    A long right-hand side is put in parentheses and broken at spaces: the printers put
+    spaces only between tokens, and a newline inside parentheses is free in Python.
+    """
+    head = f"{target} = "
+    if indent + len(head) + len(text) <= LINE:
+        return [head + text]
+    pad = " " * 4
+    body = textwrap.wrap(text, width=LINE - indent - 4, break_long_words=False, break_on_hyphens=False)
+    return [head + "(", *[pad + b for b in body], ")"]
+
+
+def literal_lines(name: str, values: list[str], kind: str) -> list[str]:
+    """``name = np.array([...], dtype=kind)`` with at most about :data:`LINE` characters a line."""
+    if not values:
+        return [f"{name} = np.zeros(0, dtype={kind})"]
+    one = f"{name} = np.array([{', '.join(values)}], dtype={kind})"
+    if len(one) <= LINE:
+        return [one]
+    body = textwrap.wrap(", ".join(values) + ",", width=LINE - 4, break_long_words=False,
+                         break_on_hyphens=False)
+    return [f"{name} = np.array([", *["    " + b for b in body], f"], dtype={kind})"]
+
+
 @dataclass(frozen=True)
 class PyFunction:
-    """A generated function: name, argument names, body lines (already indented by 4)."""
+    """A generated function: name, argument names, docstring, body lines (not indented)."""
 
     name: str
     args: list[str]
@@ -61,172 +97,152 @@ def _block_function(name: str, block: Block, doc: str, size_name: str) -> PyFunc
             if s in used:  # unpack only the components the block reads
                 body.append(f"{s} = {role}[:, {a}]")
     for sym, expr in block.temps:
-        body.append(f"{sym} = {py(expr)}")
+        body += assign(str(sym), py(expr), 4)
     results = []
-    for tag in sorted(block.outputs):
+    for k, tag in enumerate(sorted(block.outputs)):
         comps = []
         for e in block.outputs[tag]:
             text = py(e)
             # A component that is a constant (often 0) must still be one value per row.
-            if not e.free_symbols or all(str(s).startswith("STEP") for s in e.free_symbols):
+            if not e.free_symbols or all(str(s) == "STEP" for s in e.free_symbols):
                 text = f"np.full({size_name}, {text}, dtype=np.float64)"
             comps.append(text)
-        results.append("np.column_stack((" + ", ".join(comps) + ("," if len(comps) == 1 else "") + "))")
+        out = f"out{k}"
+        body += assign(out, "np.column_stack((" + ", ".join(comps) + ("," if len(comps) == 1 else "") + "))", 4)
+        results.append(out)
     # Agent blocks return one array; edge blocks a tuple in sorted tag order.
     body.append("return " + ", ".join(results) + ("," if len(results) == 1 and len(block.outputs) > 1 else ""))
     return PyFunction(name, args, doc, body)
 
 
-def kernel_functions(kernel: Kernel, sy: Symbols, doc: str) -> list[PyFunction]:
-    """The agent and edge functions of one kernel (the edge one only if it has outputs)."""
-    ren = rename_map(sy, "_A_", "_E_", "STEP")
-    funcs = [_block_function(f"_agent_{kernel.name}", cse_block(kernel.agent_out, agent_inputs(kernel, sy), ren),
-                             doc + " Agent part.", "AGENTS")]
-    if kernel.edge_out and any(e != 0 for es in kernel.edge_out.values() for e in es):
-        funcs.append(_block_function(f"_edge_{kernel.name}", cse_block(kernel.edge_out, edge_inputs(kernel, sy), ren),
-                                     doc + " Edge part: contributions to agents i, j (tags in sorted order).",
-                                     "EDGES"))
-    return funcs
-
-
-def _floats(values: tuple[float, ...]) -> str:
-    return "[" + ", ".join(repr(float(v)) for v in values) + "]"
-
-
-def render_context(scheme: Scheme) -> dict[str, object]:
-    """Everything the Python template needs, decided here (the template only lays it out)."""
-    system = scheme.system
-    sy = system.symbols
-    model = system.model
-    docs = {
-        "p_minus": "p^-(q_k, q_{k+1}) = -D1 L_d(q_k, q_{k+1}) - F_d^-(q_k, q_{k+1}).",
-        "p_plus": "p^+(q_{k-1}, q_k) = D2 L_d(q_{k-1}, q_k) + F_d^+(q_{k-1}, q_k).",
-        "jacobian": "Blocks of B = d p^-(q_k, q_{k+1}) / d q_{k+1}, row-major.",
-        "residual": "DEL residual D2 L_d(q_{k-1},q_k) + D1 L_d(q_k,q_{k+1}) + F_d^+ + F_d^-.",
-        "energy": "Discrete energy per agent (MATH.md section 5).",
-        "energy_paper": "The paper's printed discrete energy per agent, h (T_i + sum_j V_ij).",
-        "p_initial": "p_0 = dL/dv(q_0, v_0).",
-        "step_increment_rhs": "p^+(q_{k-1}, q_k) - p^-(q_k, q_k): the right-hand side of B (q_{k+1} - q_k) = ...",
-        "start_increment_rhs": "-p^-(q_0, q_0): with p_0 the right-hand side of B (q_1 - q_0) = ...",
-    }
-    kernels = list(system.kernels())
-    if scheme.explicit:
-        kernels.extend(system.increment_kernels())
-    functions: list[PyFunction] = []
-    has_edge: dict[str, bool] = {}
-    for k in kernels:
-        fs = kernel_functions(k, sy, docs[k.name])
-        functions.extend(fs)
-        has_edge[k.name] = len(fs) > 1
-    vector_kernels = []
-    for k in kernels:
-        if k.name == "jacobian":
-            continue
-        edge_roles = [r for r in k.roles if r != "v0"]
-        vector_kernels.append({"name": k.name, "args": list(k.roles), "agent_args": list(k.roles),
-                               "edge": has_edge[k.name], "edge_args": edge_roles})
-    unrolled = unrolled_step(scheme)
-    return {
-        "unrolled": unrolled,
-        "vector_kernels": vector_kernels,
-        "agents": model.agents,
-        "dim": model.dim,
-        "edges": [list(e) for e in model.edges],
-        "edge_count": len(model.edges),
-        "agent_params": [(f"_A_{p}", _floats(v)) for p, v in zip(sy.agent_params, model.agent.values)],
-        "edge_params": [(f"_E_{p}", _floats(v)) for p, v in zip(sy.edge_params, model.edge.values)],
-        "functions": functions,
-        "has_edge": has_edge,
-        "kronecker": scheme.kronecker,
-        "scheme_class": scheme.scheme_class.value,
-        "explicit": scheme.explicit,
-        "local": scheme.scheme_class.value == "explicit-local",
-        "order": scheme.order,
-        "start": scheme.start.value,
-    }
-
-
-# ------------------------------------------------------------ unrolled small formations
-
-UNROLL_MAX_TERMS = 32
-"""Explicit formations with agents + edges up to this get a scalar step (as in C)."""
-UNROLL_MAX_UNKNOWNS = 64
+def _floats(values: tuple[float, ...] | list[float]) -> list[str]:
+    return [repr(float(v)) for v in values]
 
 
 @dataclass(frozen=True)
-class Unrolled:
-    """The explicit step of a small formation on plain Python floats.
+class Kernels:
+    """The printed kernel functions and which kernels have an edge part."""
 
-    ``rhs`` computes ``p^+(q_{k-1}, q_k) - p^-(q_k, q_k)`` component by component with
-    every agent and edge written out (one CSE over the whole formation); the template
-    then applies the factored ``B^{-1}`` and adds ``q_k``. numpy's per-call overhead is
-    what dominates a vectorized step of a 3-agent formation; floats avoid it.
+    functions: list[PyFunction]
+    edge: dict[str, bool]
+
+
+def _kernels(plan: Plan) -> Kernels:
+    functions: list[PyFunction] = []
+    edge: dict[str, bool] = {}
+    for name, kp in plan.kernels.items():
+        functions.append(_block_function(f"_agent_{name}", kp.agent, kp.doc + ". Agent part.", "AGENTS"))
+        edge[name] = kp.edge is not None
+        if kp.edge is not None:
+            functions.append(_block_function(
+                f"_edge_{name}", kp.edge, kp.doc + ". Edge part: contributions to agents i, j (tags sorted).",
+                "EDGES"))
+    return Kernels(functions, edge)
+
+
+def _unrolled_body(plan: Plan) -> list[str]:
+    """``_step_flat``: the step of a small explicit formation on plain floats.
+
+    The right-hand side is the plan's :class:`~vigen.plan.Unrolled`; the increment is
+    the plan's factor applied by substitution with its numbers written in (forward:
+    ``y_k = r_perm[k] - sum_j L_kj y_j``; back: ``z_k = (y_k - sum_{j>k} U_kj z_j) / U_kk``),
+    then ``q_{k+1} = q_k + increment``.
     """
+    un = plan.unrolled
+    assert un is not None and plan.solve.factor is not None
+    f = plan.solve.factor
+    s, n = plan.agents, plan.dim
+    body = [f"({', '.join(str(x) for row in un.qp for x in row)},) = q_prev",
+            f"({', '.join(str(x) for row in un.qc for x in row)},) = q"]
+    body += [f"{name} = _U{arr}[{idx}]" for name, arr, idx in un.params]
+    body += [line for t, ex in un.temps for line in assign(str(t), py(ex), 4)]
+    body += [line for k, ex in enumerate(un.rhs) for line in assign(f"r{k}", py(ex), 4)]
+    width = plan.solve.width
+    # The factor acts on rows of `width` unknowns: agent i's n coordinates (Kronecker) or one unknown.
+    cols = range(width)
 
-    body: list[str]
-    params: list[tuple[str, str, int]]  # (local name, module array, index)
+    def r(row: int, c: int) -> str:
+        return f"r{row * width + c}" if width > 1 else f"r{row}"
 
-
-def unrolled_step(scheme: Scheme) -> Unrolled | None:
-    """The scalar step, or None when the formation is large or the scheme implicit."""
-    system = scheme.system
-    model = system.model
-    s, n, edges = model.agents, model.dim, model.edges
-    if not scheme.explicit or s + len(edges) > UNROLL_MAX_TERMS or s * n > UNROLL_MAX_UNKNOWNS:
-        return None
-    sy = system.symbols
-    kernel, _ = system.increment_kernels()
-    qp = [[sp.Symbol(f"qp{i}_{a}") for a in range(n)] for i in range(s)]
-    qc = [[sp.Symbol(f"qc{i}_{a}") for a in range(n)] for i in range(s)]
-    ren = rename_map(sy, "_A_", "_E_", "STEP")
-    params: list[tuple[str, str, int]] = []
-
-    def locals_of(symbols: tuple[sp.Symbol, ...], kind: str, index: int) -> dict[sp.Basic, sp.Basic]:
-        """Parameter symbols -> locals ``a_m0`` (agent 0) / ``e_d2`` (edge 2), read from ``_U_A_m[0]``..."""
-        out: dict[sp.Basic, sp.Basic] = {}
-        for p in symbols:
-            local = sp.Symbol(f"{kind.lower()}_{p}{index}")
-            params.append((str(local), f"_{kind}_{p}", index))
-            out[ren[p]] = local
-        return out
-
-    rhs: list[list[sp.Expr]] = [[sp.Integer(0)] * n for _ in range(s)]
-    for i in range(s):
-        sub = {sy.agent["q_prev"][a]: qp[i][a] for a in range(n)} | {sy.agent["q"][a]: qc[i][a] for a in range(n)}
-        sub |= locals_of(sy.agent_params, "A", i)
-        for a in range(n):
-            rhs[i][a] += tidy(kernel.agent_out["i"][a]).xreplace(ren).xreplace(sub)
-    for e, (i, j) in enumerate(edges):
-        sub = {}
-        for a in range(n):
-            sub |= {sy.edge_i["q_prev"][a]: qp[i][a], sy.edge_i["q"][a]: qc[i][a],
-                    sy.edge_j["q_prev"][a]: qp[j][a], sy.edge_j["q"][a]: qc[j][a]}
-        sub |= locals_of(sy.edge_params, "E", e)
-        for a in range(n):
-            rhs[i][a] += tidy(kernel.edge_out["i"][a]).xreplace(ren).xreplace(sub)
-            rhs[j][a] += tidy(kernel.edge_out["j"][a]).xreplace(ren).xreplace(sub)
-    flat = [rhs[i][a] for i in range(s) for a in range(n)]
-    temps, reduced = sp.cse(flat, symbols=sp.numbered_symbols("t"), order="canonical")
-    used: set[sp.Basic] = set()
-    for _, ex in temps:
-        used |= ex.free_symbols
-    for ex in reduced:
-        used |= ex.free_symbols
-    body = [f"({', '.join(str(x) for row in qp for x in row)},) = q_prev",
-            f"({', '.join(str(x) for row in qc for x in row)},) = q"]
-    body += [f"{name} = _U{arr}[{idx}]" for name, arr, idx in params if sp.Symbol(name) in used]
-    body += [f"{t} = {py(ex)}" for t, ex in temps]
-    body += [f"r{k} = {py(ex)}" for k, ex in enumerate(reduced)]
-    # q_{k+1} = q_k + B^{-1} r, with B^{-1} from _factor() as nested lists of floats.
+    upper: dict[int, list[tuple[int, float]]] = {k: [] for k in range(f.size)}
+    for k in range(f.size):
+        for j in range(f.first[k], k):
+            upper[j].append((k, f.u[f.start[k] + j - f.first[k]]))
+    for k in range(f.size):
+        for c in cols:
+            terms = [f" - {f.l[f.start[k] + j - f.first[k]]!r} * y{j}_{c}" for j in range(f.first[k], k)
+                     if f.l[f.start[k] + j - f.first[k]] != 0.0]
+            body += assign(f"y{k}_{c}", r(f.perm[k], c) + "".join(terms), 4)
+    for k in range(f.size - 1, -1, -1):
+        for c in cols:
+            terms = [f" - {u!r} * z{j}_{c}" for j, u in upper[k] if u != 0.0]
+            inner = f"y{k}_{c}" + "".join(terms)
+            scaled = f"({inner}) * {f.inv_diag[k]!r}" if terms else f"{inner} * {f.inv_diag[k]!r}"
+            body += assign(f"z{k}_{c}", scaled, 4)
+    pos = {orig: k for k, orig in enumerate(f.perm)}
     out = []
     for i in range(s):
         for a in range(n):
-            if scheme.kronecker and scheme.scheme_class.value == "explicit-local":
-                inc = f"_UB[{i}] * r{i * n + a}"
-            elif scheme.kronecker:
-                inc = " + ".join(f"_UB[{i}][{j}] * r{j * n + a}" for j in range(s))
-            else:
-                inc = " + ".join(f"_UB[{i * n + a}][{c}] * r{c}" for c in range(s * n))
-            out.append(f"qc{i}_{a} + ({inc})")
-    body.append("return (" + ", ".join(out) + ",)")
-    return Unrolled(body, params)
+            row, c = (i, a) if width > 1 else (i * n + a, 0)
+            out.append(f"qc{i}_{a} + z{pos[row]}_{c}")
+    body += assign("q_next", "(" + ", ".join(out) + ",)", 4)
+    body.append("return q_next")
+    return body
+
+
+@dataclass(frozen=True)
+class FactorTables:
+    """The plan's factor as module-level numpy literals (lines)."""
+
+    lines: list[str]
+
+
+def _factor_tables(plan: Plan) -> FactorTables:
+    f = plan.solve.factor
+    if f is None:
+        return FactorTables([])
+    lines = ["# P B P^T = L U of the constant B (vigen.factor.envelope_factor), envelope storage."]
+    lines += literal_lines("_LU_PERM", [str(v) for v in f.perm], "np.intp")
+    lines += literal_lines("_LU_FIRST", [str(v) for v in f.first], "np.intp")
+    lines += literal_lines("_LU_START", [str(v) for v in f.start], "np.intp")
+    lines += literal_lines("_LU_L", _floats(f.l), "np.float64")
+    lines += literal_lines("_LU_U", _floats(f.u), "np.float64")
+    lines += literal_lines("_LU_INV_DIAG", _floats(f.inv_diag), "np.float64")
+    return FactorTables(lines)
+
+
+def numerics_source() -> str:
+    """The hand-written numerics pasted into every generated module."""
+    return (Path(__file__).with_name("numerics.py")).read_text(encoding="utf-8").rstrip("\n")
+
+
+def module(plan: Plan, preamble: str, newton_tolerance: float, newton_max_iterations: int) -> str:
+    """The text of ``<name>.py`` for ``plan``."""
+    kernels = _kernels(plan)
+    params = []
+    for table in (plan.agent_params, plan.edge_params):
+        for code, col in zip(table.code, table.values):
+            params += literal_lines(code, _floats(col), "np.float64")
+    edges = [str(v) for e in plan.edges for v in e]
+    return render(
+        TEMPLATE,
+        plan=plan,
+        preamble=preamble,
+        name_literal=repr(plan.name),
+        step=repr(float(plan.step)),
+        newton_tolerance=repr(float(newton_tolerance)),
+        newton_max_iterations=int(newton_max_iterations),
+        numerics=numerics_source(),
+        functions=kernels.functions,
+        has_edge=kernels.edge,
+        param_lines=params,
+        edge_lines=literal_lines("_EDGE_LIST", edges, "np.intp"),
+        factor_lines=_factor_tables(plan).lines,
+        unrolled=_unrolled_body(plan) if plan.unrolled is not None else None,
+        params_all=[code for t in (plan.agent_params, plan.edge_params) for code in t.code],
+    )
+
+
+def unsupported(plan: Plan) -> str | None:
+    """The Python backend runs every plan."""
+    return None

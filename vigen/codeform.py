@@ -1,4 +1,5 @@
-"""Shared helpers for printing kernels: stable symbol names and common subexpressions."""
+"""The code form of a kernel: the step cancelled where it divides out, parameters renamed
+by position, and common subexpressions eliminated in a fixed order (used by :mod:`vigen.plan`)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ from dataclasses import dataclass
 
 import sympy as sp
 
-from ..discrete import H, Kernel, Symbols
+from .discrete import H, Kernel, Symbols
 
 
 @dataclass(frozen=True)
@@ -73,11 +74,30 @@ def edge_inputs(kernel: Kernel, sy: Symbols) -> dict[str, tuple[sp.Symbol, ...]]
     return out
 
 
+def code_name(prefix: str, index: int, sym: sp.Symbol) -> str:
+    """The generated-code name of parameter number ``index`` of a table: ``_A0_m``, ``_E2_w``.
+
+    The position makes it unique whatever the user called the parameter (a potential
+    parameter ``w`` and the consensus gain ``w`` are ``_E0_w`` and ``_E1_w``); the name
+    after it is only for the reader, and only when it is plain ASCII.
+    """
+    from .model import display_name
+
+    shown = display_name(sym)
+    tail = f"_{shown}" if shown.isascii() and shown.isidentifier() else ""
+    return f"{prefix}{index}{tail}"
+
+
 def rename_map(sy: Symbols, agent_prefix: str, edge_prefix: str, step_name: str) -> dict[sp.Symbol, sp.Symbol]:
-    """Model symbols -> names safe in generated code (user names cannot collide)."""
+    """Model symbols -> names safe in generated code (user names cannot collide).
+
+    Parameters are named by their position in the agent or edge table
+    (:func:`code_name`), so no two parameters share a name and no parameter can take
+    the name of a state, a temporary or the step.
+    """
     ren: dict[sp.Symbol, sp.Symbol] = {H: sp.Symbol(step_name)}
-    for p in sy.agent_params:
-        ren[p] = sp.Symbol(agent_prefix + str(p))
-    for p in sy.edge_params:
-        ren[p] = sp.Symbol(edge_prefix + str(p))
+    for k, p in enumerate(sy.agent_params):
+        ren[p] = sp.Symbol(code_name(agent_prefix, k, p))
+    for k, p in enumerate(sy.edge_params):
+        ren[p] = sp.Symbol(code_name(edge_prefix, k, p))
     return ren
