@@ -1,92 +1,429 @@
-"""Load a generated stepper folder behind one interface, whichever backend runs it."""
+"""Load a generated stepper folder behind one interface, whichever backend runs it.
+
+``vigen.load(folder, backend)`` reads the folder's manifest (:func:`vigen.manifest.read_manifest`
+validates every field), reads every file the manifest lists and refuses any whose sha256
+differs, and hands the backend only those verified bytes: the Python module is compiled
+from them, the C and CasADi loaders get a private copy of the folder (so nothing can
+change between the check and the use). The backend object it gets back must follow
+:class:`Backend`; :class:`Stepper` wraps it.
+
+:class:`Stepper` is the facade: the same methods, the same checks and the same errors
+on every backend. Before a backend sees anything:
+
+- every state is converted to a fresh C-contiguous float64 array of shape
+  ``(AGENTS, DIM)`` (``(count, AGENTS, DIM)`` for ``simulate_batch``, ``q0s`` and ``v0s``
+  of the same shape); a wrong shape is a ``ValueError``, a value that is not an array of
+  real numbers (strings, booleans, complex, objects) a ``TypeError``;
+- ``steps`` must be an ``int`` or a numpy integer (not a bool, a float or a string:
+  ``TypeError``) in ``0 <= steps <= 2**62`` (``ValueError``);
+- a non-finite input raises :class:`vigen.errors.StepFailure` (``iterations`` and
+  ``residual`` None).
+
+After the backend: a non-finite result of any method raises ``StepFailure``, and a
+result of the wrong shape is an internal :class:`vigen.errors.VigenError`.
+
+``StepFailure.step`` is the index k of the state q_k that could not be computed: 1 for
+``start`` and for ``simulate``/``simulate_batch`` given a non-finite q_0 or v_0 (after
+``simulate`` its ``trajectory`` holds the states before q_k), and -1 where the call has
+no step index of its own (``step``, ``momentum``, the energies, ``residual``).
+``simulate_batch`` failures also carry ``batch_index``, the run that failed.
+
+The backend object stays reachable as ``stepper.module``; on the CasADi backend
+``stepper.casadi`` is the same object, whose ``step_function``, ``start_function``,
+``simulate_function(steps)``, ``momentum_function``, ... are the ``casadi.Function``
+forms to embed in one's own CasADi problems.
+"""
 
 from __future__ import annotations
 
 import hashlib
 import importlib.util
-import json
+import shutil
+import tempfile
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from types import ModuleType
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
-from .errors import UserError
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
-BACKENDS = ("python", "c", "casadi")
+from .errors import StepFailure, UserError, VigenError
+from .manifest import BACKENDS, Manifest, read_files, read_manifest
+
+if TYPE_CHECKING:  # typing only: the CasADi runtime is imported when a casadi stepper is loaded
+    from .backends.casadi.runtime import CasadiStepper
+
+__all__ = ["BACKENDS", "MAX_STEPS", "PROTOCOL_ATTRIBUTES", "PROTOCOL_METHODS", "Backend", "Stepper",
+           "load", "load_python_module", "protocol_gaps", "read_manifest"]
+
+Array = NDArray[np.float64]
+
+MAX_STEPS = 2**62
+"""Largest ``steps`` accepted (a C ``long`` holds it; larger counts would wrap)."""
+
+PROTOCOL_METHODS = ("start", "step", "simulate", "simulate_batch", "momentum", "energy",
+                    "energy_discrete", "energy_paper", "residual")
+"""The methods every backend object provides, called with validated arrays."""
+
+PROTOCOL_ATTRIBUTES = ("NAME", "AGENTS", "DIM", "STEP", "EDGES", "SCHEME", "ORDER")
+"""The constants every backend object provides; they must equal the manifest's."""
+
+
+class Backend(Protocol):
+    """What a backend runtime object provides (the generated module, ``CStepper``, ``CasadiStepper``).
+
+    The facade calls each method only with fresh, finite, C-contiguous float64 arrays of
+    the documented shapes and a validated ``int`` ``steps``. Results are float64 arrays;
+    ``start``, ``step``, ``simulate`` and ``simulate_batch`` raise
+    :class:`vigen.errors.StepFailure` on a non-finite state or a failed Newton solve.
+    """
+
+    NAME: str
+    AGENTS: int
+    DIM: int
+    STEP: float
+    EDGES: int
+    SCHEME: str
+    ORDER: int
+
+    def start(self, q0: Array, v0: Array) -> Array:
+        """q_1 from (q_0, v_0), shape (AGENTS, DIM)."""
+        ...
+
+    def step(self, q_prev: Array, q: Array) -> Array:
+        """q_{k+1} from (q_{k-1}, q_k), shape (AGENTS, DIM)."""
+        ...
+
+    def simulate(self, q0: Array, v0: Array, steps: int) -> Array:
+        """q_0 .. q_steps, shape (steps + 1, AGENTS, DIM)."""
+        ...
+
+    def simulate_batch(self, q0s: Array, v0s: Array, steps: int) -> Array:
+        """q_steps of each of ``count`` runs, inputs and result of shape (count, AGENTS, DIM)."""
+        ...
+
+    def momentum(self, q_prev: Array, q: Array) -> Array:
+        """p_k^+ per agent, shape (AGENTS, DIM)."""
+        ...
+
+    def energy(self, q: Array, q_next: Array) -> Array:
+        """The energy ``discretization.energy`` selects, per agent, shape (AGENTS,)."""
+        ...
+
+    def energy_discrete(self, q: Array, q_next: Array) -> Array:
+        """The discrete energy of MATH.md section 5 per agent, shape (AGENTS,)."""
+        ...
+
+    def energy_paper(self, q: Array, q_next: Array) -> Array:
+        """The paper's printed energy per agent, shape (AGENTS,)."""
+        ...
+
+    def residual(self, q_prev: Array, q: Array, q_next: Array) -> Array:
+        """The forced DEL residual per agent, shape (AGENTS, DIM)."""
+        ...
+
+
+def protocol_gaps(obj: object) -> tuple[str, ...]:
+    """The members of :class:`Backend` that ``obj`` lacks (methods must be callable)."""
+    missing = [n for n in PROTOCOL_ATTRIBUTES if not hasattr(obj, n)]
+    missing += [n for n in PROTOCOL_METHODS if not callable(getattr(obj, n, None))]
+    return tuple(missing)
+
+
+def _steps(steps: object) -> int:
+    """``steps`` as an int in 0..MAX_STEPS, or TypeError / ValueError."""
+    if isinstance(steps, (bool, np.bool_)):
+        raise TypeError("steps must be an integer, got a bool")
+    if not isinstance(steps, (int, np.integer)):
+        raise TypeError(f"steps must be an integer (int or numpy integer), got {type(steps).__name__}")
+    n = int(steps)
+    if not 0 <= n <= MAX_STEPS:
+        shown = str(n) if n.bit_length() <= 128 else f"a {n.bit_length()}-bit integer"
+        raise ValueError(f"steps must be in 0..2**62, got {shown}")
+    return n
+
+
+def _real_array(x: ArrayLike, what: str) -> NDArray[Any]:
+    try:
+        a = np.asarray(x)
+    except (TypeError, ValueError) as exc:  # ragged nesting, unconvertible objects
+        raise ValueError(f"{what} must be an array of real numbers: {exc}") from None
+    if a.dtype.kind not in "iuf":
+        raise TypeError(f"{what} must be an array of real numbers, got dtype {a.dtype}")
+    return a
+
+
+@contextmanager
+def _quiet() -> Iterator[None]:
+    """No numpy overflow warnings: a blow-up is reported as StepFailure instead."""
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
+        yield
 
 
 class Stepper:
-    """The API of CONTRACT.md: ``AGENTS, DIM, STEP, start, step, simulate, momentum, energy``.
+    """One generated stepper on one backend: the same methods and errors everywhere.
 
-    ``module`` is the object that does the work (the generated Python module, the
-    ctypes wrapper of the compiled C, or the CasADi wrapper).
+    Attributes ``AGENTS, DIM, STEP, EDGES, SCHEME, ORDER, NAME`` come from the validated
+    manifest (the backend's own constants must agree); ``backend`` is ``"python"``,
+    ``"c"`` or ``"casadi"``, ``folder`` the stepper folder, ``manifest`` its
+    :class:`vigen.manifest.Manifest`, ``module`` the backend object (:class:`Backend`).
+    See the module docstring for the input checks and the errors.
     """
 
-    def __init__(self, module: Any, backend: str, folder: Path, manifest: dict[str, Any]) -> None:
+    def __init__(self, module: Backend, backend: str, folder: Path, manifest: Manifest) -> None:
         self.module = module
         self.backend = backend
         self.folder = folder
         self.manifest = manifest
-        self.AGENTS: int = module.AGENTS
-        self.DIM: int = module.DIM
-        self.STEP: float = module.STEP
-        self.SCHEME: str = manifest["scheme"]
-        self.ORDER: int = manifest["order"]
-        self.NAME: str = manifest["name"]
+        self.NAME: str = manifest.name
+        self.AGENTS: int = manifest.agents
+        self.DIM: int = manifest.dimension
+        self.STEP: float = manifest.step
+        self.EDGES: int = manifest.edges
+        self.SCHEME: str = manifest.scheme
+        self.ORDER: int = manifest.order
+        expected = {"NAME": self.NAME, "AGENTS": self.AGENTS, "DIM": self.DIM, "STEP": self.STEP,
+                    "EDGES": self.EDGES, "SCHEME": self.SCHEME, "ORDER": self.ORDER}
+        for attr, value in expected.items():
+            if hasattr(module, attr) and getattr(module, attr) != value:
+                raise VigenError(f"{folder}: the {backend} stepper has {attr} = {getattr(module, attr)!r} "
+                                 f"but manifest.json says {value!r}; rebuild the folder")
 
-    def start(self, q0: Any, v0: Any) -> Any:
-        return self.module.start(q0, v0)
-
-    def step(self, q_prev: Any, q: Any) -> Any:
-        return self.module.step(q_prev, q)
-
-    def simulate(self, q0: Any, v0: Any, steps: int) -> Any:
-        return self.module.simulate(q0, v0, steps)
-
-    def momentum(self, q_prev: Any, q: Any) -> Any:
-        return self.module.momentum(q_prev, q)
-
-    def energy(self, q: Any, q_next: Any) -> Any:
-        return self.module.energy(q, q_next)
-
-    def __getattr__(self, name: str) -> Any:  # extras: residual, energy_paper, simulate_batch...
-        return getattr(self.module, name)
+    @property
+    def casadi(self) -> CasadiStepper:
+        """The CasADi backend object: ``step_function``, ``start_function``,
+        ``simulate_function(steps)``, ``momentum_function``, ... are ``casadi.Function``."""
+        if self.backend != "casadi":
+            raise AttributeError(f"{self.NAME}: stepper.casadi exists on the casadi backend only "
+                                 f"(this one runs on {self.backend}); load it with backend='casadi'")
+        return cast("CasadiStepper", self.module)
 
     def __repr__(self) -> str:
         return f"<vigen stepper {self.NAME!r} ({self.SCHEME}, {self.backend}) from {self.folder}>"
 
+    # ---------------------------------------------------------------- checks
 
-def read_manifest(folder: Path) -> dict[str, Any]:
-    path = folder / "manifest.json"
-    if not path.is_file():
-        raise UserError(f"{folder}: not a vigen stepper folder (no manifest.json)")
-    data: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
-    return data
+    def _call(self, method: str) -> Callable[..., Any]:
+        fn = getattr(self.module, method, None)
+        if not callable(fn):
+            raise NotImplementedError(
+                f"{self.NAME}: the {self.backend} backend does not provide {method}() "
+                "(vigen.runtime.Backend); this vigen's backend runtime is incomplete")
+        return cast(Callable[..., Any], fn)
+
+    def _state(self, x: ArrayLike, what: str) -> Array:
+        a = _real_array(x, what)
+        if a.shape != (self.AGENTS, self.DIM):
+            raise ValueError(f"{what} must have shape ({self.AGENTS}, {self.DIM}), got {a.shape}")
+        return np.array(a, dtype=np.float64, order="C", copy=True)
+
+    def _states(self, x: ArrayLike, what: str) -> Array:
+        a = _real_array(x, what)
+        if a.ndim != 3 or a.shape[1:] != (self.AGENTS, self.DIM):
+            raise ValueError(f"{what} must have shape (count, {self.AGENTS}, {self.DIM}), got {a.shape}")
+        return np.array(a, dtype=np.float64, order="C", copy=True)
+
+    def _finite_inputs(self, method: str, step: int, **arrays: Array) -> None:
+        for what, a in arrays.items():
+            if not np.all(np.isfinite(a)):
+                needed = f", needed for q_{step}" if step >= 0 else ""
+                raise StepFailure(f"{self.NAME}: non-finite input {what} to {method}(){needed}", step=step)
+
+    def _result(self, out: Any, method: str, shape: tuple[int, ...]) -> Array:
+        a = np.asarray(out)
+        if a.shape != shape or a.dtype.kind != "f":
+            raise VigenError(f"internal: {self.NAME}.{method}() on the {self.backend} backend returned "
+                             f"{a.dtype} of shape {a.shape}, expected float64 of shape {shape}")
+        return np.ascontiguousarray(a, dtype=np.float64)
+
+    def _finite_result(self, out: Any, method: str, shape: tuple[int, ...], step: int) -> Array:
+        a = self._result(out, method, shape)
+        if not np.all(np.isfinite(a)):
+            if method in ("start", "step"):
+                what = f"state at q_{step}" if step >= 0 else "state at q_{k+1} in step()"
+            else:
+                what = f"result of {method}()"
+            raise StepFailure(f"{self.NAME}: non-finite {what}", step=step)
+        return a
+
+    # ---------------------------------------------------------------- the protocol
+
+    def start(self, q0: ArrayLike, v0: ArrayLike) -> Array:
+        """q_1 from the initial positions q_0 and velocities v_0, shape (AGENTS, DIM)."""
+        a, b = self._state(q0, "q0"), self._state(v0, "v0")
+        self._finite_inputs("start", 1, q0=a, v0=b)
+        fn = self._call("start")
+        with _quiet():
+            out = fn(a, b)
+        return self._finite_result(out, "start", (self.AGENTS, self.DIM), 1)
+
+    def step(self, q_prev: ArrayLike, q: ArrayLike) -> Array:
+        """q_{k+1} from (q_{k-1}, q_k): one forced discrete Euler-Lagrange step."""
+        a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        self._finite_inputs("step", -1, q_prev=a, q=b)
+        fn = self._call("step")
+        with _quiet():
+            out = fn(a, b)
+        return self._finite_result(out, "step", (self.AGENTS, self.DIM), -1)
+
+    def simulate(self, q0: ArrayLike, v0: ArrayLike, steps: int) -> Array:
+        """The trajectory q_0 .. q_steps, shape (steps + 1, AGENTS, DIM).
+
+        On failure raises StepFailure naming the step k; its ``trajectory`` attribute
+        holds q_0 .. q_{k-1}.
+        """
+        n = _steps(steps)
+        a, b = self._state(q0, "q0"), self._state(v0, "v0")
+        try:
+            self._finite_inputs("simulate", 1, q0=a, v0=b)
+        except StepFailure as refused:
+            refused.trajectory = a[None].copy()  # type: ignore[attr-defined]
+            raise
+        fn = self._call("simulate")
+        with _quiet():
+            out = fn(a, b, n)
+        traj = self._result(out, "simulate", (n + 1, self.AGENTS, self.DIM))
+        good = np.isfinite(traj).all(axis=(1, 2))
+        if not good.all():
+            k = int(np.argmin(good))
+            failure = StepFailure(f"{self.NAME}: non-finite state at q_{k}", step=k)
+            failure.trajectory = traj[:k].copy()  # type: ignore[attr-defined]
+            raise failure
+        return traj
+
+    def simulate_batch(self, q0s: ArrayLike, v0s: ArrayLike, steps: int) -> Array:
+        """q_steps of ``count`` independent runs, shape (count, AGENTS, DIM).
+
+        ``q0s`` and ``v0s`` have shape (count, AGENTS, DIM). A failing run raises
+        StepFailure with ``batch_index`` (the run) and ``step``.
+        """
+        n = _steps(steps)
+        a, b = self._states(q0s, "q0s"), self._states(v0s, "v0s")
+        if a.shape != b.shape:
+            raise ValueError(f"q0s and v0s must have the same shape, got {a.shape} and {b.shape}")
+        bad = ~(np.isfinite(a).all(axis=(1, 2)) & np.isfinite(b).all(axis=(1, 2)))
+        if bad.any():
+            index = int(np.argmax(bad))
+            which = "q0s" if not np.isfinite(a[index]).all() else "v0s"
+            failure = StepFailure(f"{self.NAME}: non-finite input {which}[{index}] to simulate_batch(), "
+                                  f"needed for q_1 (run {index} of the batch)", step=1)
+            failure.batch_index = index  # type: ignore[attr-defined]
+            raise failure
+        fn = self._call("simulate_batch")
+        with _quiet():
+            out = fn(a, b, n)
+        final = self._result(out, "simulate_batch", a.shape)
+        good = np.isfinite(final).all(axis=(1, 2))
+        if not good.all():
+            index = int(np.argmin(good))
+            failure = StepFailure(f"{self.NAME}: non-finite state at q_{n} (run {index} of the batch)", step=n)
+            failure.batch_index = index  # type: ignore[attr-defined]
+            raise failure
+        return final
+
+    def momentum(self, q_prev: ArrayLike, q: ArrayLike) -> Array:
+        """p_k^+ = D2 L_d(q_{k-1}, q_k) + F_d^+(q_{k-1}, q_k) per agent, shape (AGENTS, DIM)."""
+        a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        self._finite_inputs("momentum", -1, q_prev=a, q=b)
+        fn = self._call("momentum")
+        with _quiet():
+            out = fn(a, b)
+        return self._finite_result(out, "momentum", (self.AGENTS, self.DIM), -1)
+
+    def _energy(self, method: str, q: ArrayLike, q_next: ArrayLike) -> Array:
+        a, b = self._state(q, "q"), self._state(q_next, "q_next")
+        self._finite_inputs(method, -1, q=a, q_next=b)
+        fn = self._call(method)
+        with _quiet():
+            out = fn(a, b)
+        return self._finite_result(out, method, (self.AGENTS,), -1)
+
+    def energy(self, q: ArrayLike, q_next: ArrayLike) -> Array:
+        """The energy ``discretization.energy`` selects, per agent, shape (AGENTS,)."""
+        return self._energy("energy", q, q_next)
+
+    def energy_discrete(self, q: ArrayLike, q_next: ArrayLike) -> Array:
+        """The discrete energy of MATH.md section 5, per agent, shape (AGENTS,)."""
+        return self._energy("energy_discrete", q, q_next)
+
+    def energy_paper(self, q: ArrayLike, q_next: ArrayLike) -> Array:
+        """The paper's printed energy h (T_i + sum_j V_ij), per agent, shape (AGENTS,)."""
+        return self._energy("energy_paper", q, q_next)
+
+    def residual(self, q_prev: ArrayLike, q: ArrayLike, q_next: ArrayLike) -> Array:
+        """The forced DEL residual per agent, shape (AGENTS, DIM); zero along a computed trajectory."""
+        a, b, c = self._state(q_prev, "q_prev"), self._state(q, "q"), self._state(q_next, "q_next")
+        self._finite_inputs("residual", -1, q_prev=a, q=b, q_next=c)
+        fn = self._call("residual")
+        with _quiet():
+            out = fn(a, b, c)
+        return self._finite_result(out, "residual", (self.AGENTS, self.DIM), -1)
 
 
-def load_python_module(path: Path) -> ModuleType:
-    """Import a generated module from its file, under a name unique to its content."""
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-    spec = importlib.util.spec_from_file_location(f"_vigen_{path.stem}_{digest}", path)
-    if spec is None or spec.loader is None:
+# -------------------------------------------------------------------- loading
+
+
+def load_python_module(path: Path, source: bytes | None = None) -> ModuleType:
+    """The generated module ``path``, compiled from ``source`` (default: the file's bytes).
+
+    It is imported under a name unique to its content and not entered in ``sys.modules``.
+    """
+    data = Path(path).read_bytes() if source is None else source
+    digest = hashlib.sha256(data).hexdigest()[:16]
+    spec = importlib.util.spec_from_loader(f"_vigen_{Path(path).stem}_{digest}", loader=None,
+                                           origin=str(path))
+    if spec is None:
         raise UserError(f"{path}: cannot be imported")
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module.__file__ = str(path)
+    code = compile(data, str(path), "exec", dont_inherit=True)
+    exec(code, module.__dict__)
     return module
 
 
-def load(folder: str | Path, backend: str = "python") -> Stepper:
-    """The stepper in ``folder`` (written by ``vigen build``) on the chosen backend."""
-    folder = Path(folder)
-    manifest = read_manifest(folder)
-    name = manifest["name"]
-    if backend == "python":
-        return Stepper(load_python_module(folder / f"{name}.py"), backend, folder, manifest)
-    if backend == "c":
-        from .backends.c.runtime import load_c
+@contextmanager
+def _verified_copy(folder: Path, manifest: Manifest) -> Iterator[Path]:
+    """A private folder holding the verified bytes of every listed file and the manifest."""
+    files = read_files(folder, manifest)
+    tmp = Path(tempfile.mkdtemp(prefix=f"vigen-load-{manifest.name}-"))
+    try:
+        for file, data in files.items():
+            (tmp / file).write_bytes(data)
+        (tmp / "manifest.json").write_bytes(manifest.to_json())
+        yield tmp
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
-        return Stepper(load_c(folder, manifest), backend, folder, manifest)
-    if backend == "casadi":
+
+def _backend_object(folder: Path, manifest: Manifest, backend: str) -> object:
+    if backend == "python":
+        files = read_files(folder, manifest)  # the whole folder must be what was built
+        return load_python_module(folder / f"{manifest.name}.py", files[f"{manifest.name}.py"])
+    with _verified_copy(folder, manifest) as copy:
+        if backend == "c":
+            from .backends.c.runtime import load_c
+
+            return load_c(copy, manifest.to_dict())
         from .backends.casadi.runtime import load_casadi
 
-        return Stepper(load_casadi(folder, manifest), backend, folder, manifest)
-    raise UserError(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
+        return load_casadi(copy, manifest.to_dict())
+
+
+def load(folder: str | Path, backend: str = "python") -> Stepper:
+    """The stepper in ``folder`` (written by ``vigen build``) on the chosen backend.
+
+    The manifest is validated and every listed file checked against its sha256 before
+    anything is imported or compiled (:mod:`vigen.runtime`).
+    """
+    if not isinstance(backend, str) or backend not in BACKENDS:
+        raise UserError(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
+    folder = Path(folder)
+    manifest = read_manifest(folder)
+    if not manifest.supports(backend):
+        why = f" (c_backend: {manifest.c_backend})" if backend == "c" else ""
+        raise UserError(f"{folder}: the stepper has no {backend} backend{why}; it supports "
+                        f"{', '.join(manifest.backends)}")
+    obj = _backend_object(folder, manifest, backend)
+    return Stepper(cast(Backend, obj), backend, folder, manifest)
