@@ -17,7 +17,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from . import __version__
@@ -28,6 +28,7 @@ from .equations import equations_markdown
 from .errors import UserError
 from .plan import Plan, make_plan
 from .scheme import Scheme, scheme_for
+from .selfcheck import self_check
 from .spec import load_spec, normalized_yaml
 from .spec_model import Spec
 
@@ -225,8 +226,10 @@ def build(spec_path: str | Path, out: str | Path = "generated",
         if warn is not None:
             warn(w)
     art = generate(spec)
+    # Never write a stepper that its own check would fail (vigen.selfcheck).
+    notes = self_check(spec, art.files)
     write_folder(Path(out) / spec.name, art.files)
-    return art
+    return replace(art, notes=art.notes + tuple(notes))
 
 
 def generate_from_folder(folder: Path) -> Artifacts:

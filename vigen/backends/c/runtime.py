@@ -10,24 +10,44 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ...errors import StepFailure
-from .compile import BAD_ARGUMENT, NONFINITE, NOT_CONVERGED, OK, shared_library
+from .compile import BAD_ARGUMENT, NONFINITE, NOT_CONVERGED, OK, RUNTIME_SYMBOLS, load_library
 
 Array = NDArray[np.float64]
 _DP = ctypes.POINTER(ctypes.c_double)
 _LP = ctypes.POINTER(ctypes.c_long)
 
 
+_LONG_MAX = 2 ** (8 * ctypes.sizeof(ctypes.c_long) - 1) - 1
+
+
+def _count(value: Any, what: str) -> int:
+    """An integer that crosses into C as a ``long``: a real integer in ``0 .. LONG_MAX``.
+
+    ctypes would wrap a larger Python int modulo 2**64 (``2**64 + 200`` ran 200 steps);
+    a bool or a float such as 1.9 is refused rather than truncated.
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{what} must be an integer, got {type(value).__name__} {value!r}")
+    v = int(value)
+    if v < 0 or v > _LONG_MAX:
+        raise ValueError(f"{what} must be in 0 .. {_LONG_MAX}, got {v}")
+    return v
+
+
 class CStepper:
     """ctypes wrapper of one compiled stepper with the API of the generated Python module."""
 
-    def __init__(self, lib: ctypes.CDLL, name: str, manifest: dict[str, Any]) -> None:
+    def __init__(self, lib: ctypes.CDLL, name: str, manifest: Any) -> None:
+        def field(key: str) -> Any:
+            return manifest[key] if isinstance(manifest, dict) else getattr(manifest, key)
+
         self._lib = lib
         self.NAME = name
-        self.AGENTS = int(manifest["agents"])
-        self.DIM = int(manifest["dimension"])
-        self.STEP = float(manifest["step"])
-        self.EDGES = int(manifest["edges"])
-        self.SCHEME = str(manifest["scheme"])
+        self.AGENTS = int(field("agents"))
+        self.DIM = int(field("dimension"))
+        self.STEP = float(field("step"))
+        self.EDGES = int(field("edges"))
+        self.SCHEME = str(field("scheme"))
         self._size = self.AGENTS * self.DIM
         f = self._fn
         self._start = f("start", [_DP, _DP, _DP])
@@ -35,7 +55,10 @@ class CStepper:
         self._simulate = f("simulate_status", [_DP, _DP, ctypes.c_long, _DP, _LP])
         self._batch = f("simulate_batch_status", [ctypes.c_long, _DP, _DP, ctypes.c_long, _DP, _LP, _LP])
         self._momentum = f("momentum", [_DP, _DP, _DP])
+        self._residual = f("residual", [_DP, _DP, _DP, _DP])
         self._energy = f("energy", [_DP, _DP, _DP])
+        self._energy_discrete = f("energy_discrete", [_DP, _DP, _DP])
+        self._energy_paper = f("energy_paper", [_DP, _DP, _DP])
 
     def _fn(self, suffix: str, argtypes: list[Any]) -> Any:
         fn = getattr(self._lib, f"{self.NAME}_{suffix}")
@@ -92,9 +115,7 @@ class CStepper:
     def simulate(self, q0: ArrayLike, v0: ArrayLike, steps: int) -> Array:
         """Trajectory q_0 .. q_steps, shape (steps + 1, AGENTS, DIM); on failure the
         StepFailure's ``trajectory`` holds the states before the failing one."""
-        steps = int(steps)
-        if steps < 0:
-            raise ValueError("steps must be >= 0")
+        steps = _count(steps, "steps")
         a, b = self._state(q0, "q0"), self._state(v0, "v0")
         traj = np.empty((steps + 1, self.AGENTS, self.DIM))
         failed = ctypes.c_long(0)
@@ -107,9 +128,7 @@ class CStepper:
 
     def simulate_batch(self, q0s: ArrayLike, v0s: ArrayLike, steps: int) -> Array:
         """q_steps of ``count`` independent runs, shape (count, AGENTS, DIM)."""
-        steps = int(steps)
-        if steps < 0:
-            raise ValueError("steps must be >= 0")
+        steps = _count(steps, "steps")
         a, b = self._states(q0s, "q0s"), self._states(v0s, "v0s")
         if a.shape != b.shape:
             raise ValueError(f"q0s and v0s must have the same shape, got {a.shape} and {b.shape}")
@@ -124,30 +143,47 @@ class CStepper:
             raise err
         return out
 
-    def momentum(self, q_prev: ArrayLike, q: ArrayLike) -> Array:
-        """p_k^+ per agent, shape (AGENTS, DIM)."""
-        a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
-        out = np.empty((self.AGENTS, self.DIM))
-        self._momentum(self._ptr(a), self._ptr(b), self._ptr(out))
+    def _call(self, fn: Any, what: str, out: Array, *inputs: Array) -> Array:
+        st = fn(*(self._ptr(a) for a in inputs), self._ptr(out))
+        if st != OK:
+            raise StepFailure(f"{self.NAME}: non-finite {what} (C status {st})", step=-1)
         return out
+
+    def momentum(self, q_prev: ArrayLike, q: ArrayLike) -> Array:
+        """p_k^+ per agent, shape (AGENTS, DIM); StepFailure when not finite."""
+        a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        return self._call(self._momentum, "momentum", np.empty((self.AGENTS, self.DIM)), a, b)
+
+    def residual(self, q_prev: ArrayLike, q: ArrayLike, q_next: ArrayLike) -> Array:
+        """The forced DEL residual per agent, shape (AGENTS, DIM)."""
+        a, b, c = self._state(q_prev, "q_prev"), self._state(q, "q"), self._state(q_next, "q_next")
+        return self._call(self._residual, "residual", np.empty((self.AGENTS, self.DIM)), a, b, c)
 
     def energy(self, q: ArrayLike, q_next: ArrayLike) -> Array:
-        """Discrete energy per agent, shape (AGENTS,)."""
+        """Discrete energy per agent (the spec's definition), shape (AGENTS,)."""
         a, b = self._state(q, "q"), self._state(q_next, "q_next")
-        out = np.empty(self.AGENTS)
-        self._energy(self._ptr(a), self._ptr(b), self._ptr(out))
-        return out
+        return self._call(self._energy, "energy", np.empty(self.AGENTS), a, b)
+
+    def energy_discrete(self, q: ArrayLike, q_next: ArrayLike) -> Array:
+        """Discrete energy per agent (docs/math.md section 5), shape (AGENTS,)."""
+        a, b = self._state(q, "q"), self._state(q_next, "q_next")
+        return self._call(self._energy_discrete, "energy", np.empty(self.AGENTS), a, b)
+
+    def energy_paper(self, q: ArrayLike, q_next: ArrayLike) -> Array:
+        """The paper's printed discrete energy per agent, shape (AGENTS,)."""
+        a, b = self._state(q, "q"), self._state(q_next, "q_next")
+        return self._call(self._energy_paper, "energy", np.empty(self.AGENTS), a, b)
 
 
-def load_c(folder: str | Path, manifest: dict[str, Any]) -> CStepper:
-    """Compile (or reuse from the cache) the C stepper in ``folder`` and wrap it."""
-    folder = Path(folder)
-    name = str(manifest["name"])
-    lib_path = shared_library(folder, name)
-    try:
-        lib = ctypes.CDLL(str(lib_path))
-    except OSError:
-        # A cache entry that passed the checksum but does not load: rebuild it once.
-        lib_path.unlink(missing_ok=True)
-        lib = ctypes.CDLL(str(shared_library(folder, name)))
-    return CStepper(lib, name, manifest)
+C_SYMBOLS = (*RUNTIME_SYMBOLS, "residual", "energy_discrete", "energy_paper")
+"""Every function of the generated C the wrapper calls (checked after dlopen)."""
+
+
+def load_c(folder: str | Path, manifest: Any) -> CStepper:
+    """Compile (or reuse from the cache) the C stepper in ``folder``, load it and wrap it.
+
+    The library is proven to be this stepper built from these sources, exporting every
+    function the wrapper uses (:func:`.compile.load_library`).
+    """
+    name = str(manifest["name"] if isinstance(manifest, dict) else manifest.name)
+    return CStepper(load_library(Path(folder), name, C_SYMBOLS), name, manifest)

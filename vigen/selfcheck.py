@@ -1,0 +1,117 @@
+"""The build's own numeric check, before anything is written.
+
+``vigen build`` must never write a stepper that ``vigen check`` would fail. Before the
+folder is swapped in, :func:`self_check` runs the generated files from a private
+temporary folder:
+
+- the Python module for a few steps from the spec's initial data (or a fixed
+  pseudo-random configuration), and the hand-written reference's forced DEL residual
+  ``p^+(q_{k-1}, q_k) - p^-(q_k, q_{k+1})`` along that trajectory, which must vanish to
+  round-off relative to the momenta (the reference is written from the spec's numbers,
+  not from the plan, so a name or a parameter bound to the wrong value shows here);
+- the compiled C, when there is a C file and a compiler, against the Python module
+  step for step (the library lands in the compile cache, so a later load reuses it).
+
+A disagreement is a vigen bug, reported as :class:`~vigen.errors.VigenError` (exit 1)
+with nothing written.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import CheckFailure, CompilerNotFound, StepFailure, UserError, VigenError
+from .spec_model import Spec
+
+STEPS = 12
+"""Steps of the self check (enough to exercise start, step and the solve)."""
+RESIDUAL_TOL = 1e-8
+C_TOL = 1e-9
+
+
+def _module(path: Path) -> Any:
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    spec = importlib.util.spec_from_file_location(f"_vigen_selfcheck_{path.stem}_{digest}", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _trajectory(module: Any, q0: np.ndarray, v0: np.ndarray) -> np.ndarray | None:
+    try:
+        return np.asarray(module.simulate(q0, v0, STEPS))
+    except StepFailure as failure:  # the spec's initial data blow up: check what was computed
+        traj = getattr(failure, "trajectory", None)
+        return None if traj is None or len(traj) < 3 else np.asarray(traj)
+
+
+def self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
+    """Check the generated ``files`` of ``spec`` numerically (module docstring).
+
+    Returns notes (what could not be checked, e.g. no C compiler); raises VigenError on
+    a wrong stepper.
+    """
+    from .verify import initial_data, reference_integrator
+
+    notes: list[str] = []
+    name = spec.name
+    q0, v0 = initial_data(spec)
+    with tempfile.TemporaryDirectory(prefix="vigen-selfcheck-") as tmp:
+        folder = Path(tmp) / name
+        folder.mkdir()
+        for fname, data in files.items():
+            (folder / fname).write_bytes(data)
+        module = _module(folder / f"{name}.py")
+        traj = _trajectory(module, q0, v0)
+        if traj is None:
+            return ["self check skipped: the initial data fail within the first steps"]
+        d = spec.discretization
+        comparable = d.potential_rule == d.lagrangian and d.lagrangian.consistent
+        if comparable:
+            try:
+                ref = reference_integrator(spec)
+            except CheckFailure as exc:
+                ref = None
+                notes.append(f"no reference residual: {exc}")
+            if ref is not None:
+                worst = 0.0
+                for k in range(1, len(traj) - 1):
+                    r = ref.residual(traj[k - 1], traj[k], traj[k + 1])
+                    p = ref.momentum_plus(traj[k - 1], traj[k])
+                    worst = max(worst, float(np.max(np.abs(r))) / (1.0 + float(np.max(np.abs(p)))))
+                if not worst <= RESIDUAL_TOL:
+                    raise VigenError(
+                        f"{name}: internal error: the generated Python stepper does not satisfy the reference's "
+                        f"discrete Euler-Lagrange equations (relative residual {worst:.3e} > {RESIDUAL_TOL}); "
+                        "nothing was written. Please report this spec.")
+        if f"{name}.c" in files:
+            from .backends.c.compile import load_library
+            from .backends.c.runtime import C_SYMBOLS, CStepper
+
+            try:
+                lib = load_library(folder, name, C_SYMBOLS)
+            except CompilerNotFound as exc:
+                notes.append(f"C stepper not compiled for the self check: {exc}")
+                return notes
+            except UserError:
+                raise
+            manifest = {"agents": spec.agents, "dimension": spec.dimension, "step": d.step,
+                        "edges": len(spec.edges), "scheme": ""}
+            c = CStepper(lib, name, manifest)
+            try:
+                c_traj = c.simulate(q0, v0, len(traj) - 1)
+            except StepFailure as exc:
+                raise VigenError(f"{name}: internal error: the generated C stepper fails where the Python one "
+                                 f"does not ({exc}); nothing was written") from exc
+            diff = float(np.max(np.abs(c_traj - traj))) / (1.0 + float(np.max(np.abs(traj))))
+            if not diff <= C_TOL:
+                raise VigenError(f"{name}: internal error: the generated C and Python steppers differ by "
+                                 f"{diff:.3e} (relative) over {len(traj) - 1} steps; nothing was written")
+    return notes
