@@ -80,8 +80,15 @@ def test_check_fails_when_the_numbers_are_wrong(tmp_path: Path) -> None:
     art = generate_from_folder(folder)
     name = "paper_triangle.py"
     files = dict(art.files)
-    files[name] = files[name].replace(b"_E_d = np.array([10.0,", b"_E_d = np.array([10.001,", 1)
+    files[name] = files[name].replace(b"_E0_d = np.array([10.0,", b"_E0_d = np.array([10.001,", 1)
     assert files[name] != art.files[name]
+    # A consistent forgery: the manifest lists the edited module's sha256.
+    import hashlib
+    import json
+
+    manifest = json.loads(files["manifest.json"])
+    manifest["files"][name] = hashlib.sha256(files[name]).hexdigest()
+    files["manifest.json"] = (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode()
     write_folder(folder, files)
     from vigen.check import check_folder
 

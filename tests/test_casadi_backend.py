@@ -93,20 +93,20 @@ def test_function_forms(folders: dict[str, Path], name: str) -> None:
     q0, v0 = _initial(folders[name])
     size = cs.AGENTS * cs.DIM
     implicit = cs.SCHEME == "implicit"
-    assert cs.step_function.is_a("MXFunction" if implicit else "SXFunction")
-    assert cs.step_function.name_in() == ["q_prev", "q"] and cs.step_function.name_out() == ["q_next"]
-    q1 = np.asarray(cs.start_function(q0.reshape(-1), v0.reshape(-1))).reshape(cs.AGENTS, cs.DIM)
+    assert cs.casadi.step_function.is_a("MXFunction" if implicit else "SXFunction")
+    assert cs.casadi.step_function.name_in() == ["q_prev", "q"] and cs.casadi.step_function.name_out() == ["q_next"]
+    q1 = np.asarray(cs.casadi.start_function(q0.reshape(-1), v0.reshape(-1))).reshape(cs.AGENTS, cs.DIM)
     np.testing.assert_array_equal(q1, cs.start(q0, v0))
-    q2 = np.asarray(cs.step_function(q0.reshape(-1), q1.reshape(-1))).reshape(cs.AGENTS, cs.DIM)
+    q2 = np.asarray(cs.casadi.step_function(q0.reshape(-1), q1.reshape(-1))).reshape(cs.AGENTS, cs.DIM)
     np.testing.assert_allclose(q2, cs.step(q0, q1), rtol=0, atol=1e-12 * float(np.max(np.abs(q2))))
-    sim = cs.simulate_function(20)
+    sim = cs.casadi.simulate_function(20)
     traj = np.asarray(sim(q0.reshape(-1), v0.reshape(-1)))
     assert traj.shape == (size, 21)
     ref = cs.simulate(q0, v0, 20)
     np.testing.assert_allclose(traj.T.reshape(21, cs.AGENTS, cs.DIM), ref, rtol=0,
                                atol=1e-11 * float(np.max(np.abs(ref))))
     for steps in (0, 1):
-        assert np.asarray(cs.simulate_function(steps)(q0.reshape(-1), v0.reshape(-1))).shape == (size, steps + 1)
+        assert np.asarray(cs.casadi.simulate_function(steps)(q0.reshape(-1), v0.reshape(-1))).shape == (size, steps + 1)
 
 
 @pytest.mark.parametrize("name", ["paper_triangle", "paper_triangle_midpoint"])
@@ -118,7 +118,7 @@ def test_step_function_derivative(folders: dict[str, Path], name: str) -> None:
     q1 = cs.start(q0, v0)
     size = cs.AGENTS * cs.DIM
     qp, qc = ca.MX.sym("qp", size), ca.MX.sym("qc", size)
-    jac = ca.Function("dstep_dq", [qp, qc], [ca.jacobian(cs.step_function(qp, qc), qc)])
+    jac = ca.Function("dstep_dq", [qp, qc], [ca.jacobian(cs.casadi.step_function(qp, qc), qc)])
     J = np.asarray(jac(q0.reshape(-1), q1.reshape(-1)))
     eps = 1e-6
     fd = np.empty((size, size))

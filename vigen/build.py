@@ -26,6 +26,7 @@ from .backends.python import files as python_files
 from .consistency import consistency_of
 from .equations import equations_markdown
 from .errors import UserError
+from .manifest import Manifest
 from .plan import Plan, make_plan
 from .scheme import Scheme, scheme_for
 from .selfcheck import self_check
@@ -98,34 +99,17 @@ def generate(spec: Spec) -> Artifacts:
     except UserError as exc:  # over a C ceiling: the Python stepper is still built
         c_skipped = str(exc)
     encoded = {k: v.encode() for k, v in files.items()}
-    manifest = {
-        "name": spec.name,
-        "scheme": scheme.scheme_class.value,
-        "reason": scheme.reason,
-        "kronecker": scheme.kronecker,
-        "order": scheme.order,
-        "start": d.start.value,
-        "step": d.step,
-        "agents": spec.agents,
-        "dimension": spec.dimension,
-        "edges": len(spec.edges),
-        "rules": {
-            "lagrangian": _rule_json(d.lagrangian),
-            "potential": _rule_json(d.potential_rule),
-            "force": _rule_json(d.force),
-        },
-        "preset": d.preset,
-        "consistency": {
-            "consistent": consistency.consistent,
-            "equation": consistency.scheme_equation,
-        },
-        "energy": d.energy.value,
-        "c_backend": "generated" if c_skipped is None else f"skipped: {c_skipped}",
-        "spec_sha256": spec_sha,
-        "tools": tool_versions(),
-        "files": {k: hashlib.sha256(v).hexdigest() for k, v in sorted(encoded.items())},
-    }
-    encoded["manifest.json"] = (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode()
+    manifest = Manifest.create(
+        name=spec.name, scheme=scheme.scheme_class.value, reason=scheme.reason, kronecker=scheme.kronecker,
+        order=scheme.order, start=d.start.value, step=d.step, agents=spec.agents, dimension=spec.dimension,
+        edges=len(spec.edges),
+        rules={"lagrangian": _rule_json(d.lagrangian), "potential": _rule_json(d.potential_rule),
+               "force": _rule_json(d.force)},
+        preset=d.preset,
+        consistency={"consistent": consistency.consistent, "equation": consistency.scheme_equation},
+        energy=d.energy.value, c_backend="generated" if c_skipped is None else f"skipped: {c_skipped}",
+        spec_sha256=spec_sha, tools=tool_versions(), files=encoded)
+    encoded["manifest.json"] = manifest.to_json()
     notes = () if c_skipped is None else (f"no C stepper: {c_skipped}",)
     return Artifacts(spec.name, encoded, scheme, spec, notes)
 

@@ -103,7 +103,7 @@ def self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
             except UserError:
                 raise
             manifest = {"agents": spec.agents, "dimension": spec.dimension, "step": d.step,
-                        "edges": len(spec.edges), "scheme": ""}
+                        "edges": len(spec.edges), "scheme": "", "order": 0}
             c = CStepper(lib, name, manifest)
             try:
                 c_traj = c.simulate(q0, v0, len(traj) - 1)

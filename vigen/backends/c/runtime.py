@@ -48,6 +48,8 @@ class CStepper:
         self.STEP = float(field("step"))
         self.EDGES = int(field("edges"))
         self.SCHEME = str(field("scheme"))
+        self.ORDER = int(field("order")) if (isinstance(manifest, dict) and "order" in manifest) or \
+            hasattr(manifest, "order") else -1
         self._size = self.AGENTS * self.DIM
         f = self._fn
         self._start = f("start", [_DP, _DP, _DP])

@@ -319,6 +319,20 @@ class CasadiStepper:
             raise
         return traj
 
+    def simulate_batch(self, q0s: ArrayLike, v0s: ArrayLike, steps: int) -> Array:
+        """q_steps of each run from (q0s[b], v0s[b]), shape (count, AGENTS, DIM); a failure
+        raises StepFailure with ``batch_index`` the failing run."""
+        a, b = np.asarray(q0s, dtype=np.float64), np.asarray(v0s, dtype=np.float64)
+        out = np.empty_like(a)
+        for k in range(a.shape[0]):
+            try:
+                out[k] = self.simulate(a[k], b[k], steps)[-1]
+            except StepFailure as failure:
+                failure.args = (f"{failure.args[0]} (run {k} of the batch)",)
+                failure.batch_index = k  # type: ignore[attr-defined]
+                raise
+        return out
+
     def momentum(self, q_prev: ArrayLike, q: ArrayLike) -> Array:
         """p_k^+ = D2 L_d(q_{k-1}, q_k) + F_d^+(q_{k-1}, q_k) per agent, shape (AGENTS, DIM)."""
         return self._vec(self.momentum_function, self._state(q_prev, "q_prev"), self._state(q, "q"))
