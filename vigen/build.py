@@ -24,7 +24,7 @@ from .backends.c import files as c_backend
 from .backends.python import files as python_files
 from .consistency import consistency_of
 from .equations import equations_markdown
-from .errors import UserError
+from .errors import ImplicitNotSupported, UserError
 from .manifest import Manifest
 from .plan import Plan, make_plan
 from .scheme import Scheme, scheme_for
@@ -95,7 +95,7 @@ def generate(spec: Spec) -> Artifacts:
     try:
         files.update(c_backend.generate_c(plan, preamble(spec, "c/stepper.c.jinja", spec_sha),
                                           float(d.newton.tolerance), int(d.newton.max_iterations)))
-    except UserError as exc:  # over a C ceiling: the Python stepper is still built
+    except ImplicitNotSupported as exc:  # over a C ceiling: the Python stepper is still built
         c_skipped = str(exc)
     encoded = {k: v.encode() for k, v in files.items()}
     manifest = Manifest.create(

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import casadi as ca
 
-from ...errors import ImplicitNotSupported
+from ...errors import ImplicitNotSupported, UserError
 from ...plan import Plan
 from ...templating import render
 from ..casadi.sx import KernelFunctions, kernel_functions, sx_step_function
@@ -120,6 +120,10 @@ def casadi_c(functions: Sequence[ca.Function], prefix: str) -> str:
         out = re.sub(rf"\b{old}\b", new, out)
     out = out.replace("casadi_real", "double")
     leftover = re.findall(r"\b(arg\[|res\[|iw\b|casadi_\w+)", out)
+    if "casadi_inf" in leftover or "casadi_nan" in leftover:
+        raise UserError("a constant of the kernels is not a finite double (the step, distances, gains or masses "
+                        "have powers or ratios that overflow); expected values whose products stay within the "
+                        "range of doubles")
     if leftover:
         raise RuntimeError(f"unexpected CasADi constructs left in the generated C: {sorted(set(leftover))}")
     return out

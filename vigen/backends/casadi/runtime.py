@@ -271,6 +271,14 @@ class CasadiStepper:
                               f"{iterations} iterations, residual {residual:.3e})",
                               step=k, iterations=iterations, residual=residual) from exc
         x = np.asarray(self._unknown(y, qf, g0), dtype=np.float64)
+        # CasADi's Newton can stop "converged" on NaN Jacobians (it only warns): accept x only
+        # if it solves the equation to the stopping rule of the other backends.
+        gap = np.asarray(self.p_minus_function(qf, x), dtype=np.float64).reshape(-1) - pf
+        residual = float(np.max(np.abs(gap))) if gap.size else 0.0
+        scale = 1.0 + float(np.max(np.abs(pf))) if pf.size else 1.0
+        if not (np.all(np.isfinite(x)) and residual <= 1e3 * self.NEWTON_TOLERANCE * scale):
+            raise StepFailure(f"{self.NAME}: Newton did not converge computing q_{k} "
+                              f"(residual {residual:.3e})", step=k, residual=residual)
         return x.reshape(self.AGENTS, self.DIM)
 
     def _finite(self, x: Array, k: int) -> Array:
