@@ -8,13 +8,7 @@ The same spec gives the same bytes on every run, whatever ``PYTHONHASHSEED``.
 
 from __future__ import annotations
 
-import ctypes
-import errno
-import fcntl
 import hashlib
-import os
-import shutil
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -25,6 +19,7 @@ from .backends.python import files as python_files
 from .consistency import consistency_of
 from .equations import equations_markdown
 from .errors import ImplicitNotSupported, UserError
+from .fsio import write_folder
 from .manifest import Manifest
 from .plan import Plan, make_plan
 from .scheme import Scheme, scheme_for
@@ -119,83 +114,6 @@ def _rule_json(rule: object) -> dict[str, object]:
     assert isinstance(rule, QuadratureRule)
     return {"name": rule.name, "nodes": [str(t) for t in rule.nodes],
             "weights": [str(w) for w in rule.weights], "symmetric": rule.symmetric}
-
-
-def write_folder(target: Path, files: dict[str, bytes]) -> None:
-    """Write ``files`` into ``target`` so that readers see the old folder or the new one.
-
-    The files go into a temporary sibling folder first (fsynced), which then takes the
-    place of ``target``: by one atomic exchange (Linux ``renameat2(RENAME_EXCHANGE)``)
-    where the file system offers it, else by moving the old folder aside and the new
-    one in. An interruption at any point, SIGKILL included, leaves the previous folder or
-    the new one; a killed build's hidden ``.<name>.tmp-*``/``.<name>.old-*`` siblings are
-    removed by the next build.
-    """
-    target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    # Concurrent builds of the same stepper take turns for the swap.
-    with open(target.parent / f".{target.name}.lock", "a+b") as lock:
-        fcntl.flock(lock.fileno(), fcntl.LOCK_EX)
-        _swap_in(target, files)
-
-
-_AT_FDCWD = -100
-_RENAME_EXCHANGE = 2
-
-
-def _exchange(a: Path, b: Path) -> bool:
-    """Atomically swap the directories ``a`` and ``b``; False where the OS cannot."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        renameat2 = libc.renameat2
-    except (OSError, AttributeError):
-        return False
-    rc = renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE)
-    if rc == 0:
-        return True
-    err = ctypes.get_errno()
-    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
-        return False
-    raise OSError(err, os.strerror(err), str(b))
-
-
-def _remove_leftovers(target: Path) -> None:
-    """Remove the temporary siblings of a build that was killed (we hold the lock)."""
-    for p in target.parent.glob(f".{target.name}.*-*"):
-        if p.is_dir() and p.name.startswith((f".{target.name}.tmp-", f".{target.name}.old-")):
-            shutil.rmtree(p, ignore_errors=True)
-
-
-def _swap_in(target: Path, files: dict[str, bytes]) -> None:
-    _remove_leftovers(target)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.tmp-", dir=target.parent))
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp's 0700 would hide the stepper from other users
-    try:
-        for name, data in sorted(files.items()):
-            with open(tmp / name, "wb") as fh:
-                fh.write(data)
-                fh.flush()
-                os.fsync(fh.fileno())
-        if target.exists() and _exchange(tmp, target):
-            return  # tmp now holds the old folder; the finally clause removes it
-        old = None
-        if target.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{target.name}.old-", dir=target.parent))
-            os.rmdir(old)
-            os.replace(target, old)
-        try:
-            os.replace(tmp, target)
-        except BaseException:
-            if old is not None:
-                os.replace(old, target)
-            raise
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def build(spec_path: str | Path, out: str | Path = "generated",

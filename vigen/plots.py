@@ -1,22 +1,94 @@
-"""Figures of ``vigen simulate`` and of the benchmark scripts (matplotlib, Agg backend).
+"""Figures of ``vigen simulate`` and of the benchmark scripts, rendered with matplotlib's Agg.
 
 Every function takes the arrays of ``simulation.npz`` (see :mod:`vigen.simulate`) and
-writes PNG files; nothing here computes physics.
+returns PNG bytes; nothing here computes physics or writes files (the caller writes the
+bytes, atomically, with :mod:`vigen.fsio`).
+
+matplotlib is used without pyplot: each figure is a :class:`matplotlib.figure.Figure` on
+its own :class:`~matplotlib.backends.backend_agg.FigureCanvasAgg`, so the caller's
+matplotlib backend and pyplot state are untouched and no display is needed. matplotlib
+is imported lazily, inside :func:`private_config`: unless ``MPLCONFIGDIR`` is set, its
+configuration and font cache go to a folder private to this process
+(:func:`vigen.fsio.private_temp_folder`), never under ``$HOME``; the environment is
+restored when the figures are done.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from pathlib import Path
-from typing import Any
+import io
+import os
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from typing import TYPE_CHECKING, Any
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+from .spec_model import Spec
 
-from .spec_model import Spec  # noqa: E402
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+FIGURES = ("trajectories.png", "energy.png", "energy_paper.png", "edge_error.png", "momentum.png")
+"""The figures ``vigen simulate`` writes (``edge_error.png`` for distance potentials only)."""
+SOURCE_KEY = "vigen simulation.npz sha256"
+"""PNG text key holding the sha256 of the ``simulation.npz`` a figure was drawn from."""
+DPI = 110
+
+
+@contextmanager
+def private_config() -> Iterator[None]:
+    """Inside the block, matplotlib keeps its config and caches out of ``$HOME``.
+
+    Unless ``MPLCONFIGDIR`` is set (non-empty), it points at
+    :func:`vigen.fsio.private_temp_folder` ``("mpl")`` inside the block and is unset again
+    on exit (the folder stays for the life of the process, as matplotlib remembers it,
+    and is removed at exit). Blocks nest.
+    """
+    if os.environ.get("MPLCONFIGDIR"):
+        yield
+        return
+    from .fsio import private_temp_folder
+
+    before = os.environ.get("MPLCONFIGDIR")
+    os.environ["MPLCONFIGDIR"] = str(private_temp_folder("mpl"))
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("MPLCONFIGDIR", None)
+        else:
+            os.environ["MPLCONFIGDIR"] = before
+
+
+def _figure(figsize: tuple[float, float]) -> Figure:
+    """A new figure on its own Agg canvas (no pyplot, no global backend change)."""
+    with private_config():
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        fig = Figure(figsize=figsize)
+        FigureCanvasAgg(fig)
+        return fig
+
+
+def _png(fig: Figure, metadata: Mapping[str, str] | None) -> bytes:
+    buf = io.BytesIO()
+    with private_config():
+        fig.savefig(buf, format="png", dpi=DPI, metadata=dict(metadata or {}))
+    return buf.getvalue()
+
+
+def __getattr__(name: str) -> Any:
+    """``vigen.plots.plt``: pyplot on the Agg backend, for the benchmark scripts (lazily)."""
+    if name == "plt":
+        with private_config():
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+        return plt
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 LABELS = {"vi": "VI (vigen)", "euler": "explicit Euler", "rk4": "RK4", "exact": "DOP853 (exact)"}
 COLORS = {"vi": "C0", "euler": "C3", "rk4": "C2", "exact": "k"}
@@ -32,8 +104,9 @@ def _thin(n: int, limit: int = 4000) -> slice:
     return slice(None, None, max(1, n // limit))
 
 
-def trajectories(data: Mapping[str, Any], path: Path, title: str, limit: float | None = None) -> None:
-    """One panel per method: agent paths in the plane, crosses at the initial positions.
+def trajectories(data: Mapping[str, Any], title: str, limit: float | None = None,
+                 metadata: Mapping[str, str] | None = None) -> bytes:
+    """PNG: one panel per method, agent paths in the plane, crosses at the initial positions.
 
     3-D specs are shown in their x-y projection (said in the title). Points beyond
     ``limit`` (default: 5 times the extent of the exact or VI run) are clipped so an
@@ -45,7 +118,8 @@ def trajectories(data: Mapping[str, Any], path: Path, title: str, limit: float |
     ok = ref[_finite_mask(ref)]
     center = ok.reshape(-1, n)[:, :2].mean(axis=0)
     extent = float(np.max(np.abs(ok.reshape(-1, n)[:, :2] - center))) * 1.15
-    fig, axes = plt.subplots(1, len(methods), figsize=(4.2 * len(methods), 4.4), squeeze=False)
+    fig = _figure(figsize=(4.2 * len(methods), 4.4))
+    axes = fig.subplots(1, len(methods), squeeze=False)
     for ax, m in zip(axes[0], methods, strict=True):
         q = data[f"q_{m}"]
         sl = _thin(q.shape[0])
@@ -74,17 +148,18 @@ def trajectories(data: Mapping[str, Any], path: Path, title: str, limit: float |
     proj = " (x-y projection)" if n == 3 else ""
     fig.suptitle(f"{title}: trajectories{proj}; x = initial, o = final position", fontsize=11)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return _png(fig, metadata)
 
 
-def energy(data: Mapping[str, Any], path: Path, title: str, paper: bool = False) -> None:
-    """Per-agent (thin) and total (thick) discrete energy against time, one panel per method."""
+def energy(data: Mapping[str, Any], title: str, paper: bool = False,
+           metadata: Mapping[str, str] | None = None) -> bytes:
+    """PNG: per-agent (thin) and total (thick) discrete energy against time, a panel per method."""
     key = "energy_paper" if paper else "energy"
     methods = list(data["methods"])
     t = data["t"][:-1]
     sl = _thin(t.size)
-    fig, axes = plt.subplots(1, len(methods), figsize=(4.2 * len(methods), 3.8), squeeze=False, sharey=False)
+    fig = _figure(figsize=(4.2 * len(methods), 3.8))
+    axes = fig.subplots(1, len(methods), squeeze=False, sharey=False)
     for ax, m in zip(axes[0], methods, strict=True):
         e = data[f"{key}_{m}"]
         tot = data[f"{key}_total_{m}"]
@@ -104,16 +179,16 @@ def energy(data: Mapping[str, Any], path: Path, title: str, paper: bool = False)
     what = "the paper's printed energy (MATH.md 6.5)" if paper else "discrete energy (MATH.md section 5)"
     fig.suptitle(f"{title}: {what}, per agent and total", fontsize=11)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return _png(fig, metadata)
 
 
-def edge_errors(data: Mapping[str, Any], path: Path, title: str) -> None:
-    """max over edges of | |q_i - q_j| - d_ij | against time, log scale, all methods."""
+def edge_errors(data: Mapping[str, Any], title: str, metadata: Mapping[str, str] | None = None) -> bytes:
+    """PNG: max over edges of | |q_i - q_j| - d_ij | against time, log scale, all methods."""
     methods = list(data["methods"])
     t = data["t"]
     sl = _thin(t.size)
-    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    fig = _figure(figsize=(7.5, 4.2))
+    ax = fig.subplots()
     for m in methods:
         err = np.max(data[f"edge_error_{m}"], axis=1)
         ax.semilogy(t[sl], np.maximum(err[sl], 1e-16), STYLES.get(m, "-"), color=COLORS.get(m), lw=1.3,
@@ -124,16 +199,16 @@ def edge_errors(data: Mapping[str, Any], path: Path, title: str) -> None:
     ax.legend(fontsize=9)
     ax.set_title(f"{title}: edge-length error", fontsize=11)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return _png(fig, metadata)
 
 
-def momentum(data: Mapping[str, Any], path: Path, title: str) -> None:
-    """|sum_i p_k,i - sum_i p_1,i| (max over components) against time, log scale."""
+def momentum(data: Mapping[str, Any], title: str, metadata: Mapping[str, str] | None = None) -> bytes:
+    """PNG: |sum_i p_k,i - sum_i p_1,i| (max over components) against time, log scale."""
     methods = list(data["methods"])
     t = data["t"][1:]
     sl = _thin(t.size)
-    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    fig = _figure(figsize=(7.5, 4.2))
+    ax = fig.subplots()
     for m in methods:
         p = data[f"momentum_{m}"]
         drift = np.max(np.abs(p - p[0]), axis=1)
@@ -145,20 +220,24 @@ def momentum(data: Mapping[str, Any], path: Path, title: str) -> None:
     ax.legend(fontsize=9)
     ax.set_title(f"{title}: drift of the total discrete momentum", fontsize=11)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return _png(fig, metadata)
 
 
-def simulation_figures(data: Mapping[str, Any], spec: Spec, folder: Path) -> list[Path]:
-    """All figures of one ``vigen simulate`` run into ``folder``; returns the paths."""
+def simulation_figures(data: Mapping[str, Any], spec: Spec, source_sha256: str | None = None) -> dict[str, bytes]:
+    """Every figure of one ``vigen simulate`` run as PNG bytes, by file name (see :data:`FIGURES`).
+
+    ``edge_error.png`` is there only for distance potentials. With ``source_sha256`` (the
+    sha256 of the ``simulation.npz`` the figures are drawn from) every PNG carries it in
+    the text chunk :data:`SOURCE_KEY`, so a reader can tell that figures and archive
+    belong together.
+    """
     title = f"{spec.name} (h = {data['step']:g})"
-    out = [folder / "trajectories.png", folder / "energy.png", folder / "energy_paper.png"]
-    trajectories(data, out[0], title)
-    energy(data, out[1], title)
-    energy(data, out[2], title, paper=True)
-    if "edge_error_vi" in data:
-        out.append(folder / "edge_error.png")
-        edge_errors(data, out[-1], title)
-    out.append(folder / "momentum.png")
-    momentum(data, out[-1], title)
+    meta = {SOURCE_KEY: source_sha256} if source_sha256 is not None else None
+    with private_config():
+        out = {"trajectories.png": trajectories(data, title, metadata=meta),
+               "energy.png": energy(data, title, metadata=meta),
+               "energy_paper.png": energy(data, title, paper=True, metadata=meta)}
+        if "edge_error_vi" in data:
+            out["edge_error.png"] = edge_errors(data, title, metadata=meta)
+        out["momentum.png"] = momentum(data, title, metadata=meta)
     return out

@@ -2,9 +2,14 @@
 
 For a spec with ``initial`` data and a horizon ``T`` (the spec's ``horizon`` or
 ``--horizon``), with ``h`` the spec's step and ``N = round(T / h)`` steps, this writes
-``DIR/<name>/``:
+``DIR/<name>/`` as a whole, atomically (:func:`vigen.fsio.staged_folder`): everything
+is written into a private temporary sibling, which replaces the old folder only once it
+is complete, so a reader sees the previous run's outputs or this run's, never a mix, and
+an interrupted or killed run leaves the previous outputs as they were. Concurrent runs on
+one folder take turns. The folder holds:
 
-- ``stepper/``: the generated stepper folder (rebuilt when its ``spec.yaml`` differs);
+- ``stepper/``: the generated stepper folder (carried over from the previous run when its
+  ``spec.yaml`` is the spec and its manifest's hashes match, else generated);
 - ``simulation.npz`` with, for every method ``<m>`` in ``vi`` and the requested
   comparisons (``euler``, ``rk4``, ``exact``):
 
@@ -37,7 +42,8 @@ For a spec with ``initial`` data and a horizon ``T`` (the spec's ``horizon`` or
 - PNG figures: ``trajectories.png`` (one panel per method; crosses at the initial
   positions; for n = 3 the x-y projection), ``energy.png`` (per-agent and total discrete
   energy), ``energy_paper.png``, ``edge_error.png`` (log scale), ``momentum.png`` (drift of
-  the total momentum).
+  the total momentum). Each carries the sha256 of the ``simulation.npz`` it was drawn
+  from in its PNG text chunk ``vigen simulation.npz sha256`` (:data:`vigen.plots.SOURCE_KEY`).
 
 Comparisons: explicit Euler and classical RK4 at the same step (:func:`vigen.reference.euler`,
 :func:`vigen.reference.rk4`) on ``M qddot = -grad V(q) + F(q, qdot)``, and ``exact``: DOP853
@@ -50,6 +56,7 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, cast
@@ -61,6 +68,8 @@ from numpy.typing import NDArray
 from . import reference as ref
 from .discrete import DiscreteSystem, H, Kernel
 from .errors import SpecError, UserError, VigenError
+from .fsio import Stage, interrupts_deferred, output_folder, read_folder, staged_folder
+from .plots import FIGURES, simulation_figures
 from .spec_model import Spec
 
 Array = NDArray[np.float64]
@@ -315,32 +324,75 @@ def parse_compare(text: str | Sequence[str]) -> tuple[str, ...]:
     return tuple(out)
 
 
-def _stepper_folder(spec: Spec, folder: Path) -> DiscreteSystem:
-    """Make ``folder`` hold the stepper of ``spec`` and return its discrete system.
+SIMULATION_ENTRIES = frozenset({"stepper", "simulation.npz", *FIGURES})
+"""What ``OUT/<name>/`` holds after ``vigen simulate``; a folder holding anything else is
+not replaced (it is not a simulation folder: e.g. a stepper folder of ``vigen build``)."""
 
-    An existing folder is reused when its ``spec.yaml`` is the normalized spec and its
-    ``manifest.json`` lists exactly the files present with their hashes (then only the
-    symbolic derivation runs, for the kernels); otherwise the stepper is generated and
-    written atomically.
-    """
+
+def _replaceable(names: list[str]) -> str | None:
+    """Why an existing ``OUT/<name>/`` holding ``names`` must not be replaced (None: it may).
+
+    Hidden ``.stepper.*`` entries are the lock and leftovers of older vigen versions."""
+    unknown = [n for n in names if n not in SIMULATION_ENTRIES and not n.startswith(".stepper.")]
+    if not unknown:
+        return None
+    more = f" and {len(unknown) - 3} more" if len(unknown) > 3 else ""
+    return (f"holds {', '.join(unknown[:3])}{more}, which vigen simulate does not write; expected a folder "
+            "written by vigen simulate, or nothing (give another -o)")
+
+
+def _fresh_stepper(files: dict[str, bytes] | None, spec: Spec) -> bool:
+    """Whether ``files`` (a stepper folder's contents) is the stepper of ``spec``: its
+    ``spec.yaml`` is the normalized spec, its ``manifest.json`` was written by the same
+    versions of vigen, sympy and casadi and lists exactly the other files, with their sha256."""
     import hashlib
     import json
 
-    from .build import generate, write_folder
-    from .scheme import scheme_for as derive
+    from .build import tool_versions
     from .spec import normalized_yaml
 
+    if files is None or files.get("spec.yaml") != normalized_yaml(spec).encode():
+        return False
     try:
-        fresh = (folder / "spec.yaml").read_text(encoding="utf-8") == normalized_yaml(spec)
-        files = json.loads((folder / "manifest.json").read_text(encoding="utf-8"))["files"]
-        fresh = fresh and all(hashlib.sha256((folder / n).read_bytes()).hexdigest() == h for n, h in files.items())
-    except (OSError, ValueError, KeyError, TypeError):
-        fresh = False
-    if fresh:
-        return derive(spec).system
-    art = generate(spec)
-    write_folder(folder, art.files)
-    return art.scheme.system
+        manifest = json.loads(files["manifest.json"])
+        listed = manifest["files"]
+        return (manifest["tools"] == tool_versions() and set(listed) | {"manifest.json"} == set(files)
+                and all(hashlib.sha256(files[n]).hexdigest() == h for n, h in listed.items()))
+    except (KeyError, ValueError, TypeError, AttributeError):
+        return False
+
+
+def _stage_stepper(spec: Spec, out: Path, stage: Stage) -> DiscreteSystem:
+    """Write the stepper of ``spec`` into ``stage``'s ``stepper/`` and return its discrete system.
+
+    The stepper of the previous run (``OUT/<name>/stepper/``, read without following
+    links) is reused byte for byte when it is fresh (:func:`_fresh_stepper`); then only
+    the symbolic derivation runs, for the kernels. Otherwise it is generated.
+    """
+    from .build import generate
+    from .scheme import scheme_for as derive
+
+    files = read_folder(out / spec.name / "stepper", below=out)
+    if files is not None and _fresh_stepper(files, spec):
+        system = derive(spec).system
+    else:
+        art = generate(spec)
+        files, system = dict(art.files), art.scheme.system
+    for name, data in sorted(files.items()):
+        stage.write(f"stepper/{name}", data)
+    return system
+
+
+def _load_stepper(folder: Path, backend: str) -> Any:
+    """``vigen.load(folder, backend)`` without writing ``__pycache__`` into ``folder``."""
+    import vigen
+
+    before = sys.dont_write_bytecode
+    sys.dont_write_bytecode = True
+    try:
+        return vigen.load(folder, backend=backend)
+    finally:
+        sys.dont_write_bytecode = before
 
 
 # ------------------------------------------------------------------------ main
@@ -352,9 +404,17 @@ def run_simulation(spec_path: str | Path, out_dir: str | Path = "simulations",
     """``vigen simulate``: run, compare, write ``OUT/<name>/simulation.npz`` and the figures.
 
     Returns the folder ``OUT/<name>``. See the module docstring for the file contents.
-    """
-    import vigen
 
+    Every input is checked before any work (a bad spec, ``--compare``, horizon, backend or
+    ``-o`` raises :class:`UserError` and writes nothing; see :func:`vigen.fsio.output_folder`).
+    ``OUT/<name>/`` is then replaced as a whole (:func:`vigen.fsio.staged_folder`): the
+    stepper, the archive and the figures are written into a private temporary sibling,
+    which takes the place of the old folder only when all of them are complete. So readers
+    see the old outputs or the new ones, never a mix; an interrupt or a failure before that
+    point leaves the old folder as it was (and ``KeyboardInterrupt`` means just that); a
+    concurrent run on the same folder waits for this one. An existing folder that holds
+    files vigen simulate does not write is refused, not replaced.
+    """
     from .spec import load_spec
 
     spec_path = Path(spec_path)
@@ -366,15 +426,37 @@ def run_simulation(spec_path: str | Path, out_dir: str | Path = "simulations",
     if backend not in ("python", "c"):
         raise UserError(f"--backend: got {backend!r}; expected python or c")
     model = continuous_model(spec) if methods else None
+    out = output_folder(out_dir, create=False)
+    target = out / spec.name
+
+    def waiting(folder: Path) -> None:
+        if not quiet:
+            print(f"vigen: waiting for another vigen run on {folder}", file=sys.stderr, flush=True)
+
+    with ExitStack() as gate, staged_folder(target, replaceable=_replaceable, on_wait=waiting) as stage:
+        system = _stage_stepper(spec, out, stage)
+        stepper = _load_stepper(stage.path / "stepper", backend)
+        data = _simulate(spec, system, stepper, model, methods, steps, backend, quiet)
+        with stage.open("simulation.npz") as fh:
+            np.savez(fh, **data)
+        digest = stage.sha256("simulation.npz")
+        for name, png in simulation_figures(data, spec, digest).items():
+            stage.write(name, png)
+        # Past the commit an interrupt can undo nothing: hold it until the lock is released.
+        gate.enter_context(interrupts_deferred())
+        stage.commit()
+        if not quiet:
+            _summary(data, target)
+    return target
+
+
+def _simulate(spec: Spec, system: DiscreteSystem, stepper: Any, model: ref.Formation | None,
+              methods: tuple[str, ...], steps: int, backend: str, quiet: bool) -> dict[str, Any]:
+    """The arrays of ``simulation.npz`` (see the module docstring), checked against the stepper."""
+    assert spec.initial is not None
     h = float(spec.discretization.step)
     q0 = np.array(spec.initial.positions, dtype=np.float64)
     v0 = np.array(spec.initial.velocities, dtype=np.float64)
-    target = Path(out_dir) / spec.name
-    target.mkdir(parents=True, exist_ok=True)
-
-    system = _stepper_folder(spec, target / "stepper")
-    stepper = vigen.load(target / "stepper", backend=backend)
-
     progress = Progress(steps * (1 + len(methods)), quiet)
     trajs: dict[str, Array] = {"vi": _run_vi(stepper, q0, v0, steps, progress)}
     t = h * np.arange(steps + 1)
@@ -408,14 +490,7 @@ def run_simulation(spec_path: str | Path, out_dir: str | Path = "simulations",
             if "exact" in trajs:
                 data[f"position_error_{m}"] = np.max(np.abs(q - trajs["exact"]), axis=(1, 2))
     _check_against_stepper(stepper, data)
-    np.savez(target / "simulation.npz", **data)
-
-    from .plots import simulation_figures
-
-    simulation_figures(data, spec, target)
-    if not quiet:
-        _summary(data, target)
-    return target
+    return data
 
 
 def _check_against_stepper(stepper: Any, data: dict[str, Any]) -> None:
