@@ -9,12 +9,20 @@ problems); the CLI tests reuse it to check exit status 2.
 from __future__ import annotations
 
 import dataclasses
+import os
 import re
+import socket
+import subprocess
+import sys
+import threading
+from collections.abc import Callable
 from fractions import Fraction
 from pathlib import Path
+from typing import IO
 
 import pytest
 
+from vigen import yamlio
 from vigen.errors import SpecError, SpecErrors, UserError
 from vigen.limits import DEFAULT_LIMITS, Limits, limits_from_env
 from vigen.quadrature import BUILTIN
@@ -567,3 +575,271 @@ def test_complex_mapping_key_rejected() -> None:
 def test_non_string_key_rejected() -> None:
     text = PAPER.replace("horizon: 10.0\n", "horizon: 10.0\n7: seven\n")
     assert error_of(text).startswith(f"{F}:21: key integer 7 is not a string; expected one of: name")
+
+
+# -- special files: only a regular file is read ------------------------------------------
+
+
+def _finishes(fn: Callable[[], object], seconds: float = 20.0) -> BaseException | None:
+    """Run ``fn`` in a daemon thread; the exception it raised (``None`` if none), or fail if it
+    has not returned after ``seconds`` (a read that blocks forever shows as a failure, not a hang)."""
+    outcome: list[BaseException | None] = []
+
+    def run() -> None:
+        try:
+            fn()
+        except BaseException as exc:  # noqa: BLE001 - handed back to the test
+            outcome.append(exc)
+        else:
+            outcome.append(None)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    thread.join(seconds)
+    assert outcome, f"still blocked after {seconds} s"
+    return outcome[0]
+
+
+def _unblock(fifo: Path) -> None:
+    """Open ``fifo`` for writing without blocking, releasing a reader stuck in open()."""
+    try:
+        os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
+    except OSError:
+        pass
+
+
+def _refused(exc: BaseException | None, path: Path | str, kind: str) -> None:
+    assert isinstance(exc, SpecError), exc
+    assert str(exc).startswith(f"{path}: the spec is {kind}, not a regular file; expected a regular file")
+    assert exc.line is None and exc.path == ""
+
+
+def test_fifo_is_refused_without_blocking(tmp_path: Path) -> None:
+    fifo = tmp_path / "s.yaml"
+    os.mkfifo(fifo)
+    try:
+        _refused(_finishes(lambda: load_spec(fifo)), fifo, "a FIFO (named pipe)")
+    finally:
+        _unblock(fifo)
+
+
+def test_fifo_swapped_in_after_the_check_is_refused_on_the_descriptor(tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """The race: stat() saw a regular file, a FIFO is opened. O_NONBLOCK keeps open() from
+    blocking and fstat() on the descriptor refuses it."""
+    fifo = tmp_path / "s.yaml"
+    os.mkfifo(fifo)
+    regular = os.stat(__file__)
+    monkeypatch.setattr(yamlio.os, "stat", lambda path, *a, **k: regular)
+    try:
+        _refused(_finishes(lambda: load_spec(fifo)), fifo, "a FIFO (named pipe)")
+    finally:
+        _unblock(fifo)
+
+
+def test_symlink_to_a_fifo_is_refused(tmp_path: Path) -> None:
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    link = tmp_path / "s.yaml"
+    link.symlink_to(fifo)
+    try:
+        _refused(_finishes(lambda: load_spec(link)), link, "a FIFO (named pipe)")
+    finally:
+        _unblock(fifo)
+
+
+@pytest.mark.parametrize(("path", "kind"), [("/dev/zero", "a character device"),
+                                            ("/dev/null", "a character device"),
+                                            ("/dev/urandom", "a character device")])
+def test_devices_are_refused(path: str, kind: str) -> None:
+    _refused(_finishes(lambda: load_spec(path)), path, kind)
+
+
+def test_directory_and_socket_are_refused(tmp_path: Path) -> None:
+    folder = tmp_path / "spec.yaml"
+    folder.mkdir()
+    _refused(_finishes(lambda: load_spec(folder)), folder, "a directory")
+    sock_path = tmp_path / "sock.yaml"
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as sock:
+        sock.bind(str(sock_path))
+        _refused(_finishes(lambda: load_spec(sock_path)), sock_path, "a socket")
+
+
+def test_symlink_to_a_regular_file_is_read(tmp_path: Path) -> None:
+    real = tmp_path / "real.yaml"
+    real.write_text(PAPER)
+    link = tmp_path / "link.yaml"
+    link.symlink_to(real)
+    assert load_spec(link).name == "paper_triangle"
+
+
+def _cli(args: list[str], stdin: int | IO[bytes] | None, cwd: Path) -> subprocess.CompletedProcess[bytes]:
+    return subprocess.run([sys.executable, "-m", "vigen.cli", *args], stdin=stdin, capture_output=True,
+                          timeout=120, cwd=cwd)
+
+
+def test_cli_refuses_a_fifo_and_stdin_pipe_with_exit_2(tmp_path: Path) -> None:
+    """``mkfifo s.yaml; vigen build s.yaml`` used to block forever; so did a pipe behind /dev/stdin."""
+    fifo = tmp_path / "s.yaml"
+    os.mkfifo(fifo)
+    try:
+        proc = _cli(["build", str(fifo), "-o", str(tmp_path / "out")], subprocess.DEVNULL, tmp_path)
+    finally:
+        _unblock(fifo)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.decode().strip() == (f"{fifo}: the spec is a FIFO (named pipe), not a regular file; "
+                                            f"expected a regular file holding the spec")
+    piped = subprocess.Popen([sys.executable, "-m", "vigen.cli", "build", "/dev/stdin", "-o", str(tmp_path / "out")],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path)
+    try:
+        _, err = piped.communicate(timeout=120)  # closes stdin only after the process is done
+    finally:
+        if piped.poll() is None:
+            piped.kill()
+    assert piped.returncode == 2, err
+    assert "/dev/stdin: the spec is a FIFO (named pipe), not a regular file" in err.decode()
+    assert len(err.decode().strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_stdin_redirected_from_a_regular_file_is_read(tmp_path: Path) -> None:
+    spec = tmp_path / "paper.yaml"
+    spec.write_text(PAPER)
+    with open(spec, "rb") as handle:
+        code = "from vigen.spec import load_spec; print(load_spec('/dev/stdin').name)"
+        proc = subprocess.run([sys.executable, "-c", code], stdin=handle, capture_output=True, timeout=120,
+                              cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.decode().strip() == "paper_triangle"
+
+
+# -- YAML merge keys and other YAML 1.1 types are not honoured -----------------------------
+
+
+def test_merge_key_is_an_unknown_key_not_a_merge() -> None:
+    """``force: {type: consensus, <<: {gain: 2.0}}`` used to build with gain 2."""
+    text = PAPER.replace("force:\n  type: consensus\n  gain: 1.0\n", "force: {type: consensus, <<: {gain: 2.0}}\n")
+    message = error_of(text)
+    assert (f"{F}:9: force['<<']: unknown key '<<' for force type consensus (a YAML merge key: merging is not "
+            f"supported); expected one of: type, gain") in message.splitlines()
+    assert f"{F}:9: force.gain: missing required key 'gain' for force type consensus" in message.splitlines()
+
+
+@pytest.mark.parametrize(("old", "new", "prefix"), [
+    ("  gain: 1.0\n", "  <<:\n    gain: 2.0\n", f"{F}:11: force['<<']: unknown key '<<'"),
+    ("name: paper_triangle\n", "<<: {name: paper_triangle}\n", f"{F}:1: ['<<']: unknown key '<<'"),
+    ("  start: legendre\n", "  start: legendre\n  <<: {start: euler}\n", f"{F}:17: discretization['<<']: unknown"),
+    ("  distance: 10.0\n", "  distance: 10.0\n  << : {target: [[0, 0], [1, 0], [0, 1]]}\n",
+     f"{F}:9: potential['<<']: unknown key '<<' for potential type distance"),
+    ("agents: 3\n", "agents: [{mass: 1}, {<<: {mass: 2}}, {mass: 1}]\n", f"{F}:3: agents[1]['<<']: unknown key"),
+    ("  gain: 1.0\n", "  gain: 1.0\n  '<<': {gain: 2.0}\n", f"{F}:12: force['<<']: unknown key '<<'"),
+])
+def test_merge_key_refused_everywhere(old: str, new: str, prefix: str) -> None:
+    assert new != old and old in PAPER
+    assert any(line.startswith(prefix) for line in error_of(PAPER.replace(old, new)).splitlines())
+
+
+def test_merge_key_in_parameters_is_an_invalid_name() -> None:
+    text = EXPR.replace("  parameters:\n    c: 0.25\n", "  parameters:\n    <<: {c: 0.25}\n")
+    assert f"{F}:15: force.parameters['<<']: invalid parameter name '<<'" in error_of(text)
+
+
+def test_merge_through_an_alias_is_refused_at_the_anchor() -> None:
+    text = "defaults: &d {gain: 2.0}\n" + PAPER.replace("  gain: 1.0\n", "  <<: *d\n")
+    assert error_of(text).startswith(f"{F}:1: anchor &d; expected plain data")
+    assert error_of(PAPER.replace("  gain: 1.0\n", "  !!merge <<: {gain: 2.0}\n")).startswith(
+        f"{F}:11: tag tag:yaml.org,2002:merge; expected plain data")
+
+
+def test_yaml11_types_are_plain_strings() -> None:
+    """``=`` (YAML 1.1 value key), dates (1.1 timestamps), ``yes``/``on`` (1.1 booleans) are strings."""
+    doc = parse_yaml_text("a: =\nb: 2024-01-01\nc: 2001-12-14t21:59:43.10-05:00\nd: on\ne: <<\n", F)
+    assert dict(doc) == {"a": "=", "b": "2024-01-01", "c": "2001-12-14t21:59:43.10-05:00", "d": "on", "e": "<<"}
+    assert all(type(v) is str for v in doc.values())
+    assert error_of(PAPER.replace("name: paper_triangle", "name: 2024-01-01")).startswith(
+        f"{F}:1: name: invalid name '2024-01-01'")
+
+
+# -- Newton settings in a documented range ----------------------------------------------------
+
+
+@pytest.mark.parametrize("tol", ["1e300", "1", "1.0", "2", "1e-300", "1e-16", "5e-324"])
+def test_newton_tolerance_out_of_range(tol: str) -> None:
+    text = PAPER.replace("  start: legendre\n", f"  start: legendre\n  newton: {{tolerance: {tol}}}\n")
+    message = error_of(text)
+    assert message.startswith(f"{F}:17: discretization.newton.tolerance: got ")
+    assert message.endswith("; expected a tolerance >= 1e-15 and < 1")
+
+
+@pytest.mark.parametrize("tol", [1e-15, 1e-12, 1e-6, 0.5, 0.999])
+def test_newton_tolerance_in_range(tol: float) -> None:
+    text = PAPER.replace("  start: legendre\n", f"  start: legendre\n  newton: {{tolerance: {tol!r}}}\n")
+    assert parse(text).discretization.newton.tolerance == tol
+
+
+@pytest.mark.parametrize(("its", "ok"), [(1, True), (1000, True), (1001, False), (10**20, False), (0, False)])
+def test_newton_max_iterations_range(its: int, ok: bool) -> None:
+    text = PAPER.replace("  start: legendre\n", f"  start: legendre\n  newton: {{max_iterations: {its}}}\n")
+    if ok:
+        assert parse(text).discretization.newton.max_iterations == its
+    else:
+        assert error_of(text) == (f"{F}:17: discretization.newton.max_iterations: got {its}; expected the "
+                                  f"iteration cap: an integer >= 1 and <= 1000")
+
+
+# -- strings that are not Unicode text ----------------------------------------------------------
+
+
+def test_lone_surrogates_are_refused_where_they_stand() -> None:
+    text = PAPER.replace("name: paper_triangle", 'name: "tri\\ud800"').replace(
+        "  gain: 1.0\n", '  gain: 1.0\n  "g\\udc00": 2\n')
+    lines = error_of(text).splitlines()
+    assert lines[0] == (f"{F}:1: name: got text with the lone surrogate U+D800 (not Unicode text); expected a "
+                        f"name matching [a-z][a-z0-9_]*, at most 64 characters")
+    assert lines[1].startswith(f"{F}:12: force['g\\udc00']: unknown key 'g\\udc00' for force type consensus, text "
+                               f"with the lone surrogate U+DC00")
+
+
+# -- pydantic errors land on the YAML line of their field ---------------------------------------
+
+
+def test_every_structural_problem_of_one_spec_in_one_pass() -> None:
+    text = """\
+name: Bad-Name
+dimension: two
+agents: [{mass: -1}, {mass: 1, colour: red}]
+graph: {edges: [[0, 1], [0, true]]}
+potential: {type: distance, distance: .nan}
+force: {type: consensus, gain: [1, x]}
+discretization:
+  step: 0
+  lagrangian: gauss
+  force: {nodes: [0, "1/x"], weights: [1]}
+  start: later
+  energy: 3
+  newton: {tolerance: 1e300, max_iterations: 0.5}
+  allow_inconsistent: yes
+horizon: -1
+"""
+    assert [line.split(": ", 2)[:2] for line in error_of(text).splitlines()] == [
+        [f"{F}:1", "name"], [f"{F}:2", "dimension"], [f"{F}:3", "agents[0].mass"], [f"{F}:3", "agents[1].colour"],
+        [f"{F}:4", "graph.edges[1]"], [f"{F}:5", "potential.distance"], [f"{F}:6", "force.gain[1]"],
+        [f"{F}:8", "discretization.step"], [f"{F}:9", "discretization.lagrangian"],
+        [f"{F}:10", "discretization.force.nodes[1]"], [f"{F}:11", "discretization.start"],
+        [f"{F}:12", "discretization.energy"], [f"{F}:13", "discretization.newton.tolerance"],
+        [f"{F}:13", "discretization.newton.max_iterations"], [f"{F}:14", "discretization.allow_inconsistent"],
+        [f"{F}:15", "horizon"]]
+
+
+def test_structure_is_checked_by_the_pydantic_models() -> None:
+    """The models of vigen.schema are what refuses a bad structure (not a second hand-written check)."""
+    from pydantic import ValidationError
+
+    from vigen.schema import SpecModel
+    from vigen.spec import plain_data
+
+    good = plain_data(parse_yaml_text(PAPER, F))
+    assert SpecModel.model_validate(good).discretization.step == 0.005
+    for key, value in (("horizon", "10"), ("dimension", True), ("colour", "red")):
+        with pytest.raises(ValidationError):
+            SpecModel.model_validate({**good, key: value})

@@ -73,6 +73,16 @@ def check(folder: Path, backends: tuple[str, ...], steps: int) -> int:
     return 0
 
 
+@main.command()
+@guarded
+def schema() -> int:
+    """Print the JSON Schema of the spec (draft 2020-12; same bytes on every run)."""
+    from .schema import json_schema_text
+
+    click.echo(json_schema_text(), nl=False)
+    return 0
+
+
 # simulate and consistency live in their own module.
 from .cli_study import register  # noqa: E402
 

@@ -1,18 +1,33 @@
 """Loading, validating and normalizing specs (CONTRACT.md, version 1, plus extensions).
 
-:func:`load_spec` reads a YAML file (through :mod:`vigen.yamlio`), checks every field
-and returns a frozen :class:`~vigen.spec_model.Spec` in which every per-edge quantity
+:func:`load_spec` reads a YAML file (through :mod:`vigen.yamlio`) and checks it in three
+steps, all problems of one step reported together:
+
+1. *sizes*: the ``VIGEN_MAX_*`` ceilings on the raw document (dimension, agents,
+   edges), so that nothing large is validated item by item or expanded;
+2. *structure*: the pydantic models of :mod:`vigen.schema` (keys, types, choices, fixed
+   ranges), strictly, on the plain data of the document
+   (:func:`~vigen.schema.check_structure`). Each pydantic error is mapped from its
+   ``loc`` back to the YAML node and its line, and worded by the field's
+   :class:`~vigen.schema.Say` marker;
+3. *meaning*: small functions below, on the validated models of the sections that are
+   structurally sound: list lengths against the edge and agent counts, agent indices,
+   reserved names, quadrature consistency, presets, target shapes, the step limit.
+
+The result is a frozen :class:`~vigen.spec_model.Spec` in which every per-edge quantity
 is expanded to one value per edge and every per-agent quantity to one value per agent.
-Every problem is reported as ``FILE:LINE: field.path: what is wrong; expected ...``;
-several problems found in one pass come together as :class:`~vigen.errors.SpecErrors`.
-Problems that do not stop a build (a disconnected graph, a target shape that is not
-infinitesimally rigid, an inconsistent quadrature rule accepted on request) become
-strings in ``Spec.warnings`` with the same prefix.
+Every problem reads ``FILE:LINE: field.path: what is wrong; expected ...``; several come
+together as :class:`~vigen.errors.SpecErrors`, sorted by line. Problems that do not stop
+a build (a disconnected graph, a target shape that is not infinitesimally rigid, an
+inconsistent quadrature rule accepted on request) become strings in ``Spec.warnings``
+with the same prefix.
 
 :func:`normalized_yaml` writes a spec back as canonical YAML: fixed key order, every
 default written out, floats as ``repr``, per-edge and per-agent lists expanded,
-built-in rules by name and other rules as exact rational strings, LF endings. Loading
-that text gives back an equal spec, and normalizing it again gives the same bytes.
+built-in rules by name and other rules as exact rational strings, LF endings, and every
+string that YAML 1.2 or 1.1 would read as something else (``null``, ``yes``, ``TRUE``)
+double-quoted. Loading that text gives back an equal spec, and normalizing it again
+gives the same bytes.
 
 Expressions (``expr``) are kept as text with their location; they are parsed later by
 a whitelist parser, never evaluated here.
@@ -20,24 +35,33 @@ a whitelist parser, never evaluated here.
 
 from __future__ import annotations
 
-import difflib
-import json
 import keyword
 import math
 import re
 import sys
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from ruamel.yaml.comments import CommentedMap, CommentedSeq
-from ruamel.yaml.scalarbool import ScalarBoolean
+from ruamel.yaml.comments import CommentedMap
 
+from . import schema as sm
 from .errors import SpecError, SpecErrors
-from .limits import Limits, limits_from_env
+from .limits import ENV_VARIABLES, Limits, limits_from_env
 from .quadrature import BUILTIN, QuadratureRule, custom
+from .schema import (
+    C_KEYWORDS,
+    NAME_EXPECTED,
+    PRESET_KEYS,
+    PRESETS,
+    RATIONAL_EXPECTED,
+    RESERVED_NAMES,
+    BadText,
+    check_structure,
+    plain_data,
+)
 from .spec_model import (
     AgentTerm,
     Discretization,
@@ -53,37 +77,18 @@ from .spec_model import (
 )
 from .yamlio import PathPart, format_path, line_of, load_yaml, parse_yaml_text
 
-__all__ = ["PRESETS", "RESERVED_NAMES", "load_spec", "normalized_yaml", "parse_spec_text"]
+__all__ = ["C_KEYWORDS", "IDENT_RE", "NAME_RE", "PRESETS", "RESERVED_NAMES", "SHADOWED_MODULES",
+           "BadText", "load_spec", "normalized_yaml", "parse_spec_text", "plain_data", "yaml_scalar"]
 
 Path_ = tuple[PathPart, ...]
 
-NAME_RE = re.compile(r"[a-z][a-z0-9_]*")
-NAME_MAX = 64
-IDENT_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
-RATIONAL_RE = re.compile(r"[+-]?(?:[0-9]+/[0-9]+|[0-9]+(?:\.[0-9]+)?)")
-RATIONAL_MAX_CHARS = 40
-RULE_MAX_NODES = 64
-
-C_KEYWORDS = frozenset((
-    "auto break case char const continue default do double else enum extern float for goto if "
-    "inline int long register restrict return short signed sizeof static struct switch typedef "
-    "union unsigned void volatile while bool true false alignas alignof constexpr nullptr "
-    "static_assert thread_local typeof typeof_unqual asm"
-).split())
-"""C99 to C23 keywords (and ``asm``): a spec name becomes C symbols."""
+NAME_RE = re.compile(sm.NAME_PATTERN.strip("^$"))
+IDENT_RE = re.compile(sm.IDENT_PATTERN.strip("^$"))
 
 SHADOWED_MODULES = frozenset(sys.stdlib_module_names) | {
     "numpy", "scipy", "sympy", "casadi", "jinja2", "ruamel", "pytest", "vigen",
 }
 """Module names a generated ``<name>.py`` must not shadow."""
-
-RESERVED_NAMES = frozenset(
-    "q_i q_j v_i v_j r q v m dot norm sqrt exp log sin cos tanh pi".split()
-)
-"""Names expressions use for themselves; a parameter may not take one."""
-
-PRESETS = ("paper-eq20",)
-"""Accepted values of ``discretization.preset``."""
 
 PAPER_EQ20_POTENTIAL = QuadratureRule("paper-eq20-potential", (Fraction(0), Fraction(1)),
                                       (Fraction(1, 4), Fraction(1, 4)))
@@ -94,738 +99,434 @@ PAPER_EQ20_FORCE = QuadratureRule("paper-eq20-force", (Fraction(0), Fraction(1))
 potential with weights 1/4, 1/4 (summing to 1/2) and the force with weights 1, 1
 (summing to 2), Euler start. It is consistent with ``qddot = -1/2 grad V - 2 Lbar qdot``,
 not with the model (MATH.md section 6)."""
-_PRESET_KEYS = ("lagrangian", "potential", "force", "start", "allow_inconsistent")
 
-_TOP_KEYS = ("name", "dimension", "agents", "graph", "potential", "force", "agent_force",
-             "lagrangian", "discretization", "initial", "horizon")
-_TOP_REQUIRED = ("name", "dimension", "agents", "graph", "potential", "force", "discretization")
-_DISC_KEYS = ("step", "lagrangian", "force", "start", "newton", "allow_inconsistent",
-              "preset", "energy", "potential")
-_RULE_CHOICES = ", ".join(BUILTIN) + " or {nodes: [...], weights: [...]}"
+# -- reporting ---------------------------------------------------------------------------
 
 
-def _describe(value: Any) -> str:
-    """Short description of a YAML value for error messages (``string 'abc'``)."""
-    if isinstance(value, bool | ScalarBoolean):
-        return f"boolean {'true' if value else 'false'}"
-    if isinstance(value, int):
-        text = str(value)
-        return f"integer {text if len(text) <= 20 else text[:17] + '...'}"
-    if isinstance(value, float):
-        return f"number {float(value)!r}"
-    if isinstance(value, str):
-        text = str(value)
-        return f"string {text if len(text) <= 40 else text[:37] + '...'!r}"
-    if value is None:
-        return "an empty value (null)"
-    if isinstance(value, dict):
-        return "a mapping"
-    if isinstance(value, list):
-        return "a list"
-    return f"a {type(value).__name__}"
+class _Report:
+    """Errors and warnings of one pass over a document, each with its line."""
 
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool | ScalarBoolean)
-
-
-def _is_number(value: Any) -> bool:
-    return _is_int(value) or isinstance(value, float)
-
-
-def _key_line(m: CommentedMap, key: Any) -> int | None:
-    """1-based line of ``key`` in the round-trip mapping ``m``."""
-    try:
-        return int(m.lc.key(key)[0]) + 1
-    except (KeyError, TypeError, AttributeError):
-        return None
-
-
-class _Checker:
-    """One validation pass over a parsed document, collecting errors and warnings."""
-
-    def __init__(self, doc: CommentedMap, filename: str, limits: Limits) -> None:
+    def __init__(self, doc: CommentedMap, filename: str) -> None:
         self.doc = doc
         self.file = filename
-        self.limits = limits
         self.errors: list[SpecError] = []
         self.warnings: list[str] = []
-        self.too_big = False  # a size limit was exceeded: stop before expanding anything
 
-    # -- reporting -------------------------------------------------------------------
+    def error(self, path: Path_, problem: str, at: Path_ | None = None) -> None:
+        """Record one problem with the field ``path``, on the line of ``at`` (default ``path``)."""
+        def raw(p: Path_) -> Path_:
+            return tuple(part.text if isinstance(part, BadText) else part for part in p)
 
-    def error(self, path: Path_, problem: str) -> None:
-        """Record one problem at ``path``."""
-        self.errors.append(SpecError(self.file, line_of(self.doc, path), format_path(path),
-                                     problem))
+        line = line_of(self.doc, raw(path if at is None else at))
+        self.errors.append(SpecError(self.file, line, format_path(raw(path)), problem))
 
     def warn(self, path: Path_, problem: str) -> None:
         """Record one warning at ``path`` (same ``FILE:LINE: path:`` prefix as errors)."""
-        self.warnings.append(str(SpecError(self.file, line_of(self.doc, path),
-                                           format_path(path), problem)))
+        self.warnings.append(str(SpecError(self.file, line_of(self.doc, path), format_path(path), problem)))
 
     def raise_errors(self) -> None:
-        """Raise what was recorded: one :class:`SpecError`, or :class:`SpecErrors`."""
-        if not self.errors:
-            return
-        errors = sorted(self.errors, key=lambda e: e.line if e.line is not None else 0)
+        """Raise what was recorded: one :class:`SpecError`, or :class:`SpecErrors` sorted by line."""
+        unique: dict[str, SpecError] = {}
+        for e in self.errors:
+            unique.setdefault(str(e), e)
+        errors = sorted(unique.values(), key=lambda e: e.line if e.line is not None else 0)
         if len(errors) == 1:
             raise errors[0]
-        raise SpecErrors(errors)
+        if errors:
+            raise SpecErrors(errors)
 
-    # -- generic shapes ----------------------------------------------------------------
 
-    def mapping(self, value: Any, path: Path_, what: str) -> CommentedMap | None:
-        """``value`` if it is a mapping, else None with an error naming ``what``."""
-        if isinstance(value, CommentedMap):
-            return value
-        self.error(path, f"got {_describe(value)}; expected a mapping ({what})")
+# -- 1. sizes, on the raw document --------------------------------------------------------
+
+
+def _above(value: int) -> str:
+    return str(value) if len(str(value)) <= 20 else "a larger number"
+
+
+def _check_sizes(data: dict[Any, Any], report: _Report, limits: Limits) -> None:
+    """Refuse a dimension, an agent count or an edge list above the limits; raise if any is."""
+    dim, agents, graph = data.get("dimension"), data.get("agents"), data.get("graph")
+    if isinstance(dim, int) and not isinstance(dim, bool) and dim > limits.dimension:
+        report.error(("dimension",), f"got {_above(dim)}, above the limit {limits.dimension}; "
+                                     f"expected the dimension n: an integer >= 1 and <= {limits.dimension} "
+                                     f"(raise it with {ENV_VARIABLES['dimension']})")
+    cap = limits.agents
+    if isinstance(agents, int) and not isinstance(agents, bool) and agents > cap:
+        report.error(("agents",), f"got {_above(agents)}, above the limit {cap}; expected the number of "
+                                  f"agents: an integer >= 1 and <= {cap} (raise it with VIGEN_MAX_AGENTS)")
+    elif isinstance(agents, list) and len(agents) > cap:
+        report.error(("agents",), f"got {len(agents)} agents, above the limit {cap}; expected at most {cap} "
+                                  f"(raise it with VIGEN_MAX_AGENTS)")
+    edges = graph.get("edges") if isinstance(graph, dict) else None
+    if isinstance(edges, list) and len(edges) > limits.edges:
+        report.error(("graph", "edges"), f"got {len(edges)} edges, above the limit {limits.edges}; expected at "
+                                         f"most {limits.edges} (raise it with VIGEN_MAX_EDGES)")
+    report.raise_errors()
+
+
+# -- 2. structure: the pydantic models of vigen.schema -------------------------------------
+
+
+def _structure(data: dict[Any, Any], report: _Report, limits: Limits) -> dict[str, Any]:
+    """The structurally sound top-level sections of ``data``, by key; every structural problem into ``report``."""
+    sound, problems = check_structure(data, limits)
+    for path, problem, at_path in problems:
+        report.error(path, problem, at_path)
+    return sound
+
+
+# -- 3. meaning: small checks on the validated models ---------------------------------------
+
+
+def _check_name(name: str, report: _Report) -> str | None:
+    """A spec name that is no Python or C keyword and shadows no module."""
+    if keyword.iskeyword(name) or name in C_KEYWORDS:
+        report.error(("name",), f"{name!r} is a Python or C keyword; {NAME_EXPECTED}, not a keyword")
         return None
+    if name in SHADOWED_MODULES:
+        report.error(("name",), f"{name!r} would shadow the Python module {name!r}; {NAME_EXPECTED}, "
+                                f"not a module name")
+        return None
+    return name
 
-    def keys(self, m: CommentedMap, path: Path_, allowed: Sequence[str],
-             required: Sequence[str], context: str = "") -> bool:
-        """Check ``m`` has only ``allowed`` keys and all ``required`` ones; True if complete."""
-        for key in m:
-            if not isinstance(key, str):
-                self.errors.append(SpecError(
-                    self.file, _key_line(m, key) or line_of(self.doc, path), format_path(path),
-                    f"key {_describe(key)} is not a string; expected one of: {', '.join(allowed)}"))
-            elif key not in allowed:
-                close = difflib.get_close_matches(key, allowed, n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
-                self.error(path + (key,), f"unknown key {key!r}{context}{hint}; expected one "
-                                          f"of: {', '.join(allowed)}")
-        complete = True
-        for key in required:
-            if key not in m:
-                self.error(path + (key,), f"missing required key {key!r}{context}")
-                complete = False
-        return complete
 
-    def choice(self, value: Any, path: Path_, choices: Sequence[str], what: str) -> str | None:
-        """``value`` if it is one of the strings ``choices``."""
-        expected = f"expected {what}: one of {', '.join(choices)}"
-        if not isinstance(value, str):
-            self.error(path, f"got {_describe(value)}; {expected}")
-            return None
-        if value not in choices:
-            close = difflib.get_close_matches(value, choices, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            self.error(path, f"unknown {what} {str(value)[:40]!r}{hint}; {expected}")
-            return None
-        return str(value)
+def _masses(agents: int | list[sm.AgentModel]) -> tuple[float, ...]:
+    """One mass per agent (1 for a bare count)."""
+    if isinstance(agents, int):
+        return (1.0,) * agents
+    return tuple(float(a.mass) for a in agents)
 
-    def number(self, value: Any, path: Path_, what: str = "a number",
-               positive: bool = False) -> float | None:
-        """``value`` as a finite float (ints accepted, booleans and strings not)."""
-        expected = f"expected {what}" + (" > 0" if positive else "")
-        if not _is_number(value):
-            self.error(path, f"got {_describe(value)}; {expected}")
-            return None
-        try:
-            x = float(value)
-        except OverflowError:
-            self.error(path, f"integer too large for a float; {expected}")
-            return None
-        if not math.isfinite(x):
-            self.error(path, f"got non-finite {x!r}; {expected} (finite)")
-            return None
-        if positive and not x > 0:
-            self.error(path, f"got {x!r}; {expected}")
-            return None
-        return x
 
-    def integer(self, value: Any, path: Path_, what: str, low: int,
-                high: int | None = None, limit_var: str = "") -> int | None:
-        """``value`` as an int in ``[low, high]`` (booleans and floats refused)."""
-        rng = f"an integer >= {low}" + (f" and <= {high}" if high is not None else "")
-        if not _is_int(value):
-            self.error(path, f"got {_describe(value)}; expected {what}: {rng}")
-            return None
-        k = int(value)
-        if k < low:
-            self.error(path, f"got {k}; expected {what}: {rng}")
-            return None
-        if high is not None and k > high:
-            self.too_big = True
-            shown = str(k) if len(str(k)) <= 20 else "a larger number"
-            self.error(path, f"got {shown}, above the limit {high}; expected {what}: {rng}"
-                             + (f" (raise it with {limit_var})" if limit_var else ""))
-            return None
-        return k
-
-    def per_item(self, value: Any, path: Path_, count: int | None, per: str,
-                 what: str, positive: bool = False) -> tuple[float, ...] | None:
-        """One number for all, or a list of ``count`` numbers (one per edge or agent)."""
-        if not isinstance(value, CommentedSeq):
-            if not _is_number(value):
-                suffix = " > 0" if positive else ""
-                self.error(path, f"got {_describe(value)}; expected {what}{suffix}: one number "
-                                 f"or a list with one number per {per}")
-                return None
-            x = self.number(value, path, what, positive)
-            if x is None or count is None:
-                return None
-            return (x,) * count
-        if count is not None and len(value) != count:
-            self.error(path, f"got a list of {len(value)}; expected one number or a list of "
-                             f"{count} (one per {per})")
-            return None
-        out = [self.number(item, path + (k,), what, positive) for k, item in enumerate(value)]
-        if any(x is None for x in out):
-            return None
-        return tuple(x for x in out if x is not None)
-
-    def matrix(self, value: Any, path: Path_, rows: int | None, cols: int | None,
-               what: str) -> tuple[tuple[float, ...], ...] | None:
-        """A ``rows x cols`` list of lists of finite numbers (one row per agent)."""
-        shape = f"{rows if rows is not None else 's'} x {cols if cols is not None else 'n'}"
-        if not isinstance(value, CommentedSeq):
-            self.error(path, f"got {_describe(value)}; expected {what}: a list of {shape} "
-                             f"numbers (one row per agent)")
-            return None
-        if rows is not None and len(value) != rows:
-            self.error(path, f"got {len(value)} rows; expected {rows} (one per agent)")
-            return None
-        out: list[tuple[float, ...]] = []
-        good = True
-        for i, row in enumerate(value):
-            if not isinstance(row, CommentedSeq):
-                self.error(path + (i,), f"got {_describe(row)}; expected a list of "
-                                        f"{cols if cols is not None else 'n'} numbers")
-                good = False
-                continue
-            if cols is not None and len(row) != cols:
-                self.error(path + (i,), f"got {len(row)} numbers; expected {cols} "
-                                        f"(the dimension)")
-                good = False
-                continue
-            entries = [self.number(x, path + (i, a), what) for a, x in enumerate(row)]
-            if any(x is None for x in entries):
-                good = False
-                continue
-            out.append(tuple(x for x in entries if x is not None))
-        return tuple(out) if good and rows is not None and cols is not None else None
-
-    # -- fields ----------------------------------------------------------------------
-
-    def name(self, value: Any) -> str | None:
-        path: Path_ = ("name",)
-        expected = "expected a name matching [a-z][a-z0-9_]*, at most 64 characters"
-        if not isinstance(value, str):
-            self.error(path, f"got {_describe(value)}; {expected}")
-            return None
-        text = str(value)
-        if not NAME_RE.fullmatch(text) or len(text) > NAME_MAX:
-            self.error(path, f"invalid name {text[:70]!r}; {expected}")
-            return None
-        if keyword.iskeyword(text) or text in C_KEYWORDS:
-            self.error(path, f"{text!r} is a Python or C keyword; {expected}, not a keyword")
-            return None
-        if text in SHADOWED_MODULES:
-            self.error(path, f"{text!r} would shadow the Python module {text!r}; {expected}, "
-                             f"not a module name")
-            return None
-        return text
-
-    def agents(self, value: Any) -> tuple[float, ...] | None:
-        path: Path_ = ("agents",)
-        cap = self.limits.agents
-        if isinstance(value, CommentedSeq):
-            if len(value) > cap:
-                self.too_big = True
-                self.error(path, f"got {len(value)} agents, above the limit {cap}; expected at "
-                                 f"most {cap} (raise it with VIGEN_MAX_AGENTS)")
-                return None
-            if not value:
-                self.error(path, "got an empty list; expected at least one agent")
-                return None
-            masses: list[float | None] = []
-            for i, item in enumerate(value):
-                m = self.mapping(item, path + (i,), "{mass: m} with m > 0")
-                if m is None:
-                    masses.append(None)
-                    continue
-                self.keys(m, path + (i,), ("mass",), ())
-                if "mass" in m:
-                    masses.append(self.number(m["mass"], path + (i, "mass"), "a mass", True))
-                else:
-                    masses.append(1.0)
-            if any(x is None for x in masses):
-                return None
-            return tuple(x for x in masses if x is not None)
-        if not _is_int(value):
-            self.error(path, f"got {_describe(value)}; expected the number of agents (an "
-                             f"integer >= 1) or a list of {{mass: m}}")
-            return None
-        count = self.integer(value, path, "the number of agents", 1, cap, "VIGEN_MAX_AGENTS")
-        return None if count is None else (1.0,) * count
-
-    def graph(self, value: Any, agents: int | None
-              ) -> tuple[tuple[tuple[int, int], ...] | None, int | None]:
-        """The edges (None if any is bad) and their count (None if unknown)."""
-        path: Path_ = ("graph",)
-        m = self.mapping(value, path, "graph: {edges: [[i, j], ...]}")
-        if m is None or not self.keys(m, path, ("edges",), ("edges",)):
-            return None, None
-        epath: Path_ = ("graph", "edges")
-        raw = m["edges"]
-        if not isinstance(raw, CommentedSeq):
-            self.error(epath, f"got {_describe(raw)}; expected a list of [i, j] pairs")
-            return None, None
-        cap = self.limits.edges
-        if len(raw) > cap:
-            self.too_big = True
-            self.error(epath, f"got {len(raw)} edges, above the limit {cap}; expected at most "
-                              f"{cap} (raise it with VIGEN_MAX_EDGES)")
-            return None, None
-        agent_range = f"agents: 0..{agents - 1}" if agents is not None else ""
-        edges: list[tuple[int, int]] = []
-        seen: dict[frozenset[int], int] = {}
-        good = True
-        for k, item in enumerate(raw):
-            here = epath + (k,)
-            if not (isinstance(item, CommentedSeq) and len(item) == 2
-                    and all(_is_int(x) for x in item)):
-                shown = (f"a list of {len(item)}" if isinstance(item, list) and len(item) != 2
-                         else f"[{', '.join(_describe(x) for x in item)}]"
-                         if isinstance(item, list) else _describe(item))
-                self.error(here, f"got {shown}; expected a pair [i, j] of agent indices")
-                good = False
-                continue
-            i, j = int(item[0]), int(item[1])
-            bad = [x for x in (i, j) if x < 0 or (agents is not None and x >= agents)]
-            if bad:
-                self.error(here, f"agent {bad[0]} does not exist; expected indices in "
-                                 f"{agent_range or '0..s-1'}")
-                good = False
-                continue
-            if i == j:
-                self.error(here, f"self loop [{i}, {j}]; expected two different agents")
-                good = False
-                continue
-            key = frozenset((i, j))
-            if key in seen:
-                self.error(here, f"duplicate edge [{i}, {j}] (same as graph.edges[{seen[key]}]); "
-                                 f"expected each undirected edge once")
-                good = False
-                continue
+def _check_edges(pairs: list[list[int]], agents: int | None, report: _Report) -> tuple[tuple[int, int], ...] | None:
+    """Edges between existing, distinct agents, each undirected edge once."""
+    agent_range = f"agents: 0..{agents - 1}" if agents is not None else "0..s-1"
+    edges: list[tuple[int, int]] = []
+    seen: dict[frozenset[int], int] = {}
+    good = True
+    for k, (i, j) in enumerate(pairs):
+        here: Path_ = ("graph", "edges", k)
+        missing = [x for x in (i, j) if x < 0 or (agents is not None and x >= agents)]
+        key = frozenset((i, j))
+        if missing:
+            report.error(here, f"agent {missing[0]} does not exist; expected indices in {agent_range}")
+        elif i == j:
+            report.error(here, f"self loop [{i}, {j}]; expected two different agents")
+        elif key in seen:
+            report.error(here, f"duplicate edge [{i}, {j}] (same as graph.edges[{seen[key]}]); "
+                               f"expected each undirected edge once")
+        else:
             seen[key] = k
             edges.append((i, j))
-        return (tuple(edges) if good else None), len(raw)
+            continue
+        good = False
+    return tuple(edges) if good else None
 
-    def expression(self, value: Any, path: Path_) -> Expression | None:
-        """An ``expr`` field: a non-empty string, within the length limit, kept as text."""
-        if not isinstance(value, str):
-            self.error(path, f"got {_describe(value)}; expected an expression as a string")
-            return None
-        text = str(value).strip()
-        if not text:
-            self.error(path, "empty expression; expected an expression as a string")
-            return None
-        cap = self.limits.expression_length
-        if len(text) > cap:
-            self.error(path, f"expression of {len(text)} characters, above the limit {cap}; "
-                             f"expected a shorter expression (raise it with "
-                             f"VIGEN_MAX_EXPR_LENGTH)")
-            return None
-        bad = next((c for c in text if not (c.isprintable() or c in "\n\t")), None)
-        if bad is not None:
-            self.error(path, f"character U+{ord(bad):04X} is not printable; expected an "
-                             f"expression of printable characters")
-            return None
-        return Expression(text, format_path(path), line_of(self.doc, path))
 
-    def parameters(self, value: Any, path: Path_, count: int | None,
-                   per: str) -> tuple[Parameter, ...] | None:
-        """``{name: number or per-item list}``, sorted by name."""
-        m = self.mapping(value, path, "parameters: {name: value}")
-        if m is None:
-            return None
-        out: list[Parameter] = []
-        good = True
-        for key, raw in m.items():
-            if not isinstance(key, str):
-                self.errors.append(SpecError(
-                    self.file, _key_line(m, key) or line_of(self.doc, path), format_path(path),
-                    f"parameter name {_describe(key)}; expected an identifier"))
-                good = False
-                continue
-            here = path + (key,)
-            name = str(key)
-            if not IDENT_RE.fullmatch(name) or len(name) > NAME_MAX:
-                self.error(here, f"invalid parameter name {name[:70]!r}; expected an identifier "
-                                 f"[A-Za-z_][A-Za-z0-9_]*, at most {NAME_MAX} characters")
-                good = False
-                continue
-            if (name in RESERVED_NAMES or keyword.iskeyword(name) or keyword.issoftkeyword(name)
-                    or name.startswith("__")):
-                self.error(here, f"parameter name {name!r} is reserved; expected a name other "
-                                 f"than {', '.join(sorted(RESERVED_NAMES))}, a Python keyword "
-                                 f"or a name starting with '__'")
-                good = False
-                continue
-            values = self.per_item(raw, here, count, per, "a parameter value")
-            if values is None:
-                good = False
-                continue
-            out.append(Parameter(name, values))
-        return tuple(sorted(out, key=lambda p: p.name)) if good else None
+def _per_item(value: float | list[float], path: Path_, count: int | None, per: str,
+              report: _Report) -> tuple[float, ...] | None:
+    """One number for all, or a list of ``count`` numbers (one per edge or agent)."""
+    if not isinstance(value, list):
+        return None if count is None else (float(value),) * count
+    if count is not None and len(value) != count:
+        report.error(path, f"got a list of {len(value)}; expected one number or a list of {count} (one per {per})")
+        return None
+    return tuple(float(x) for x in value)
 
-    def typed(self, value: Any, path: Path_, types: Sequence[str], what: str
-              ) -> tuple[CommentedMap | None, str | None]:
-        """A ``{type: ...}`` mapping and its type (None when missing or unknown)."""
-        m = self.mapping(value, path, f"{what}: {{type: {' | '.join(types)}, ...}}")
-        if m is None:
-            return None, None
-        if "type" not in m:
-            self.error(path + ("type",), f"missing required key 'type'; expected one of "
-                                         f"{', '.join(types)}")
-            return m, None
-        return m, self.choice(m["type"], path + ("type",), types, f"{what} type")
 
-    def potential(self, value: Any, agents: int | None, dim: int | None,
-                  edges: tuple[tuple[int, int], ...] | None, count: int | None
-                  ) -> tuple[Potential | None, tuple[tuple[float, ...], ...] | None]:
-        """The potential, and the target shape when one was given."""
-        path: Path_ = ("potential",)
-        m, kind = self.typed(value, path, ("distance", "expression", "none"), "potential")
-        if m is None or kind is None:
-            return None, None
-        ctx = f" for potential type {kind}"
-        if kind == "none":
-            self.keys(m, path, ("type",), (), ctx)
-            return Potential("none"), None
-        if kind == "expression":
-            self.keys(m, path, ("type", "expr", "parameters"), ("expr",), ctx)
-            expr = self.expression(m["expr"], path + ("expr",)) if "expr" in m else None
-            params = (self.parameters(m["parameters"], path + ("parameters",), count, "edge")
-                      if "parameters" in m else ())
-            if expr is None or params is None:
-                return None, None
-            return Potential("expression", expr=expr, parameters=params), None
-        self.keys(m, path, ("type", "distance", "target"), (), ctx)
-        if ("distance" in m) == ("target" in m):
-            given = "both" if "distance" in m else "neither"
-            self.error(path, f"{given} of distance and target given; expected exactly one "
-                             f"(distance: a number > 0 or one per edge; target: s x n positions)")
-            return None, None
-        if "distance" in m:
-            d = self.per_item(m["distance"], path + ("distance",), count, "edge", "a distance",
-                              positive=True)
-            return (Potential("distance", distances=d) if d is not None else None), None
-        tpath = path + ("target",)
-        target = self.matrix(m["target"], tpath, agents, dim, "a target position")
-        if target is None or edges is None:
-            return None, None
-        distances: list[float] = []
-        for k, (i, j) in enumerate(edges):
-            d_ij = float(np.linalg.norm(np.subtract(target[i], target[j])))
-            if not d_ij > 0:
-                self.error(tpath + (j,), f"agents {i} and {j} coincide in the target shape but "
-                                         f"are joined by graph.edges[{k}]; expected distinct "
-                                         f"positions (d_ij > 0)")
-            elif not math.isfinite(d_ij):
-                self.error(tpath + (j,), f"the distance of agents {i} and {j} overflows; "
-                                         f"expected smaller coordinates")
-            distances.append(d_ij)
-        return Potential("distance", distances=tuple(distances)), target
+def _matrix(value: list[list[float]], path: Path_, rows: int | None, cols: int | None,
+            report: _Report) -> tuple[tuple[float, ...], ...] | None:
+    """A ``rows x cols`` matrix (one row per agent, one column per dimension)."""
+    if rows is not None and len(value) != rows:
+        report.error(path, f"got {len(value)} rows; expected {rows} (one per agent)")
+        return None
+    good = True
+    for i, row in enumerate(value):
+        if cols is not None and len(row) != cols:
+            report.error(path + (i,), f"got {len(row)} numbers; expected {cols} (the dimension)")
+            good = False
+    if not good or rows is None or cols is None:
+        return None
+    return tuple(tuple(float(x) for x in row) for row in value)
 
-    def force(self, value: Any, count: int | None) -> Force | None:
-        path: Path_ = ("force",)
-        m, kind = self.typed(value, path, ("consensus", "expression", "none"), "force")
-        if m is None or kind is None:
-            return None
-        ctx = f" for force type {kind}"
-        if kind == "none":
-            self.keys(m, path, ("type",), (), ctx)
-            return Force("none")
-        if kind == "expression":
-            self.keys(m, path, ("type", "expr", "parameters"), ("expr",), ctx)
-            expr = self.expression(m["expr"], path + ("expr",)) if "expr" in m else None
-            params = (self.parameters(m["parameters"], path + ("parameters",), count, "edge")
-                      if "parameters" in m else ())
-            if expr is None or params is None:
-                return None
-            return Force("expression", expr=expr, parameters=params)
-        self.keys(m, path, ("type", "gain"), ("gain",), ctx)
-        if "gain" not in m:
-            return None
-        gains = self.per_item(m["gain"], path + ("gain",), count, "edge", "a gain",
-                              positive=True)
-        return Force("consensus", gains=gains) if gains is not None else None
 
-    def agent_term(self, value: Any, key: str, agents: int | None) -> AgentTerm | None:
-        path: Path_ = (key,)
-        m, kind = self.typed(value, path, ("expression",), key)
-        if m is None or kind is None:
-            return None
-        self.keys(m, path, ("type", "expr", "parameters"), ("expr",), f" for {key}")
-        expr = self.expression(m["expr"], path + ("expr",)) if "expr" in m else None
-        params = (self.parameters(m["parameters"], path + ("parameters",), agents, "agent")
-                  if "parameters" in m else ())
-        if expr is None or params is None:
-            return None
-        return AgentTerm(expr, params)
+def _expression(text: str, path: Path_, report: _Report, limits: Limits) -> Expression | None:
+    """A non-empty expression of printable characters within the length limit, kept as text."""
+    text = text.strip()
+    if not text:
+        report.error(path, "empty expression; expected an expression as a string")
+        return None
+    cap = limits.expression_length
+    if len(text) > cap:
+        report.error(path, f"expression of {len(text)} characters, above the limit {cap}; expected a "
+                           f"shorter expression (raise it with VIGEN_MAX_EXPR_LENGTH)")
+        return None
+    bad = next((c for c in text if not (c.isprintable() or c in "\n\t")), None)
+    if bad is not None:
+        report.error(path, f"character U+{ord(bad):04X} is not printable; expected an expression of "
+                           f"printable characters")
+        return None
+    return Expression(text, format_path(path), line_of(report.doc, path))
 
-    def rational(self, value: Any, path: Path_) -> Fraction | None:
-        """A number or an exact rational string (``"1/3"``, ``"2"``, ``"0.25"``)."""
-        expected = 'expected a number or an exact rational string such as "1/3"'
-        if isinstance(value, str):
-            text = str(value).strip()
-            if len(text) > RATIONAL_MAX_CHARS or not RATIONAL_RE.fullmatch(text):
-                self.error(path, f"got {_describe(value)}; {expected}")
-                return None
-            den = text.partition("/")[2]
-            if den and int(den) == 0:
-                self.error(path, f"zero denominator in {text!r}; {expected}")
-                return None
-            return Fraction(text)
-        x = self.number(value, path, 'a number or an exact rational string such as "1/3"')
-        if x is None:
-            return None
-        return Fraction(int(value)) if _is_int(value) else Fraction(repr(x))
 
-    def rule(self, value: Any, path: Path_, allow_inconsistent: bool) -> QuadratureRule | None:
-        """A built-in rule by name, or ``{nodes, weights}`` with exact rational entries."""
-        if isinstance(value, str):
-            choice = self.choice(value, path, tuple(BUILTIN), "quadrature rule")
-            return BUILTIN[choice] if choice is not None else None
-        if not isinstance(value, CommentedMap):
-            self.error(path, f"got {_describe(value)}; expected a rule: {_RULE_CHOICES}")
-            return None
-        if not self.keys(value, path, ("nodes", "weights"), ("nodes", "weights"),
-                         " for a quadrature rule"):
-            return None
-        columns: list[list[Fraction] | None] = []
-        for key in ("nodes", "weights"):
-            raw = value[key]
-            here = path + (key,)
-            if not isinstance(raw, CommentedSeq) or not raw:
-                self.error(here, f"got {_describe(raw) if not isinstance(raw, list) else 'an empty list'}"
-                                 f"; expected a non-empty list of numbers or rational strings")
-                columns.append(None)
-                continue
-            if len(raw) > RULE_MAX_NODES:
-                self.error(here, f"got {len(raw)} entries; expected at most {RULE_MAX_NODES}")
-                columns.append(None)
-                continue
-            entries = [self.rational(x, here + (k,)) for k, x in enumerate(raw)]
-            columns.append(None if any(x is None for x in entries)
-                           else [x for x in entries if x is not None])
-        nodes, weights = columns
-        if nodes is None or weights is None:
-            return None
-        if len(nodes) != len(weights):
-            self.error(path + ("weights",), f"got {len(weights)} weights for {len(nodes)} nodes; "
-                                            f"expected one weight per node")
-            return None
-        problems: list[tuple[Path_, str]] = []
-        total = sum(weights, Fraction(0))
-        if total != 1:
-            problems.append((path + ("weights",), f"weights sum to {total}; expected 1"))
-        for k, t in enumerate(nodes):
-            if not 0 <= t <= 1:
-                problem = f"node {t} lies outside [0, 1]; expected 0 <= node <= 1"
-                problems.append((path + ("nodes", k), problem))
-        for where, problem in problems:
-            if allow_inconsistent:
-                self.warn(where, f"inconsistent quadrature rule: {problem} (accepted because "
-                                 f"discretization.allow_inconsistent is true)")
-            else:
-                self.error(where, f"{problem} (or set discretization.allow_inconsistent: true "
-                                  f"to accept an inconsistent rule)")
-        if problems and not allow_inconsistent:
-            return None
-        return custom(nodes, weights)
+def _parameters(params: dict[str, Any] | None, path: Path_, count: int | None, per: str,
+                report: _Report) -> tuple[Parameter, ...] | None:
+    """Parameters with free names and one value per edge (agent), sorted by name."""
+    out: list[Parameter] = []
+    good = True
+    for name, raw in (params or {}).items():
+        here = path + (name,)
+        if (name in RESERVED_NAMES or keyword.iskeyword(name) or keyword.issoftkeyword(name)
+                or name.startswith("__")):
+            report.error(here, f"parameter name {name!r} is reserved; expected a name other than "
+                               f"{', '.join(sorted(RESERVED_NAMES))}, a Python keyword or a name starting "
+                               f"with '__'")
+            good = False
+            continue
+        values = _per_item(raw, here, count, per, report)
+        if values is None:
+            good = False
+            continue
+        out.append(Parameter(name, values))
+    return tuple(sorted(out, key=lambda p: p.name)) if good else None
 
-    def newton(self, value: Any) -> Newton | None:
-        path: Path_ = ("discretization", "newton")
-        m = self.mapping(value, path, "newton: {tolerance: t > 0, max_iterations: k >= 1}")
-        if m is None:
-            return None
-        self.keys(m, path, ("tolerance", "max_iterations"), ())
-        default = Newton()
-        tol: float | None = default.tolerance
-        its: int | None = default.max_iterations
-        if "tolerance" in m:
-            tol = self.number(m["tolerance"], path + ("tolerance",), "a tolerance", True)
-        if "max_iterations" in m:
-            its = self.integer(m["max_iterations"], path + ("max_iterations",),
-                               "the iteration cap", 1)
-        if tol is None or its is None:
-            return None
-        return Newton(tolerance=tol, max_iterations=its)
 
-    def discretization(self, value: Any) -> Discretization | None:
-        path: Path_ = ("discretization",)
-        m = self.mapping(value, path, "discretization: {step, lagrangian, force, ...}")
-        if m is None:
-            return None
-        preset_given = "preset" in m
-        complete = self.keys(m, path, _DISC_KEYS, ("step",) if preset_given else ("step", "lagrangian", "force"))
-        if preset_given:
-            for key in _PRESET_KEYS:
-                if key in m:
-                    self.error(path + (key,), "is set by discretization.preset; expected either a preset "
-                               "or explicit rules, not both")
-                    complete = False
-        allow = False
-        if "allow_inconsistent" in m:
-            raw = m["allow_inconsistent"]
-            if isinstance(raw, bool | ScalarBoolean):
-                allow = bool(raw)
-            else:
-                self.error(path + ("allow_inconsistent",),
-                           f"got {_describe(raw)}; expected true or false")
-        step = (self.number(m["step"], path + ("step",), "a time step", True)
-                if "step" in m else None)
-        lag = self.rule(m["lagrangian"], path + ("lagrangian",), allow) if "lagrangian" in m else None
-        frc = self.rule(m["force"], path + ("force",), allow) if "force" in m else None
-        pot = self.rule(m["potential"], path + ("potential",), allow) if "potential" in m else None
-        if "potential" in m and pot is None:
-            complete = False
-        start: str | None = Start.LEGENDRE.value
-        if "start" in m:
-            start = self.choice(m["start"], path + ("start",), [s.value for s in Start], "start")
-        energy: str | None = EnergyDefinition.DISCRETE.value
-        if "energy" in m:
-            energy = self.choice(m["energy"], path + ("energy",),
-                                 [e.value for e in EnergyDefinition], "energy definition")
-        preset: str | None = None
-        if "preset" in m:
-            preset = self.choice(m["preset"], path + ("preset",), PRESETS, "preset")
-        newton: Newton | None = Newton()
-        if "newton" in m:
-            newton = self.newton(m["newton"])
-        if preset == "paper-eq20" and complete:
-            lag, pot, frc = BUILTIN["trapezoidal"], PAPER_EQ20_POTENTIAL, PAPER_EQ20_FORCE
-            start, allow = Start.EULER.value, True
-        if (not complete or step is None or lag is None or frc is None or start is None
-                or energy is None or newton is None or ("preset" in m and preset is None)):
-            return None
-        return Discretization(step=step, lagrangian=lag, force=frc, start=Start(start),
-                              newton=newton, allow_inconsistent=allow, preset=preset,
-                              energy=EnergyDefinition(energy), potential=pot)
+def _term(model: Any, key: str, count: int | None, per: str, report: _Report,
+          limits: Limits) -> tuple[Expression, tuple[Parameter, ...]] | None:
+    """The expression and parameters of an expression-valued term."""
+    expr = _expression(model.expr, (key, "expr"), report, limits)
+    params = _parameters(model.parameters, (key, "parameters"), count, per, report)
+    return None if expr is None or params is None else (expr, params)
 
-    def initial(self, value: Any, agents: int | None, dim: int | None) -> Initial | None:
-        path: Path_ = ("initial",)
-        m = self.mapping(value, path, "initial: {positions, velocities}")
-        if m is None:
-            return None
-        self.keys(m, path, ("positions", "velocities"), ("positions", "velocities"))
-        pos = (self.matrix(m["positions"], path + ("positions",), agents, dim, "a position")
-               if "positions" in m else None)
-        vel = (self.matrix(m["velocities"], path + ("velocities",), agents, dim, "a velocity")
-               if "velocities" in m else None)
-        if pos is None or vel is None:
-            return None
-        return Initial(positions=pos, velocities=vel)
 
-    # -- warnings ----------------------------------------------------------------------
+def _potential(model: Any, agents: int | None, dim: int | None, edges: tuple[tuple[int, int], ...] | None,
+               count: int | None, report: _Report, limits: Limits
+               ) -> tuple[Potential | None, tuple[tuple[float, ...], ...] | None]:
+    """The potential, and the target shape when one was given (its distances > 0 and finite)."""
+    path: Path_ = ("potential",)
+    if isinstance(model, sm.NonePotential):
+        return Potential("none"), None
+    if isinstance(model, sm.ExpressionPotential):
+        term = _term(model, "potential", count, "edge", report, limits)
+        return (None if term is None else Potential("expression", expr=term[0], parameters=term[1])), None
+    if (model.distance is None) == (model.target is None):
+        given = "neither" if model.distance is None else "both"
+        report.error(path, f"{given} of distance and target given; expected exactly one (distance: a number > 0 "
+                           f"or one per edge; target: s x n positions)")
+        return None, None
+    if model.distance is not None:
+        d = _per_item(model.distance, path + ("distance",), count, "edge", report)
+        return (None if d is None else Potential("distance", distances=d)), None
+    tpath = path + ("target",)
+    target = _matrix(model.target, tpath, agents, dim, report)
+    if target is None or edges is None:
+        return None, None
+    distances: list[float] = []
+    for k, (i, j) in enumerate(edges):
+        d_ij = float(np.linalg.norm(np.subtract(target[i], target[j])))
+        if not d_ij > 0:
+            report.error(tpath + (j,), f"agents {i} and {j} coincide in the target shape but are joined by "
+                                       f"graph.edges[{k}]; expected distinct positions (d_ij > 0)")
+        elif not math.isfinite(d_ij):
+            report.error(tpath + (j,), f"the distance of agents {i} and {j} overflows; expected smaller "
+                                       f"coordinates")
+        distances.append(d_ij)
+    return Potential("distance", distances=tuple(distances)), target
 
-    def check_connected(self, agents: int, edges: tuple[tuple[int, int], ...]) -> None:
-        """Warn when the graph has no edges or more than one connected component."""
-        path: Path_ = ("graph", "edges")
-        if not edges:
-            self.warn(path, "the graph has no edges; the agents do not interact")
-            if agents <= 1:
-                return
-        parent = list(range(agents))
 
-        def root(x: int) -> int:
-            while parent[x] != x:
-                parent[x] = parent[parent[x]]
-                x = parent[x]
-            return x
+def _force(model: Any, count: int | None, report: _Report, limits: Limits) -> Force | None:
+    """The edge force, one gain (or parameter value) per edge."""
+    if isinstance(model, sm.NoneForce):
+        return Force("none")
+    if isinstance(model, sm.ExpressionForce):
+        term = _term(model, "force", count, "edge", report, limits)
+        return None if term is None else Force("expression", expr=term[0], parameters=term[1])
+    gains = _per_item(model.gain, ("force", "gain"), count, "edge", report)
+    return None if gains is None else Force("consensus", gains=gains)
 
-        for i, j in edges:
-            parent[root(i)] = root(j)
-        components = len({root(x) for x in range(agents)})
-        if components > 1:
-            self.warn(path, f"the graph is disconnected ({components} connected components); "
-                            f"agents in different components do not interact")
 
-    def check_rigid(self, edges: tuple[tuple[int, int], ...], dim: int, agents: int,
-                    target: tuple[tuple[float, ...], ...] | None) -> None:
-        """Warn when a distance formation cannot be infinitesimally rigid.
+def _fraction(value: float | str, path: Path_, report: _Report) -> Fraction | None:
+    """A rule entry as an exact fraction (a string with a zero denominator refused)."""
+    if isinstance(value, float):
+        return Fraction(repr(value))
+    text = value.strip()
+    if "/" in text and int(text.partition("/")[2]) == 0:
+        report.error(path, f"zero denominator in {text!r}; {RATIONAL_EXPECTED}")
+        return None
+    return Fraction(text)
 
-        With a target configuration p, the rigidity matrix R (one row per edge (i, j):
-        ``p_i - p_j`` in the columns of agent i, ``p_j - p_i`` in those of agent j) must
-        have rank ``s n - n (n + 1) / 2`` for s >= n + 1 agents, ``s (s - 1) / 2`` for
-        fewer; a lower rank means the shape can flex. With distances only there is no
-        configuration to test (finding one is an embedding problem), so nothing is said.
-        """
-        if agents < 2:
+
+def _rule(value: str | sm.RuleModel, path: Path_, allow_inconsistent: bool,
+          report: _Report) -> QuadratureRule | None:
+    """A built-in rule, or user nodes and weights: one weight per node, summing to 1, nodes in [0, 1].
+
+    With ``allow_inconsistent`` the last two are warnings instead of errors.
+    """
+    if isinstance(value, str):
+        return BUILTIN[value]
+    columns = [[_fraction(x, path + (key, k), report) for k, x in enumerate(entries)]
+               for key, entries in (("nodes", value.nodes), ("weights", value.weights))]
+    if any(x is None for column in columns for x in column):
+        return None
+    nodes, weights = ([x for x in column if x is not None] for column in columns)
+    if len(nodes) != len(weights):
+        report.error(path + ("weights",), f"got {len(weights)} weights for {len(nodes)} nodes; expected one "
+                                          f"weight per node")
+        return None
+    problems: list[tuple[Path_, str]] = []
+    total = sum(weights, Fraction(0))
+    if total != 1:
+        problems.append((path + ("weights",), f"weights sum to {total}; expected 1"))
+    for k, t in enumerate(nodes):
+        if not 0 <= t <= 1:
+            problems.append((path + ("nodes", k), f"node {t} lies outside [0, 1]; expected 0 <= node <= 1"))
+    for where, problem in problems:
+        if allow_inconsistent:
+            report.warn(where, f"inconsistent quadrature rule: {problem} (accepted because "
+                               f"discretization.allow_inconsistent is true)")
+        else:
+            report.error(where, f"{problem} (or set discretization.allow_inconsistent: true to accept an "
+                                f"inconsistent rule)")
+    if problems and not allow_inconsistent:
+        return None
+    return custom(nodes, weights)
+
+
+def _discretization(model: sm.DiscretizationModel, report: _Report) -> Discretization | None:
+    """Rules, start, Newton and energy; a preset replaces the rules, the start and allow_inconsistent."""
+    path: Path_ = ("discretization",)
+    given = model.model_fields_set
+    complete = True
+    if model.preset is not None:
+        for key in PRESET_KEYS:
+            if key in given:
+                report.error(path + (key,), "is set by discretization.preset; expected either a preset or "
+                                            "explicit rules, not both")
+                complete = False
+    else:
+        for key in ("lagrangian", "force"):
+            if key not in given:
+                report.error(path + (key,), f"missing required key {key!r}")
+                complete = False
+    allow = model.allow_inconsistent
+    rules = {key: (_rule(getattr(model, key), path + (key,), allow, report) if key in given else None)
+             for key in ("lagrangian", "force", "potential")}
+    if "potential" in given and rules["potential"] is None:
+        complete = False
+    start = Start(model.start)
+    if model.preset == "paper-eq20":
+        rules = {"lagrangian": BUILTIN["trapezoidal"], "potential": PAPER_EQ20_POTENTIAL, "force": PAPER_EQ20_FORCE}
+        start, allow = Start.EULER, True
+    lag, frc = rules["lagrangian"], rules["force"]
+    if not complete or lag is None or frc is None:
+        return None
+    newton = (Newton() if model.newton is None
+              else Newton(tolerance=float(model.newton.tolerance), max_iterations=model.newton.max_iterations))
+    return Discretization(step=float(model.step), lagrangian=lag, force=frc, start=start, newton=newton,
+                          allow_inconsistent=allow, preset=model.preset, energy=EnergyDefinition(model.energy),
+                          potential=rules["potential"])
+
+
+def _initial(model: sm.InitialModel, agents: int | None, dim: int | None, report: _Report) -> Initial | None:
+    """Positions and velocities, one row per agent and one column per dimension."""
+    pos = _matrix(model.positions, ("initial", "positions"), agents, dim, report)
+    vel = _matrix(model.velocities, ("initial", "velocities"), agents, dim, report)
+    return None if pos is None or vel is None else Initial(positions=pos, velocities=vel)
+
+
+def _check_horizon(horizon: float, step: float, report: _Report, limits: Limits) -> None:
+    """A horizon of at most ``limits.steps`` steps."""
+    steps = horizon / step
+    if steps > limits.steps:
+        report.error(("horizon",), f"needs {steps:.3g} steps of {step!r}, above the limit {limits.steps}; "
+                                   f"expected a shorter horizon (raise it with VIGEN_MAX_STEPS)")
+
+
+def _check_connected(agents: int, edges: tuple[tuple[int, int], ...], report: _Report) -> None:
+    """Warn when the graph has no edges or more than one connected component."""
+    path: Path_ = ("graph", "edges")
+    if not edges:
+        report.warn(path, "the graph has no edges; the agents do not interact")
+        if agents <= 1:
             return
-        expected = (agents * dim - dim * (dim + 1) // 2 if agents >= dim + 1
-                    else agents * (agents - 1) // 2)
-        if target is None:  # distances only: no configuration to test
-            return
-        if agents * dim > 3000:  # a dense SVD beyond this is not worth a warning
-            return
-        rows = np.zeros((len(edges), agents * dim))
-        p = np.asarray(target, dtype=float)
-        for k, (i, j) in enumerate(edges):
-            rows[k, i * dim:(i + 1) * dim] = p[i] - p[j]
-            rows[k, j * dim:(j + 1) * dim] = p[j] - p[i]
-        rank = int(np.linalg.matrix_rank(rows)) if len(edges) else 0
-        if rank < expected:
-            self.warn(("potential", "target"),
-                      f"the target shape is not infinitesimally rigid with these edges "
-                      f"(rigidity matrix rank {rank}, expected {expected}); the formation "
-                      f"can flex")
+    parent = list(range(agents))
 
-    # -- the whole spec ----------------------------------------------------------------
+    def root(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
 
-    def spec(self) -> Spec:
-        """Validate the document; raise on any error, else return the spec."""
-        doc = self.doc
-        self.keys(doc, (), _TOP_KEYS, _TOP_REQUIRED)
-        # Sizes first: nothing below should expand a list longer than the limits allow.
-        dim = (self.integer(doc["dimension"], ("dimension",), "the dimension n", 1,
-                            self.limits.dimension, "VIGEN_MAX_DIMENSION")
-               if "dimension" in doc else None)
-        masses = self.agents(doc["agents"]) if "agents" in doc else None
-        agents = len(masses) if masses is not None else None
-        edges, count = self.graph(doc["graph"], agents) if "graph" in doc else (None, None)
-        if self.too_big:
-            self.raise_errors()
-        name = self.name(doc["name"]) if "name" in doc else None
-        potential, target = (self.potential(doc["potential"], agents, dim, edges, count)
-                             if "potential" in doc else (None, None))
-        force = self.force(doc["force"], count) if "force" in doc else None
-        agent_force = (self.agent_term(doc["agent_force"], "agent_force", agents)
-                       if "agent_force" in doc else None)
-        lagrangian = (self.agent_term(doc["lagrangian"], "lagrangian", agents)
-                      if "lagrangian" in doc else None)
-        disc = self.discretization(doc["discretization"]) if "discretization" in doc else None
-        initial = self.initial(doc["initial"], agents, dim) if "initial" in doc else None
-        horizon = None
-        if "horizon" in doc:
-            horizon = self.number(doc["horizon"], ("horizon",), "a horizon (simulated time)",
-                                  True)
-            if horizon is not None and disc is not None:
-                steps = horizon / disc.step
-                if steps > self.limits.steps:
-                    self.error(("horizon",), f"needs {steps:.3g} steps of {disc.step!r}, above "
-                                             f"the limit {self.limits.steps}; expected a shorter "
-                                             f"horizon (raise it with VIGEN_MAX_STEPS)")
-        self.raise_errors()
-        assert (name is not None and dim is not None and masses is not None
-                and edges is not None and potential is not None and force is not None
-                and disc is not None and agents is not None)
-        self.check_connected(agents, edges)
-        if potential.kind == "distance":
-            self.check_rigid(edges, dim, agents, target)
-        return Spec(name=name, dimension=dim, masses=masses, edges=edges, potential=potential,
-                    force=force, discretization=disc, agent_force=agent_force,
-                    lagrangian=lagrangian, initial=initial, horizon=horizon,
-                    source=self.file, warnings=tuple(self.warnings))
+    for i, j in edges:
+        parent[root(i)] = root(j)
+    components = len({root(x) for x in range(agents)})
+    if components > 1:
+        report.warn(path, f"the graph is disconnected ({components} connected components); agents in "
+                          f"different components do not interact")
+
+
+def _check_rigid(edges: tuple[tuple[int, int], ...], dim: int, agents: int,
+                 target: tuple[tuple[float, ...], ...] | None, report: _Report) -> None:
+    """Warn when a distance formation with a target shape is not infinitesimally rigid.
+
+    With a target configuration p, the rigidity matrix R (one row per edge (i, j):
+    ``p_i - p_j`` in the columns of agent i, ``p_j - p_i`` in those of agent j) must
+    have rank ``s n - n (n + 1) / 2`` for s >= n + 1 agents, ``s (s - 1) / 2`` for
+    fewer; a lower rank means the shape can flex. With distances only there is no
+    configuration to test (finding one is an embedding problem), so nothing is said.
+    """
+    if agents < 2 or target is None or agents * dim > 3000:  # a dense SVD beyond this is not worth a warning
+        return
+    expected = agents * dim - dim * (dim + 1) // 2 if agents >= dim + 1 else agents * (agents - 1) // 2
+    rows = np.zeros((len(edges), agents * dim))
+    p = np.asarray(target, dtype=float)
+    for k, (i, j) in enumerate(edges):
+        rows[k, i * dim:(i + 1) * dim] = p[i] - p[j]
+        rows[k, j * dim:(j + 1) * dim] = p[j] - p[i]
+    rank = int(np.linalg.matrix_rank(rows)) if len(edges) else 0
+    if rank < expected:
+        report.warn(("potential", "target"), f"the target shape is not infinitesimally rigid with these edges "
+                                             f"(rigidity matrix rank {rank}, expected {expected}); the formation "
+                                             f"can flex")
+
+
+# -- the whole spec ------------------------------------------------------------------------
 
 
 def _spec_from_doc(doc: CommentedMap, filename: str, limits: Limits) -> Spec:
-    return _Checker(doc, filename, limits).spec()
+    """Validate the parsed document (sizes, structure, meaning); raise on any error."""
+    report = _Report(doc, filename)
+    data = plain_data(doc)
+    _check_sizes(data, report, limits)
+    sound = _structure(data, report, limits)
+    dim: int | None = sound.get("dimension")
+    masses = _masses(sound["agents"]) if "agents" in sound else None
+    agents = None if masses is None else len(masses)
+    graph: sm.GraphModel | None = sound.get("graph")
+    count = None if graph is None else len(graph.edges)
+    edges = None if graph is None else _check_edges(graph.edges, agents, report)
+    name = _check_name(sound["name"], report) if "name" in sound else None
+    potential, target = (_potential(sound["potential"], agents, dim, edges, count, report, limits)
+                         if "potential" in sound else (None, None))
+    force = _force(sound["force"], count, report, limits) if "force" in sound else None
+    terms: dict[str, AgentTerm | None] = {}
+    for key in ("agent_force", "lagrangian"):
+        term = _term(sound[key], key, agents, "agent", report, limits) if sound.get(key) is not None else None
+        terms[key] = None if term is None else AgentTerm(*term)
+    disc = _discretization(sound["discretization"], report) if "discretization" in sound else None
+    initial = (_initial(sound["initial"], agents, dim, report) if sound.get("initial") is not None else None)
+    horizon: float | None = sound.get("horizon")
+    if horizon is not None and disc is not None:
+        _check_horizon(horizon, disc.step, report, limits)
+    report.raise_errors()
+    assert (name is not None and dim is not None and masses is not None and agents is not None
+            and edges is not None and potential is not None and force is not None and disc is not None)
+    _check_connected(agents, edges, report)
+    if potential.kind == "distance":
+        _check_rigid(edges, dim, agents, target, report)
+    return Spec(name=name, dimension=dim, masses=masses, edges=edges, potential=potential, force=force,
+                discretization=disc, agent_force=terms["agent_force"], lagrangian=terms["lagrangian"],
+                initial=initial, horizon=None if horizon is None else float(horizon), source=filename,
+                warnings=tuple(report.warnings))
 
 
 def parse_spec_text(text: str, filename: str, limits: Limits | None = None) -> Spec:
@@ -841,7 +542,7 @@ def parse_spec_text(text: str, filename: str, limits: Limits | None = None) -> S
 
 
 def load_spec(path: str | Path, limits: Limits | None = None) -> Spec:
-    """Read and validate the spec file at ``path`` (at most ``limits.spec_bytes`` bytes).
+    """Read and validate the spec file at ``path`` (a regular file of at most ``limits.spec_bytes`` bytes).
 
     ``limits`` defaults to :func:`vigen.limits.limits_from_env`, read at call time.
 
@@ -854,6 +555,21 @@ def load_spec(path: str | Path, limits: Limits | None = None) -> Spec:
 
 # -- normalized YAML ---------------------------------------------------------------------
 
+_PLAIN = re.compile(r"[A-Za-z_][A-Za-z0-9_-]*")
+_YAML_WORDS = frozenset("y n yes no true false on off null".split())
+"""Plain words YAML 1.1 (``y``, ``on``...) or 1.2 (``true``, ``null``) read as booleans or null, in any case."""
+
+
+def yaml_scalar(text: str) -> str:
+    """``text`` as a YAML scalar that every YAML 1.1 and 1.2 reader reads back as this string.
+
+    Plain when it is a word of letters, digits, ``_`` and ``-`` that starts with a
+    letter or ``_`` and is no boolean or null word (in any case); double-quoted otherwise.
+    """
+    if _PLAIN.fullmatch(text) and text.lower() not in _YAML_WORDS:
+        return text
+    return _quoted(text)
+
 
 def _float(x: float) -> str:
     return repr(float(x))
@@ -863,14 +579,33 @@ def _floats(xs: Iterable[float]) -> str:
     return "[" + ", ".join(_float(x) for x in xs) + "]"
 
 
+_SHORT_ESCAPES = {'"': '\\"', "\\": "\\\\", "\n": "\\n", "\r": "\\r", "\t": "\\t", "\b": "\\b", "\f": "\\f"}
+
+
 def _quoted(text: str) -> str:
-    """A YAML 1.2 double-quoted scalar (JSON string syntax is a subset of it)."""
-    return json.dumps(text, ensure_ascii=True)
+    """A YAML double-quoted scalar of ``text``, in ASCII, that reads back as exactly ``text``.
+
+    The escapes of JSON (``\\"``, ``\\n``, ``\\u00e9``...), which YAML 1.2 shares, and
+    ``\\U0001f600`` for characters beyond U+FFFF (JSON's surrogate pairs would read
+    back as two lone surrogates).
+    """
+    out = []
+    for char in text:
+        code = ord(char)
+        if char in _SHORT_ESCAPES:
+            out.append(_SHORT_ESCAPES[char])
+        elif 0x20 <= code < 0x7F:
+            out.append(char)
+        elif code <= 0xFFFF:
+            out.append(f"\\u{code:04x}")
+        else:
+            out.append(f"\\U{code:08x}")
+    return '"' + "".join(out) + '"'
 
 
 def _rule_lines(key: str, rule: QuadratureRule) -> list[str]:
     if rule.is_builtin:
-        return [f"  {key}: {rule.name}"]
+        return [f"  {key}: {yaml_scalar(rule.name)}"]
     nodes = ", ".join(_quoted(str(t)) for t in rule.nodes)
     weights = ", ".join(_quoted(str(w)) for w in rule.weights)
     return [f"  {key}:", f"    nodes: [{nodes}]", f"    weights: [{weights}]"]
@@ -878,12 +613,12 @@ def _rule_lines(key: str, rule: QuadratureRule) -> list[str]:
 
 def _term_lines(kind: str | None, expr: Expression | None,
                 params: tuple[Parameter, ...]) -> list[str]:
-    out = [f"  type: {kind}"] if kind is not None else []
+    out = [f"  type: {yaml_scalar(kind)}"] if kind is not None else []
     if expr is not None:
         out.append(f"  expr: {_quoted(expr.text)}")
     if params:
         out.append("  parameters:")
-        out.extend(f"    {p.name}: {_floats(p.values)}" for p in params)
+        out.extend(f"    {yaml_scalar(p.name)}: {_floats(p.values)}" for p in params)
     return out
 
 
@@ -897,10 +632,11 @@ def normalized_yaml(spec: Spec) -> str:
     Keys in a fixed order, defaults written out, floats as ``repr``, one value per
     edge (or agent) for every per-edge (per-agent) quantity, built-in rules by name and
     other rules as ``{nodes: [...], weights: [...]}`` of exact rational strings,
-    expressions as double-quoted strings, LF line endings, a final newline. A target
-    shape is written as the distances it implies.
+    expressions as double-quoted strings, names and parameter names plain unless YAML
+    would read them as something else (then double-quoted), LF line endings, a final
+    newline. A target shape is written as the distances it implies.
     """
-    lines = [f"name: {spec.name}", f"dimension: {spec.dimension}"]
+    lines = [f"name: {yaml_scalar(spec.name)}", f"dimension: {spec.dimension}"]
     if all(m == 1.0 for m in spec.masses):
         lines.append(f"agents: {spec.agents}")
     else:
@@ -931,7 +667,7 @@ def normalized_yaml(spec: Spec) -> str:
     disc = spec.discretization
     lines += ["discretization:", f"  step: {_float(disc.step)}"]
     if disc.preset is not None:  # the preset fixes the rules, the start and allow_inconsistent
-        lines.append(f"  preset: {disc.preset}")
+        lines.append(f"  preset: {yaml_scalar(disc.preset)}")
     else:
         lines += _rule_lines("lagrangian", disc.lagrangian)
         if disc.potential is not None:

@@ -2,12 +2,18 @@
 
 The spec is untrusted input, so the reader accepts only what a spec needs:
 
+- a regular file (not a FIFO, a directory, a device or a socket: reading those can block
+  forever or never end), checked before it is opened and again on the open descriptor;
 - at most :attr:`Limits.spec_bytes` bytes of UTF-8 (a leading BOM is allowed);
 - exactly one YAML 1.2 document whose top level is a mapping;
 - no duplicate keys, no tags (``!!float``, ``!custom``), no anchors or aliases
   (aliases are how "billion laughs" files blow up), no ``%TAG`` directive and no
   ``%YAML`` version other than 1.2;
 - at most :attr:`Limits.yaml_nodes` nodes, nested at most :attr:`Limits.yaml_depth` deep.
+
+Plain scalars are resolved by the YAML 1.2 core schema only: ``<<`` is an ordinary
+string (so a merge key is refused later as an unknown key, never merged), and so are
+``=`` and dates, which ruamel.yaml would otherwise read with YAML 1.1 types.
 
 The event stream is checked before anything is constructed, so a hostile file costs
 one linear scan. The document is then built by ruamel.yaml's round-trip loader, whose
@@ -18,7 +24,9 @@ raised as a :class:`~vigen.errors.SpecError` with file and line.
 
 from __future__ import annotations
 
+import os
 import re
+import stat
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -36,6 +44,7 @@ from ruamel.yaml.events import (
     NodeEvent,
 )
 from ruamel.yaml.reader import ReaderError
+from ruamel.yaml.resolver import VersionedResolver
 
 from .errors import SpecError
 from .limits import DEFAULT_LIMITS, Limits
@@ -60,10 +69,34 @@ def format_path(path: Sequence[PathPart]) -> str:
     return out
 
 
+_NOT_CORE = frozenset(("tag:yaml.org,2002:merge", "tag:yaml.org,2002:value",
+                       "tag:yaml.org,2002:timestamp", "tag:yaml.org,2002:yaml"))
+"""Implicit types ruamel.yaml resolves even in YAML 1.2 that the 1.2 core schema does not have."""
+
+
+class CoreResolver(VersionedResolver):
+    """ruamel.yaml's resolver without merge keys (``<<``), ``=`` values and timestamps.
+
+    A plain ``<<`` is then the string ``'<<'``: the mapping keeps it as an ordinary key
+    and validation refuses it like any unknown key, at its line.
+    """
+
+    @property
+    def versioned_resolver(self) -> Any:
+        table = super().versioned_resolver
+        cached = getattr(self, "_core_table", None)
+        if cached is None or cached[0] is not table:
+            core = {first: [(tag, rx) for tag, rx in pairs if str(tag) not in _NOT_CORE]
+                    for first, pairs in table.items()}
+            cached = self._core_table = (table, core)
+        return cached[1]
+
+
 def _yaml() -> YAML:
     yaml = YAML(typ="rt")
     yaml.version = (1, 2)
     yaml.allow_duplicate_keys = False
+    yaml.Resolver = CoreResolver
     return yaml
 
 
@@ -72,18 +105,64 @@ def _mark_line(mark: Any) -> int | None:
     return line + 1 if isinstance(line, int) else None
 
 
-def read_spec_bytes(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> bytes:
-    """The bytes of the file at ``path``, refusing files larger than ``limits.spec_bytes``.
+_FILE_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+               (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+               (stat.S_ISSOCK, "a socket"))
 
-    At most ``spec_bytes + 1`` bytes are read, whatever the file's size.
+
+def _not_regular(name: str, mode: int) -> SpecError | None:
+    """The error for a file that is not a regular file (None for a regular file)."""
+    if stat.S_ISREG(mode):
+        return None
+    kind = next((text for test, text in _FILE_KINDS if test(mode)), "not a regular file")
+    return SpecError(name, None, "", f"the spec is {kind}, not a regular file; expected a regular "
+                     f"file holding the spec")
+
+
+def read_spec_bytes(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> bytes:
+    """The bytes of the regular file at ``path``, refusing files larger than ``limits.spec_bytes``.
+
+    Anything but a regular file (a FIFO, a directory, ``/dev/zero``, a terminal or pipe
+    behind ``/dev/stdin``, a socket) is refused before it is opened: reading it could
+    block forever or never end. The file is then opened with ``O_NONBLOCK`` (opening a
+    FIFO that replaced the file in the meantime does not block) and checked again with
+    ``fstat`` on the descriptor, so the file read is the file checked. At most
+    ``spec_bytes + 1`` bytes are read, whatever the file's size.
     """
     name = str(path)
+
+    def unreadable(exc: OSError) -> SpecError:
+        return SpecError(name, None, "", f"cannot read the spec: {exc.strerror or exc}; "
+                         f"expected a readable spec file")
+
     try:
-        with open(path, "rb") as handle:
-            data = handle.read(limits.spec_bytes + 1)
+        bad = _not_regular(name, os.stat(path).st_mode)
     except OSError as exc:
-        raise SpecError(name, None, "", f"cannot read the spec: {exc.strerror or exc}; "
-                        f"expected a readable spec file") from None
+        raise unreadable(exc) from None
+    if bad is not None:
+        raise bad
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError as exc:
+        raise unreadable(exc) from None
+    try:
+        bad = _not_regular(name, os.fstat(fd).st_mode)
+        if bad is not None:
+            raise bad
+        chunks: list[bytes] = []
+        left = limits.spec_bytes + 1
+        while left > 0:
+            chunk = os.read(fd, min(left, 1 << 16))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            left -= len(chunk)
+    except OSError as exc:
+        raise unreadable(exc) from None
+    finally:
+        os.close(fd)
+    data = b"".join(chunks)
     if len(data) > limits.spec_bytes:
         raise SpecError(name, None, "",
                         f"the spec file is larger than {limits.spec_bytes} bytes; "
@@ -254,7 +333,8 @@ def _own_line(node: Any) -> int | None:
 def line_of(doc: Any, path: Sequence[PathPart]) -> int | None:
     """1-based line of the field at ``path`` in a round-trip document.
 
-    A mapping entry is located by its key's line, a sequence item by the item's line.
+    A mapping entry is located by its key's line (any key, also a non-string one such as
+    ``7``), a sequence item by the item's line.
     When the path leaves the document (a missing key, an index past the end, a step
     into a scalar), the line of the deepest field that exists is returned: a missing
     ``discretization.step`` is reported at ``discretization:``. ``None`` only when
@@ -264,7 +344,7 @@ def line_of(doc: Any, path: Sequence[PathPart]) -> int | None:
     line = _own_line(doc)
     for part in path:
         try:
-            if isinstance(node, CommentedMap) and not isinstance(part, int) and part in node:
+            if isinstance(node, CommentedMap) and part in node:
                 line = node.lc.key(part)[0] + 1
             elif (isinstance(node, CommentedSeq) and isinstance(part, int)
                   and 0 <= part < len(node)):
