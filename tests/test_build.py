@@ -115,41 +115,41 @@ def test_failed_build_leaves_previous_output_intact(tmp_path: Path) -> None:
 
 
 def test_interrupted_swap_keeps_old_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from vigen import build as build_mod
+    from vigen import fsio
 
     target = tmp_path / "stepper"
-    build_mod.write_folder(target, {"a.txt": b"old"})
+    fsio.write_folder(target, {"a.txt": b"old"})
 
-    def interrupted(a: Path, b: Path) -> bool:
+    def interrupted(a: tuple[int, str], b: tuple[int, str]) -> bool:
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(build_mod, "_exchange", interrupted)
+    monkeypatch.setattr(fsio, "_exchange", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        build_mod.write_folder(target, {"a.txt": b"new"})
+        fsio.write_folder(target, {"a.txt": b"new"})
     assert _tree(target) == {"a.txt": b"old"}
     assert [p.name for p in tmp_path.iterdir() if not p.name.startswith(".")] == ["stepper"]
 
 
 def test_interrupted_fallback_rename_keeps_old_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Where no atomic exchange exists, the two-rename fallback still keeps the old folder."""
-    from vigen import build as build_mod
+    from vigen import fsio
 
     target = tmp_path / "stepper"
-    build_mod.write_folder(target, {"a.txt": b"old"})
-    monkeypatch.setattr(build_mod, "_exchange", lambda a, b: False)
-    real_replace = os.replace
+    fsio.write_folder(target, {"a.txt": b"old"})
+    monkeypatch.setattr(fsio, "_exchange", lambda a, b: False)
+    real_rename = fsio._rename
     calls = {"n": 0}
 
-    def flaky(src: str | Path, dst: str | Path) -> None:
+    def flaky(a: tuple[int, str], b: tuple[int, str]) -> None:
         calls["n"] += 1
         if calls["n"] == 2:  # the rename of the new folder into place
             raise KeyboardInterrupt
-        real_replace(src, dst)
+        real_rename(a, b)
 
-    monkeypatch.setattr(build_mod.os, "replace", flaky)
+    monkeypatch.setattr(fsio, "_rename", flaky)
     with pytest.raises(KeyboardInterrupt):
-        build_mod.write_folder(target, {"a.txt": b"new", "b.txt": b"x"})
-    monkeypatch.setattr(build_mod.os, "replace", real_replace)
+        fsio.write_folder(target, {"a.txt": b"new", "b.txt": b"x"})
+    monkeypatch.setattr(fsio, "_rename", real_rename)
     assert _tree(target) == {"a.txt": b"old"}
     assert [p.name for p in tmp_path.iterdir() if not p.name.startswith(".")] == ["stepper"]
 

@@ -56,7 +56,6 @@ ROOT = Path(__file__).resolve().parent.parent
 HOSTILE = ROOT / "tests" / "hostile"
 PWNED = Path("/tmp/vigen-hostile-pwned")  # what the injection attempts in the corpus would create
 GCC = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("gcc")
-needs_cc = pytest.mark.usefixtures()  # a C compiler is required: no skip hides a regression
 
 TRIANGLE = (ROOT / "examples" / "paper_triangle.yaml").read_text(encoding="utf-8")
 Q0 = np.array([[5.03, -6.56], [2.02, 2.22], [-2.33, 12.28]])
@@ -143,8 +142,12 @@ ALLOWLIST: dict[tuple[str, str], str] = {
         "lambdify prints and runs contains only SymPy's printing of them, whose symbols are "
         "validated identifiers (spec.IDENT_RE, no keywords, no '__' names) or vigen's own",
     ("vigen/simulate.py", "lambdify"): "same as vigen/reference_expr.py",
-    ("vigen/backends/casadi/sx.py", "sympify"):
+    ("vigen/factor.py", "sympify"):
         "applied to SymPy expressions (and ints) built by vigen, never to text",
+    ("vigen/runtime.py", "compile"):
+        "the generated module's bytes, after their sha256 matched the manifest (what importing "
+        "the file would run, minus the window between check and read)",
+    ("vigen/runtime.py", "exec"): "same as compile: the verified bytes of the generated module",
     ("vigen/yamlio.py", "load"):
         "ruamel's round-trip loader, after the event scan refused tags, anchors and aliases",
 }
@@ -252,7 +255,6 @@ def test_user_names_cannot_reach_generated_code_unchecked(tmp_path: Path, cache:
         assert report.ok(), report.line()
 
 
-@needs_cc
 def test_compiler_gets_an_argument_list(tmp_path: Path, built: dict[str, Path], monkeypatch: pytest.MonkeyPatch
                                         ) -> None:
     calls: list[tuple[object, dict[str, object]]] = []
@@ -404,16 +406,19 @@ if mode == "slow-derive":
         return real_derive(spec)
     b.derive = derive
 elif mode == "slow-write":
-    def fsync(fd):
-        real_fsync(fd); mark(); time.sleep(60)
-    os.fsync = fsync
+    # Paused while the stepper folder is being written (after the build's self check).
+    import vigen.fsio as vf
+    real_write = vf.Stage.write
+    def write(self, relpath, data):
+        real_write(self, relpath, data); mark(); time.sleep(60)
+    vf.Stage.write = write
 elif mode == "fail-write":
     def fsync(fd):
         raise OSError(28, "No space left on device")
     os.fsync = fsync
 elif mode == "slow-swap":
     # Killed right after the atomic exchange, before the old folder is removed.
-    import vigen.build as vb
+    import vigen.fsio as vb
     real_exchange = vb._exchange
     def exchange(a, b):
         done = real_exchange(a, b)
@@ -533,7 +538,6 @@ def test_sigkill_between_the_two_renames_keeps_a_folder(built: dict[str, Path], 
     assert (out / "ring").is_dir()
 
 
-@needs_cc
 def test_two_concurrent_builds_give_a_verified_folder(tmp_path: Path) -> None:
     spec = tmp_path / "paper_triangle.yaml"
     spec.write_text(TRIANGLE, encoding="utf-8")
@@ -551,7 +555,6 @@ def test_two_concurrent_builds_give_a_verified_folder(tmp_path: Path) -> None:
     assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == ["paper_triangle"]
 
 
-@needs_cc
 @pytest.mark.parametrize("damage", ["garbage_with_matching_checksum", "no_checksum", "binary_checksum",
                                     "empty_library", "stale_work_dir"])
 def test_c_cache_rebuilds_damaged_entries(built: dict[str, Path], tmp_path: Path,
@@ -621,7 +624,6 @@ def test_blow_up_and_newton_failure_name_the_step(built: dict[str, Path], backen
     assert traj.shape[0] == err.step and np.all(np.isfinite(traj))
 
 
-@needs_cc
 def test_c_returns_a_nonzero_status(built: dict[str, Path], cache: Path) -> None:
     lib = ctypes.CDLL(str(c_runtime.shared_library(built["blow_newton"], "blow_newton")))
     fn = lib.blow_newton_simulate
