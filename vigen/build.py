@@ -19,7 +19,7 @@ from .backends.python import files as python_files
 from .consistency import consistency_of
 from .equations import equations_markdown
 from .errors import ImplicitNotSupported, UserError
-from .fsio import write_folder
+from .fsio import output_folder, write_folder
 from .manifest import Manifest
 from .plan import Plan, make_plan
 from .scheme import Scheme, scheme_for
@@ -122,15 +122,32 @@ def build(spec_path: str | Path, out: str | Path = "generated",
 
     Spec warnings go to ``warn`` before any symbolic work.
     """
+    # A bad OUT ("", /dev/null, FILE/sub, read-only) is exit 2 before any symbolic work.
+    out_dir = output_folder(out, create=False)
     spec = load_spec(spec_path)
     for w in spec.warnings:
         if warn is not None:
             warn(w)
+    target = out_dir / spec.name
+    _refuse_foreign(target)
     art = generate(spec)
     # Never write a stepper that its own check would fail (vigen.selfcheck).
     notes = self_check(spec, art.files)
-    write_folder(Path(out) / spec.name, art.files)
+    write_folder(target, art.files)
     return replace(art, notes=art.notes + tuple(notes))
+
+
+def _refuse_foreign(target: Path) -> None:
+    """``OUT/<name>`` is replaced whole: refuse a folder that vigen did not write.
+
+    A spec named ``tests`` built with ``-o .`` must not replace ``./tests``; a stepper
+    folder (it has a ``manifest.json``) or an empty folder may be replaced.
+    """
+    if target.is_dir() and not target.is_symlink():
+        names = {p.name for p in target.iterdir()}
+        if names and "manifest.json" not in names:
+            raise UserError(f"{target}: a folder that is not a vigen stepper folder (no manifest.json); "
+                            "expected an output folder where OUT/<name> is absent or written by vigen")
 
 
 def generate_from_folder(folder: Path) -> Artifacts:

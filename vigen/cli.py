@@ -23,10 +23,10 @@ def main(debug: bool) -> None:
 
 @main.command()
 @click.argument("spec", type=click.Path(path_type=Path))
-@click.option("-o", "--out", default="generated", show_default=True, type=click.Path(file_okay=False, path_type=Path),
+@click.option("-o", "--out", default="generated", show_default=True, type=str,
               help="Folder that receives OUT/<name>/.")
 @guarded
-def build(spec: Path, out: Path) -> int:
+def build(spec: Path, out: str) -> int:
     """Derive, classify and generate the stepper of SPEC into OUT/<name>/."""
     from .build import build as do_build
 

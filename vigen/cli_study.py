@@ -20,14 +20,14 @@ def register(main: click.Group) -> None:
     @main.command()
     @click.argument("spec", type=click.Path(dir_okay=False, path_type=Path))
     @click.option("-o", "--out", default="simulations", show_default=True,
-                  type=click.Path(file_okay=False, path_type=Path), help="Folder that receives OUT/<name>/.")
+                  type=str, help="Folder that receives OUT/<name>/.")
     @click.option("--compare", default="euler,rk4,exact", show_default=True,
                   help="Comma-separated comparisons: euler, rk4, exact (DOP853), or none.")
     @click.option("--horizon", type=float, default=None, help="Simulated time T (default: the spec's horizon).")
     @click.option("--backend", type=click.Choice(["python", "c"]), default="python", show_default=True)
     @click.option("--quiet", is_flag=True, help="No progress bar and no summary.")
     @guarded
-    def simulate(spec: Path, out: Path, compare: str, horizon: float | None, backend: str, quiet: bool) -> int:
+    def simulate(spec: Path, out: str, compare: str, horizon: float | None, backend: str, quiet: bool) -> int:
         """Run the VI of SPEC from its initial data; compare; write simulation.npz and figures."""
         from .simulate import run_simulation
 

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from .errors import CheckFailure, CompilerNotFound, StepFailure, UserError, VigenError
+from .fsio import private_temp_folder
 from .spec_model import Spec
 
 STEPS = 12
@@ -63,7 +64,8 @@ def self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
     notes: list[str] = []
     name = spec.name
     q0, v0 = initial_data(spec)
-    with tempfile.TemporaryDirectory(prefix="vigen-selfcheck-") as tmp:
+    # Below a private folder that a later run removes if this one is killed.
+    with tempfile.TemporaryDirectory(prefix="check-", dir=private_temp_folder("selfcheck")) as tmp:
         folder = Path(tmp) / name
         folder.mkdir()
         for fname, data in files.items():

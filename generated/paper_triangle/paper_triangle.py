@@ -628,17 +628,22 @@ def simulate(q0, v0, steps):
                 traj[1] = _begin(traj[0], v0)
                 if not np.all(np.isfinite(traj[1])):
                     raise StepFailure(f"{NAME}: non-finite state at q_1", step=1)
-            if steps >= 2:  # floats all the way; one array at the end
+            if steps >= 2:  # floats all the way, copied into traj in blocks (bounded memory)
                 a, b = traj[0].ravel().tolist(), traj[1].ravel().tolist()
-                rows = [a, b]
+                rows, first = [], 2
                 for k in range(2, steps + 1):
                     c = _step_floats(a, b)
                     if not all(map(_isfinite, c)):
-                        traj[2:k] = np.array(rows[2:]).reshape(k - 2, AGENTS, DIM)
+                        if rows:
+                            traj[first:k] = np.array(rows).reshape(k - first, AGENTS, DIM)
                         raise StepFailure(f"{NAME}: non-finite state at q_{k}", step=k)
                     rows.append(c)
                     a, b = b, c
-                traj[2:] = np.array(rows[2:]).reshape(steps - 1, AGENTS, DIM)
+                    if len(rows) == 4096:
+                        traj[first:k + 1] = np.array(rows).reshape(k + 1 - first, AGENTS, DIM)
+                        rows, first = [], k + 1
+                if rows:
+                    traj[first:] = np.array(rows).reshape(steps + 1 - first, AGENTS, DIM)
         except StepFailure as failure:
             failure.trajectory = traj[:k].copy()
             raise
