@@ -58,6 +58,11 @@ from .sx import KernelFunctions, apply_factor, kernel_functions
 
 Array = NDArray[np.float64]
 
+def _which(k: int) -> str:
+    """The state being computed, as the other backends name it (``k = -1``: one ``step()``)."""
+    return f"q_{k}" if k >= 0 else "q_{k+1} in step()"
+
+
 class _Assembler:
     """Sums the agent and edge blocks of plan kernels over the graph, symbolically (SX)."""
 
@@ -267,7 +272,7 @@ class CasadiStepper:
             except RuntimeError:
                 pass
             status = self._rootfinder.stats().get("return_status", "failed")
-            raise StepFailure(f"{self.NAME}: Newton did not converge computing q_{k} ({status}, "
+            raise StepFailure(f"{self.NAME}: Newton did not converge computing {_which(k)} ({status}, "
                               f"{iterations} iterations, residual {residual:.3e})",
                               step=k, iterations=iterations, residual=residual) from exc
         x = np.asarray(self._unknown(y, qf, g0), dtype=np.float64)
@@ -277,13 +282,13 @@ class CasadiStepper:
         residual = float(np.max(np.abs(gap))) if gap.size else 0.0
         scale = 1.0 + float(np.max(np.abs(pf))) if pf.size else 1.0
         if not (np.all(np.isfinite(x)) and residual <= 1e3 * self.NEWTON_TOLERANCE * scale):
-            raise StepFailure(f"{self.NAME}: Newton did not converge computing q_{k} "
+            raise StepFailure(f"{self.NAME}: Newton did not converge computing {_which(k)} "
                               f"(residual {residual:.3e})", step=k, residual=residual)
         return x.reshape(self.AGENTS, self.DIM)
 
     def _finite(self, x: Array, k: int) -> Array:
         if not np.all(np.isfinite(x)):
-            raise StepFailure(f"{self.NAME}: non-finite state at q_{k}", step=k)
+            raise StepFailure(f"{self.NAME}: non-finite state at {_which(k)}", step=k)
         return x
 
     def _begin(self, q0: Array, v0: Array) -> Array:
