@@ -369,6 +369,7 @@ def test_bad_spec_names_line_and_field(path: Path) -> None:
     assert any(m.startswith(prefix) for m in messages), messages
     for e in errors:
         assert "\n" not in str(e)          # one line per problem
+        assert "; expected " in e.problem  # what is wrong; expected what
         assert e.file == str(path)
         assert "Traceback" not in str(e)
     if not field:                           # file-level problems have no field path
@@ -722,7 +723,8 @@ def test_merge_key_is_an_unknown_key_not_a_merge() -> None:
     message = error_of(text)
     assert (f"{F}:9: force['<<']: unknown key '<<' for force type consensus (a YAML merge key: merging is not "
             f"supported); expected one of: type, gain") in message.splitlines()
-    assert f"{F}:9: force.gain: missing required key 'gain' for force type consensus" in message.splitlines()
+    assert (f"{F}:9: force.gain: missing required key 'gain' for force type consensus; expected gain: w_ij > 0, "
+            f"one number or one per edge") in message.splitlines()
 
 
 @pytest.mark.parametrize(("old", "new", "prefix"), [

@@ -95,7 +95,7 @@ if set(RuleName.__args__) != set(BUILTIN):  # type: ignore[attr-defined]  # keep
 
 @dataclass(frozen=True)
 class Say:
-    """How :mod:`vigen.spec` words a problem with the value it annotates.
+    """How :func:`check_structure` words a problem with the value it annotates.
 
     ``kind`` picks the wording (``number``, ``integer``, ``count``, ``choice``, ``per_item``,
     ``matrix``, ``pair``, ``edges``, ``rational``, ``nodes``, ``rule``, ``expr``,
@@ -194,7 +194,7 @@ class GraphModel(_Model):
     edges: Annotated[
         list[Annotated[list[int], Field(min_length=2, max_length=2), Say("pair")]],
         Say("edges"),
-        Field(description="undirected edges [i, j] between 0-based agent indices; no self loops or duplicates")]
+        Field(description="undirected edges [i, j] between 0-based agent indices, no self loops or duplicates")]
 
 
 class DistancePotential(_Model):
@@ -232,7 +232,7 @@ class ConsensusForce(_Model):
     context: ClassVar[str] = " for force type consensus"
     type: Annotated[Literal["consensus"], Say("choice", "force type")]
     gain: Annotated[OneOrListPositive, Say("per_item", "a gain", per="edge"),
-                    Field(description="w_ij > 0: one number, or one per edge")]
+                    Field(description="w_ij > 0, one number or one per edge")]
 
 
 class ExpressionForce(_Model):
@@ -266,9 +266,9 @@ class RuleModel(_Model):
 
     context: ClassVar[str] = " for a quadrature rule"
     nodes: Annotated[list[Rational], Field(min_length=1, max_length=RULE_MAX_NODES), Say("nodes"),
-                     Field(description='nodes in [0, 1]: numbers or exact rationals such as "1/3"')]
+                     Field(description='nodes in [0, 1], numbers or exact rationals such as "1/3"')]
     weights: Annotated[list[Rational], Field(min_length=1, max_length=RULE_MAX_NODES), Say("nodes"),
-                       Field(description='one weight per node, summing to 1: numbers or rationals such as "1/3"')]
+                       Field(description='one weight per node, summing to 1, numbers or rationals such as "1/3"')]
 
 
 Rule = Annotated[
@@ -321,8 +321,8 @@ class InitialModel(_Model):
     """Initial conditions, needed by vigen simulate."""
 
     what: ClassVar[str] = "initial: {positions, velocities}"
-    positions: Annotated[Matrix, Say("matrix", "a position"), Field(description="q_0: s x n numbers")]
-    velocities: Annotated[Matrix, Say("matrix", "a velocity"), Field(description="v_0: s x n numbers")]
+    positions: Annotated[Matrix, Say("matrix", "a position"), Field(description="q_0, s x n numbers")]
+    velocities: Annotated[Matrix, Say("matrix", "a velocity"), Field(description="v_0, s x n numbers")]
 
 
 Potential = Annotated[Union[DistancePotential, ExpressionPotential, NonePotential],  # noqa: UP007
@@ -343,11 +343,12 @@ class SpecModel(_Model):
         description="[a-z][a-z0-9_]*, at most 64 characters, not a Python or C keyword: names the module, "
                     "the C symbols and the folder")]
     dimension: Annotated[int, Field(ge=1), Say("integer", "the dimension n", limit="dimension"), Field(
-        description="n: each agent lives in R^n (at most VIGEN_MAX_DIMENSION, default 6)")]
+        description="n, each agent lives in R^n (at most VIGEN_MAX_DIMENSION, default 6)")]
     agents: Annotated[Agents, Field(description="s, the number of agents, or a list of {mass: m_i}")]
     graph: GraphModel
-    potential: Potential
-    force: Force
+    potential: Annotated[Potential, Field(
+        description="the pair potential, {type: distance | expression | none, ...}")]
+    force: Annotated[Force, Field(description="the edge force, {type: consensus | expression | none, ...}")]
     agent_force: AgentTermModel = _unset("a per-agent force, an expression in q, v and m")
     lagrangian: AgentTermModel = _unset("a per-agent Lagrangian replacing 1/2 m |v|^2")
     discretization: DiscretizationModel
@@ -408,6 +409,7 @@ def _describe(value: object) -> str:
 
 
 def _hint(value: str, choices: Iterable[str]) -> str:
+    """`` (did you mean 'euler'?)`` when a choice is close to ``value``."""
     close = difflib.get_close_matches(value, list(choices), n=1)
     return f" (did you mean {close[0]!r}?)" if close else ""
 
@@ -603,6 +605,7 @@ def _number_problem(kind: str, value: Any, expected: str) -> str:
 
 
 def _integer_range(node: _Node, limits: Limits, say: Say) -> str:
+    """``an integer >= 1 and <= 6``: the fixed lower bound, and the fixed or run-time upper one."""
     high = node.bound(at.Le)
     if say.limit:
         high = getattr(limits, say.limit)
@@ -611,13 +614,14 @@ def _integer_range(node: _Node, limits: Limits, say: Say) -> str:
 
 
 def _choice_problem(value: Any, choices: Sequence[str], what: str) -> str:
+    """A value that is not one of ``choices``: not a string, or an unknown one (with a close match)."""
     expected = f"expected {what}: one of {', '.join(choices)}"
     if not isinstance(value, str):
         return f"got {_describe(value)}; {expected}"
     return f"unknown {what} {value[:40]!r}{_hint(value, choices)}; {expected}"
 
 
-def _key_problem(err: ErrorDetails, site: _Site) -> tuple[Path_, str, Path_ | None] | None:
+def _key_problem(err: ErrorDetails, site: _Site) -> Wording | None:
     """Unknown, missing and non-string keys of a model: (field path, problem, line path)."""
     owner = site.owner
     if owner is None or err["type"] not in ("extra_forbidden", "missing", "invalid_key"):
@@ -637,7 +641,12 @@ def _key_problem(err: ErrorDetails, site: _Site) -> tuple[Path_, str, Path_ | No
         return site.path, f"unknown key {str(key)!r}{context}{hint}; expected one of: {', '.join(allowed)}", None
     if get_origin(site.node.tp) is Literal:
         return site.path, f"missing required key {key!r}; expected one of {', '.join(get_args(site.node.tp))}", None
-    return site.path, f"missing required key {key!r}{context}", None
+    info = owner.model_fields.get(str(key))
+    if _is_model(site.node.tp) and site.node.tp.what:
+        expected = site.node.tp.what.replace("{section}", section)
+    else:
+        expected = f"{key}: {info.description if info is not None and info.description else 'a value'}"
+    return site.path, f"missing required key {key!r}{context}; expected {expected}", None
 
 
 @dataclass(frozen=True)
@@ -835,7 +844,6 @@ def check_structure(data: dict[Any, Any], limits: Limits) -> tuple[dict[str, Any
     sizes = _Sizes(agents=agents if isinstance(agents, int) else len(agents) if isinstance(agents, list) else None,
                    dimension=sound.get("dimension"))
     return sound, [_word(err, data, sizes, limits) for err in errors]
-
 
 
 # -- JSON Schema -----------------------------------------------------------------------------

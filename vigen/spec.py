@@ -49,7 +49,7 @@ from ruamel.yaml.comments import CommentedMap
 
 from . import schema as sm
 from .errors import SpecError, SpecErrors
-from .limits import ENV_VARIABLES, Limits, limits_from_env
+from .limits import Limits, limits_from_env
 from .quadrature import BUILTIN, QuadratureRule, custom
 from .schema import (
     C_KEYWORDS,
@@ -140,6 +140,7 @@ class _Report:
 
 
 def _above(value: int) -> str:
+    """An integer as shown in a limit message (a huge one is not printed in full)."""
     return str(value) if len(str(value)) <= 20 else "a larger number"
 
 
@@ -149,7 +150,7 @@ def _check_sizes(data: dict[Any, Any], report: _Report, limits: Limits) -> None:
     if isinstance(dim, int) and not isinstance(dim, bool) and dim > limits.dimension:
         report.error(("dimension",), f"got {_above(dim)}, above the limit {limits.dimension}; "
                                      f"expected the dimension n: an integer >= 1 and <= {limits.dimension} "
-                                     f"(raise it with {ENV_VARIABLES['dimension']})")
+                                     f"(raise it with VIGEN_MAX_DIMENSION)")
     cap = limits.agents
     if isinstance(agents, int) and not isinstance(agents, bool) and agents > cap:
         report.error(("agents",), f"got {_above(agents)}, above the limit {cap}; expected the number of "
@@ -405,7 +406,8 @@ def _discretization(model: sm.DiscretizationModel, report: _Report) -> Discretiz
     else:
         for key in ("lagrangian", "force"):
             if key not in given:
-                report.error(path + (key,), f"missing required key {key!r}")
+                report.error(path + (key,), f"missing required key {key!r}; expected {key}: a quadrature rule "
+                                            f"(or discretization.preset)")
                 complete = False
     allow = model.allow_inconsistent
     rules = {key: (_rule(getattr(model, key), path + (key,), allow, report) if key in given else None)
