@@ -136,7 +136,10 @@ def constant_matrix(scheme: Scheme, step: float) -> ConstantMatrix:
         for blk, (bi, bj) in enumerate(((i, i), (i, j), (j, i), (j, j))):
             add(bi, bj, vals[blk * width:(blk + 1) * width])
     size = model.agents if kron else model.agents * n
-    entries = {rc: float(v) for rc, v in sorted(acc.items()) if v != 0}
+    try:
+        entries = {rc: float(v) for rc, v in sorted(acc.items()) if v != 0}
+    except OverflowError:  # a sum of agent and edge terms beyond the largest double
+        raise SingularMatrix(_not_finite([], step)) from None
     return ConstantMatrix(size, kron, entries)
 
 
@@ -196,6 +199,21 @@ def _envelope(size: int, entries: dict[tuple[int, int], float], perm: list[int])
     return first
 
 
+def factor_work(first: Sequence[int]) -> int:
+    """Multiply-adds of the envelope factorization: for each stored entry (i, j), the
+    inner product over k in max(first[i], first[j]) .. j-1, twice (L and U).
+
+    Computed exactly (in O(stored) time) rather than bounded by sum (i - first[i])^2,
+    which overstates a profile with a few long rows (a ring's closing edge) by orders of
+    magnitude.
+    """
+    total = 0
+    for i, fi in enumerate(first):
+        for j in range(fi, i):
+            total += j - max(fi, first[j])
+    return 2 * total + sum(i - fi for i, fi in enumerate(first))
+
+
 def envelope_factor(size: int, entries: dict[tuple[int, int], float]) -> EnvelopeFactor:
     """Factor B (given by its nonzero entries) once, in a fixed order (module docstring)."""
     natural = list(range(size))
@@ -205,7 +223,7 @@ def envelope_factor(size: int, entries: dict[tuple[int, int], float]) -> Envelop
     stored_rcm = sum(k - f for k, f in enumerate(f_rcm))
     perm, first = (natural, f_nat) if stored_nat <= stored_rcm else (rcm, f_rcm)
     stored = min(stored_nat, stored_rcm)
-    work = sum((k - f) * (k - f) for k, f in enumerate(first))
+    work = factor_work(first)
     if 2 * stored > FACTOR_MAX_ENTRIES or work > FACTOR_MAX_WORK:
         raise FactorTooLarge(
             f"the constant matrix B ({size} x {size}) needs an envelope factor with {2 * stored} entries "
@@ -240,11 +258,18 @@ def envelope_factor(size: int, entries: dict[tuple[int, int], float]) -> Envelop
         d = a.get((i, i), 0.0)
         for k in range(fi, i):
             d -= li[k - fi] * ui[k - fi]
-        if not abs(d) > PIVOT_RATIO * rowmax[i]:
+        # A pivot must be large against its row and column, finite, and have a finite
+        # reciprocal (a subnormal pivot passes the ratio test when the ratio underflows).
+        if not (abs(d) > PIVOT_RATIO * rowmax[i] and math.isfinite(d) and math.isfinite(1.0 / d)
+                if d != 0.0 else False):
             raise SingularMatrix(
                 f"the constant matrix B = dp^-/dq_{{k+1}} is singular or needs pivoting (pivot {d!r} at "
                 f"row {perm[i]}): the discrete Legendre transform cannot be inverted; expected an agent "
                 "Lagrangian whose kinetic term is positive definite in v, and finite masses, gains and step")
+        if not all(math.isfinite(x) for x in li) or not all(math.isfinite(x) for x in ui):
+            raise SingularMatrix(
+                f"the factor of B = dp^-/dq_{{k+1}} is not finite at row {perm[i]}; expected masses, gains and a "
+                "step whose ratios stay within the range of doubles")
         L.append(li)
         U.append(ui)
         diag.append(d)
