@@ -484,27 +484,39 @@ def test_an_entry_that_overflows_is_a_user_error(tmp_path: Path) -> None:
         _constant_matrix(_spec(tmp_path, "1e300", "1.0", "1e-10"))
 
 
-@pytest.mark.xfail(strict=True, raises=OverflowError,
-                   reason="bug: constant_matrix sums agent and edge terms exactly and float() of a sum above "
-                          "the largest double raises OverflowError (vigen build: exit 1, internal error)")
 def test_a_sum_of_entries_that_overflows_is_a_user_error(tmp_path: Path) -> None:
-    """m/h = 1.7e308 and h w = 1.7e308, each a double, B_ii = m/h + h w (~2.55e308) is not."""
+    """m/h = 1.7e308 and w/2 = 0.85e308, each a double, B_ii = m/h + w (~3.4e308) is not
+    (was an internal OverflowError from float() of the exact sum, fixed in 46c221e)."""
     with pytest.raises(UserError):
         _constant_matrix(_spec(tmp_path, "1.7e308", "1.7e308", "1.0"))
 
 
-@pytest.mark.xfail(strict=True, reason="bug: an overflowing pivot (inf) passes the pivot test; inv_diag is 0.0 "
-                                       "and solve returns wrong finite numbers")
 def test_a_pivot_that_overflows_is_refused() -> None:
-    """1e308 * [[1, -1], [1, 1]]: entries are doubles, U_11 = 2e308 is not."""
+    """1e308 * [[1, -1], [1, 1]]: entries are doubles, U_11 = 2e308 is not (was accepted with
+    inv_diag 0.0, and solve returned wrong finite numbers; fixed in 46c221e)."""
     entries = {(0, 0): 1e308, (0, 1): -1e308, (1, 0): 1e308, (1, 1): 1e308}
     with pytest.raises(UserError):
         envelope_factor(2, entries)
 
 
-@pytest.mark.xfail(strict=True, reason="bug: a subnormal pivot passes (PIVOT_RATIO * rowmax underflows to 0) and "
-                                       "1/pivot = inf lands in inv_diag; vigen build then fails with an internal "
-                                       "ValueError in the C printer")
 def test_a_pivot_whose_reciprocal_overflows_is_refused() -> None:
+    """A subnormal pivot: 1/pivot is inf (was accepted: PIVOT_RATIO * rowmax underflows to 0;
+    fixed in 46c221e)."""
     with pytest.raises(UserError):
         envelope_factor(1, {(0, 0): 1e-320})
+
+
+@pytest.mark.parametrize("mass, gain, step, force", [
+    ("1.7e308", "1.7e308", "1.0", "consensus"),    # B_ii overflows in the sum
+    ("1e-320", "1e-320", "1.0", "consensus"),      # subnormal pivots, infinite reciprocals
+    ("1e-320", "1.0", "1.0", "none"),              # explicit-local: the diagonal alone
+    ("1e300", "1.0", "1e-10", "consensus"),        # m/h overflows
+], ids=["sum", "subnormal-global", "subnormal-local", "ratio"])
+def test_a_build_with_b_out_of_range_is_a_user_error(tmp_path: Path, mass: str, gain: str, step: str,
+                                                     force: str) -> None:
+    """Through vigen.build.build: a UserError (exit 2), never an internal error, nothing written."""
+    from vigen.build import build
+
+    with pytest.raises(UserError):
+        build(_spec(tmp_path, mass, gain, step, force), tmp_path / "out")
+    assert not (tmp_path / "out" / "ov").exists()
