@@ -29,7 +29,7 @@ from vigen import reference as ref
 from vigen.backends.c.files import IMPLICIT_MAX_UNKNOWNS
 from vigen.build import Artifacts, build
 from vigen.check import check_folder
-from vigen.errors import CheckFailure, StepFailure, UserError
+from vigen.errors import CheckFailure, UserError
 from vigen.plan import UNROLL_MAX_TERMS, UNROLL_MAX_UNKNOWNS
 from vigen.runtime import Stepper
 from vigen.spec import load_spec
@@ -186,10 +186,6 @@ def test_implicit_above_the_ceiling_python_runs_and_verifies(above: Built) -> No
     assert report.ok(), report.line()
 
 
-@pytest.mark.xfail(strict=True, raises=StepFailure,
-                   reason="bug: the CasADi Newton stops on its step test (|dy| <= tol) without the last update, "
-                          "then the backend's own acceptance test (residual <= 1e3 tol (1 + max|p|)) rejects the "
-                          "iterate: 'Newton did not converge computing q_1' where python and c converge")
 def test_implicit_above_the_ceiling_casadi_matches_python(above: Built) -> None:
     py, cas = above.load(), above.load("casadi")
     traj = py.simulate(above.q0, above.v0, 12)
@@ -326,9 +322,6 @@ def test_verify_cannot_check_a_nonkronecker_kinetic_term(nonkron: Built) -> None
         verify(nonkron.load(), nonkron.spec, steps=5)
 
 
-@pytest.mark.xfail(strict=True, reason="bug (contract): vigen build writes the folder with the note 'no reference "
-                                       "residual', then vigen check fails it (exit 1); the README says a build that "
-                                       "would fail vigen check writes nothing")
 def test_vigen_check_accepts_what_vigen_build_wrote(nonkron: Built) -> None:
     result = check_folder(nonkron.folder, backends=("python",), steps=20)
     assert result.ok, result.failures

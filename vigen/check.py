@@ -15,7 +15,7 @@ from pathlib import Path
 from .build import generate_from_folder
 from .errors import CheckFailure, UserError
 from .runtime import load
-from .verify import Report, verify
+from .verify import Report, cross_verify, verify
 
 
 @dataclass
@@ -58,15 +58,20 @@ def check_folder(folder: Path, backends: tuple[str, ...] = ("python", "c"), step
             result.diffs.append(_diff(name, old, new) or f"{name}: differs\n")
     if result.diffs:
         return result
+    baseline = None
     for backend in backends:
         if backend == "c" and f"{art.name}.c" not in art.files:
             continue
         stepper = load(folder, backend=backend)
         try:
             report = verify(stepper, art.spec, steps=steps)
-        except CheckFailure as exc:  # the reference cannot check this model
-            result.failures.append(f"[{backend}] {exc}")
-            continue
+        except CheckFailure:
+            # The hand-written reference cannot model this spec (e.g. a kinetic term other
+            # than m|v|^2/2): check the DEL residual of the kernels and agreement across
+            # backends instead, as the build's self check does.
+            if baseline is None:
+                baseline = load(folder, backend="python")
+            report = cross_verify(stepper, baseline, art.spec, steps=steps)
         result.reports.append(report)
         if not report.ok():
             result.failures.append(f"verification failed: {report.line()}")

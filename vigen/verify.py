@@ -124,3 +124,31 @@ def verify(stepper: Stepper, spec: Spec, steps: int = 200) -> Report:
                                                for k in range(1, steps + 1)]))))
         drift = float(np.max(np.abs(totals - totals[0]))) / pscale
     return Report(spec.name, stepper.backend, steps, one / scale, first / scale, whole, drift)
+
+
+def cross_verify(stepper: Stepper, baseline: Stepper, spec: Spec, steps: int = 200) -> Report:
+    """Where the reference cannot model the spec: compare ``stepper`` with ``baseline``
+    (another backend of the same folder) step by step along the baseline's trajectory,
+    and require the stepper's own DEL residual to vanish along its trajectory.
+
+    The report's ``backend`` reads ``<backend> vs <baseline>``; ``one_step``/``start``/
+    ``trajectory`` are the relative differences from the baseline, and the residual
+    check is folded into ``one_step`` (the larger of the two).
+    """
+    q0, v0 = initial_data(spec)
+    base = baseline.simulate(q0, v0, steps)
+    scale = max(1.0, float(np.max(np.abs(base))))
+    one = 0.0
+    for k in range(1, steps):
+        one = max(one, float(np.max(np.abs(stepper.step(base[k - 1], base[k]) - base[k + 1]))))
+    first = float(np.max(np.abs(stepper.start(q0, v0) - base[1])))
+    traj = stepper.simulate(q0, v0, steps)
+    whole = float(np.max(np.abs(traj - base))) / scale
+    res = 0.0
+    for k in range(1, steps):
+        r = stepper.residual(traj[k - 1], traj[k], traj[k + 1])
+        p = stepper.momentum(traj[k - 1], traj[k])
+        res = max(res, float(np.max(np.abs(r))) / (1.0 + float(np.max(np.abs(p)))))
+    same = stepper.backend == baseline.backend
+    label = f"{stepper.backend}: own residual" if same else f"{stepper.backend} vs {baseline.backend}"
+    return Report(spec.name, label, steps, max(one / scale, res), first / scale, whole, None)

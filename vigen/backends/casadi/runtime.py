@@ -184,6 +184,9 @@ class CasadiStepper:
             residual = ca.Function("newton_residual", [y, q, p, guess_sx], [g], ["y", "q", "p", "guess"], ["g"])
             unknown = ca.Function("newton_unknown", [y, q, guess_sx], [x], ["y", "q", "guess"], ["x"])
             self._unknown = unknown
+            xq, xx = ca.SX.sym("q", size), ca.SX.sym("x", size)
+            self._p_minus_jacobian = ca.Function("p_minus_jacobian", [xq, xx],
+                                                 [ca.jacobian(self.p_minus_function(xq, xx), xx)])
             opts = {"abstol": self.NEWTON_TOLERANCE, "abstolStep": self.NEWTON_TOLERANCE,
                     "max_iter": self.NEWTON_MAX_ITERATIONS}
             self._rootfinder = ca.rootfinder("newton", "newton", residual, opts | {"error_on_fail": True})
@@ -275,13 +278,32 @@ class CasadiStepper:
             raise StepFailure(f"{self.NAME}: Newton did not converge computing {_which(k)} ({status}, "
                               f"{iterations} iterations, residual {residual:.3e})",
                               step=k, iterations=iterations, residual=residual) from exc
-        x = np.asarray(self._unknown(y, qf, g0), dtype=np.float64)
-        # CasADi's Newton can stop "converged" on NaN Jacobians (it only warns): accept x only
-        # if it solves the equation to the stopping rule of the other backends.
-        gap = np.asarray(self.p_minus_function(qf, x), dtype=np.float64).reshape(-1) - pf
-        residual = float(np.max(np.abs(gap))) if gap.size else 0.0
+        x = np.asarray(self._unknown(y, qf, g0), dtype=np.float64).reshape(-1)
+        # CasADi's Newton stops on its step test without taking that last step, and it can
+        # stop "converged" on NaN Jacobians (it only warns). Finish with at most three Newton
+        # steps under the other backends' stopping rule, and accept x only if it solves the
+        # equation: max|p^- - p| <= tol (1 + max|p|), or the last update was below tol.
+        tol = self.NEWTON_TOLERANCE
         scale = 1.0 + float(np.max(np.abs(pf))) if pf.size else 1.0
-        if not (np.all(np.isfinite(x)) and residual <= 1e3 * self.NEWTON_TOLERANCE * scale):
+        residual = float("nan")
+        small_step = False
+        for _ in range(3):
+            gap = np.asarray(self.p_minus_function(qf, x), dtype=np.float64).reshape(-1) - pf
+            residual = float(np.max(np.abs(gap))) if gap.size else 0.0
+            if not np.isfinite(residual) or residual <= tol * scale:
+                break
+            try:
+                dx = np.linalg.solve(np.asarray(self._p_minus_jacobian(qf, x), dtype=np.float64), -gap)
+            except np.linalg.LinAlgError:
+                break
+            x = x + dx
+            small_step = float(np.max(np.abs(dx))) <= tol * (1.0 + float(np.max(np.abs(x))))
+            if small_step:
+                gap = np.asarray(self.p_minus_function(qf, x), dtype=np.float64).reshape(-1) - pf
+                residual = float(np.max(np.abs(gap))) if gap.size else 0.0
+                break
+        converged = residual <= tol * scale or (small_step and residual <= 1e3 * tol * scale)
+        if not (np.all(np.isfinite(x)) and converged):
             raise StepFailure(f"{self.NAME}: Newton did not converge computing {_which(k)} "
                               f"(residual {residual:.3e})", step=k, residual=residual)
         return x.reshape(self.AGENTS, self.DIM)
