@@ -10,12 +10,13 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from tests.helpers import EXAMPLES
+from tests.helpers import EXAMPLES, SPECS
 from vigen import reference as ref
 from vigen.consistency import consistency_of, consistency_report
 from vigen.discrete import derive
 from vigen.model import build_model
 from vigen.quadrature import builtin, custom
+from vigen.scheme import scheme_for
 from vigen.spec import load_spec
 
 BASE = (EXAMPLES / "paper_triangle.yaml").read_text()
@@ -111,3 +112,70 @@ def test_paper_eq20(tmp_path: Path, kind: str) -> None:
     r = consistency_report(spec)
     assert not r.consistent
     assert r.scheme_equation == PAPER_EQ
+
+
+# --------------------------------------------------------------------------------------
+# The verdicts and texts below were recorded from the symbolic implementation (sp.expand
+# and sp.simplify) that the truncated-series evaluation replaced; they must not change.
+
+RULES = ("left", "right", "midpoint", "trapezoidal", "simpson")
+
+
+@pytest.mark.parametrize("start", ["legendre", "euler"])
+@pytest.mark.parametrize("lag", RULES)
+@pytest.mark.parametrize("frc", RULES)
+def test_every_builtin_pair_unchanged(tmp_path: Path, lag: str, frc: str, start: str) -> None:
+    spec = load_spec(_spec(tmp_path, f"  step: 0.005\n  lagrangian: {lag}\n  force: {frc}\n  start: {start}\n"))
+    r = consistency_report(spec)
+    assert (r.consistent, r.scheme_equation, r.difference, r.leading_power, r.scale) == (True, MODEL_EQ, "0", 1, "1")
+    # One-sided force rules are first order, every other pair second (whatever the start).
+    assert r.order == (1 if frc in ("left", "right") else 2)
+    lead = consistency_of(derive(build_model(spec), spec.discretization.lagrangian, spec.discretization.force),
+                          extra_orders=0)
+    assert lead.consistent and lead.scheme_equation == MODEL_EQ and lead.order is None
+
+
+ZERO_WEIGHTS_RAW = (
+    "[0] 0 + sum_j (-qddot_i0*w + qddot_j0*w) = 0; [1] 0 + sum_j (-qddot_i1*w + qddot_j1*w) = 0")
+ZERO_WEIGHTS_DIFF = (
+    "[0] m*qddot_i0 + sum_j (-d**2*q_i0 + d**2*q_j0 + q_i0**3 - 3*q_i0**2*q_j0 + q_i0*q_i1**2 - "
+    "2*q_i0*q_i1*q_j1 + 3*q_i0*q_j0**2 + q_i0*q_j1**2 - q_i1**2*q_j0 + 2*q_i1*q_j0*q_j1 - q_j0**3 - "
+    "q_j0*q_j1**2 - qddot_i0*w + qddot_j0*w + qdot_i0*w - qdot_j0*w) = 0; [1] m*qddot_i1 + sum_j "
+    "(-d**2*q_i1 + d**2*q_j1 + q_i0**2*q_i1 - q_i0**2*q_j1 - 2*q_i0*q_i1*q_j0 + 2*q_i0*q_j0*q_j1 + "
+    "q_i1**3 - 3*q_i1**2*q_j1 + q_i1*q_j0**2 + 3*q_i1*q_j1**2 - q_j0**2*q_j1 - q_j1**3 - qddot_i1*w + "
+    "qddot_j1*w + qdot_i1*w - qdot_j1*w) = 0")
+
+
+def test_degenerate_rules_print_the_raw_leading_terms(tmp_path: Path) -> None:
+    """Weights summing to 0 everywhere: the h^1 terms cancel, the leading h^2 terms are no
+    combination of the model's terms and are printed raw (expanded, being small)."""
+    path = _spec(tmp_path, '  step: 0.005\n  lagrangian: {nodes: [0, 1], weights: ["1", "-1"]}\n'
+                           '  potential: {nodes: [0, 1], weights: ["1", "-1"]}\n'
+                           '  force: {nodes: [0, 1], weights: ["1", "-1"]}\n  allow_inconsistent: true\n')
+    system = scheme_for(load_spec(path)).system
+    lead = consistency_of(system, extra_orders=0)
+    assert not lead.consistent and lead.scheme_equation.startswith("0 = 0") and lead.leading_power == 1
+    r = consistency_of(system)
+    assert (r.consistent, r.scheme_equation, r.difference, r.order, r.leading_power, r.scale) == (
+        False, ZERO_WEIGHTS_RAW, ZERO_WEIGHTS_DIFF, None, 2, "1")
+    assert r.notes == ("the scheme's leading equation has no acceleration term: not a second-order equation",
+                       "the leading terms are not a combination of the model's terms; printed raw")
+
+
+EXPRESSION_EQS = {
+    "barrier_triangle.yaml": ("m qddot_i = -sum_j dV_ij/dq_i [V = (dot(r, r) - d**2)**2/4 + k/dot(r, r)] + "
+                              "sum_j f_ij [f = -c*(v_i - v_j)*dot(v_i - v_j, v_i - v_j)]"),
+    "readme_expr.yaml": ("d/dt dL_i/dv [L_i = m*dot(v, v)/2 - m*g*q[1]] = dL_i/dq [L_i = m*dot(v, v)/2 - "
+                         "m*g*q[1]] + F_i [F = -b*v] - sum_j dV_ij/dq_i [V = (dot(r, r) - d**2)**2/4 + "
+                         "k/dot(r, r)] + sum_j f_ij [f = -c*(v_i - v_j)*dot(v_i - v_j, v_i - v_j)]"),
+    "pentagon_mixed.yaml": MODEL_EQ,
+    "tetra3d.yaml": MODEL_EQ,
+}
+
+
+@pytest.mark.parametrize("name", sorted(EXPRESSION_EQS))
+def test_expression_models_unchanged(name: str) -> None:
+    path = EXAMPLES / name if (EXAMPLES / name).exists() else SPECS / name
+    r = consistency_report(load_spec(path))
+    assert (r.consistent, r.scheme_equation, r.difference, r.order, r.scale, r.notes) == (
+        True, EXPRESSION_EQS[name], "0", 2, "1", ())

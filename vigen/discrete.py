@@ -28,9 +28,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from fractions import Fraction
+from functools import lru_cache
 
 import sympy as sp
 
+from .expr import expand_if_small
 from .model import Model, vector_symbols
 from .quadrature import QuadratureRule
 
@@ -39,6 +41,9 @@ H = sp.Symbol("h", positive=True)
 
 ROLES = ("q_prev", "q", "q_next")
 """Names of the three consecutive states q_{k-1}, q_k, q_{k+1}."""
+
+_EXPAND_TERMS = 2000
+"""Largest sum (in terms) the energy kernel may build when it collects terms by expanding."""
 
 
 def rational(x: Fraction) -> sp.Rational:
@@ -84,8 +89,18 @@ def make_symbols(model: Model) -> Symbols:
     return Symbols(n, agent, edge_i, edge_j, model.agent.params, model.edge.params)
 
 
+@lru_cache(maxsize=4096)
+def derivative(expr: sp.Expr, x: sp.Symbol) -> sp.Expr:
+    """``sp.diff(expr, x)``, remembered: every scheme derives the continuous gradients of
+    the same Lagrangian and potential several times (p^- and p^+, the implicit-reason
+    probe, the consistency check), and a potential at the expression-length limit takes
+    about half a second per component."""
+    result: sp.Expr = sp.diff(expr, x)
+    return result
+
+
 def _grad(expr: sp.Expr, xs: sp.Matrix) -> sp.Matrix:
-    return sp.Matrix([sp.diff(expr, x) for x in xs])
+    return sp.Matrix([derivative(expr, x) for x in xs])
 
 
 def _interp(x0: sp.Matrix, x1: sp.Matrix, tau: sp.Rational) -> sp.Matrix:
@@ -296,7 +311,10 @@ def _energy_kernels(model: Model, sy: Symbols) -> tuple[Kernel, Kernel]:
     e_fun = sum((ag.v[a] * sp.diff(ag.lagrangian, ag.v[a]) for a in range(n)), sp.Integer(0)) - ag.lagrangian
     if e_fun.is_polynomial(*ag.v):
         # v.dL/dv - L = m|v|^2 - m|v|^2/2 would cancel in floating point; collect it to m|v|^2/2.
-        e_fun = sp.expand(e_fun)
+        # Each summand is expanded only where that stays small (dot(q, q)**64 in six
+        # dimensions would make 10**7 monomials); when all are small this is exactly
+        # sp.expand(e_fun), which expands a sum summand by summand.
+        e_fun = sp.Add(*[expand_if_small(t, _EXPAND_TERMS) for t in sp.Add.make_args(e_fun)])
 
     def e_at(x: sp.Matrix) -> sp.Expr:
         sub = {ag.q[a]: x[a] for a in range(n)} | {ag.v[a]: v[a] for a in range(n)}

@@ -43,6 +43,8 @@ from .spec_model import Expression
 __all__ = [
     "FUNCTIONS",
     "ExprLimits",
+    "expand_if_small",
+    "expansion_size",
     "parse_expression",
     "validate_expression_text",
 ]
@@ -952,3 +954,74 @@ def parse_expression(expr: Expression,
     if isinstance(value, tuple):
         return sympy.Matrix(dim, 1, list(value))
     return value
+
+
+# ------------------------------------------------------------------ bounded expansion
+
+
+def expansion_size(expr: sympy.Basic, cap: int = 10**12) -> int:
+    """An upper bound (at most ``cap``) on the largest sum ``sympy.expand(expr)`` builds.
+
+    ``sympy.expand`` distributes products over sums and raises sums to integer powers by
+    the multinomial theorem, so its cost is set by the number of terms of the sums it
+    creates. That number is bounded bottom-up over the (shared) tree: a sum has at most
+    the terms of its summands together, a product at most the product of its factors'
+    counts, ``b**k`` (integer k, either sign; expand also expands a denominator) at most
+    ``C(t + |k| - 1, |k|)`` for a base of ``t`` terms (the monomials of degree |k|), and
+    a function, or a fractional power, is one term whose arguments are expanded inside.
+    The result is the largest count at any node. It is cheap (linear in the number of
+    distinct subtrees) and lets callers expand only where expansion is cheap:
+    ``dot(r, r)**64`` in dimension 6 would make about 10**7 terms, and its bound says so
+    before anything is built.
+    """
+    memo: dict[sympy.Basic, tuple[int, int]] = {}
+
+    def walk(e: sympy.Basic) -> tuple[int, int]:  # (terms of expand(e), largest sum inside)
+        hit = memo.get(e)
+        if hit is not None:
+            return hit
+        if not e.args:
+            out = (1, 1)
+        else:
+            parts = [walk(a) for a in e.args]
+            peak = max(p for _, p in parts)
+            if isinstance(e, sympy.Add):
+                terms = min(cap, sum(t for t, _ in parts))
+            elif isinstance(e, sympy.Mul):
+                terms = 1
+                for t, _ in parts:
+                    terms = min(cap, terms * t)
+            elif isinstance(e, sympy.Pow) and e.exp.is_Integer and e.exp != 0:
+                k, t = abs(int(e.exp)), parts[0][0]
+                inner = 1 if t == 1 else _multinomial_bound(t, k, cap)
+                peak = max(peak, inner)
+                terms = inner if e.exp > 0 else 1
+            else:
+                terms = 1
+            out = (terms, min(cap, max(peak, terms)))
+        memo[e] = out
+        return out
+
+    return walk(expr)[1]
+
+
+def _multinomial_bound(t: int, k: int, cap: int) -> int:
+    """``min(cap, C(t + k - 1, k))``: the monomials of degree k in t variables."""
+    if t >= cap or k >= cap:
+        return cap
+    small = min(k, t - 1)
+    value = 1
+    for i in range(1, small + 1):   # C(t + k - 1, small), built up exactly and capped
+        value = value * (t + k - small + i - 1) // i
+        if value >= cap:
+            return cap
+    return value
+
+
+def expand_if_small(expr: sympy.Expr, max_terms: int = 2000) -> sympy.Expr:
+    """``sympy.expand(expr)`` when :func:`expansion_size` is at most ``max_terms``, else
+    ``expr`` unchanged: the readable expanded form where it is cheap, never a blow-up."""
+    if expansion_size(expr, cap=max_terms + 1) <= max_terms:
+        result: sympy.Expr = sympy.expand(expr)
+        return result
+    return expr

@@ -21,6 +21,7 @@ from enum import Enum
 import sympy as sp
 
 from .discrete import DiscreteSystem, H, Kernel, derive, legendre_transforms, make_symbols
+from .expr import expand_if_small
 from .model import Model, build_model
 from .quadrature import QuadratureRule
 from .spec_model import Spec, Start
@@ -66,16 +67,27 @@ def _constant(exprs: tuple[sp.Expr, ...], state: set[sp.Symbol]) -> bool:
     return all(e.free_symbols.isdisjoint(state) for e in exprs)
 
 
+_KRON_EXPAND_TERMS = 2000
+"""Largest sum (in terms) that the Kronecker test may build to compare diagonal entries."""
+
+
 def _scalar_identity(block: tuple[sp.Expr, ...], n: int) -> bool:
-    """True when the row-major n x n block is c * I_n."""
+    """True when the row-major n x n block is provably c * I_n.
+
+    Every off-diagonal entry must be 0 and every diagonal entry equal the first, either
+    structurally or because their difference expands to 0 within ``_KRON_EXPAND_TERMS``
+    terms. The test is bounded: ``sp.simplify`` ran past 300 s on the diagonal Hessian
+    of ``(r[0] + 1)**64 + (r[1] + 1)**64`` under the midpoint rule. An undecided block
+    counts as not Kronecker, which is always safe: the backends then solve with the full
+    matrix instead of one factor per coordinate.
+    """
+    if any(block[r * n + c] != 0 for r in range(n) for c in range(n) if r != c):
+        return False
     diag = block[0]
-    for r in range(n):
-        for c in range(n):
-            e = block[r * n + c]
-            if r == c and sp.simplify(e - diag) != 0:
-                return False
-            if r != c and e != 0:
-                return False
+    for r in range(1, n):
+        e = block[r * n + r]
+        if e != diag and expand_if_small(e - diag, _KRON_EXPAND_TERMS) != 0:
+            return False
     return True
 
 
