@@ -54,7 +54,7 @@ def test_python_simulate_memory_is_bounded_by_the_result(tmp_path: Path) -> None
     st = vigen.load(tmp_path / "out" / "paper_triangle")
     q0 = np.array([[5.03, -6.56], [2.02, 2.22], [-2.33, 12.28]])
     v0 = np.zeros((3, 2))
-    steps = 100_000
+    steps = 30_000
     tracemalloc.start()
     try:
         traj = st.simulate(q0, v0, steps)

@@ -58,6 +58,9 @@ from vigen.spec_model import Spec
 from vigen.verify import reference_integrator
 
 RULES = ("left", "right", "midpoint", "trapezoidal", "simpson")
+# 25 rule pairs x 2 formations x 3 backends plus measured orders: the long numeric study.
+pytestmark = pytest.mark.slow
+
 PAIRS = [(lag, frc) for lag in RULES for frc in RULES]
 BACKENDS = ("python", "c", "casadi")
 

@@ -259,6 +259,7 @@ def _sim_cli(out: Path, horizon: str) -> list[str]:
             "--compare", "none", "--quiet"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
 def test_signal_while_writing_the_npz_keeps_the_old_outputs(tmp_path: Path, sig: signal.Signals) -> None:
     out = tmp_path / "out"
@@ -327,6 +328,7 @@ def _reader(folder: Path, stop: threading.Event, seen: list[int], problems: list
             problems.append(repr(exc))
 
 
+@pytest.mark.slow
 def test_concurrent_runs_leave_complete_consistent_outputs(tmp_path: Path) -> None:
     """Two runs at once into one OUT, four times: each exits 0, and the folder (also read
     while they run) always holds one run's archive with that run's figures."""
@@ -352,6 +354,7 @@ def test_concurrent_runs_leave_complete_consistent_outputs(tmp_path: Path) -> No
         assert sorted(p.name for p in folder.iterdir()) == sorted({"stepper", "simulation.npz", *FIGURES})
 
 
+@pytest.mark.slow
 def test_nothing_under_home_and_a_users_mplconfigdir_is_kept(tmp_path: Path) -> None:
     home, tmp = tmp_path / "home", tmp_path / "tmp"
     home.mkdir()
