@@ -1,7 +1,7 @@
 /*
  * Hand-written reference stepper for the paper's triangle (benchmarks/bench_step.py).
  *
- * Trapezoidal/trapezoidal forced VI (MATH.md section 4), unit masses, d = 10, w = 1:
+ * Trapezoidal/trapezoidal forced VI (docs/math.md section 4), unit masses, d = 10, w = 1:
  *   (M + h/2 Lbar) q_{k+1} = 2 M q_k - (M - h/2 Lbar) q_{k-1} - h^2 grad V(q_k),
  * Lbar = L (x) I_2 with the triangle's Laplacian L, the 3 x 3 inverse of I + h/2 L
  * computed once per call. Legendre start:

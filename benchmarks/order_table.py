@@ -1,6 +1,6 @@
 """Measured convergence order of every pair of built-in rules (Legendre start).
 
-For each (Lagrangian rule, force rule) pair the paper's triangle (MATH.md section 1,
+For each (Lagrangian rule, force rule) pair the paper's triangle (docs/math.md section 1,
 its initial data) is integrated on ``[0, T]`` with ``h = T/N`` for a few ``N`` doubling,
 and the max position error over the run against DOP853 (``rtol = atol = 1e-12``,
 :func:`vigen.reference.exact_solution`) gives the order ``log2(e(h)/e(h/2))`` of the

@@ -1,5 +1,5 @@
 # The paper's example: three agents in the plane forming an equilateral triangle of
-# side 10 with velocity consensus (MATH.md section 1), h = 0.005.
+# side 10 with velocity consensus (docs/math.md section 1), h = 0.005.
 name: paper_triangle
 dimension: 2
 agents: 3

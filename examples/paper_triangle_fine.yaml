@@ -1,5 +1,5 @@
 # The paper's example: three agents in the plane forming an equilateral triangle of
-# side 10 with velocity consensus (MATH.md section 1), h = 0.00005 (the paper's Figure 3).
+# side 10 with velocity consensus (docs/math.md section 1), h = 0.00005 (the paper's Figure 3).
 name: paper_triangle_fine
 dimension: 2
 agents: 3

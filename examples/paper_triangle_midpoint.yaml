@@ -1,4 +1,4 @@
-# The paper's triangle (MATH.md section 1) with the midpoint rule for both the
+# The paper's triangle (docs/math.md section 1) with the midpoint rule for both the
 # Lagrangian and the forces: the potential is evaluated at (q_k + q_{k+1})/2, so the
 # scheme is implicit (Newton with the exact Jacobian), symmetric, second order.
 name: paper_triangle_midpoint

@@ -1,4 +1,4 @@
-"""Measured convergence order of generated steppers against DOP853 (MATH.md section 5)."""
+"""Measured convergence order of generated steppers against DOP853 (docs/math.md section 5)."""
 
 from __future__ import annotations
 
@@ -45,7 +45,7 @@ def _slopes(errors: list[float]) -> list[float]:
 def test_measured_order(tmp_path: Path, exact_triangle, start: str, expected: int,  # type: ignore[no-untyped-def]
                         figures: list[float]) -> None:
     errors = _errors(tmp_path, start, exact_triangle)
-    # MATH.md section 5 figures (max position error over the run), to about 5 %.
+    # docs/math.md section 5 figures (max position error over the run), to about 5 %.
     for got, want in zip(errors, figures):
         assert abs(got - want) / want < 0.06, (errors, figures)
     # Asymptotic order from the two finest pairs (the coarsest is still pre-asymptotic).

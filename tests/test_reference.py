@@ -1,6 +1,6 @@
 """Tests of the hand-written numpy reference (vigen.reference) on the paper's triangle.
 
-The figures come from design/MATH.md sections 5 and 6 (max absolute coordinate
+The figures come from docs/math.md sections 5 and 6 (max absolute coordinate
 error over the run against DOP853 at rtol = atol = 1e-12, T = 10).
 """
 

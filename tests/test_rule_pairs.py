@@ -8,11 +8,11 @@ residual-based VI :class:`vigen.reference.ResidualVI` (which does not use SymPy)
 - one step at a time along the reference trajectory and the start, to 1e-10 relative;
 - whole trajectories of a few hundred steps, to 1e-8 relative;
 - the total momentum ``sum_i p_{k,i}^+``, conserved to round-off (the forces are
-  internal and antisymmetric, L_d translation invariant: MATH.md section 5);
+  internal and antisymmetric, L_d translation invariant: docs/math.md section 5);
 - the manifest's scheme class and expected order against tables worked out by hand;
 - the measured convergence order against the manifest's ``order``.
 
-The class table, by hand from ``B = dp^-/dq_{k+1}`` (MATH.md section 4), for the built-in
+The class table, by hand from ``B = dp^-/dq_{k+1}`` (docs/math.md section 4), for the built-in
 model (kinetic ``1/2 m|v|^2``, quartic distance potential, linear consensus force):
 
 - kinetic part of p^-: ``(sum_m w_m) M (q_{k+1} - q_k)/h``: affine, constant, block diagonal;

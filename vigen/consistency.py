@@ -1,6 +1,6 @@
 """Consistency check: which continuous equation does a discrete scheme approximate?
 
-The forced DEL residual (MATH.md section 3) of agent i is an agent kernel plus one edge
+The forced DEL residual (docs/math.md section 3) of agent i is an agent kernel plus one edge
 kernel per neighbour,
 
     R_i(q_{k-1}, q_k, q_{k+1}) = p^+(q_{k-1}, q_k) - p^-(q_k, q_{k+1})
@@ -31,7 +31,7 @@ expansion differs from its leading term: the local truncation error of
 ``R / (c h^p0)`` on an arbitrary smooth curve is ``O(h^r)`` (a lower bound on the
 order on solutions). The check stops at ``r = 2`` (the linear interpolant caps
 vigen's variational integrators at order 2). ``start: euler`` costs one order of the
-*global* error whatever this says (MATH.md section 3).
+*global* error whatever this says (docs/math.md section 3).
 
 For printing, each leading part is fitted as a combination of the model's own terms,
 

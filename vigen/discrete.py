@@ -3,7 +3,7 @@ discrete Euler-Lagrange equations, derived once per agent and once per edge.
 
 On ``[t_k, t_k + h]`` the path is the linear interpolant ``x(tau) = (1-tau) x0 + tau x1``
 with velocity ``v = (x1 - x0)/h``. With quadrature nodes ``tau_m`` and weights ``w_m``
-(MATH.md section 2):
+(docs/math.md section 2):
 
     D1 L_d(x0, x1) = h sum_m w_m [(1 - tau_m) dL/dq(x_m, v) - (1/h) dL/dv(x_m, v)]
     D2 L_d(x0, x1) = h sum_m w_m [   tau_m    dL/dq(x_m, v) + (1/h) dL/dv(x_m, v)]
@@ -11,7 +11,7 @@ with velocity ``v = (x1 - x0)/h``. With quadrature nodes ``tau_m`` and weights `
     F_d^+(x0, x1)  = h sum_m w_m    tau_m    F(x_m, v)
 
 (the Lagrangian rule for the D L_d terms, the force rule for F_d^±) and the discrete
-Legendre transforms (MATH.md section 3)
+Legendre transforms (docs/math.md section 3)
 
     p^-(x0, x1) = -D1 L_d(x0, x1) - F_d^-(x0, x1),   p^+(x0, x1) = D2 L_d(x0, x1) + F_d^+(x0, x1).
 
@@ -193,7 +193,7 @@ class DiscreteSystem:
     - ``p_plus``   over (q_prev, q):  p^+(q_{k-1}, q_k)  (the momentum ``momentum`` reports)
     - ``jacobian`` over (q, q_next):  d p^-(q_k, q_{k+1}) / d q_{k+1}  (blocks)
     - ``residual`` over all three:    R = D2 L_d + D1 L_d + F_d^+ + F_d^- = p^+ - p^-
-    - ``energy``   over (q, q_next):  per-agent discrete energy E_{k,i} (MATH.md section 5)
+    - ``energy``   over (q, q_next):  per-agent discrete energy E_{k,i} (docs/math.md section 5)
     """
 
     model: Model
@@ -293,12 +293,12 @@ def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule,
 def _energy_kernels(model: Model, sy: Symbols) -> tuple[Kernel, Kernel]:
     """Per-agent discrete energy over (q_k, q_{k+1}), v_k = (q_{k+1} - q_k)/h.
 
-    Default (MATH.md section 5), consistent with the trapezoidal rule:
+    Default (docs/math.md section 5), consistent with the trapezoidal rule:
         E_{k,i} = (1/2)[e_i(q_k, v_k) + e_i(q_{k+1}, v_k)] + 1/2 sum_{j in N_i} 1/2 (V_ij(q_k) + V_ij(q_{k+1}))
     with the agent's energy function e_i = v . dL_i/dv - L_i (= 1/2 m_i |v|^2 by default);
     each edge's potential is shared equally by its two agents, so the total counts it once.
 
-    The paper's printed definition (MATH.md section 6, item 5), kept to reproduce its plots:
+    The paper's printed definition (docs/math.md section 6, item 5), kept to reproduce its plots:
         E^paper_{k,i} = 1/(2h) |q_{k+1,i} - q_{k,i}|^2 + h/4 sum_{j in N_i} (|q_{k,ij}|^2 - d_ij^2)^2
                       = h (1/2 |v_k|^2 + sum_{j in N_i} V_ij(q_k))   (unit mass; for other
     masses the kinetic term carries m_i and for other potentials V_ij replaces the quartic).

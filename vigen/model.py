@@ -142,7 +142,7 @@ def _parse(expr: Expression, spec: Spec, variables: dict[str, object], params: l
 
 
 def build_model(spec: Spec) -> Model:
-    """The continuous agent and edge kernels of ``spec`` (MATH.md section 1, or the
+    """The continuous agent and edge kernels of ``spec`` (docs/math.md section 1, or the
     user's expressions)."""
     n = spec.dimension
     q, v = vector_symbols("q", n), vector_symbols("v", n)

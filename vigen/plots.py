@@ -176,7 +176,7 @@ def energy(data: Mapping[str, Any], title: str, paper: bool = False,
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("paper's E^d = h (T + sum_j V_ij)" if paper else "discrete energy E_k")
     axes[0][0].legend(fontsize=8)
-    what = "the paper's printed energy (MATH.md 6.5)" if paper else "discrete energy (MATH.md section 5)"
+    what = "the paper's printed energy (docs/math.md 6.5)" if paper else "discrete energy (docs/math.md section 5)"
     fig.suptitle(f"{title}: {what}, per agent and total", fontsize=11)
     fig.tight_layout()
     return _png(fig, metadata)

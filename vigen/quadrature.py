@@ -1,7 +1,7 @@
 """Quadrature rules on [0, 1] in exact rationals.
 
 A rule approximates ``int_0^1 f(tau) dtau ~= sum_m w_m f(tau_m)``. vigen uses the
-same rules for the discrete Lagrangian and for the discrete forces (MATH.md section 2):
+same rules for the discrete Lagrangian and for the discrete forces (docs/math.md section 2):
 
     L_d(q0, q1)   = h sum_m w_m L(q(tau_m), v)
     F_d^-(q0, q1) = h sum_m w_m (1 - tau_m) F(q(tau_m), v)
@@ -84,7 +84,7 @@ BUILTIN: dict[str, QuadratureRule] = {
         _rule("simpson", ["0", "1/2", "1"], ["1/6", "4/6", "1/6"]),
     )
 }
-"""The five rules of MATH.md section 2, by name."""
+"""The five rules of docs/math.md section 2, by name."""
 
 
 def builtin(name: str) -> QuadratureRule:

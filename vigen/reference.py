@@ -1,6 +1,6 @@
 """Hand-written numpy reference integrators for the formation model (no SymPy).
 
-Everything here is written out by hand from ``design/MATH.md`` so that the
+Everything here is written out by hand from ``docs/math.md`` so that the
 SymPy-generated steppers of vigen can be checked against an independent
 implementation. Conventions:
 
@@ -8,7 +8,7 @@ implementation. Conventions:
   flattened vectors are agent-major, ``q[i*n + a]``.
 * ``edges`` is an int array ``(E, 2)``, 0-based, each undirected edge once;
   ``distances`` ``d`` and ``gains`` ``w`` have shape ``(E,)``; ``masses`` ``(s,)``.
-* The model (MATH.md section 1), with ``q_ij = q_i - q_j``::
+* The model (docs/math.md section 1), with ``q_ij = q_i - q_j``::
 
       m_i qddot_i = - sum_{j in N_i} (|q_ij|^2 - d_ij^2) q_ij - sum_{j in N_i} w_ij (qdot_i - qdot_j)
 
@@ -57,7 +57,7 @@ AgentPotential = Callable[[Array], Array]
 
 @dataclass(frozen=True, eq=False)
 class Formation:
-    """Distance-based shape control with velocity consensus (MATH.md section 1).
+    """Distance-based shape control with velocity consensus (docs/math.md section 1).
 
     ``V_ij = 1/4 (|q_i - q_j|^2 - d_ij^2)^2`` per edge and the consensus force
     ``F_i = - sum_{j in N_i} w_ij (qdot_i - qdot_j)``.
@@ -196,7 +196,7 @@ class Formation:
         return np.zeros((sn, sn)), -self._lbar
 
     def acceleration(self, q: Array, v: Array) -> Array:
-        """``qddot_i = (-dV/dq_i + F_i(q, v)) / m_i`` (MATH.md section 1, eq. (18) corrected)."""
+        """``qddot_i = (-dV/dq_i + F_i(q, v)) / m_i`` (docs/math.md section 1, eq. (18) corrected)."""
         return (-self.grad_potential(q) + self.consensus_force(v)) / self.masses[:, None]
 
     def rhs(self, t: float, y: Array) -> Array:
@@ -225,7 +225,7 @@ def rhs(formation: Formation, t: float, y: Array) -> Array:
 
 
 def rhs_paper_modified(formation: Formation, t: float, y: Array) -> Array:
-    """The ODE the paper's printed scheme (eqqdiscrete2) is consistent with (MATH.md 6.4).
+    """The ODE the paper's printed scheme (eqqdiscrete2) is consistent with (docs/math.md 6.4).
 
     ``qddot = -1/2 grad V(q) - 2 Lbar qdot`` (unit masses, as in the paper).
     Derivation: divide ``(I + h Lbar) q_{k+1} - 2 q_k + (I - h Lbar) q_{k-1} = -h^2/2 grad V``
@@ -307,7 +307,7 @@ def vi_trapezoidal(
     start: Start = "legendre",
     literal: bool = False,
 ) -> Array:
-    """Explicit trapezoidal (L) / trapezoidal (F) VI, position form (MATH.md section 4, ex. 1).
+    """Explicit trapezoidal (L) / trapezoidal (F) VI, position form (docs/math.md section 4, ex. 1).
 
     Derivation. With ``v = (q1 - q0)/h`` and ``L = 1/2 v^T M v - V(q)``,
     ``L_d(q0, q1) = h (1/2 v^T M v - 1/2 V(q0) - 1/2 V(q1))``, so
@@ -389,7 +389,7 @@ def vi_trapezoidal_pq(
     start: Start = "legendre",
     return_momenta: bool = False,
 ) -> Array | tuple[Array, Array]:
-    """Trapezoidal/trapezoidal VI in position-momentum form (MATH.md section 3).
+    """Trapezoidal/trapezoidal VI in position-momentum form (docs/math.md section 3).
 
     With ``v = (q_{k+1} - q_k)/h`` (the same v at both ends of the interval, so the
     trapezoidal force rule gives ``F_d^- = F_d^+ = -h/2 Lbar v``):
@@ -440,7 +440,7 @@ def vi_trapezoidal_right(
     steps: int,
     start: Start = "legendre",
 ) -> Array:
-    """Trapezoidal (L) / right (F) VI: explicit and local (MATH.md section 4, ex. 2).
+    """Trapezoidal (L) / right (F) VI: explicit and local (docs/math.md section 4, ex. 2).
 
     Derivation. The right rule (node 1, weight 1) gives ``F_d^-(q0, q1) = h (1 - 1) F = 0``
     and ``F_d^+(q0, q1) = h F(q1, v) = -h Lbar v``. With ``D1 L_d``, ``D2 L_d`` as in
@@ -504,7 +504,7 @@ RULES: dict[str, tuple[tuple[float, ...], tuple[float, ...]]] = {
     "trapezoidal": ((0.0, 1.0), (0.5, 0.5)),
     "simpson": ((0.0, 0.5, 1.0), (1.0 / 6.0, 4.0 / 6.0, 1.0 / 6.0)),
 }
-"""The five rules of MATH.md section 2 as floats ``(nodes, weights)``."""
+"""The five rules of docs/math.md section 2 as floats ``(nodes, weights)``."""
 
 
 def rule_arrays(rule: RuleLike) -> tuple[Array, Array]:
@@ -523,7 +523,7 @@ def rule_arrays(rule: RuleLike) -> tuple[Array, Array]:
 
 @dataclass(frozen=True, eq=False)
 class ResidualVI:
-    """General forced VI for any pair of quadrature rules, from its residual (MATH.md 2-3).
+    """General forced VI for any pair of quadrature rules, from its residual (docs/math.md 2-3).
 
     ``L(q, v) = sum_i 1/2 m_i |v_i|^2 - V(q)``, linear interpolant
     ``q(tau) = (1 - tau) q0 + tau q1``, ``v = (q1 - q0)/h``, ``q_m = q(tau_m)``:
@@ -569,7 +569,7 @@ class ResidualVI:
         force_rule: RuleLike = "trapezoidal",
         analytic_jacobian: bool = True,
     ) -> ResidualVI:
-        """The built-in distance / consensus model of MATH.md section 1."""
+        """The built-in distance / consensus model of docs/math.md section 1."""
         return ResidualVI(
             masses=np.asarray(formation.masses, dtype=np.float64),
             grad_V=formation.grad_potential,
@@ -755,7 +755,7 @@ class ResidualVI:
 
     # -- energy
     def energy(self, q: Array, q_next: Array) -> Array:
-        """Per-agent discrete energy (MATH.md section 5), shape ``(s,)``::
+        """Per-agent discrete energy (docs/math.md section 5), shape ``(s,)``::
 
             E_{k,i} = 1/2 m_i |v_{k,i}|^2 + 1/2 sum_{j in N_i} 1/2 (V_ij(q_k) + V_ij(q_{k+1})),
 
@@ -775,7 +775,7 @@ class ResidualVI:
 
         (the paper has unit masses; ``m_i`` is kept here and is 1 there). It is scaled by h,
         evaluates the potential at ``q_k`` only, and counts every edge fully for both of
-        its agents (MATH.md 6.5). Offered only to reproduce the paper's plots.
+        its agents (docs/math.md 6.5). Offered only to reproduce the paper's plots.
         """
         if self.agent_potential is None:
             raise ValueError("energy_paper needs agent_potential")
@@ -874,7 +874,7 @@ def paper_eq20(formation: Formation, h: float, q0: ArrayLike, v0: ArrayLike, ste
     ``Bbar`` applied to the per-edge vectors ``Gamma_ij q_ij``, i.e. ``grad V``.
 
     The scheme is consistent with ``qddot = -1/2 grad V - 2 Lbar qdot`` (:func:`rhs_paper_modified`),
-    not with eq. (18) (MATH.md 6.4). ``formation.masses`` is ignored (the paper uses I).
+    not with eq. (18) (docs/math.md 6.4). ``formation.masses`` is ignored (the paper uses I).
     """
     s, n = formation.s, formation.n
     eye = np.eye(s * n)
@@ -895,6 +895,6 @@ def paper_eq20(formation: Formation, h: float, q0: ArrayLike, v0: ArrayLike, ste
 def max_error(approx: Array, ref: Array) -> float:
     """``max_{k, i, a} |q_{k,i,a} - q_{i,a}(t_k)|``: largest absolute coordinate error over the run.
 
-    This is the norm behind the figures of MATH.md sections 5 and 6.
+    This is the norm behind the figures of docs/math.md sections 5 and 6.
     """
     return float(np.max(np.abs(approx - ref)))

@@ -113,7 +113,7 @@ class Backend(Protocol):
         ...
 
     def energy_discrete(self, q: Array, q_next: Array) -> Array:
-        """The discrete energy of MATH.md section 5 per agent, shape (AGENTS,)."""
+        """The discrete energy of docs/math.md section 5 per agent, shape (AGENTS,)."""
         ...
 
     def energy_paper(self, q: Array, q_next: Array) -> Array:
@@ -345,7 +345,7 @@ class Stepper:
         return self._energy("energy", q, q_next)
 
     def energy_discrete(self, q: ArrayLike, q_next: ArrayLike) -> Array:
-        """The discrete energy of MATH.md section 5, per agent, shape (AGENTS,)."""
+        """The discrete energy of docs/math.md section 5, per agent, shape (AGENTS,)."""
         return self._energy("energy_discrete", q, q_next)
 
     def energy_paper(self, q: ArrayLike, q_next: ArrayLike) -> Array:

@@ -336,7 +336,7 @@ Agents = Annotated[
 
 
 class SpecModel(_Model):
-    """A vigen spec (CONTRACT.md version 1 and its documented extensions)."""
+    """A vigen spec (docs/contract.md version 1 and its documented extensions)."""
 
     model_config = ConfigDict(title="vigen spec")
     name: Annotated[str, StringConstraints(pattern=NAME_PATTERN, max_length=NAME_MAX), Say("name"), Field(

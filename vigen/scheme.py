@@ -1,4 +1,4 @@
-"""Scheme class, derived from the equations (MATH.md section 4), and the expected order.
+"""Scheme class, derived from the equations (docs/math.md section 4), and the expected order.
 
 The update solves ``p^-(q_k, q_{k+1}) = p`` for ``q_{k+1}``. Write ``B = dp^-/dq_{k+1}``:
 
@@ -140,7 +140,7 @@ def expected_order(lag: QuadratureRule, frc: QuadratureRule, forced: bool, start
     converge to the model.
 
     The linear interpolant caps every rule at order 2, symmetric rules reach it, and
-    ``q_1 = q_0 + h v_0`` costs an order (MATH.md section 3). Verified by measurement in
+    ``q_1 = q_0 + h v_0`` costs an order (docs/math.md section 3). Verified by measurement in
     the tests.
     """
     pot = lag if pot is None else pot

@@ -15,13 +15,13 @@ one folder take turns. The folder holds:
 
   - ``t`` (N+1,): ``t_k = k h``; ``methods``: the method names;
   - ``q_<m>`` (N+1, s, n): positions q_0 .. q_N;
-  - ``energy_<m>`` (N, s) and ``energy_total_<m>`` (N,): the discrete energy of MATH.md
+  - ``energy_<m>`` (N, s) and ``energy_total_<m>`` (N,): the discrete energy of docs/math.md
     section 5 at k = 0 .. N-1, evaluated on the pair (q_k, q_{k+1}) with
     ``v_k = (q_{k+1} - q_k)/h``,
     ``E_{k,i} = 1/2 m_i |v_{k,i}|^2 + 1/2 sum_{j in N_i} 1/2 (V_ij(q_k) + V_ij(q_{k+1}))``;
   - ``energy_paper_<m>`` (N, s), ``energy_paper_total_<m>`` (N,): the paper's printed
     definition ``E^paper_{k,i} = h (1/2 m_i |v_{k,i}|^2 + sum_{j in N_i} V_ij(q_k))``
-    (MATH.md section 6, item 5; scaled by h, each edge counted for both agents);
+    (docs/math.md section 6, item 5; scaled by h, each edge counted for both agents);
   - ``momentum_<m>`` (N, n): the total discrete momentum ``sum_i p_{k,i}^+`` at k = 1 .. N,
     ``p_k^+ = D2 L_d(q_{k-1}, q_k) + F_d^+(q_{k-1}, q_k)``;
   - ``edge_error_<m>`` (N+1, E): ``| |q_i - q_j| - d_ij |`` per edge and step (distance

@@ -1,4 +1,4 @@
-"""Loading, validating and normalizing specs (CONTRACT.md, version 1, plus extensions).
+"""Loading, validating and normalizing specs (docs/contract.md, version 1, plus extensions).
 
 :func:`load_spec` reads a YAML file (through :mod:`vigen.yamlio`) and checks it in three
 steps, all problems of one step reported together:
@@ -98,7 +98,7 @@ PAPER_EQ20_FORCE = QuadratureRule("paper-eq20-force", (Fraction(0), Fraction(1))
 ``q_1 = q_0 + h v_0``. In vigen's terms: the kinetic term by the trapezoidal rule, the
 potential with weights 1/4, 1/4 (summing to 1/2) and the force with weights 1, 1
 (summing to 2), Euler start. It is consistent with ``qddot = -1/2 grad V - 2 Lbar qdot``,
-not with the model (MATH.md section 6)."""
+not with the model (docs/math.md section 6)."""
 
 # -- reporting ---------------------------------------------------------------------------
 

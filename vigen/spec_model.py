@@ -23,7 +23,7 @@ class Start(str, Enum):
 class EnergyDefinition(str, Enum):
     """Which discrete energy ``energy(q, q_next)`` reports."""
 
-    DISCRETE = "discrete"  # MATH.md section 5
+    DISCRETE = "discrete"  # docs/math.md section 5
     PAPER = "paper"        # the paper's printed definition (scaled by h, potential twice)
 
 

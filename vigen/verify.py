@@ -1,6 +1,6 @@
 """Check a generated stepper against the hand-written reference, in numbers.
 
-The reference (:mod:`vigen.reference`) is written by hand from MATH.md: it does not
+The reference (:mod:`vigen.reference`) is written by hand from docs/math.md: it does not
 use the SymPy derivation. For the built-in model it is the reference's own
 :class:`~vigen.reference.Formation`; for expression-valued models the continuous
 gradients come from the parsed expressions (the discrete mechanics is still the

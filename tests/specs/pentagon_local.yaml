@@ -1,4 +1,4 @@
-# The explicit-local scheme of MATH.md section 4: Lagrangian trapezoidal, force right.
+# The explicit-local scheme of docs/math.md section 4: Lagrangian trapezoidal, force right.
 name: pentagon_local
 dimension: 2
 agents:

@@ -34,7 +34,7 @@ generated.
   ``(q, q_next) -> p^-(q_k, q_{k+1})``; ``energy_function``: ``(q, q_next) -> E_k``
   (``s`` values: the energy that ``energy`` reports, per ``discretization.energy``).
 
-The numpy-level API is the one of the generated Python module (CONTRACT.md): ``AGENTS,
+The numpy-level API is the one of the generated Python module (docs/contract.md): ``AGENTS,
 DIM, STEP, start, step, simulate, momentum, energy`` (plus ``residual``,
 ``energy_discrete``, ``energy_paper``), arrays of shape ``(AGENTS, DIM)``. A non-finite
 state or a Newton solve that fails raises :class:`vigen.errors.StepFailure` with
@@ -378,7 +378,7 @@ class CasadiStepper:
                          self._state(q_next, "q_next"))
 
     def energy_discrete(self, q: ArrayLike, q_next: ArrayLike) -> Array:
-        """Discrete energy per agent (MATH.md section 5), shape (AGENTS,)."""
+        """Discrete energy per agent (docs/math.md section 5), shape (AGENTS,)."""
         return self._vec(self.energy_discrete_function, self._state(q, "q"), self._state(q_next, "q_next"))[:, 0]
 
     def energy_paper(self, q: ArrayLike, q_next: ArrayLike) -> Array:
