@@ -11,6 +11,7 @@
  * B factored when the stepper was generated.
  *
  * Numeric kernels: CasADi SX code generation, rewritten into static functions.
+ * Solves, Newton and the batch driver: vigen/backends/c/numerics.c, pasted verbatim.
  * C99, standard library only, no dynamic allocation, no mutable global state.
  */
 #include <math.h>
@@ -18,6 +19,141 @@
 #include "paper_triangle.h"
 
 #define N_ (PAPER_TRIANGLE_AGENTS * PAPER_TRIANGLE_DIM)
+
+/* ------------------------------ hand-written numerics (vigen/backends/c/numerics.c) */
+
+/* Status codes: the generated header's <NAME>_OK .. <NAME>_BAD_ARGUMENT have these
+ * values (the generated file checks it at compile time); VG_SINGULAR is internal. */
+#define VG_OK 0
+#define VG_NONFINITE 1
+#define VG_NOT_CONVERGED 2
+#define VG_BAD_ARGUMENT 3
+#define VG_SINGULAR 4
+
+/* 1 if x[0 .. count-1] are all finite, else 0. */
+static int vg_finite(const double *x, long count) {
+    long k;
+    for (k = 0; k < count; ++k) {
+        if (!isfinite(x[k])) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
+/*
+ * x <- B^{-1} x in place, with P B P^T = L U in envelope storage, as
+ * vigen.factor.EnvelopeFactor holds it: row k of L (unit diagonal) has columns
+ * first[k] .. k-1 at l[start[k] ..], column k of U has rows first[k] .. k-1 at
+ * u[start[k] ..], inv_diag[k] = 1 / U[k][k], and row k of the permuted system is row
+ * perm[k] of B. x holds size rows of width values each (row r at x + r * width), so a
+ * Kronecker B = B_s (x) I_n is solved with the s x s factor and width n.
+ *
+ * perm == 0 stands for the identity; first == 0 for an empty envelope (L = I, U
+ * diagonal: a local scheme), and then start, l and u are not read.
+ *
+ * Forward substitution y_k = x_{perm[k]} - sum_j L_kj y_j, then back substitution
+ * from the last row: y_k <- y_k / U_kk, y_j <- y_j - U_jk y_k. Work is linear in the
+ * envelope; no matrix is formed.
+ */
+static void vg_envelope_solve(long size, long width, const int *perm, const int *first, const int *start,
+                              const double *l, const double *u, const double *inv_diag, double *x) {
+    long k, j, c;
+    if (first == 0) {
+        for (k = 0; k < size; ++k) {
+            double *xk = x + (perm ? perm[k] : k) * width;
+            for (c = 0; c < width; ++c) {
+                xk[c] *= inv_diag[k];
+            }
+        }
+        return;
+    }
+    for (k = 0; k < size; ++k) {
+        double *xk = x + (perm ? perm[k] : k) * width;
+        for (j = first[k]; j < k; ++j) {
+            const double *xj = x + (perm ? perm[j] : j) * width;
+            const double lkj = l[start[k] + j - first[k]];
+            for (c = 0; c < width; ++c) {
+                xk[c] -= lkj * xj[c];
+            }
+        }
+    }
+    for (k = size - 1; k >= 0; --k) {
+        double *xk = x + (perm ? perm[k] : k) * width;
+        for (c = 0; c < width; ++c) {
+            xk[c] *= inv_diag[k];
+        }
+        for (j = first[k]; j < k; ++j) {
+            double *xj = x + (perm ? perm[j] : j) * width;
+            const double ujk = u[start[k] + j - first[k]];
+            for (c = 0; c < width; ++c) {
+                xj[c] -= ujk * xk[c];
+            }
+        }
+    }
+}
+
+/* q_1 from (q_0, v_0), and q_{k+1} from (q_{k-1}, q_k): a stepper's start and step. */
+typedef int (*vg_start_fn)(const double *q0, const double *v0, double *q1);
+typedef int (*vg_step_fn)(const double *q_prev, const double *q, double *q_next);
+
+/*
+ * count independent runs of steps steps with n values per state: q_final[b] (at
+ * q_final + b * n) = q_steps of the run from (q0s[b], v0s[b]). Stops at the first run
+ * whose start or step returns a status other than VG_OK and returns that status with
+ * *failed_index = b and *failed_step = k (the index of the state that failed); on
+ * success both are -1 and 0. VG_BAD_ARGUMENT if count or steps < 0. work holds 2 n
+ * values: the states live in three rotating slots, q_k in slot (steps - k) mod 3, and
+ * slot 0 is q_final[b], so nothing is copied.
+ */
+static int vg_simulate_batch(long n, vg_start_fn start, vg_step_fn step, long count, const double *q0s,
+                             const double *v0s, long steps, double *q_final, double *work, long *failed_index,
+                             long *failed_step) {
+    long b, k;
+    *failed_index = -1;
+    *failed_step = 0;
+    if (count < 0 || steps < 0) {
+        return VG_BAD_ARGUMENT;
+    }
+    for (b = 0; b < count; ++b) {
+        double *slot[3], *prev, *cur, *next;
+        int status = VG_OK;
+        long failed = 0;
+        slot[0] = q_final + b * n;
+        slot[1] = work;
+        slot[2] = work + n;
+        /* q_0, q_1, q_2 in slots steps, steps - 1, steps - 2 (= steps + 1) mod 3 */
+        prev = slot[steps % 3];
+        cur = slot[(steps + 2) % 3];
+        next = slot[(steps + 1) % 3];
+        for (k = 0; k < n; ++k) {
+            prev[k] = q0s[b * n + k];
+        }
+        if (steps >= 1) {
+            status = start(prev, v0s + b * n, cur);
+            failed = 1;
+        }
+        for (k = 2; status == VG_OK && k <= steps; ++k) {
+            double *spare = prev;  /* the slot of q_{k-2} takes q_{k+1} */
+            status = step(prev, cur, next);
+            failed = k;
+            prev = cur;
+            cur = next;
+            next = spare;
+        }
+        if (status != VG_OK) {
+            *failed_index = b;
+            *failed_step = failed;
+            return status;
+        }
+    }
+    return VG_OK;
+}
+
+/* The header's status codes are numerics.c's (a negative array size otherwise). */
+typedef char paper_triangle_status_codes[(PAPER_TRIANGLE_OK == VG_OK && PAPER_TRIANGLE_NONFINITE == VG_NONFINITE
+                                      && PAPER_TRIANGLE_NOT_CONVERGED == VG_NOT_CONVERGED
+                                      && PAPER_TRIANGLE_BAD_ARGUMENT == VG_BAD_ARGUMENT) ? 1 : -1];
 
 /* ------------------------------------------------------------------ parameters */
 
@@ -638,16 +774,6 @@ static void paper_triangle_sum_p_initial(const double *q, const double *v0, doub
     }
 }
 
-static int paper_triangle_finite(const double *x, long count) {
-    long k;
-    for (k = 0; k < count; ++k) {
-        if (!isfinite(x[k])) {
-            return 0;
-        }
-    }
-    return 1;
-}
-
 /* ------------------------------------------------------------- constant solve */
 
 /*
@@ -674,38 +800,15 @@ static const double paper_triangle_lu_u[3] = {
 
 /* x <- B^{-1} x, in place. */
 static void paper_triangle_solve(double *x) {
-    long k;
-    int c;
-    long j;
-    for (k = 0; k < 3; ++k) {
-        double *xk = x + k * 2;
-        for (j = paper_triangle_lu_first[k]; j < k; ++j) {
-            const double *xj = x + j * 2;
-            const double lkj = paper_triangle_lu_l[paper_triangle_lu_start[k] + j - paper_triangle_lu_first[k]];
-            for (c = 0; c < 2; ++c) {
-                xk[c] -= lkj * xj[c];
-            }
-        }
-    }
-    for (k = 3 - 1; k >= 0; --k) {
-        double *xk = x + k * 2;
-        for (c = 0; c < 2; ++c) {
-            xk[c] *= paper_triangle_lu_inv_diag[k];
-        }
-        for (j = paper_triangle_lu_first[k]; j < k; ++j) {
-            double *xj = x + j * 2;
-            const double ujk = paper_triangle_lu_u[paper_triangle_lu_start[k] + j - paper_triangle_lu_first[k]];
-            for (c = 0; c < 2; ++c) {
-                xj[c] -= ujk * xk[c];
-            }
-        }
-    }
+    /* size, width, perm, first, start, l, u, inv_diag, x (0: the identity, an empty envelope) */
+    vg_envelope_solve(3, 2, 0, paper_triangle_lu_first, paper_triangle_lu_start,
+                      paper_triangle_lu_l, paper_triangle_lu_u, paper_triangle_lu_inv_diag, x);
 }
 
 /* q_next from (q_prev, q); status. */
 static int paper_triangle_advance(const double *q_prev, const double *q, double *q_next) {
     paper_triangle_k_step_full(q_prev, q, q_next);
-    return paper_triangle_finite(q_next, N_) ? PAPER_TRIANGLE_OK : PAPER_TRIANGLE_NONFINITE;
+    return vg_finite(q_next, N_) ? PAPER_TRIANGLE_OK : PAPER_TRIANGLE_NONFINITE;
 }
 
 /* q_1 from (q_0, v_0); status. */
@@ -717,7 +820,7 @@ static int paper_triangle_begin(const double *q0, const double *v0, double *q1) 
     for (k = 0; k < N_; ++k) {
         q1[k] += q0[k];  /* the solve gave the increment q_1 - q_0 */
     }
-    return paper_triangle_finite(q1, N_) ? PAPER_TRIANGLE_OK : PAPER_TRIANGLE_NONFINITE;
+    return vg_finite(q1, N_) ? PAPER_TRIANGLE_OK : PAPER_TRIANGLE_NONFINITE;
 }
 
 /* ------------------------------------------------------------------ entry points */
@@ -765,40 +868,9 @@ int paper_triangle_simulate(const double *q0, const double *v0, long steps, doub
 
 int paper_triangle_simulate_batch_status(long count, const double *q0s, const double *v0s, long steps,
                                      double *q_final, long *failed_index, long *failed_step) {
-    /* Three rotating states; q_k lives in slot (steps - k) mod 3 and slot 0 is q_final. */
-    double buf[2][N_];
-    long b, k;
-    *failed_index = -1;
-    *failed_step = 0;
-    if (count < 0 || steps < 0) {
-        return PAPER_TRIANGLE_BAD_ARGUMENT;
-    }
-    for (b = 0; b < count; ++b) {
-        double *slot[3];
-        int status = PAPER_TRIANGLE_OK;
-        long failed = 0;
-        slot[0] = q_final + b * N_;
-        slot[1] = buf[0];
-        slot[2] = buf[1];
-        for (k = 0; k < N_; ++k) {
-            slot[steps % 3][k] = q0s[b * N_ + k];
-        }
-        if (steps >= 1) {
-            status = paper_triangle_begin(slot[steps % 3], v0s + b * N_, slot[(steps - 1) % 3]);
-            failed = 1;
-        }
-        for (k = 2; status == PAPER_TRIANGLE_OK && k <= steps; ++k) {
-            status = paper_triangle_advance(slot[(steps - k + 2) % 3], slot[(steps - k + 1) % 3],
-                                        slot[(steps - k) % 3]);
-            failed = k;
-        }
-        if (status != PAPER_TRIANGLE_OK) {
-            *failed_index = b;
-            *failed_step = failed;
-            return status;
-        }
-    }
-    return PAPER_TRIANGLE_OK;
+    double work[2 * N_];
+    return vg_simulate_batch(N_, paper_triangle_begin, paper_triangle_advance, count, q0s, v0s, steps, q_final, work,
+                             failed_index, failed_step);
 }
 
 int paper_triangle_simulate_batch(long count, const double *q0s, const double *v0s, long steps,
@@ -810,22 +882,22 @@ int paper_triangle_simulate_batch(long count, const double *q0s, const double *v
 
 int paper_triangle_momentum(const double *q_prev, const double *q, double *p) {
     paper_triangle_sum_p_plus(q_prev, q, p);
-    return paper_triangle_finite(p, N_) ? PAPER_TRIANGLE_OK : PAPER_TRIANGLE_NONFINITE;
+    return vg_finite(p, N_) ? PAPER_TRIANGLE_OK : PAPER_TRIANGLE_NONFINITE;
 }
 
 int paper_triangle_residual(const double *q_prev, const double *q, const double *q_next, double *r) {
     paper_triangle_sum_residual(q_prev, q, q_next, r);
-    return paper_triangle_finite(r, N_) ? PAPER_TRIANGLE_OK : PAPER_TRIANGLE_NONFINITE;
+    return vg_finite(r, N_) ? PAPER_TRIANGLE_OK : PAPER_TRIANGLE_NONFINITE;
 }
 
 int paper_triangle_energy_discrete(const double *q, const double *q_next, double *e) {
     paper_triangle_sum_energy(q, q_next, e);
-    return paper_triangle_finite(e, PAPER_TRIANGLE_AGENTS) ? PAPER_TRIANGLE_OK : PAPER_TRIANGLE_NONFINITE;
+    return vg_finite(e, PAPER_TRIANGLE_AGENTS) ? PAPER_TRIANGLE_OK : PAPER_TRIANGLE_NONFINITE;
 }
 
 int paper_triangle_energy_paper(const double *q, const double *q_next, double *e) {
     paper_triangle_sum_energy_paper(q, q_next, e);
-    return paper_triangle_finite(e, PAPER_TRIANGLE_AGENTS) ? PAPER_TRIANGLE_OK : PAPER_TRIANGLE_NONFINITE;
+    return vg_finite(e, PAPER_TRIANGLE_AGENTS) ? PAPER_TRIANGLE_OK : PAPER_TRIANGLE_NONFINITE;
 }
 
 int paper_triangle_energy(const double *q, const double *q_next, double *e) {

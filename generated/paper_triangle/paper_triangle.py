@@ -63,6 +63,63 @@ def envelope_solve(x, perm, first, start, lower, upper, inv_diag):
     return out
 
 
+def envelope_blocks(perm, first, start, lower, upper, inv_diag, block=64):
+    """Prepare :func:`blocked_solve`: the same factor, cut into row blocks of ``block`` rows.
+
+    A substitution row by row costs one numpy call per row; here each pass makes one call
+    per block. For each block of rows [k0, k1): the entries of L (and of U) left of (right
+    of) the block as coordinate lists, and the inverses of the block's own unit-lower
+    (upper) triangle, at most ``block`` x ``block`` each. Those are inverses of diagonal
+    blocks of the triangular factors, not of B: memory stays linear in the formation
+    (``size * block`` numbers plus the envelope).
+    """
+    size = len(perm)
+    counts = np.arange(size) - first
+    rows = np.repeat(np.arange(size), counts)          # L[row, col] / U[col, row] entries
+    cols = np.arange(len(lower)) - np.repeat(start[:-1], counts) + np.repeat(first, counts)
+    forward, backward = [], []
+    for k0 in range(0, size, block):
+        k1 = min(size, k0 + block)
+        n = k1 - k0
+        sel = (rows >= k0) & (rows < k1)
+        r, c, v = rows[sel] - k0, cols[sel], lower[sel]
+        inside = c >= k0
+        diag = np.eye(n)
+        diag[r[inside], c[inside] - k0] = v[inside]
+        forward.append((k0, k1, r[~inside], c[~inside], v[~inside], np.linalg.inv(diag)))
+        sel = (cols >= k0) & (cols < k1)                # U[j, k]: row j = cols, column k = rows
+        r, c, v = cols[sel] - k0, rows[sel], upper[sel]
+        inside = c < k1
+        diag = np.diag(1.0 / inv_diag[k0:k1])
+        diag[r[inside], c[inside] - k0] = v[inside]
+        backward.append((k0, k1, r[~inside], c[~inside], v[~inside], np.linalg.inv(diag)))
+    return perm, forward, backward[::-1]
+
+
+def _gather(n, r, c, v, y):
+    """sum over the entries (r, c, v) of v * y[c], into n rows."""
+    if len(v) == 0:
+        return 0.0
+    return np.stack([np.bincount(r, weights=v * y[c, a], minlength=n) for a in range(y.shape[1])], axis=1)
+
+
+def blocked_solve(x, blocks):
+    """Solve B y = x with the factor prepared by :func:`envelope_blocks` (x: (size, width)).
+
+    Forward, block by block: y_b = D_b^{-1} (x_b - L_{b, <b} y_{<b}); backward from the last
+    block: z_b = E_b^{-1} (y_b - U_{b, >b} z_{>b}), with D_b, E_b the block's own triangles.
+    """
+    perm, forward, backward = blocks
+    y = x[perm]
+    for k0, k1, r, c, v, inv in forward:
+        y[k0:k1] = inv @ (y[k0:k1] - _gather(k1 - k0, r, c, v, y))
+    for k0, k1, r, c, v, inv in backward:
+        y[k0:k1] = inv @ (y[k0:k1] - _gather(k1 - k0, r, c, v, y))
+    out = np.empty_like(y)
+    out[perm] = y
+    return out
+
+
 def newton(residual, jacobian, x, tolerance, max_iterations, scale, where, step):
     """Solve residual(x) = 0 from the guess ``x`` by Newton with the exact Jacobian.
 
@@ -473,9 +530,12 @@ _LU_INV_DIAG = np.array([
 ], dtype=np.float64)
 
 
+_LU_BLOCKS = envelope_blocks(_LU_PERM, _LU_FIRST, _LU_START, _LU_L, _LU_U, _LU_INV_DIAG)
+
+
 def _solve(rhs):
     """The increment q_{k+1} - q_k = B^{-1} rhs, by the plan's factor (no inverse is formed)."""
-    return envelope_solve(rhs, _LU_PERM, _LU_FIRST, _LU_START, _LU_L, _LU_U, _LU_INV_DIAG)
+    return blocked_solve(rhs, _LU_BLOCKS)
 
 
 # Small formation: the step on plain floats, every agent and edge written out.

@@ -11,6 +11,7 @@
  * 50 iterations, tolerance 1e-12.
  *
  * Numeric kernels: CasADi SX code generation, rewritten into static functions.
+ * Solves, Newton and the batch driver: vigen/backends/c/numerics.c, pasted verbatim.
  * C99, standard library only, no dynamic allocation, no mutable global state.
  */
 #include <math.h>
@@ -18,6 +19,210 @@
 #include "paper_triangle_midpoint.h"
 
 #define N_ (PAPER_TRIANGLE_MIDPOINT_AGENTS * PAPER_TRIANGLE_MIDPOINT_DIM)
+
+/* ------------------------------ hand-written numerics (vigen/backends/c/numerics.c) */
+
+/* Status codes: the generated header's <NAME>_OK .. <NAME>_BAD_ARGUMENT have these
+ * values (the generated file checks it at compile time); VG_SINGULAR is internal. */
+#define VG_OK 0
+#define VG_NONFINITE 1
+#define VG_NOT_CONVERGED 2
+#define VG_BAD_ARGUMENT 3
+#define VG_SINGULAR 4
+
+/* 1 if x[0 .. count-1] are all finite, else 0. */
+static int vg_finite(const double *x, long count) {
+    long k;
+    for (k = 0; k < count; ++k) {
+        if (!isfinite(x[k])) {
+            return 0;
+        }
+    }
+    return 1;
+}
+
+/* max |x_k| over x[0 .. count-1] (0 if count is 0), NaN if any x_k is NaN. */
+static double vg_max_abs(const double *x, long count) {
+    double m = 0.0;
+    long k;
+    for (k = 0; k < count; ++k) {
+        const double a = fabs(x[k]);
+        if (isnan(a) || a > m) {
+            m = a;
+        }
+    }
+    return m;
+}
+
+/*
+ * Solve A y = b for the dense n x n row-major A, in place: b <- y, A is overwritten.
+ * LU with partial pivoting (rows of A and b swapped as it goes). VG_OK, or
+ * VG_SINGULAR if a pivot column is zero or not finite (b is then unspecified).
+ */
+static int vg_lu_solve(long n, double *a, double *b) {
+    long k, r, c;
+    for (k = 0; k < n; ++k) {
+        double *ak = a + k * n;
+        long p = k;
+        double best = fabs(ak[k]);
+        for (r = k + 1; r < n; ++r) {
+            if (fabs(a[r * n + k]) > best) {
+                best = fabs(a[r * n + k]);
+                p = r;
+            }
+        }
+        if (!(best > 0.0) || !isfinite(best)) {
+            return VG_SINGULAR;
+        }
+        if (p != k) {
+            double *ap = a + p * n;
+            double t;
+            for (c = 0; c < n; ++c) {
+                t = ak[c];
+                ak[c] = ap[c];
+                ap[c] = t;
+            }
+            t = b[k];
+            b[k] = b[p];
+            b[p] = t;
+        }
+        for (r = k + 1; r < n; ++r) {
+            double *ar = a + r * n;
+            const double f = ar[k] / ak[k];
+            if (f != 0.0) {
+                for (c = k + 1; c < n; ++c) {
+                    ar[c] -= f * ak[c];
+                }
+                b[r] -= f * b[k];
+            }
+        }
+    }
+    for (k = n - 1; k >= 0; --k) {
+        const double *ak = a + k * n;
+        double acc = b[k];
+        for (c = k + 1; c < n; ++c) {
+            acc -= ak[c] * b[c];
+        }
+        b[k] = acc / ak[k];
+    }
+    return VG_OK;
+}
+
+/* out = F(x) (n values) or dF/dx (n x n, row-major); ctx is the problem's data. */
+typedef void (*vg_newton_map)(const void *ctx, const double *x, double *out);
+
+/* A system F(x) = 0 of n equations and the iteration's limits. */
+typedef struct vg_newton_problem {
+    long n;
+    vg_newton_map residual;
+    vg_newton_map jacobian;
+    double tolerance;
+    long max_iterations;
+} vg_newton_problem;
+
+/*
+ * Solve F(x) = 0 by Newton with the exact Jacobian; x holds the guess on entry and the
+ * last iterate on return. Converged (VG_OK) when max|F(x)| <= tolerance * scale or the
+ * update is max|dx| <= tolerance (1 + max|x|). Otherwise VG_NOT_CONVERGED after
+ * max_iterations, VG_NONFINITE when F(x) is not finite (x is then the point where it
+ * was evaluated), VG_SINGULAR when the Jacobian is. g (n) and jac (n * n) are work
+ * arrays; *iterations is the number of residuals evaluated and *residual the last
+ * max|F(x)| (infinite if none was).
+ */
+static int vg_newton(const vg_newton_problem *pb, const void *ctx, double scale, double *x, double *g,
+                     double *jac, long *iterations, double *residual) {
+    const long n = pb->n;
+    long it, k;
+    *iterations = 0;
+    *residual = HUGE_VAL;
+    for (it = 1; it <= pb->max_iterations; ++it) {
+        double norm;
+        pb->residual(ctx, x, g);
+        norm = vg_max_abs(g, n);
+        *iterations = it;
+        *residual = norm;
+        if (!isfinite(norm)) {
+            return VG_NONFINITE;
+        }
+        if (norm <= pb->tolerance * scale) {
+            return VG_OK;
+        }
+        pb->jacobian(ctx, x, jac);
+        if (vg_lu_solve(n, jac, g) != VG_OK) {
+            return VG_SINGULAR;
+        }
+        /* g = J^{-1} F(x), so dx = -g. */
+        for (k = 0; k < n; ++k) {
+            x[k] -= g[k];
+        }
+        if (vg_max_abs(g, n) <= pb->tolerance * (1.0 + vg_max_abs(x, n))) {
+            return VG_OK;
+        }
+    }
+    return VG_NOT_CONVERGED;
+}
+
+/* q_1 from (q_0, v_0), and q_{k+1} from (q_{k-1}, q_k): a stepper's start and step. */
+typedef int (*vg_start_fn)(const double *q0, const double *v0, double *q1);
+typedef int (*vg_step_fn)(const double *q_prev, const double *q, double *q_next);
+
+/*
+ * count independent runs of steps steps with n values per state: q_final[b] (at
+ * q_final + b * n) = q_steps of the run from (q0s[b], v0s[b]). Stops at the first run
+ * whose start or step returns a status other than VG_OK and returns that status with
+ * *failed_index = b and *failed_step = k (the index of the state that failed); on
+ * success both are -1 and 0. VG_BAD_ARGUMENT if count or steps < 0. work holds 2 n
+ * values: the states live in three rotating slots, q_k in slot (steps - k) mod 3, and
+ * slot 0 is q_final[b], so nothing is copied.
+ */
+static int vg_simulate_batch(long n, vg_start_fn start, vg_step_fn step, long count, const double *q0s,
+                             const double *v0s, long steps, double *q_final, double *work, long *failed_index,
+                             long *failed_step) {
+    long b, k;
+    *failed_index = -1;
+    *failed_step = 0;
+    if (count < 0 || steps < 0) {
+        return VG_BAD_ARGUMENT;
+    }
+    for (b = 0; b < count; ++b) {
+        double *slot[3], *prev, *cur, *next;
+        int status = VG_OK;
+        long failed = 0;
+        slot[0] = q_final + b * n;
+        slot[1] = work;
+        slot[2] = work + n;
+        /* q_0, q_1, q_2 in slots steps, steps - 1, steps - 2 (= steps + 1) mod 3 */
+        prev = slot[steps % 3];
+        cur = slot[(steps + 2) % 3];
+        next = slot[(steps + 1) % 3];
+        for (k = 0; k < n; ++k) {
+            prev[k] = q0s[b * n + k];
+        }
+        if (steps >= 1) {
+            status = start(prev, v0s + b * n, cur);
+            failed = 1;
+        }
+        for (k = 2; status == VG_OK && k <= steps; ++k) {
+            double *spare = prev;  /* the slot of q_{k-2} takes q_{k+1} */
+            status = step(prev, cur, next);
+            failed = k;
+            prev = cur;
+            cur = next;
+            next = spare;
+        }
+        if (status != VG_OK) {
+            *failed_index = b;
+            *failed_step = failed;
+            return status;
+        }
+    }
+    return VG_OK;
+}
+
+/* The header's status codes are numerics.c's (a negative array size otherwise). */
+typedef char paper_triangle_midpoint_status_codes[(PAPER_TRIANGLE_MIDPOINT_OK == VG_OK && PAPER_TRIANGLE_MIDPOINT_NONFINITE == VG_NONFINITE
+                                      && PAPER_TRIANGLE_MIDPOINT_NOT_CONVERGED == VG_NOT_CONVERGED
+                                      && PAPER_TRIANGLE_MIDPOINT_BAD_ARGUMENT == VG_BAD_ARGUMENT) ? 1 : -1];
 
 /* ------------------------------------------------------------------ parameters */
 
@@ -711,16 +916,6 @@ static void paper_triangle_midpoint_sum_p_initial(const double *q, const double 
     }
 }
 
-static int paper_triangle_midpoint_finite(const double *x, long count) {
-    long k;
-    for (k = 0; k < count; ++k) {
-        if (!isfinite(x[k])) {
-            return 0;
-        }
-    }
-    return 1;
-}
-
 /* ----------------------------------------------------------------- Newton solve */
 
 #define PAPER_TRIANGLE_MIDPOINT_NEWTON_TOLERANCE 1e-12
@@ -758,98 +953,48 @@ static void paper_triangle_midpoint_jacobian_dense(const double *q, const double
     }
 }
 
-/* Solve A x = b in place (b <- x) by LU with partial pivoting; 0, or 1 if singular. */
-static int paper_triangle_midpoint_lu_solve(double *A, double *b) {
-    long k, r, c;
+/* The data of one Newton solve: F(x) = p^-(q, x) - p. */
+struct paper_triangle_midpoint_newton_data {
+    const double *q;
+    const double *p;
+};
+
+/* g = p^-(q, x) - p. */
+static void paper_triangle_midpoint_newton_residual(const void *ctx, const double *x, double *g) {
+    const struct paper_triangle_midpoint_newton_data *d = (const struct paper_triangle_midpoint_newton_data *)ctx;
+    long k;
+    paper_triangle_midpoint_sum_p_minus(d->q, x, g);
     for (k = 0; k < N_; ++k) {
-        long p = k;
-        double best = fabs(A[k * N_ + k]);
-        for (r = k + 1; r < N_; ++r) {
-            if (fabs(A[r * N_ + k]) > best) {
-                best = fabs(A[r * N_ + k]);
-                p = r;
-            }
-        }
-        if (!(best > 0.0) || !isfinite(best)) {
-            return 1;
-        }
-        if (p != k) {
-            double t;
-            for (c = 0; c < N_; ++c) {
-                t = A[k * N_ + c];
-                A[k * N_ + c] = A[p * N_ + c];
-                A[p * N_ + c] = t;
-            }
-            t = b[k];
-            b[k] = b[p];
-            b[p] = t;
-        }
-        for (r = k + 1; r < N_; ++r) {
-            const double f = A[r * N_ + k] / A[k * N_ + k];
-            if (f != 0.0) {
-                for (c = k + 1; c < N_; ++c) {
-                    A[r * N_ + c] -= f * A[k * N_ + c];
-                }
-                b[r] -= f * b[k];
-            }
-        }
+        g[k] -= d->p[k];
     }
-    for (k = N_ - 1; k >= 0; --k) {
-        double acc = b[k];
-        for (c = k + 1; c < N_; ++c) {
-            acc -= A[k * N_ + c] * b[c];
-        }
-        b[k] = acc / A[k * N_ + k];
-    }
-    return 0;
 }
 
-/* max |x_k|, NaN if any x_k is NaN. */
-static double paper_triangle_midpoint_max_abs(const double *x, long count) {
-    double m = 0.0;
-    long k;
-    for (k = 0; k < count; ++k) {
-        const double a = fabs(x[k]);
-        if (isnan(a) || a > m) {
-            m = a;
-        }
-    }
-    return m;
+/* J = d p^-(q, x) / dx. */
+static void paper_triangle_midpoint_newton_jacobian(const void *ctx, const double *x, double *J) {
+    paper_triangle_midpoint_jacobian_dense(((const struct paper_triangle_midpoint_newton_data *)ctx)->q, x, J);
 }
+
+static const vg_newton_problem paper_triangle_midpoint_newton_problem = {
+    N_, paper_triangle_midpoint_newton_residual, paper_triangle_midpoint_newton_jacobian, PAPER_TRIANGLE_MIDPOINT_NEWTON_TOLERANCE,
+    PAPER_TRIANGLE_MIDPOINT_NEWTON_MAX_ITERATIONS
+};
 
 /*
  * Solve p^-(q, x) = p for x (x holds the guess on entry). Converged when
- * max|p^-(q, x) - p| <= tol (1 + max|p|) or max|dx| <= tol (1 + max|x|).
+ * max|p^-(q, x) - p| <= tol (1 + max|p|) or max|dx| <= tol (1 + max|x|); any failure
+ * (the cap, a non-finite residual, a singular Jacobian) is PAPER_TRIANGLE_MIDPOINT_NOT_CONVERGED.
  */
 static int paper_triangle_midpoint_newton(const double *q, const double *p, double *x) {
-    double g[N_], J[N_ * N_];
-    const double scale = 1.0 + paper_triangle_midpoint_max_abs(p, N_);
-    long it, k;
-    for (it = 1; it <= PAPER_TRIANGLE_MIDPOINT_NEWTON_MAX_ITERATIONS; ++it) {
-        double norm;
-        paper_triangle_midpoint_sum_p_minus(q, x, g);
-        for (k = 0; k < N_; ++k) {
-            g[k] = p[k] - g[k];
-        }
-        norm = paper_triangle_midpoint_max_abs(g, N_);
-        if (!isfinite(norm)) {
-            return PAPER_TRIANGLE_MIDPOINT_NOT_CONVERGED;
-        }
-        if (norm <= PAPER_TRIANGLE_MIDPOINT_NEWTON_TOLERANCE * scale) {
-            return PAPER_TRIANGLE_MIDPOINT_OK;
-        }
-        paper_triangle_midpoint_jacobian_dense(q, x, J);
-        if (paper_triangle_midpoint_lu_solve(J, g) != 0) {
-            return PAPER_TRIANGLE_MIDPOINT_NOT_CONVERGED;
-        }
-        for (k = 0; k < N_; ++k) {
-            x[k] += g[k];
-        }
-        if (paper_triangle_midpoint_max_abs(g, N_) <= PAPER_TRIANGLE_MIDPOINT_NEWTON_TOLERANCE * (1.0 + paper_triangle_midpoint_max_abs(x, N_))) {
-            return PAPER_TRIANGLE_MIDPOINT_OK;
-        }
+    double g[N_], J[N_ * N_], residual;
+    long iterations;
+    struct paper_triangle_midpoint_newton_data d;
+    d.q = q;
+    d.p = p;
+    if (vg_newton(&paper_triangle_midpoint_newton_problem, &d, 1.0 + vg_max_abs(p, N_), x, g, J, &iterations,
+                  &residual) != VG_OK) {
+        return PAPER_TRIANGLE_MIDPOINT_NOT_CONVERGED;
     }
-    return PAPER_TRIANGLE_MIDPOINT_NOT_CONVERGED;
+    return PAPER_TRIANGLE_MIDPOINT_OK;
 }
 
 /* q_next from (q_prev, q); status. */
@@ -865,7 +1010,7 @@ static int paper_triangle_midpoint_advance(const double *q_prev, const double *q
     if (status != PAPER_TRIANGLE_MIDPOINT_OK) {
         return status;
     }
-    return paper_triangle_midpoint_finite(q_next, N_) ? PAPER_TRIANGLE_MIDPOINT_OK : PAPER_TRIANGLE_MIDPOINT_NONFINITE;
+    return vg_finite(q_next, N_) ? PAPER_TRIANGLE_MIDPOINT_OK : PAPER_TRIANGLE_MIDPOINT_NONFINITE;
 }
 
 /* q_1 from (q_0, v_0); status. */
@@ -881,7 +1026,7 @@ static int paper_triangle_midpoint_begin(const double *q0, const double *v0, dou
     if (status != PAPER_TRIANGLE_MIDPOINT_OK) {
         return status;
     }
-    return paper_triangle_midpoint_finite(q1, N_) ? PAPER_TRIANGLE_MIDPOINT_OK : PAPER_TRIANGLE_MIDPOINT_NONFINITE;
+    return vg_finite(q1, N_) ? PAPER_TRIANGLE_MIDPOINT_OK : PAPER_TRIANGLE_MIDPOINT_NONFINITE;
 }
 
 /* ------------------------------------------------------------------ entry points */
@@ -929,40 +1074,9 @@ int paper_triangle_midpoint_simulate(const double *q0, const double *v0, long st
 
 int paper_triangle_midpoint_simulate_batch_status(long count, const double *q0s, const double *v0s, long steps,
                                      double *q_final, long *failed_index, long *failed_step) {
-    /* Three rotating states; q_k lives in slot (steps - k) mod 3 and slot 0 is q_final. */
-    double buf[2][N_];
-    long b, k;
-    *failed_index = -1;
-    *failed_step = 0;
-    if (count < 0 || steps < 0) {
-        return PAPER_TRIANGLE_MIDPOINT_BAD_ARGUMENT;
-    }
-    for (b = 0; b < count; ++b) {
-        double *slot[3];
-        int status = PAPER_TRIANGLE_MIDPOINT_OK;
-        long failed = 0;
-        slot[0] = q_final + b * N_;
-        slot[1] = buf[0];
-        slot[2] = buf[1];
-        for (k = 0; k < N_; ++k) {
-            slot[steps % 3][k] = q0s[b * N_ + k];
-        }
-        if (steps >= 1) {
-            status = paper_triangle_midpoint_begin(slot[steps % 3], v0s + b * N_, slot[(steps - 1) % 3]);
-            failed = 1;
-        }
-        for (k = 2; status == PAPER_TRIANGLE_MIDPOINT_OK && k <= steps; ++k) {
-            status = paper_triangle_midpoint_advance(slot[(steps - k + 2) % 3], slot[(steps - k + 1) % 3],
-                                        slot[(steps - k) % 3]);
-            failed = k;
-        }
-        if (status != PAPER_TRIANGLE_MIDPOINT_OK) {
-            *failed_index = b;
-            *failed_step = failed;
-            return status;
-        }
-    }
-    return PAPER_TRIANGLE_MIDPOINT_OK;
+    double work[2 * N_];
+    return vg_simulate_batch(N_, paper_triangle_midpoint_begin, paper_triangle_midpoint_advance, count, q0s, v0s, steps, q_final, work,
+                             failed_index, failed_step);
 }
 
 int paper_triangle_midpoint_simulate_batch(long count, const double *q0s, const double *v0s, long steps,
@@ -974,22 +1088,22 @@ int paper_triangle_midpoint_simulate_batch(long count, const double *q0s, const 
 
 int paper_triangle_midpoint_momentum(const double *q_prev, const double *q, double *p) {
     paper_triangle_midpoint_sum_p_plus(q_prev, q, p);
-    return paper_triangle_midpoint_finite(p, N_) ? PAPER_TRIANGLE_MIDPOINT_OK : PAPER_TRIANGLE_MIDPOINT_NONFINITE;
+    return vg_finite(p, N_) ? PAPER_TRIANGLE_MIDPOINT_OK : PAPER_TRIANGLE_MIDPOINT_NONFINITE;
 }
 
 int paper_triangle_midpoint_residual(const double *q_prev, const double *q, const double *q_next, double *r) {
     paper_triangle_midpoint_sum_residual(q_prev, q, q_next, r);
-    return paper_triangle_midpoint_finite(r, N_) ? PAPER_TRIANGLE_MIDPOINT_OK : PAPER_TRIANGLE_MIDPOINT_NONFINITE;
+    return vg_finite(r, N_) ? PAPER_TRIANGLE_MIDPOINT_OK : PAPER_TRIANGLE_MIDPOINT_NONFINITE;
 }
 
 int paper_triangle_midpoint_energy_discrete(const double *q, const double *q_next, double *e) {
     paper_triangle_midpoint_sum_energy(q, q_next, e);
-    return paper_triangle_midpoint_finite(e, PAPER_TRIANGLE_MIDPOINT_AGENTS) ? PAPER_TRIANGLE_MIDPOINT_OK : PAPER_TRIANGLE_MIDPOINT_NONFINITE;
+    return vg_finite(e, PAPER_TRIANGLE_MIDPOINT_AGENTS) ? PAPER_TRIANGLE_MIDPOINT_OK : PAPER_TRIANGLE_MIDPOINT_NONFINITE;
 }
 
 int paper_triangle_midpoint_energy_paper(const double *q, const double *q_next, double *e) {
     paper_triangle_midpoint_sum_energy_paper(q, q_next, e);
-    return paper_triangle_midpoint_finite(e, PAPER_TRIANGLE_MIDPOINT_AGENTS) ? PAPER_TRIANGLE_MIDPOINT_OK : PAPER_TRIANGLE_MIDPOINT_NONFINITE;
+    return vg_finite(e, PAPER_TRIANGLE_MIDPOINT_AGENTS) ? PAPER_TRIANGLE_MIDPOINT_OK : PAPER_TRIANGLE_MIDPOINT_NONFINITE;
 }
 
 int paper_triangle_midpoint_energy(const double *q, const double *q_next, double *e) {

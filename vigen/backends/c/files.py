@@ -19,8 +19,12 @@ Layout of the generated C (``templates/stepper.c.jinja``):
   bytes do not depend on the machine. With ``B = B_s ⊗ I_n`` the s x s factor serves
   all n coordinates; a local scheme has an empty envelope (a diagonal scaling);
 - for implicit schemes, Newton on ``p^-(q_k, x) = p`` with the exact Jacobian
-  assembled densely on the stack and an LU with partial pivoting written in the
-  template, returning a real status when the iteration cap is hit.
+  assembled densely on the stack and an LU with partial pivoting, returning a real
+  status when the iteration cap is hit;
+- the numerics themselves (the envelope substitution, the dense LU, Newton, the
+  finiteness check, the batch driver) are hand-written C in ``numerics.c``, pasted
+  verbatim by sections (:func:`numerics_source`): only the sections a stepper calls,
+  so the file stays warning-free and self-contained (``<math.h>`` only).
 
 Ceilings: the envelope factor is refused above :data:`FACTOR_MAX_WORK` flops or
 :data:`FACTOR_MAX_ENTRIES` stored entries (a dense ``s`` of about 400, a banded
@@ -31,8 +35,9 @@ Ceilings: the envelope factor is refused above :data:`FACTOR_MAX_WORK` flops or
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 
@@ -150,7 +155,76 @@ def _describe(f: ca.Function) -> str:
     return f"({ins}) -> ({outs})"
 
 
-# ------------------------------------------------------------ build-time factor
+# ------------------------------------------------------------ hand-written numerics
+
+NUMERICS = Path(__file__).with_name("numerics.c")
+"""The hand-written C pasted into every generated stepper (by sections)."""
+
+_SECTION = re.compile(r"^/\* @section (\w+):([\w ]*)\*/$")
+_END = "/* @end */"
+
+
+def numerics_sections(text: str | None = None) -> dict[str, tuple[tuple[str, ...], str]]:
+    """The sections of ``numerics.c`` (or of ``text``), in file order: name -> (the
+    sections it needs, its text). A section runs from ``/* @section NAME: NEEDS */`` to
+    ``/* @end */``; the marker lines are not part of it."""
+    if text is None:
+        text = NUMERICS.read_text(encoding="utf-8")
+    sections: dict[str, tuple[tuple[str, ...], str]] = {}
+    current: tuple[str, tuple[str, ...]] | None = None
+    body: list[str] = []
+    for number, line in enumerate(text.split("\n"), 1):
+        m = _SECTION.match(line)
+        if m:
+            if current is not None:
+                raise ValueError(f"numerics.c:{number}: @section inside section {current[0]}")
+            name, needs = m.group(1), tuple(m.group(2).split())
+            if name in sections:
+                raise ValueError(f"numerics.c:{number}: section {name} defined twice")
+            unknown = [d for d in needs if d not in sections]
+            if unknown:
+                raise ValueError(f"numerics.c:{number}: section {name} needs {unknown}, not defined above it")
+            current, body = (name, needs), []
+        elif line == _END:
+            if current is None:
+                raise ValueError(f"numerics.c:{number}: @end outside a section")
+            sections[current[0]] = (current[1], "\n".join(body).strip("\n"))
+            current = None
+        elif current is not None:
+            body.append(line)
+        elif line.startswith("/* @"):
+            raise ValueError(f"numerics.c:{number}: malformed marker: {line!r}")
+    if current is not None:
+        raise ValueError(f"numerics.c: section {current[0]} has no @end")
+    return sections
+
+
+def numerics_source(names: Iterable[str], text: str | None = None) -> str:
+    """The sections ``names`` of ``numerics.c`` and every section they need, verbatim and in
+    file order (a section only needs sections above it), separated by blank lines."""
+    sections = numerics_sections(text)
+    wanted: set[str] = set()
+    todo = list(names)
+    while todo:
+        name = todo.pop()
+        if name not in sections:
+            raise KeyError(f"numerics.c has no section {name!r}")
+        if name not in wanted:
+            wanted.add(name)
+            todo.extend(sections[name][0])
+    return "\n\n".join(body for name, (_, body) in sections.items() if name in wanted)
+
+
+def numerics_for(plan: Plan) -> tuple[str, ...]:
+    """The sections of ``numerics.c`` the stepper of ``plan`` calls (without what they need):
+    the envelope solve when an explicit step or start is not folded into the unrolled
+    step, Newton for implicit schemes."""
+    names = ["finite", "simulate_batch"]
+    if not plan.explicit:
+        names.append("newton")
+    elif plan.legendre or plan.unrolled is None:
+        names.append("envelope_solve")
+    return tuple(names)
 
 
 # ---------------------------------------------------------------------- rendering
@@ -267,9 +341,14 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
             "u": _c_array(f.u),
             "inv_diag": _c_array(f.inv_diag),
             "kronecker": plan.solve.kronecker,
-            "pk": "k" if identity else f"{name}_lu_perm[k]",
-            "pj": "j" if identity else f"{name}_lu_perm[j]",
+            # The arguments of vg_envelope_solve: 0 for the identity / an empty envelope.
+            "perm_arg": "0" if identity else f"{name}_lu_perm",
+            "first_arg": f"{name}_lu_first" if f.l else "0",
+            "start_arg": f"{name}_lu_start" if f.l else "0",
+            "l_arg": f"{name}_lu_l" if f.l else "0",
+            "u_arg": f"{name}_lu_u" if f.l else "0",
         }
+    sections = numerics_for(plan)
     ap, ep = plan.agent_params, plan.edge_params
     agent_par = [_c_array(ap.row(i), 8) for i in range(s)]
     edge_par = [_c_array(ep.row(e), 8) for e in range(n_edges)] if has_edge_par else []
@@ -290,7 +369,8 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
         "energy_kernel": plan.energy_kernel,
         "explicit": explicit,
         "unrolled": unrolled,
-        "needs_solve": explicit and (legendre or not unrolled),
+        "needs_solve": "envelope_solve" in sections,
+        "numerics": numerics_source(sections),
         "kernels_c": casadi_c(functions, f"{name}_k_"),
         "agent_param_count": len(ap),
         "agent_param_names": ", ".join(f"{c} = {nm}" for c, nm in zip(ap.code, ap.names)),
