@@ -96,7 +96,10 @@ def test_function_forms(folders: dict[str, Path], name: str) -> None:
     assert cs.casadi.step_function.is_a("MXFunction" if implicit else "SXFunction")
     assert cs.casadi.step_function.name_in() == ["q_prev", "q"] and cs.casadi.step_function.name_out() == ["q_next"]
     q1 = np.asarray(cs.casadi.start_function(q0.reshape(-1), v0.reshape(-1))).reshape(cs.AGENTS, cs.DIM)
-    np.testing.assert_array_equal(q1, cs.start(q0, v0))
+    # The numpy-level start finishes CasADi's Newton with the other backends' stopping rule,
+    # so for implicit schemes the symbolic form may differ in the last bits.
+    tol = (1e-12 if implicit else 0.0) * float(np.max(np.abs(q1)))
+    np.testing.assert_allclose(q1, cs.start(q0, v0), rtol=0, atol=tol)
     q2 = np.asarray(cs.casadi.step_function(q0.reshape(-1), q1.reshape(-1))).reshape(cs.AGENTS, cs.DIM)
     np.testing.assert_allclose(q2, cs.step(q0, q1), rtol=0, atol=1e-12 * float(np.max(np.abs(q2))))
     sim = cs.casadi.simulate_function(20)
