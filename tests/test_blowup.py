@@ -35,7 +35,7 @@ from tests.helpers import EXAMPLES, run_vigen
 from vigen import consistency as cons
 from vigen.consistency import consistency_of
 from vigen.discrete import H
-from vigen.expr import expand_if_small, expansion_size
+from vigen.expr import derivative_size, expand_if_small, expansion_size
 from vigen.scheme import _scalar_identity, scheme_for
 from vigen.spec import parse_spec_text
 
@@ -134,6 +134,11 @@ OVER_LIMITS: dict[str, tuple[dict[str, str], str, str]] = {
     "depth_51": ({"potential": "sin(" * 51 + "r[0]" + ")" * 51}, "potential.expr", "VIGEN_MAX_EXPR_DEPTH"),
     "length_2001": ({"lagrangian": "m*dot(v, v)/2" + " + q[0]" * 332}, "lagrangian.expr", "2000"),
     "constant_digits": ({"force": "-(v_i - v_j)*((r[0] + 3)**64)**64"}, "force.expr", "digits"),
+    # the Hessian of a product of 40 sums: 3 million operations under an implicit rule
+    "product40_implicit": ({"potential": PROD40, "discretization": MIDPOINT}, "potential.expr",
+                           "VIGEN_MAX_JACOBIAN_OPS"),
+    "lagrangian_v_product": ({"lagrangian": "m*dot(v, v)/2 + " + PROD40.replace("r[0]", "v[0]")},
+                             "lagrangian.expr", "VIGEN_MAX_JACOBIAN_OPS"),
 }
 
 
@@ -174,6 +179,16 @@ def test_over_the_limits_is_refused_naming_the_field(tmp_path: Path, name: str) 
     assert code == 2, stderr
     assert stderr.startswith(f"{path}:") and f": {field}: " in stderr and says in stderr, stderr
     assert not (tmp_path / "gen" / name).exists()
+
+
+def test_the_jacobian_ceiling_comes_from_the_environment(tmp_path: Path) -> None:
+    import os
+
+    path = EXAMPLES / "paper_triangle_midpoint.yaml"
+    env = {**os.environ, "VIGEN_MAX_JACOBIAN_OPS": "100"}
+    proc = run_vigen("build", str(path), "-o", str(tmp_path / "gen"), env=env, timeout=HANG_GUARD)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith(f"{path}: discretization: the Newton matrix") and "at most 100" in proc.stderr
 
 
 # ---------------------------------------------------------------- the verdict itself
@@ -263,6 +278,16 @@ def test_expansion_size_bounds_without_expanding() -> None:
     small = (r[0] + r[1]) ** 3 * (r[0] - 1)
     assert expansion_size(small) >= len(sp.Add.make_args(sp.expand(small)))
     assert expand_if_small(small) == sp.expand(small)
+
+
+def test_derivative_size_bounds_without_differentiating() -> None:
+    x, y = sp.symbols("x y", real=True)
+    for e in [x**3 * y + sp.sin(x * y), (x + y) ** 5 * sp.exp(x), sp.sqrt(1 + x**2) / (x + y), y**2]:
+        assert derivative_size(e, x) >= sp.count_ops(sp.diff(e, x), visual=False), e
+    assert derivative_size(y**2, x) == 0
+    product = sp.Mul(*[x + k for k in range(1, 41)])
+    hessian_row = sp.diff(product, x)  # 40 products of 39 factors
+    assert derivative_size(hessian_row, x) > 50_000      # ... whose derivative is far larger
 
 
 def test_kronecker_test_is_bounded() -> None:

@@ -32,7 +32,9 @@ from functools import lru_cache
 
 import sympy as sp
 
-from .expr import expand_if_small
+from .errors import UserError
+from .expr import derivative_size, expand_if_small
+from .limits import limits_from_env
 from .model import Model, vector_symbols
 from .quadrature import QuadratureRule
 
@@ -253,11 +255,41 @@ def _jac(f: sp.Matrix, xs: tuple[sp.Symbol, ...]) -> tuple[sp.Expr, ...]:
     return tuple(sp.diff(f[r], x) for r in range(f.shape[0]) for x in xs)
 
 
+class JacobianTooLarge(UserError):
+    """``B = dp^-/dq_{k+1}`` would have more operations than the ``jacobian_ops`` ceiling
+    (estimated before differentiating); :func:`vigen.scheme.scheme_for` names the field."""
+
+    def __init__(self, ops: int, limit: int) -> None:
+        self.ops = ops
+        self.limit = limit
+        super().__init__(
+            f"the Newton matrix dp^-/dq_{{k+1}} would have about {ops} operations; expected at most "
+            f"{limit} (limit VIGEN_MAX_JACOBIAN_OPS): fewer or smaller factors, or rules without "
+            "interior nodes")
+
+
+def _check_jacobian_size(blocks: list[tuple[sp.Matrix, tuple[sp.Symbol, ...]]]) -> None:
+    """Refuse a Jacobian whose estimated size (:func:`vigen.expr.derivative_size`, summed
+    over every entry) exceeds the ``jacobian_ops`` ceiling, before SymPy builds it: the
+    product rule squares the size of a product of sums, and under an implicit rule a
+    product of 40 needs about 3 million operations (minutes to derive and to print)."""
+    limit = limits_from_env().jacobian_ops
+    cap = 100 * limit  # enough to say how far over the ceiling it is
+    ops = 0
+    for f, xs in blocks:
+        for r in range(f.shape[0]):
+            for x in xs:
+                ops = min(cap, ops + derivative_size(f[r], x, cap=cap))
+    if ops > limit:
+        raise JacobianTooLarge(ops, limit)
+
+
 def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule,
            pot: QuadratureRule | None = None) -> DiscreteSystem:
     """Derive every kernel of the forced variational integrator (module docstring).
 
     ``pot`` is the rule for the potential part of L_d (default: the Lagrangian rule).
+    Raises :class:`JacobianTooLarge` when the Jacobian would exceed its ceiling.
     """
     pot = lag if pot is None else pot
     sy = make_symbols(model)
@@ -271,6 +303,9 @@ def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule,
                      {"i": _tup(nxt.edge_minus_i), "j": _tup(nxt.edge_minus_j)})
     p_plus = Kernel("p_plus", ("q_prev", "q"), {"i": _tup(prv.agent_plus)},
                     {"i": _tup(prv.edge_plus_i), "j": _tup(prv.edge_plus_j)})
+    _check_jacobian_size([(nxt.agent_minus, A["q_next"]), (nxt.edge_minus_i, Ei["q_next"]),
+                          (nxt.edge_minus_i, Ej["q_next"]), (nxt.edge_minus_j, Ei["q_next"]),
+                          (nxt.edge_minus_j, Ej["q_next"])])
     jacobian = Kernel(
         "jacobian", ("q", "q_next"), {"aa": _jac(nxt.agent_minus, A["q_next"])},
         {"ii": _jac(nxt.edge_minus_i, Ei["q_next"]), "ij": _jac(nxt.edge_minus_i, Ej["q_next"]),

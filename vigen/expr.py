@@ -43,6 +43,7 @@ from .spec_model import Expression
 __all__ = [
     "FUNCTIONS",
     "ExprLimits",
+    "derivative_size",
     "expand_if_small",
     "expansion_size",
     "parse_expression",
@@ -1025,3 +1026,60 @@ def expand_if_small(expr: sympy.Expr, max_terms: int = 2000) -> sympy.Expr:
         result: sympy.Expr = sympy.expand(expr)
         return result
     return expr
+
+
+def derivative_size(expr: sympy.Basic, x: sympy.Symbol, cap: int = 10**12) -> int:
+    """An upper bound (at most ``cap``) on the operations of ``sympy.diff(expr, x)`` as a
+    tree, estimated without differentiating.
+
+    The product rule turns a product of m factors into m products of m - 1, so the
+    Hessian of a product of 40 sums (what an implicit rule needs of such a potential)
+    has about 266000 operations per entry, and sympy takes tens of seconds to build it.
+    Bottom-up over the shared tree: the derivative of a sum is the sum of the
+    derivatives, of a product ``sum_k f_k' prod_{j != k} f_j``, of ``b**c`` about
+    ``c b**(c - 1) b'`` (plus ``log(b) c'`` terms when c depends on x), of ``f(a)``
+    about ``f'(a) a'``; subtrees without x contribute nothing.
+    """
+    has: dict[sympy.Basic, bool] = {}
+    size: dict[sympy.Basic, int] = {}
+    dsize: dict[sympy.Basic, int] = {}
+
+    def contains(e: sympy.Basic) -> bool:
+        hit = has.get(e)
+        if hit is None:
+            hit = e == x if not e.args else any(contains(a) for a in e.args)
+            has[e] = hit
+        return hit
+
+    def ops(e: sympy.Basic) -> int:
+        hit = size.get(e)
+        if hit is None:
+            hit = 1 if not e.args else min(cap, 1 + sum(ops(a) for a in e.args))
+            size[e] = hit
+        return hit
+
+    def d(e: sympy.Basic) -> int:
+        hit = dsize.get(e)
+        if hit is not None:
+            return hit
+        if not contains(e):
+            out = 0
+        elif e == x:
+            out = 1
+        elif isinstance(e, sympy.Add):
+            out = sum(d(a) for a in e.args)
+        elif isinstance(e, sympy.Mul):
+            total = sum(ops(a) for a in e.args)
+            out = sum(d(a) + total - ops(a) + 1 for a in e.args if contains(a))
+        elif isinstance(e, sympy.Pow):
+            b, c = e.args
+            out = d(b) + ops(b) + ops(c) + 3
+            if contains(c):
+                out += d(c) + 2 * (ops(b) + ops(c))
+        else:
+            out = sum(d(a) + 2 * ops(a) + 3 for a in e.args if contains(a))
+        out = min(cap, out)
+        dsize[e] = out
+        return out
+
+    return d(expr)

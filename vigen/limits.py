@@ -7,20 +7,26 @@ expression nested a thousand levels deep must fail fast with a clear message
 Every ceiling has a default (:data:`DEFAULT_LIMITS`) and can be overridden from the
 environment with :func:`limits_from_env`:
 
-=================  =====================  =======  ====================================
-field              environment variable   default  what it bounds
-=================  =====================  =======  ====================================
-agents             VIGEN_MAX_AGENTS       10000    number of agents s
-edges              VIGEN_MAX_EDGES        100000   number of graph edges
-dimension          VIGEN_MAX_DIMENSION    6        dimension n of each agent's space
-steps              VIGEN_MAX_STEPS        10**8    simulated steps (horizon / step)
-expression_length  VIGEN_MAX_EXPR_LENGTH  2000     characters in one expr
-expression_depth   VIGEN_MAX_EXPR_DEPTH   50       nesting depth of one expression
-exponent           VIGEN_MAX_EXPONENT     64       magnitude of a literal exponent
-spec_bytes         VIGEN_MAX_SPEC_BYTES   1048576  size of a spec file (1 MiB)
-yaml_nodes         VIGEN_MAX_YAML_NODES   200000   YAML nodes (scalars and collections)
-yaml_depth         VIGEN_MAX_YAML_DEPTH   64       nesting depth of YAML collections
-=================  =====================  =======  ====================================
+=================  ======================  =======  ====================================
+field              environment variable    default  what it bounds
+=================  ======================  =======  ====================================
+agents             VIGEN_MAX_AGENTS        10000    number of agents s
+edges              VIGEN_MAX_EDGES         100000   number of graph edges
+dimension          VIGEN_MAX_DIMENSION     6        dimension n of each agent's space
+steps              VIGEN_MAX_STEPS         10**8    simulated steps (horizon / step)
+expression_length  VIGEN_MAX_EXPR_LENGTH   2000     characters in one expr
+expression_depth   VIGEN_MAX_EXPR_DEPTH    50       nesting depth of one expression
+exponent           VIGEN_MAX_EXPONENT      64       magnitude of a literal exponent
+spec_bytes         VIGEN_MAX_SPEC_BYTES    1048576  size of a spec file (1 MiB)
+yaml_nodes         VIGEN_MAX_YAML_NODES    200000   YAML nodes (scalars and collections)
+yaml_depth         VIGEN_MAX_YAML_DEPTH    64       nesting depth of YAML collections
+jacobian_ops       VIGEN_MAX_JACOBIAN_OPS  300000   estimated size of the Newton matrix
+=================  ======================  =======  ====================================
+
+``jacobian_ops`` bounds the operations of d p^-/d q_{k+1} (all blocks), estimated with
+:func:`vigen.expr.derivative_size` before anything is differentiated: under an
+implicit rule a product of 40 sums in the potential would need about 3 million
+(minutes of SymPy and of code generation); a product of 15 needs 160000.
 
 Each variable must hold a positive decimal integer made of digits only (``100000000``;
 ``1_000`` or ``10**8`` are refused); anything else is a :class:`UserError`.
@@ -50,6 +56,7 @@ class Limits:
     spec_bytes: int = 1 << 20
     yaml_nodes: int = 200_000
     yaml_depth: int = 64
+    jacobian_ops: int = 300_000
 
 
 DEFAULT_LIMITS = Limits()
@@ -66,6 +73,7 @@ ENV_VARIABLES: dict[str, str] = {
     "spec_bytes": "VIGEN_MAX_SPEC_BYTES",
     "yaml_nodes": "VIGEN_MAX_YAML_NODES",
     "yaml_depth": "VIGEN_MAX_YAML_DEPTH",
+    "jacobian_ops": "VIGEN_MAX_JACOBIAN_OPS",
 }
 """Environment variable overriding each field of :class:`Limits`."""
 

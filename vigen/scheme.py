@@ -20,11 +20,21 @@ from enum import Enum
 
 import sympy as sp
 
-from .discrete import DiscreteSystem, H, Kernel, derive, legendre_transforms, make_symbols
-from .expr import expand_if_small
+from .discrete import (
+    DiscreteSystem,
+    H,
+    JacobianTooLarge,
+    Kernel,
+    derivative,
+    derive,
+    legendre_transforms,
+    make_symbols,
+)
+from .errors import SpecError
+from .expr import derivative_size, expand_if_small
 from .model import Model, build_model
 from .quadrature import QuadratureRule
-from .spec_model import Spec, Start
+from .spec_model import Expression, Spec, Start
 
 
 class SchemeClass(str, Enum):
@@ -195,9 +205,43 @@ def derive_scheme(model: Model, lag: QuadratureRule, frc: QuadratureRule, start:
 
 
 def scheme_for(spec: Spec) -> Scheme:
-    """Run the symbolic stages for ``spec``: model, discrete system, scheme class."""
+    """Run the symbolic stages for ``spec``: model, discrete system, scheme class.
+
+    A Jacobian over its ceiling is reported at the spec line of the term whose second
+    derivatives make it large (:func:`_largest_term`).
+    """
     d = spec.discretization
-    return derive_scheme(build_model(spec), d.lagrangian, d.force, d.start, d.potential_rule)
+    model = build_model(spec)
+    try:
+        return derive_scheme(model, d.lagrangian, d.force, d.start, d.potential_rule)
+    except JacobianTooLarge as exc:
+        where = _largest_term(spec, model)
+        if where is None:
+            raise SpecError(spec.source, None, "discretization", str(exc)) from None
+        raise SpecError(spec.source, where.line, where.path, str(exc)) from None
+
+
+def _largest_term(spec: Spec, model: Model) -> Expression | None:
+    """The user expression with the largest (estimated) second derivatives in the states,
+    the ones the Newton matrix is made of; None when no term is an expression."""
+    ag, ed = model.agent, model.edge
+    states = {"lagrangian": (*ag.q, *ag.v), "agent_force": (*ag.q, *ag.v),
+              "potential": (*ed.qi, *ed.qj), "force": (*ed.qi, *ed.qj, *ed.vi, *ed.vj)}
+    firsts = {"lagrangian": [derivative(ag.lagrangian, x) for x in states["lagrangian"]],
+              "agent_force": list(ag.force),
+              "potential": [derivative(ed.potential, x) for x in states["potential"]],
+              "force": list(ed.force_i)}
+    terms = {"lagrangian": spec.lagrangian.expr if spec.lagrangian else None,
+             "agent_force": spec.agent_force.expr if spec.agent_force else None,
+             "potential": spec.potential.expr, "force": spec.force.expr}
+    best: tuple[int, Expression] | None = None
+    for name, expr in terms.items():
+        if expr is None:
+            continue
+        ops = sum(derivative_size(f, x) for f in firsts[name] for x in states[name])
+        if best is None or ops > best[0]:
+            best = (ops, expr)
+    return None if best is None else best[1]
 
 
 __all__ = ["H", "Kernel", "Scheme", "SchemeClass", "classify", "derive_scheme", "expected_order", "scheme_for"]
