@@ -160,18 +160,21 @@ def _assert_built_or_refused(code: int, stderr: str, path: Path, tmp_path: Path,
     assert manifest["consistency"]["consistent"] is True, manifest["consistency"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(CORPUS))
 def test_corpus_builds_or_is_refused(tmp_path: Path, name: str) -> None:
     code, stderr, path = _build(tmp_path, name, spec_text(name, **CORPUS[name]))
     _assert_built_or_refused(code, stderr, path, tmp_path, name)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(SIX_DIMENSIONS))
 def test_six_dimensions_build_or_are_refused(tmp_path: Path, name: str) -> None:
     code, stderr, path = _build(tmp_path, name, spec_text(name, dimension=6, **SIX_DIMENSIONS[name]))
     _assert_built_or_refused(code, stderr, path, tmp_path, name)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(OVER_LIMITS))
 def test_over_the_limits_is_refused_naming_the_field(tmp_path: Path, name: str) -> None:
     terms, field, says = OVER_LIMITS[name]
@@ -204,6 +207,7 @@ WEIGHTS_1_1 = ("  step: 0.005\n  lagrangian: trapezoidal\n  force: {nodes: [0, 1
     "sqrt(1 + dot(r, r))**63",           # fractional powers
     PROD40,
 ])
+@pytest.mark.slow
 def test_a_small_mismatch_next_to_a_huge_gradient_is_seen(potential: str) -> None:
     """The force rule counts the force twice; the potential's gradient dwarfs the force at
     the sample points, and the difference must still show (and be fitted exactly)."""

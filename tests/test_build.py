@@ -24,6 +24,7 @@ def _tree(folder: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
 
 
+@pytest.mark.slow
 def test_build_writes_the_contract_folder(tmp_path: Path) -> None:
     res = run_vigen("build", str(EXAMPLES / "paper_triangle.yaml"), "-o", str(tmp_path), env=_env("0"))
     assert res.returncode == 0, res.stderr
@@ -44,6 +45,7 @@ def test_build_writes_the_contract_folder(tmp_path: Path) -> None:
     assert "\\begin{pmatrix}" in (folder / "equations.md").read_text()
 
 
+@pytest.mark.slow
 def test_same_bytes_under_different_hash_seeds(tmp_path: Path) -> None:
     trees = []
     for seed in ("0", "12345"):
@@ -55,12 +57,14 @@ def test_same_bytes_under_different_hash_seeds(tmp_path: Path) -> None:
     assert trees[0] == trees[1]
 
 
+@pytest.mark.slow
 def test_generated_folder_is_fresh_and_verified() -> None:
     res = run_vigen("check", str(GENERATED), env=_env("7"))
     assert res.returncode == 0, res.stdout + res.stderr
     assert "fresh and verified" in res.stdout
 
 
+@pytest.mark.slow
 def test_check_fails_with_a_diff_on_a_stale_file(tmp_path: Path) -> None:
     shutil.copytree(GENERATED / "paper_triangle", tmp_path / "paper_triangle")
     module = tmp_path / "paper_triangle" / "paper_triangle.py"
@@ -101,6 +105,7 @@ def test_check_fails_when_the_numbers_are_wrong(tmp_path: Path) -> None:
     assert not report.ok()  # ... and so do the numbers
 
 
+@pytest.mark.slow
 def test_failed_build_leaves_previous_output_intact(tmp_path: Path) -> None:
     spec = tmp_path / "paper_triangle.yaml"
     spec.write_text((EXAMPLES / "paper_triangle.yaml").read_text())

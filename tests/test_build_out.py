@@ -25,6 +25,7 @@ def _vigen(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
                           cwd=cwd, env=env, timeout=300, check=False)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", ["build", "simulate"])
 def test_empty_out_is_refused_from_the_command_line(tmp_path: Path, command: str) -> None:
     extra = ["--quiet", "--compare", "none", "--horizon", "0.05"] if command == "simulate" else []
@@ -48,6 +49,7 @@ def test_a_foreign_folder_is_not_replaced(tmp_path: Path) -> None:
     assert (victim / "manifest.json").is_file()
 
 
+@pytest.mark.slow
 def test_python_simulate_memory_is_bounded_by_the_result(tmp_path: Path) -> None:
     """The small-formation path steps on floats; it must not hold every state as a list."""
     build(SPEC, tmp_path / "out")

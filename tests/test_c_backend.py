@@ -114,6 +114,7 @@ def _rel(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.max(np.abs(a - b) / (1.0 + np.abs(b))))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["paper_triangle", "tetra3d", "uneven", "local_right", "ring40", "mid"])
 def test_c_matches_python(built: dict[str, Path], name: str) -> None:
     py, c = load(built[name]), load(built[name], backend="c")
@@ -221,6 +222,7 @@ def test_generated_c_is_self_contained(built: dict[str, Path]) -> None:
                 pytest.fail(f"{name}: mutable global: {line}")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("opt", ["-O0", "-O2", "-O3"])
 def test_strict_flags(built: dict[str, Path], tmp_path: Path, opt: str) -> None:
     for name, folder in built.items():
@@ -275,6 +277,7 @@ int main(void) {
 """
 
 
+@pytest.mark.slow
 def test_sanitizers_and_linking_two_steppers(built: dict[str, Path], tmp_path: Path) -> None:
     main = tmp_path / "main.c"
     main.write_text(SANITIZER_MAIN, encoding="utf-8")
@@ -300,6 +303,7 @@ def test_implicit_newton_matches_python(built: dict[str, Path]) -> None:
     assert _rel(tc, tp) < 1e-9
 
 
+@pytest.mark.slow
 def test_deterministic_bytes_across_hash_seeds(tmp_path: Path) -> None:
     spec = tmp_path / "uneven.yaml"
     spec.write_text(SPECS["uneven"].lstrip(), encoding="utf-8")

@@ -132,6 +132,7 @@ def test_foreign_library_with_matching_checksum_is_rebuilt(folder: Path, cache: 
     assert st.simulate(Q0, V0, 3).shape == (4, 3, 2)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("forgery", ["wrong_key_value", "missing_symbol"])
 def test_forged_entry_is_rebuilt_after_dlopen(folder: Path, cache: Path, tmp_path: Path, forgery: str) -> None:
     """An entry that carries the right key bytes but is the wrong object is caught after
@@ -290,6 +291,7 @@ def test_symlinked_entry_to_a_valid_library_outside_is_not_loaded(folder: Path, 
     assert before == ((outside / "lib.so").read_bytes(), os.stat(outside / "lib.so").st_mtime_ns)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("where", ["lib", "check", "lock"])
 def test_planted_symlink_never_redirects_a_write(folder: Path, cache: Path, tmp_path: Path, where: str) -> None:
     lib, check = _entry(folder)
@@ -306,6 +308,7 @@ def test_planted_symlink_never_redirects_a_write(folder: Path, cache: Path, tmp_
     assert not path.is_symlink()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("where", ["lib", "check", "lock"])
 def test_directory_or_fifo_in_place_of_a_file_is_replaced(folder: Path, cache: Path, where: str) -> None:
     lib, check = _entry(folder)
@@ -333,6 +336,7 @@ def test_huge_checksum_file_is_not_read_and_is_rebuilt(folder: Path, cache: Path
     _assert_private_entry(cache, lib)
 
 
+@pytest.mark.slow
 def test_truncated_library_with_matching_checksum_is_rebuilt_not_mapped(folder: Path, cache: Path) -> None:
     """dlopen of a truncated ELF file dies of SIGBUS: it must be caught before."""
     lib, check = _entry(folder)

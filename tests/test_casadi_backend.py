@@ -62,6 +62,7 @@ def test_newton_fail_spec_is_what_it_says() -> None:
     assert "max_iterations: 1}" in NEWTON_FAIL and "name: midpoint_newton_fail" in NEWTON_FAIL
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(SPECS_USED))
 def test_casadi_matches_python(folders: dict[str, Path], name: str) -> None:
     py, cs = _pair(folders, name)

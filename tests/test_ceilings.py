@@ -202,6 +202,7 @@ def test_implicit_above_the_ceiling_passes_vigen_check(above: Built) -> None:
     assert [r.backend for r in result.reports] == ["python"]
 
 
+@pytest.mark.slow
 def test_implicit_at_the_ceiling_gets_c(below: Built) -> None:
     m = below.manifest
     assert m["scheme"] == "implicit" and m["c_backend"] == "generated"
@@ -261,6 +262,7 @@ def nonkron(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFac
     return _build(tmp_path_factory.mktemp(name), name, NONKRON[name]())
 
 
+@pytest.mark.slow
 def test_nonkronecker_manifest_and_solve(nonkron: Built) -> None:
     m = nonkron.manifest
     s, n = nonkron.spec.agents, nonkron.spec.dimension
@@ -381,6 +383,7 @@ def test_factor_ceiling_refuses_the_build(tmp_path: Path, monkeypatch: pytest.Mo
     assert not list((tmp_path / "out").glob(".small_ring.tmp-*"))
 
 
+@pytest.mark.slow
 def test_factor_ceiling_via_the_command_line_is_exit_2(tmp_path: Path) -> None:
     """The same refusal through `vigen build` (ceiling lowered in the child process only)."""
     import subprocess

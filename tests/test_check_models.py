@@ -4,11 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from tests.helpers import SPECS
 from vigen.build import build
 from vigen.check import check_folder
 
 
+@pytest.mark.slow
 def test_readme_expression_example_checks(tmp_path: Path) -> None:
     art = build(SPECS / "readme_expr.yaml", tmp_path)
     res = check_folder(tmp_path / art.name, ("python",), steps=50)
@@ -16,6 +19,7 @@ def test_readme_expression_example_checks(tmp_path: Path) -> None:
     assert res.reports[0].one_step < 1e-10 and res.reports[0].trajectory < 1e-8
 
 
+@pytest.mark.slow
 def test_wrong_gravity_is_caught(tmp_path: Path) -> None:
     """The reference sees the agent potential: a stepper built for other gravity fails the check."""
     from vigen import load

@@ -121,6 +121,7 @@ def test_paper_eq20(tmp_path: Path, kind: str) -> None:
 RULES = ("left", "right", "midpoint", "trapezoidal", "simpson")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("start", ["legendre", "euler"])
 @pytest.mark.parametrize("lag", RULES)
 @pytest.mark.parametrize("frc", RULES)

@@ -180,6 +180,7 @@ def test_scalar_variable_and_whitespace() -> None:
     assert numeric_equal(got, variables["m"] * (v[0] ** 2 + v[1] ** 2) / 2)
 
 
+@pytest.mark.slow
 def test_deterministic_across_hash_seeds() -> None:
     code = (
         "import sympy\n"
@@ -556,6 +557,7 @@ def expressions(draw: st.DrawFn, depth: int = 0) -> str:
     return f"-{a}"
 
 
+@pytest.mark.slow
 @settings(max_examples=300, deadline=2000, suppress_health_check=[HealthCheck.too_slow])
 @given(expressions(), st.sampled_from(["scalar", "vector"]), st.sampled_from([2, 3]))
 def test_fuzz_grammar_only_raises_spec_error(text: str, shape: str, dim: int) -> None:

@@ -185,6 +185,7 @@ CASES = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_expression_model_matches_reference(built: dict[str, Built], name: str, backend: str) -> None:
@@ -222,6 +223,7 @@ def test_user_rules_are_exact_rationals(built: dict[str, Built]) -> None:
     assert rules["force"]["nodes"] == ["0", "2/3"] and rules["force"]["symmetric"] is False
 
 
+@pytest.mark.slow
 def test_inconsistent_rule_rejected_unless_allowed(tmp_path: Path) -> None:
     bad = tmp_path / "inconsistent.yaml"
     bad.write_text(INCONSISTENT.lstrip(), encoding="utf-8")
@@ -250,6 +252,7 @@ HOSTILE = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("expr", HOSTILE)
 def test_code_in_expressions_is_rejected(tmp_path: Path, expr: str) -> None:
     marker = tmp_path / "pwned"
@@ -266,6 +269,7 @@ def test_code_in_expressions_is_rejected(tmp_path: Path, expr: str) -> None:
     assert not (tmp_path / "gen" / "evil").exists()
 
 
+@pytest.mark.slow
 def test_brief_payload_does_not_touch_tmp(tmp_path: Path) -> None:
     """The literal payload ``__import__('os').system('touch /tmp/pwned')``."""
     existed = Path("/tmp/pwned").exists()

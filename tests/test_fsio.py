@@ -162,6 +162,7 @@ def test_files_are_created_exclusively_with_the_documented_modes(tmp_path: Path)
     assert not (out / "escape").exists()
 
 
+@pytest.mark.slow
 def test_build_cli_refuses_a_lock_link_with_exit_2(tmp_path: Path, victim: Path) -> None:
     out = tmp_path / "out"
     out.mkdir()
@@ -224,6 +225,7 @@ def bad_out_cases(root: Path) -> list[tuple[str, str, tuple[str, ...]]]:
     ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("command", ["build", "simulate"])
 def test_bad_output_folders_exit_2_and_write_nothing(bad_outs: Path, command: str) -> None:
     before = sorted(str(p.relative_to(bad_outs)) for p in bad_outs.rglob("*"))

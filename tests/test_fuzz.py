@@ -140,6 +140,7 @@ def check_message(exc: UserError) -> None:
     assert "Traceback" not in message
 
 
+@pytest.mark.slow
 @settings(max_examples=250, deadline=2000, suppress_health_check=[HealthCheck.too_slow],
           derandomize=True)
 @given(mutated())

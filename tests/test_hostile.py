@@ -229,6 +229,7 @@ def cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
         os.environ["VIGEN_CACHE"] = old
 
 
+@pytest.mark.slow
 def test_user_names_cannot_reach_generated_code_unchecked(tmp_path: Path, cache: Path) -> None:
     """Parameter names that shadow module names (np) or generated constants (STEP,
     AGENTS) or look like C preprocessor words stay prefixed, and the numbers are right."""
@@ -355,6 +356,7 @@ def _file_cases(tmp: Path) -> list[tuple[str, Path, str]]:
     return out
 
 
+@pytest.mark.slow
 def test_bad_files_give_one_message_with_line_and_no_traceback(tmp_path: Path) -> None:
     cases = _file_cases(tmp_path)
     folder = tmp_path / "a_directory.yaml"
@@ -487,6 +489,7 @@ def _assert_previous_intact(out: Path, before: dict[str, bytes]) -> list[str]:
     return hidden
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("mode", "sig"), [("slow-derive", signal.SIGINT), ("slow-derive", signal.SIGKILL),
                                            ("slow-write", signal.SIGINT), ("slow-write", signal.SIGKILL),
                                            ("fail-write", None)])
@@ -521,6 +524,7 @@ def test_sigkill_of_a_500_agent_build_after_one_second(built: dict[str, Path], t
         _assert_previous_intact(out, before)
 
 
+@pytest.mark.slow
 def test_next_build_removes_leftovers_of_a_killed_build(built: dict[str, Path], tmp_path: Path) -> None:
     out, _ = _previous(built, tmp_path)
     _run_driver("slow-write", built, out, signal.SIGKILL)
@@ -532,12 +536,14 @@ def test_next_build_removes_leftovers_of_a_killed_build(built: dict[str, Path], 
     assert not leftovers
 
 
+@pytest.mark.slow
 def test_sigkill_between_the_two_renames_keeps_a_folder(built: dict[str, Path], tmp_path: Path) -> None:
     out, before = _previous(built, tmp_path)
     _run_driver("slow-swap", built, out, signal.SIGKILL)
     assert (out / "ring").is_dir()
 
 
+@pytest.mark.slow
 def test_two_concurrent_builds_give_a_verified_folder(tmp_path: Path) -> None:
     spec = tmp_path / "paper_triangle.yaml"
     spec.write_text(TRIANGLE, encoding="utf-8")
@@ -555,6 +561,7 @@ def test_two_concurrent_builds_give_a_verified_folder(tmp_path: Path) -> None:
     assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == ["paper_triangle"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("damage", ["garbage_with_matching_checksum", "no_checksum", "binary_checksum",
                                     "empty_library", "stale_work_dir"])
 def test_c_cache_rebuilds_damaged_entries(built: dict[str, Path], tmp_path: Path,
@@ -672,6 +679,7 @@ def test_hostile_corpus_through_the_cli(tmp_path: Path) -> None:
     assert not Path("/tmp/vigen-hostile-x").exists()
 
 
+@pytest.mark.slow
 def test_hostile_sample_as_subprocess(tmp_path: Path) -> None:
     cwd = tmp_path / "a" / "b" / "c"
     cwd.mkdir(parents=True)

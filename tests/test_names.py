@@ -63,6 +63,7 @@ def _trajectories(folder: Path) -> dict[str, np.ndarray]:
     return {b: vigen.load(folder, b).simulate(q0, v0, STEPS) for b in ("python", "c")}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rule", ["trapezoidal", pytest.param("midpoint", marks=pytest.mark.slow)])
 def test_internal_names_as_parameters(tmp_path: Path, rule: str) -> None:
     base = _build(tmp_path, "base", "kk", rule)

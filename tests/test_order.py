@@ -42,6 +42,7 @@ def _slopes(errors: list[float]) -> list[float]:
     ("legendre", 2, [2.78, 0.53, 0.125, 0.031]),
     ("euler", 1, [3.40, 1.69, 0.74, 0.33]),
 ], ids=["legendre", "euler"])
+@pytest.mark.slow
 def test_measured_order(tmp_path: Path, exact_triangle, start: str, expected: int,  # type: ignore[no-untyped-def]
                         figures: list[float]) -> None:
     errors = _errors(tmp_path, start, exact_triangle)

@@ -128,6 +128,7 @@ def test_stepper_declares_exactly_the_protocol() -> None:
                                      "energy_discrete", "energy_paper", "residual"}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("name", NAMES)
 def test_backend_object_implements_the_protocol(formations: dict[str, Formation], name: str,

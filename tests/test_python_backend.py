@@ -23,6 +23,7 @@ def _reference(spec, q0, v0, steps, start="legendre"):  # type: ignore[no-untype
     return ref.vi_trapezoidal(f, h, q0, v0, steps, start=start)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("spec_path", EXPLICIT_SPECS, ids=lambda p: p.stem)
 def test_matches_handwritten_reference(spec_path: Path, tmp_path: Path) -> None:
     stepper, spec = build_and_load(spec_path, tmp_path)
@@ -39,6 +40,7 @@ def test_matches_handwritten_reference(spec_path: Path, tmp_path: Path) -> None:
     assert rel(stepper.simulate(q0, v0, steps), traj_ref) < 1e-9
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("spec_path", EXPLICIT_SPECS, ids=lambda p: p.stem)
 def test_momentum_is_conserved(spec_path: Path, tmp_path: Path) -> None:
     stepper, spec = build_and_load(spec_path, tmp_path)
@@ -91,6 +93,7 @@ def test_bad_state_shapes_and_nonfinite(tmp_path: Path) -> None:
     assert info.value.trajectory.shape == (1, 3, 2)  # type: ignore[attr-defined]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("spec_path", EXPLICIT_SPECS, ids=lambda p: p.stem)
 def test_scalar_step_equals_vectorized_step(spec_path: Path, tmp_path: Path) -> None:
     """Small formations step on plain floats; the vectorized kernels give the same numbers."""

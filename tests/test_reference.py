@@ -165,6 +165,7 @@ ORDER_FIGURES = {"legendre": (2.78, 0.53, 0.125, 0.031), "euler": (3.40, 1.69, 0
 ORDER_SLOPE = {"legendre": 2.0, "euler": 1.0}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("start", ["legendre", "euler"])
 def test_order_figures(tri: tuple[Formation, Array, Array], truth: Truth, start: Start) -> None:
     f, q0, v0 = tri
@@ -275,6 +276,7 @@ def _total_momentum(vi: ResidualVI, q: Array) -> Array:
     return np.array([vi.momentum_plus(q[k - 1], q[k]).sum(0) for k in range(1, len(q))])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "pair", [("midpoint", "midpoint"), ("simpson", "left"), ("left", "right")]
 )
@@ -286,6 +288,7 @@ def test_momentum_conserved(tri: tuple[Formation, Array, Array], pair: tuple[str
     assert rel(_total_momentum(vi, q), p0) < 1e-11  # measured 2e-12 .. 4e-12
 
 
+@pytest.mark.slow
 def test_momentum_conserved_barrier_cubic_consensus(tri: tuple[Formation, Array, Array]) -> None:
     f, q0, v0 = tri
     grad, hess, share = _barrier_model(f, 5.0)

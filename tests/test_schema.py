@@ -197,6 +197,7 @@ def variations(draw: st.DrawFn) -> Any:
     return doc
 
 
+@pytest.mark.slow
 @settings(max_examples=300, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(variations())
 def test_what_vigen_accepts_the_schema_accepts(validator: jsonschema.protocols.Validator, doc: Any) -> None:

@@ -51,6 +51,7 @@ def run(shared: Path) -> tuple[Path, dict[str, np.ndarray]]:
         return folder, {k: z[k] for k in z.files}
 
 
+@pytest.mark.slow
 def test_shapes(run: tuple[Path, dict[str, np.ndarray]]) -> None:
     _, d = run
     assert list(d["methods"]) == ["vi", "euler", "rk4", "exact"]
@@ -82,6 +83,7 @@ def test_trajectories_equal_direct_runs(run: tuple[Path, dict[str, np.ndarray]])
     assert np.max(np.abs(d["q_euler"] - d["q_vi"])) > 1e-2
 
 
+@pytest.mark.slow
 def test_long_vi_run_equals_simulate(run: tuple[Path, dict[str, np.ndarray]], tmp_path: Path) -> None:
     """Beyond one chunk the Python VI runs through ``step`` (for progress): same numbers."""
     folder = run_simulation(SPEC, run[0].parent, "none", 2500 * 0.005, "python", quiet=True)
@@ -157,6 +159,7 @@ def test_missing_horizon_and_bad_compare_exit_2(tmp_path: Path) -> None:
     assert parse_compare("exact, EULER,none") == ("exact", "euler")
 
 
+@pytest.mark.slow
 def test_quiet_is_silent(run: tuple[Path, dict[str, np.ndarray]]) -> None:
     tmp_path = run[0].parent
     runner = CliRunner()
@@ -375,6 +378,7 @@ def test_nothing_under_home_and_a_users_mplconfigdir_is_kept(tmp_path: Path) -> 
     assert sorted(home.rglob("*")) == []
 
 
+@pytest.mark.slow
 def test_environment_is_restored_after_a_run(run: tuple[Path, dict[str, np.ndarray]],
                                             monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("MPLCONFIGDIR", raising=False)
@@ -386,6 +390,7 @@ def test_environment_is_restored_after_a_run(run: tuple[Path, dict[str, np.ndarr
     assert os.environ["MPLCONFIGDIR"] == str(run[0].parent / "mine")
 
 
+@pytest.mark.slow
 def test_links_and_pipes_in_the_old_outputs_are_not_followed(tmp_path: Path) -> None:
     out = tmp_path / "out"
     folder = run_simulation(SPEC, out, "none", 0.05, "python", quiet=True)
@@ -444,6 +449,7 @@ def test_refuses_a_linked_or_foreign_output_folder(tmp_path: Path) -> None:
         run_simulation(SPEC, "", "none", 0.05, "python", quiet=True)
 
 
+@pytest.mark.slow
 def test_a_fresh_stepper_is_reused_and_a_stale_one_rebuilt(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     import json
 

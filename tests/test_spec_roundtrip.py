@@ -133,6 +133,7 @@ def _quoted(text: str) -> str:
     return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
 
 
+@pytest.mark.slow
 @settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(name=names, params=st.dictionaries(parameter_names, st.floats(-1e6, 1e6, allow_nan=False), min_size=1,
                                           max_size=4),
