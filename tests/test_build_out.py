@@ -39,9 +39,15 @@ def test_a_foreign_folder_is_not_replaced(tmp_path: Path) -> None:
     victim = tmp_path / "out" / "paper_triangle"
     victim.mkdir(parents=True)
     (victim / "notes.txt").write_text("mine", encoding="utf-8")
-    with pytest.raises(UserError, match="not a vigen stepper folder"):
+    with pytest.raises(UserError, match="vigen did not write"):
         build(SPEC, tmp_path / "out")
     assert (victim / "notes.txt").read_text(encoding="utf-8") == "mine"
+    # Some other program's manifest.json does not make it a stepper folder.
+    (victim / "manifest.json").write_text('{"name": "my chrome extension"}', encoding="utf-8")
+    with pytest.raises(UserError, match="not a vigen stepper's manifest"):
+        build(SPEC, tmp_path / "out")
+    assert (victim / "notes.txt").is_file()
+    (victim / "manifest.json").unlink()
     # An empty folder, or an earlier stepper folder, is replaced.
     (victim / "notes.txt").unlink()
     build(SPEC, tmp_path / "out")
@@ -65,3 +71,14 @@ def test_python_simulate_memory_is_bounded_by_the_result(tmp_path: Path) -> None
         tracemalloc.stop()
     assert traj.shape == (steps + 1, 3, 2)
     assert peak < 3 * traj.nbytes, f"peak {peak / 1e6:.1f} MB for a {traj.nbytes / 1e6:.1f} MB result"
+
+
+def test_a_finished_vigen_program_ignores_a_late_ctrl_c() -> None:
+    """Once its outcome is decided the program ignores SIGINT (no shutdown traceback), but a
+    command run inside a caller's process leaves the caller's handler alone."""
+    code = ("import signal, vigen.cli_run as r; r._settled(); a = signal.getsignal(signal.SIGINT); "
+            "r.STANDALONE = True; r._settled(); b = signal.getsignal(signal.SIGINT); "
+            "print(a is signal.default_int_handler, b == signal.SIG_IGN)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=False,
+                         env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert res.stdout.split() == ["True", "True"], res.stdout + res.stderr

@@ -9,6 +9,8 @@ The same spec gives the same bytes on every run, whatever ``PYTHONHASHSEED``.
 from __future__ import annotations
 
 import hashlib
+import json
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -92,6 +94,8 @@ def generate(spec: Spec) -> Artifacts:
                                           float(d.newton.tolerance), int(d.newton.max_iterations)))
     except ImplicitNotSupported as exc:  # over a C ceiling: the Python stepper is still built
         c_skipped = str(exc)
+    except UserError as exc:  # e.g. a kernel constant that is not a finite double
+        raise UserError(f"{spec.source}: {exc}") from None
     encoded = {k: v.encode() for k, v in files.items()}
     manifest = Manifest.create(
         name=spec.name, scheme=scheme.scheme_class.value, reason=scheme.reason, kronecker=scheme.kronecker,
@@ -138,16 +142,37 @@ def build(spec_path: str | Path, out: str | Path = "generated",
 
 
 def _refuse_foreign(target: Path) -> None:
-    """``OUT/<name>`` is replaced whole: refuse a folder that vigen did not write.
+    """``OUT/<name>`` is replaced whole: refuse a non-empty folder that vigen did not write.
 
-    A spec named ``tests`` built with ``-o .`` must not replace ``./tests``; a stepper
-    folder (it has a ``manifest.json``) or an empty folder may be replaced.
+    A spec named ``tests`` or ``docs`` built with ``-o .`` must not replace ``./tests`` or a
+    ``./docs`` that happens to hold some other program's ``manifest.json``: the folder must
+    be empty, or hold a manifest that reads as a vigen stepper's of this name (its ``name``,
+    ``scheme`` and ``files``; the bytes need not match, a stale or edited stepper folder is
+    what a build replaces).
     """
-    if target.is_dir() and not target.is_symlink():
-        names = {p.name for p in target.iterdir()}
-        if names and "manifest.json" not in names:
-            raise UserError(f"{target}: a folder that is not a vigen stepper folder (no manifest.json); "
-                            "expected an output folder where OUT/<name> is absent or written by vigen")
+    if not target.is_dir() or target.is_symlink():
+        return
+    names = {p.name for p in target.iterdir()}
+    if not names:
+        return
+    problem = "not a vigen stepper folder (no manifest.json)"
+    if "manifest.json" in names:
+        try:
+            with open(target / "manifest.json", "rb", opener=_nofollow) as fh:
+                data = json.loads(fh.read(1 << 20).decode("utf-8"))
+        except (OSError, ValueError):
+            data = None
+        ours = (isinstance(data, dict) and data.get("name") == target.name and isinstance(data.get("files"), dict)
+                and data.get("scheme") in ("explicit-local", "explicit-global", "implicit"))
+        if ours:
+            return
+        problem = "its manifest.json is not a vigen stepper's manifest for this name"
+    raise UserError(f"{target}: a folder vigen did not write ({problem}); expected an output folder where "
+                    "OUT/<name> is absent, empty or a stepper folder of that name")
+
+
+def _nofollow(path: str, flags: int) -> int:
+    return os.open(path, flags | os.O_NOFOLLOW | os.O_NONBLOCK)
 
 
 def generate_from_folder(folder: Path) -> Artifacts:

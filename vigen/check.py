@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .build import generate_from_folder
-from .errors import CheckFailure, UserError
+from .errors import CheckFailure, StepFailure, UserError
+from .manifest import read_manifest
 from .runtime import load
 from .verify import Report, cross_verify, verify
 
@@ -47,6 +48,7 @@ def _diff(name: str, old: bytes | None, new: bytes | None) -> str:
 def check_folder(folder: Path, backends: tuple[str, ...] = ("python", "c"), steps: int = 200) -> CheckResult:
     result = CheckResult(folder)
     try:
+        read_manifest(folder)  # what the folder says about itself is validated first
         art = generate_from_folder(folder)
     except UserError as exc:  # a broken spec.yaml fails this folder, not the whole check
         result.failures.append(str(exc))
@@ -63,15 +65,30 @@ def check_folder(folder: Path, backends: tuple[str, ...] = ("python", "c"), step
         if backend == "c" and f"{art.name}.c" not in art.files:
             continue
         stepper = load(folder, backend=backend)
-        try:
-            report = verify(stepper, art.spec, steps=steps)
-        except CheckFailure:
-            # The hand-written reference cannot model this spec (e.g. a kinetic term other
-            # than m|v|^2/2): check the DEL residual of the kernels and agreement across
-            # backends instead, as the build's self check does.
-            if baseline is None:
-                baseline = load(folder, backend="python")
-            report = cross_verify(stepper, baseline, art.spec, steps=steps)
+        n = steps
+        while True:
+            try:
+                try:
+                    report = verify(stepper, art.spec, steps=n)
+                except CheckFailure:
+                    # The hand-written reference cannot model this spec (e.g. a kinetic term
+                    # other than m|v|^2/2): check the DEL residual of the kernels and agreement
+                    # across backends instead, as the build's self check does.
+                    if baseline is None:
+                        baseline = load(folder, backend="python")
+                    report = cross_verify(stepper, baseline, art.spec, steps=n)
+                break
+            except StepFailure as exc:
+                # The spec's initial data blow up (the stepper says so, as it must): verify the
+                # steps before the failure, as the build's self check does.
+                shorter = min(n - 1, max(exc.step, 0) - 2)
+                if shorter < 2:
+                    result.failures.append(f"[{backend}] cannot be verified: {exc}")
+                    report = None
+                    break
+                n = shorter
+        if report is None:
+            continue
         result.reports.append(report)
         if not report.ok():
             result.failures.append(f"verification failed: {report.line()}")

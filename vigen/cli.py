@@ -88,5 +88,13 @@ from .cli_study import register  # noqa: E402
 
 register(main)
 
-if __name__ == "__main__":  # pragma: no cover
+def entry() -> None:
+    """The ``vigen`` program (``[project.scripts]``): :func:`main` in a process of its own."""
+    from . import cli_run
+
+    cli_run.STANDALONE = True
     main()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    entry()

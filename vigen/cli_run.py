@@ -6,6 +6,7 @@ traceback), 1 on any other failure, 130 on an interrupt. ``--debug`` shows trace
 
 from __future__ import annotations
 
+import signal
 import sys
 import traceback
 from collections.abc import Callable
@@ -19,16 +20,32 @@ from .errors import SpecError, SpecErrors, UserError, VigenError
 F = TypeVar("F", bound=Callable[..., Any])
 
 
+STANDALONE = False
+"""Set by the ``vigen`` program itself (:func:`vigen.cli.entry`), not when a caller runs a
+command in its own process (click's test runner): only then is the process about to end."""
+
+
+def _settled() -> None:
+    """The command's outcome is decided: a Ctrl-C from now on changes nothing, so in the
+    ``vigen`` program it must not turn a finished run into a traceback from interpreter
+    shutdown (or a wrong "nothing was changed")."""
+    if STANDALONE:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _run(debug: bool, fn: Callable[[], int | None]) -> None:
     try:
         code = fn() or 0
+        _settled()
     except UserError as exc:
+        _settled()
         if debug:
             traceback.print_exc()
         # Spec errors already start with FILE:LINE; other input errors get a prefix.
         click.echo(str(exc) if isinstance(exc, (SpecError, SpecErrors)) else f"vigen: {exc}", err=True)
         sys.exit(2)
     except KeyboardInterrupt:
+        _settled()
         click.echo("vigen: interrupted; nothing was changed", err=True)
         sys.exit(130)
     except VigenError as exc:

@@ -263,9 +263,10 @@ def envelope_factor(size: int, entries: dict[tuple[int, int], float]) -> Envelop
         if not (abs(d) > PIVOT_RATIO * rowmax[i] and math.isfinite(d) and math.isfinite(1.0 / d)
                 if d != 0.0 else False):
             raise SingularMatrix(
-                f"the constant matrix B = dp^-/dq_{{k+1}} is singular or needs pivoting (pivot {d!r} at "
-                f"row {perm[i]}): the discrete Legendre transform cannot be inverted; expected an agent "
-                "Lagrangian whose kinetic term is positive definite in v, and finite masses, gains and step")
+                f"the constant matrix B = dp^-/dq_{{k+1}} is singular, needs pivoting or is too badly scaled "
+                f"to factor (pivot {d!r} at row {perm[i]}, against entries up to {rowmax[i]!r}): the discrete "
+                "Legendre transform cannot be inverted; expected an agent Lagrangian whose kinetic term is "
+                "positive definite in v, and masses, gains and a step of moderate ratios (m/h against w h)")
         if not all(math.isfinite(x) for x in li) or not all(math.isfinite(x) for x in ui):
             raise SingularMatrix(
                 f"the factor of B = dp^-/dq_{{k+1}} is not finite at row {perm[i]}; expected masses, gains and a "

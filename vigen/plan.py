@@ -301,7 +301,10 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
         s, n = model.agents, model.dim
         if s + len(model.edges) <= UNROLL_MAX_TERMS and s * n <= UNROLL_MAX_UNKNOWNS:
             unrolled = _unrolled(scheme, step_rhs, rename)
-    solve = _solve(scheme, spec)
+    try:
+        solve = _solve(scheme, spec)
+    except UserError as exc:  # B singular, badly scaled or over a ceiling: say which spec
+        raise UserError(f"{spec.source}: discretization: {exc}") from None
     step = float(d.step)
     if not (step > 0 and step < float("inf")):
         raise UserError(f"{spec.source}: discretization.step: {step!r} is not a positive finite number")

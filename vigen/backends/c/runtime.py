@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ...errors import StepFailure
+from ...errors import StepFailure, VigenError
 from .compile import BAD_ARGUMENT, NONFINITE, NOT_CONVERGED, OK, RUNTIME_SYMBOLS, load_library
 
 Array = NDArray[np.float64]
@@ -188,4 +188,27 @@ def load_c(folder: str | Path, manifest: Any) -> CStepper:
     function the wrapper uses (:func:`.compile.load_library`).
     """
     name = str(manifest["name"] if isinstance(manifest, dict) else manifest.name)
-    return CStepper(load_library(Path(folder), name, C_SYMBOLS), name, manifest)
+    # The sizes come from the header the library was compiled with, never from what
+    # manifest.json says about them: the protocol then refuses a manifest that lies.
+    facts = header_facts(Path(folder) / f"{name}.h", name)
+    return CStepper(load_library(Path(folder), name, C_SYMBOLS), name, facts)
+
+
+def header_facts(header: Path, name: str) -> dict[str, Any]:
+    """``AGENTS, DIM, EDGES, STEP, SCHEME, ORDER`` as ``#define``d in the stepper's header."""
+    import re
+
+    text = header.read_text(encoding="utf-8")
+    up = name.upper()
+    facts: dict[str, Any] = {}
+    for key, field, cast in (("AGENTS", "agents", int), ("DIM", "dimension", int), ("EDGES", "edges", int),
+                             ("STEP", "step", float), ("ORDER", "order", int)):
+        m = re.search(rf"(?m)^#define {up}_{key} (\S+)$", text)
+        if m is None:
+            raise VigenError(f"{header}: no {up}_{key}; rebuild the folder")
+        facts[field] = cast(m.group(1))
+    m = re.search(rf'(?m)^#define {up}_SCHEME "([a-z-]+)"$', text)
+    if m is None:
+        raise VigenError(f"{header}: no {up}_SCHEME; rebuild the folder")
+    facts["scheme"] = m.group(1)
+    return facts

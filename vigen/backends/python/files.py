@@ -98,13 +98,21 @@ def _block_function(name: str, block: Block, doc: str, size_name: str) -> PyFunc
                 body.append(f"{s} = {role}[:, {a}]")
     for sym, expr in block.temps:
         body += assign(str(sym), py(expr), 4)
+    # What varies from row to row: the inputs, the parameter tables (one value per agent or
+    # edge) and every temporary built from them. Anything else is one number for all rows.
+    varying: set[sp.Basic] = {s for syms in block.inputs.values() for s in syms}
+    varying |= {s for s in used if str(s).startswith(("_A", "_E"))}
+    for sym, expr in block.temps:
+        if expr.free_symbols & varying:
+            varying.add(sym)
     results = []
     for k, tag in enumerate(sorted(block.outputs)):
         comps = []
         for e in block.outputs[tag]:
             text = py(e)
-            # A component that is a constant (often 0) must still be one value per row.
-            if not e.free_symbols or all(str(s) == "STEP" for s in e.free_symbols):
+            # A component that is the same for every row (often 0, or a constant Hessian
+            # entry over h) must still be one value per row.
+            if not e.free_symbols & varying:
                 text = f"np.full({size_name}, {text}, dtype=np.float64)"
             comps.append(text)
         out = f"out{k}"
