@@ -116,3 +116,11 @@ def test_scalar_step_reports_float_overflow(tmp_path: Path) -> None:
     with pytest.raises(StepFailure) as info:
         stepper.simulate(q0 * 1e120, v0, 5)
     assert info.value.step >= 1
+
+
+def test_generated_python_lines_stay_under_100_characters() -> None:
+    """Generated code is read by reviewers: lines stay under about 100 characters."""
+    root = Path(__file__).resolve().parent.parent / "generated"
+    long = [f"{p.name}:{n}" for p in sorted(root.glob("*/*.py"))
+            for n, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1) if len(line) > 100]
+    assert not long, long

@@ -17,9 +17,18 @@ def template_dir() -> Path:
     raise FileNotFoundError("vigen's templates/ folder is missing from this installation")
 
 
+def wrap(text: str, width: int = 92, prefix: str = "", indent: str = "") -> str:
+    """``text`` filled to ``width`` columns, the first line after ``prefix`` and the others
+    after ``prefix + indent`` (generated lines stay under about 100 characters)."""
+    import textwrap
+
+    return textwrap.fill(str(text), width=width, initial_indent=prefix, subsequent_indent=prefix + indent,
+                         break_long_words=False, break_on_hyphens=False)
+
+
 @lru_cache(maxsize=1)
 def environment() -> jinja2.Environment:
-    return jinja2.Environment(
+    env = jinja2.Environment(
         loader=jinja2.FileSystemLoader(str(template_dir())),
         undefined=jinja2.StrictUndefined,
         trim_blocks=True,
@@ -27,6 +36,8 @@ def environment() -> jinja2.Environment:
         keep_trailing_newline=True,
         autoescape=False,
     )
+    env.filters["wrap"] = wrap
+    return env
 
 
 def render(template: str, **context: object) -> str:

@@ -84,7 +84,8 @@ def _gather(n, r, c, v, y):
     """sum over the entries (r, c, v) of v * y[c], into n rows."""
     if len(v) == 0:
         return 0.0
-    return np.stack([np.bincount(r, weights=v * y[c, a], minlength=n) for a in range(y.shape[1])], axis=1)
+    columns = [np.bincount(r, weights=v * y[c, a], minlength=n) for a in range(y.shape[1])]
+    return np.stack(columns, axis=1)
 
 
 def blocked_solve(x, blocks):
@@ -124,11 +125,13 @@ def newton(residual, jacobian, x, tolerance, max_iterations, scale, where, step)
         try:
             dx = np.linalg.solve(jacobian(x), -g.reshape(-1)).reshape(x.shape)
         except np.linalg.LinAlgError:
-            raise StepFailure(f"{where}: the Newton matrix is singular ({iteration} iterations, "
-                              f"residual {norm:.3e})", step=step, iterations=iteration, residual=norm) from None
+            raise StepFailure(
+                f"{where}: the Newton matrix is singular ({iteration} iterations, "
+                f"residual {norm:.3e})", step=step, iterations=iteration, residual=norm) from None
         x = x + dx
         if np.max(np.abs(dx)) <= tolerance * (1.0 + np.max(np.abs(x))):
             return x
-    raise StepFailure(f"{where}: Newton did not converge ({iteration} iterations, residual {norm:.3e})",
-                      step=step, iterations=iteration, residual=norm)
+    raise StepFailure(
+        f"{where}: Newton did not converge ({iteration} iterations, residual {norm:.3e})",
+        step=step, iterations=iteration, residual=norm)
 # --- end of numerics.py ---
