@@ -339,7 +339,7 @@ def test_backends_on_a_reordered_nonkronecker_shape() -> None:
     ({(0, 0): 0.0, (1, 1): 1.0}, 2),                                    # an explicit zero pivot
 ], ids=["swap", "tiny-pivot", "rank-one", "empty-row", "zero", "zero-entry"])
 def test_singular_or_needs_pivoting(entries: Entries, size: int) -> None:
-    with pytest.raises(SingularMatrix, match="singular or needs pivoting"):
+    with pytest.raises(SingularMatrix, match="singular, needs pivoting"):
         envelope_factor(size, entries)
 
 

@@ -304,7 +304,7 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
     try:
         solve = _solve(scheme, spec)
     except UserError as exc:  # B singular, badly scaled or over a ceiling: say which spec
-        raise UserError(f"{spec.source}: discretization: {exc}") from None
+        raise type(exc)(f"{spec.source}: discretization: {exc}") from None
     step = float(d.step)
     if not (step > 0 and step < float("inf")):
         raise UserError(f"{spec.source}: discretization.step: {step!r} is not a positive finite number")
