@@ -34,6 +34,12 @@ STEPS = 12
 """Steps of the self check (enough to exercise start, step and the solve)."""
 RESIDUAL_TOL = 1e-8
 C_TOL = 1e-9
+"""Agreement expected of a well-conditioned model (relative)."""
+WRONG = 1e-6
+"""Disagreement that is a wrong stepper, not round-off: a name bound to the wrong value or a
+misprinted kernel is off by O(1) (0.25 .. 18 in the cases found). Between the two bounds the
+model is ill-conditioned (huge terms that cancel, Newton at its tolerance); the build
+writes the stepper and says so."""
 
 
 def _module(path: Path) -> Any:
@@ -86,12 +92,18 @@ def self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
                 worst = 0.0
                 for k in range(1, len(traj) - 1):
                     r = ref.residual(traj[k - 1], traj[k], traj[k + 1])
-                    p = ref.momentum_plus(traj[k - 1], traj[k])
-                    worst = max(worst, float(np.max(np.abs(r))) / (1.0 + float(np.max(np.abs(p)))))
-                if not worst <= RESIDUAL_TOL:
+                    # Relative to the terms that cancel in the residual, not only to p.
+                    terms = [ref.D2_Ld(traj[k - 1], traj[k]), ref.D1_Ld(traj[k], traj[k + 1]),
+                             ref.Fd_plus(traj[k - 1], traj[k]), ref.Fd_minus(traj[k], traj[k + 1])]
+                    scale = 1.0 + max(float(np.max(np.abs(x))) for x in terms)
+                    worst = max(worst, float(np.max(np.abs(r))) / scale)
+                if RESIDUAL_TOL < worst <= WRONG:
+                    notes.append(f"the reference's DEL residual along the Python stepper is {worst:.1e} (relative), "
+                                 f"above {RESIDUAL_TOL}: an ill-conditioned model; results carry that error")
+                elif not worst <= WRONG:
                     raise VigenError(
                         f"{name}: internal error: the generated Python stepper does not satisfy the reference's "
-                        f"discrete Euler-Lagrange equations (relative residual {worst:.3e} > {RESIDUAL_TOL}); "
+                        f"discrete Euler-Lagrange equations (relative residual {worst:.3e} > {WRONG}); "
                         "nothing was written. Please report this spec.")
         if f"{name}.c" in files:
             from .backends.c.compile import load_library
@@ -107,13 +119,19 @@ def self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
             manifest = {"agents": spec.agents, "dimension": spec.dimension, "step": d.step,
                         "edges": len(spec.edges), "scheme": "", "order": 0}
             c = CStepper(lib, name, manifest)
+            # Step by step from the Python states: round-off is not amplified over the run.
+            scale = 1.0 + float(np.max(np.abs(traj)))
             try:
-                c_traj = c.simulate(q0, v0, len(traj) - 1)
+                diff = float(np.max(np.abs(c.start(q0, v0) - traj[1]))) / scale
+                for k in range(1, len(traj) - 1):
+                    diff = max(diff, float(np.max(np.abs(c.step(traj[k - 1], traj[k]) - traj[k + 1]))) / scale)
             except StepFailure as exc:
                 raise VigenError(f"{name}: internal error: the generated C stepper fails where the Python one "
                                  f"does not ({exc}); nothing was written") from exc
-            diff = float(np.max(np.abs(c_traj - traj))) / (1.0 + float(np.max(np.abs(traj))))
-            if not diff <= C_TOL:
+            if C_TOL < diff <= WRONG:
+                notes.append(f"the C and Python steppers differ by {diff:.1e} per step (relative), above "
+                             f"{C_TOL}: an ill-conditioned model")
+            elif not diff <= WRONG:
                 raise VigenError(f"{name}: internal error: the generated C and Python steppers differ by "
-                                 f"{diff:.3e} (relative) over {len(traj) - 1} steps; nothing was written")
+                                 f"{diff:.3e} (relative) in one step; nothing was written")
     return notes
