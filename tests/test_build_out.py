@@ -53,6 +53,26 @@ def test_a_foreign_folder_is_not_replaced(tmp_path: Path) -> None:
     build(SPEC, tmp_path / "out")
     build(SPEC, tmp_path / "out")
     assert (victim / "manifest.json").is_file()
+    # A user's results kept beside a stepper (a file, a folder) are not lost either.
+    for extra in ("mine.txt", "results/run1.csv"):
+        path = victim / extra
+        path.parent.mkdir(exist_ok=True)
+        path.write_text("42", encoding="utf-8")
+        with pytest.raises(UserError, match="not the stepper's"):
+            build(SPEC, tmp_path / "out")
+        assert path.read_text(encoding="utf-8") == "42"
+        path.unlink()
+        if path.parent != victim:
+            path.parent.rmdir()
+    # A bare copied manifest with none of the stepper's files is refused the same way.
+    manifest = (victim / "manifest.json").read_bytes()
+    other = tmp_path / "out2" / "paper_triangle"
+    (other / "results").mkdir(parents=True)
+    (other / "manifest.json").write_bytes(manifest)
+    (other / "results" / "run1.csv").write_text("42", encoding="utf-8")
+    with pytest.raises(UserError, match="not the stepper's"):
+        build(SPEC, tmp_path / "out2")
+    assert (other / "results" / "run1.csv").is_file()
 
 
 @pytest.mark.slow

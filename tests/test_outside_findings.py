@@ -68,3 +68,10 @@ def test_extreme_numbers_name_the_file(tmp_path: Path, old: str, new: str, field
         build(spec, tmp_path / "out")
     assert str(spec) in str(info.value) and field in str(info.value)
     assert not (tmp_path / "out" / "paper_triangle").exists()
+
+
+def test_an_overflow_names_the_extreme_fields(tmp_path: Path) -> None:
+    spec = tmp_path / "k.yaml"
+    spec.write_text(TRI.replace("distance: 10.0", "distance: [1e300, 10.0, 10.0]", 1), encoding="utf-8")
+    with pytest.raises(UserError, match=r"potential\.distance\[0\] = 1e\+300"):
+        build(spec, tmp_path / "out")

@@ -21,6 +21,7 @@ from .backends.python import files as python_files
 from .consistency import consistency_of
 from .equations import equations_markdown
 from .errors import ImplicitNotSupported, UserError
+from .factor import FactorTooLarge, SingularMatrix
 from .fsio import output_folder, write_folder
 from .manifest import Manifest
 from .plan import Plan, make_plan
@@ -70,6 +71,39 @@ def python_module(spec: Spec, plan: Plan, spec_sha: str) -> str:
                                float(d.newton.tolerance), int(d.newton.max_iterations))
 
 
+def extreme_values(spec: Spec, big: float = 1e100, small: float = 1e-100) -> list[str]:
+    """``field = value`` for every number of ``spec`` whose size is extreme (nonzero and
+    below ``small``, or above ``big``): the likely cause of an overflow in B or a kernel,
+    which the numbers alone cannot attribute to one field."""
+    out: list[str] = []
+
+    def look(field: str, values: tuple[float, ...]) -> None:
+        for k, v in enumerate(values):
+            if v != 0 and not small <= abs(v) <= big:
+                out.append(f"{field}[{k}] = {v!r}" if len(values) > 1 else f"{field} = {v!r}")
+
+    look("agents.mass", spec.masses)
+    look("potential.distance", spec.potential.distances)
+    look("force.gain", spec.force.gains)
+    look("discretization.step", (float(spec.discretization.step),))
+    for where, term in (("potential", spec.potential), ("force", spec.force), ("lagrangian", spec.lagrangian),
+                        ("agent_force", spec.agent_force)):
+        for par in getattr(term, "parameters", ()) if term is not None else ():
+            look(f"{where}.parameters.{par.name}", tuple(par.values))
+    return out
+
+
+def _with_cause(spec: Spec, exc: UserError) -> UserError:
+    """``exc`` with the file and, where some numbers are extreme, which fields hold them."""
+    text = str(exc)
+    if not text.startswith(str(spec.source)):
+        text = f"{spec.source}: {text}"
+    fields = extreme_values(spec)
+    if fields:
+        text += "; the extreme values in the spec: " + ", ".join(fields[:6])
+    return type(exc)(text)
+
+
 def generate(spec: Spec) -> Artifacts:
     """Every file of the stepper folder for ``spec``, in memory (nothing is written)."""
     spec_text = normalized_yaml(spec)
@@ -82,7 +116,10 @@ def generate(spec: Spec) -> Artifacts:
             f"{spec.source}: discretization: the scheme is not consistent with the model; at leading "
             f"order it solves {consistency.scheme_equation} instead of {consistency.model_equation}; "
             "expected a consistent rule pair, or discretization.allow_inconsistent: true")
-    plan = make_plan(spec, scheme)
+    try:
+        plan = make_plan(spec, scheme)
+    except (SingularMatrix, FactorTooLarge) as exc:
+        raise _with_cause(spec, exc) from None
     files: dict[str, str] = {
         f"{spec.name}.py": python_module(spec, plan, spec_sha),
         "spec.yaml": spec_text,
@@ -95,7 +132,7 @@ def generate(spec: Spec) -> Artifacts:
     except ImplicitNotSupported as exc:  # over a C ceiling: the Python stepper is still built
         c_skipped = str(exc)
     except UserError as exc:  # e.g. a kernel constant that is not a finite double
-        raise UserError(f"{spec.source}: {exc}") from None
+        raise _with_cause(spec, exc) from None
     encoded = {k: v.encode() for k, v in files.items()}
     manifest = Manifest.create(
         name=spec.name, scheme=scheme.scheme_class.value, reason=scheme.reason, kronecker=scheme.kronecker,
@@ -165,7 +202,17 @@ def _refuse_foreign(target: Path) -> None:
         ours = (isinstance(data, dict) and data.get("name") == target.name and isinstance(data.get("files"), dict)
                 and data.get("scheme") in ("explicit-local", "explicit-global", "implicit"))
         if ours:
-            return
+            assert isinstance(data, dict)
+            # Everything in the folder must be the stepper's own: a user's results kept
+            # beside it (a file, a folder) would be lost in the swap.
+            listed = set(data["files"]) | {"manifest.json"}
+            extra = sorted(n for n in names if n not in listed)
+            if not extra:
+                return
+            shown = ", ".join(extra[:5]) + (", ..." if len(extra) > 5 else "")
+            raise UserError(f"{target}: holds files that are not the stepper's ({shown}); a build replaces the "
+                            "whole folder, so it would lose them; expected a stepper folder with only the files "
+                            "its manifest.json lists (move the others away)")
         problem = "its manifest.json is not a vigen stepper's manifest for this name"
     raise UserError(f"{target}: a folder vigen did not write ({problem}); expected an output folder where "
                     "OUT/<name> is absent, empty or a stepper folder of that name")
