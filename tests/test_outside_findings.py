@@ -26,7 +26,7 @@ def triangle(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.mark.parametrize(("key", "value"), [("agents", 4), ("step", 0.01), ("scheme", "implicit"),
-                                            ("dimension", 3), ("edges", 2)])
+                                            ("dimension", 3), ("edges", 2), ("start", "euler"), ("energy", "paper")])
 @pytest.mark.parametrize("backend", ["python", "c", "casadi"])
 def test_a_manifest_lying_about_sizes_is_refused(triangle: Path, tmp_path: Path, key: str, value: object,
                                                  backend: str) -> None:

@@ -206,7 +206,7 @@ def _refuse_foreign(target: Path) -> None:
             # Everything in the folder must be the stepper's own: a user's results kept
             # beside it (a file, a folder) would be lost in the swap.
             listed = set(data["files"]) | {"manifest.json"}
-            extra = sorted(n for n in names if n not in listed)
+            extra = sorted(n for n in names if n not in listed and not _bytecode_cache(target / n))
             if not extra:
                 return
             shown = ", ".join(extra[:5]) + (", ..." if len(extra) > 5 else "")
@@ -216,6 +216,14 @@ def _refuse_foreign(target: Path) -> None:
         problem = "its manifest.json is not a vigen stepper's manifest for this name"
     raise UserError(f"{target}: a folder vigen did not write ({problem}); expected an output folder where "
                     "OUT/<name> is absent, empty or a stepper folder of that name")
+
+
+def _bytecode_cache(path: Path) -> bool:
+    """A ``__pycache__`` that Python made when someone imported the generated module: only
+    ``.pyc`` files, safe to drop with the folder."""
+    if path.name != "__pycache__" or path.is_symlink() or not path.is_dir():
+        return False
+    return all(p.suffix == ".pyc" and p.is_file() and not p.is_symlink() for p in path.iterdir())
 
 
 def _nofollow(path: str, flags: int) -> int:

@@ -186,6 +186,8 @@ class Stepper:
         self.ORDER: int = manifest.order
         expected = {"NAME": self.NAME, "AGENTS": self.AGENTS, "DIM": self.DIM, "STEP": self.STEP,
                     "EDGES": self.EDGES, "SCHEME": self.SCHEME, "ORDER": self.ORDER}
+        # What the stepper itself says about its start and energy must match as well.
+        expected |= {"START": manifest.start, "ENERGY": manifest.energy}
         for attr, value in expected.items():
             if hasattr(module, attr) and getattr(module, attr) != value:
                 raise VigenError(f"{folder}: the {backend} stepper has {attr} = {getattr(module, attr)!r} "

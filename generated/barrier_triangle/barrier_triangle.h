@@ -16,6 +16,8 @@
 #define BARRIER_TRIANGLE_EDGES 3
 #define BARRIER_TRIANGLE_SCHEME "implicit"
 #define BARRIER_TRIANGLE_ORDER 2
+#define BARRIER_TRIANGLE_START "legendre"
+#define BARRIER_TRIANGLE_ENERGY "discrete"
 
 /* Status codes. */
 #define BARRIER_TRIANGLE_OK 0

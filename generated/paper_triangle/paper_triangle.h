@@ -16,6 +16,8 @@
 #define PAPER_TRIANGLE_EDGES 3
 #define PAPER_TRIANGLE_SCHEME "explicit-global"
 #define PAPER_TRIANGLE_ORDER 2
+#define PAPER_TRIANGLE_START "legendre"
+#define PAPER_TRIANGLE_ENERGY "discrete"
 
 /* Status codes. */
 #define PAPER_TRIANGLE_OK 0

@@ -16,6 +16,8 @@
 #define PAPER_TRIANGLE_FINE_EDGES 3
 #define PAPER_TRIANGLE_FINE_SCHEME "explicit-global"
 #define PAPER_TRIANGLE_FINE_ORDER 2
+#define PAPER_TRIANGLE_FINE_START "legendre"
+#define PAPER_TRIANGLE_FINE_ENERGY "discrete"
 
 /* Status codes. */
 #define PAPER_TRIANGLE_FINE_OK 0

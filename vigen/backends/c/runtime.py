@@ -48,6 +48,9 @@ class CStepper:
         self.STEP = float(field("step"))
         self.EDGES = int(field("edges"))
         self.SCHEME = str(field("scheme"))
+        if isinstance(manifest, dict) and "start" in manifest:
+            self.START = str(manifest["start"])
+            self.ENERGY = str(manifest["energy"])
         self.ORDER = int(field("order")) if (isinstance(manifest, dict) and "order" in manifest) or \
             hasattr(manifest, "order") else -1
         self._size = self.AGENTS * self.DIM
@@ -207,8 +210,9 @@ def header_facts(header: Path, name: str) -> dict[str, Any]:
         if m is None:
             raise VigenError(f"{header}: no {up}_{key}; rebuild the folder")
         facts[field] = cast(m.group(1))
-    m = re.search(rf'(?m)^#define {up}_SCHEME "([a-z-]+)"$', text)
-    if m is None:
-        raise VigenError(f"{header}: no {up}_SCHEME; rebuild the folder")
-    facts["scheme"] = m.group(1)
+    for key, field in (("SCHEME", "scheme"), ("START", "start"), ("ENERGY", "energy")):
+        m = re.search(rf'(?m)^#define {up}_{key} "([a-z-]+)"$', text)
+        if m is None:
+            raise VigenError(f"{header}: no {up}_{key}; rebuild the folder")
+        facts[field] = m.group(1)
     return facts
