@@ -93,7 +93,6 @@ class KernelPlan:
     width: int
     agent: Block
     edge: Block | None
-    source: Kernel
 
     @property
     def edge_roles(self) -> tuple[str, ...]:
@@ -178,16 +177,9 @@ class Plan:
         return self.start == "legendre"
 
     @property
-    def unknowns(self) -> int:
-        return self.agents * self.dim
-
-    @property
     def energy_kernel(self) -> str:
         """The kernel ``energy()`` reports: ``energy`` or ``energy_paper``."""
         return "energy_paper" if self.energy == "paper" else "energy"
-
-    def kernel(self, name: str) -> KernelPlan:
-        return self.kernels[name]
 
 
 def _width(kernel: Kernel, dim: int) -> int:
@@ -209,7 +201,7 @@ def _kernel_plan(kernel: Kernel, name: str, scheme: Scheme, rename: dict[sp.Symb
     edge = None
     if with_edges and _has_edge(kernel):
         edge = cse_block(kernel.edge_out, edge_inputs(kernel, sy), rename)
-    return KernelPlan(name, DOCS[name], kernel.roles, _width(kernel, sy.dim), agent, edge, kernel)
+    return KernelPlan(name, DOCS[name], kernel.roles, _width(kernel, sy.dim), agent, edge)
 
 
 def _params(kind: Literal["agent", "edge"], symbols: tuple[sp.Symbol, ...],

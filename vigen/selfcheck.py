@@ -18,16 +18,15 @@ with nothing written.
 
 from __future__ import annotations
 
-import hashlib
-import importlib.util
 import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .errors import CheckFailure, CompilerNotFound, StepFailure, UserError, VigenError
+from .errors import CheckFailure, CompilerNotFound, StepFailure, VigenError
 from .fsio import private_temp_folder
+from .runtime import load_python_module
 from .spec_model import Spec
 
 STEPS = 12
@@ -40,15 +39,6 @@ WRONG = 1e-6
 misprinted kernel is off by O(1) (0.25 .. 18 in the cases found). Between the two bounds the
 model is ill-conditioned (huge terms that cancel, Newton at its tolerance); the build
 writes the stepper and says so."""
-
-
-def _module(path: Path) -> Any:
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
-    spec = importlib.util.spec_from_file_location(f"_vigen_selfcheck_{path.stem}_{digest}", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _trajectory(module: Any, q0: np.ndarray, v0: np.ndarray) -> np.ndarray | None:
@@ -65,7 +55,7 @@ def self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
     Returns notes (what could not be checked, e.g. no C compiler); raises VigenError on
     a wrong stepper.
     """
-    from .verify import initial_data, reference_integrator
+    from .verify import against, initial_data, reference_integrator
 
     notes: list[str] = []
     name = spec.name
@@ -76,7 +66,7 @@ def self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
         folder.mkdir()
         for fname, data in files.items():
             (folder / fname).write_bytes(data)
-        module = _module(folder / f"{name}.py")
+        module = load_python_module(folder / f"{name}.py")
         traj = _trajectory(module, q0, v0)
         if traj is None:
             return ["self check skipped: the initial data fail within the first steps"]
@@ -106,25 +96,16 @@ def self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
                         f"discrete Euler-Lagrange equations (relative residual {worst:.3e} > {WRONG}); "
                         "nothing was written. Please report this spec.")
         if f"{name}.c" in files:
-            from .backends.c.compile import load_library
-            from .backends.c.runtime import C_SYMBOLS, CStepper
+            from .backends.c.runtime import load_c
 
             try:
-                lib = load_library(folder, name, C_SYMBOLS)
+                c = load_c(folder, {"name": name})
             except CompilerNotFound as exc:
                 notes.append(f"C stepper not compiled for the self check: {exc}")
                 return notes
-            except UserError:
-                raise
-            manifest = {"agents": spec.agents, "dimension": spec.dimension, "step": d.step,
-                        "edges": len(spec.edges), "scheme": "", "order": 0}
-            c = CStepper(lib, name, manifest)
             # Step by step from the Python states: round-off is not amplified over the run.
-            scale = 1.0 + float(np.max(np.abs(traj)))
             try:
-                diff = float(np.max(np.abs(c.start(q0, v0) - traj[1]))) / scale
-                for k in range(1, len(traj) - 1):
-                    diff = max(diff, float(np.max(np.abs(c.step(traj[k - 1], traj[k]) - traj[k + 1]))) / scale)
+                diff = max(against(c, traj, q0, v0)) / (1.0 + float(np.max(np.abs(traj))))
             except StepFailure as exc:
                 raise VigenError(f"{name}: internal error: the generated C stepper fails where the Python one "
                                  f"does not ({exc}); nothing was written") from exc

@@ -10,6 +10,7 @@ reference's own), so the derivation of the discrete equations is checked either 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -104,6 +105,15 @@ def initial_data(spec: Spec, seed: int = 7) -> tuple[Array, Array]:
     return q0, v0
 
 
+def against(stepper: Any, traj: Array, q0: Array, v0: Array) -> tuple[float, float]:
+    """max over k of |step(traj[k-1], traj[k]) - traj[k+1]|, and |start(q0, v0) - traj[1]|:
+    one step at a time from the given states, so round-off is not amplified."""
+    one = 0.0
+    for k in range(1, len(traj) - 1):
+        one = max(one, float(np.max(np.abs(stepper.step(traj[k - 1], traj[k]) - traj[k + 1]))))
+    return one, float(np.max(np.abs(stepper.start(q0, v0) - traj[1])))
+
+
 def verify(stepper: Stepper, spec: Spec, steps: int = 200) -> Report:
     """Compare ``stepper`` with the reference on the spec's initial data."""
     q0, v0 = initial_data(spec)
@@ -111,10 +121,7 @@ def verify(stepper: Stepper, spec: Spec, steps: int = 200) -> Report:
     start = spec.discretization.start.value
     traj_ref = integ.run(q0, v0, steps, start=start)  # type: ignore[arg-type]
     scale = float(np.max(np.abs(traj_ref)))
-    one = 0.0
-    for k in range(1, steps):
-        one = max(one, float(np.max(np.abs(stepper.step(traj_ref[k - 1], traj_ref[k]) - traj_ref[k + 1]))))
-    first = float(np.max(np.abs(stepper.start(q0, v0) - traj_ref[1])))
+    one, first = against(stepper, traj_ref, q0, v0)
     traj = stepper.simulate(q0, v0, steps)
     whole = float(np.max(np.abs(traj - traj_ref))) / scale
     drift: float | None = None
@@ -138,10 +145,7 @@ def cross_verify(stepper: Stepper, baseline: Stepper, spec: Spec, steps: int = 2
     q0, v0 = initial_data(spec)
     base = baseline.simulate(q0, v0, steps)
     scale = max(1.0, float(np.max(np.abs(base))))
-    one = 0.0
-    for k in range(1, steps):
-        one = max(one, float(np.max(np.abs(stepper.step(base[k - 1], base[k]) - base[k + 1]))))
-    first = float(np.max(np.abs(stepper.start(q0, v0) - base[1])))
+    one, first = against(stepper, base, q0, v0)
     traj = stepper.simulate(q0, v0, steps)
     whole = float(np.max(np.abs(traj - base))) / scale
     res = 0.0

@@ -40,30 +40,6 @@ except ImportError:  # the generated module also runs where vigen is not install
             self.residual = residual
 
 
-def envelope_solve(x, perm, first, start, lower, upper, inv_diag):
-    """Solve B y = x with P B P^T = L U in envelope storage; returns y (x is not changed).
-
-    ``x`` has shape (size, width); row k of L holds columns first[k] .. k-1 at
-    lower[start[k]:start[k+1]] (unit diagonal), column k of U holds rows first[k] .. k-1
-    at upper[start[k]:start[k+1]], inv_diag[k] = 1 / U[k][k]. Forward substitution
-    y_k = x_{perm[k]} - sum_j L_kj y_j, then back substitution from the last row:
-    y_k <- y_k / U_kk, y_j <- y_j - U_jk y_k. Work and memory are linear in the
-    envelope (no s x s matrix anywhere).
-    """
-    y = x[perm]
-    size = y.shape[0]
-    for k in range(size):
-        f = first[k]
-        if f < k:
-            y[k] -= lower[start[k]:start[k + 1]] @ y[f:k]
-    for k in range(size - 1, -1, -1):
-        y[k] *= inv_diag[k]
-        f = first[k]
-        if f < k:
-            y[f:k] -= np.outer(upper[start[k]:start[k + 1]], y[k])
-    out = np.empty_like(y)
-    out[perm] = y
-    return out
 
 
 def envelope_blocks(perm, first, start, lower, upper, inv_diag, block=64):

@@ -1,8 +1,9 @@
 """C backend: CasADi-generated kernels inside one self-contained C99 file.
 
-``generate_c(spec, scheme, preamble)`` returns ``{"<name>.c": ..., "<name>.h": ...}``.
+``generate_c(plan, preamble, tolerance, max_iterations)`` returns ``{"<name>.c": ...,
+"<name>.h": ...}``; every number and decision comes from the plan (:mod:`vigen.plan`).
 
-Layout of the generated C (``templates/stepper.c.jinja``):
+Layout of the generated C (``templates/c/stepper.c.jinja``):
 
 - the numeric kernels, emitted by ``casadi.CodeGenerator`` and rewritten into
   ``static`` functions named ``<name>_<kernel>_agent`` / ``<name>_<kernel>_edge``
@@ -11,13 +12,12 @@ Layout of the generated C (``templates/stepper.c.jinja``):
 - parameter tables and the edge index arrays as ``static const`` data;
 - assemblers that loop over agents and edges calling the kernels (the symbolic cost
   and the code size do not grow with the formation);
-- for a small formation, the whole explicit step as one unrolled SX function with
-  ``B^{-1}`` folded in (faster than any loop);
-- the constant solve of explicit schemes, factored here, at build time: ``P B P^T = L U``
-  in the envelope (profile) format after a reverse Cuthill-McKee ordering, computed in
-  pure Python floats with a fixed elimination order (no pivoting, no BLAS), so the
-  bytes do not depend on the machine. With ``B = B_s ⊗ I_n`` the s x s factor serves
-  all n coordinates; a local scheme has an empty envelope (a diagonal scaling);
+- for a small formation, the whole explicit step as one unrolled SX function, the plan's
+  factor applied by substitution with its numbers folded in (faster than any loop);
+- the constant solve of explicit schemes: the plan's envelope factor ``P B P^T = L U``
+  (computed once by :mod:`vigen.factor`) as named ``static const`` tables. With
+  ``B = B_s ⊗ I_n`` the s x s factor serves all n coordinates; a local scheme has an
+  empty envelope (a diagonal scaling);
 - for implicit schemes, Newton on ``p^-(q_k, x) = p`` with the exact Jacobian
   assembled densely on the stack and an LU with partial pivoting, returning a real
   status when the iteration cap is hit;
@@ -26,10 +26,10 @@ Layout of the generated C (``templates/stepper.c.jinja``):
   verbatim by sections (:func:`numerics_source`): only the sections a stepper calls,
   so the file stays warning-free and self-contained (``<math.h>`` only).
 
-Ceilings: the envelope factor is refused above :data:`FACTOR_MAX_WORK` flops or
-:data:`FACTOR_MAX_ENTRIES` stored entries (a dense ``s`` of about 400, a banded
-``s = 10000`` with half-bandwidth up to ~50 after reordering); implicit schemes need
-``s*n <=`` :data:`IMPLICIT_MAX_UNKNOWNS` (dense Jacobian on the stack).
+Ceiling (:func:`unsupported`): implicit schemes need ``s*n <=``
+:data:`IMPLICIT_MAX_UNKNOWNS` (dense Jacobian on the stack); above it the build writes the
+other backends and says why there is no C. The factor's own ceilings are the plan's
+(:mod:`vigen.factor`) and apply to every backend.
 """
 
 from __future__ import annotations

@@ -37,22 +37,18 @@ def _count(value: Any, what: str) -> int:
 class CStepper:
     """ctypes wrapper of one compiled stepper with the API of the generated Python module."""
 
-    def __init__(self, lib: ctypes.CDLL, name: str, manifest: Any) -> None:
-        def field(key: str) -> Any:
-            return manifest[key] if isinstance(manifest, dict) else getattr(manifest, key)
-
+    def __init__(self, lib: ctypes.CDLL, name: str, facts: dict[str, Any]) -> None:
+        """``facts`` are the sizes the library was compiled with (:func:`header_facts`)."""
         self._lib = lib
         self.NAME = name
-        self.AGENTS = int(field("agents"))
-        self.DIM = int(field("dimension"))
-        self.STEP = float(field("step"))
-        self.EDGES = int(field("edges"))
-        self.SCHEME = str(field("scheme"))
-        if isinstance(manifest, dict) and "start" in manifest:
-            self.START = str(manifest["start"])
-            self.ENERGY = str(manifest["energy"])
-        self.ORDER = int(field("order")) if (isinstance(manifest, dict) and "order" in manifest) or \
-            hasattr(manifest, "order") else -1
+        self.AGENTS = int(facts["agents"])
+        self.DIM = int(facts["dimension"])
+        self.STEP = float(facts["step"])
+        self.EDGES = int(facts["edges"])
+        self.SCHEME = str(facts["scheme"])
+        self.ORDER = int(facts["order"])
+        self.START = str(facts["start"])
+        self.ENERGY = str(facts["energy"])
         self._size = self.AGENTS * self.DIM
         f = self._fn
         self._start = f("start", [_DP, _DP, _DP])
@@ -184,13 +180,13 @@ C_SYMBOLS = (*RUNTIME_SYMBOLS, "residual", "energy_discrete", "energy_paper")
 """Every function of the generated C the wrapper calls (checked after dlopen)."""
 
 
-def load_c(folder: str | Path, manifest: Any) -> CStepper:
+def load_c(folder: str | Path, manifest: dict[str, Any]) -> CStepper:
     """Compile (or reuse from the cache) the C stepper in ``folder``, load it and wrap it.
 
     The library is proven to be this stepper built from these sources, exporting every
     function the wrapper uses (:func:`.compile.load_library`).
     """
-    name = str(manifest["name"] if isinstance(manifest, dict) else manifest.name)
+    name = str(manifest["name"])
     # The sizes come from the header the library was compiled with, never from what
     # manifest.json says about them: the protocol then refuses a manifest that lies.
     facts = header_facts(Path(folder) / f"{name}.h", name)

@@ -390,7 +390,7 @@ class CasadiStepper:
         return self._vec(self.energy_function, self._state(q, "q"), self._state(q_next, "q_next"))[:, 0]
 
 
-def load_casadi(folder: str | Path, manifest: Any) -> CasadiStepper:
+def load_casadi(folder: str | Path, manifest: dict[str, Any]) -> CasadiStepper:
     """The stepper of ``folder`` on CasADi, planned again from the folder's ``spec.yaml``."""
     from ...scheme import scheme_for
     from ...spec import parse_spec_text
@@ -401,7 +401,7 @@ def load_casadi(folder: str | Path, manifest: Any) -> CasadiStepper:
         raise VigenError(f"{folder}: no spec.yaml to derive the CasADi stepper from")
     spec = parse_spec_text(path.read_text(encoding="utf-8"), str(path))
     scheme = scheme_for(spec)
-    said = manifest.get("scheme") if isinstance(manifest, dict) else getattr(manifest, "scheme", None)
+    said = manifest.get("scheme")
     if said is not None and scheme.scheme_class.value != said:
         raise VigenError(f"{folder}: manifest says {said!r} but spec.yaml derives "
                          f"{scheme.scheme_class.value!r}; rebuild the folder")

@@ -13,6 +13,7 @@ factor applied by substitution.
 
 from __future__ import annotations
 
+import re
 import textwrap
 from dataclasses import dataclass
 from pathlib import Path
@@ -198,17 +199,11 @@ def _unrolled_body(plan: Plan) -> list[str]:
     return body
 
 
-@dataclass(frozen=True)
-class FactorTables:
+def _factor_tables(plan: Plan) -> list[str]:
     """The plan's factor as module-level numpy literals (lines)."""
-
-    lines: list[str]
-
-
-def _factor_tables(plan: Plan) -> FactorTables:
     f = plan.solve.factor
     if f is None:
-        return FactorTables([])
+        return []
     lines = ["# P B P^T = L U of the constant B (vigen.factor.envelope_factor), envelope storage."]
     lines += literal_lines("_LU_PERM", [str(v) for v in f.perm], "np.intp")
     lines += literal_lines("_LU_FIRST", [str(v) for v in f.first], "np.intp")
@@ -216,12 +211,17 @@ def _factor_tables(plan: Plan) -> FactorTables:
     lines += literal_lines("_LU_L", _floats(f.l), "np.float64")
     lines += literal_lines("_LU_U", _floats(f.u), "np.float64")
     lines += literal_lines("_LU_INV_DIAG", _floats(f.inv_diag), "np.float64")
-    return FactorTables(lines)
+    return lines
+
+
+_NOT_PASTED = re.compile(r"\n# >>> not pasted.*?# <<< not pasted\n", re.S)
 
 
 def numerics_source() -> str:
-    """The hand-written numerics pasted into every generated module."""
-    return (Path(__file__).with_name("numerics.py")).read_text(encoding="utf-8").rstrip("\n")
+    """The hand-written numerics pasted into every generated module (without the parts
+    between ``# >>> not pasted`` and ``# <<< not pasted``: references kept for the tests)."""
+    text = (Path(__file__).with_name("numerics.py")).read_text(encoding="utf-8")
+    return _NOT_PASTED.sub("\n", text).rstrip("\n")
 
 
 def module(plan: Plan, preamble: str, newton_tolerance: float, newton_max_iterations: int) -> str:
@@ -245,7 +245,7 @@ def module(plan: Plan, preamble: str, newton_tolerance: float, newton_max_iterat
         has_edge=kernels.edge,
         param_lines=params,
         edge_lines=literal_lines("_EDGE_LIST", edges, "np.intp"),
-        factor_lines=_factor_tables(plan).lines,
+        factor_lines=_factor_tables(plan),
         unrolled=_unrolled_body(plan) if plan.unrolled is not None else None,
         params_all=[code for t in (plan.agent_params, plan.edge_params) for code in t.code],
     )

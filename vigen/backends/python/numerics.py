@@ -21,6 +21,7 @@ except ImportError:  # the generated module also runs where vigen is not install
             self.residual = residual
 
 
+# >>> not pasted: the row-by-row substitution, the reference blocked_solve is tested against
 def envelope_solve(x, perm, first, start, lower, upper, inv_diag):
     """Solve B y = x with P B P^T = L U in envelope storage; returns y (x is not changed).
 
@@ -45,6 +46,7 @@ def envelope_solve(x, perm, first, start, lower, upper, inv_diag):
     out = np.empty_like(y)
     out[perm] = y
     return out
+# <<< not pasted
 
 
 def envelope_blocks(perm, first, start, lower, upper, inv_diag, block=64):
