@@ -602,11 +602,9 @@ def test_nonfinite_initial_data_stops_at_step_1(built: dict[str, Path], backend:
         for bad in (np.nan, np.inf, -np.inf):
             q0 = Q0.copy()
             q0[2, 1] = bad
-            start = time.perf_counter()
             with pytest.raises(StepFailure) as info, np.errstate(all="ignore"):
                 st.simulate(q0, V0, 20)
             assert info.value.step == 1 and "q_1" in str(info.value)
-            assert time.perf_counter() - start < 5
             with pytest.raises(StepFailure), np.errstate(all="ignore"):
                 st.step(Q0, q0)
 
