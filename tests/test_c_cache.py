@@ -244,11 +244,14 @@ def test_shared_or_foreign_owned_cache_is_refused(folder: Path, cache: Path) -> 
     with pytest.raises(UserError, match="VIGEN_CACHE.*every user"):
         cc.shared_library(folder, NAME)
     cache.chmod(0o700)
-    if os.geteuid() != 0:
-        pytest.skip("needs root to give the folder to another user")
-    os.chown(cache, 4242, 4242)
-    with pytest.raises(UserError, match="VIGEN_CACHE.*owned by"):
-        cc.shared_library(folder, NAME)
+    with pytest.MonkeyPatch.context() as mp:
+        if os.geteuid() == 0:
+            os.chown(cache, 4242, 4242)
+        else:  # without root, the folder is someone else's if we are someone else
+            real = os.geteuid()
+            mp.setattr(cc.os, "geteuid", lambda: real + 1)
+        with pytest.raises(UserError, match="VIGEN_CACHE.*owned by"):
+            cc.shared_library(folder, NAME)
 
 
 def test_unusable_default_cache_falls_back_with_one_warning(folder: Path, tmp_path: Path,
@@ -352,11 +355,16 @@ def test_truncated_library_with_matching_checksum_is_rebuilt_not_mapped(folder: 
         _assert_private_entry(cache, lib)
 
 
-@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to give a file to another user")
-def test_entry_owned_by_another_user_is_rebuilt(folder: Path, cache: Path) -> None:
+def test_entry_owned_by_another_user_is_rebuilt(folder: Path, cache: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     lib, check = _entry(folder)
-    os.chown(lib, 4242, 4242)
-    assert not cc._loadable(lib, check)
+    if os.geteuid() == 0:
+        os.chown(lib, 4242, 4242)
+        assert not cc._loadable(lib, check)
+    else:  # without root: the entry is foreign to a process of another user
+        real = os.geteuid()
+        monkeypatch.setattr(cc.os, "geteuid", lambda: real + 1)
+        assert not cc._loadable(lib, check)
+        monkeypatch.undo()
     _works(cc.load_library(folder, NAME))
     _assert_private_entry(cache, lib)
 
