@@ -60,7 +60,7 @@ def _build(tmp_path: Path, tag: str, param: str, rule: str) -> Path | None:
 def _trajectories(folder: Path) -> dict[str, np.ndarray]:
     q0 = np.array([[5.03, -6.56], [2.02, 2.22], [-2.33, 12.28]])
     v0 = np.array([[2.80, -2.90], [0.19, 2.07], [-0.67, 1.67]])
-    return {b: vigen.load(folder, b).simulate(q0, v0, STEPS) for b in ("python", "c")}
+    return {b: vigen.load(folder, b).simulate(q0, v0, STEPS) for b in ("python", "c", "casadi")}
 
 
 @pytest.mark.slow
@@ -94,7 +94,7 @@ def test_potential_parameter_named_like_the_consensus_gain(tmp_path: Path) -> No
         return tmp_path / "out" / tag
 
     a, b = _trajectories(make("with_w", "w")), _trajectories(make("with_g", "g"))
-    for backend in ("python", "c"):
+    for backend in ("python", "c", "casadi"):
         assert np.max(np.abs(a[backend] - b[backend])) < 1e-12
     eq1 = (tmp_path / "out" / "with_w" / "equations.md").read_bytes()
     build(tmp_path / "with_w.yaml", tmp_path / "again")
