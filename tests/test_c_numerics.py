@@ -2,10 +2,11 @@
 
 A C harness written here includes numerics.c, compiles under the strict flags (and once
 more under the sanitizers), reads cases from stdin and prints its numbers with
-``%.17g``: the envelope solve against numpy and :func:`vigen.factor.solve` on SPD banded
-matrices factored by :func:`vigen.factor.envelope_factor`, the dense LU against numpy and
-its singular status, Newton on small nonlinear systems (converged, the cap, a
-non-finite residual, a singular Jacobian), the batch driver against a Python loop, and
+``%.17g``: the sparse solve against numpy and :func:`vigen.factor.solve` on random sparse
+SPD and non-symmetric matrices factored by :func:`vigen.factor.sparse_factor`, the sparse
+factor against :func:`vigen.sparse.factor_numbers` bit for bit (and its refusals), Newton
+on small nonlinear systems (converged, the cap, a non-finite residual, a singular
+Jacobian; its linear solve is the sparse factor on a full pattern), the batch driver against a Python loop, and
 every section pasted alone (with what it needs) compiling warning-free.
 """
 
@@ -22,8 +23,9 @@ import numpy as np
 import pytest
 
 from vigen.backends.c.files import NUMERICS, numerics_sections, numerics_source
-from vigen.factor import EnvelopeFactor, envelope_factor
+from vigen.factor import Pattern, SparseFactor, pattern_for, sparse_factor
 from vigen.factor import solve as factor_solve
+from vigen.sparse import FactorError, factor_numbers
 
 GCC = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("gcc") or "gcc"
 STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
@@ -46,6 +48,19 @@ static double *read_doubles(long count) {
         if (scanf("%lf", &x[k]) != 1) {
             exit(91);
         }
+    }
+    return x;
+}
+
+/* count doubles of garbage (the factor's work vectors take any contents). */
+static double *work_doubles(long count) {
+    double *x = (double *)malloc((size_t)(count > 0 ? count : 1) * sizeof(double));
+    long k;
+    if (x == NULL) {
+        exit(90);
+    }
+    for (k = 0; k < count; ++k) {
+        x[k] = (double)(k % 7) - 3.5;
     }
     return x;
 }
@@ -106,8 +121,7 @@ static void sys_residual(const void *ctx, const double *x, double *g) {
     }
 }
 
-static void sys_jacobian(const void *ctx, const double *x, double *jac) {
-    const struct sys *s = (const struct sys *)ctx;
+static void sys_jacobian(const struct sys *s, const double *x, double *jac) {
     double sum = 0.0;
     long i, j;
     for (i = 0; i < s->n; ++i) {
@@ -126,6 +140,37 @@ static void sys_jacobian(const void *ctx, const double *x, double *jac) {
     }
 }
 
+/* g <- J^{-1} g with the sparse factor on the full pattern (row k: columns 0 .. k-1). */
+#define SYS_MAX 16
+static int sys_solve(const void *ctx, const double *x, double *g) {
+    const struct sys *s = (const struct sys *)ctx;
+    const long n = s->n;
+    double jac[SYS_MAX * SYS_MAX], diag[SYS_MAX], lower[SYS_MAX * SYS_MAX], upper[SYS_MAX * SYS_MAX];
+    double inv[SYS_MAX], xr[SYS_MAX], xc[SYS_MAX], scale[SYS_MAX];
+    int ptr[SYS_MAX + 1], cols[SYS_MAX * SYS_MAX];
+    long k, j, p = 0, row;
+    if (n > SYS_MAX) {
+        exit(96);
+    }
+    sys_jacobian(s, x, jac);
+    for (k = 0; k < n; ++k) {
+        ptr[k] = (int)p;
+        diag[k] = jac[k * n + k];
+        for (j = 0; j < k; ++j) {
+            cols[p] = (int)j;
+            lower[p] = jac[k * n + j];
+            upper[p] = jac[j * n + k];
+            ++p;
+        }
+    }
+    ptr[n] = (int)p;
+    if (vg_sparse_factor(n, ptr, cols, diag, lower, upper, inv, xr, xc, scale, &row) != VG_OK) {
+        return VG_SINGULAR;
+    }
+    vg_sparse_solve(n, 1, 0, ptr, cols, lower, upper, inv, g);
+    return VG_OK;
+}
+
 /* Batch driver test: two values per state, a harmonic oscillator in leapfrog form that
  * reports VG_NONFINITE once |q| exceeds LIMIT. */
 #define TOY_N 2
@@ -142,16 +187,18 @@ static int toy_check(const double *q) {
     return VG_OK;
 }
 
-static int toy_start(const double *q0, const double *v0, double *q1) {
+static int toy_start(const void *ctx, const double *q0, const double *v0, double *q1) {
     long k;
+    (void)ctx;
     for (k = 0; k < TOY_N; ++k) {
         q1[k] = q0[k] + TOY_H * v0[k];
     }
     return toy_check(q1);
 }
 
-static int toy_step(const double *q_prev, const double *q, double *q_next) {
+static int toy_step(const void *ctx, const double *q_prev, const double *q, double *q_next) {
     long k;
+    (void)ctx;
     for (k = 0; k < TOY_N; ++k) {
         q_next[k] = 2.0 * q[k] - q_prev[k] - TOY_H * TOY_H * q[k];
     }
@@ -161,36 +208,48 @@ static int toy_step(const double *q_prev, const double *q, double *q_next) {
 int main(void) {
     char cmd[16];
     while (scanf("%15s", cmd) == 1) {
-        if (cmd[0] == 'e') {            /* env size width has_perm has_first stored ... */
+        if (cmd[0] == 's') {            /* solve size width has_perm has_ptr nnz perm ptr cols l u inv x */
             const long size = read_long(), width = read_long(), has_perm = read_long();
-            const long has_first = read_long(), stored = read_long();
+            const long has_ptr = read_long(), nnz = read_long();
             int *perm = read_ints(has_perm ? size : 0);
-            int *first = read_ints(has_first ? size : 0);
-            int *start = read_ints(has_first ? size + 1 : 0);
-            double *l = read_doubles(stored), *u = read_doubles(stored);
+            int *ptr = read_ints(has_ptr ? size + 1 : 0);
+            int *cols = read_ints(has_ptr ? nnz : 0);
+            double *l = read_doubles(has_ptr ? nnz : 0), *u = read_doubles(has_ptr ? nnz : 0);
             double *inv_diag = read_doubles(size), *x = read_doubles(size * width);
-            vg_envelope_solve(size, width, has_perm ? perm : 0, has_first ? first : 0, has_first ? start : 0,
-                              has_first ? l : 0, has_first ? u : 0, inv_diag, x);
-            printf("env");
+            vg_sparse_solve(size, width, has_perm ? perm : 0, has_ptr ? ptr : 0, has_ptr ? cols : 0,
+                            has_ptr ? l : 0, has_ptr ? u : 0, inv_diag, x);
+            printf("solve");
             print_doubles(x, size * width);
-            free(perm); free(first); free(start); free(l); free(u); free(inv_diag); free(x);
-        } else if (cmd[0] == 'l') {     /* lu n A b */
-            const long n = read_long();
-            double *a = read_doubles(n * n), *b = read_doubles(n);
-            printf("lu %d", vg_lu_solve(n, a, b));
-            print_doubles(b, n);
-            free(a); free(b);
+            free(perm); free(ptr); free(cols); free(l); free(u); free(inv_diag); free(x);
+        } else if (cmd[0] == 'f') {     /* factor size nnz ptr cols diag lower upper */
+            const long size = read_long(), nnz = read_long();
+            int *ptr = read_ints(size + 1), *cols = read_ints(nnz);
+            double *diag = read_doubles(size), *lower = read_doubles(nnz), *upper = read_doubles(nnz);
+            double *inv = work_doubles(size), *xr = work_doubles(size), *xc = work_doubles(size);
+            double *scale = work_doubles(size);
+            long row = 7;
+            int status;
+            status = vg_sparse_factor(size, ptr, cols, diag, lower, upper, inv, xr, xc, scale, &row);
+            printf("factor %d %ld", status, row);
+            if (status == VG_OK) {
+                print_doubles(diag, size);
+                print_doubles(lower, nnz);
+                print_doubles(upper, nnz);
+                print_doubles(inv, size);
+            }
+            free(ptr); free(cols); free(diag); free(lower); free(upper); free(inv); free(xr); free(xc);
+            free(scale);
         } else if (cmd[0] == 'n') {     /* newton mode n tolerance max_iterations scale eps b x */
             struct sys s;
             vg_newton_problem pb;
-            double *head, *b, *x, *g, *jac, residual;
+            double *head, *b, *x, *g, residual;
             long iterations;
             int status;
             s.mode = (int)read_long();
             s.n = read_long();
             pb.n = s.n;
             pb.residual = sys_residual;
-            pb.jacobian = sys_jacobian;
+            pb.solve = sys_solve;
             if (scanf("%lf %ld", &pb.tolerance, &pb.max_iterations) != 2) {
                 return 95;
             }
@@ -200,14 +259,13 @@ int main(void) {
             s.b = b;
             s.eps = head[1];
             g = (double *)malloc((size_t)s.n * sizeof(double));
-            jac = (double *)malloc((size_t)(s.n * s.n) * sizeof(double));
-            if (g == NULL || jac == NULL) {
+            if (g == NULL) {
                 return 90;
             }
-            status = vg_newton(&pb, &s, head[0], x, g, jac, &iterations, &residual);
+            status = vg_newton(&pb, &s, head[0], x, g, &iterations, &residual);
             printf("newton %d %ld %.17g", status, iterations, residual);
             print_doubles(x, s.n);
-            free(head); free(b); free(x); free(g); free(jac);
+            free(head); free(b); free(x); free(g);
         } else if (cmd[0] == 'v') {     /* vec count x */
             const long count = read_long();
             double *x = read_doubles(count);
@@ -219,7 +277,7 @@ int main(void) {
             double *q0s = read_doubles(runs * TOY_N), *v0s = read_doubles(runs * TOY_N);
             double *q_final = read_doubles(runs * TOY_N), work[2 * TOY_N];
             long failed_index = 7, failed_step = 7;
-            int status = vg_simulate_batch(TOY_N, toy_start, toy_step, count, q0s, v0s, steps, q_final, work,
+            int status = vg_simulate_batch(TOY_N, toy_start, toy_step, 0, count, q0s, v0s, steps, q_final, work,
                                            &failed_index, &failed_step);
             printf("batch %d %ld %ld", status, failed_index, failed_step);
             print_doubles(q_final, runs * TOY_N);
@@ -269,16 +327,30 @@ def run(harness: tuple[Path, Path], cases: Sequence[str]) -> list[list[str]]:
     return lines
 
 
-# ------------------------------------------------------------------ envelope solve
+# ------------------------------------------------------------ sparse solve and factor
 
 
-def _spd_banded(rng: np.random.Generator, size: int, band: int) -> np.ndarray:
-    """A random symmetric positive definite matrix of half-bandwidth ``band``."""
+def _spd_sparse(rng: np.random.Generator, size: int, extra: int) -> np.ndarray:
+    """A random symmetric positive definite matrix: a ring plus ``extra`` random chords,
+    diagonally dominant."""
     a = np.zeros((size, size))
-    for k in range(1, band + 1):
-        off = rng.uniform(-1.0, 1.0, size - k)
-        a += np.diag(off, k) + np.diag(off, -k)
+    pairs = [(k, (k + 1) % size) for k in range(size) if size > 2] + [
+        tuple(rng.choice(size, 2, replace=False)) for _ in range(extra if size > 1 else 0)]
+    for r, c in pairs:
+        if r != c:
+            a[r, c] = a[c, r] = rng.uniform(-1.0, 1.0)
     a += np.diag(np.abs(a).sum(axis=1) + rng.uniform(0.5, 2.0, size))
+    return a
+
+
+def _nonsymmetric(rng: np.random.Generator, size: int, extra: int) -> np.ndarray:
+    """A diagonally dominant non-symmetric matrix on a non-symmetric pattern."""
+    a = np.zeros((size, size))
+    for _ in range(size + extra):
+        r, c = rng.integers(0, size, 2)
+        if r != c:
+            a[r, c] = rng.uniform(-2.0, 2.0)
+    a += np.diag(np.abs(a).sum(axis=1) * rng.uniform(1.1, 2.0, size) + rng.uniform(0.1, 1.0, size))
     return a
 
 
@@ -286,92 +358,131 @@ def _entries(a: np.ndarray) -> dict[tuple[int, int], float]:
     return {(int(r), int(c)): float(a[r, c]) for r, c in zip(*np.nonzero(a), strict=True)}
 
 
-def _env_case(f: EnvelopeFactor, width: int, x: np.ndarray, pass_perm: bool) -> str:
-    has_first = len(f.l) > 0
-    head = [f.size, width, int(pass_perm), int(has_first), len(f.l) if has_first else 0]
-    body = (list(f.perm) if pass_perm else []) + (list(f.first) + list(f.start) if has_first else [])
-    nums = (list(f.l) + list(f.u) if has_first else []) + list(f.inv_diag) + list(x.ravel())
-    return "env " + _tokens(head + body) + " " + _tokens([float(v) for v in nums])
+def _solve_case(f: SparseFactor, width: int, x: np.ndarray, pass_perm: bool) -> str:
+    has_ptr = len(f.l) > 0
+    head = [f.size, width, int(pass_perm), int(has_ptr), len(f.l) if has_ptr else 0]
+    body = (list(f.perm) if pass_perm else []) + (list(f.ptr) + list(f.cols) if has_ptr else [])
+    nums = (list(f.l) + list(f.u) if has_ptr else []) + list(f.inv_diag) + list(x.ravel())
+    return "solve " + _tokens(head + body) + " " + _tokens([float(v) for v in nums])
 
 
-ENV_CASES = [  # (size, half-bandwidth, shuffled: a symmetric permutation, so RCM reorders it)
-    (1, 0, False), (6, 0, False), (9, 1, False), (12, 2, False), (25, 3, False),
-    (9, 1, True), (16, 2, True), (30, 3, True),
+SOLVE_CASES = [  # (size, extra chords, shuffled)
+    (1, 0, False), (6, 0, False), (2, 0, False), (9, 2, False), (12, 5, True), (25, 10, True), (40, 30, True),
 ]
 
 
-@pytest.mark.parametrize("width", [1, 3])
-def test_envelope_solve_against_numpy(harness: tuple[Path, Path], width: int) -> None:
-    rng = np.random.default_rng(11 + width)
-    cases, expect = [], []
-    saw_perm = saw_identity = saw_diagonal = False
-    for size, band, shuffled in ENV_CASES:
-        b = _spd_banded(rng, size, band)
+def _matrices(rng: np.random.Generator) -> list[np.ndarray]:
+    out = []
+    for size, extra, shuffled in SOLVE_CASES:
+        b = _spd_sparse(rng, size, extra) if size != 6 else np.diag(rng.uniform(0.5, 2.0, size))
         if shuffled:
             p = rng.permutation(size)
             b = b[np.ix_(p, p)]
-        f = envelope_factor(size, _entries(b))
-        identity = f.perm == list(range(size))
-        assert identity != shuffled or size == 1 or band == 0, (size, band, f.perm)
+        out.append(b)
+        if size > 2:
+            out.append(_nonsymmetric(rng, size, extra))
+    return out
+
+
+@pytest.mark.parametrize("width", [1, 3])
+def test_sparse_solve_against_numpy(harness: tuple[Path, Path], width: int) -> None:
+    rng = np.random.default_rng(11 + width)
+    cases, expect = [], []
+    saw_perm = saw_diagonal = False
+    for b in _matrices(rng):
+        size = b.shape[0]
+        f = sparse_factor(size, _entries(b))
+        identity = f.perm == tuple(range(size))
         saw_perm |= not identity
-        saw_identity |= identity and len(f.l) > 0
         saw_diagonal |= len(f.l) == 0
         x = rng.normal(size=(size, width))
         # B = B_s (x) I_width: the same factor solves every coordinate of a row.
         want = np.linalg.solve(np.kron(b, np.eye(width)), x.ravel()).reshape(size, width)
         python = np.array(factor_solve(f, x.tolist()))
         for pass_perm in ([True, False] if identity else [True]):
-            cases.append(_env_case(f, width, x, pass_perm))
+            cases.append(_solve_case(f, width, x, pass_perm))
             expect.append((want, python, np.linalg.cond(b)))
-    assert saw_perm and saw_identity and saw_diagonal
+    assert saw_perm and saw_diagonal
     for out, (want, python, cond) in zip(run(harness, cases), expect, strict=True):
-        assert out[0] == "env"
+        assert out[0] == "solve"
         got = np.array([float(t) for t in out[1:]]).reshape(want.shape)
         assert np.max(np.abs(got - want)) <= 1e-13 * cond * (1.0 + np.max(np.abs(want)))
         # The same substitution in the same order as the Python backend: the same bits.
         assert np.array_equal(got, python)
 
 
-# ------------------------------------------------------------------------- dense LU
+def _scatter(f_pattern: Pattern, b: np.ndarray) -> tuple[list[float], list[float], list[float]]:
+    size, nnz = f_pattern.size, f_pattern.nnz
+    a = [0.0] * (size + 2 * nnz)
+    for rc, v in _entries(b).items():
+        a[f_pattern.slots()[rc]] += v
+    return a[:size], a[size:size + nnz], a[size + nnz:]
 
 
-def test_lu_solve_against_numpy(harness: tuple[Path, Path]) -> None:
-    rng = np.random.default_rng(5)
+def _factor_case(pattern: Pattern, diag: list[float], lower: list[float], upper: list[float]) -> str:
+    return (f"factor {pattern.size} {pattern.nnz} " + _tokens(list(pattern.ptr) + list(pattern.cols)) + " "
+            + _tokens([float(v) for v in [*diag, *lower, *upper]]))
+
+
+def test_sparse_factor_is_factor_numbers_bit_for_bit(harness: tuple[Path, Path]) -> None:
+    rng = np.random.default_rng(21)
     cases, expect = [], []
-    for n in (1, 2, 3, 5, 8, 17, 40):
-        for _ in range(3):
-            a = rng.normal(size=(n, n))
-            if n > 1:
-                a[0, 0] = 1e-9  # needs pivoting
-            b = rng.normal(size=n)
-            cases.append(f"lu {n} " + _tokens([float(v) for v in a.ravel()] + [float(v) for v in b]))
-            expect.append((np.linalg.solve(a, b), np.linalg.cond(a)))
-    for out, (want, cond) in zip(run(harness, cases), expect, strict=True):
-        assert out[:2] == ["lu", str(VG_OK)]
-        got = np.array([float(t) for t in out[2:]])
-        assert np.max(np.abs(got - want)) <= 1e-14 * cond * (1.0 + np.max(np.abs(want)))
+    for b in _matrices(rng) + _matrices(rng):
+        size = b.shape[0]
+        pattern = pattern_for(size, _entries(b))
+        diag, lower, upper = _scatter(pattern, b)
+        cases.append(_factor_case(pattern, diag, lower, upper))
+        d, lo, up = list(diag), list(lower), list(upper)
+        inv = factor_numbers(size, pattern.ptr, pattern.cols, d, lo, up)
+        expect.append((pattern, b, [*d, *lo, *up, *inv]))
+    for out, (pattern, b, want) in zip(run(harness, cases), expect, strict=True):
+        assert out[:3] == ["factor", str(VG_OK), "-1"], out[:3]
+        got = [float(t) for t in out[3:]]
+        assert got == want  # the same loops in the same order: the same bits
+        size, nnz = pattern.size, pattern.nnz
+        f = SparseFactor(pattern, tuple(got[size:size + nnz]), tuple(got[size + nnz:size + 2 * nnz]),
+                         tuple(got[size + 2 * nnz:]))
+        x = rng.normal(size=(size, 1))
+        assert np.allclose(np.array(factor_solve(f, x.tolist())), np.linalg.solve(b, x), rtol=1e-10, atol=1e-12)
 
 
-def test_lu_solve_singular(harness: tuple[Path, Path]) -> None:
-    rng = np.random.default_rng(6)
-    a = rng.normal(size=(4, 4))
-    rank2 = np.outer(a[0], a[1]) + np.outer(a[2], a[3])
-    dup = a.copy()
-    dup[3] = dup[1]
-    zero_col = a.copy()
-    zero_col[:, 2] = 0.0
-    nan = a.copy()
-    nan[2, 1] = np.nan
-    inf = a.copy()
-    inf[0, 0] = np.inf
-    mats = [np.zeros((3, 3)), zero_col, dup, nan, inf, np.zeros((1, 1))]
-    cases = [f"lu {m.shape[0]} " + _tokens([float(v) for v in m.ravel()] + [1.0] * m.shape[0]) for m in mats]
-    # Exactly rank 2 in real numbers; in floats an LU may or may not meet an exact zero.
-    cases.append("lu 4 " + _tokens([float(v) for v in rank2.ravel()] + [1.0] * 4))
-    outs = run(harness, cases)
-    for out in outs[:-1]:
-        assert out[:2] == ["lu", str(VG_SINGULAR)], out
-    assert outs[-1][1] in (str(VG_OK), str(VG_SINGULAR))
+def test_sparse_factor_refuses_what_factor_numbers_refuses(harness: tuple[Path, Path]) -> None:
+    rng = np.random.default_rng(22)
+    b = _spd_sparse(rng, 8, 4)
+    pattern = pattern_for(8, _entries(b))
+    diag, lower, upper = _scatter(pattern, b)
+    bads = []
+    for k in (0, 3, 7):            # a zero pivot in the permuted row k
+        d = list(diag)
+        d[k] = 0.0
+        bads.append((d, lower, upper))
+    tiny = list(diag)
+    tiny[0] = 1e-13 * max(abs(v) for v in [*diag, *lower, *upper])  # below PIVOT_RATIO of its row
+    bads.append((tiny, lower, upper))
+    nan = list(lower)
+    nan[0] = np.nan
+    bads.append((diag, nan, upper))
+    inf = list(upper)
+    inf[-1] = np.inf
+    bads.append((diag, lower, inf))
+    sub = [5e-324] + list(diag[1:])   # a subnormal pivot: its reciprocal is not finite
+    bads.append((sub, [0.0] * len(lower), [0.0] * len(upper)))
+    huge = list(diag)
+    huge[1] = np.inf
+    bads.append((huge, lower, upper))
+    cases = [_factor_case(pattern, d, lo, up) for d, lo, up in bads]
+    refused = 0
+    for out, (d, lo, up) in zip(run(harness, cases), bads, strict=True):
+        try:
+            d, lo, up = list(d), list(lo), list(up)
+            inv = factor_numbers(8, pattern.ptr, pattern.cols, d, lo, up)
+        except FactorError as exc:
+            refused += 1
+            assert out == ["factor", str(VG_SINGULAR), str(exc.row)], (out, exc.row)
+        else:  # a zero entry of A that elimination fills in: the same numbers
+            assert out[:3] == ["factor", str(VG_OK), "-1"]
+            assert [float(t) for t in out[3:]] == [*d, *lo, *up, *inv]
+    assert refused >= 6
 
 
 # --------------------------------------------------------------------------- Newton
@@ -413,14 +524,17 @@ def test_newton_converges(harness: tuple[Path, Path]) -> None:
         assert status == VG_OK and 1 <= iterations < 50, out
         assert np.max(np.abs(_residual(mode, b, x, eps))) <= 1e-10 * (1.0 + np.max(np.abs(b)))
         assert residual == residual and residual >= 0.0
-        # The Python backend's Newton (same rule, LAPACK solve) finds the same root.
+        # The Python backend's Newton (same rule, a LAPACK solve here) finds the same root.
 
         def jac(y: np.ndarray, mode: int = mode, eps: float = eps) -> np.ndarray:
             if mode == 0:
                 return np.diag(3.0 * y ** 2 + 1.0) + 2.0 * eps * np.sum(y)
             return np.diag(1.0 / y if mode == 1 else 2.0 * y)
 
-        want = py_numerics.newton(lambda y, mode=mode, b=b, eps=eps: _residual(mode, b, y, eps), jac, x0.copy(),
+        def linear(y: np.ndarray, g: np.ndarray, jac: object = jac) -> np.ndarray:
+            return np.linalg.solve(jac(y), g)  # type: ignore[operator]
+
+        want = py_numerics.newton(lambda y, mode=mode, b=b, eps=eps: _residual(mode, b, y, eps), linear, x0.copy(),
                                   1e-12, 50, 1.0 + float(np.max(np.abs(b))), "test", 0)
         assert np.allclose(x, want, rtol=1e-12, atol=1e-12)
 
@@ -578,21 +692,23 @@ def test_numerics_file_is_self_contained() -> None:
         if re.match(r"^\w.*\)\s*\{$", line) and not line.startswith("typedef"):
             assert line.startswith("static "), line
     names = set(re.findall(r"^static \w+ \**(\w+)\(", text, re.M))
-    assert names == {"vg_finite", "vg_envelope_solve", "vg_max_abs", "vg_lu_solve", "vg_newton",
+    assert names == {"vg_finite", "vg_sparse_solve", "vg_sparse_factor", "vg_max_abs", "vg_newton",
                      "vg_simulate_batch"}
 
 
 USES = {
     "finite": "double x[1] = {0.0};\n    return vg_finite(x, 1) - 1;",
-    "envelope_solve": "double x[2] = {1.0, 2.0};\n    const double d[1] = {0.5};\n"
-                      "    vg_envelope_solve(1, 2, 0, 0, 0, 0, 0, d, x);\n    return x[0] != 0.5;",
+    "sparse_solve": "double x[2] = {1.0, 2.0};\n    const double d[1] = {0.5};\n"
+                    "    vg_sparse_solve(1, 2, 0, 0, 0, 0, 0, d, x);\n    return x[0] != 0.5;",
+    "sparse_factor": "const int ptr[2] = {0, 0};\n    double d[1] = {2.0}, inv[1], w[3];\n    long row;\n"
+                     "    return vg_sparse_factor(1, ptr, 0, d, 0, 0, inv, w, w + 1, w + 2, &row) != VG_OK"
+                     " || inv[0] != 0.5;",
     "max_abs": "double x[2] = {1.0, -2.0};\n    return vg_max_abs(x, 2) != 2.0;",
-    "lu_solve": "double a[1] = {2.0}, b[1] = {1.0};\n    return vg_lu_solve(1, a, b) != VG_OK || b[0] != 0.5;",
-    "newton": "vg_newton_problem pb;\n    double x[1] = {0.0}, g[1], j[1], r;\n    long it;\n"
-              "    pb.n = 1;\n    pb.residual = 0;\n    pb.jacobian = 0;\n    pb.tolerance = 1e-12;\n"
-              "    pb.max_iterations = 0;\n    return vg_newton(&pb, 0, 1.0, x, g, j, &it, &r) != VG_NOT_CONVERGED;",
+    "newton": "vg_newton_problem pb;\n    double x[1] = {0.0}, g[1], r;\n    long it;\n"
+              "    pb.n = 1;\n    pb.residual = 0;\n    pb.solve = 0;\n    pb.tolerance = 1e-12;\n"
+              "    pb.max_iterations = 0;\n    return vg_newton(&pb, 0, 1.0, x, g, &it, &r) != VG_NOT_CONVERGED;",
     "simulate_batch": "double w[2];\n    long fi, fs;\n"
-                      "    return vg_simulate_batch(1, 0, 0, -1, 0, 0, 0, 0, w, &fi, &fs) != VG_BAD_ARGUMENT;",
+                      "    return vg_simulate_batch(1, 0, 0, 0, -1, 0, 0, 0, 0, w, &fi, &fs) != VG_BAD_ARGUMENT;",
 }
 
 
@@ -600,7 +716,7 @@ def test_every_section_alone_is_warning_free(tmp_path: Path) -> None:
     """Each section with what it needs, pasted after <math.h> as a stepper gets it,
     compiles under the strict flags with nothing unused, and runs."""
     sections = numerics_sections()
-    assert list(sections) == ["status", "finite", "envelope_solve", "max_abs", "lu_solve", "newton",
+    assert list(sections) == ["status", "finite", "sparse_solve", "sparse_factor", "max_abs", "newton",
                               "simulate_batch"]
     assert set(USES) == set(sections) - {"status"}
     text = NUMERICS.read_text(encoding="utf-8")
@@ -617,9 +733,9 @@ def test_sections_resolve_in_file_order() -> None:
     assert numerics_source(["newton"]).index("vg_max_abs(") < numerics_source(["newton"]).index("vg_newton(")
     assert numerics_source(["newton", "finite"]) == numerics_source(["finite", "newton"])
     got = numerics_source(["newton"])
-    for part in ("#define VG_OK 0", "static double vg_max_abs(", "static int vg_lu_solve(", "static int vg_newton("):
+    for part in ("#define VG_OK 0", "static double vg_max_abs(", "static int vg_newton("):
         assert part in got
-    assert "vg_finite" not in got and "vg_envelope_solve" not in got and "@section" not in got
+    assert "vg_finite" not in got and "vg_sparse_solve" not in got and "@section" not in got
     with pytest.raises(KeyError):
         numerics_source(["nope"])
     bad = ["/* @section a: b */\n/* @end */\n", "/* @section a: */\n", "/* @end */\n",

@@ -38,26 +38,24 @@ static int vg_finite(const double *x, long count) {
 }
 /* @end */
 
-/* @section envelope_solve: */
+/* @section sparse_solve: */
 /*
- * x <- B^{-1} x in place, with P B P^T = L U in envelope storage, as
- * vigen.factor.EnvelopeFactor holds it: row k of L (unit diagonal) has columns
- * first[k] .. k-1 at l[start[k] ..], column k of U has rows first[k] .. k-1 at
- * u[start[k] ..], inv_diag[k] = 1 / U[k][k], and row k of the permuted system is row
- * perm[k] of B. x holds size rows of width values each (row r at x + r * width), so a
- * Kronecker B = B_s (x) I_n is solved with the s x s factor and width n.
+ * x <- B^{-1} x in place, with P B P^T = L U as vigen.factor.SparseFactor holds it:
+ * row k of L (unit diagonal) and column k of U share the columns cols[ptr[k] ..
+ * ptr[k+1]-1] (ascending, < k), l[p] = L[k][cols[p]], u[p] = U[cols[p]][k],
+ * inv_diag[k] = 1 / U[k][k], and row k of the permuted system is row perm[k] of B.
+ * x holds size rows of width values each (row r at x + r * width), so a Kronecker
+ * B = B_s (x) I_n is solved with the s x s factor and width n. perm == 0 stands for
+ * the identity; ptr == 0 for L = I, U diagonal (a local scheme: cols, l, u unread).
  *
- * perm == 0 stands for the identity; first == 0 for an empty envelope (L = I, U
- * diagonal: a local scheme), and then start, l and u are not read.
- *
- * Forward substitution y_k = x_{perm[k]} - sum_j L_kj y_j, then back substitution
- * from the last row: y_k <- y_k / U_kk, y_j <- y_j - U_jk y_k. Work is linear in the
- * envelope; no matrix is formed.
+ * The operations of vigen.sparse.substitute, in its order: forward y_k -= L[k][j] y_j,
+ * then from the last row y_k *= 1 / U[k][k], y_j -= U[j][k] y_k. Work is linear in
+ * the factor's entries; no matrix is formed.
  */
-static void vg_envelope_solve(long size, long width, const int *perm, const int *first, const int *start,
-                              const double *l, const double *u, const double *inv_diag, double *x) {
-    long k, j, c;
-    if (first == 0) {
+static void vg_sparse_solve(long size, long width, const int *perm, const int *ptr, const int *cols,
+                            const double *l, const double *u, const double *inv_diag, double *x) {
+    long k, p, c;
+    if (ptr == 0) {
         for (k = 0; k < size; ++k) {
             double *xk = x + (perm ? perm[k] : k) * width;
             for (c = 0; c < width; ++c) {
@@ -68,9 +66,10 @@ static void vg_envelope_solve(long size, long width, const int *perm, const int 
     }
     for (k = 0; k < size; ++k) {
         double *xk = x + (perm ? perm[k] : k) * width;
-        for (j = first[k]; j < k; ++j) {
+        for (p = ptr[k]; p < ptr[k + 1]; ++p) {
+            const long j = cols[p];
             const double *xj = x + (perm ? perm[j] : j) * width;
-            const double lkj = l[start[k] + j - first[k]];
+            const double lkj = l[p];
             for (c = 0; c < width; ++c) {
                 xk[c] -= lkj * xj[c];
             }
@@ -81,14 +80,110 @@ static void vg_envelope_solve(long size, long width, const int *perm, const int 
         for (c = 0; c < width; ++c) {
             xk[c] *= inv_diag[k];
         }
-        for (j = first[k]; j < k; ++j) {
+        for (p = ptr[k]; p < ptr[k + 1]; ++p) {
+            const long j = cols[p];
             double *xj = x + (perm ? perm[j] : j) * width;
-            const double ujk = u[start[k] + j - first[k]];
+            const double ujk = u[p];
             for (c = 0; c < width; ++c) {
                 xj[c] -= ujk * xk[c];
             }
         }
     }
+}
+/* @end */
+
+/* @section sparse_factor: status */
+/*
+ * Factor in place, A on the pattern (ptr, cols) -> L, U: a port of
+ * vigen.sparse.factor_numbers, same loops in the same order, so the same A gives the
+ * same bits. diag[k] = A[k][k]; for p in ptr[k] .. ptr[k+1]-1 and j = cols[p] (< k),
+ * lower[p] = A[k][j] and upper[p] = A[j][k]. On return lower[p] = L[k][j],
+ * upper[p] = U[j][k], diag[k] = U[k][k], inv[k] = 1 / U[k][k]. xr, xc and scale are
+ * work vectors of size values (any contents on entry).
+ *
+ * VG_OK, or VG_SINGULAR when a pivot is zero, not finite, has no finite reciprocal or is
+ * at most VG_PIVOT_RATIO times the largest entry of its row and column of A (*row is
+ * then that row of the permuted system), or when an entry of L or U is not finite
+ * (*row = -1). The numbers are then unspecified.
+ */
+#define VG_PIVOT_RATIO 1e-12
+static int vg_sparse_factor(long size, const int *ptr, const int *cols, double *diag, double *lower,
+                            double *upper, double *inv, double *xr, double *xc, double *scale, long *row) {
+    long k, p, q;
+    const long nnz = ptr[size];
+    *row = -1;
+    for (k = 0; k < size; ++k) {
+        xr[k] = 0.0;
+        xc[k] = 0.0;
+        scale[k] = 0.0;
+    }
+    for (k = 0; k < size; ++k) {
+        double a = fabs(diag[k]);
+        if (a > scale[k]) {
+            scale[k] = a;
+        }
+        for (p = ptr[k]; p < ptr[k + 1]; ++p) {
+            const long j = cols[p];
+            const double al = fabs(lower[p]), au = fabs(upper[p]);
+            /* Python's max(abs(l), abs(u)): the first unless the second is larger. */
+            a = au > al ? au : al;
+            if (a > scale[k]) {
+                scale[k] = a;
+            }
+            if (a > scale[j]) {
+                scale[j] = a;
+            }
+        }
+    }
+    for (k = 0; k < size; ++k) {
+        const long p0 = ptr[k], p1 = ptr[k + 1];
+        double d, r = 0.0;
+        int ok;
+        for (p = p0; p < p1; ++p) {
+            const long j = cols[p];
+            xr[j] = lower[p];
+            xc[j] = upper[p];
+        }
+        d = diag[k];
+        for (p = p0; p < p1; ++p) {
+            const long j = cols[p];
+            double sl = xr[j];
+            double su = xc[j];
+            for (q = ptr[j]; q < ptr[j + 1]; ++q) {
+                const long i = cols[q];
+                sl -= xr[i] * upper[q];
+                su -= lower[q] * xc[i];
+            }
+            sl *= inv[j];
+            xr[j] = sl;
+            xc[j] = su;
+            d -= sl * su;
+        }
+        for (p = p0; p < p1; ++p) {
+            const long j = cols[p];
+            lower[p] = xr[j];
+            upper[p] = xc[j];
+            xr[j] = 0.0;
+            xc[j] = 0.0;
+        }
+        ok = d != 0.0 && fabs(d) > VG_PIVOT_RATIO * scale[k] && fabs(d) < HUGE_VAL;
+        if (ok) {
+            r = 1.0 / d;
+            ok = fabs(r) < HUGE_VAL;
+        }
+        if (!ok) {
+            *row = k;
+            return VG_SINGULAR;
+        }
+        diag[k] = d;
+        inv[k] = r;
+    }
+    for (p = 0; p < nnz; ++p) {
+        if (!(fabs(lower[p]) < HUGE_VAL) || !(fabs(upper[p]) < HUGE_VAL)) {
+            return VG_SINGULAR;
+        }
+    }
+    return VG_OK;
 }
 /* @end */
 
@@ -107,71 +202,17 @@ static double vg_max_abs(const double *x, long count) {
 }
 /* @end */
 
-/* @section lu_solve: status */
-/*
- * Solve A y = b for the dense n x n row-major A, in place: b <- y, A is overwritten.
- * LU with partial pivoting (rows of A and b swapped as it goes). VG_OK, or
- * VG_SINGULAR if a pivot column is zero or not finite (b is then unspecified).
- */
-static int vg_lu_solve(long n, double *a, double *b) {
-    long k, r, c;
-    for (k = 0; k < n; ++k) {
-        double *ak = a + k * n;
-        long p = k;
-        double best = fabs(ak[k]);
-        for (r = k + 1; r < n; ++r) {
-            if (fabs(a[r * n + k]) > best) {
-                best = fabs(a[r * n + k]);
-                p = r;
-            }
-        }
-        if (!(best > 0.0) || !isfinite(best)) {
-            return VG_SINGULAR;
-        }
-        if (p != k) {
-            double *ap = a + p * n;
-            double t;
-            for (c = 0; c < n; ++c) {
-                t = ak[c];
-                ak[c] = ap[c];
-                ap[c] = t;
-            }
-            t = b[k];
-            b[k] = b[p];
-            b[p] = t;
-        }
-        for (r = k + 1; r < n; ++r) {
-            double *ar = a + r * n;
-            const double f = ar[k] / ak[k];
-            if (f != 0.0) {
-                for (c = k + 1; c < n; ++c) {
-                    ar[c] -= f * ak[c];
-                }
-                b[r] -= f * b[k];
-            }
-        }
-    }
-    for (k = n - 1; k >= 0; --k) {
-        const double *ak = a + k * n;
-        double acc = b[k];
-        for (c = k + 1; c < n; ++c) {
-            acc -= ak[c] * b[c];
-        }
-        b[k] = acc / ak[k];
-    }
-    return VG_OK;
-}
-/* @end */
-
-/* @section newton: status max_abs lu_solve */
-/* out = F(x) (n values) or dF/dx (n x n, row-major); ctx is the problem's data. */
-typedef void (*vg_newton_map)(const void *ctx, const double *x, double *out);
+/* @section newton: status max_abs */
+/* g = F(x) (n values); ctx is the problem's data. */
+typedef void (*vg_newton_map)(const void *ctx, const double *x, double *g);
+/* g <- dF/dx(x)^{-1} g; VG_OK, or VG_SINGULAR when the Jacobian cannot be factored. */
+typedef int (*vg_newton_solve)(const void *ctx, const double *x, double *g);
 
 /* A system F(x) = 0 of n equations and the iteration's limits. */
 typedef struct vg_newton_problem {
     long n;
     vg_newton_map residual;
-    vg_newton_map jacobian;
+    vg_newton_solve solve;
     double tolerance;
     long max_iterations;
 } vg_newton_problem;
@@ -181,12 +222,12 @@ typedef struct vg_newton_problem {
  * last iterate on return. Converged (VG_OK) when max|F(x)| <= tolerance * scale or the
  * update is max|dx| <= tolerance (1 + max|x|). Otherwise VG_NOT_CONVERGED after
  * max_iterations, VG_NONFINITE when F(x) is not finite (x is then the point where it
- * was evaluated), VG_SINGULAR when the Jacobian is. g (n) and jac (n * n) are work
- * arrays; *iterations is the number of residuals evaluated and *residual the last
- * max|F(x)| (infinite if none was).
+ * was evaluated), VG_SINGULAR when the Jacobian is. g (n) is a work array; *iterations
+ * is the number of residuals evaluated and *residual the last max|F(x)| (infinite if
+ * none was).
  */
 static int vg_newton(const vg_newton_problem *pb, const void *ctx, double scale, double *x, double *g,
-                     double *jac, long *iterations, double *residual) {
+                     long *iterations, double *residual) {
     const long n = pb->n;
     long it, k;
     *iterations = 0;
@@ -203,8 +244,7 @@ static int vg_newton(const vg_newton_problem *pb, const void *ctx, double scale,
         if (norm <= pb->tolerance * scale) {
             return VG_OK;
         }
-        pb->jacobian(ctx, x, jac);
-        if (vg_lu_solve(n, jac, g) != VG_OK) {
+        if (pb->solve(ctx, x, g) != VG_OK) {
             return VG_SINGULAR;
         }
         /* g = J^{-1} F(x), so dx = -g. */
@@ -220,9 +260,10 @@ static int vg_newton(const vg_newton_problem *pb, const void *ctx, double scale,
 /* @end */
 
 /* @section simulate_batch: status */
-/* q_1 from (q_0, v_0), and q_{k+1} from (q_{k-1}, q_k): a stepper's start and step. */
-typedef int (*vg_start_fn)(const double *q0, const double *v0, double *q1);
-typedef int (*vg_step_fn)(const double *q_prev, const double *q, double *q_next);
+/* q_1 from (q_0, v_0), and q_{k+1} from (q_{k-1}, q_k): a stepper's start and step; ctx is
+ * the stepper's data (its work struct, or 0). */
+typedef int (*vg_start_fn)(const void *ctx, const double *q0, const double *v0, double *q1);
+typedef int (*vg_step_fn)(const void *ctx, const double *q_prev, const double *q, double *q_next);
 
 /*
  * count independent runs of steps steps with n values per state: q_final[b] (at
@@ -233,9 +274,9 @@ typedef int (*vg_step_fn)(const double *q_prev, const double *q, double *q_next)
  * values: the states live in three rotating slots, q_k in slot (steps - k) mod 3, and
  * slot 0 is q_final[b], so nothing is copied.
  */
-static int vg_simulate_batch(long n, vg_start_fn start, vg_step_fn step, long count, const double *q0s,
-                             const double *v0s, long steps, double *q_final, double *work, long *failed_index,
-                             long *failed_step) {
+static int vg_simulate_batch(long n, vg_start_fn start, vg_step_fn step, const void *ctx, long count,
+                             const double *q0s, const double *v0s, long steps, double *q_final, double *work,
+                             long *failed_index, long *failed_step) {
     long b, k;
     *failed_index = -1;
     *failed_step = 0;
@@ -257,12 +298,12 @@ static int vg_simulate_batch(long n, vg_start_fn start, vg_step_fn step, long co
             prev[k] = q0s[b * n + k];
         }
         if (steps >= 1) {
-            status = start(prev, v0s + b * n, cur);
+            status = start(ctx, prev, v0s + b * n, cur);
             failed = 1;
         }
         for (k = 2; status == VG_OK && k <= steps; ++k) {
             double *spare = prev;  /* the slot of q_{k-2} takes q_{k+1} */
-            status = step(prev, cur, next);
+            status = step(ctx, prev, cur, next);
             failed = k;
             prev = cur;
             cur = next;
