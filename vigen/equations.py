@@ -56,20 +56,24 @@ def _solve(plan: Plan) -> list[str]:
     shape = f"B = B_s ⊗ I_{plan.dim}, a {f.size} x {f.size} factor acting on the {sv.width} coordinates of each agent" \
         if sv.kronecker else f"the full {f.size} x {f.size} matrix"
     what = ("a diagonal scaling (explicit-local: `_LU_INV_DIAG`)" if sv.kind == "diagonal" else
-            f"P B P^T = L U in envelope storage, {len(f.l)} stored entries in each of L and U "
-            "(`_LU_PERM`, `_LU_FIRST`, `_LU_START`, `_LU_L`, `_LU_U`, `_LU_INV_DIAG`)")
+            f"P B P^T = L U, sparse on a minimum-degree ordering, {len(f.l)} stored entries in each of L "
+            "and U (`_LU_PERM`, `_LU_PTR`, `_LU_COLS`, `_LU_L`, `_LU_U`, `_LU_INV_DIAG`)")
     return ["$B (q_{k+1} - q_k) = \\mathtt{step\\_rhs}(q_{k-1}, q_k)$ and, for the Legendre start, "
             "$B (q_1 - q_0) = p_0 + \\mathtt{start\\_rhs}(q_0)$, with the constant "
             f"$B = \\partial p^-/\\partial q_{{k+1}}$: {shape}; {what}, computed once at build time "
-            "(vigen.factor). The same numbers are in the Python module and the C file.", ""]
+            "(vigen.factor)" + (", and again at init from the run-time values with the same loop"
+                                if sv.runtime_factor else "") + ". The same numbers are in the Python module "
+            "and the C file.", ""]
 
 
 def equations_markdown(plan: Plan) -> str:
     """The human-readable form of ``plan`` (module docstring)."""
     t = plan.model_text
     ap, ep = plan.agent_params, plan.edge_params
-    params = [f"`{c}` = {n} (per agent)" for c, n in zip(ap.code, ap.names)]
-    params += [f"`{c}` = {n} (per edge)" for c, n in zip(ep.code, ep.names)]
+    params = [f"`{c}` = {n} (per agent{', run-time' if ap.runtime and ap.runtime[k] else ''})"
+              for k, (c, n) in enumerate(zip(ap.code, ap.names))]
+    params += [f"`{c}` = {n} (per edge{', run-time' if ep.runtime and ep.runtime[k] else ''})"
+               for k, (c, n) in enumerate(zip(ep.code, ep.names))]
     lines = [
         f"# Derived equations of `{plan.name}`",
         "",

@@ -1,38 +1,40 @@
-"""B = dp^-/dq_{k+1} of an explicit scheme, and its factor: computed once, for every backend.
+"""B = dp^-/dq_{k+1} of an explicit scheme, and its sparse factor: computed once, for every backend.
 
 An explicit step solves ``B (q_{k+1} - q_k) = rhs`` with a constant B (docs/math.md
 section 4). vigen assembles B at build time from the ``jacobian`` kernel in exact
-rationals (:func:`constant_matrix`), orders it (reverse Cuthill-McKee when that shrinks
-the envelope, :func:`rcm_order`) and factors ``P B P^T = L U`` in envelope (profile)
-storage in pure Python floats with a fixed elimination order (:func:`envelope_factor`):
-no pivoting, no BLAS, so the numbers do not depend on the machine. The Python module,
-the C file and the CasADi functions all apply this one factor (forward and back
-substitution, :func:`solve`), and nothing forms a dense inverse of B.
+rationals (:func:`constant_matrix`), orders its pattern by minimum degree and factors
+``P B P^T = L U`` on the symmetrized pattern with no pivoting (:mod:`vigen.sparse`):
+plain floats in a fixed order, no BLAS, so the numbers do not depend on the machine.
+The Python module, the C file and the CasADi functions all apply this one factor
+(forward and back substitution, :func:`solve`), and nothing forms a dense matrix.
+Where parameters are run-time inputs, the pattern is fixed here and the generated code
+computes the numbers at init with the same loop (:func:`vigen.sparse.factor_numbers`).
 
-Ceilings: the factor is refused above :data:`FACTOR_MAX_WORK` multiply-adds or
-:data:`FACTOR_MAX_ENTRIES` stored entries (a dense ``s`` of about 400, a banded
-``s = 10000`` with half-bandwidth up to ~50 after reordering).
+Ceilings: the factor is refused above :data:`FACTOR_MAX_WORK` operations or
+:data:`FACTOR_MAX_ENTRIES` stored entries of L. They guard against hostile sizes (a
+dense graph of thousands of agents), not against real formations: a ring with chords
+of 10^5 agents needs a few hundred thousand entries.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
 
 import sympy as sp
 
+from . import sparse
 from .discrete import H
 from .errors import UserError
 from .scheme import Scheme
 
-FACTOR_MAX_ENTRIES = 2_000_000
-"""Stored off-diagonal entries of the envelope factor (L and U together)."""
-FACTOR_MAX_WORK = 30_000_000
-"""Multiply-adds of the build-time factorization (pure Python)."""
-PIVOT_RATIO = 1e-12
+FACTOR_MAX_ENTRIES = 20_000_000
+"""Stored entries of L (U has the same pattern)."""
+FACTOR_MAX_WORK = 100_000_000
+"""Operations of the elimination (sum of squared column counts of L)."""
+PIVOT_RATIO = sparse.PIVOT_RATIO
 """A pivot smaller than this times the largest entry of its row and column is refused."""
 
 
@@ -144,157 +146,125 @@ def constant_matrix(scheme: Scheme, step: float) -> ConstantMatrix:
 
 
 @dataclass(frozen=True)
-class EnvelopeFactor:
-    """``P B P^T = L U`` in envelope storage (``perm[k]`` = original index of row k).
+class Pattern:
+    """The ordering and symbolic factor of B (:func:`vigen.sparse.min_degree`).
 
-    Row k of L holds columns ``first[k] .. k-1`` at ``l[start[k] ..]`` (unit diagonal);
-    column k of U holds rows ``first[k] .. k-1`` at ``u[start[k] ..]``; ``inv_diag[k]``
-    is ``1 / U[k][k]``.
+    Row k of the permuted system is row ``perm[k]`` of B; row k of L and column k of U
+    hold the columns ``cols[ptr[k]:ptr[k+1]]`` (ascending, all < k).
     """
 
     size: int
-    perm: list[int]
-    first: list[int]
-    start: list[int]
-    l: list[float]
-    u: list[float]
-    inv_diag: list[float]
+    perm: tuple[int, ...]
+    ptr: tuple[int, ...]
+    cols: tuple[int, ...]
+
+    @property
+    def nnz(self) -> int:
+        """Stored entries of L (U holds as many)."""
+        return len(self.cols)
+
+    def slots(self) -> dict[tuple[int, int], int]:
+        """Where entry (r, c) of B (original indices) lives in the factor's storage: the
+        unified vector ``[diag (size) | lower (nnz) | upper (nnz)]`` that the generated
+        init code scatters B into before :func:`vigen.sparse.factor_numbers`."""
+        pos = [0] * self.size
+        for k, v in enumerate(self.perm):
+            pos[v] = k
+        out: dict[tuple[int, int], int] = {}
+        for r in range(self.size):
+            out[(r, r)] = pos[r]
+        nnz = self.nnz
+        for k in range(self.size):
+            for p in range(self.ptr[k], self.ptr[k + 1]):
+                j = self.cols[p]
+                out[(self.perm[k], self.perm[j])] = self.size + p          # A[k][j], lower
+                out[(self.perm[j], self.perm[k])] = self.size + nnz + p    # A[j][k], upper
+        return out
 
 
-def rcm_order(size: int, entries: dict[tuple[int, int], float]) -> list[int]:
-    """Reverse Cuthill-McKee on the symmetrized pattern; ties broken by index."""
-    adj: list[set[int]] = [set() for _ in range(size)]
-    for r, c in entries:
-        if r != c:
-            adj[r].add(c)
-            adj[c].add(r)
-    deg = [len(a) for a in adj]
-    seen = [False] * size
-    order: list[int] = []
-    for root in sorted(range(size), key=lambda v: (deg[v], v)):
-        if seen[root]:
-            continue
-        seen[root] = True
-        queue = deque([root])
-        while queue:
-            v = queue.popleft()
-            order.append(v)
-            for w in sorted(adj[v], key=lambda x: (deg[x], x)):
-                if not seen[w]:
-                    seen[w] = True
-                    queue.append(w)
-    order.reverse()
-    return order
+@dataclass(frozen=True)
+class SparseFactor:
+    """``P B P^T = L U`` on :class:`Pattern` (docs/math.md section 4, :mod:`vigen.sparse`).
 
-
-def _envelope(size: int, entries: dict[tuple[int, int], float], perm: list[int]) -> list[int]:
-    pos = [0] * size
-    for k, v in enumerate(perm):
-        pos[v] = k
-    first = list(range(size))
-    for r, c in entries:
-        a, b = pos[r], pos[c]
-        hi, lo = max(a, b), min(a, b)
-        first[hi] = min(first[hi], lo)
-    return first
-
-
-def factor_work(first: Sequence[int]) -> int:
-    """Multiply-adds of the envelope factorization: for each stored entry (i, j), the
-    inner product over k in max(first[i], first[j]) .. j-1, twice (L and U).
-
-    Computed exactly (in O(stored) time) rather than bounded by sum (i - first[i])^2,
-    which overstates a profile with a few long rows (a ring's closing edge) by orders of
-    magnitude.
+    ``l[p]`` is L[k][cols[p]] and ``u[p]`` is U[cols[p]][k] for p in row k;
+    ``inv_diag[k]`` is ``1 / U[k][k]``.
     """
-    total = 0
-    for i, fi in enumerate(first):
-        for j in range(fi, i):
-            total += j - max(fi, first[j])
-    return 2 * total + sum(i - fi for i, fi in enumerate(first))
+
+    pattern: Pattern
+    l: tuple[float, ...]
+    u: tuple[float, ...]
+    inv_diag: tuple[float, ...]
+
+    @property
+    def size(self) -> int:
+        return self.pattern.size
+
+    @property
+    def perm(self) -> tuple[int, ...]:
+        return self.pattern.perm
+
+    @property
+    def ptr(self) -> tuple[int, ...]:
+        return self.pattern.ptr
+
+    @property
+    def cols(self) -> tuple[int, ...]:
+        return self.pattern.cols
 
 
-def envelope_factor(size: int, entries: dict[tuple[int, int], float]) -> EnvelopeFactor:
-    """Factor B (given by its nonzero entries) once, in a fixed order (module docstring)."""
-    natural = list(range(size))
-    rcm = rcm_order(size, entries)
-    f_nat, f_rcm = _envelope(size, entries, natural), _envelope(size, entries, rcm)
-    stored_nat = sum(k - f for k, f in enumerate(f_nat))
-    stored_rcm = sum(k - f for k, f in enumerate(f_rcm))
-    perm, first = (natural, f_nat) if stored_nat <= stored_rcm else (rcm, f_rcm)
-    stored = min(stored_nat, stored_rcm)
-    work = factor_work(first)
-    if 2 * stored > FACTOR_MAX_ENTRIES or work > FACTOR_MAX_WORK:
+def pattern_for(size: int, pairs: Iterable[tuple[int, int]]) -> Pattern:
+    """Order B's symmetrized pattern (the positions ``pairs``) by minimum degree and take
+    the symbolic factor; :class:`FactorTooLarge` above the ceilings (module docstring)."""
+    neighbours: list[set[int]] = [set() for _ in range(size)]
+    for r, c in pairs:
+        if r != c:
+            neighbours[r].add(c)
+            neighbours[c].add(r)
+    try:
+        perm, ptr, cols = sparse.min_degree(size, neighbours, FACTOR_MAX_ENTRIES, FACTOR_MAX_WORK)
+    except sparse.PatternTooLarge as exc:
         raise FactorTooLarge(
-            f"the constant matrix B ({size} x {size}) needs an envelope factor with {2 * stored} entries "
-            f"and about {work} multiply-adds, above vigen's ceilings ({FACTOR_MAX_ENTRIES} entries, "
-            f"{FACTOR_MAX_WORK} operations); expected a sparser graph or fewer agents")
-    pos = [0] * size
-    for k, orig in enumerate(perm):
-        pos[orig] = k
-    a: dict[tuple[int, int], float] = {(pos[r], pos[c]): v for (r, c), v in entries.items()}
-    rowmax = [0.0] * size
-    for (r, c), v in a.items():
-        rowmax[r] = max(rowmax[r], abs(v))
-        rowmax[c] = max(rowmax[c], abs(v))
-    L: list[list[float]] = []   # L[i][j - first[i]]
-    U: list[list[float]] = []   # U[i][j - first[i]] = U[j][i] (column i of U)
-    diag: list[float] = []
-    for i in range(size):
-        fi = first[i]
-        li = [0.0] * (i - fi)
-        ui = [0.0] * (i - fi)
-        for j in range(fi, i):
-            fj = first[j]
-            k0 = max(fi, fj)
-            # L[i][j] = (A[i][j] - sum_k L[i][k] U[k][j]) / U[j][j]
-            s_l = a.get((i, j), 0.0)
-            s_u = a.get((j, i), 0.0)
-            for k in range(k0, j):
-                s_l -= li[k - fi] * U[j][k - fj]
-                s_u -= L[j][k - fj] * ui[k - fi]
-            li[j - fi] = s_l / diag[j]
-            ui[j - fi] = s_u
-        d = a.get((i, i), 0.0)
-        for k in range(fi, i):
-            d -= li[k - fi] * ui[k - fi]
-        # A pivot must be large against its row and column, finite, and have a finite
-        # reciprocal (a subnormal pivot passes the ratio test when the ratio underflows).
-        if not (abs(d) > PIVOT_RATIO * rowmax[i] and math.isfinite(d) and math.isfinite(1.0 / d)
-                if d != 0.0 else False):
-            raise SingularMatrix(
-                f"the constant matrix B = dp^-/dq_{{k+1}} is singular, needs pivoting or is too badly scaled "
-                f"to factor (pivot {d!r} at row {perm[i]}, against entries up to {rowmax[i]!r}): the discrete "
-                "Legendre transform cannot be inverted; expected an agent Lagrangian whose kinetic term is "
-                "positive definite in v, and masses, gains and a step of moderate ratios (m/h against w h)")
-        if not all(math.isfinite(x) for x in li) or not all(math.isfinite(x) for x in ui):
-            raise SingularMatrix(
-                f"the factor of B = dp^-/dq_{{k+1}} is not finite at row {perm[i]}; expected masses, gains and a "
-                "step whose ratios stay within the range of doubles")
-        L.append(li)
-        U.append(ui)
-        diag.append(d)
-    start = [0]
-    for i in range(size):
-        start.append(start[-1] + i - first[i])
-    return EnvelopeFactor(size, perm, first, start, [x for row in L for x in row],
-                          [x for row in U for x in row], [1.0 / d for d in diag])
+            f"the matrix B = dp^-/dq_{{k+1}} ({size} x {size}) needs a sparse factor with more than "
+            f"{exc.entries} entries or {exc.work} operations, above vigen's ceilings ({FACTOR_MAX_ENTRIES} "
+            f"entries, {FACTOR_MAX_WORK} operations); expected a sparser graph or fewer agents") from None
+    return Pattern(size, tuple(perm), tuple(ptr), tuple(cols))
 
 
-def solve(f: EnvelopeFactor, rhs: Sequence[Sequence[float]]) -> list[list[float]]:
+def factor_values(pattern: Pattern, entries: dict[tuple[int, int], float]) -> SparseFactor:
+    """The numbers of the factor of B (its nonzero ``entries``, original indices) on ``pattern``."""
+    size, nnz = pattern.size, pattern.nnz
+    a = [0.0] * (size + 2 * nnz)
+    where = pattern.slots()
+    for rc, v in entries.items():
+        a[where[rc]] += v
+    diag, lower, upper = a[:size], a[size:size + nnz], a[size + nnz:]
+    try:
+        inv = sparse.factor_numbers(size, pattern.ptr, pattern.cols, diag, lower, upper)
+    except sparse.FactorError as exc:
+        if exc.row < 0:
+            raise SingularMatrix(
+                "the factor of B = dp^-/dq_{k+1} is not finite; expected masses, gains and a step whose "
+                "ratios stay within the range of doubles") from None
+        raise SingularMatrix(
+            f"the constant matrix B = dp^-/dq_{{k+1}} is singular, needs pivoting or is too badly scaled "
+            f"to factor (pivot {exc.pivot!r} at row {pattern.perm[exc.row]}, against entries up to "
+            f"{exc.scale!r}): the discrete Legendre transform cannot be inverted; expected an agent "
+            "Lagrangian whose kinetic term is positive definite in v, and masses, gains and a step of "
+            "moderate ratios (m/h against w h)") from None
+    return SparseFactor(pattern, tuple(lower), tuple(upper), tuple(inv))
+
+
+def sparse_factor(size: int, entries: dict[tuple[int, int], float]) -> SparseFactor:
+    """Order, symbolically factor and factor B given by its nonzero entries."""
+    return factor_values(pattern_for(size, entries), entries)
+
+
+def solve(f: SparseFactor, rhs: Sequence[Sequence[float]]) -> list[list[float]]:
     """``B^{-1} rhs`` for ``rhs`` of ``f.size`` rows (each of one or more columns), by the
-    forward and back substitution that every backend runs (plain floats; for tests)."""
-    x = [list(map(float, rhs[f.perm[k]])) for k in range(f.size)]
-    for k in range(f.size):
-        for j in range(f.first[k], k):
-            lkj = f.l[f.start[k] + j - f.first[k]]
-            x[k] = [a - lkj * b for a, b in zip(x[k], x[j], strict=True)]
-    for k in range(f.size - 1, -1, -1):
-        x[k] = [a * f.inv_diag[k] for a in x[k]]
-        for j in range(f.first[k], k):
-            ujk = f.u[f.start[k] + j - f.first[k]]
-            x[j] = [a - ujk * b for a, b in zip(x[j], x[k], strict=True)]
+    substitution every backend runs (:func:`vigen.sparse.substitute`; plain floats)."""
+    y = [list(map(float, rhs[f.perm[k]])) for k in range(f.size)]
+    sparse.substitute(f.size, f.ptr, f.cols, f.l, f.u, f.inv_diag, y)
     out: list[list[float]] = [[] for _ in range(f.size)]
     for k in range(f.size):
-        out[f.perm[k]] = x[k]
+        out[f.perm[k]] = y[k]
     return out

@@ -23,6 +23,7 @@ identifier, and no two parameters can share a name.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from collections.abc import Callable
 from typing import Literal
 
 import sympy as sp
@@ -30,7 +31,8 @@ import sympy as sp
 from .codeform import Block, agent_inputs, code_name, cse_block, edge_inputs, rename_map, tidy
 from .discrete import Kernel
 from .errors import UserError
-from .factor import EnvelopeFactor, constant_matrix, envelope_factor
+from .discrete import H
+from .factor import Pattern, SparseFactor, constant_matrix, factor_values, pattern_for
 from .model import display_name
 from .scheme import Scheme
 from .spec_model import Spec
@@ -57,18 +59,27 @@ DOCS = {
 """One line per kernel: what it computes (docstrings and comments of every backend)."""
 
 
+Bound = Literal["positive", "nonnegative", "finite"]
+"""What a run-time value of a parameter must be: ``m``, ``d``, ``h`` positive, ``w``
+nonnegative (0: no consensus, the scheme class does not change), others finite."""
+
+
 @dataclass(frozen=True)
 class Params:
     """One parameter table: per agent (mass first) or per edge.
 
     ``code[k]`` is the generated-code name of parameter k, ``names[k]`` the name a person
-    reads (the spec's), ``values[k]`` one value per agent or edge.
+    reads (the spec's), ``values[k]`` one value per agent or edge (the defaults where the
+    parameter is a run-time input), ``runtime[k]`` whether it is one, ``bounds[k]`` what
+    a run-time value must be. A run-time step ``h`` is the last column of both tables.
     """
 
     kind: Literal["agent", "edge"]
     code: tuple[str, ...]
     names: tuple[str, ...]
     values: tuple[tuple[float, ...], ...]
+    runtime: tuple[bool, ...] = ()
+    bounds: tuple[Bound, ...] = ()
 
     def row(self, index: int) -> tuple[float, ...]:
         """The parameters of agent (or edge) ``index``, in table order."""
@@ -101,27 +112,52 @@ class KernelPlan:
 
 
 @dataclass(frozen=True)
+class Assembly:
+    """Where the ``jacobian`` kernel's entries go in the factor's storage.
+
+    ``agent_entries`` are the positions (in the flattened ``n x n`` agent block, or
+    ``(0,)`` for a Kronecker B) that are not identically zero; ``edge_entries`` the
+    ``(tag, position)`` pairs of the edge blocks, tags 0..3 = ii, ij, ji, jj.
+    ``agent_slots[i * len(agent_entries) + t]`` is where entry t of agent i's block is
+    added in the vector ``[diag (size) | lower (nnz) | upper (nnz)]``
+    (:meth:`vigen.factor.Pattern.slots`), ``edge_slots`` likewise per edge; sums in the
+    order agents, then edges.
+    """
+
+    agent_entries: tuple[int, ...]
+    edge_entries: tuple[tuple[int, int], ...]
+    agent_slots: tuple[int, ...]
+    edge_slots: tuple[int, ...]
+
+
+@dataclass(frozen=True)
 class Solve:
     """How ``p^-(q_k, q_{k+1}) = p`` is solved for ``q_{k+1}``.
 
     - ``diagonal``: explicit-local; ``q_{k+1} - q_k = inv_diag * rhs`` per row;
-    - ``factor``: explicit-global; ``P B P^T = L U`` (envelope storage), substitution;
-    - ``newton``: implicit; Newton with the exact Jacobian, ``tolerance`` and
-      ``max_iterations``: converged when ``max|p^- - p| <= tol (1 + max|p|)`` or the
-      update is ``max|dx| <= tol (1 + max|x|)``.
+    - ``factor``: explicit-global; ``P B P^T = L U`` (sparse, :mod:`vigen.sparse`),
+      substitution;
+    - ``newton``: implicit; Newton with the exact Jacobian, factored on the same kind of
+      pattern each iteration, ``tolerance`` and ``max_iterations``: converged when
+      ``max|p^- - p| <= tol (1 + max|p|)`` or the update is ``max|dx| <= tol (1 + max|x|)``.
 
     With ``kronecker`` (``B = B_s ⊗ I_n``) the factor is ``s x s`` and acts on the n
     coordinates of each agent at once (``width = n``); otherwise it is ``s n x s n``
-    (``width = 1``).
+    (``width = 1``). ``pattern`` and ``assembly`` are fixed at build time; ``factor``
+    holds the numbers for the spec's values (explicit schemes), and ``runtime_factor``
+    says the generated code recomputes them at init from run-time values.
     """
 
     kind: Literal["diagonal", "factor", "newton"]
     size: int
     width: int
     kronecker: bool
-    factor: EnvelopeFactor | None
+    factor: SparseFactor | None
     tolerance: float
     max_iterations: int
+    pattern: Pattern | None = None
+    assembly: Assembly | None = None
+    runtime_factor: bool = False
 
 
 @dataclass(frozen=True)
@@ -163,6 +199,13 @@ class Plan:
     solve: Solve
     unrolled: Unrolled | None
     model_text: dict[str, str]
+    runtime: tuple[str, ...] = ()
+    runtime_step: bool = False
+
+    @property
+    def has_runtime(self) -> bool:
+        """Some parameter is a run-time input (the C API then takes a work struct)."""
+        return bool(self.runtime)
 
     @property
     def explicit(self) -> bool:
@@ -194,21 +237,54 @@ def _has_edge(kernel: Kernel) -> bool:
     return bool(kernel.edge_out) and any(e != 0 for es in kernel.edge_out.values() for e in es)
 
 
-def _kernel_plan(kernel: Kernel, name: str, scheme: Scheme, rename: dict[sp.Symbol, sp.Symbol],
-                 with_edges: bool) -> KernelPlan:
+def _kernel_plan(kernel: Kernel, name: str, scheme: Scheme, renames: tuple[dict[sp.Symbol, sp.Symbol],
+                 dict[sp.Symbol, sp.Symbol]], with_edges: bool) -> KernelPlan:
     sy = scheme.system.symbols
-    agent = cse_block(kernel.agent_out, agent_inputs(kernel, sy), rename)
+    agent = cse_block(kernel.agent_out, agent_inputs(kernel, sy), renames[0])
     edge = None
     if with_edges and _has_edge(kernel):
-        edge = cse_block(kernel.edge_out, edge_inputs(kernel, sy), rename)
+        edge = cse_block(kernel.edge_out, edge_inputs(kernel, sy), renames[1])
     return KernelPlan(name, DOCS[name], kernel.roles, _width(kernel, sy.dim), agent, edge)
 
 
+STEP_PARAM = sp.Symbol("h", positive=True)
+"""The table column a run-time step becomes (display name ``h``)."""
+
+
+def _bound(sym: sp.Symbol) -> Bound:
+    name = str(sym)
+    if name in ("m", "d", "h"):
+        return "positive"
+    return "nonnegative" if name == "w" else "finite"
+
+
 def _params(kind: Literal["agent", "edge"], symbols: tuple[sp.Symbol, ...],
-            values: tuple[tuple[float, ...], ...]) -> Params:
+            values: tuple[tuple[float, ...], ...], runtime: set[str]) -> Params:
     prefix = "_A" if kind == "agent" else "_E"
-    return Params(kind, tuple(code_name(prefix, k, p) for k, p in enumerate(symbols)),
-                  tuple(display_name(p) for p in symbols), tuple(values))
+    names = tuple(display_name(p) for p in symbols)
+    return Params(kind, tuple(code_name(prefix, k, p) for k, p in enumerate(symbols)), names, tuple(values),
+                  tuple(n in runtime for n in names), tuple(_bound(p) for p in symbols))
+
+
+def runtime_columns(spec: Spec, agent_names: tuple[str, ...], edge_names: tuple[str, ...]) -> tuple[set[str], bool]:
+    """The run-time parameter names of ``spec`` as table names, and whether ``h`` is one.
+
+    Every name must name exactly one thing: the step, or the parameter of that (display)
+    name in exactly one of the tables (the spec stage reports the same with a line).
+    """
+    names: set[str] = set()
+    step = False
+    for k, name in enumerate(getattr(spec, "runtime", ())):
+        hits = (name == "h") + (name in agent_names) + (name in edge_names)
+        if hits != 1:
+            what = "no parameter" if hits == 0 else "more than one parameter"
+            raise UserError(f"{spec.source}: runtime[{k}]: {name!r} names {what} of this model; expected h, "
+                            "m, d (distance potential), w (consensus force) or one expression parameter")
+        if name == "h":
+            step = True
+        else:
+            names.add(name)
+    return names, step
 
 
 def _unrolled(scheme: Scheme, step_rhs: Kernel, rename: dict[sp.Symbol, sp.Symbol]) -> Unrolled:
@@ -257,17 +333,69 @@ def _unrolled(scheme: Scheme, step_rhs: Kernel, rename: dict[sp.Symbol, sp.Symbo
     return Unrolled(qp, qc, kept, tuple(temps), tuple(reduced))
 
 
-def _solve(scheme: Scheme, spec: Spec) -> Solve:
+def _assembly_pattern(scheme: Scheme, kron: bool) -> tuple[Pattern, Assembly]:
+    """B's pattern (symbolic: an entry is in it when its kernel expression is not
+    identically zero, whatever the values) ordered and factored symbolically, and where
+    each kernel entry goes in it."""
+    system = scheme.system
+    model = system.model
+    jac = system.jacobian
+    n = model.dim
+    s = model.agents
+    tags = ("ii", "ij", "ji", "jj")
+    if kron:
+        agent_entries: tuple[int, ...] = (0,)
+        edge_entries = tuple((t, 0) for t, tag in enumerate(tags) if jac.edge_out[tag][0] != 0)
+        size, w = s, 1
+    else:
+        agent_entries = tuple(k for k, e in enumerate(jac.agent_out["aa"]) if e != 0)
+        edge_entries = tuple((t, k) for t, tag in enumerate(tags) for k, e in enumerate(jac.edge_out[tag])
+                             if e != 0)
+        size, w = s * n, n
+
+    def at(bi: int, bj: int, k: int) -> tuple[int, int]:
+        return (bi, bj) if kron else (bi * n + k // n, bj * n + k % n)
+
+    blocks = []
+    for e, (i, j) in enumerate(model.edges):
+        blocks.append(((i, i), (i, j), (j, i), (j, j)))
+    pairs: list[tuple[int, int]] = [(r, r) for r in range(size)]
+    pairs += [at(i, i, k) for i in range(s) for k in agent_entries]
+    pairs += [at(*blk[t], k) for blk in blocks for t, k in edge_entries]
+    del w
+    pattern = pattern_for(size, pairs)
+    where = pattern.slots()
+    agent_slots = tuple(where[at(i, i, k)] for i in range(s) for k in agent_entries)
+    edge_slots = tuple(where[at(*blk[t], k)] for blk in blocks for t, k in edge_entries)
+    return pattern, Assembly(agent_entries, edge_entries, agent_slots, edge_slots)
+
+
+def _depends(scheme: Scheme, runtime: set[str], runtime_step: bool) -> bool:
+    """B's numbers depend on a run-time value (then the generated code factors at init)."""
+    jac = scheme.system.jacobian
+    free: set[sp.Basic] = set()
+    for es in [jac.agent_out["aa"], *jac.edge_out.values()]:
+        for e in es:
+            free |= e.free_symbols
+    return (runtime_step and H in free) or any(display_name(p) in runtime for p in free if isinstance(p, sp.Symbol)
+                                              and p != H)
+
+
+def _solve(scheme: Scheme, spec: Spec, runtime: set[str], runtime_step: bool) -> Solve:
     d = spec.discretization
     model = scheme.system.model
     tol, maxit = float(d.newton.tolerance), int(d.newton.max_iterations)
     if not scheme.explicit:
-        return Solve("newton", model.agents * model.dim, 1, scheme.kronecker, None, tol, maxit)
+        pattern, assembly = _assembly_pattern(scheme, False)
+        return Solve("newton", model.agents * model.dim, 1, scheme.kronecker, None, tol, maxit, pattern, assembly,
+                     True)
+    pattern, assembly = _assembly_pattern(scheme, scheme.kronecker)
     cm = constant_matrix(scheme, float(d.step))
-    factor = envelope_factor(cm.size, cm.entries)
+    factor = factor_values(pattern, cm.entries)
     width = model.dim if cm.kronecker else 1
-    kind: Literal["diagonal", "factor"] = "diagonal" if not factor.l else "factor"
-    return Solve(kind, cm.size, width, cm.kronecker, factor, tol, maxit)
+    kind: Literal["diagonal", "factor"] = "diagonal" if not pattern.nnz else "factor"
+    return Solve(kind, cm.size, width, cm.kronecker, factor, tol, maxit, pattern, assembly,
+                 _depends(scheme, runtime, runtime_step))
 
 
 def make_plan(spec: Spec, scheme: Scheme) -> Plan:
@@ -280,26 +408,44 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
     model = system.model
     sy = system.symbols
     d = spec.discretization
-    rename = rename_map(sy, "_A", "_E", STEP_NAME)
-    with_edges = len(model.edges) > 0
-    kernels: dict[str, KernelPlan] = {}
-    for k in system.kernels():
-        kernels[k.name] = _kernel_plan(k, k.name, scheme, rename, with_edges)
-    unrolled = None
-    if scheme.explicit:
-        step_rhs, start_rhs = system.increment_kernels()
-        kernels["step_rhs"] = _kernel_plan(step_rhs, "step_rhs", scheme, rename, with_edges)
-        kernels["start_rhs"] = _kernel_plan(start_rhs, "start_rhs", scheme, rename, with_edges)
-        s, n = model.agents, model.dim
-        if s + len(model.edges) <= UNROLL_MAX_TERMS and s * n <= UNROLL_MAX_UNKNOWNS:
-            unrolled = _unrolled(scheme, step_rhs, rename)
-    try:
-        solve = _solve(scheme, spec)
-    except UserError as exc:  # B singular, badly scaled or over a ceiling: say which spec
-        raise type(exc)(f"{spec.source}: discretization: {exc}") from None
     step = float(d.step)
     if not (step > 0 and step < float("inf")):
         raise UserError(f"{spec.source}: discretization.step: {step!r} is not a positive finite number")
+    agent_syms, edge_syms = tuple(sy.agent_params), tuple(sy.edge_params)
+    agent_values, edge_values = tuple(model.agent.values), tuple(model.edge.values)
+    runtime, runtime_step = runtime_columns(spec, tuple(display_name(p) for p in agent_syms),
+                                            tuple(display_name(p) for p in edge_syms))
+    rename = rename_map(sy, "_A", "_E", STEP_NAME)
+    agent_rename, edge_rename = dict(rename), dict(rename)
+    if runtime_step:
+        # A run-time h is one more column of each table, so every backend reads it the way
+        # it reads a mass or a gain (C kernels take no extra argument).
+        agent_rename[H] = sp.Symbol(code_name("_A", len(agent_syms), STEP_PARAM))
+        edge_rename[H] = sp.Symbol(code_name("_E", len(edge_syms), STEP_PARAM))
+        agent_syms, edge_syms = (*agent_syms, STEP_PARAM), (*edge_syms, STEP_PARAM)
+        agent_values = (*agent_values, (step,) * model.agents)
+        edge_values = (*edge_values, (step,) * len(model.edges))
+        runtime_names = runtime | {"h"}
+    else:
+        runtime_names = set(runtime)
+    renames = (agent_rename, edge_rename)
+    with_edges = len(model.edges) > 0
+    kernels: dict[str, KernelPlan] = {}
+    for k in system.kernels():
+        kernels[k.name] = _kernel_plan(k, k.name, scheme, renames, with_edges)
+    unrolled = None
+    if scheme.explicit:
+        step_rhs, start_rhs = system.increment_kernels()
+        kernels["step_rhs"] = _kernel_plan(step_rhs, "step_rhs", scheme, renames, with_edges)
+        kernels["start_rhs"] = _kernel_plan(start_rhs, "start_rhs", scheme, renames, with_edges)
+        s, n = model.agents, model.dim
+        # The unrolled step writes the factor's numbers in: only where they are fixed.
+        if s + len(model.edges) <= UNROLL_MAX_TERMS and s * n <= UNROLL_MAX_UNKNOWNS and not runtime_names:
+            unrolled = _unrolled(scheme, step_rhs, rename)
+    try:
+        solve = _solve(scheme, spec, runtime, runtime_step)
+    except UserError as exc:  # B singular, badly scaled or over a ceiling: say which spec
+        raise type(exc)(f"{spec.source}: discretization: {exc}") from None
     text = {
         "lagrangian": model.agent.lagrangian_text,
         "agent_force": model.agent.force_text or "",
@@ -313,9 +459,10 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
         name=spec.name, agents=model.agents, dim=model.dim, edges=tuple(model.edges), step=step,
         scheme_class=scheme.scheme_class.value, reason=scheme.reason, order=scheme.order,
         kronecker=scheme.kronecker, start=d.start.value, energy=d.energy.value,
-        agent_params=_params("agent", sy.agent_params, model.agent.values),
-        edge_params=_params("edge", sy.edge_params, model.edge.values),
+        agent_params=_params("agent", agent_syms, agent_values, runtime_names),
+        edge_params=_params("edge", edge_syms, edge_values, runtime_names),
         kernels=kernels, solve=solve, unrolled=unrolled, model_text=text,
+        runtime=tuple(getattr(spec, "runtime", ())), runtime_step=runtime_step,
     )
 
 
@@ -324,3 +471,119 @@ def plan_for(spec: Spec) -> Plan:
     from .scheme import scheme_for
 
     return make_plan(spec, scheme_for(spec))
+
+
+def runtime_kinds(plan: Plan) -> tuple[dict[str, str], dict[str, str]]:
+    """``(kinds, bounds)`` of the run-time parameters: ``"agent"``, ``"edge"`` or ``"step"``,
+    and what a value must be (:data:`Bound`); the input of ``numerics.check_params``."""
+    kinds: dict[str, str] = {}
+    bounds: dict[str, str] = {}
+    for table in (plan.agent_params, plan.edge_params):
+        for name, rt, bound in zip(table.names, table.runtime, table.bounds, strict=True):
+            if rt:
+                kinds[name] = "step" if name == "h" and plan.runtime_step else table.kind
+                bounds[name] = bound
+    return {n: kinds[n] for n in plan.runtime if n in kinds}, {n: bounds[n] for n in plan.runtime if n in bounds}
+
+
+def current_values(plan: Plan) -> dict[str, float | tuple[float, ...]]:
+    """The run-time parameters' values in ``plan``: the step as a float, others per agent/edge."""
+    kinds, _ = runtime_kinds(plan)
+    out: dict[str, float | tuple[float, ...]] = {}
+    for name, kind in kinds.items():
+        if kind == "step":
+            out[name] = plan.step
+            continue
+        table = plan.agent_params if kind == "agent" else plan.edge_params
+        out[name] = table.values[table.names.index(name)]
+    return out
+
+
+def _block_function(block: Block, params: tuple[str, ...]) -> Callable[..., dict[str, list[float]]]:
+    """A state-independent block as a float function of (STEP, *params): states 0."""
+    zero: dict[sp.Basic, sp.Basic] = {s: sp.Integer(0) for syms in block.inputs.values() for s in syms}
+    temps: dict[sp.Basic, sp.Basic] = {}
+    for t, e in block.temps:
+        temps[t] = e.xreplace(zero).xreplace(temps)
+    tags = sorted(block.outputs)
+    flat = [e.xreplace(zero).xreplace(temps) for tag in tags for e in block.outputs[tag]]
+    args = [sp.Symbol(STEP_NAME), *(sp.Symbol(c) for c in params)]
+    fn = sp.lambdify(args, flat, modules="math")
+    sizes = [len(block.outputs[t]) for t in tags]
+
+    def run(*values: float) -> dict[str, list[float]]:
+        out = [float(x) for x in fn(*values)]
+        got: dict[str, list[float]] = {}
+        k = 0
+        for t, n in zip(tags, sizes, strict=True):
+            got[t] = out[k:k + n]
+            k += n
+        return got
+
+    return run
+
+
+def jacobian_entries(plan: Plan) -> dict[tuple[int, int], float]:
+    """B of an explicit plan at the plan's values, entry (r, c) -> value, from the plan's own
+    ``jacobian`` kernel (state-independent), summed in the assembly's order (agents, then
+    edges) as the generated init code sums them."""
+    sv = plan.solve
+    assert sv.pattern is not None and sv.assembly is not None
+    kp = plan.kernels["jacobian"]
+    asm = sv.assembly
+    a: dict[int, float] = {}
+    cache: dict[tuple[float, ...], dict[str, list[float]]] = {}
+    ap, ep = plan.agent_params, plan.edge_params
+    agent_fn = _block_function(kp.agent, ap.code)
+    for i in range(plan.agents):
+        row = ap.row(i)
+        got = cache.get(row)
+        if got is None:
+            got = cache[row] = agent_fn(plan.step, *row)
+        for t, k in enumerate(asm.agent_entries):
+            slot = asm.agent_slots[i * len(asm.agent_entries) + t]
+            a[slot] = a.get(slot, 0.0) + got["aa"][k]
+    tags = ("ii", "ij", "ji", "jj")
+    ecache: dict[tuple[float, ...], dict[str, list[float]]] = {}
+    if kp.edge is not None:
+        edge_fn = _block_function(kp.edge, ep.code)
+        for e in range(len(plan.edges)):
+            row = ep.row(e)
+            got = ecache.get(row)
+            if got is None:
+                got = ecache[row] = edge_fn(plan.step, *row)
+            for t, (tag, k) in enumerate(asm.edge_entries):
+                slot = asm.edge_slots[e * len(asm.edge_entries) + t]
+                a[slot] = a.get(slot, 0.0) + got[tags[tag]][k]
+    inverse = {v: rc for rc, v in sv.pattern.slots().items()}
+    return {inverse[s]: v for s, v in a.items()}
+
+
+def with_values(plan: Plan, values: dict[str, float | tuple[float, ...]]) -> Plan:
+    """``plan`` with run-time parameters set to ``values`` (already validated: a float for
+    the step, one value per agent or edge otherwise) and, where B depends on them, its
+    factor recomputed (:func:`vigen.factor.factor_values`; raises SingularMatrix)."""
+    from dataclasses import replace
+
+    kinds, _ = runtime_kinds(plan)
+    step = plan.step
+    tables = {"agent": plan.agent_params, "edge": plan.edge_params}
+    columns = {k: [list(col) for col in t.values] for k, t in tables.items()}
+    for name, value in values.items():
+        kind = kinds[name]
+        if kind == "step":
+            step = float(value)  # type: ignore[arg-type]
+            for k, t in tables.items():
+                if "h" in t.names:
+                    columns[k][t.names.index("h")] = [step] * len(columns[k][t.names.index("h")])
+            continue
+        t = tables[kind]
+        columns[kind][t.names.index(name)] = [float(v) for v in value]  # type: ignore[union-attr]
+    new = replace(plan, step=step,
+                  agent_params=replace(plan.agent_params, values=tuple(tuple(c) for c in columns["agent"])),
+                  edge_params=replace(plan.edge_params, values=tuple(tuple(c) for c in columns["edge"])))
+    sv = plan.solve
+    if sv.runtime_factor and sv.kind != "newton":
+        assert sv.pattern is not None
+        new = replace(new, solve=replace(sv, factor=factor_values(sv.pattern, jacobian_entries(new))))
+    return new

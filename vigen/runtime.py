@@ -172,15 +172,20 @@ class Stepper:
     See the module docstring for the input checks and the errors.
     """
 
-    def __init__(self, module: Backend, backend: str, folder: Path, manifest: Manifest) -> None:
+    def __init__(self, module: Backend, backend: str, folder: Path, manifest: Manifest,
+                 source: bytes | None = None) -> None:
         self.module = module
         self.backend = backend
         self.folder = folder
         self.manifest = manifest
+        self._source = source
         self.NAME: str = manifest.name
         self.AGENTS: int = manifest.agents
         self.DIM: int = manifest.dimension
+        # A run-time step is the bound value; the manifest holds its default.
         self.STEP: float = manifest.step
+        if "h" in getattr(module, "PARAMS", ()):
+            self.STEP = float(self._params()["h"])
         self.EDGES: int = manifest.edges
         self.SCHEME: str = manifest.scheme
         self.ORDER: int = manifest.order
@@ -192,6 +197,44 @@ class Stepper:
             if hasattr(module, attr) and getattr(module, attr) != value:
                 raise VigenError(f"{folder}: the {backend} stepper has {attr} = {getattr(module, attr)!r} "
                                  f"but manifest.json says {value!r}; rebuild the folder")
+
+    # ---------------------------------------------------------------- run-time parameters
+
+    @property
+    def PARAMS(self) -> tuple[str, ...]:  # noqa: N802 (the protocol's constant-style name)
+        """The run-time parameters (the spec's ``runtime:``, in its order); () if none."""
+        return tuple(getattr(self.module, "PARAMS", ()))
+
+    def _params(self) -> dict[str, Any]:
+        fn = getattr(self.module, "params", None)
+        return dict(fn()) if callable(fn) else {}
+
+    @property
+    def params(self) -> dict[str, Any]:
+        """The current run-time values: ``h`` a float, per-agent/per-edge values float64
+        arrays of shape (AGENTS,) / (EDGES,) (copies: changing them changes nothing)."""
+        return {k: (np.array(v, dtype=np.float64) if not isinstance(v, float) else v)
+                for k, v in self._params().items()}
+
+    def with_params(self, **values: Any) -> Stepper:
+        """A stepper bound to these run-time values (the others stay as they are here).
+
+        A scalar broadcasts to every agent or edge; an array must have shape (AGENTS,) or
+        (EDGES,). An unknown name is a TypeError; a wrong shape, a value that is not a
+        finite number, ``m <= 0``, ``d <= 0``, ``h <= 0`` or ``w < 0`` a ValueError, and so
+        is a B that cannot be factored at these values. This stepper is not changed.
+        """
+        if self.backend == "python":
+            path = self.folder / f"{self.NAME}.py"
+            module = load_python_module(path, self._source)
+            setter = getattr(module, "set_params", None)
+            if not callable(setter):
+                raise VigenError(f"{self.NAME}: the python stepper has no set_params(); rebuild the folder")
+            setter(**(self._params() | values))
+            obj: object = module
+        else:
+            obj = self._call("with_params")(values)
+        return Stepper(cast(Backend, obj), self.backend, self.folder, self.manifest, self._source)
 
     @property
     def casadi(self) -> CasadiStepper:
@@ -295,7 +338,8 @@ class Stepper:
             raise failure
         return traj
 
-    def simulate_batch(self, q0s: ArrayLike, v0s: ArrayLike, steps: int) -> Array:
+    def simulate_batch(self, q0s: ArrayLike, v0s: ArrayLike, steps: int,
+                       params: dict[str, Any] | None = None) -> Array:
         """q_steps of ``count`` independent runs, shape (count, AGENTS, DIM).
 
         ``q0s`` and ``v0s`` have shape (count, AGENTS, DIM). A failing run raises
@@ -314,8 +358,11 @@ class Stepper:
             failure.batch_index = index  # type: ignore[attr-defined]
             raise failure
         fn = self._call("simulate_batch")
+        if params is not None and not isinstance(params, dict):
+            raise TypeError(f"{self.NAME}: params must be a dict of run-time parameter values, "
+                            f"got {type(params).__name__}")
         with _quiet():
-            out = fn(a, b, n)
+            out = fn(a, b, n) if not params else fn(a, b, n, params=params)
         final = self._result(out, "simulate_batch", a.shape)
         good = np.isfinite(final).all(axis=(1, 2))
         if not good.all():
@@ -399,25 +446,27 @@ def _verified_copy(folder: Path, manifest: Manifest) -> Iterator[Path]:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _backend_object(folder: Path, manifest: Manifest, backend: str) -> object:
+def _backend_object(folder: Path, manifest: Manifest, backend: str) -> tuple[object, bytes | None]:
     if backend == "python":
         files = read_files(folder, manifest)  # the whole folder must be what was built
-        return load_python_module(folder / f"{manifest.name}.py", files[f"{manifest.name}.py"])
+        source = files[f"{manifest.name}.py"]
+        return load_python_module(folder / f"{manifest.name}.py", source), source
     with _verified_copy(folder, manifest) as copy:
         if backend == "c":
             from .backends.c.runtime import load_c
 
-            return load_c(copy, manifest.to_dict())
+            return load_c(copy, manifest.to_dict()), None
         from .backends.casadi.runtime import load_casadi
 
-        return load_casadi(copy, manifest.to_dict())
+        return load_casadi(copy, manifest.to_dict()), None
 
 
-def load(folder: str | Path, backend: str = "python") -> Stepper:
+def load(folder: str | Path, backend: str = "python", params: dict[str, Any] | None = None) -> Stepper:
     """The stepper in ``folder`` (written by ``vigen build``) on the chosen backend.
 
     The manifest is validated and every listed file checked against its sha256 before
-    anything is imported or compiled (:mod:`vigen.runtime`).
+    anything is imported or compiled (:mod:`vigen.runtime`). ``params`` binds run-time
+    parameters at once (as :meth:`Stepper.with_params`).
     """
     if not isinstance(backend, str) or backend not in BACKENDS:
         raise UserError(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
@@ -427,5 +476,10 @@ def load(folder: str | Path, backend: str = "python") -> Stepper:
         why = f" (c_backend: {manifest.c_backend})" if backend == "c" else ""
         raise UserError(f"{folder}: the stepper has no {backend} backend{why}; it supports "
                         f"{', '.join(manifest.backends)}")
-    obj = _backend_object(folder, manifest, backend)
-    return Stepper(cast(Backend, obj), backend, folder, manifest)
+    obj, source = _backend_object(folder, manifest, backend)
+    stepper = Stepper(cast(Backend, obj), backend, folder, manifest, source)
+    if params:
+        if not isinstance(params, dict):
+            raise TypeError(f"params must be a dict of run-time parameter values, got {type(params).__name__}")
+        stepper = stepper.with_params(**params)
+    return stepper

@@ -52,8 +52,9 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ...errors import StepFailure, VigenError
-from ...plan import Plan, make_plan
+from ...errors import StepFailure, UserError, VigenError
+from ...plan import Plan, current_values, make_plan, runtime_kinds, with_values
+from ..python.numerics import batch_samples, check_params
 from .sx import KernelFunctions, apply_factor, kernel_functions
 
 Array = NDArray[np.float64]
@@ -226,6 +227,32 @@ class CasadiStepper:
         other.spec, other.scheme = spec, self.scheme
         return other
 
+    # -------------------------------------------------------------- run-time parameters
+
+    @property
+    def PARAMS(self) -> tuple[str, ...]:  # noqa: N802 (the generated modules' name)
+        """The run-time parameter names (the spec's ``runtime:``, in its order)."""
+        return self.plan.runtime
+
+    def params(self) -> dict[str, Any]:
+        """The current values: the step as a float, others as float64 arrays per agent/edge."""
+        return {k: (v if isinstance(v, float) else np.array(v, dtype=np.float64))
+                for k, v in current_values(self.plan).items()}
+
+    def with_params(self, values: dict[str, Any]) -> CasadiStepper:
+        """A new stepper with run-time parameters set to ``values`` (a scalar broadcasts);
+        B's factor recomputed where it depends on them. Bad values: ValueError/TypeError."""
+        kinds, bounds = runtime_kinds(self.plan)
+        checked = check_params(values, kinds, bounds, self.AGENTS, self.EDGES, self.NAME)
+        plain = {k: (v if isinstance(v, float) else tuple(float(x) for x in v)) for k, v in checked.items()}
+        try:
+            plan = with_values(self.plan, plain)
+        except UserError as exc:
+            raise ValueError(f"{self.NAME}: B cannot be factored for these values: {exc}") from None
+        other = CasadiStepper(plan, self.NEWTON_TOLERANCE, self.NEWTON_MAX_ITERATIONS)
+        other.spec, other.scheme = self.spec, self.scheme
+        return other
+
     # -------------------------------------------------------------- CasADi forms
 
     def simulate_function(self, steps: int) -> ca.Function:
@@ -354,14 +381,18 @@ class CasadiStepper:
             raise
         return traj
 
-    def simulate_batch(self, q0s: ArrayLike, v0s: ArrayLike, steps: int) -> Array:
+    def simulate_batch(self, q0s: ArrayLike, v0s: ArrayLike, steps: int,
+                       params: dict[str, Any] | None = None) -> Array:
         """q_steps of each run from (q0s[b], v0s[b]), shape (count, AGENTS, DIM); a failure
-        raises StepFailure with ``batch_index`` the failing run."""
+        raises StepFailure with ``batch_index`` the failing run. ``params`` maps run-time
+        names to values with a leading batch axis: run b uses ``params[name][b]``."""
         a, b = np.asarray(q0s, dtype=np.float64), np.asarray(v0s, dtype=np.float64)
         out = np.empty_like(a)
+        samples = batch_samples(params, a.shape[0], self.NAME)
         for k in range(a.shape[0]):
+            runner = self if samples is None else self.with_params(samples[k])
             try:
-                out[k] = self.simulate(a[k], b[k], steps)[-1]
+                out[k] = runner.simulate(a[k], b[k], steps)[-1]
             except StepFailure as failure:
                 failure.args = (f"{failure.args[0]} (run {k} of the batch)",)
                 failure.batch_index = k  # type: ignore[attr-defined]

@@ -30,7 +30,7 @@ import casadi as ca
 import sympy as sp
 
 from ...codeform import Block
-from ...factor import EnvelopeFactor
+from ...factor import SparseFactor
 from ...plan import STEP_NAME, KernelPlan, Plan
 
 _UNARY: dict[type, Callable[[ca.SX], ca.SX]] = {
@@ -197,23 +197,26 @@ def kernel_functions(plan: Plan, kernel: KernelPlan, step: float, prefix: str = 
 # --------------------------------------------------------------- the factor in SX
 
 
-def apply_factor(f: EnvelopeFactor, rhs: Sequence[ca.SX], width: int) -> list[ca.SX]:
+def apply_factor(f: SparseFactor, rhs: Sequence[ca.SX], width: int) -> list[ca.SX]:
     """``B^{-1} rhs`` by forward and back substitution with ``f`` (numbers folded in).
 
     ``rhs`` is the flat agent-major right-hand side; a row of the factor covers
     ``width`` consecutive entries (an agent's n coordinates under ``B = B_s ⊗ I_n``).
+    The operations are those of :func:`vigen.sparse.substitute`, row by row.
     """
     rows = [[rhs[f.perm[k] * width + c] for c in range(width)] for k in range(f.size)]
     for k in range(f.size):
-        for j in range(f.first[k], k):
-            lkj = f.l[f.start[k] + j - f.first[k]]
+        for p in range(f.ptr[k], f.ptr[k + 1]):
+            lkj = f.l[p]
             if lkj != 0.0:
+                j = f.cols[p]
                 rows[k] = [a - lkj * b for a, b in zip(rows[k], rows[j], strict=True)]
     for k in range(f.size - 1, -1, -1):
         rows[k] = [a * f.inv_diag[k] for a in rows[k]]
-        for j in range(f.first[k], k):
-            ujk = f.u[f.start[k] + j - f.first[k]]
+        for p in range(f.ptr[k], f.ptr[k + 1]):
+            ujk = f.u[p]
             if ujk != 0.0:
+                j = f.cols[p]
                 rows[j] = [a - ujk * b for a, b in zip(rows[j], rows[k], strict=True)]
     out: list[ca.SX] = [ca.SX(0.0)] * (f.size * width)
     for k in range(f.size):
