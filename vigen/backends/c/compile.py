@@ -82,8 +82,9 @@ from ...errors import CompilerNotFound, UserError, VigenError
 FLAGS = ("-O2", "-fPIC", "-shared", "-std=c99")
 """Flags of the cached shared library."""
 
-OK, NONFINITE, NOT_CONVERGED, BAD_ARGUMENT = 0, 1, 2, 3
-"""Status codes of the generated C (``<NAME>_OK`` ... in the header)."""
+OK, NONFINITE, NOT_CONVERGED, BAD_ARGUMENT, SINGULAR = 0, 1, 2, 3, 4
+"""Status codes of the generated C (``<NAME>_OK`` ... in the header; ``SINGULAR`` only
+from ``<name>_init`` of a stepper with a work struct)."""
 
 RUNTIME_SYMBOLS: tuple[str, ...] = ("start", "step", "simulate", "simulate_status", "simulate_batch",
                                     "simulate_batch_status", "momentum", "energy")

@@ -46,10 +46,6 @@ from ...plan import Plan
 from ...templating import render
 from ..casadi.sx import KernelFunctions, kernel_functions, sx_step_function
 
-IMPLICIT_MAX_UNKNOWNS = 128
-"""s * n ceiling of the implicit C stepper (dense n s x n s Jacobian on the stack)."""
-
-
 # ------------------------------------------------------------------ CasADi C text
 
 _SIG = re.compile(r"^static int casadi_f(\d+)\(const casadi_real\*\* arg, casadi_real\*\* res, "
@@ -217,13 +213,17 @@ def numerics_source(names: Iterable[str], text: str | None = None) -> str:
 
 def numerics_for(plan: Plan) -> tuple[str, ...]:
     """The sections of ``numerics.c`` the stepper of ``plan`` calls (without what they need):
-    the envelope solve when an explicit step or start is not folded into the unrolled
-    step, Newton for implicit schemes."""
+    the sparse solve when an explicit step or start is not folded into the unrolled step,
+    the sparse factor where the numbers are computed in C (at init or in Newton), Newton
+    for implicit schemes."""
     names = ["finite", "simulate_batch"]
     if not plan.explicit:
-        names.append("newton")
-    elif plan.legendre or plan.unrolled is None:
-        names.append("envelope_solve")
+        names += ["newton", "sparse_solve", "sparse_factor"]
+    else:
+        if plan.legendre or plan.unrolled is None:
+            names.append("sparse_solve")
+        if plan.solve.runtime_factor:
+            names.append("sparse_factor")
     return tuple(names)
 
 
@@ -257,13 +257,14 @@ class Assembler:
     add: bool
 
 
-def _assembler(name: str, kf: KernelFunctions, has_edge_par: bool, add: bool = False) -> Assembler:
+def _assembler(name: str, kf: KernelFunctions, has_edge_par: bool, apar: str, epar: str,
+               add: bool = False) -> Assembler:
     kp = kf.kernel
     roles = list(kp.roles)
     width = kp.width
     params = ", ".join([f"const double *{r}" for r in roles] + ["double *out"])
     a_args = [f"{r} + i * {name.upper()}_DIM" for r in roles]
-    a_args += [f"{name}_agent_par[i]", "ca" if add else f"out + i * {width}"]
+    a_args += [f"{apar}[i]", "ca" if add else f"out + i * {width}"]
     agent_call = f"{name}_k_{kp.name}_agent({', '.join(a_args)})"
     edge_call = None
     if kf.edge is not None:
@@ -271,19 +272,111 @@ def _assembler(name: str, kf: KernelFunctions, has_edge_par: bool, add: bool = F
         for r in kp.edge_roles:
             e_args += [f"{r} + a * {name.upper()}_DIM", f"{r} + b * {name.upper()}_DIM"]
         if has_edge_par:
-            e_args.append(f"{name}_edge_par[i]")
+            e_args.append(f"{epar}[i]")
         e_args += ["ci", "cj"]
         edge_call = f"{name}_k_{kp.name}_edge({', '.join(e_args)})"
     return Assembler(kp.name, params, width, agent_call, edge_call, kp.doc, add)
+
+
+IMPLICIT_MAX_UNKNOWNS = 60_000
+"""s * n ceiling of the implicit C stepper (VIGEN_MAX_AGENTS' default times the largest
+dimension): Newton refactors its sparse matrix every iteration, and the work struct holds
+it; a guard against hostile sizes, not a limit of the method."""
+
+STACK_BUDGET = 65536
+"""Bytes of Newton's scratch an implicit stepper may put on the stack; above it (or with
+run-time parameters) the scratch lives in the caller's ``<name>_work``."""
+
+C_KEYWORDS = frozenset("""auto break case char const continue default do double else enum extern float for goto if
+inline int long register restrict return short signed sizeof static struct switch typedef union unsigned void
+volatile while _Bool _Complex _Imaginary _Alignas _Alignof _Atomic _Generic _Noreturn _Static_assert
+_Thread_local alignas alignof bool constexpr false nullptr static_assert thread_local true typeof typeof_unqual
+_BitInt _Decimal32 _Decimal64 _Decimal128 asm""".split())
+"""C99 to C23 keywords (and ``asm``): a run-time parameter named so gets a trailing ``_``
+as its field name in ``<name>_params``."""
 
 
 def unsupported(plan: Plan) -> str | None:
     """Why the C backend cannot build ``plan``, or None."""
     s, n = plan.agents, plan.dim
     if not plan.explicit and s * n > IMPLICIT_MAX_UNKNOWNS:
-        return (f"{plan.name}: the implicit C stepper assembles a dense {s * n} x {s * n} Jacobian on the "
-                f"stack; it supports s * n <= {IMPLICIT_MAX_UNKNOWNS} (here {s} x {n}); use the python backend")
+        return (f"{plan.name}: the implicit C stepper refactors its {s * n} x {s * n} sparse Newton matrix every "
+                f"iteration; it supports s * n <= {IMPLICIT_MAX_UNKNOWNS} (here {s} x {n}); use the python backend")
+    if not plan.edges and any(r and t.kind == "edge" and nm != "h" for t in (plan.edge_params,)
+                              for r, nm in zip(t.runtime, t.names, strict=True)):
+        return f"{plan.name}: a run-time edge parameter on a graph without edges has no C field; remove it from runtime"
     return None
+
+
+def _field(name: str) -> str:
+    return f"{name}_" if name in C_KEYWORDS else name
+
+
+_TESTS = {"positive": "(isfinite(VALUE) && VALUE > 0.0)", "nonnegative": "(isfinite(VALUE) && VALUE >= 0.0)",
+          "finite": "isfinite(VALUE)"}
+
+
+def runtime_fields(plan: Plan) -> list[dict[str, object]]:
+    """The fields of ``<name>_params`` in spec order: name, C field, kind (agent, edge,
+    step), bound, count of values, the column of its table, and the C test of a value."""
+    out: list[dict[str, object]] = []
+    for name in plan.runtime:
+        if name == "h":
+            out.append({"name": "h", "field": _field("h"), "kind": "step", "bound": "positive", "count": 1,
+                        "column": -1, "test": _TESTS["positive"]})
+            continue
+        for table, count in ((plan.agent_params, plan.agents), (plan.edge_params, len(plan.edges))):
+            if name in table.names:
+                k = table.names.index(name)
+                out.append({"name": name, "field": _field(name), "kind": table.kind, "bound": table.bounds[k],
+                            "count": count, "column": k, "test": _TESTS[table.bounds[k]]})
+                break
+        else:  # the plan validated the names
+            raise ValueError(f"run-time parameter {name!r} is in no table")
+    return out
+
+
+def _factor_context(plan: Plan, work: bool) -> dict[str, object] | None:
+    """The sparse factor's tables and the arguments of vg_sparse_solve / vg_sparse_factor."""
+    sv = plan.solve
+    pattern, assembly = sv.pattern, sv.assembly
+    if pattern is None:
+        return None
+    name = plan.name
+    size, nnz = pattern.size, pattern.nnz
+    identity = pattern.perm == tuple(range(size))
+    assemble = not plan.explicit or sv.runtime_factor
+    numbers_static = plan.explicit and not sv.runtime_factor
+    f = sv.factor
+    ctx: dict[str, object] = {
+        "size": size, "nnz": nnz, "width": sv.width, "kronecker": sv.kronecker, "identity": identity,
+        "perm": _c_array(pattern.perm, 12, "int"), "ptr": _c_array(pattern.ptr, 12, "int"),
+        "cols": _c_array(pattern.cols, 12, "int"), "numbers_static": numbers_static, "assemble": assemble,
+        "need_ptr": nnz > 0 or assemble,
+        "perm_arg": "0" if identity else f"{name}_lu_perm",
+        "ptr_arg": f"{name}_lu_ptr" if nnz else "0",
+        "cols_arg": f"{name}_lu_cols" if nnz else "0",
+    }
+    if numbers_static:
+        assert f is not None
+        ctx |= {"l": _c_array(f.l), "u": _c_array(f.u), "inv_diag": _c_array(f.inv_diag),
+                "l_arg": f"{name}_lu_l" if nnz else "0", "u_arg": f"{name}_lu_u" if nnz else "0",
+                "inv_arg": f"{name}_lu_inv_diag"}
+    elif plan.explicit:
+        ctx |= {"l_arg": f"w->lu + {size}" if nnz else "0", "u_arg": f"w->lu + {size + nnz}" if nnz else "0",
+                "inv_arg": "w->lu_inv"}
+    if assemble:
+        assert assembly is not None
+        ctx |= {
+            "agent_entries_count": len(assembly.agent_entries),
+            "agent_entries": ", ".join(str(k) for k in assembly.agent_entries),
+            "agent_slots": _c_array(assembly.agent_slots, 12, "int"),
+            "edge_entries_count": len(assembly.edge_entries) if plan.edges else 0,
+            "edge_tags": ", ".join(str(t) for t, _ in assembly.edge_entries),
+            "edge_pos": ", ".join(str(k) for _, k in assembly.edge_entries),
+            "edge_slots": _c_array(assembly.edge_slots, 12, "int"),
+        }
+    return ctx
 
 
 def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -> dict[str, object]:
@@ -297,6 +390,39 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
     legendre = plan.legendre
     unrolled = plan.unrolled is not None
     k = plan.kernels
+    sv = plan.solve
+    ap, ep = plan.agent_params, plan.edge_params
+    has_edge_par = len(ep) > 0 and n_edges > 0
+    # Newton's scratch: p, g (N each), the matrix [diag | lower | upper], 1 / diag, 3 work vectors.
+    newton_doubles: list[tuple[str, int]] = []
+    if not explicit:
+        assert sv.pattern is not None
+        size, nnz = sv.pattern.size, sv.pattern.nnz
+        newton_doubles = [("p", s * n), ("g", s * n), ("lu", size + 2 * nnz), ("inv", size), ("tmp", 3 * size)]
+    scratch_bytes = 8 * sum(c for _, c in newton_doubles)
+    work = plan.has_runtime or (not explicit and scratch_bytes > STACK_BUDGET)
+    wconst = "const " if explicit else ""
+    apar = "w->agent_par" if work else f"{name}_agent_par"
+    epar = "w->edge_par" if work else f"{name}_edge_par"
+    # (member, doubles, comment): every member is doubles, so the struct has no padding.
+    members: list[tuple[str, int, str]] = []
+    if work:
+        members.append((f"agent_par[{s}][{len(ap)}]", s * len(ap), f"{', '.join(ap.names)} per agent"))
+        if has_edge_par:
+            members.append((f"edge_par[{n_edges}][{len(ep)}]", n_edges * len(ep), f"{', '.join(ep.names)} per edge"))
+        members.append(("h", 1, "the step"))
+        if explicit and sv.runtime_factor:
+            assert sv.pattern is not None
+            size, nnz = sv.pattern.size, sv.pattern.nnz
+            members += [(f"lu[{size + 2 * nnz}]", size + 2 * nnz, "B's factor: diag(U) | L | U"),
+                        (f"lu_inv[{size}]", size, "1 / diag(U)"),
+                        (f"lu_tmp[{3 * size}]", 3 * size, "init's work vectors")]
+    work_fields = [f"double {m};  /* {c} */" for m, _, c in members]
+    work_doubles = sum(k for _, k, _ in members)
+    if work and not explicit:
+        work_fields.append(f"struct {name}_newton_work newton;  /* Newton's scratch */")
+        work_doubles += scratch_bytes // 8
+    fields = runtime_fields(plan)
     if explicit:
         # Increment form: B (q_{k+1} - q_k) = p^+ - p^-(q_k, q_k); keeps momentum to round-off.
         # The unrolled step replaces the looped right-hand side.
@@ -306,52 +432,33 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
     looped += [k["p_plus"], k["residual"], k["energy"], k["energy_paper"]]
     if legendre:
         looped.append(k["p_initial"])
-    has_edge_par = len(plan.edge_params) > 0 and n_edges > 0
     kfs = [kernel_functions(plan, kp, plan.step) for kp in looped]
     functions: list[ca.Function] = []
     for kf in kfs:
         functions.append(kf.agent)
         if kf.edge is not None:
             functions.append(kf.edge)
-    jac_edge = False
-    if not explicit:
+    factor = _factor_context(plan, work)
+    if factor is not None and factor["assemble"]:
         jf = kernel_functions(plan, k["jacobian"], plan.step)
         functions.append(jf.agent)
         if jf.edge is not None:
             functions.append(jf.edge)
-            jac_edge = True
+        elif factor["edge_entries_count"]:
+            raise RuntimeError("the jacobian kernel has edge entries but no edge block")
     if unrolled:
         functions.append(sx_step_function(plan, plan.step, "step_full"))
-    assemblers = [_assembler(name, kf, has_edge_par, add=explicit and kf.kernel.name == "p_initial")
+    assemblers = [_assembler(name, kf, has_edge_par, apar, epar, add=explicit and kf.kernel.name == "p_initial")
                   for kf in kfs]
-    factor = None
-    f = plan.solve.factor
-    if f is not None:
-        identity = f.perm == list(range(f.size))
-        factor = {
-            "size": f.size,
-            "width": plan.solve.width,
-            "offdiag": len(f.l) > 0,
-            "stored": len(f.l),
-            "perm": _c_array(f.perm, 12, "int"),
-            "identity": identity,
-            "first": _c_array(f.first, 12, "int"),
-            "start": _c_array(f.start, 12, "int"),
-            "l": _c_array(f.l),
-            "u": _c_array(f.u),
-            "inv_diag": _c_array(f.inv_diag),
-            "kronecker": plan.solve.kronecker,
-            # The arguments of vg_envelope_solve: 0 for the identity / an empty envelope.
-            "perm_arg": "0" if identity else f"{name}_lu_perm",
-            "first_arg": f"{name}_lu_first" if f.l else "0",
-            "start_arg": f"{name}_lu_start" if f.l else "0",
-            "l_arg": f"{name}_lu_l" if f.l else "0",
-            "u_arg": f"{name}_lu_u" if f.l else "0",
-        }
     sections = numerics_for(plan)
-    ap, ep = plan.agent_params, plan.edge_params
     agent_par = [_c_array(ap.row(i), 8) for i in range(s)]
     edge_par = [_c_array(ep.row(e), 8) for e in range(n_edges)] if has_edge_par else []
+    if work:
+        pub = f"{wconst}{name}_work *w, "
+        call = "w, " if explicit else "w, &w->newton, "
+    else:
+        pub = ""
+        call = "" if explicit else "&s, "
     return {
         "plan": plan,
         "name": name,
@@ -369,13 +476,13 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
         "energy_kernel": plan.energy_kernel,
         "explicit": explicit,
         "unrolled": unrolled,
-        "needs_solve": "envelope_solve" in sections,
+        "needs_solve": "sparse_solve" in sections and explicit,
         "numerics": numerics_source(sections),
         "kernels_c": casadi_c(functions, f"{name}_k_"),
         "agent_param_count": len(ap),
-        "agent_param_names": ", ".join(f"{c} = {nm}" for c, nm in zip(ap.code, ap.names)),
+        "agent_param_names": ", ".join(f"{c} = {nm}" for c, nm in zip(ap.code, ap.names, strict=True)),
         "edge_param_count": len(ep),
-        "edge_param_names": ", ".join(f"{c} = {nm}" for c, nm in zip(ep.code, ep.names)),
+        "edge_param_names": ", ".join(f"{c} = {nm}" for c, nm in zip(ep.code, ep.names, strict=True)),
         "agent_par": agent_par,
         "edge_par": edge_par,
         "has_edge_par": has_edge_par,
@@ -384,9 +491,29 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
         "has_edges": n_edges > 0,
         "assemblers": assemblers,
         "factor": factor,
-        "jac_edge": jac_edge,
+        "runtime_factor": explicit and sv.runtime_factor,
         "newton_tolerance": _c_double(float(newton_tolerance)),
         "newton_max_iterations": int(newton_max_iterations),
+        # the work-struct API (docs/contract.md section 4.2)
+        "work": work,
+        "wconst": wconst,
+        "work_fields": work_fields,
+        "work_bytes": 8 * work_doubles if work else 0,
+        "newton_fields": [f"double {nm}[{c}];" for nm, c in newton_doubles],
+        "scratch_bytes": scratch_bytes,
+        "local_scratch": not explicit and not work,
+        "runtime_fields": fields,
+        "params_type": f"{name}_params" if fields else "void",
+        "params_text": " ".join(f"{r['name']}:{r['kind']}:{r['bound']}" for r in fields),
+        "params_size": sum(int(str(r["count"])) for r in fields),
+        "apar": apar,
+        "epar": epar,
+        "hval": "w->h" if work else f"{name.upper()}_STEP",
+        "PUB": pub,
+        "PA": "w, " if work else "",
+        "WP": "const " + name + "_work *w, " if work else "",
+        "WA": "w, " if work else "",
+        "CALL": call,
     }
 
 

@@ -10,7 +10,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ...errors import StepFailure, VigenError
-from .compile import BAD_ARGUMENT, NONFINITE, NOT_CONVERGED, OK, RUNTIME_SYMBOLS, load_library
+from ..python.numerics import check_params
+from .compile import BAD_ARGUMENT, NONFINITE, NOT_CONVERGED, OK, RUNTIME_SYMBOLS, SINGULAR, load_library
 
 Array = NDArray[np.float64]
 _DP = ctypes.POINTER(ctypes.c_double)
@@ -35,11 +36,18 @@ def _count(value: Any, what: str) -> int:
 
 
 class CStepper:
-    """ctypes wrapper of one compiled stepper with the API of the generated Python module."""
+    """ctypes wrapper of one compiled stepper with the API of the generated Python module.
 
-    def __init__(self, lib: ctypes.CDLL, name: str, facts: dict[str, Any]) -> None:
+    A stepper whose header says ``HAS_WORK`` gets its own ``<name>_work`` buffer
+    (``WORK_BYTES``), initialized with the spec's values, or with ``values`` (the
+    run-time parameters, validated) for :meth:`with_params`; every call passes it first.
+    """
+
+    def __init__(self, lib: ctypes.CDLL, name: str, facts: dict[str, Any],
+                 values: dict[str, Any] | None = None) -> None:
         """``facts`` are the sizes the library was compiled with (:func:`header_facts`)."""
         self._lib = lib
+        self._facts = facts
         self.NAME = name
         self.AGENTS = int(facts["agents"])
         self.DIM = int(facts["dimension"])
@@ -49,22 +57,93 @@ class CStepper:
         self.ORDER = int(facts["order"])
         self.START = str(facts["start"])
         self.ENERGY = str(facts["energy"])
+        self.HAS_WORK = bool(facts["has_work"])
+        self.WORK_BYTES = int(facts["work_bytes"])
+        fields: tuple[tuple[str, str, str], ...] = tuple(facts["params"])
+        self._fields = fields
+        self.PARAMS = tuple(f[0] for f in fields)
         self._size = self.AGENTS * self.DIM
         f = self._fn
-        self._start = f("start", [_DP, _DP, _DP])
-        self._step = f("step", [_DP, _DP, _DP])
-        self._simulate = f("simulate_status", [_DP, _DP, ctypes.c_long, _DP, _LP])
-        self._batch = f("simulate_batch_status", [ctypes.c_long, _DP, _DP, ctypes.c_long, _DP, _LP, _LP])
-        self._momentum = f("momentum", [_DP, _DP, _DP])
-        self._residual = f("residual", [_DP, _DP, _DP, _DP])
-        self._energy = f("energy", [_DP, _DP, _DP])
-        self._energy_discrete = f("energy_discrete", [_DP, _DP, _DP])
-        self._energy_paper = f("energy_paper", [_DP, _DP, _DP])
+        w = [ctypes.c_void_p] if self.HAS_WORK else []
+        self._start = f("start", [*w, _DP, _DP, _DP])
+        self._step = f("step", [*w, _DP, _DP, _DP])
+        self._simulate = f("simulate_status", [*w, _DP, _DP, ctypes.c_long, _DP, _LP])
+        self._batch = f("simulate_batch_status", [*w, ctypes.c_long, _DP, _DP, ctypes.c_long, _DP, _LP, _LP])
+        self._momentum = f("momentum", [*w, _DP, _DP, _DP])
+        self._residual = f("residual", [*w, _DP, _DP, _DP, _DP])
+        self._energy = f("energy", [*w, _DP, _DP, _DP])
+        self._energy_discrete = f("energy_discrete", [*w, _DP, _DP, _DP])
+        self._energy_paper = f("energy_paper", [*w, _DP, _DP, _DP])
+        self._work: Any = None
+        self._pre: tuple[Any, ...] = ()
+        self._values: dict[str, Any] = {}
+        if self.PARAMS:
+            defaults = np.empty(int(facts["params_size"]))
+            self._fn("default_params", [_DP], restype=None)(self._ptr(defaults))
+            self._values = self._unpack(defaults)
+            if values:
+                self._values |= values
+        if self.HAS_WORK:
+            self._work = ctypes.create_string_buffer(self.WORK_BYTES)
+            self._pre = (ctypes.cast(self._work, ctypes.c_void_p),)
+            if self.PARAMS:
+                packed = self._pack(self._values)
+                st = self._fn("init", [_DP, ctypes.c_void_p])(self._ptr(packed), self._pre[0])
+            else:
+                st = self._fn("init_default", [ctypes.c_void_p])(self._pre[0])
+            if st != OK:
+                raise self._init_error(st, "")
 
-    def _fn(self, suffix: str, argtypes: list[Any]) -> Any:
+    def _count_of(self, kind: str) -> int:
+        return {"agent": self.AGENTS, "edge": self.EDGES, "step": 1}[kind]
+
+    def _unpack(self, flat: Array) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        at = 0
+        for nm, kind, _ in self._fields:
+            c = self._count_of(kind)
+            out[nm] = float(flat[at]) if kind == "step" else flat[at:at + c].copy()
+            at += c
+        return out
+
+    def _pack(self, values: dict[str, Any], out: Array | None = None) -> Array:
+        """The doubles of one ``<name>_params``, fields in header order."""
+        if out is None:
+            out = np.empty(int(self._facts["params_size"]))
+        at = 0
+        for nm, kind, _ in self._fields:
+            c = self._count_of(kind)
+            out[at:at + c] = values[nm]
+            at += c
+        return out
+
+    def _init_error(self, status: int, where: str) -> ValueError:
+        what = {BAD_ARGUMENT: "a run-time parameter is not finite or out of its range",
+                SINGULAR: "B = dp^-/dq_{k+1} cannot be factored without pivoting for these parameters "
+                          "(singular or too badly scaled)"}.get(status, f"unknown status {status}")
+        return ValueError(f"{self.NAME}: {self.NAME}_init refused the parameters{where}: {what}")
+
+    def params(self) -> dict[str, Any]:
+        """The current run-time parameter values: name -> float (h) or array (per agent or edge)."""
+        return {k: (v if isinstance(v, float) else v.copy()) for k, v in self._values.items()}
+
+    def _check(self, values: dict[str, Any], where: str) -> dict[str, Any]:
+        kinds = {nm: kind for nm, kind, _ in self._fields}
+        bounds = {nm: bound for nm, _, bound in self._fields}
+        return dict(check_params(values, kinds, bounds, self.AGENTS, self.EDGES, where))
+
+    def with_params(self, values: dict[str, Any]) -> CStepper:
+        """A new stepper (its own work buffer, the same library) with the run-time
+        parameters in ``values`` replaced (the others keep their current values).
+        TypeError for a name that is not a run-time parameter, ValueError for a bad value
+        or one for which B cannot be factored."""
+        checked = self._check(values, f"{self.NAME}.with_params")
+        return CStepper(self._lib, self.NAME, self._facts, self._values | checked)
+
+    def _fn(self, suffix: str, argtypes: list[Any], restype: Any = ctypes.c_int) -> Any:
         fn = getattr(self._lib, f"{self.NAME}_{suffix}")
         fn.argtypes = argtypes
-        fn.restype = ctypes.c_int
+        fn.restype = restype
         return fn
 
     def _state(self, x: ArrayLike, what: str) -> Array:
@@ -99,7 +178,7 @@ class CStepper:
         """q_1 from the initial positions q_0 and velocities v_0."""
         a, b = self._state(q0, "q0"), self._state(v0, "v0")
         out = np.empty((self.AGENTS, self.DIM))
-        st = self._start(self._ptr(a), self._ptr(b), self._ptr(out))
+        st = self._start(*self._pre, self._ptr(a), self._ptr(b), self._ptr(out))
         if st != OK:
             raise self._fail(st, 1)
         return out
@@ -108,7 +187,7 @@ class CStepper:
         """q_{k+1} from (q_{k-1}, q_k)."""
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
         out = np.empty((self.AGENTS, self.DIM))
-        st = self._step(self._ptr(a), self._ptr(b), self._ptr(out))
+        st = self._step(*self._pre, self._ptr(a), self._ptr(b), self._ptr(out))
         if st != OK:
             raise self._fail(st, -1)
         return out
@@ -120,32 +199,65 @@ class CStepper:
         a, b = self._state(q0, "q0"), self._state(v0, "v0")
         traj = np.empty((steps + 1, self.AGENTS, self.DIM))
         failed = ctypes.c_long(0)
-        st = self._simulate(self._ptr(a), self._ptr(b), steps, self._ptr(traj), ctypes.byref(failed))
+        st = self._simulate(*self._pre, self._ptr(a), self._ptr(b), steps, self._ptr(traj), ctypes.byref(failed))
         if st != OK:
             err = self._fail(st, failed.value)
             err.trajectory = traj[:failed.value].copy()  # type: ignore[attr-defined]
             raise err
         return traj
 
-    def simulate_batch(self, q0s: ArrayLike, v0s: ArrayLike, steps: int) -> Array:
-        """q_steps of ``count`` independent runs, shape (count, AGENTS, DIM)."""
+    def simulate_batch(self, q0s: ArrayLike, v0s: ArrayLike, steps: int,
+                       params: dict[str, Any] | None = None) -> Array:
+        """q_steps of ``count`` independent runs, shape (count, AGENTS, DIM).
+
+        ``params`` maps run-time parameter names to per-run values with a leading axis
+        of length count: shape (count,) for one number per run, (count, AGENTS) or
+        (count, EDGES) per agent or edge; parameters it omits keep this stepper's values.
+        """
         steps = _count(steps, "steps")
         a, b = self._states(q0s, "q0s"), self._states(v0s, "v0s")
         if a.shape != b.shape:
             raise ValueError(f"q0s and v0s must have the same shape, got {a.shape} and {b.shape}")
         out = np.empty_like(a)
         index, failed = ctypes.c_long(-1), ctypes.c_long(0)
-        st = self._batch(a.shape[0], self._ptr(a), self._ptr(b), steps, self._ptr(out),
-                         ctypes.byref(index), ctypes.byref(failed))
+        if params is None:
+            st = self._batch(*self._pre, a.shape[0], self._ptr(a), self._ptr(b), steps, self._ptr(out),
+                             ctypes.byref(index), ctypes.byref(failed))
+        else:
+            st = self._batch_params(a.shape[0], params, a, b, steps, out, index, failed)
         if st != OK:
+            if failed.value == 0 and st in (BAD_ARGUMENT, SINGULAR) and params is not None:
+                raise self._init_error(st, f" of run {index.value} of the batch")
             err = self._fail(st, failed.value)
             err.args = (f"{err.args[0]} (run {index.value} of the batch)",)
             err.batch_index = index.value  # type: ignore[attr-defined]
             raise err
         return out
 
+    def _batch_params(self, count: int, params: dict[str, Any], a: Array, b: Array, steps: int, out: Array,
+                      index: Any, failed: Any) -> int:
+        where = f"{self.NAME}.simulate_batch"
+        if not self.PARAMS:
+            self._check(dict(params), where)  # names no run-time parameter: TypeError
+        arrays = {}
+        for nm, raw in params.items():
+            arr = np.asarray(raw)
+            if arr.ndim < 1 or arr.shape[0] != count:
+                raise ValueError(f"{where}: params[{nm!r}] must have a leading axis of length {count} (one entry "
+                                 f"per run), got shape {arr.shape}")
+            arrays[nm] = arr
+        packed = np.empty((count, int(self._facts["params_size"])))
+        for run in range(count):
+            checked = self._check({nm: arr[run] for nm, arr in arrays.items()}, f"{where} (run {run})")
+            self._pack(self._values | checked, packed[run])
+        fn = self._fn("simulate_batch_params", [ctypes.c_long, _DP, _DP, _DP, ctypes.c_long, _DP, ctypes.c_void_p,
+                                                _LP, _LP])
+        scratch = ctypes.create_string_buffer(self.WORK_BYTES)
+        return int(fn(count, self._ptr(packed), self._ptr(a), self._ptr(b), steps, self._ptr(out),
+                      ctypes.cast(scratch, ctypes.c_void_p), ctypes.byref(index), ctypes.byref(failed)))
+
     def _call(self, fn: Any, what: str, out: Array, *inputs: Array) -> Array:
-        st = fn(*(self._ptr(a) for a in inputs), self._ptr(out))
+        st = fn(*self._pre, *(self._ptr(a) for a in inputs), self._ptr(out))
         if st != OK:
             raise StepFailure(f"{self.NAME}: non-finite {what} (C status {st})", step=-1)
         return out
@@ -177,7 +289,11 @@ class CStepper:
 
 
 C_SYMBOLS = (*RUNTIME_SYMBOLS, "residual", "energy_discrete", "energy_paper")
-"""Every function of the generated C the wrapper calls (checked after dlopen)."""
+"""Every function of the generated C the wrapper calls (checked after dlopen); a stepper
+with a work struct also exports :data:`WORK_SYMBOLS`, one with run-time parameters
+:data:`PARAMS_SYMBOLS`."""
+WORK_SYMBOLS = ("init_default",)
+PARAMS_SYMBOLS = ("init", "default_params", "simulate_batch_params")
 
 
 def load_c(folder: str | Path, manifest: dict[str, Any]) -> CStepper:
@@ -190,18 +306,26 @@ def load_c(folder: str | Path, manifest: dict[str, Any]) -> CStepper:
     # The sizes come from the header the library was compiled with, never from what
     # manifest.json says about them: the protocol then refuses a manifest that lies.
     facts = header_facts(Path(folder) / f"{name}.h", name)
-    return CStepper(load_library(Path(folder), name, C_SYMBOLS), name, facts)
+    symbols = C_SYMBOLS + (WORK_SYMBOLS if facts["has_work"] else ()) + (PARAMS_SYMBOLS if facts["params"] else ())
+    return CStepper(load_library(Path(folder), name, symbols), name, facts)
+
+
+_KINDS = ("agent", "edge", "step")
+_BOUNDS = ("positive", "nonnegative", "finite")
 
 
 def header_facts(header: Path, name: str) -> dict[str, Any]:
-    """``AGENTS, DIM, EDGES, STEP, SCHEME, ORDER`` as ``#define``d in the stepper's header."""
+    """``AGENTS, DIM, EDGES, STEP, SCHEME, ORDER, START, ENERGY`` and the work-struct facts
+    ``HAS_WORK, WORK_BYTES, PARAMS, PARAMS_SIZE`` as ``#define``d in the stepper's header;
+    ``params`` is a tuple of (name, kind, bound)."""
     import re
 
     text = header.read_text(encoding="utf-8")
     up = name.upper()
     facts: dict[str, Any] = {}
     for key, field, cast in (("AGENTS", "agents", int), ("DIM", "dimension", int), ("EDGES", "edges", int),
-                             ("STEP", "step", float), ("ORDER", "order", int)):
+                             ("STEP", "step", float), ("ORDER", "order", int), ("HAS_WORK", "has_work", int),
+                             ("WORK_BYTES", "work_bytes", int), ("PARAMS_SIZE", "params_size", int)):
         m = re.search(rf"(?m)^#define {up}_{key} (\S+)$", text)
         if m is None:
             raise VigenError(f"{header}: no {up}_{key}; rebuild the folder")
@@ -211,4 +335,18 @@ def header_facts(header: Path, name: str) -> dict[str, Any]:
         if m is None:
             raise VigenError(f"{header}: no {up}_{key}; rebuild the folder")
         facts[field] = m.group(1)
+    m = re.search(rf'(?m)^#define {up}_PARAMS "([a-z0-9_: ]*)"$', text)
+    if m is None:
+        raise VigenError(f"{header}: no {up}_PARAMS; rebuild the folder")
+    params = []
+    for item in m.group(1).split():
+        parts = tuple(item.split(":"))
+        if len(parts) != 3 or parts[1] not in _KINDS or parts[2] not in _BOUNDS:
+            raise VigenError(f"{header}: {up}_PARAMS has a malformed entry {item!r}; rebuild the folder")
+        params.append(parts)
+    facts["params"] = tuple(params)
+    size = sum({"agent": facts["agents"], "edge": facts["edges"], "step": 1}[k] for _, k, _ in params)
+    if size != facts["params_size"] or (params and not facts["has_work"]) or (facts["has_work"]
+                                                                           and facts["work_bytes"] <= 0):
+        raise VigenError(f"{header}: {up}_PARAMS, {up}_PARAMS_SIZE and {up}_WORK_BYTES disagree; rebuild the folder")
     return facts
