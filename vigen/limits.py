@@ -10,8 +10,8 @@ environment with :func:`limits_from_env`:
 =================  ======================  =======  ====================================
 field              environment variable    default  what it bounds
 =================  ======================  =======  ====================================
-agents             VIGEN_MAX_AGENTS        10000    number of agents s
-edges              VIGEN_MAX_EDGES         100000   number of graph edges
+agents             VIGEN_MAX_AGENTS        1000000  number of agents s
+edges              VIGEN_MAX_EDGES         4000000  number of graph edges
 dimension          VIGEN_MAX_DIMENSION     6        dimension n of each agent's space
 steps              VIGEN_MAX_STEPS         10**8    simulated steps (horizon / step)
 expression_length  VIGEN_MAX_EXPR_LENGTH   2000     characters in one expr
@@ -21,7 +21,12 @@ spec_bytes         VIGEN_MAX_SPEC_BYTES    1048576  size of a spec file (1 MiB)
 yaml_nodes         VIGEN_MAX_YAML_NODES    200000   YAML nodes (scalars and collections)
 yaml_depth         VIGEN_MAX_YAML_DEPTH    64       nesting depth of YAML collections
 jacobian_ops       VIGEN_MAX_JACOBIAN_OPS  300000   estimated size of the Newton matrix
+data_bytes         VIGEN_MAX_DATA_BYTES    2**28    size of one data file (256 MiB)
 =================  ======================  =======  ====================================
+
+``agents`` and ``edges`` admit formations of 10^5 agents and their edges, which come from
+data files (:mod:`vigen.datafiles`); the YAML ceilings (``spec_bytes``, ``yaml_nodes``)
+stay small, since big data does not belong in YAML.
 
 ``jacobian_ops`` bounds the operations of d p^-/d q_{k+1} (all blocks), estimated with
 :func:`vigen.expr.derivative_size` before anything is differentiated: under an
@@ -46,8 +51,8 @@ from .errors import UserError
 class Limits:
     """Upper bounds on spec sizes; see the module docstring for the meaning of each field."""
 
-    agents: int = 10_000
-    edges: int = 100_000
+    agents: int = 1_000_000
+    edges: int = 4_000_000
     dimension: int = 6
     steps: int = 10**8
     expression_length: int = 2000
@@ -57,6 +62,7 @@ class Limits:
     yaml_nodes: int = 200_000
     yaml_depth: int = 64
     jacobian_ops: int = 300_000
+    data_bytes: int = 1 << 28
 
 
 DEFAULT_LIMITS = Limits()
@@ -74,6 +80,7 @@ ENV_VARIABLES: dict[str, str] = {
     "yaml_nodes": "VIGEN_MAX_YAML_NODES",
     "yaml_depth": "VIGEN_MAX_YAML_DEPTH",
     "jacobian_ops": "VIGEN_MAX_JACOBIAN_OPS",
+    "data_bytes": "VIGEN_MAX_DATA_BYTES",
 }
 """Environment variable overriding each field of :class:`Limits`."""
 
