@@ -514,7 +514,8 @@ def test_expression_per_agent_list_and_reserved_names() -> None:
 def test_string_number_names_expected_type() -> None:
     text = PAPER.replace("  gain: 1.0", "  gain: strong")
     assert error_of(text) == (f"{F}:11: force.gain: got string 'strong'; expected a gain > 0: "
-                              f"one number or a list with one number per edge")
+                              f"one number, a list with one number per edge, or a .csv or .npy data file "
+                              f"(a path relative to the spec's folder)")
 
 
 def test_rule_name_and_user_rule_errors() -> None:

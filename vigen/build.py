@@ -27,7 +27,7 @@ from .manifest import Manifest
 from .plan import Plan, make_plan
 from .scheme import Scheme, scheme_for
 from .selfcheck import self_check
-from .spec import load_spec, normalized_yaml
+from .spec import load_spec, normalized_spec
 from .spec_model import Spec
 
 PINNED = ("sympy", "casadi")
@@ -106,7 +106,7 @@ def _with_cause(spec: Spec, exc: UserError) -> UserError:
 
 def generate(spec: Spec) -> Artifacts:
     """Every file of the stepper folder for ``spec``, in memory (nothing is written)."""
-    spec_text = normalized_yaml(spec)
+    spec_text, data_files = normalized_spec(spec)  # data files: the lists spec.yaml keeps in .npy files
     spec_sha = hashlib.sha256(spec_text.encode()).hexdigest()
     scheme = derive(spec)
     consistency = consistency_of(scheme.system, extra_orders=0)  # leading order: cheap
@@ -134,6 +134,7 @@ def generate(spec: Spec) -> Artifacts:
     except UserError as exc:  # e.g. a kernel constant that is not a finite double
         raise _with_cause(spec, exc) from None
     encoded = {k: v.encode() for k, v in files.items()}
+    encoded.update(data_files)
     manifest = Manifest.create(
         name=spec.name, scheme=scheme.scheme_class.value, reason=scheme.reason, kronecker=scheme.kronecker,
         order=scheme.order, start=d.start.value, step=d.step, agents=spec.agents, dimension=spec.dimension,

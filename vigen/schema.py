@@ -61,6 +61,10 @@ IDENT_PATTERN = r"^[A-Za-z_][A-Za-z0-9_]*$"
 RATIONAL_PATTERN = r"^\s*[+-]?(?:[0-9]+/[0-9]+|[0-9]+(?:\.[0-9]+)?)\s*$"
 RATIONAL_MAX_CHARS = 40
 RULE_MAX_NODES = 64
+DATA_NAME_PATTERN = r"^.+\.(csv|npy)$"
+"""A data file reference: a path relative to the spec's folder, ending in .csv or .npy."""
+DATA_NAME_MAX = 1024
+SHA256_PATTERN = r"^[0-9a-f]{64}$"
 TOLERANCE_MIN = 1e-15
 """Smallest Newton tolerance: below it the relative stopping test asks for less than a
 few units in the last place of a double, and cannot be met reliably."""
@@ -99,7 +103,8 @@ class Say:
 
     ``kind`` picks the wording (``number``, ``integer``, ``count``, ``choice``, ``per_item``,
     ``matrix``, ``pair``, ``edges``, ``rational``, ``nodes``, ``rule``, ``expr``,
-    ``name``, ``param_names``, ``bool``, ``agents``, ``typed``); ``what`` names the
+    ``name``, ``param_names``, ``bool``, ``agents``, ``typed``, ``data_file``, ``data_ref``,
+    ``sha256``, ``runtime``, ``runtime_name``); ``what`` names the
     value (``a time step``); ``per`` is ``edge`` or ``agent`` for one-or-a-list values;
     ``limit`` names the :class:`~vigen.limits.Limits` field that bounds an integer at
     run time. ``{section}`` in ``what`` stands for the top-level key.
@@ -121,12 +126,25 @@ class _Model(BaseModel):
     """Appended to key problems (`` for potential type none``); ``{section}`` allowed."""
 
 
+def _tag_file(value: Any) -> str | None:
+    """``file`` for a string, ``ref`` for a mapping (a data reference), None otherwise."""
+    return "file" if isinstance(value, str) else "ref" if isinstance(value, dict) else None
+
+
 def _tag_one_or_list(value: Any) -> str:
-    return "list" if isinstance(value, list) else "one"
+    return "list" if isinstance(value, list) else _tag_file(value) or "one"
+
+
+def _tag_list_or_file(value: Any) -> str:
+    return _tag_file(value) or "list"
+
+
+def _tag_file_only(value: Any) -> str:
+    return _tag_file(value) or "file"
 
 
 def _tag_count_or_list(value: Any) -> str:
-    return "list" if isinstance(value, list) else "count"
+    return "list" if isinstance(value, list) else "file" if isinstance(value, dict) else "count"
 
 
 def _tag_rational(value: Any) -> str:
@@ -145,18 +163,40 @@ def _unset(description: str) -> Any:
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
 
+DataName = Annotated[str, StringConstraints(pattern=DATA_NAME_PATTERN, max_length=DATA_NAME_MAX), Field(
+    description="a data file: a path relative to the spec's folder, ending in .csv or .npy")]
+
+
+class DataFileModel(_Model):
+    """A data file with the sha256 it must have (the normalized spec's form of a data reference)."""
+
+    what: ClassVar[str] = "{file: PATH, sha256: HEX}"
+    context: ClassVar[str] = " for a data file reference"
+    file: Annotated[DataName, Say("data_file")]
+    sha256: Annotated[str, StringConstraints(pattern=SHA256_PATTERN), Say("sha256"), Field(
+        description="the sha256 of the file, 64 lowercase hex digits; the file must match it")] = _unset(
+        "the sha256 of the file, 64 lowercase hex digits; the file must match it")
+
+
+DataFile = Tag("file")
+DataRef = Tag("ref")
 
 OneOrListPositive = Annotated[
-    Union[Annotated[Positive, Tag("one")], Annotated[list[Positive], Tag("list")]],  # noqa: UP007
+    Union[Annotated[Positive, Tag("one")], Annotated[list[Positive], Tag("list")],  # noqa: UP007
+          Annotated[DataName, DataFile], Annotated[DataFileModel, DataRef]],
     Discriminator(_tag_one_or_list)]
-"""One number > 0 for every edge (agent), or a list with one per edge (agent)."""
+"""One number > 0 for every edge (agent), a list with one per edge (agent), or a data file of them."""
 OneOrListFinite = Annotated[
-    Union[Annotated[Finite, Tag("one")], Annotated[list[Finite], Tag("list")]],  # noqa: UP007
+    Union[Annotated[Finite, Tag("one")], Annotated[list[Finite], Tag("list")],  # noqa: UP007
+          Annotated[DataName, DataFile], Annotated[DataFileModel, DataRef]],
     Discriminator(_tag_one_or_list)]
-"""One finite number for every edge (agent), or a list with one per edge (agent)."""
+"""One finite number for every edge (agent), a list with one per edge (agent), or a data file of them."""
 
-Matrix = list[list[Finite]]
-"""s x n numbers, one row per agent."""
+Matrix = Annotated[
+    Union[Annotated[list[list[Finite]], Tag("list")],  # noqa: UP007
+          Annotated[DataName, DataFile], Annotated[DataFileModel, DataRef]],
+    Discriminator(_tag_list_or_file)]
+"""s x n numbers, one row per agent, inline or in a data file."""
 
 Rational = Annotated[
     Union[Annotated[Finite, Tag("number")],  # noqa: UP007
@@ -187,14 +227,29 @@ class AgentModel(_Model):
     mass: Annotated[Positive, Say("number", "a mass"), Field(description="m_i > 0 (default 1)")] = 1.0
 
 
+class AgentsFileModel(_Model):
+    """agents: {mass: FILE}: one mass per agent, from a data file (the count is its length)."""
+
+    what: ClassVar[str] = "agents: {mass: FILE} with FILE a .csv or .npy data file of one mass > 0 per agent"
+    context: ClassVar[str] = " for agents from a data file"
+    mass: Annotated[
+        Union[Annotated[DataName, DataFile], Annotated[DataFileModel, DataRef]],  # noqa: UP007
+        Discriminator(_tag_file_only), Say("data_ref", "the masses"),
+        Field(description="a data file of one mass m_i > 0 per agent (the number of agents is its length)")]
+
+
 class GraphModel(_Model):
     """The interaction graph."""
 
     what: ClassVar[str] = "graph: {edges: [[i, j], ...]}"
     edges: Annotated[
-        list[Annotated[list[int], Field(min_length=2, max_length=2), Say("pair")]],
+        Union[Annotated[list[Annotated[list[int], Field(min_length=2, max_length=2), Say("pair")]],  # noqa: UP007
+                        Tag("list")],
+              Annotated[DataName, DataFile], Annotated[DataFileModel, DataRef]],
+        Discriminator(_tag_list_or_file),
         Say("edges"),
-        Field(description="undirected edges [i, j] between 0-based agent indices, no self loops or duplicates")]
+        Field(description="undirected edges [i, j] between 0-based agent indices, no self loops or duplicates; "
+                          "or a data file of them, one row i, j per edge")]
 
 
 class DistancePotential(_Model):
@@ -331,7 +386,8 @@ Force = Annotated[Union[ConsensusForce, ExpressionForce, NoneForce],  # noqa: UP
                   Field(discriminator="type"), Say("typed", "force")]
 Agents = Annotated[
     Union[Annotated[int, Field(ge=1), Tag("count"), Say("count", "the number of agents", limit="agents")],  # noqa: UP007
-          Annotated[list[AgentModel], Field(min_length=1), Tag("list")]],
+          Annotated[list[AgentModel], Field(min_length=1), Tag("list")],
+          Annotated[AgentsFileModel, Tag("file")]],
     Discriminator(_tag_count_or_list), Say("agents")]
 
 
@@ -344,7 +400,8 @@ class SpecModel(_Model):
                     "the C symbols and the folder")]
     dimension: Annotated[int, Field(ge=1), Say("integer", "the dimension n", limit="dimension"), Field(
         description="n, each agent lives in R^n (at most VIGEN_MAX_DIMENSION, default 6)")]
-    agents: Annotated[Agents, Field(description="s, the number of agents, or a list of {mass: m_i}")]
+    agents: Annotated[Agents, Field(
+        description="s, the number of agents, a list of {mass: m_i}, or {mass: FILE} (one mass per agent)")]
     graph: GraphModel
     potential: Annotated[Potential, Field(
         description="the pair potential, {type: distance | expression | none, ...}")]
@@ -355,6 +412,11 @@ class SpecModel(_Model):
     initial: InitialModel = _unset("initial conditions, needed by vigen simulate")
     horizon: Annotated[Positive, Say("number", "a horizon (simulated time)"), Field(
         description="simulated time for vigen simulate (> 0)")] = _unset("simulated time for vigen simulate (> 0)")
+    runtime: Annotated[list[Annotated[Identifier, Say("runtime_name")]], Say("runtime"), Field(
+        description="model parameters that become run-time inputs of the steppers (the spec's values are the "
+                    "defaults): h (the step), m (the masses), d (distances), w (consensus gains) or a parameter "
+                    "name of an expression; each once")] = _unset(
+        "model parameters that become run-time inputs of the steppers (the spec's values are the defaults)")
 
 
 # -- plain data and the words for its values ---------------------------------------------
@@ -362,6 +424,7 @@ class SpecModel(_Model):
 NAME_EXPECTED = f"expected a name matching [a-z][a-z0-9_]*, at most {NAME_MAX} characters"
 IDENT_EXPECTED = f"expected an identifier [A-Za-z_][A-Za-z0-9_]*, at most {NAME_MAX} characters"
 RATIONAL_EXPECTED = 'expected a number or an exact rational string such as "1/3"'
+DATA_FILE_WORDS = ".csv or .npy data file (a path relative to the spec's folder)"
 _RULE_CHOICES = ", ".join(BUILTIN) + " or {nodes: [...], weights: [...]}"
 _MAPPING_ERRORS = frozenset(("model_type", "model_attributes_type", "dict_type"))
 
@@ -695,8 +758,8 @@ def _number(f: _Fault) -> Wording:
 def _integer(f: _Fault) -> Wording:
     """An integer in a range; for ``count`` (agents), a type error names the list form too."""
     if f.kind == "int_type" and f.say.kind == "count":
-        return f.here, (f"got {_describe(f.value)}; expected the number of agents (an integer >= 1) or a list of "
-                        f"{{mass: m}}"), None
+        return f.here, (f"got {_describe(f.value)}; expected the number of agents (an integer >= 1), a list of "
+                        f"{{mass: m}}, or {{mass: FILE}} (a .csv or .npy data file of one mass per agent)"), None
     shown = _describe(f.value) if f.kind == "int_type" else str(f.value)
     return f.here, f"got {shown}; expected {f.what}: {_integer_range(f.say_node, f.limits, f.say)}", None
 
@@ -706,11 +769,12 @@ def _agents(f: _Fault) -> Wording:
 
 
 def _per_item_value(f: _Fault) -> Wording:
-    """One number for all, or one per edge (agent): a type error of the single value names both forms."""
-    expected = f"expected {f.what}{_bounds(f.node)}"
+    """One number for all, one per edge (agent), or a data file: a type error of the single value names all forms."""
+    one = _members(f.say_node).get("one") if f.here == f.say_path else None
+    expected = f"expected {f.what}{_bounds(f.node if one is None else one)}"
     huge = isinstance(f.value, int) and not isinstance(f.value, bool)
-    if f.here == f.say_path and f.kind == "float_type" and not huge:
-        forms = f"one number or a list with one number per {f.say.per}"
+    if f.here == f.say_path and ((f.kind == "float_type" and not huge) or f.kind.startswith("string_")):
+        forms = f"one number, a list with one number per {f.say.per}, or a {DATA_FILE_WORDS}"
         return f.here, f"got {_describe(f.value)}; {expected}: {forms}", None
     return f.here, _number_problem(f.kind, f.value, expected), None
 
@@ -722,14 +786,39 @@ def _matrix_value(f: _Fault) -> Wording:
     depth = len(f.here) - len(f.say_path)
     if depth == 0:
         return f.here, (f"got {_describe(f.value)}; expected {f.what}: a list of {rows} x {cols} numbers "
-                        f"(one row per agent)"), None
+                        f"(one row per agent), or a {DATA_FILE_WORDS}"), None
     if depth == 1:
         return f.here, f"got {_describe(f.value)}; expected a list of {cols} numbers", None
     return f.here, _number_problem(f.kind, f.value, f"expected {f.what}"), None
 
 
 def _edges(f: _Fault) -> Wording:
-    return f.here, f"got {_describe(f.value)}; expected a list of [i, j] pairs", None
+    return f.here, f"got {_describe(f.value)}; expected a list of [i, j] pairs, or a {DATA_FILE_WORDS}", None
+
+
+def _data_file(f: _Fault) -> Wording:
+    """The ``file`` of a data reference."""
+    return f.here, f"got {_describe(f.value)}; expected a {DATA_FILE_WORDS}", None
+
+
+def _data_ref(f: _Fault) -> Wording:
+    """A field that only a data reference may fill (``agents: {mass: FILE}``)."""
+    return f.here, (f"got {_describe(f.value)}; expected {f.what}: a {DATA_FILE_WORDS}, or {{file: PATH, "
+                    f"sha256: HEX}}"), None
+
+
+def _sha256(f: _Fault) -> Wording:
+    return f.here, f"got {_describe(f.value)}; expected the sha256 of the data file: 64 lowercase hex digits", None
+
+
+def _runtime(f: _Fault) -> Wording:
+    """``runtime``: a list of parameter names."""
+    if f.say.kind == "runtime_name":
+        if f.kind == "string_type":
+            return f.here, f"got {_describe(f.value)}; expected a parameter name (an identifier)", None
+        return f.here, f"invalid parameter name {str(f.value)[:70]!r}; {IDENT_EXPECTED}", None
+    return f.here, (f"got {_describe(f.value)}; expected a list of parameter names (runtime: [h, m, d, w or "
+                    f"parameter names])"), None
 
 
 def _pair(f: _Fault) -> Wording:
@@ -787,7 +876,8 @@ _WORDING: dict[str, Callable[[_Fault], Wording]] = {
     "typed": _typed, "choice": _choice, "number": _number, "integer": _integer, "count": _integer,
     "agents": _agents, "per_item": _per_item_value, "matrix": _matrix_value, "edges": _edges, "pair": _pair,
     "rational": _rational, "nodes": _nodes, "rule": _rule_value, "expr": _expr, "name": _name,
-    "param_names": _param_names, "bool": _bool,
+    "param_names": _param_names, "bool": _bool, "data_file": _data_file, "data_ref": _data_ref,
+    "sha256": _sha256, "runtime": _runtime, "runtime_name": _runtime,
 }
 """How each kind of :class:`~vigen.schema.Say` words a problem."""
 
@@ -879,6 +969,7 @@ def json_schema() -> dict[str, Any]:
     for model in schema.get("$defs", {}).values():
         model.pop("title", None)
     schema["properties"]["name"]["not"] = {"enum": _NAME_KEYWORDS}
+    schema["properties"]["runtime"]["uniqueItems"] = True
     for term in ("ExpressionPotential", "ExpressionForce", "AgentTermModel"):
         names = schema["$defs"][term]["properties"]["parameters"]
         names["propertyNames"] = {"pattern": IDENT_PATTERN, "maxLength": NAME_MAX,
@@ -887,7 +978,7 @@ def json_schema() -> dict[str, Any]:
     schema["description"] = (
         "A vigen spec: agents, graph, potentials, forces and quadrature rules of a forced variational "
         "integrator. Written by `vigen schema`; vigen itself checks more (list lengths against the edges, "
-        "agent indices, size limits).")
+        "agent indices, size limits, the contents of data files, runtime names against the spec's parameters).")
     return schema
 
 

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import keyword
 import math
+import os
 import re
 import sys
 from collections.abc import Iterable
@@ -48,6 +49,19 @@ import numpy as np
 from ruamel.yaml.comments import CommentedMap
 
 from . import schema as sm
+from .datafiles import (
+    INLINE_MAX,
+    MAX_REPORTED,
+    DataArray,
+    DataProblem,
+    Kind,
+    agent_field,
+    data_file_bytes,
+    data_file_name,
+    edge_field,
+    load_data,
+    sha256_hex,
+)
 from .errors import SpecError, SpecErrors
 from .limits import Limits, limits_from_env
 from .quadrature import BUILTIN, QuadratureRule, custom
@@ -78,7 +92,8 @@ from .spec_model import (
 from .yamlio import PathPart, format_path, line_of, load_yaml, parse_yaml_text
 
 __all__ = ["C_KEYWORDS", "IDENT_RE", "NAME_RE", "PRESETS", "RESERVED_NAMES", "SHADOWED_MODULES",
-           "BadText", "load_spec", "normalized_yaml", "parse_spec_text", "plain_data", "yaml_scalar"]
+           "BadText", "load_spec", "normalized_spec", "normalized_yaml", "parse_spec_text", "plain_data",
+           "yaml_scalar"]
 
 Path_ = tuple[PathPart, ...]
 
@@ -104,13 +119,70 @@ not with the model (docs/math.md section 6)."""
 
 
 class _Report:
-    """Errors and warnings of one pass over a document, each with its line."""
+    """Errors and warnings of one pass over a document, each with its line; the data files it names.
 
-    def __init__(self, doc: CommentedMap, filename: str) -> None:
+    ``base`` is the folder data references are relative to, ``origins`` collects the
+    normalized fields whose values came from data files (``Spec.data_fields``).
+    """
+
+    def __init__(self, doc: CommentedMap, filename: str, base: str = "", limits: Limits | None = None) -> None:
         self.doc = doc
         self.file = filename
+        self.base = base
+        self.limits = limits if limits is not None else limits_from_env()
         self.errors: list[SpecError] = []
         self.warnings: list[str] = []
+        self.origins: set[str] = set()
+
+    def load(self, ref: str | sm.DataFileModel, path: Path_, kind: Kind, cols: int | None = None,
+             origin: str | None = None) -> DataArray | None:
+        """The data file of the reference ``ref`` at ``path``; None (with the problems recorded) if it is bad.
+
+        A bad reference is reported at the spec's line of ``path``, a bad content in the data
+        file. ``origin`` is the normalized field the values end up in (default ``path``).
+        """
+        name, sha = (ref, None) if isinstance(ref, str) else (ref.file, ref.sha256)
+        try:
+            data = load_data(name, sha, kind, format_path(path), self.base, self.limits, cols)
+        except DataProblem as exc:
+            self.error(path, str(exc))
+            return None
+        except SpecErrors as exc:
+            self.errors.extend(exc.errors)
+            return None
+        except SpecError as exc:
+            self.errors.append(exc)
+            return None
+        self.origins.add(format_path(path) if origin is None else origin)
+        return data
+
+    def values_ok(self, data: DataArray, path: Path_, what: str, positive: bool) -> bool:
+        """Whether every value of ``data`` is finite (and > 0 when ``positive``); else the first few are reported.
+
+        The words are those of inline values (``got -1.0; expected a distance > 0``), at the
+        data file's line of the row.
+        """
+        v = data.values
+        with np.errstate(invalid="ignore"):
+            bad = ~np.isfinite(v) | ((v <= 0) if positive else False)
+        rows = np.flatnonzero(bad.any(axis=1) if v.ndim == 2 else bad)
+        if not len(rows):
+            return True
+        bounds = " > 0" if positive else ""
+        for k in rows[:MAX_REPORTED].tolist():
+            here = path + (k,)
+            x = v[k]
+            if v.ndim == 2:
+                col = int(np.flatnonzero(bad[k])[0])
+                here, x = here + (col,), v[k, col]
+            x = float(x)
+            problem = (f"got non-finite {x!r}; expected {what}{bounds} (finite)" if not math.isfinite(x)
+                       else f"got {x!r}; expected {what}{bounds}")
+            self.errors.append(data.error(problem, row=k, path=format_path(here)))
+        if len(rows) > MAX_REPORTED:
+            self.errors.append(data.error(f"{len(rows) - MAX_REPORTED} more bad values; expected {what}{bounds} "
+                                          f"(finite) everywhere"))
+        return False
 
     def error(self, path: Path_, problem: str, at: Path_ | None = None) -> None:
         """Record one problem with the field ``path``, on the line of ``at`` (default ``path``)."""
@@ -129,7 +201,9 @@ class _Report:
         unique: dict[str, SpecError] = {}
         for e in self.errors:
             unique.setdefault(str(e), e)
-        errors = sorted(unique.values(), key=lambda e: e.line if e.line is not None else 0)
+        # The spec's problems by line, then each data file's
+        errors = sorted(unique.values(), key=lambda e: (e.file != self.file, e.file,
+                                                        e.line if e.line is not None else 0))
         if len(errors) == 1:
             raise errors[0]
         if errors:
@@ -191,52 +265,134 @@ def _check_name(name: str, report: _Report) -> str | None:
     return name
 
 
-def _masses(agents: int | list[sm.AgentModel]) -> tuple[float, ...]:
-    """One mass per agent (1 for a bare count)."""
+def _is_ref(value: object) -> bool:
+    """Whether a validated value is a data reference (a file name or ``{file, sha256}``)."""
+    return isinstance(value, (str, sm.DataFileModel))
+
+
+def _masses(agents: int | list[sm.AgentModel] | sm.AgentsFileModel, report: _Report) -> tuple[float, ...] | None:
+    """One mass per agent (1 for a bare count); from a data file for ``{mass: FILE}``."""
     if isinstance(agents, int):
         return (1.0,) * agents
-    return tuple(float(a.mass) for a in agents)
+    if isinstance(agents, list):
+        return tuple(float(a.mass) for a in agents)
+    path: Path_ = ("agents", "mass")
+    data = report.load(agents.mass, path, Kind.VECTOR)
+    if data is None:
+        return None
+    count, cap = len(data.values), report.limits.agents
+    if count == 0:
+        report.errors.append(data.error("holds no masses; expected at least one agent (one mass > 0 per row)"))
+        return None
+    if count > cap:
+        report.errors.append(data.error(f"got {count} agents, above the limit {cap}; expected at most {cap} "
+                                        f"(raise it with VIGEN_MAX_AGENTS)"))
+        return None
+    if not report.values_ok(data, path, "a mass", positive=True):
+        return None
+    return tuple(data.values.tolist())
 
 
-def _check_edges(pairs: list[list[int]], agents: int | None, report: _Report) -> tuple[tuple[int, int], ...] | None:
-    """Edges between existing, distinct agents, each undirected edge once."""
+def _edges_fine(pairs: np.ndarray, agents: int) -> bool:
+    """Whether every edge of the int64 array ``pairs`` (E, 2) joins two existing, distinct agents, once."""
+    if not len(pairs):
+        return True
+    lo, hi = pairs.min(axis=1), pairs.max(axis=1)
+    if lo.min() < 0 or hi.max() >= agents or (lo == hi).any():
+        return False
+    order = np.lexsort((hi, lo))
+    lo, hi = lo[order], hi[order]
+    return not ((lo[1:] == lo[:-1]) & (hi[1:] == hi[:-1])).any()
+
+
+def _check_edges(value: list[list[int]] | str | sm.DataFileModel, agents: int | None,
+                 report: _Report) -> tuple[tuple[tuple[int, int], ...] | None, int | None]:
+    """Edges between existing, distinct agents, each undirected edge once (inline or from a data file).
+
+    Returns the edges (None if any is bad) and their number (None if it is not known).
+    """
+    data: DataArray | None = None
+    if isinstance(value, list):
+        pairs = value
+    else:
+        data = report.load(value, ("graph", "edges"), Kind.EDGES)
+        if data is None:
+            return None, None
+        cap = report.limits.edges
+        if len(data.values) > cap:
+            report.errors.append(data.error(f"got {len(data.values)} edges, above the limit {cap}; expected at most "
+                                            f"{cap} (raise it with VIGEN_MAX_EDGES)"))
+            return None, None
+        if agents is not None and _edges_fine(data.values, agents):
+            return tuple(map(tuple, data.values.tolist())), len(data.values)  # type: ignore[arg-type]
+        pairs = data.values.tolist()
     agent_range = f"agents: 0..{agents - 1}" if agents is not None else "0..s-1"
     edges: list[tuple[int, int]] = []
     seen: dict[frozenset[int], int] = {}
-    good = True
+    bad = 0
     for k, (i, j) in enumerate(pairs):
         here: Path_ = ("graph", "edges", k)
         missing = [x for x in (i, j) if x < 0 or (agents is not None and x >= agents)]
         key = frozenset((i, j))
         if missing:
-            report.error(here, f"agent {missing[0]} does not exist; expected indices in {agent_range}")
+            problem = f"agent {missing[0]} does not exist; expected indices in {agent_range}"
         elif i == j:
-            report.error(here, f"self loop [{i}, {j}]; expected two different agents")
+            problem = f"self loop [{i}, {j}]; expected two different agents"
         elif key in seen:
-            report.error(here, f"duplicate edge [{i}, {j}] (same as graph.edges[{seen[key]}]); "
-                               f"expected each undirected edge once")
+            problem = (f"duplicate edge [{i}, {j}] (same as graph.edges[{seen[key]}]); "
+                       f"expected each undirected edge once")
         else:
             seen[key] = k
             edges.append((i, j))
             continue
-        good = False
-    return tuple(edges) if good else None
+        bad += 1
+        if data is None:
+            report.error(here, problem)
+        elif bad <= MAX_REPORTED:
+            report.errors.append(data.error(problem, row=k, path=format_path(here)))
+    if data is not None and bad > MAX_REPORTED:
+        report.errors.append(data.error(f"{bad - MAX_REPORTED} more bad edges; expected edges between existing, "
+                                        f"distinct agents, each once"))
+    return (tuple(edges) if not bad else None), len(pairs)
 
 
-def _per_item(value: float | list[float], path: Path_, count: int | None, per: str,
-              report: _Report) -> tuple[float, ...] | None:
-    """One number for all, or a list of ``count`` numbers (one per edge or agent)."""
+def _per_item(value: float | list[float] | str | sm.DataFileModel, path: Path_, count: int | None, per: str,
+              report: _Report, what: str = "a value", positive: bool = False) -> tuple[float, ...] | None:
+    """One number for all, or ``count`` numbers (one per edge or agent) in a list or a data file.
+
+    ``what`` and ``positive`` say what a value of a data file must be (an inline list was
+    checked by the schema).
+    """
+    if _is_ref(value):
+        assert isinstance(value, (str, sm.DataFileModel))
+        data = report.load(value, path, Kind.VECTOR)
+        if data is None:
+            return None
+        if count is not None and len(data.values) != count:
+            report.errors.append(data.error(f"got {len(data.values)} values; expected {count} (one per {per})"))
+            return None
+        return tuple(data.values.tolist()) if report.values_ok(data, path, what, positive) else None
     if not isinstance(value, list):
-        return None if count is None else (float(value),) * count
+        return None if count is None else (float(value),) * count  # type: ignore[arg-type]
     if count is not None and len(value) != count:
         report.error(path, f"got a list of {len(value)}; expected one number or a list of {count} (one per {per})")
         return None
     return tuple(float(x) for x in value)
 
 
-def _matrix(value: list[list[float]], path: Path_, rows: int | None, cols: int | None,
-            report: _Report) -> tuple[tuple[float, ...], ...] | None:
-    """A ``rows x cols`` matrix (one row per agent, one column per dimension)."""
+def _matrix(value: list[list[float]] | str | sm.DataFileModel, path: Path_, rows: int | None, cols: int | None,
+            report: _Report, what: str = "a value", origin: str | None = None) -> tuple[tuple[float, ...], ...] | None:
+    """A ``rows x cols`` matrix (one row per agent, one column per dimension), inline or in a data file."""
+    if not isinstance(value, list):
+        data = report.load(value, path, Kind.MATRIX, cols, origin)
+        if data is None:
+            return None
+        if rows is not None and len(data.values) != rows:
+            report.errors.append(data.error(f"got {len(data.values)} rows; expected {rows} (one per agent)"))
+            return None
+        if not report.values_ok(data, path, what, positive=False) or rows is None or cols is None:
+            return None
+        return tuple(map(tuple, data.values.tolist()))  # type: ignore[arg-type]
     if rows is not None and len(value) != rows:
         report.error(path, f"got {len(value)} rows; expected {rows} (one per agent)")
         return None
@@ -283,7 +439,7 @@ def _parameters(params: dict[str, Any] | None, path: Path_, count: int | None, p
                                f"with '__'")
             good = False
             continue
-        values = _per_item(raw, here, count, per, report)
+        values = _per_item(raw, here, count, per, report, "a parameter value")
         if values is None:
             good = False
             continue
@@ -315,15 +471,22 @@ def _potential(model: Any, agents: int | None, dim: int | None, edges: tuple[tup
                            f"or one per edge; target: s x n positions)")
         return None, None
     if model.distance is not None:
-        d = _per_item(model.distance, path + ("distance",), count, "edge", report)
+        d = _per_item(model.distance, path + ("distance",), count, "edge", report, "a distance", positive=True)
         return (None if d is None else Potential("distance", distances=d)), None
     tpath = path + ("target",)
-    target = _matrix(model.target, tpath, agents, dim, report)
+    target = _matrix(model.target, tpath, agents, dim, report, "a target position", origin="potential.distance")
     if target is None or edges is None:
         return None, None
+    p = np.asarray(target, dtype=np.float64)
+    pairs = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+    diff = p[pairs[:, 0]] - p[pairs[:, 1]]
+    # Each d_ij exactly as np.linalg.norm computes it for one vector: sqrt(x.dot(x)).
+    squares = np.fromiter((row.dot(row) for row in diff), dtype=np.float64, count=len(diff))
+    with np.errstate(over="ignore", invalid="ignore"):
+        lengths = np.sqrt(squares).tolist()
     distances: list[float] = []
     for k, (i, j) in enumerate(edges):
-        d_ij = float(np.linalg.norm(np.subtract(target[i], target[j])))
+        d_ij = lengths[k]
         if not d_ij > 0:
             report.error(tpath + (j,), f"agents {i} and {j} coincide in the target shape but are joined by "
                                        f"graph.edges[{k}]; expected distinct positions (d_ij > 0)")
@@ -341,7 +504,7 @@ def _force(model: Any, count: int | None, report: _Report, limits: Limits) -> Fo
     if isinstance(model, sm.ExpressionForce):
         term = _term(model, "force", count, "edge", report, limits)
         return None if term is None else Force("expression", expr=term[0], parameters=term[1])
-    gains = _per_item(model.gain, ("force", "gain"), count, "edge", report)
+    gains = _per_item(model.gain, ("force", "gain"), count, "edge", report, "a gain", positive=True)
     return None if gains is None else Force("consensus", gains=gains)
 
 
@@ -430,8 +593,8 @@ def _discretization(model: sm.DiscretizationModel, report: _Report) -> Discretiz
 
 def _initial(model: sm.InitialModel, agents: int | None, dim: int | None, report: _Report) -> Initial | None:
     """Positions and velocities, one row per agent and one column per dimension."""
-    pos = _matrix(model.positions, ("initial", "positions"), agents, dim, report)
-    vel = _matrix(model.velocities, ("initial", "velocities"), agents, dim, report)
+    pos = _matrix(model.positions, ("initial", "positions"), agents, dim, report, "a position")
+    vel = _matrix(model.velocities, ("initial", "velocities"), agents, dim, report, "a velocity")
     return None if pos is None or vel is None else Initial(positions=pos, velocities=vel)
 
 
@@ -450,6 +613,21 @@ def _check_connected(agents: int, edges: tuple[tuple[int, int], ...], report: _R
         report.warn(path, "the graph has no edges; the agents do not interact")
         if agents <= 1:
             return
+    components = _components(agents, edges)
+    if components > 1:
+        report.warn(path, f"the graph is disconnected ({components} connected components); agents in "
+                          f"different components do not interact")
+
+
+def _components(agents: int, edges: tuple[tuple[int, int], ...]) -> int:
+    """The number of connected components of the graph (scipy's for large graphs, else union-find)."""
+    if agents + len(edges) > 2000:
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        pairs = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+        graph = coo_matrix((np.ones(len(pairs), dtype=np.int8), (pairs[:, 0], pairs[:, 1])), shape=(agents, agents))
+        return int(connected_components(graph, directed=False)[0])
     parent = list(range(agents))
 
     def root(x: int) -> int:
@@ -460,10 +638,59 @@ def _check_connected(agents: int, edges: tuple[tuple[int, int], ...], report: _R
 
     for i, j in edges:
         parent[root(i)] = root(j)
-    components = len({root(x) for x in range(agents)})
-    if components > 1:
-        report.warn(path, f"the graph is disconnected ({components} connected components); agents in "
-                          f"different components do not interact")
+    return len({root(x) for x in range(agents)})
+
+
+RUNTIME_BUILTINS = {"h": "discretization.step (the step)", "m": "the masses (agents)",
+                    "d": "potential.distance (of a distance potential)", "w": "force.gain (of a consensus force)"}
+"""The built-in parameters a ``runtime`` entry may name, and what each one is."""
+
+
+def _check_runtime(names: list[str], potential: Potential, force: Force, terms: dict[str, AgentTerm | None],
+                   report: _Report) -> tuple[str, ...] | None:
+    """The ``runtime`` names: each one names exactly one parameter of this spec, once.
+
+    A potential parameter and a force parameter of the same name are one parameter (they
+    must have the same values); any other two parameters of one name make it ambiguous.
+    """
+    places: dict[str, dict[str, str]] = {}  # name -> {parameter identity: where it is}
+
+    def add(name: str, identity: str, where: str) -> None:
+        places.setdefault(name, {}).setdefault(identity, where)
+
+    add("h", "h", RUNTIME_BUILTINS["h"])
+    add("m", "m", RUNTIME_BUILTINS["m"])
+    if potential.kind == "distance":
+        add("d", "d", RUNTIME_BUILTINS["d"])
+    if force.kind == "consensus":
+        add("w", "w", RUNTIME_BUILTINS["w"])
+    for key, params in (("potential", potential.parameters), ("force", force.parameters)):
+        for par in params:
+            add(par.name, f"edge:{par.name}", f"{key}.parameters.{par.name}")
+    for key, term in terms.items():
+        for par in term.parameters if term is not None else ():
+            add(par.name, f"{key}:{par.name}", f"{key}.parameters.{par.name}")
+    builtin = [n for n in RUNTIME_BUILTINS if n in places]
+    choices = ", ".join(builtin + sorted(n for n in places if n not in RUNTIME_BUILTINS))
+    first: dict[str, int] = {}
+    good = True
+    for k, name in enumerate(names):
+        here: Path_ = ("runtime", k)
+        if name in first:
+            report.error(here, f"{name!r} is listed twice (also runtime[{first[name]}]); expected each name once")
+        elif name not in places:
+            hint = f" ({name} is {RUNTIME_BUILTINS[name]}, which this spec does not have)" \
+                if name in RUNTIME_BUILTINS else ""
+            report.error(here, f"{name!r} is not a parameter of this spec{hint}; expected one of: {choices}")
+        elif len(places[name]) > 1:
+            report.error(here, f"{name!r} is ambiguous: it names {' and '.join(places[name].values())}; expected a "
+                               f"name of one parameter (rename the other)")
+        else:
+            first[name] = k
+            continue
+        first.setdefault(name, k)
+        good = False
+    return tuple(names) if good else None
 
 
 def _check_rigid(edges: tuple[tuple[int, int], ...], dim: int, agents: int,
@@ -494,18 +721,17 @@ def _check_rigid(edges: tuple[tuple[int, int], ...], dim: int, agents: int,
 # -- the whole spec ------------------------------------------------------------------------
 
 
-def _spec_from_doc(doc: CommentedMap, filename: str, limits: Limits) -> Spec:
-    """Validate the parsed document (sizes, structure, meaning); raise on any error."""
-    report = _Report(doc, filename)
+def _spec_from_doc(doc: CommentedMap, filename: str, limits: Limits, base: str) -> Spec:
+    """Validate the parsed document (sizes, structure, meaning, data files under ``base``); raise on any error."""
+    report = _Report(doc, filename, base, limits)
     data = plain_data(doc)
     _check_sizes(data, report, limits)
     sound = _structure(data, report, limits)
     dim: int | None = sound.get("dimension")
-    masses = _masses(sound["agents"]) if "agents" in sound else None
+    masses = _masses(sound["agents"], report) if "agents" in sound else None
     agents = None if masses is None else len(masses)
     graph: sm.GraphModel | None = sound.get("graph")
-    count = None if graph is None else len(graph.edges)
-    edges = None if graph is None else _check_edges(graph.edges, agents, report)
+    edges, count = (None, None) if graph is None else _check_edges(graph.edges, agents, report)
     name = _check_name(sound["name"], report) if "name" in sound else None
     potential, target = (_potential(sound["potential"], agents, dim, edges, count, report, limits)
                          if "potential" in sound else (None, None))
@@ -519,40 +745,48 @@ def _spec_from_doc(doc: CommentedMap, filename: str, limits: Limits) -> Spec:
     horizon: float | None = sound.get("horizon")
     if horizon is not None and disc is not None:
         _check_horizon(horizon, disc.step, report, limits)
+    runtime: tuple[str, ...] | None = ()
+    if sound.get("runtime") and potential is not None and force is not None and all(
+            sound.get(key) is None or terms[key] is not None for key in terms):
+        runtime = _check_runtime(sound["runtime"], potential, force, terms, report)
     report.raise_errors()
     assert (name is not None and dim is not None and masses is not None and agents is not None
             and edges is not None and potential is not None and force is not None and disc is not None)
     _check_connected(agents, edges, report)
     if potential.kind == "distance":
         _check_rigid(edges, dim, agents, target, report)
+    assert runtime is not None
     return Spec(name=name, dimension=dim, masses=masses, edges=edges, potential=potential, force=force,
                 discretization=disc, agent_force=terms["agent_force"], lagrangian=terms["lagrangian"],
-                initial=initial, horizon=None if horizon is None else float(horizon), source=filename,
-                warnings=tuple(report.warnings))
+                initial=initial, horizon=None if horizon is None else float(horizon), runtime=runtime,
+                source=filename, warnings=tuple(report.warnings), data_fields=tuple(sorted(report.origins)))
 
 
-def parse_spec_text(text: str, filename: str, limits: Limits | None = None) -> Spec:
+def parse_spec_text(text: str, filename: str, limits: Limits | None = None, base: str | Path | None = None) -> Spec:
     """Validate the spec in ``text``; ``filename`` names it in messages and ``Spec.source``.
 
     ``limits`` defaults to :func:`vigen.limits.limits_from_env` (the defaults with any
-    ``VIGEN_MAX_*`` override), read at call time.
+    ``VIGEN_MAX_*`` override), read at call time. Data files are read relative to
+    ``base``, by default the folder of ``filename``.
 
     Raises :class:`SpecError` (one problem) or :class:`SpecErrors` (several).
     """
     lim = limits_from_env() if limits is None else limits
-    return _spec_from_doc(parse_yaml_text(text, filename, lim), filename, lim)
+    folder = os.path.dirname(filename) if base is None else str(base)
+    return _spec_from_doc(parse_yaml_text(text, filename, lim), filename, lim, folder)
 
 
 def load_spec(path: str | Path, limits: Limits | None = None) -> Spec:
     """Read and validate the spec file at ``path`` (a regular file of at most ``limits.spec_bytes`` bytes).
 
-    ``limits`` defaults to :func:`vigen.limits.limits_from_env`, read at call time.
+    ``limits`` defaults to :func:`vigen.limits.limits_from_env`, read at call time. Data
+    files are read relative to the spec's folder.
 
     ``Spec.source`` is ``str(path)``. Raises :class:`SpecError` or :class:`SpecErrors`.
     """
     name = str(path)
     lim = limits_from_env() if limits is None else limits
-    return _spec_from_doc(load_yaml(path, lim), name, lim)
+    return _spec_from_doc(load_yaml(path, lim), name, lim, os.path.dirname(name))
 
 
 # -- normalized YAML ---------------------------------------------------------------------
@@ -613,18 +847,55 @@ def _rule_lines(key: str, rule: QuadratureRule) -> list[str]:
     return [f"  {key}:", f"    nodes: [{nodes}]", f"    weights: [{weights}]"]
 
 
-def _term_lines(kind: str | None, expr: Expression | None,
-                params: tuple[Parameter, ...]) -> list[str]:
+class _DataWriter:
+    """The data files of one normalized spec: which lists go to files, their names and bytes.
+
+    Every per-edge list goes to a data file when any per-edge value of the spec came from
+    one, or when there are more than :data:`~vigen.datafiles.INLINE_MAX` edges; per-agent
+    lists likewise. The reference written in the YAML carries the file's sha256, so the
+    spec's own sha256 changes with its data.
+    """
+
+    def __init__(self, spec: Spec) -> None:
+        self.edge = len(spec.edges) > INLINE_MAX or any(edge_field(f) for f in spec.data_fields)
+        self.agent = spec.agents > INLINE_MAX or any(agent_field(f) for f in spec.data_fields)
+        self.files: dict[str, bytes] = {}
+
+    def to_file(self, path: str) -> bool:
+        return (self.edge and edge_field(path)) or (self.agent and agent_field(path))
+
+    def ref(self, path: str, values: Any, shape: tuple[int, ...] | None = None, integer: bool = False) -> str:
+        """Write ``values`` as the data file of ``path``; its YAML reference ``{file: ..., sha256: ...}``."""
+        array = np.asarray(values, dtype=np.int64 if integer else np.float64)
+        if shape is not None:
+            array = array.reshape(shape)
+        name = data_file_name(path)
+        data = data_file_bytes(array, integer)
+        self.files[name] = data
+        return f"{{file: {_quoted(name)}, sha256: {_quoted(sha256_hex(data))}}}"
+
+    def values(self, path: str, values: tuple[float, ...]) -> str:
+        """A per-edge or per-agent list: inline, or a data file reference."""
+        return self.ref(path, values) if self.to_file(path) else _floats(values)
+
+
+def _term_lines(kind: str | None, expr: Expression | None, params: tuple[Parameter, ...],
+                key: str = "", data: _DataWriter | None = None) -> list[str]:
     out = [f"  type: {yaml_scalar(kind)}"] if kind is not None else []
     if expr is not None:
         out.append(f"  expr: {_quoted(expr.text)}")
     if params:
         out.append("  parameters:")
-        out.extend(f"    {yaml_scalar(p.name)}: {_floats(p.values)}" for p in params)
+        out.extend(f"    {yaml_scalar(p.name)}: "
+                   f"{_floats(p.values) if data is None else data.values(f'{key}.parameters.{p.name}', p.values)}"
+                   for p in params)
     return out
 
 
-def _matrix_lines(key: str, rows: tuple[tuple[float, ...], ...], indent: str) -> list[str]:
+def _matrix_lines(key: str, rows: tuple[tuple[float, ...], ...], indent: str, data: _DataWriter | None = None,
+                  path: str = "", cols: int = 0) -> list[str]:
+    if data is not None and data.to_file(path):
+        return [f"{indent}{key}: {data.ref(path, rows, shape=(len(rows), cols))}"]
     return [f"{indent}{key}:"] + [f"{indent}  - {_floats(r)}" for r in rows]
 
 
@@ -637,15 +908,34 @@ def normalized_yaml(spec: Spec) -> str:
     expressions as double-quoted strings, names and parameter names plain unless YAML
     would read them as something else (then double-quoted), LF line endings, a final
     newline. A target shape is written as the distances it implies.
+
+    Lists that came from data files (and every list of a formation above
+    :data:`~vigen.datafiles.INLINE_MAX` agents or edges) are written as references
+    ``{file: data.<field>.npy, sha256: ...}`` to canonical data files: the text is read
+    back only beside those files, :func:`normalized_spec` gives both.
     """
+    return normalized_spec(spec)[0]
+
+
+def normalized_spec(spec: Spec) -> tuple[str, dict[str, bytes]]:
+    """The normalized YAML text of ``spec`` (:func:`normalized_yaml`) and the data files it names.
+
+    The files (name -> bytes) belong in the same folder as the text; for a spec written
+    inline, there are none.
+    """
+    data = _DataWriter(spec)
     lines = [f"name: {yaml_scalar(spec.name)}", f"dimension: {spec.dimension}"]
     if all(m == 1.0 for m in spec.masses):
         lines.append(f"agents: {spec.agents}")
+    elif data.to_file("agents.mass"):
+        lines.append(f"agents: {{mass: {data.ref('agents.mass', spec.masses)}}}")
     else:
         lines.append("agents:")
         lines.extend(f"  - {{mass: {_float(m)}}}" for m in spec.masses)
     lines.append("graph:")
-    if spec.edges:
+    if data.to_file("graph.edges"):
+        lines.append(f"  edges: {data.ref('graph.edges', spec.edges, shape=(len(spec.edges), 2), integer=True)}")
+    elif spec.edges:
         lines.append("  edges:")
         lines.extend(f"    - [{i}, {j}]" for i, j in spec.edges)
     else:
@@ -653,19 +943,19 @@ def normalized_yaml(spec: Spec) -> str:
     pot = spec.potential
     lines.append("potential:")
     if pot.kind == "distance":
-        lines += [f"  type: {pot.kind}", f"  distance: {_floats(pot.distances)}"]
+        lines += [f"  type: {pot.kind}", f"  distance: {data.values('potential.distance', pot.distances)}"]
     else:
-        lines += _term_lines(pot.kind, pot.expr, pot.parameters)
+        lines += _term_lines(pot.kind, pot.expr, pot.parameters, "potential", data)
     frc = spec.force
     lines.append("force:")
     if frc.kind == "consensus":
-        lines += [f"  type: {frc.kind}", f"  gain: {_floats(frc.gains)}"]
+        lines += [f"  type: {frc.kind}", f"  gain: {data.values('force.gain', frc.gains)}"]
     else:
-        lines += _term_lines(frc.kind, frc.expr, frc.parameters)
+        lines += _term_lines(frc.kind, frc.expr, frc.parameters, "force", data)
     for key, term in (("agent_force", spec.agent_force), ("lagrangian", spec.lagrangian)):
         if term is not None:
             lines.append(f"{key}:")
-            lines += _term_lines("expression", term.expr, term.parameters)
+            lines += _term_lines("expression", term.expr, term.parameters, key, data)
     disc = spec.discretization
     lines += ["discretization:", f"  step: {_float(disc.step)}"]
     if disc.preset is not None:  # the preset fixes the rules, the start and allow_inconsistent
@@ -684,8 +974,11 @@ def normalized_yaml(spec: Spec) -> str:
     lines.append(f"  energy: {disc.energy.value}")
     if spec.initial is not None:
         lines.append("initial:")
-        lines += _matrix_lines("positions", spec.initial.positions, "  ")
-        lines += _matrix_lines("velocities", spec.initial.velocities, "  ")
+        lines += _matrix_lines("positions", spec.initial.positions, "  ", data, "initial.positions", spec.dimension)
+        lines += _matrix_lines("velocities", spec.initial.velocities, "  ", data, "initial.velocities",
+                               spec.dimension)
     if spec.horizon is not None:
         lines.append(f"horizon: {_float(spec.horizon)}")
-    return "\n".join(lines) + "\n"
+    if spec.runtime:
+        lines.append(f"runtime: [{', '.join(yaml_scalar(n) for n in spec.runtime)}]")
+    return "\n".join(lines) + "\n", data.files

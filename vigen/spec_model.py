@@ -1,8 +1,9 @@
 """The validated, normalized spec: frozen value types handed to the symbolic stages.
 
 Produced by :func:`vigen.spec.load_spec` (which owns parsing and validation); nothing
-downstream reads YAML. Every per-edge quantity is expanded to one value per edge, in
-the order of ``edges``; every per-agent quantity to one value per agent.
+downstream reads YAML or data files. Every per-edge quantity is expanded to one value per
+edge, in the order of ``edges``; every per-agent quantity to one value per agent, whether
+it was written inline or in a data file.
 """
 
 from __future__ import annotations
@@ -138,7 +139,16 @@ class Initial:
 
 @dataclass(frozen=True)
 class Spec:
-    """A validated spec. ``masses`` has one entry per agent, the per-edge tuples one per edge."""
+    """A validated spec. ``masses`` has one entry per agent, the per-edge tuples one per edge.
+
+    ``runtime`` names the model parameters that the generated steppers take as run-time
+    inputs (the spec's values are their defaults), in the order the spec gives: ``h``
+    (the step), ``m`` (the masses), ``d`` (distances), ``w`` (consensus gains) or the name
+    of a user parameter. ``data_fields`` lists the fields of the normalized spec whose
+    values came from data files (``graph.edges``, ``potential.distance``, ``agents.mass``,
+    ``potential.parameters.k``, ...; a target shape counts as ``potential.distance``):
+    where the values came from, not what they are, so it is not compared.
+    """
 
     name: str
     dimension: int
@@ -151,8 +161,10 @@ class Spec:
     lagrangian: AgentTerm | None = None
     initial: Initial | None = None
     horizon: float | None = None
+    runtime: tuple[str, ...] = ()
     source: str = "<spec>"
     warnings: tuple[str, ...] = field(default=(), compare=False)
+    data_fields: tuple[str, ...] = field(default=(), compare=False)
 
     @property
     def agents(self) -> int:
