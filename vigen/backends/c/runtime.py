@@ -83,6 +83,8 @@ class CStepper:
             self._values = self._unpack(defaults)
             if values:
                 self._values |= values
+            if "h" in self._values:  # a run-time step: STEP is the bound value
+                self.STEP = float(self._values["h"])
         if self.HAS_WORK:
             self._work = ctypes.create_string_buffer(self.WORK_BYTES)
             self._pre = (ctypes.cast(self._work, ctypes.c_void_p),)
@@ -93,6 +95,21 @@ class CStepper:
                 st = self._fn("init_default", [ctypes.c_void_p])(self._pre[0])
             if st != OK:
                 raise self._init_error(st, "")
+
+    @property
+    def library(self) -> ctypes.CDLL:
+        """The loaded shared library (shared by every :meth:`with_params` stepper)."""
+        return self._lib
+
+    @property
+    def fields(self) -> tuple[tuple[str, str, str], ...]:
+        """``<name>_params``' fields in order: (name, kind agent|edge|step, bound)."""
+        return self._fields
+
+    @property
+    def params_size(self) -> int:
+        """Doubles in one ``<name>_params``."""
+        return int(self._facts["params_size"])
 
     def _count_of(self, kind: str) -> int:
         return {"agent": self.AGENTS, "edge": self.EDGES, "step": 1}[kind]
