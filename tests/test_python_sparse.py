@@ -44,10 +44,10 @@ def factor_of(a: np.ndarray) -> SparseFactor:
     return factor_values(pattern_for(size, entries), entries)
 
 
-def arrays(f: SparseFactor) -> tuple[np.ndarray, ...]:
+def arrays(f: SparseFactor) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     ints = [np.array(v, dtype=np.intp) for v in (f.perm, f.ptr, f.cols)]
     floats = [np.array(v, dtype=np.float64) for v in (f.l, f.u, f.inv_diag)]
-    return (*ints, *floats)
+    return ints[0], ints[1], ints[2], floats[0], floats[1], floats[2]
 
 
 def rel(a: np.ndarray, b: np.ndarray) -> float:
