@@ -52,9 +52,10 @@ static int vg_finite(const double *x, long count) {
  * then from the last row y_k *= 1 / U[k][k], y_j -= U[j][k] y_k. Work is linear in
  * the factor's entries; no matrix is formed.
  */
+#define VG_SOLVE_CHUNK 8
 static void vg_sparse_solve(long size, long width, const int *perm, const int *ptr, const int *cols,
                             const double *l, const double *u, const double *inv_diag, double *x) {
-    long k, p, c;
+    long k, p, c, c0;
     if (ptr == 0) {
         for (k = 0; k < size; ++k) {
             double *xk = x + (perm ? perm[k] : k) * width;
@@ -64,28 +65,44 @@ static void vg_sparse_solve(long size, long width, const int *perm, const int *p
         }
         return;
     }
-    for (k = 0; k < size; ++k) {
-        double *xk = x + (perm ? perm[k] : k) * width;
-        for (p = ptr[k]; p < ptr[k + 1]; ++p) {
-            const long j = cols[p];
-            const double *xj = x + (perm ? perm[j] : j) * width;
-            const double lkj = l[p];
-            for (c = 0; c < width; ++c) {
-                xk[c] -= lkj * xj[c];
+    /* The components of a row in chunks of VG_SOLVE_CHUNK, summed in locals: the same
+     * operations in the same order as substitute (components do not mix), the chunk's
+     * components in parallel, and no store to x inside the forward inner loop, where the
+     * compiler could not keep it apart from the loads. */
+    for (c0 = 0; c0 < width; c0 += VG_SOLVE_CHUNK) {
+        const long nc = width - c0 < VG_SOLVE_CHUNK ? width - c0 : VG_SOLVE_CHUNK;
+        for (k = 0; k < size; ++k) {
+            double *xk = x + (perm ? perm[k] : k) * width + c0;
+            double acc[VG_SOLVE_CHUNK];
+            for (c = 0; c < nc; ++c) {
+                acc[c] = xk[c];
+            }
+            for (p = ptr[k]; p < ptr[k + 1]; ++p) {
+                const long j = cols[p];
+                const double *xj = x + (perm ? perm[j] : j) * width + c0;
+                const double lkj = l[p];
+                for (c = 0; c < nc; ++c) {
+                    acc[c] -= lkj * xj[c];
+                }
+            }
+            for (c = 0; c < nc; ++c) {
+                xk[c] = acc[c];
             }
         }
-    }
-    for (k = size - 1; k >= 0; --k) {
-        double *xk = x + (perm ? perm[k] : k) * width;
-        for (c = 0; c < width; ++c) {
-            xk[c] *= inv_diag[k];
-        }
-        for (p = ptr[k]; p < ptr[k + 1]; ++p) {
-            const long j = cols[p];
-            double *xj = x + (perm ? perm[j] : j) * width;
-            const double ujk = u[p];
-            for (c = 0; c < width; ++c) {
-                xj[c] -= ujk * xk[c];
+        for (k = size - 1; k >= 0; --k) {
+            double *xk = x + (perm ? perm[k] : k) * width + c0;
+            double v[VG_SOLVE_CHUNK];
+            for (c = 0; c < nc; ++c) {
+                v[c] = xk[c] * inv_diag[k];
+                xk[c] = v[c];
+            }
+            for (p = ptr[k]; p < ptr[k + 1]; ++p) {
+                const long j = cols[p];
+                double *xj = x + (perm ? perm[j] : j) * width + c0;
+                const double ujk = u[p];
+                for (c = 0; c < nc; ++c) {
+                    xj[c] -= ujk * v[c];
+                }
             }
         }
     }
