@@ -201,9 +201,12 @@ class _Report:
         unique: dict[str, SpecError] = {}
         for e in self.errors:
             unique.setdefault(str(e), e)
-        # The spec's problems by line, then each data file's
-        errors = sorted(unique.values(), key=lambda e: (e.file != self.file, e.file,
-                                                        e.line if e.line is not None else 0))
+        # The spec's problems by line, then each data file's (there, what has no line comes last)
+        def order(e: SpecError) -> tuple[bool, str, float]:
+            data_file = e.file != self.file
+            return data_file, e.file, e.line if e.line is not None else math.inf if data_file else 0
+
+        errors = sorted(unique.values(), key=order)
         if len(errors) == 1:
             raise errors[0]
         if errors:
