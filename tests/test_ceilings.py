@@ -1,7 +1,7 @@
 """Real specs built through vigen's size ceilings and solve paths (vigen.build.build):
 
-- the implicit C ceiling (IMPLICIT_MAX_UNKNOWNS): one unknown above it the folder has no C
-  files, the manifest says why, the Python stepper still runs and verifies, and
+- the implicit C ceiling (IMPLICIT_MAX_UNKNOWNS, lowered here to CEILING so that one above it
+  stays small; the real one is 60000): one unknown above it the folder has no C files, the manifest says why, the Python stepper still runs and verifies, and
   ``vigen.load(folder, "c")`` fails with a clear error; at the ceiling C is generated;
 - a non-Kronecker B (an anisotropic, coupled kinetic term): manifest ``"kronecker": false``,
   python, c and casadi agree per step, and the trajectory satisfies a hand-written
@@ -26,7 +26,7 @@ import pytest
 import vigen
 from vigen import factor
 from vigen import reference as ref
-from vigen.backends.c.files import IMPLICIT_MAX_UNKNOWNS
+from vigen.backends.c import files as c_files
 from vigen.build import Artifacts, build
 from vigen.check import check_folder
 from vigen.errors import CheckFailure, UserError
@@ -42,11 +42,16 @@ KINETIC = np.array([[2.0, 0.5], [0.5, 1.0]])
 KINETIC_EXPR = "m*(2*v[0]**2 + v[1]**2 + v[0]*v[1])/2"
 
 
+IMPLICIT_MAX_UNKNOWNS = 96
+"""The implicit C ceiling for this module's builds and checks (vigen's own is far larger)."""
+
+
 @pytest.fixture(scope="module", autouse=True)
 def _cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[None]:
-    """A private compile cache for the C steppers of this module."""
+    """A private compile cache for the C steppers of this module, and the lowered ceiling."""
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("VIGEN_CACHE", str(tmp_path_factory.mktemp("vigen-cache")))
+        mp.setattr(c_files, "IMPLICIT_MAX_UNKNOWNS", IMPLICIT_MAX_UNKNOWNS)
         yield
 
 

@@ -121,8 +121,10 @@ def _rel(got: np.ndarray, ref: np.ndarray, scale: float | None = None) -> float:
 
 
 def test_stepper_declares_exactly_the_protocol() -> None:
+    """The protocol's methods, plus with_params (run-time parameters: the facade binds them,
+    each backend its own way)."""
     public = {n for n, v in vars(Stepper).items() if callable(v) and not n.startswith("_")}
-    assert public == set(PROTOCOL_METHODS)
+    assert public == set(PROTOCOL_METHODS) | {"with_params"}
     assert "__getattr__" not in vars(Stepper)  # no silent forwarding to the backend
     assert set(PROTOCOL_METHODS) == {"start", "step", "simulate", "simulate_batch", "momentum", "energy",
                                      "energy_discrete", "energy_paper", "residual"}

@@ -65,10 +65,11 @@ def preamble(spec: Spec, template: str, spec_sha: str) -> str:
 derive = scheme_for  # the name the rest of vigen used before the stages were split
 
 
-def python_module(spec: Spec, plan: Plan, spec_sha: str) -> str:
+def python_stepper_files(spec: Spec, plan: Plan, spec_sha: str) -> dict[str, bytes]:
+    """``<name>.py`` and, for a large formation, the ``<name>.npz`` of its tables."""
     d = spec.discretization
-    return python_files.module(plan, preamble(spec, python_files.TEMPLATE, spec_sha),
-                               float(d.newton.tolerance), int(d.newton.max_iterations))
+    return python_files.files(plan, preamble(spec, python_files.TEMPLATE, spec_sha),
+                              float(d.newton.tolerance), int(d.newton.max_iterations))
 
 
 def extreme_values(spec: Spec, big: float = 1e100, small: float = 1e-100) -> list[str]:
@@ -121,7 +122,6 @@ def generate(spec: Spec) -> Artifacts:
     except (SingularMatrix, FactorTooLarge) as exc:
         raise _with_cause(spec, exc) from None
     files: dict[str, str] = {
-        f"{spec.name}.py": python_module(spec, plan, spec_sha),
         "spec.yaml": spec_text,
         "equations.md": equations_markdown(plan),
     }
@@ -134,6 +134,7 @@ def generate(spec: Spec) -> Artifacts:
     except UserError as exc:  # e.g. a kernel constant that is not a finite double
         raise _with_cause(spec, exc) from None
     encoded = {k: v.encode() for k, v in files.items()}
+    encoded.update(python_stepper_files(spec, plan, spec_sha))
     encoded.update(data_files)
     manifest = Manifest.create(
         name=spec.name, scheme=scheme.scheme_class.value, reason=scheme.reason, kronecker=scheme.kronecker,

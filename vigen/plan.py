@@ -23,16 +23,15 @@ identifier, and no two parameters can share a name.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from collections.abc import Callable
-from typing import Literal
+from typing import Any, Literal
 
+import numpy as np
 import sympy as sp
 
 from .codeform import Block, agent_inputs, code_name, cse_block, edge_inputs, rename_map, tidy
-from .discrete import Kernel
+from .discrete import H, Kernel
 from .errors import UserError
-from .discrete import H
-from .factor import Pattern, SparseFactor, constant_matrix, factor_values, pattern_for
+from .factor import Pattern, SingularMatrix, SparseFactor, constant_matrix, factor_values, pattern_for
 from .model import display_name
 from .scheme import Scheme
 from .spec_model import Spec
@@ -346,23 +345,20 @@ def _assembly_pattern(scheme: Scheme, kron: bool) -> tuple[Pattern, Assembly]:
     if kron:
         agent_entries: tuple[int, ...] = (0,)
         edge_entries = tuple((t, 0) for t, tag in enumerate(tags) if jac.edge_out[tag][0] != 0)
-        size, w = s, 1
+        size = s
     else:
         agent_entries = tuple(k for k, e in enumerate(jac.agent_out["aa"]) if e != 0)
         edge_entries = tuple((t, k) for t, tag in enumerate(tags) for k, e in enumerate(jac.edge_out[tag])
                              if e != 0)
-        size, w = s * n, n
+        size = s * n
 
     def at(bi: int, bj: int, k: int) -> tuple[int, int]:
         return (bi, bj) if kron else (bi * n + k // n, bj * n + k % n)
 
-    blocks = []
-    for e, (i, j) in enumerate(model.edges):
-        blocks.append(((i, i), (i, j), (j, i), (j, j)))
+    blocks = [((i, i), (i, j), (j, i), (j, j)) for i, j in model.edges]
     pairs: list[tuple[int, int]] = [(r, r) for r in range(size)]
     pairs += [at(i, i, k) for i in range(s) for k in agent_entries]
     pairs += [at(*blk[t], k) for blk in blocks for t, k in edge_entries]
-    del w
     pattern = pattern_for(size, pairs)
     where = pattern.slots()
     agent_slots = tuple(where[at(i, i, k)] for i in range(s) for k in agent_entries)
@@ -499,28 +495,56 @@ def current_values(plan: Plan) -> dict[str, float | tuple[float, ...]]:
     return out
 
 
-def _block_function(block: Block, params: tuple[str, ...]) -> Callable[..., dict[str, list[float]]]:
-    """A state-independent block as a float function of (STEP, *params): states 0."""
-    zero: dict[sp.Basic, sp.Basic] = {s: sp.Integer(0) for syms in block.inputs.values() for s in syms}
-    temps: dict[sp.Basic, sp.Basic] = {}
-    for t, e in block.temps:
-        temps[t] = e.xreplace(zero).xreplace(temps)
-    tags = sorted(block.outputs)
-    flat = [e.xreplace(zero).xreplace(temps) for tag in tags for e in block.outputs[tag]]
-    args = [sp.Symbol(STEP_NAME), *(sp.Symbol(c) for c in params)]
-    fn = sp.lambdify(args, flat, modules="math")
-    sizes = [len(block.outputs[t]) for t in tags]
+_NUMPY_FUNCTIONS = {"exp": np.exp, "log": np.log, "sin": np.sin, "cos": np.cos, "tan": np.tan, "tanh": np.tanh,
+                    "sinh": np.sinh, "cosh": np.cosh, "atan": np.arctan, "Abs": np.abs}
 
-    def run(*values: float) -> dict[str, list[float]]:
-        out = [float(x) for x in fn(*values)]
-        got: dict[str, list[float]] = {}
-        k = 0
-        for t, n in zip(tags, sizes, strict=True):
-            got[t] = out[k:k + n]
-            k += n
+
+def evaluate(expr: sp.Basic, env: dict[sp.Basic, Any]) -> Any:
+    """``expr`` in float64 numpy arithmetic, each leaf from ``env`` (arrays broadcast).
+
+    A tree walk over Add, Mul, Pow, numbers and a few elementary functions, so a block is
+    evaluated for every agent or edge at once, with no code generated and nothing
+    evaluated from text.
+    """
+    got = env.get(expr)
+    if got is not None:
         return got
+    if expr.is_Number:
+        return float(expr)  # type: ignore[arg-type]
+    if isinstance(expr, sp.Add):
+        out = evaluate(expr.args[0], env)
+        for term in expr.args[1:]:
+            out = out + evaluate(term, env)
+        return out
+    if isinstance(expr, sp.Mul):
+        out = evaluate(expr.args[0], env)
+        for factor in expr.args[1:]:
+            out = out * evaluate(factor, env)
+        return out
+    if isinstance(expr, sp.Pow):
+        base, power = expr.args
+        if power == sp.Rational(1, 2):
+            return np.sqrt(evaluate(base, env))
+        if power == -1:
+            return 1.0 / evaluate(base, env)
+        return np.power(evaluate(base, env), evaluate(power, env))
+    fn = _NUMPY_FUNCTIONS.get(type(expr).__name__)
+    if fn is not None and len(expr.args) == 1:
+        return fn(evaluate(expr.args[0], env))
+    raise UserError(f"cannot evaluate {type(expr).__name__} in the matrix B at run-time values")
 
-    return run
+
+def _block_values(block: Block, params: Params, step: float, rows: int) -> dict[str, list[Any]]:
+    """A state-independent block for all ``rows`` agents (or edges) at once: states 0."""
+    env: dict[sp.Basic, Any] = {s: 0.0 for syms in block.inputs.values() for s in syms}
+    env[sp.Symbol(STEP_NAME)] = step
+    for code, col in zip(params.code, params.values, strict=True):
+        env[sp.Symbol(code)] = np.array(col, dtype=np.float64)
+    with np.errstate(all="ignore"):
+        for t, e in block.temps:
+            env[t] = evaluate(e, env)
+        return {tag: [np.broadcast_to(np.asarray(evaluate(e, env), dtype=np.float64), (rows,)) for e in es]
+                for tag, es in block.outputs.items()}
 
 
 def jacobian_entries(plan: Plan) -> dict[tuple[int, int], float]:
@@ -531,32 +555,28 @@ def jacobian_entries(plan: Plan) -> dict[tuple[int, int], float]:
     assert sv.pattern is not None and sv.assembly is not None
     kp = plan.kernels["jacobian"]
     asm = sv.assembly
-    a: dict[int, float] = {}
-    cache: dict[tuple[float, ...], dict[str, list[float]]] = {}
-    ap, ep = plan.agent_params, plan.edge_params
-    agent_fn = _block_function(kp.agent, ap.code)
-    for i in range(plan.agents):
-        row = ap.row(i)
-        got = cache.get(row)
-        if got is None:
-            got = cache[row] = agent_fn(plan.step, *row)
-        for t, k in enumerate(asm.agent_entries):
-            slot = asm.agent_slots[i * len(asm.agent_entries) + t]
-            a[slot] = a.get(slot, 0.0) + got["aa"][k]
+    s, m = plan.agents, len(plan.edges)
+    parts: list[Any] = []
+    slots: list[Any] = []
+    if s:
+        agent = _block_values(kp.agent, plan.agent_params, plan.step, s)
+        parts.append(np.stack([agent["aa"][k] for k in asm.agent_entries], axis=1).reshape(-1))
+        slots.append(np.array(asm.agent_slots, dtype=np.int64))
     tags = ("ii", "ij", "ji", "jj")
-    ecache: dict[tuple[float, ...], dict[str, list[float]]] = {}
-    if kp.edge is not None:
-        edge_fn = _block_function(kp.edge, ep.code)
-        for e in range(len(plan.edges)):
-            row = ep.row(e)
-            got = ecache.get(row)
-            if got is None:
-                got = ecache[row] = edge_fn(plan.step, *row)
-            for t, (tag, k) in enumerate(asm.edge_entries):
-                slot = asm.edge_slots[e * len(asm.edge_entries) + t]
-                a[slot] = a.get(slot, 0.0) + got[tags[tag]][k]
+    if kp.edge is not None and m:
+        edge = _block_values(kp.edge, plan.edge_params, plan.step, m)
+        parts.append(np.stack([edge[tags[t]][k] for t, k in asm.edge_entries], axis=1).reshape(-1))
+        slots.append(np.array(asm.edge_slots, dtype=np.int64))
+    size, nnz = sv.pattern.size, sv.pattern.nnz
+    if not parts:
+        return {}
+    values = np.concatenate(parts)
+    if not np.all(np.isfinite(values)):
+        raise SingularMatrix("the matrix B = dp^-/dq_{k+1} has an entry that is not a finite double at these values")
+    total = np.bincount(np.concatenate(slots), weights=values, minlength=size + 2 * nnz)
     inverse = {v: rc for rc, v in sv.pattern.slots().items()}
-    return {inverse[s]: v for s, v in a.items()}
+    used = np.unique(np.concatenate(slots))
+    return {inverse[int(k)]: float(total[k]) for k in used}
 
 
 def with_values(plan: Plan, values: dict[str, float | tuple[float, ...]]) -> Plan:

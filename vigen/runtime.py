@@ -173,7 +173,7 @@ class Stepper:
     """
 
     def __init__(self, module: Backend, backend: str, folder: Path, manifest: Manifest,
-                 source: bytes | None = None) -> None:
+                 source: tuple[bytes, bytes | None] | None = None) -> None:
         self.module = module
         self.backend = backend
         self.folder = folder
@@ -226,7 +226,8 @@ class Stepper:
         """
         if self.backend == "python":
             path = self.folder / f"{self.NAME}.py"
-            module = load_python_module(path, self._source)
+            source, data = (None, None) if self._source is None else self._source
+            module = load_python_module(path, source, data)
             setter = getattr(module, "set_params", None)
             if not callable(setter):
                 raise VigenError(f"{self.NAME}: the python stepper has no set_params(); rebuild the folder")
@@ -414,20 +415,24 @@ class Stepper:
 # -------------------------------------------------------------------- loading
 
 
-def load_python_module(path: Path, source: bytes | None = None) -> ModuleType:
+def load_python_module(path: Path, source: bytes | None = None, data: bytes | None = None) -> ModuleType:
     """The generated module ``path``, compiled from ``source`` (default: the file's bytes).
 
     It is imported under a name unique to its content and not entered in ``sys.modules``.
+    ``data`` is the verified ``<name>.npz`` of a large formation: handed over as
+    ``__vigen_data__`` (the module checks its sha256), so it is not read again from disk.
     """
-    data = Path(path).read_bytes() if source is None else source
-    digest = hashlib.sha256(data).hexdigest()[:16]
+    text = Path(path).read_bytes() if source is None else source
+    digest = hashlib.sha256(text).hexdigest()[:16]
     spec = importlib.util.spec_from_loader(f"_vigen_{Path(path).stem}_{digest}", loader=None,
                                            origin=str(path))
     if spec is None:
         raise UserError(f"{path}: cannot be imported")
     module = importlib.util.module_from_spec(spec)
     module.__file__ = str(path)
-    code = compile(data, str(path), "exec", dont_inherit=True)
+    if data is not None:
+        module.__dict__["__vigen_data__"] = data
+    code = compile(text, str(path), "exec", dont_inherit=True)
     exec(code, module.__dict__)
     return module
 
@@ -446,11 +451,13 @@ def _verified_copy(folder: Path, manifest: Manifest) -> Iterator[Path]:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _backend_object(folder: Path, manifest: Manifest, backend: str) -> tuple[object, bytes | None]:
+def _backend_object(folder: Path, manifest: Manifest,
+                    backend: str) -> tuple[object, tuple[bytes, bytes | None] | None]:
     if backend == "python":
         files = read_files(folder, manifest)  # the whole folder must be what was built
         source = files[f"{manifest.name}.py"]
-        return load_python_module(folder / f"{manifest.name}.py", source), source
+        data = files.get(f"{manifest.name}.npz")
+        return load_python_module(folder / f"{manifest.name}.py", source, data), (source, data)
     with _verified_copy(folder, manifest) as copy:
         if backend == "c":
             from .backends.c.runtime import load_c

@@ -106,7 +106,8 @@ def factor_numbers(size, ptr, cols, diag, lower, upper):
             r = 1.0 / d
             ok = abs(r) < float("inf")
         if not ok:
-            raise FactorError(f"pivot {d!r} at row {k} against entries up to {scale[k]!r}", k, d, scale[k])
+            raise FactorError(f"pivot {d!r} at row {k} against entries up to {scale[k]!r}",
+                              k, d, scale[k])
         diag[k] = d
         inv[k] = r
     for x in lower:

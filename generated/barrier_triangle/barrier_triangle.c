@@ -7,8 +7,9 @@
  *
  * Update: solve p^-(q_k, q_{k+1}) = p^+(q_{k-1}, q_k) for q_{k+1}; start: solve
  * p^-(q_0, q_1) = p_0 = dL/dv(q_0, v_0).
- * Newton on p^-(q_k, x) = p with the exact Jacobian (dense, partial pivoting), at most
- * 50 iterations, tolerance 1e-12.
+ * Newton on p^-(q_k, x) = p with the exact Jacobian, assembled on its sparse pattern and
+ * factored without pivoting (vigen/sparse.py), at most 50 iterations,
+ * tolerance 1e-12.
  *
  * Numeric kernels: CasADi SX code generation, rewritten into static functions.
  * Solves, Newton and the batch driver: vigen/backends/c/numerics.c, pasted verbatim.
@@ -41,6 +42,168 @@ static int vg_finite(const double *x, long count) {
     return 1;
 }
 
+/*
+ * x <- B^{-1} x in place, with P B P^T = L U as vigen.factor.SparseFactor holds it:
+ * row k of L (unit diagonal) and column k of U share the columns cols[ptr[k] ..
+ * ptr[k+1]-1] (ascending, < k), l[p] = L[k][cols[p]], u[p] = U[cols[p]][k],
+ * inv_diag[k] = 1 / U[k][k], and row k of the permuted system is row perm[k] of B.
+ * x holds size rows of width values each (row r at x + r * width), so a Kronecker
+ * B = B_s (x) I_n is solved with the s x s factor and width n. perm == 0 stands for
+ * the identity; ptr == 0 for L = I, U diagonal (a local scheme: cols, l, u unread).
+ *
+ * The operations of vigen.sparse.substitute, in its order: forward y_k -= L[k][j] y_j,
+ * then from the last row y_k *= 1 / U[k][k], y_j -= U[j][k] y_k. Work is linear in
+ * the factor's entries; no matrix is formed.
+ */
+#define VG_SOLVE_CHUNK 8
+static void vg_sparse_solve(long size, long width, const int *perm, const int *ptr, const int *cols,
+                            const double *l, const double *u, const double *inv_diag, double *x) {
+    long k, p, c, c0;
+    if (ptr == 0) {
+        for (k = 0; k < size; ++k) {
+            double *xk = x + (perm ? perm[k] : k) * width;
+            for (c = 0; c < width; ++c) {
+                xk[c] *= inv_diag[k];
+            }
+        }
+        return;
+    }
+    /* The components of a row in chunks of VG_SOLVE_CHUNK, summed in locals: the same
+     * operations in the same order as substitute (components do not mix), the chunk's
+     * components in parallel, and no store to x inside the forward inner loop, where the
+     * compiler could not keep it apart from the loads. */
+    for (c0 = 0; c0 < width; c0 += VG_SOLVE_CHUNK) {
+        const long nc = width - c0 < VG_SOLVE_CHUNK ? width - c0 : VG_SOLVE_CHUNK;
+        for (k = 0; k < size; ++k) {
+            double *xk = x + (perm ? perm[k] : k) * width + c0;
+            double acc[VG_SOLVE_CHUNK];
+            for (c = 0; c < nc; ++c) {
+                acc[c] = xk[c];
+            }
+            for (p = ptr[k]; p < ptr[k + 1]; ++p) {
+                const long j = cols[p];
+                const double *xj = x + (perm ? perm[j] : j) * width + c0;
+                const double lkj = l[p];
+                for (c = 0; c < nc; ++c) {
+                    acc[c] -= lkj * xj[c];
+                }
+            }
+            for (c = 0; c < nc; ++c) {
+                xk[c] = acc[c];
+            }
+        }
+        for (k = size - 1; k >= 0; --k) {
+            double *xk = x + (perm ? perm[k] : k) * width + c0;
+            double v[VG_SOLVE_CHUNK];
+            for (c = 0; c < nc; ++c) {
+                v[c] = xk[c] * inv_diag[k];
+                xk[c] = v[c];
+            }
+            for (p = ptr[k]; p < ptr[k + 1]; ++p) {
+                const long j = cols[p];
+                double *xj = x + (perm ? perm[j] : j) * width + c0;
+                const double ujk = u[p];
+                for (c = 0; c < nc; ++c) {
+                    xj[c] -= ujk * v[c];
+                }
+            }
+        }
+    }
+}
+
+/*
+ * Factor in place, A on the pattern (ptr, cols) -> L, U: a port of
+ * vigen.sparse.factor_numbers, same loops in the same order, so the same A gives the
+ * same bits. diag[k] = A[k][k]; for p in ptr[k] .. ptr[k+1]-1 and j = cols[p] (< k),
+ * lower[p] = A[k][j] and upper[p] = A[j][k]. On return lower[p] = L[k][j],
+ * upper[p] = U[j][k], diag[k] = U[k][k], inv[k] = 1 / U[k][k]. xr, xc and scale are
+ * work vectors of size values (any contents on entry).
+ *
+ * VG_OK, or VG_SINGULAR when a pivot is zero, not finite, has no finite reciprocal or is
+ * at most VG_PIVOT_RATIO times the largest entry of its row and column of A (*row is
+ * then that row of the permuted system), or when an entry of L or U is not finite
+ * (*row = -1). The numbers are then unspecified.
+ */
+#define VG_PIVOT_RATIO 1e-12
+static int vg_sparse_factor(long size, const int *ptr, const int *cols, double *diag, double *lower,
+                            double *upper, double *inv, double *xr, double *xc, double *scale, long *row) {
+    long k, p, q;
+    const long nnz = ptr[size];
+    *row = -1;
+    for (k = 0; k < size; ++k) {
+        xr[k] = 0.0;
+        xc[k] = 0.0;
+        scale[k] = 0.0;
+    }
+    for (k = 0; k < size; ++k) {
+        double a = fabs(diag[k]);
+        if (a > scale[k]) {
+            scale[k] = a;
+        }
+        for (p = ptr[k]; p < ptr[k + 1]; ++p) {
+            const long j = cols[p];
+            const double al = fabs(lower[p]), au = fabs(upper[p]);
+            /* Python's max(abs(l), abs(u)): the first unless the second is larger. */
+            a = au > al ? au : al;
+            if (a > scale[k]) {
+                scale[k] = a;
+            }
+            if (a > scale[j]) {
+                scale[j] = a;
+            }
+        }
+    }
+    for (k = 0; k < size; ++k) {
+        const long p0 = ptr[k], p1 = ptr[k + 1];
+        double d, r = 0.0;
+        int ok;
+        for (p = p0; p < p1; ++p) {
+            const long j = cols[p];
+            xr[j] = lower[p];
+            xc[j] = upper[p];
+        }
+        d = diag[k];
+        for (p = p0; p < p1; ++p) {
+            const long j = cols[p];
+            double sl = xr[j];
+            double su = xc[j];
+            for (q = ptr[j]; q < ptr[j + 1]; ++q) {
+                const long i = cols[q];
+                sl -= xr[i] * upper[q];
+                su -= lower[q] * xc[i];
+            }
+            sl *= inv[j];
+            xr[j] = sl;
+            xc[j] = su;
+            d -= sl * su;
+        }
+        for (p = p0; p < p1; ++p) {
+            const long j = cols[p];
+            lower[p] = xr[j];
+            upper[p] = xc[j];
+            xr[j] = 0.0;
+            xc[j] = 0.0;
+        }
+        ok = d != 0.0 && fabs(d) > VG_PIVOT_RATIO * scale[k] && fabs(d) < HUGE_VAL;
+        if (ok) {
+            r = 1.0 / d;
+            ok = fabs(r) < HUGE_VAL;
+        }
+        if (!ok) {
+            *row = k;
+            return VG_SINGULAR;
+        }
+        diag[k] = d;
+        inv[k] = r;
+    }
+    for (p = 0; p < nnz; ++p) {
+        if (!(fabs(lower[p]) < HUGE_VAL) || !(fabs(upper[p]) < HUGE_VAL)) {
+            return VG_SINGULAR;
+        }
+    }
+    return VG_OK;
+}
+
 /* max |x_k| over x[0 .. count-1] (0 if count is 0), NaN if any x_k is NaN. */
 static double vg_max_abs(const double *x, long count) {
     double m = 0.0;
@@ -54,68 +217,16 @@ static double vg_max_abs(const double *x, long count) {
     return m;
 }
 
-/*
- * Solve A y = b for the dense n x n row-major A, in place: b <- y, A is overwritten.
- * LU with partial pivoting (rows of A and b swapped as it goes). VG_OK, or
- * VG_SINGULAR if a pivot column is zero or not finite (b is then unspecified).
- */
-static int vg_lu_solve(long n, double *a, double *b) {
-    long k, r, c;
-    for (k = 0; k < n; ++k) {
-        double *ak = a + k * n;
-        long p = k;
-        double best = fabs(ak[k]);
-        for (r = k + 1; r < n; ++r) {
-            if (fabs(a[r * n + k]) > best) {
-                best = fabs(a[r * n + k]);
-                p = r;
-            }
-        }
-        if (!(best > 0.0) || !isfinite(best)) {
-            return VG_SINGULAR;
-        }
-        if (p != k) {
-            double *ap = a + p * n;
-            double t;
-            for (c = 0; c < n; ++c) {
-                t = ak[c];
-                ak[c] = ap[c];
-                ap[c] = t;
-            }
-            t = b[k];
-            b[k] = b[p];
-            b[p] = t;
-        }
-        for (r = k + 1; r < n; ++r) {
-            double *ar = a + r * n;
-            const double f = ar[k] / ak[k];
-            if (f != 0.0) {
-                for (c = k + 1; c < n; ++c) {
-                    ar[c] -= f * ak[c];
-                }
-                b[r] -= f * b[k];
-            }
-        }
-    }
-    for (k = n - 1; k >= 0; --k) {
-        const double *ak = a + k * n;
-        double acc = b[k];
-        for (c = k + 1; c < n; ++c) {
-            acc -= ak[c] * b[c];
-        }
-        b[k] = acc / ak[k];
-    }
-    return VG_OK;
-}
-
-/* out = F(x) (n values) or dF/dx (n x n, row-major); ctx is the problem's data. */
-typedef void (*vg_newton_map)(const void *ctx, const double *x, double *out);
+/* g = F(x) (n values); ctx is the problem's data. */
+typedef void (*vg_newton_map)(const void *ctx, const double *x, double *g);
+/* g <- dF/dx(x)^{-1} g; VG_OK, or VG_SINGULAR when the Jacobian cannot be factored. */
+typedef int (*vg_newton_solve)(const void *ctx, const double *x, double *g);
 
 /* A system F(x) = 0 of n equations and the iteration's limits. */
 typedef struct vg_newton_problem {
     long n;
     vg_newton_map residual;
-    vg_newton_map jacobian;
+    vg_newton_solve solve;
     double tolerance;
     long max_iterations;
 } vg_newton_problem;
@@ -125,12 +236,12 @@ typedef struct vg_newton_problem {
  * last iterate on return. Converged (VG_OK) when max|F(x)| <= tolerance * scale or the
  * update is max|dx| <= tolerance (1 + max|x|). Otherwise VG_NOT_CONVERGED after
  * max_iterations, VG_NONFINITE when F(x) is not finite (x is then the point where it
- * was evaluated), VG_SINGULAR when the Jacobian is. g (n) and jac (n * n) are work
- * arrays; *iterations is the number of residuals evaluated and *residual the last
- * max|F(x)| (infinite if none was).
+ * was evaluated), VG_SINGULAR when the Jacobian is. g (n) is a work array; *iterations
+ * is the number of residuals evaluated and *residual the last max|F(x)| (infinite if
+ * none was).
  */
 static int vg_newton(const vg_newton_problem *pb, const void *ctx, double scale, double *x, double *g,
-                     double *jac, long *iterations, double *residual) {
+                     long *iterations, double *residual) {
     const long n = pb->n;
     long it, k;
     *iterations = 0;
@@ -147,8 +258,7 @@ static int vg_newton(const vg_newton_problem *pb, const void *ctx, double scale,
         if (norm <= pb->tolerance * scale) {
             return VG_OK;
         }
-        pb->jacobian(ctx, x, jac);
-        if (vg_lu_solve(n, jac, g) != VG_OK) {
+        if (pb->solve(ctx, x, g) != VG_OK) {
             return VG_SINGULAR;
         }
         /* g = J^{-1} F(x), so dx = -g. */
@@ -162,9 +272,10 @@ static int vg_newton(const vg_newton_problem *pb, const void *ctx, double scale,
     return VG_NOT_CONVERGED;
 }
 
-/* q_1 from (q_0, v_0), and q_{k+1} from (q_{k-1}, q_k): a stepper's start and step. */
-typedef int (*vg_start_fn)(const double *q0, const double *v0, double *q1);
-typedef int (*vg_step_fn)(const double *q_prev, const double *q, double *q_next);
+/* q_1 from (q_0, v_0), and q_{k+1} from (q_{k-1}, q_k): a stepper's start and step; ctx is
+ * the stepper's data (its work struct, or 0). */
+typedef int (*vg_start_fn)(const void *ctx, const double *q0, const double *v0, double *q1);
+typedef int (*vg_step_fn)(const void *ctx, const double *q_prev, const double *q, double *q_next);
 
 /*
  * count independent runs of steps steps with n values per state: q_final[b] (at
@@ -175,9 +286,9 @@ typedef int (*vg_step_fn)(const double *q_prev, const double *q, double *q_next)
  * values: the states live in three rotating slots, q_k in slot (steps - k) mod 3, and
  * slot 0 is q_final[b], so nothing is copied.
  */
-static int vg_simulate_batch(long n, vg_start_fn start, vg_step_fn step, long count, const double *q0s,
-                             const double *v0s, long steps, double *q_final, double *work, long *failed_index,
-                             long *failed_step) {
+static int vg_simulate_batch(long n, vg_start_fn start, vg_step_fn step, const void *ctx, long count,
+                             const double *q0s, const double *v0s, long steps, double *q_final, double *work,
+                             long *failed_index, long *failed_step) {
     long b, k;
     *failed_index = -1;
     *failed_step = 0;
@@ -199,12 +310,12 @@ static int vg_simulate_batch(long n, vg_start_fn start, vg_step_fn step, long co
             prev[k] = q0s[b * n + k];
         }
         if (steps >= 1) {
-            status = start(prev, v0s + b * n, cur);
+            status = start(ctx, prev, v0s + b * n, cur);
             failed = 1;
         }
         for (k = 2; status == VG_OK && k <= steps; ++k) {
             double *spare = prev;  /* the slot of q_{k-2} takes q_{k+1} */
-            status = step(prev, cur, next);
+            status = step(ctx, prev, cur, next);
             failed = k;
             prev = cur;
             cur = next;
@@ -223,6 +334,15 @@ static int vg_simulate_batch(long n, vg_start_fn start, vg_step_fn step, long co
 typedef char barrier_triangle_status_codes[(BARRIER_TRIANGLE_OK == VG_OK && BARRIER_TRIANGLE_NONFINITE == VG_NONFINITE
                                       && BARRIER_TRIANGLE_NOT_CONVERGED == VG_NOT_CONVERGED
                                       && BARRIER_TRIANGLE_BAD_ARGUMENT == VG_BAD_ARGUMENT) ? 1 : -1];
+
+/* Newton's scratch, on the stack of each call (576 bytes). */
+struct barrier_triangle_newton_work {
+    double p[6];
+    double g[6];
+    double lu[36];
+    double inv[6];
+    double tmp[18];
+};
 
 /* ------------------------------------------------------------------ parameters */
 
@@ -908,45 +1028,82 @@ static void barrier_triangle_sum_p_initial(const double *q, const double *v0, do
     }
 }
 
+/* ------------------------------------------------------------- the sparse factor */
+
+/*
+ * P J P^T = L U, no pivoting, on the pattern vigen chose (minimum degree, vigen/sparse.py):
+ * the full 6 x 6 matrix.
+ * Row k of L and column k of U hold the columns cols[ptr[k] .. ptr[k+1]-1]; row k of
+ * the permuted system is row perm[k].
+ */
+static const int barrier_triangle_lu_ptr[7] = {
+    0, 0, 1, 3, 6, 10, 15
+};
+static const int barrier_triangle_lu_cols[15] = {
+    0, 0, 1, 0, 1, 2, 0, 1, 2, 3, 0, 1,
+    2, 3, 4
+};
+
+/*
+ * Where the jacobian kernel's entries go: entry agent_entries[t] of agent i's n x n block
+ * is added at lu[agent_slots[i * 2 + t]]; entry (edge_tags[t], edge_pos[t]) of
+ * edge e's blocks (ii, ij, ji, jj) at lu[edge_slots[e * 16 + t]];
+ * lu = [diag (size) | lower (nnz) | upper (nnz)].
+ */
+static const int barrier_triangle_agent_entries[2] = { 0, 3 };
+static const int barrier_triangle_agent_slots[BARRIER_TRIANGLE_AGENTS * 2] = {
+    0, 1, 2, 3, 4, 5
+};
+static const int barrier_triangle_edge_tags[16] = { 0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3 };
+static const int barrier_triangle_edge_pos[16] = { 0, 1, 2, 3, 0, 1, 2, 3, 0, 1, 2, 3, 0, 1, 2, 3 };
+static const int barrier_triangle_edge_slots[BARRIER_TRIANGLE_EDGES * 16] = {
+    0, 21, 6, 1, 22, 24, 23, 25, 7, 8, 9, 10,
+    2, 26, 11, 3, 2, 26, 11, 3, 29, 33, 30, 34,
+    14, 15, 18, 19, 4, 35, 20, 5, 0, 21, 6, 1,
+    27, 31, 28, 32, 12, 13, 16, 17, 4, 35, 20, 5
+};
+
+/* lu <- the matrix d p^-(q, x) / dx on the pattern (q == 0: q = x = 0, the constant B). */
+static void barrier_triangle_assemble(const double *q, const double *x, double *lu) {
+    static const double zero[BARRIER_TRIANGLE_DIM] = { 0.0 };
+    long i, t;
+    for (i = 0; i < 6 + 2 * 15; ++i) {
+        lu[i] = 0.0;
+    }
+    for (i = 0; i < BARRIER_TRIANGLE_AGENTS; ++i) {
+        double aa[4];
+        barrier_triangle_k_jacobian_agent(q ? q + i * BARRIER_TRIANGLE_DIM : zero, q ? x + i * BARRIER_TRIANGLE_DIM : zero, barrier_triangle_agent_par[i], aa);
+        for (t = 0; t < 2; ++t) {
+            lu[barrier_triangle_agent_slots[i * 2 + t]] += aa[barrier_triangle_agent_entries[t]];
+        }
+    }
+    for (i = 0; i < BARRIER_TRIANGLE_EDGES; ++i) {
+        const long a = barrier_triangle_edge_i[i], b = barrier_triangle_edge_j[i];
+        double blk[4][4];
+        barrier_triangle_k_jacobian_edge(q ? q + a * BARRIER_TRIANGLE_DIM : zero, q ? q + b * BARRIER_TRIANGLE_DIM : zero,
+                                   q ? x + a * BARRIER_TRIANGLE_DIM : zero, q ? x + b * BARRIER_TRIANGLE_DIM : zero, barrier_triangle_edge_par[i],
+                                   blk[0], blk[1], blk[2], blk[3]);
+        for (t = 0; t < 16; ++t) {
+            lu[barrier_triangle_edge_slots[i * 16 + t]] += blk[barrier_triangle_edge_tags[t]][barrier_triangle_edge_pos[t]];
+        }
+    }
+}
+
+/* Factor lu (assembled) in place into L, U and inv = 1 / diag(U); tmp holds 3 size values. */
+static int barrier_triangle_factor(double *lu, double *inv, double *tmp) {
+    long row;
+    return vg_sparse_factor(6, barrier_triangle_lu_ptr, barrier_triangle_lu_cols, lu, lu + 6, lu + 21, inv,
+                            tmp, tmp + 6, tmp + 12, &row);
+}
+
 /* ----------------------------------------------------------------- Newton solve */
 
 #define BARRIER_TRIANGLE_NEWTON_TOLERANCE 1e-12
 #define BARRIER_TRIANGLE_NEWTON_MAX_ITERATIONS 50
 
-/* J = d p^-(q, x) / dx, dense N_ x N_ row-major, agent-major indices. */
-static void barrier_triangle_jacobian_dense(const double *q, const double *x, double *J) {
-    long i, k;
-    int r, c;
-    for (k = 0; k < N_ * N_; ++k) {
-        J[k] = 0.0;
-    }
-    for (i = 0; i < BARRIER_TRIANGLE_AGENTS; ++i) {
-        double aa[4];
-        barrier_triangle_k_jacobian_agent(q + i * BARRIER_TRIANGLE_DIM, x + i * BARRIER_TRIANGLE_DIM, barrier_triangle_agent_par[i], aa);
-        for (r = 0; r < BARRIER_TRIANGLE_DIM; ++r) {
-            for (c = 0; c < BARRIER_TRIANGLE_DIM; ++c) {
-                J[(i * BARRIER_TRIANGLE_DIM + r) * N_ + i * BARRIER_TRIANGLE_DIM + c] += aa[r * BARRIER_TRIANGLE_DIM + c];
-            }
-        }
-    }
-    for (i = 0; i < BARRIER_TRIANGLE_EDGES; ++i) {
-        const long a = barrier_triangle_edge_i[i], b = barrier_triangle_edge_j[i];
-        double ii[4], ij[4], ji[4], jj[4];
-        barrier_triangle_k_jacobian_edge(q + a * BARRIER_TRIANGLE_DIM, q + b * BARRIER_TRIANGLE_DIM, x + a * BARRIER_TRIANGLE_DIM, x + b * BARRIER_TRIANGLE_DIM, barrier_triangle_edge_par[i], ii, ij, ji, jj);
-        for (r = 0; r < BARRIER_TRIANGLE_DIM; ++r) {
-            for (c = 0; c < BARRIER_TRIANGLE_DIM; ++c) {
-                const int rc = r * BARRIER_TRIANGLE_DIM + c;
-                J[(a * BARRIER_TRIANGLE_DIM + r) * N_ + a * BARRIER_TRIANGLE_DIM + c] += ii[rc];
-                J[(a * BARRIER_TRIANGLE_DIM + r) * N_ + b * BARRIER_TRIANGLE_DIM + c] += ij[rc];
-                J[(b * BARRIER_TRIANGLE_DIM + r) * N_ + a * BARRIER_TRIANGLE_DIM + c] += ji[rc];
-                J[(b * BARRIER_TRIANGLE_DIM + r) * N_ + b * BARRIER_TRIANGLE_DIM + c] += jj[rc];
-            }
-        }
-    }
-}
-
 /* The data of one Newton solve: F(x) = p^-(q, x) - p. */
 struct barrier_triangle_newton_data {
+    struct barrier_triangle_newton_work *s;
     const double *q;
     const double *p;
 };
@@ -961,13 +1118,21 @@ static void barrier_triangle_newton_residual(const void *ctx, const double *x, d
     }
 }
 
-/* J = d p^-(q, x) / dx. */
-static void barrier_triangle_newton_jacobian(const void *ctx, const double *x, double *J) {
-    barrier_triangle_jacobian_dense(((const struct barrier_triangle_newton_data *)ctx)->q, x, J);
+/* g <- J^{-1} g, J = d p^-(q, x) / dx assembled and factored on its pattern. */
+static int barrier_triangle_newton_solve(const void *ctx, const double *x, double *g) {
+    const struct barrier_triangle_newton_data *d = (const struct barrier_triangle_newton_data *)ctx;
+    struct barrier_triangle_newton_work *s = d->s;
+    barrier_triangle_assemble(d->q, x, s->lu);
+    if (barrier_triangle_factor(s->lu, s->inv, s->tmp) != VG_OK) {
+        return VG_SINGULAR;
+    }
+    vg_sparse_solve(6, 1, 0, barrier_triangle_lu_ptr, barrier_triangle_lu_cols, s->lu + 6, s->lu + 21,
+                    s->inv, g);
+    return VG_OK;
 }
 
 static const vg_newton_problem barrier_triangle_newton_problem = {
-    N_, barrier_triangle_newton_residual, barrier_triangle_newton_jacobian, BARRIER_TRIANGLE_NEWTON_TOLERANCE,
+    N_, barrier_triangle_newton_residual, barrier_triangle_newton_solve, BARRIER_TRIANGLE_NEWTON_TOLERANCE,
     BARRIER_TRIANGLE_NEWTON_MAX_ITERATIONS
 };
 
@@ -976,13 +1141,14 @@ static const vg_newton_problem barrier_triangle_newton_problem = {
  * max|p^-(q, x) - p| <= tol (1 + max|p|) or max|dx| <= tol (1 + max|x|); any failure
  * (the cap, a non-finite residual, a singular Jacobian) is BARRIER_TRIANGLE_NOT_CONVERGED.
  */
-static int barrier_triangle_newton(const double *q, const double *p, double *x) {
-    double g[N_], J[N_ * N_], residual;
+static int barrier_triangle_newton(struct barrier_triangle_newton_work *s, const double *q, const double *p, double *x) {
+    double residual;
     long iterations;
     struct barrier_triangle_newton_data d;
+    d.s = s;
     d.q = q;
     d.p = p;
-    if (vg_newton(&barrier_triangle_newton_problem, &d, 1.0 + vg_max_abs(p, N_), x, g, J, &iterations,
+    if (vg_newton(&barrier_triangle_newton_problem, &d, 1.0 + vg_max_abs(p, N_), x, s->g, &iterations,
                   &residual) != VG_OK) {
         return BARRIER_TRIANGLE_NOT_CONVERGED;
     }
@@ -990,15 +1156,14 @@ static int barrier_triangle_newton(const double *q, const double *p, double *x) 
 }
 
 /* q_next from (q_prev, q); status. */
-static int barrier_triangle_advance(const double *q_prev, const double *q, double *q_next) {
-    double p[N_];
+static int barrier_triangle_advance(struct barrier_triangle_newton_work *s, const double *q_prev, const double *q, double *q_next) {
     long k;
     int status;
-    barrier_triangle_sum_p_plus(q_prev, q, p);
+    barrier_triangle_sum_p_plus(q_prev, q, s->p);
     for (k = 0; k < N_; ++k) {
         q_next[k] = 2.0 * q[k] - q_prev[k];
     }
-    status = barrier_triangle_newton(q, p, q_next);
+    status = barrier_triangle_newton(s, q, s->p, q_next);
     if (status != BARRIER_TRIANGLE_OK) {
         return status;
     }
@@ -1006,15 +1171,14 @@ static int barrier_triangle_advance(const double *q_prev, const double *q, doubl
 }
 
 /* q_1 from (q_0, v_0); status. */
-static int barrier_triangle_begin(const double *q0, const double *v0, double *q1) {
+static int barrier_triangle_begin(struct barrier_triangle_newton_work *s, const double *q0, const double *v0, double *q1) {
     long k;
-    double p[N_];
     int status;
-    barrier_triangle_sum_p_initial(q0, v0, p);
+    barrier_triangle_sum_p_initial(q0, v0, s->p);
     for (k = 0; k < N_; ++k) {
         q1[k] = q0[k] + BARRIER_TRIANGLE_STEP * v0[k];
     }
-    status = barrier_triangle_newton(q0, p, q1);
+    status = barrier_triangle_newton(s, q0, s->p, q1);
     if (status != BARRIER_TRIANGLE_OK) {
         return status;
     }
@@ -1024,15 +1188,18 @@ static int barrier_triangle_begin(const double *q0, const double *v0, double *q1
 /* ------------------------------------------------------------------ entry points */
 
 int barrier_triangle_start(const double *q0, const double *v0, double *q1) {
-    return barrier_triangle_begin(q0, v0, q1);
+    struct barrier_triangle_newton_work s;
+    return barrier_triangle_begin(&s, q0, v0, q1);
 }
 
 int barrier_triangle_step(const double *q_prev, const double *q, double *q_next) {
-    return barrier_triangle_advance(q_prev, q, q_next);
+    struct barrier_triangle_newton_work s;
+    return barrier_triangle_advance(&s, q_prev, q, q_next);
 }
 
 int barrier_triangle_simulate_status(const double *q0, const double *v0, long steps, double *traj,
                                long *failed_step) {
+    struct barrier_triangle_newton_work s;
     long k;
     int status;
     *failed_step = 0;
@@ -1043,14 +1210,14 @@ int barrier_triangle_simulate_status(const double *q0, const double *v0, long st
         traj[k] = q0[k];
     }
     if (steps >= 1) {
-        status = barrier_triangle_begin(traj, v0, traj + N_);
+        status = barrier_triangle_begin(&s, traj, v0, traj + N_);
         if (status != BARRIER_TRIANGLE_OK) {
             *failed_step = 1;
             return status;
         }
     }
     for (k = 2; k <= steps; ++k) {
-        status = barrier_triangle_advance(traj + (k - 2) * N_, traj + (k - 1) * N_, traj + k * N_);
+        status = barrier_triangle_advance(&s, traj + (k - 2) * N_, traj + (k - 1) * N_, traj + k * N_);
         if (status != BARRIER_TRIANGLE_OK) {
             *failed_step = k;
             return status;
@@ -1064,11 +1231,22 @@ int barrier_triangle_simulate(const double *q0, const double *v0, long steps, do
     return barrier_triangle_simulate_status(q0, v0, steps, traj, &failed_step);
 }
 
+/* The batch driver's start and step (ctx: unused). */
+static int barrier_triangle_batch_start(const void *ctx, const double *q0, const double *v0, double *q1) {
+    (void)ctx;
+    return barrier_triangle_start(q0, v0, q1);
+}
+
+static int barrier_triangle_batch_step(const void *ctx, const double *q_prev, const double *q, double *q_next) {
+    (void)ctx;
+    return barrier_triangle_step(q_prev, q, q_next);
+}
+
 int barrier_triangle_simulate_batch_status(long count, const double *q0s, const double *v0s, long steps,
                                      double *q_final, long *failed_index, long *failed_step) {
     double work[2 * N_];
-    return vg_simulate_batch(N_, barrier_triangle_begin, barrier_triangle_advance, count, q0s, v0s, steps, q_final, work,
-                             failed_index, failed_step);
+    return vg_simulate_batch(N_, barrier_triangle_batch_start, barrier_triangle_batch_step, 0, count, q0s, v0s,
+                             steps, q_final, work, failed_index, failed_step);
 }
 
 int barrier_triangle_simulate_batch(long count, const double *q0s, const double *v0s, long steps,

@@ -8,7 +8,7 @@
  * Update: solve p^-(q_k, q_{k+1}) = p^+(q_{k-1}, q_k) for q_{k+1}; start: solve
  * p^-(q_0, q_1) = p_0 = dL/dv(q_0, v_0).
  * p^- is affine in q_{k+1} with a constant matrix B, so q_{k+1} = q_k + B^{-1} (p^+(q_{k-1}, q_k) - p^-(q_k, q_k)),
- * B factored when the stepper was generated.
+ * B factored when the stepper was generated (sparse LU, vigen/sparse.py).
  *
  * Numeric kernels: CasADi SX code generation, rewritten into static functions.
  * Solves, Newton and the batch driver: vigen/backends/c/numerics.c, pasted verbatim.
@@ -42,24 +42,23 @@ static int vg_finite(const double *x, long count) {
 }
 
 /*
- * x <- B^{-1} x in place, with P B P^T = L U in envelope storage, as
- * vigen.factor.EnvelopeFactor holds it: row k of L (unit diagonal) has columns
- * first[k] .. k-1 at l[start[k] ..], column k of U has rows first[k] .. k-1 at
- * u[start[k] ..], inv_diag[k] = 1 / U[k][k], and row k of the permuted system is row
- * perm[k] of B. x holds size rows of width values each (row r at x + r * width), so a
- * Kronecker B = B_s (x) I_n is solved with the s x s factor and width n.
+ * x <- B^{-1} x in place, with P B P^T = L U as vigen.factor.SparseFactor holds it:
+ * row k of L (unit diagonal) and column k of U share the columns cols[ptr[k] ..
+ * ptr[k+1]-1] (ascending, < k), l[p] = L[k][cols[p]], u[p] = U[cols[p]][k],
+ * inv_diag[k] = 1 / U[k][k], and row k of the permuted system is row perm[k] of B.
+ * x holds size rows of width values each (row r at x + r * width), so a Kronecker
+ * B = B_s (x) I_n is solved with the s x s factor and width n. perm == 0 stands for
+ * the identity; ptr == 0 for L = I, U diagonal (a local scheme: cols, l, u unread).
  *
- * perm == 0 stands for the identity; first == 0 for an empty envelope (L = I, U
- * diagonal: a local scheme), and then start, l and u are not read.
- *
- * Forward substitution y_k = x_{perm[k]} - sum_j L_kj y_j, then back substitution
- * from the last row: y_k <- y_k / U_kk, y_j <- y_j - U_jk y_k. Work is linear in the
- * envelope; no matrix is formed.
+ * The operations of vigen.sparse.substitute, in its order: forward y_k -= L[k][j] y_j,
+ * then from the last row y_k *= 1 / U[k][k], y_j -= U[j][k] y_k. Work is linear in
+ * the factor's entries; no matrix is formed.
  */
-static void vg_envelope_solve(long size, long width, const int *perm, const int *first, const int *start,
-                              const double *l, const double *u, const double *inv_diag, double *x) {
-    long k, j, c;
-    if (first == 0) {
+#define VG_SOLVE_CHUNK 8
+static void vg_sparse_solve(long size, long width, const int *perm, const int *ptr, const int *cols,
+                            const double *l, const double *u, const double *inv_diag, double *x) {
+    long k, p, c, c0;
+    if (ptr == 0) {
         for (k = 0; k < size; ++k) {
             double *xk = x + (perm ? perm[k] : k) * width;
             for (c = 0; c < width; ++c) {
@@ -68,34 +67,53 @@ static void vg_envelope_solve(long size, long width, const int *perm, const int 
         }
         return;
     }
-    for (k = 0; k < size; ++k) {
-        double *xk = x + (perm ? perm[k] : k) * width;
-        for (j = first[k]; j < k; ++j) {
-            const double *xj = x + (perm ? perm[j] : j) * width;
-            const double lkj = l[start[k] + j - first[k]];
-            for (c = 0; c < width; ++c) {
-                xk[c] -= lkj * xj[c];
+    /* The components of a row in chunks of VG_SOLVE_CHUNK, summed in locals: the same
+     * operations in the same order as substitute (components do not mix), the chunk's
+     * components in parallel, and no store to x inside the forward inner loop, where the
+     * compiler could not keep it apart from the loads. */
+    for (c0 = 0; c0 < width; c0 += VG_SOLVE_CHUNK) {
+        const long nc = width - c0 < VG_SOLVE_CHUNK ? width - c0 : VG_SOLVE_CHUNK;
+        for (k = 0; k < size; ++k) {
+            double *xk = x + (perm ? perm[k] : k) * width + c0;
+            double acc[VG_SOLVE_CHUNK];
+            for (c = 0; c < nc; ++c) {
+                acc[c] = xk[c];
+            }
+            for (p = ptr[k]; p < ptr[k + 1]; ++p) {
+                const long j = cols[p];
+                const double *xj = x + (perm ? perm[j] : j) * width + c0;
+                const double lkj = l[p];
+                for (c = 0; c < nc; ++c) {
+                    acc[c] -= lkj * xj[c];
+                }
+            }
+            for (c = 0; c < nc; ++c) {
+                xk[c] = acc[c];
             }
         }
-    }
-    for (k = size - 1; k >= 0; --k) {
-        double *xk = x + (perm ? perm[k] : k) * width;
-        for (c = 0; c < width; ++c) {
-            xk[c] *= inv_diag[k];
-        }
-        for (j = first[k]; j < k; ++j) {
-            double *xj = x + (perm ? perm[j] : j) * width;
-            const double ujk = u[start[k] + j - first[k]];
-            for (c = 0; c < width; ++c) {
-                xj[c] -= ujk * xk[c];
+        for (k = size - 1; k >= 0; --k) {
+            double *xk = x + (perm ? perm[k] : k) * width + c0;
+            double v[VG_SOLVE_CHUNK];
+            for (c = 0; c < nc; ++c) {
+                v[c] = xk[c] * inv_diag[k];
+                xk[c] = v[c];
+            }
+            for (p = ptr[k]; p < ptr[k + 1]; ++p) {
+                const long j = cols[p];
+                double *xj = x + (perm ? perm[j] : j) * width + c0;
+                const double ujk = u[p];
+                for (c = 0; c < nc; ++c) {
+                    xj[c] -= ujk * v[c];
+                }
             }
         }
     }
 }
 
-/* q_1 from (q_0, v_0), and q_{k+1} from (q_{k-1}, q_k): a stepper's start and step. */
-typedef int (*vg_start_fn)(const double *q0, const double *v0, double *q1);
-typedef int (*vg_step_fn)(const double *q_prev, const double *q, double *q_next);
+/* q_1 from (q_0, v_0), and q_{k+1} from (q_{k-1}, q_k): a stepper's start and step; ctx is
+ * the stepper's data (its work struct, or 0). */
+typedef int (*vg_start_fn)(const void *ctx, const double *q0, const double *v0, double *q1);
+typedef int (*vg_step_fn)(const void *ctx, const double *q_prev, const double *q, double *q_next);
 
 /*
  * count independent runs of steps steps with n values per state: q_final[b] (at
@@ -106,9 +124,9 @@ typedef int (*vg_step_fn)(const double *q_prev, const double *q, double *q_next)
  * values: the states live in three rotating slots, q_k in slot (steps - k) mod 3, and
  * slot 0 is q_final[b], so nothing is copied.
  */
-static int vg_simulate_batch(long n, vg_start_fn start, vg_step_fn step, long count, const double *q0s,
-                             const double *v0s, long steps, double *q_final, double *work, long *failed_index,
-                             long *failed_step) {
+static int vg_simulate_batch(long n, vg_start_fn start, vg_step_fn step, const void *ctx, long count,
+                             const double *q0s, const double *v0s, long steps, double *q_final, double *work,
+                             long *failed_index, long *failed_step) {
     long b, k;
     *failed_index = -1;
     *failed_step = 0;
@@ -130,12 +148,12 @@ static int vg_simulate_batch(long n, vg_start_fn start, vg_step_fn step, long co
             prev[k] = q0s[b * n + k];
         }
         if (steps >= 1) {
-            status = start(prev, v0s + b * n, cur);
+            status = start(ctx, prev, v0s + b * n, cur);
             failed = 1;
         }
         for (k = 2; status == VG_OK && k <= steps; ++k) {
             double *spare = prev;  /* the slot of q_{k-2} takes q_{k+1} */
-            status = step(prev, cur, next);
+            status = step(ctx, prev, cur, next);
             failed = k;
             prev = cur;
             cur = next;
@@ -774,22 +792,22 @@ static void paper_triangle_sum_p_initial(const double *q, const double *v0, doub
     }
 }
 
-/* ------------------------------------------------------------- constant solve */
+/* ------------------------------------------------------------- the sparse factor */
 
 /*
- * P B P^T = L U, computed by vigen in a fixed order (no pivoting), envelope storage:
+ * P B P^T = L U, no pivoting, on the pattern vigen chose (minimum degree, vigen/sparse.py):
  * B = B_s (x) I_2, so the 3 x 3 factor acts on the 2 coordinates at once.
- * Row k of L has columns first[k] .. k-1 at l[start[k] ..]; column k of U has rows
- * first[k] .. k-1 at u[start[k] ..]; inv_diag[k] = 1 / U[k][k].
+ * Row k of L and column k of U hold the columns cols[ptr[k] .. ptr[k+1]-1]; row k of
+ * the permuted system is row perm[k]. Numbers computed when the stepper was generated.
  */
+static const int paper_triangle_lu_ptr[4] = {
+    0, 0, 1, 3
+};
+static const int paper_triangle_lu_cols[3] = {
+    0, 0, 1
+};
 static const double paper_triangle_lu_inv_diag[3] = {
     0.004975124378109453, 0.004975155164198684, 0.004975186104218362
-};
-static const int paper_triangle_lu_first[3] = {
-    0, 0, 0
-};
-static const int paper_triangle_lu_start[4] = {
-    0, 0, 1, 3
 };
 static const double paper_triangle_lu_l[3] = {
     -0.0024875621890547263, -0.0024875621890547263, -0.0024937655860349127
@@ -800,9 +818,9 @@ static const double paper_triangle_lu_u[3] = {
 
 /* x <- B^{-1} x, in place. */
 static void paper_triangle_solve(double *x) {
-    /* size, width, perm, first, start, l, u, inv_diag, x (0: the identity, an empty envelope) */
-    vg_envelope_solve(3, 2, 0, paper_triangle_lu_first, paper_triangle_lu_start,
-                      paper_triangle_lu_l, paper_triangle_lu_u, paper_triangle_lu_inv_diag, x);
+    /* size, width, perm, ptr, cols, l, u, inv_diag, x (0: the identity, L = I) */
+    vg_sparse_solve(3, 2, 0, paper_triangle_lu_ptr, paper_triangle_lu_cols,
+                    paper_triangle_lu_l, paper_triangle_lu_u, paper_triangle_lu_inv_diag, x);
 }
 
 /* q_next from (q_prev, q); status. */
@@ -866,11 +884,22 @@ int paper_triangle_simulate(const double *q0, const double *v0, long steps, doub
     return paper_triangle_simulate_status(q0, v0, steps, traj, &failed_step);
 }
 
+/* The batch driver's start and step (ctx: unused). */
+static int paper_triangle_batch_start(const void *ctx, const double *q0, const double *v0, double *q1) {
+    (void)ctx;
+    return paper_triangle_start(q0, v0, q1);
+}
+
+static int paper_triangle_batch_step(const void *ctx, const double *q_prev, const double *q, double *q_next) {
+    (void)ctx;
+    return paper_triangle_step(q_prev, q, q_next);
+}
+
 int paper_triangle_simulate_batch_status(long count, const double *q0s, const double *v0s, long steps,
                                      double *q_final, long *failed_index, long *failed_step) {
     double work[2 * N_];
-    return vg_simulate_batch(N_, paper_triangle_begin, paper_triangle_advance, count, q0s, v0s, steps, q_final, work,
-                             failed_index, failed_step);
+    return vg_simulate_batch(N_, paper_triangle_batch_start, paper_triangle_batch_step, 0, count, q0s, v0s,
+                             steps, q_final, work, failed_index, failed_step);
 }
 
 int paper_triangle_simulate_batch(long count, const double *q0s, const double *v0s, long steps,

@@ -25,6 +25,15 @@
 #define PAPER_TRIANGLE_FINE_NOT_CONVERGED 2   /* Newton hit its iteration cap (implicit schemes) */
 #define PAPER_TRIANGLE_FINE_BAD_ARGUMENT 3    /* steps or count < 0 */
 
+/* PAPER_TRIANGLE_FINE_HAS_WORK 1: every entry point takes a paper_triangle_fine_work (filled by paper_triangle_fine_init)
+ * as its first argument. PAPER_TRIANGLE_FINE_PARAMS lists the run-time parameters of
+ * paper_triangle_fine_params in field order as name:kind:bound (kind agent, edge or step; bound
+ * positive, nonnegative or finite); PAPER_TRIANGLE_FINE_PARAMS_SIZE is its size in doubles. */
+#define PAPER_TRIANGLE_FINE_HAS_WORK 0
+#define PAPER_TRIANGLE_FINE_WORK_BYTES 0
+#define PAPER_TRIANGLE_FINE_PARAMS ""
+#define PAPER_TRIANGLE_FINE_PARAMS_SIZE 0
+
 #ifdef __cplusplus
 extern "C" {
 #endif

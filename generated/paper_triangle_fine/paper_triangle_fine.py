@@ -18,6 +18,154 @@ from math import isfinite as _isfinite
 
 import numpy as np
 
+# --- vigen/sparse.py (hand-written; the numeric part is pasted verbatim into generated modules) ---
+# Pure Python, no imports: the same numbers at build time and in a generated module.
+"""Sparse LU of B on a symmetric pattern: ordering, symbolic factor, numbers, substitution.
+
+B = dp^-/dq_{k+1} (explicit schemes: constant; implicit: Newton's matrix) has the graph's
+pattern: a block per agent and per edge (docs/math.md section 4). vigen factors
+
+    P B P^T = L U,   L unit lower triangular, U upper triangular,
+
+on the symmetrized pattern of B, with no pivoting:
+
+- the ordering ``P`` is minimum degree on the elimination graph, ties broken by the
+  smaller index (:func:`min_degree`): deterministic, fill-reducing, chosen at build time;
+- the symbolic factor (which entries of L and U may be nonzero) comes out of the same
+  elimination: row k of L and column k of U share one sorted column list
+  ``cols[ptr[k]:ptr[k+1]]`` (all < k), so L and U^T have one pattern;
+- the numbers (:func:`factor_numbers`) are computed row by row (up-looking): with A the
+  permuted B scattered on that pattern,
+
+      U[j][k] = A[j][k] - sum_{i<j} L[j][i] U[i][k],
+      L[k][j] = (A[k][j] - sum_{i<j} L[k][i] U[i][j]) / U[j][j],
+      U[k][k] = A[k][k] - sum_{j<k} L[k][j] U[j][k],
+
+  in a fixed order, so the same A gives the same bits on every machine (plain floats:
+  the build, the generated Python module and the C init run this same loop).
+
+For B symmetric positive definite (the built-in model: masses over h plus a weighted
+Laplacian) every pivot is positive and no pivoting is needed. For any other B (an
+expression model) the same no-pivot LU runs, and a pivot that is zero, not finite or
+smaller than ``PIVOT_RATIO`` times the largest entry of its row and column is refused:
+that B is singular or needs pivoting, and vigen says so instead of guessing.
+"""
+
+
+PIVOT_RATIO = 1e-12
+"""A pivot smaller than this times the largest entry of its row and column is refused."""
+
+
+class FactorError(ArithmeticError):
+    """The numbers of B cannot be factored without pivoting (or are not finite).
+
+    ``row`` is the row of the permuted system (original row ``perm[row]``), ``pivot``
+    the pivot found and ``scale`` the largest entry of that row and column of A.
+    """
+
+    def __init__(self, message, row, pivot, scale):
+        super().__init__(message)
+        self.row = row
+        self.pivot = pivot
+        self.scale = scale
+
+
+def factor_numbers(size, ptr, cols, diag, lower, upper):
+    """Factor in place: A on the pattern -> L, U (module docstring); returns 1 / U[k][k].
+
+    ``diag[k]`` is A[k][k]; for p in ptr[k] .. ptr[k+1]-1 with j = cols[p] (ascending,
+    j < k), ``lower[p]`` is A[k][j] and ``upper[p]`` is A[j][k]. On return ``lower[p]``
+    is L[k][j], ``upper[p]`` is U[j][k] and ``diag[k]`` is U[k][k]. Work is
+    sum over rows k, over j in row k, of the length of row j; memory two vectors of size.
+    Raises :class:`FactorError` on a pivot that is zero, tiny, or not finite.
+    """
+    xr = [0.0] * size   # row k of L being formed, by column
+    xc = [0.0] * size   # column k of U being formed, by row
+    scale = [0.0] * size
+    for k in range(size):
+        a = abs(diag[k])
+        if a > scale[k]:
+            scale[k] = a
+        for p in range(ptr[k], ptr[k + 1]):
+            j = cols[p]
+            a = max(abs(lower[p]), abs(upper[p]))
+            if a > scale[k]:
+                scale[k] = a
+            if a > scale[j]:
+                scale[j] = a
+    inv = [0.0] * size
+    for k in range(size):
+        p0, p1 = ptr[k], ptr[k + 1]
+        for p in range(p0, p1):
+            j = cols[p]
+            xr[j] = lower[p]
+            xc[j] = upper[p]
+        d = diag[k]
+        for p in range(p0, p1):
+            j = cols[p]
+            sl = xr[j]
+            su = xc[j]
+            for q in range(ptr[j], ptr[j + 1]):
+                i = cols[q]
+                sl -= xr[i] * upper[q]
+                su -= lower[q] * xc[i]
+            sl *= inv[j]
+            xr[j] = sl
+            xc[j] = su
+            d -= sl * su
+        for p in range(p0, p1):
+            j = cols[p]
+            lower[p] = xr[j]
+            upper[p] = xc[j]
+            xr[j] = 0.0
+            xc[j] = 0.0
+        # A pivot must be large against its row and column, finite, with a finite
+        # reciprocal (a subnormal pivot passes the ratio test when the ratio underflows).
+        ok = d != 0.0 and abs(d) > PIVOT_RATIO * scale[k] and abs(d) < float("inf")
+        if ok:
+            r = 1.0 / d
+            ok = abs(r) < float("inf")
+        if not ok:
+            raise FactorError(f"pivot {d!r} at row {k} against entries up to {scale[k]!r}",
+                              k, d, scale[k])
+        diag[k] = d
+        inv[k] = r
+    for x in lower:
+        if not abs(x) < float("inf"):
+            raise FactorError("an entry of L is not finite", -1, x, 0.0)
+    for x in upper:
+        if not abs(x) < float("inf"):
+            raise FactorError("an entry of U is not finite", -1, x, 0.0)
+    return inv
+
+
+def substitute(size, ptr, cols, lower, upper, inv_diag, y):
+    """y <- (L U)^{-1} y in place, rows of the permuted system (y[k] a list of width values).
+
+    Forward: y_k -= sum_j L[k][j] y_j; back from the last row: y_k *= 1/U[k][k], then
+    y_j -= U[j][k] y_k for j in row k.
+    """
+    for k in range(size):
+        yk = y[k]
+        for p in range(ptr[k], ptr[k + 1]):
+            yj = y[cols[p]]
+            lkj = lower[p]
+            for c in range(len(yk)):
+                yk[c] -= lkj * yj[c]
+    for k in range(size - 1, -1, -1):
+        yk = y[k]
+        r = inv_diag[k]
+        for c in range(len(yk)):
+            yk[c] *= r
+        for p in range(ptr[k], ptr[k + 1]):
+            yj = y[cols[p]]
+            ujk = upper[p]
+            for c in range(len(yk)):
+                yj[c] -= ujk * yk[c]
+    return y
+# --- end of the pasted part of sparse.py ---
+
+
 # --- vigen/backends/python/numerics.py (hand-written; pasted verbatim into generated modules) ---
 # numpy only. Tested on its own in tests/test_numerics.py.
 import numpy as np
@@ -43,7 +191,9 @@ except ImportError:  # the generated module also runs where vigen is not install
 
 
 
-def envelope_blocks(perm, first, start, lower, upper, inv_diag, block=64):
+
+
+def factor_blocks(perm, ptr, cols, lower, upper, inv_diag, block=64):
     """Prepare :func:`blocked_solve`: the same factor, cut into row blocks of ``block`` rows.
 
     A substitution row by row costs one numpy call per row; here each pass makes one call
@@ -51,23 +201,31 @@ def envelope_blocks(perm, first, start, lower, upper, inv_diag, block=64):
     of) the block as coordinate lists, and the inverses of the block's own unit-lower
     (upper) triangle, at most ``block`` x ``block`` each. Those are inverses of diagonal
     blocks of the triangular factors, not of B: memory stays linear in the formation
-    (``size * block`` numbers plus the envelope).
+    (``size * block`` numbers plus the factor).
     """
+    perm = np.asarray(perm, dtype=np.intp)
+    ptr = np.asarray(ptr, dtype=np.intp)
+    cols = np.asarray(cols, dtype=np.intp)
+    lower = np.asarray(lower, dtype=np.float64)
+    upper = np.asarray(upper, dtype=np.float64)
+    inv_diag = np.asarray(inv_diag, dtype=np.float64)
     size = len(perm)
-    counts = np.arange(size) - first
-    rows = np.repeat(np.arange(size), counts)          # L[row, col] / U[col, row] entries
-    cols = np.arange(len(lower)) - np.repeat(start[:-1], counts) + np.repeat(first, counts)
+    rows = np.repeat(np.arange(size), np.diff(ptr))   # L[row, col] / U[col, row] entries
+    # Row blocks by rows (L) and by columns (U): entries sorted once, each block a slice.
+    by_col = np.argsort(cols, kind="stable")
+    col_sorted = cols[by_col]
     forward, backward = [], []
     for k0 in range(0, size, block):
         k1 = min(size, k0 + block)
         n = k1 - k0
-        sel = (rows >= k0) & (rows < k1)
-        r, c, v = rows[sel] - k0, cols[sel], lower[sel]
+        a, b = ptr[k0], ptr[k1]
+        r, c, v = rows[a:b] - k0, cols[a:b], lower[a:b]
         inside = c >= k0
         diag = np.eye(n)
         diag[r[inside], c[inside] - k0] = v[inside]
         forward.append((k0, k1, r[~inside], c[~inside], v[~inside], np.linalg.inv(diag)))
-        sel = (cols >= k0) & (cols < k1)                # U[j, k]: row j = cols, column k = rows
+        a, b = np.searchsorted(col_sorted, (k0, k1))
+        sel = by_col[a:b]                              # U[j, k]: row j = cols, column k = rows
         r, c, v = cols[sel] - k0, rows[sel], upper[sel]
         inside = c < k1
         diag = np.diag(1.0 / inv_diag[k0:k1])
@@ -85,7 +243,7 @@ def _gather(n, r, c, v, y):
 
 
 def blocked_solve(x, blocks):
-    """Solve B y = x with the factor prepared by :func:`envelope_blocks` (x: (size, width)).
+    """Solve B y = x with the factor prepared by :func:`factor_blocks` (x: (size, width)).
 
     Forward, block by block: y_b = D_b^{-1} (x_b - L_{b, <b} y_{<b}); backward from the last
     block: z_b = E_b^{-1} (y_b - U_{b, >b} z_{>b}), with D_b, E_b the block's own triangles.
@@ -101,13 +259,91 @@ def blocked_solve(x, blocks):
     return out
 
 
-def newton(residual, jacobian, x, tolerance, max_iterations, scale, where, step):
+def check_params(values, kinds, bounds, agents, edges, where):
+    """Validated run-time parameter values: name -> float (the step) or float64 array.
+
+    ``kinds[name]`` is ``"agent"`` (one value per agent), ``"edge"`` (one per edge) or
+    ``"step"`` (one number); ``bounds[name]`` is ``"positive"``, ``"nonnegative"`` or
+    ``"finite"``. A scalar broadcasts to every agent or edge; an array must have shape
+    (AGENTS,) or (EDGES,). Raises TypeError for an unknown name and ValueError for a
+    wrong shape, a value that is not a finite number, or one out of its range, naming the
+    parameter and the first bad index.
+    """
+    out = {}
+    for name, raw in values.items():
+        if name not in kinds:
+            known = ", ".join(sorted(kinds)) or "none"
+            raise TypeError(f"{where}: {name!r} is not a run-time parameter of this stepper "
+                            f"(run-time parameters: {known}; list them under `runtime:` "
+                            "in the spec)")
+        kind = kinds[name]
+        if isinstance(raw, (bool, np.bool_)) or (isinstance(raw, np.ndarray)
+                                                  and raw.dtype == np.bool_):
+            raise ValueError(f"{where}: parameter {name!r} must be a number, got {raw!r}")
+        try:
+            a = np.array(raw, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}: parameter {name!r} must be a number or an array of "
+                             "numbers, "
+                             f"got {type(raw).__name__}") from None
+        if kind == "step":
+            if a.ndim != 0:
+                raise ValueError(f"{where}: parameter {name!r} (the step) must be one number, "
+                                 f"got shape {a.shape}")
+        else:
+            size = agents if kind == "agent" else edges
+            if a.ndim == 0:
+                a = np.full(size, float(a))
+            elif a.shape != (size,):
+                raise ValueError(f"{where}: parameter {name!r} takes one number or one per {kind} "
+                                 f"(shape ({size},)), got shape {a.shape}")
+        flat = a.reshape(-1)
+        bound = bounds[name]
+        bad = ~np.isfinite(flat)
+        if bound == "positive":
+            bad |= ~(flat > 0)
+        elif bound == "nonnegative":
+            bad |= ~(flat >= 0)
+        if np.any(bad):
+            k = int(np.argmax(bad))
+            what = {"positive": "a finite number > 0", "nonnegative": "a finite number >= 0",
+                    "finite": "a finite number"}[bound]
+            at = "" if a.ndim == 0 else f"[{k}]"
+            raise ValueError(f"{where}: parameter {name}{at} = {float(flat[k])!r}; expected {what}")
+        out[name] = float(a) if a.ndim == 0 else a
+    return out
+
+
+def batch_samples(params, count, where):
+    """Per-run values of ``simulate_batch(..., params=...)``: a list of ``count`` dicts,
+    or None without params. Each value has a leading batch axis of length ``count``
+    (run b takes ``value[b]``: one number, or one per agent or edge)."""
+    if params is None:
+        return None
+    if not isinstance(params, dict):
+        raise TypeError(f"{where}: params must be a dict of run-time parameter values, "
+                        f"got {type(params).__name__}")
+    out = [{} for _ in range(count)]
+    for name, raw in params.items():
+        a = np.asarray(raw)
+        if a.ndim == 0 or a.shape[0] != count:
+            raise ValueError(f"{where}: params[{name!r}] needs a leading batch axis of length "
+                             f"{count} "
+                             f"(one value per run), got shape {a.shape}")
+        for b in range(count):
+            out[b][name] = a[b]
+    return out
+
+
+def newton(residual, linear, x, tolerance, max_iterations, scale, where, step):
     """Solve residual(x) = 0 from the guess ``x`` by Newton with the exact Jacobian.
 
-    Converged when max|residual(x)| <= tolerance * scale or the update is
-    max|dx| <= tolerance (1 + max|x|). Raises StepFailure (with the iteration count
-    and the last residual) after ``max_iterations``, on a non-finite residual, and on a
-    singular Jacobian.
+    ``linear(x, g)`` returns the solution ``dx`` (shape of ``x``) of ``J(x) dx = g``, J the
+    Jacobian of ``residual`` at x, and raises :class:`FactorError` where J cannot be
+    factored. Converged when max|residual(x)| <= tolerance * scale or the update is
+    max|dx| <= tolerance (1 + max|x|). Raises StepFailure (with the iteration count and
+    the last residual) after ``max_iterations``, on a non-finite residual, and
+    on a singular Jacobian.
     """
     norm = float("inf")
     iteration = 0
@@ -119,17 +355,44 @@ def newton(residual, jacobian, x, tolerance, max_iterations, scale, where, step)
         if norm <= tolerance * scale:
             return x
         try:
-            dx = np.linalg.solve(jacobian(x), -g.reshape(-1)).reshape(x.shape)
-        except np.linalg.LinAlgError:
+            dx = linear(x, -g)
+        except FactorError as exc:
             raise StepFailure(
-                f"{where}: the Newton matrix is singular ({iteration} iterations, "
-                f"residual {norm:.3e})", step=step, iterations=iteration, residual=norm) from None
+                f"{where}: the Newton matrix is singular or needs pivoting ({exc}; "
+                f"{iteration} iterations, residual {norm:.3e})", step=step, iterations=iteration,
+                residual=norm) from None
         x = x + dx
         if np.max(np.abs(dx)) <= tolerance * (1.0 + np.max(np.abs(x))):
             return x
     raise StepFailure(
         f"{where}: Newton did not converge ({iteration} iterations, residual {norm:.3e})",
         step=step, iterations=iteration, residual=norm)
+
+
+def sparse_numbers(size, ptr, cols, values):
+    """Factor the matrix given by ``values`` = [diag (size) | lower (nnz) | upper (nnz)]
+    (a float64 array: the pattern's storage, ``ptr`` and ``cols`` lists) with the pasted
+    :func:`factor_numbers`; returns the lists (lower, upper, inv_diag): L, U and 1/U_kk.
+    Raises :class:`FactorError`."""
+    nnz = len(cols)
+    diag = values[:size].tolist()
+    lower = values[size:size + nnz].tolist()
+    upper = values[size + nnz:size + 2 * nnz].tolist()
+    inv = factor_numbers(size, ptr, cols, diag, lower, upper)
+    return lower, upper, inv
+
+
+def sparse_substitute(x, perm, ptr, cols, lower, upper, inv_diag):
+    """B^{-1} x for x of shape (size,) or (size, width), with the pasted :func:`substitute`
+    on Python lists (``ptr``, ``cols``, ``lower``, ``upper``, ``inv_diag`` lists too)."""
+    flat = x.reshape(len(perm), -1)
+    y = flat[perm].tolist()
+    substitute(len(perm), ptr, cols, lower, upper, inv_diag, y)
+    out = np.empty_like(flat)
+    out[perm] = y
+    return out.reshape(x.shape)
+
+
 # --- end of numerics.py ---
 
 
@@ -145,14 +408,33 @@ ENERGY = "discrete"
 NEWTON_TOLERANCE = 1e-12
 NEWTON_MAX_ITERATIONS = 50
 
+# Tables: edges, parameters _A<k>_<name> per agent and _E<k>_<name> per edge (k: position in
+# the table), and the sparse factor's pattern and numbers (vigen.factor.SparseFactor).
 _EDGE_LIST = np.array([0, 1, 1, 2, 0, 2], dtype=np.intp)
-_EDGE_LIST = _EDGE_LIST.reshape(EDGES, 2)
-_I = _EDGE_LIST[:, 0]
-_J = _EDGE_LIST[:, 1]
-# Parameter tables: _A<k>_<name> per agent, _E<k>_<name> per edge (k: position in the table).
 _A0_m = np.array([1.0, 1.0, 1.0], dtype=np.float64)
 _E0_d = np.array([10.0, 10.0, 10.0], dtype=np.float64)
 _E1_w = np.array([1.0, 1.0, 1.0], dtype=np.float64)
+_LU_PERM = np.array([0, 1, 2], dtype=np.intp)
+_LU_PTR = np.array([0, 0, 1, 3], dtype=np.intp)
+_LU_COLS = np.array([0, 0, 1], dtype=np.intp)
+_LU_L = np.array([
+    -2.4998750062496874e-05, -2.4998750062496874e-05, -2.499937501562461e-05,
+], dtype=np.float64)
+_LU_U = np.array([-0.5, -0.5, -0.5000124993750312], dtype=np.float64)
+_LU_INV_DIAG = np.array([
+    4.999750012499375e-05, 4.9997500156239066e-05, 4.999750018748594e-05,
+], dtype=np.float64)
+_EDGE_LIST = _EDGE_LIST.reshape(EDGES, 2)
+_I = _EDGE_LIST[:, 0]
+_J = _EDGE_LIST[:, 1]
+
+# Run-time parameters (the spec's `runtime:`): names in spec order, what each is, its columns.
+PARAMS = ()
+_PARAM_KINDS = {}
+_PARAM_BOUNDS = {}
+_PARAM_COLUMNS = {}
+_FACTOR_PARAMS = frozenset(())
+_MUTABLE = ()
 
 
 def _agent_p_minus(q, q_next):
@@ -503,40 +785,17 @@ def _start_rhs(q):
     return _assemble(_agent_start_rhs(q), edge)
 
 
-def _jacobian_blocks(q, q_next):
-    """B = d p^-(q, q_next)/d q_next as a dense (AGENTS*DIM)^2 matrix, agent-major."""
-    n = DIM
-    big = np.zeros((AGENTS, n, AGENTS, n))
-    aa = _agent_jacobian(q, q_next).reshape(AGENTS, n, n)
-    idx = np.arange(AGENTS)
-    big[idx, :, idx, :] += aa
-    ii, ij, ji, jj = _edge_jacobian(*_edge_args(q, q_next))
-    np.add.at(big, (_I, slice(None), _I, slice(None)), ii.reshape(EDGES, n, n))
-    np.add.at(big, (_I, slice(None), _J, slice(None)), ij.reshape(EDGES, n, n))
-    np.add.at(big, (_J, slice(None), _I, slice(None)), ji.reshape(EDGES, n, n))
-    np.add.at(big, (_J, slice(None), _J, slice(None)), jj.reshape(EDGES, n, n))
-    return big.reshape(AGENTS * n, AGENTS * n)
+def _prepare(lower, upper, inv_diag):
+    """What _solve reads, from the factor's numbers."""
+    return factor_blocks(_LU_PERM, _LU_PTR, _LU_COLS, lower, upper, inv_diag)
 
 
-# P B P^T = L U of the constant B (vigen.factor.envelope_factor), envelope storage.
-_LU_PERM = np.array([0, 1, 2], dtype=np.intp)
-_LU_FIRST = np.array([0, 0, 0], dtype=np.intp)
-_LU_START = np.array([0, 0, 1, 3], dtype=np.intp)
-_LU_L = np.array([
-    -2.4998750062496874e-05, -2.4998750062496874e-05, -2.499937501562461e-05,
-], dtype=np.float64)
-_LU_U = np.array([-0.5, -0.5, -0.5000124993750312], dtype=np.float64)
-_LU_INV_DIAG = np.array([
-    4.999750012499375e-05, 4.9997500156239066e-05, 4.999750018748594e-05,
-], dtype=np.float64)
-
-
-_LU_BLOCKS = envelope_blocks(_LU_PERM, _LU_FIRST, _LU_START, _LU_L, _LU_U, _LU_INV_DIAG)
+_SOLVE_DATA = _prepare(_LU_L, _LU_U, _LU_INV_DIAG)
 
 
 def _solve(rhs):
     """The increment q_{k+1} - q_k = B^{-1} rhs, by the plan's factor (no inverse is formed)."""
-    return blocked_solve(rhs, _LU_BLOCKS)
+    return blocked_solve(rhs, _SOLVE_DATA)
 
 
 # Small formation: the step on plain floats, every agent and edge written out.
@@ -711,24 +970,91 @@ def simulate(q0, v0, steps):
     return traj
 
 
-def simulate_batch(q0s, v0s, steps):
+def params():
+    """The current run-time parameter values: name -> float (the step h) or a copy of the
+    float64 array (one value per agent or per edge). Empty without `runtime:` in the spec."""
+    out = {}
+    g = globals()
+    for name in PARAMS:
+        if _PARAM_KINDS[name] == "step":
+            out[name] = float(STEP)
+        else:
+            out[name] = g[_PARAM_COLUMNS[name][0]].copy()
+    return out
+
+
+def _snapshot():
+    g = globals()
+    return {key: g[key] for key in _MUTABLE}
+
+
+def _install(values):
+    """Install validated values (check_params' result); all or nothing: on any error the
+    module is left as it was."""
+    g = globals()
+    old = _snapshot()
+    new = {}
+    for name, value in values.items():
+        if _PARAM_KINDS[name] == "step":
+            new["STEP"] = value
+            for code in _PARAM_COLUMNS[name]:
+                new[code] = np.full(len(g[code]), value)
+        else:
+            new[_PARAM_COLUMNS[name][0]] = np.array(value, dtype=np.float64)
+    g.update(new)
+    del old
+
+
+def set_params(**values):
+    """Set run-time parameters by name: a number (broadcast) or one value per agent or edge
+    (shape (AGENTS,) or (EDGES,)); h one number. Unknown names are a TypeError; a wrong
+    shape, a non-finite value or one out of range (m, d, h > 0, w >= 0) a ValueError,
+    as is a B that cannot be factored for these values. Nothing changes on error."""
+    _install(check_params(values, _PARAM_KINDS, _PARAM_BOUNDS, AGENTS, EDGES,
+                          f"{NAME}: set_params"))
+
+
+def _samples(values, count):
+    """Validated per-run values of simulate_batch's ``params``: None, or ``count`` dicts."""
+    samples = batch_samples(values, count, f"{NAME}: simulate_batch")
+    if samples is None:
+        return None
+    if count == 0:  # no run to take a sample from: the names must still be run-time ones
+        check_params({name: 1.0 for name in values}, _PARAM_KINDS, _PARAM_BOUNDS, AGENTS, EDGES,
+                     f"{NAME}: simulate_batch")
+    return [check_params(sample, _PARAM_KINDS, _PARAM_BOUNDS, AGENTS, EDGES,
+                         f"{NAME}: simulate_batch: run {b}") for b, sample in enumerate(samples)]
+
+
+def simulate_batch(q0s, v0s, steps, params=None):
     """q_steps of each run from (q0s[b], v0s[b]), shape (count, AGENTS, DIM).
 
-    On failure raises StepFailure naming the step, with ``batch_index`` the failing run.
+    ``params`` (optional) maps run-time names to arrays with a leading batch axis: shape
+    (count,) for one number per run, (count, AGENTS) or (count, EDGES) for one value per
+    agent or edge; run b uses sample b, and the module's own values are restored after
+    the batch (also on failure). Every sample is checked before the first run. On failure
+    raises StepFailure naming the step, with ``batch_index`` the failing run.
     """
     q0s = np.asarray(q0s, dtype=np.float64)
     v0s = np.asarray(v0s, dtype=np.float64)
     if q0s.ndim != 3 or q0s.shape[1:] != (AGENTS, DIM) or v0s.shape != q0s.shape:
         raise ValueError(f"q0s and v0s must both have shape (count, {AGENTS}, {DIM}), "
                          f"got {q0s.shape} and {v0s.shape}")
+    samples = _samples(params, q0s.shape[0])
     out = np.empty_like(q0s)
-    for b in range(q0s.shape[0]):
-        try:
-            out[b] = simulate(q0s[b], v0s[b], steps)[-1]
-        except StepFailure as failure:
-            failure.args = (f"{failure.args[0]} (run {b} of the batch)",)
-            failure.batch_index = b
-            raise
+    own = _snapshot()
+    try:
+        for b in range(q0s.shape[0]):
+            if samples is not None:
+                _install(samples[b])
+            try:
+                out[b] = simulate(q0s[b], v0s[b], steps)[-1]
+            except StepFailure as failure:
+                failure.args = (f"{failure.args[0]} (run {b} of the batch)",)
+                failure.batch_index = b
+                raise
+    finally:
+        globals().update(own)
     return out
 
 

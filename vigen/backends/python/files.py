@@ -318,7 +318,7 @@ def _factor_names(plan: Plan) -> list[str]:
             used |= {str(s) for s in expr.free_symbols}
         for es in block.outputs.values():
             for e in es:
-                used |= {str(s) for s in sp.sympify(e).free_symbols}
+                used |= {str(s) for s in e.free_symbols}
     columns = _param_columns(plan)
     return [name for name in plan.runtime if any(c in used for c in columns[name])]
 
