@@ -8,8 +8,10 @@ third), its edges in a ``.npy`` file next to the spec. For each scheme and size 
 
 - builds the stepper in a child process (``vigen build``), timing it and reading the
   child's peak resident memory (``ru_maxrss``);
-- times ``step`` of the generated C library and of the generated Python module (best of
-  ``--repeats``) and prints the cost per edge;
+- times steps of the generated C library and of the generated Python module (best of
+  ``--repeats``): ``simulate_batch`` of one run over K steps, divided by K, so the cost is
+  the steppers' own and not the per-call checks of ``vigen.load``'s facade; prints the
+  cost per edge;
 - prints, from the same run: Python / C, and each scheme's C step against the
   explicit-local scheme's on the same graph (the issue's 2x goal for explicit-global);
 - for the explicit-global scheme, also builds it with ``runtime: [w, d, m, h]`` and times
@@ -89,15 +91,25 @@ def best(fn: object, calls: int, repeats: int) -> float:
 
 
 def states(s: int) -> tuple[np.ndarray, np.ndarray]:
+    """Agents on a circle one unit apart (the distances' rest length), slightly perturbed,
+    and small velocities: a formation that stays bounded for any number of steps."""
     rng = np.random.default_rng(0)
     ang = np.linspace(0.0, 2.0 * np.pi, s, endpoint=False)
     q0 = np.stack([np.cos(ang), np.sin(ang)], axis=1) * (s / (2 * np.pi)) + 0.01 * rng.normal(size=(s, 2))
-    return q0, q0 + 0.01 * rng.normal(size=(s, 2))
+    return q0, 0.1 * rng.normal(size=(s, 2))
 
 
 def calls_for(seconds: float) -> int:
     """Enough calls for about 0.2 s per repeat."""
     return max(1, min(10_000, int(0.2 / max(seconds, 1e-9))))
+
+
+def per_step(st: vigen.Stepper, q0: np.ndarray, v0: np.ndarray, repeats: int) -> float:
+    """Seconds per step of ``st``: one run of K steps in one call (K for about 0.2 s)."""
+    q0s, v0s = q0[None], v0[None]
+    one = best(lambda: st.simulate_batch(q0s, v0s, 4), 1, 1) / 4
+    k = max(4, min(100_000, int(0.2 / max(one, 1e-9))))
+    return best(lambda: st.simulate_batch(q0s, v0s, k), 1, repeats) / k
 
 
 def main() -> None:
@@ -118,7 +130,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         for s in sizes:
-            q0, q1 = states(s)
+            q0, v0 = states(s)
+            q1 = q0 + 0.01 * v0
             for scheme in schemes:
                 if scheme == "implicit" and s > args.implicit_max:
                     continue
@@ -128,16 +141,14 @@ def main() -> None:
                 folder = root / "out" / name
                 c = vigen.load(folder, "c")
                 m = c.EDGES
-                one = best(lambda: c.step(q0, q1), 1, 1)  # noqa: B023
-                tc = best(lambda: c.step(q0, q1), calls_for(one), args.repeats)  # noqa: B023
+                tc = per_step(c, q0, v0, args.repeats)
                 if scheme == "local":
                     local_c[s] = tc
                 tp = float("nan")
                 if s <= args.python_max:
                     py = vigen.load(folder, "python")
                     assert np.max(np.abs(py.step(q0, q1) - c.step(q0, q1))) <= 1e-9 * np.max(np.abs(q1))
-                    one = best(lambda: py.step(q0, q1), 1, 1)  # noqa: B023
-                    tp = best(lambda: py.step(q0, q1), calls_for(one), max(1, min(args.repeats, 3)))  # noqa: B023
+                    tp = per_step(py, q0, v0, max(1, min(args.repeats, 3)))
                 vs_local = f"{tc / local_c[s]:.2f}" if s in local_c else "-"
                 print(f"| {scheme} | {s} | {m} | {info['seconds']:.1f} | {info['peak_mib']:.0f} | {tc * 1e6:.1f} | "
                       f"{tc / m * 1e9:.1f} | {tp * 1e3:.2f} | {tp / m * 1e9:.0f} | {tp / tc:.0f} | {vs_local} |",
@@ -151,7 +162,7 @@ def main() -> None:
                     w = np.linspace(0.5, 1.5, m)
                     one = best(lambda: rc.with_params(w=w), 1, 1)  # noqa: B023
                     ti = best(lambda: rc.with_params(w=w), calls_for(one), args.repeats)  # noqa: B023
-                    trc = best(lambda: rc.step(q0, q1), calls_for(tc), args.repeats)  # noqa: B023
+                    trc = per_step(rc, q0, v0, args.repeats)
                     tpi = float("nan")
                     if s <= args.python_max:
                         rp = vigen.load(root / "out" / rname, "python")

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import random
-import re
 from pathlib import Path
 
 import casadi as ca
