@@ -167,7 +167,7 @@ static int sys_solve(const void *ctx, const double *x, double *g) {
     if (vg_sparse_factor(n, ptr, cols, diag, lower, upper, inv, xr, xc, scale, &row) != VG_OK) {
         return VG_SINGULAR;
     }
-    vg_sparse_solve(n, 1, 0, ptr, cols, lower, upper, inv, g);
+    vg_sparse_solve(n, 1, 0, ptr, cols, lower, upper, inv, g);  /* width 1, identity: off = cols */
     return VG_OK;
 }
 
@@ -216,8 +216,18 @@ int main(void) {
             int *cols = read_ints(has_ptr ? nnz : 0);
             double *l = read_doubles(has_ptr ? nnz : 0), *u = read_doubles(has_ptr ? nnz : 0);
             double *inv_diag = read_doubles(size), *x = read_doubles(size * width);
-            vg_sparse_solve(size, width, has_perm ? perm : 0, has_ptr ? ptr : 0, has_ptr ? cols : 0,
+            int *roff = malloc(sizeof(int) * (size_t)(size > 0 ? size : 1));
+            int *off = malloc(sizeof(int) * (size_t)(has_ptr && nnz > 0 ? nnz : 1));
+            long q;
+            for (q = 0; q < size; ++q) {
+                roff[q] = (int)((has_perm ? perm[q] : q) * width);
+            }
+            for (q = 0; has_ptr && q < nnz; ++q) {
+                off[q] = (int)((has_perm ? perm[cols[q]] : cols[q]) * width);
+            }
+            vg_sparse_solve(size, width, has_perm ? roff : 0, has_ptr ? ptr : 0, has_ptr ? off : 0,
                             has_ptr ? l : 0, has_ptr ? u : 0, inv_diag, x);
+            free(roff); free(off);
             printf("solve");
             print_doubles(x, size * width);
             free(perm); free(ptr); free(cols); free(l); free(u); free(inv_diag); free(x);

@@ -100,7 +100,7 @@ def test_explicit_global_ring_matches_python_and_the_plan(tmp_path: Path) -> Non
     plan = plan_for(load_spec(tmp_path / "glob300.yaml"))
     f = plan.solve.factor
     assert f is not None and plan.solve.kronecker and f.size == s
-    table = re.search(r"glob300_lu_cols\[(\d+)\]", source)
+    table = re.search(r"glob300_lu_off\[(\d+)\]", source)  # the entries, as offsets into x
     assert table is not None and int(table.group(1)) == len(f.cols) > 0
     q0, v0 = start(s)
     got, want = st.simulate(q0, v0, 100), load(folder, "python").simulate(q0, v0, 100)

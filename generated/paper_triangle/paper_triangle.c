@@ -46,42 +46,117 @@ static int vg_finite(const double *x, long count) {
  * row k of L (unit diagonal) and column k of U share the columns cols[ptr[k] ..
  * ptr[k+1]-1] (ascending, < k), l[p] = L[k][cols[p]], u[p] = U[cols[p]][k],
  * inv_diag[k] = 1 / U[k][k], and row k of the permuted system is row perm[k] of B.
- * x holds size rows of width values each (row r at x + r * width), so a Kronecker
- * B = B_s (x) I_n is solved with the s x s factor and width n. perm == 0 stands for
- * the identity; ptr == 0 for L = I, U diagonal (a local scheme: cols, l, u unread).
+ * x holds size rows of width values each, so a Kronecker B = B_s (x) I_n is solved
+ * with the s x s factor and width n.
+ *
+ * The permutation comes folded into offsets: row k of the permuted system is at
+ * x + roff[k] (roff[k] = perm[k] * width; roff == 0: k * width), and the row that
+ * entry p refers to at x + off[p] (off[p] = perm[cols[p]] * width): one load per
+ * entry instead of two. ptr == 0 stands for L = I, U diagonal (a local scheme: off,
+ * l, u unread).
  *
  * The operations of vigen.sparse.substitute, in its order: forward y_k -= L[k][j] y_j,
- * then from the last row y_k *= 1 / U[k][k], y_j -= U[j][k] y_k. Work is linear in
- * the factor's entries; no matrix is formed.
+ * then from the last row y_k *= 1 / U[k][k], y_j -= U[j][k] y_k; the components of a
+ * row are independent and kept in locals (widths 1, 2, 3 written out, others in
+ * chunks), which changes no operation. Work is linear in the factor's entries; no
+ * matrix is formed.
  */
 #define VG_SOLVE_CHUNK 8
-static void vg_sparse_solve(long size, long width, const int *perm, const int *ptr, const int *cols,
+static void vg_sparse_solve(long size, long width, const int *roff, const int *ptr, const int *off,
                             const double *l, const double *u, const double *inv_diag, double *x) {
     long k, p, c, c0;
     if (ptr == 0) {
         for (k = 0; k < size; ++k) {
-            double *xk = x + (perm ? perm[k] : k) * width;
+            double *xk = x + (roff ? roff[k] : k * width);
             for (c = 0; c < width; ++c) {
                 xk[c] *= inv_diag[k];
             }
         }
         return;
     }
-    /* The components of a row in chunks of VG_SOLVE_CHUNK, summed in locals: the same
-     * operations in the same order as substitute (components do not mix), the chunk's
-     * components in parallel, and no store to x inside the forward inner loop, where the
-     * compiler could not keep it apart from the loads. */
+    if (width == 1) {
+        for (k = 0; k < size; ++k) {
+            double *xk = x + (roff ? roff[k] : k);
+            double a0 = xk[0];
+            for (p = ptr[k]; p < ptr[k + 1]; ++p) {
+                a0 -= l[p] * x[off[p]];
+            }
+            xk[0] = a0;
+        }
+        for (k = size - 1; k >= 0; --k) {
+            double *xk = x + (roff ? roff[k] : k);
+            const double v0 = xk[0] * inv_diag[k];
+            xk[0] = v0;
+            for (p = ptr[k]; p < ptr[k + 1]; ++p) {
+                x[off[p]] -= u[p] * v0;
+            }
+        }
+        return;
+    }
+    if (width == 2) {
+        for (k = 0; k < size; ++k) {
+            double *xk = x + (roff ? roff[k] : k * 2);
+            double a0 = xk[0], a1 = xk[1];
+            for (p = ptr[k]; p < ptr[k + 1]; ++p) {
+                const double *xj = x + off[p];
+                a0 -= l[p] * xj[0];
+                a1 -= l[p] * xj[1];
+            }
+            xk[0] = a0;
+            xk[1] = a1;
+        }
+        for (k = size - 1; k >= 0; --k) {
+            double *xk = x + (roff ? roff[k] : k * 2);
+            const double v0 = xk[0] * inv_diag[k], v1 = xk[1] * inv_diag[k];
+            xk[0] = v0;
+            xk[1] = v1;
+            for (p = ptr[k]; p < ptr[k + 1]; ++p) {
+                double *xj = x + off[p];
+                xj[0] -= u[p] * v0;
+                xj[1] -= u[p] * v1;
+            }
+        }
+        return;
+    }
+    if (width == 3) {
+        for (k = 0; k < size; ++k) {
+            double *xk = x + (roff ? roff[k] : k * 3);
+            double a0 = xk[0], a1 = xk[1], a2 = xk[2];
+            for (p = ptr[k]; p < ptr[k + 1]; ++p) {
+                const double *xj = x + off[p];
+                a0 -= l[p] * xj[0];
+                a1 -= l[p] * xj[1];
+                a2 -= l[p] * xj[2];
+            }
+            xk[0] = a0;
+            xk[1] = a1;
+            xk[2] = a2;
+        }
+        for (k = size - 1; k >= 0; --k) {
+            double *xk = x + (roff ? roff[k] : k * 3);
+            const double v0 = xk[0] * inv_diag[k], v1 = xk[1] * inv_diag[k], v2 = xk[2] * inv_diag[k];
+            xk[0] = v0;
+            xk[1] = v1;
+            xk[2] = v2;
+            for (p = ptr[k]; p < ptr[k + 1]; ++p) {
+                double *xj = x + off[p];
+                xj[0] -= u[p] * v0;
+                xj[1] -= u[p] * v1;
+                xj[2] -= u[p] * v2;
+            }
+        }
+        return;
+    }
     for (c0 = 0; c0 < width; c0 += VG_SOLVE_CHUNK) {
         const long nc = width - c0 < VG_SOLVE_CHUNK ? width - c0 : VG_SOLVE_CHUNK;
         for (k = 0; k < size; ++k) {
-            double *xk = x + (perm ? perm[k] : k) * width + c0;
+            double *xk = x + (roff ? roff[k] : k * width) + c0;
             double acc[VG_SOLVE_CHUNK];
             for (c = 0; c < nc; ++c) {
                 acc[c] = xk[c];
             }
             for (p = ptr[k]; p < ptr[k + 1]; ++p) {
-                const long j = cols[p];
-                const double *xj = x + (perm ? perm[j] : j) * width + c0;
+                const double *xj = x + off[p] + c0;
                 const double lkj = l[p];
                 for (c = 0; c < nc; ++c) {
                     acc[c] -= lkj * xj[c];
@@ -92,15 +167,14 @@ static void vg_sparse_solve(long size, long width, const int *perm, const int *p
             }
         }
         for (k = size - 1; k >= 0; --k) {
-            double *xk = x + (perm ? perm[k] : k) * width + c0;
+            double *xk = x + (roff ? roff[k] : k * width) + c0;
             double v[VG_SOLVE_CHUNK];
             for (c = 0; c < nc; ++c) {
                 v[c] = xk[c] * inv_diag[k];
                 xk[c] = v[c];
             }
             for (p = ptr[k]; p < ptr[k + 1]; ++p) {
-                const long j = cols[p];
-                double *xj = x + (perm ? perm[j] : j) * width + c0;
+                double *xj = x + off[p] + c0;
                 const double ujk = u[p];
                 for (c = 0; c < nc; ++c) {
                     xj[c] -= ujk * v[c];
@@ -798,13 +872,14 @@ static void paper_triangle_sum_p_initial(const double *q, const double *v0, doub
  * P B P^T = L U, no pivoting, on the pattern vigen chose (minimum degree, vigen/sparse.py):
  * B = B_s (x) I_2, so the 3 x 3 factor acts on the 2 coordinates at once.
  * Row k of L and column k of U hold the columns cols[ptr[k] .. ptr[k+1]-1]; row k of
- * the permuted system is row perm[k]. Numbers computed when the stepper was generated.
+ * the permuted system is row perm[k] (perm in roff below). Numbers computed when the stepper was generated.
  */
 static const int paper_triangle_lu_ptr[4] = {
     0, 0, 1, 3
 };
-static const int paper_triangle_lu_cols[3] = {
-    0, 0, 1
+/* off[p] = perm[cols[p]] * 2: where the row entry p refers to sits in x. */
+static const int paper_triangle_lu_off[3] = {
+    0, 0, 2
 };
 static const double paper_triangle_lu_inv_diag[3] = {
     0.004975124378109453, 0.004975155164198684, 0.004975186104218362
@@ -818,8 +893,8 @@ static const double paper_triangle_lu_u[3] = {
 
 /* x <- B^{-1} x, in place. */
 static void paper_triangle_solve(double *x) {
-    /* size, width, perm, ptr, cols, l, u, inv_diag, x (0: the identity, L = I) */
-    vg_sparse_solve(3, 2, 0, paper_triangle_lu_ptr, paper_triangle_lu_cols,
+    /* size, width, row offsets, ptr, entry offsets, l, u, inv_diag, x (0: the identity, L = I) */
+    vg_sparse_solve(3, 2, 0, paper_triangle_lu_ptr, paper_triangle_lu_off,
                     paper_triangle_lu_l, paper_triangle_lu_u, paper_triangle_lu_inv_diag, x);
 }
 

@@ -196,12 +196,14 @@ except ImportError:  # the generated module also runs where vigen is not install
 def factor_blocks(perm, ptr, cols, lower, upper, inv_diag, block=64):
     """Prepare :func:`blocked_solve`: the same factor, cut into row blocks of ``block`` rows.
 
-    A substitution row by row costs one numpy call per row; here each pass makes one call
-    per block. For each block of rows [k0, k1): the entries of L (and of U) left of (right
-    of) the block as coordinate lists, and the inverses of the block's own unit-lower
-    (upper) triangle, at most ``block`` x ``block`` each. Those are inverses of diagonal
-    blocks of the triangular factors, not of B: memory stays linear in the formation
-    (``size * block`` numbers plus the factor).
+    A substitution row by row costs one numpy call per row; here each pass makes two per
+    block. For a block of rows [k0, k1) of the forward pass, ``y_b = D_b^{-1} (y_b - L_o y_o)``
+    with D_b the block's own unit-lower triangle and L_o its entries left of the block
+    (columns ``o``, the distinct ones only): one matrix ``[D_b^{-1} | -D_b^{-1} L_o]`` applied
+    to ``y[[k0 .. k1-1, o]]``. The backward pass likewise with the block's upper triangle
+    (U's diagonal included) and U's entries right of it. Those are inverses of diagonal
+    blocks of the triangular factors, never of B: memory stays linear in the formation
+    (at most ``block`` x (``block`` + outside columns) numbers per block).
     """
     perm = np.asarray(perm, dtype=np.intp)
     ptr = np.asarray(ptr, dtype=np.intp)
@@ -215,45 +217,41 @@ def factor_blocks(perm, ptr, cols, lower, upper, inv_diag, block=64):
     by_col = np.argsort(cols, kind="stable")
     col_sorted = cols[by_col]
     forward, backward = [], []
+
+    def pack(k0, k1, r, c, v, diag):
+        inside = (c >= k0) & (c < k1)
+        diag[r[inside], c[inside] - k0] = v[inside]
+        inv = np.linalg.inv(diag)
+        outside, where = np.unique(c[~inside], return_inverse=True)
+        other = np.zeros((k1 - k0, len(outside)))
+        np.add.at(other, (r[~inside], where), v[~inside])
+        index = np.concatenate((np.arange(k0, k1), outside))
+        return k0, k1, index, np.concatenate((inv, -(inv @ other)), axis=1)
+
     for k0 in range(0, size, block):
         k1 = min(size, k0 + block)
-        n = k1 - k0
         a, b = ptr[k0], ptr[k1]
-        r, c, v = rows[a:b] - k0, cols[a:b], lower[a:b]
-        inside = c >= k0
-        diag = np.eye(n)
-        diag[r[inside], c[inside] - k0] = v[inside]
-        forward.append((k0, k1, r[~inside], c[~inside], v[~inside], np.linalg.inv(diag)))
+        forward.append(pack(k0, k1, rows[a:b] - k0, cols[a:b], lower[a:b], np.eye(k1 - k0)))
         a, b = np.searchsorted(col_sorted, (k0, k1))
         sel = by_col[a:b]                              # U[j, k]: row j = cols, column k = rows
-        r, c, v = cols[sel] - k0, rows[sel], upper[sel]
-        inside = c < k1
-        diag = np.diag(1.0 / inv_diag[k0:k1])
-        diag[r[inside], c[inside] - k0] = v[inside]
-        backward.append((k0, k1, r[~inside], c[~inside], v[~inside], np.linalg.inv(diag)))
+        own = np.diag(1.0 / inv_diag[k0:k1])
+        backward.append(pack(k0, k1, cols[sel] - k0, rows[sel], upper[sel], own))
     return perm, forward, backward[::-1]
-
-
-def _gather(n, r, c, v, y):
-    """sum over the entries (r, c, v) of v * y[c], into n rows."""
-    if len(v) == 0:
-        return 0.0
-    columns = [np.bincount(r, weights=v * y[c, a], minlength=n) for a in range(y.shape[1])]
-    return np.stack(columns, axis=1)
 
 
 def blocked_solve(x, blocks):
     """Solve B y = x with the factor prepared by :func:`factor_blocks` (x: (size, width)).
 
     Forward, block by block: y_b = D_b^{-1} (x_b - L_{b, <b} y_{<b}); backward from the last
-    block: z_b = E_b^{-1} (y_b - U_{b, >b} z_{>b}), with D_b, E_b the block's own triangles.
+    block: z_b = E_b^{-1} (y_b - U_{b, >b} z_{>b}), with D_b, E_b the block's own
+    triangles, each block one product with its packed matrix.
     """
     perm, forward, backward = blocks
     y = x[perm]
-    for k0, k1, r, c, v, inv in forward:
-        y[k0:k1] = inv @ (y[k0:k1] - _gather(k1 - k0, r, c, v, y))
-    for k0, k1, r, c, v, inv in backward:
-        y[k0:k1] = inv @ (y[k0:k1] - _gather(k1 - k0, r, c, v, y))
+    for k0, k1, index, matrix in forward:
+        y[k0:k1] = matrix @ y[index]
+    for k0, k1, index, matrix in backward:
+        y[k0:k1] = matrix @ y[index]
     out = np.empty_like(y)
     out[perm] = y
     return out
@@ -714,19 +712,23 @@ def _edge_start_rhs(q_i, q_j):
 
 
 def _assemble(agent_part, edge_parts):
-    """Add the edge contributions (to agents i, then j) into the agent rows."""
+    """Add the edge contributions (to agents i, then j) into the agent rows: per column,
+    one bincount over the edges' i ends and one over their j ends (sums in edge order)."""
     out = agent_part
     if edge_parts is not None:
-        np.add.at(out, _I, edge_parts[0])
-        np.add.at(out, _J, edge_parts[1])
+        for c in range(out.shape[1]):
+            out[:, c] += np.bincount(_I, weights=edge_parts[0][:, c], minlength=AGENTS)
+            out[:, c] += np.bincount(_J, weights=edge_parts[1][:, c], minlength=AGENTS)
     return out
 
 
 def _edge_args(*states):
+    """The states of each edge's two ends: rows _I and _J of every state (np.take is the
+    fast gather of whole rows)."""
     args = []
     for x in states:
-        args.append(x[_I])
-        args.append(x[_J])
+        args.append(x.take(_I, axis=0))
+        args.append(x.take(_J, axis=0))
     return args
 
 

@@ -350,12 +350,20 @@ def _factor_context(plan: Plan, work: bool) -> dict[str, object] | None:
     f = sv.factor
     ctx: dict[str, object] = {
         "size": size, "nnz": nnz, "width": sv.width, "kronecker": sv.kronecker, "identity": identity,
-        "perm": _c_array(pattern.perm, 12, "int"), "ptr": _c_array(pattern.ptr, 12, "int"),
+        "ptr": _c_array(pattern.ptr, 12, "int"),
         "cols": _c_array(pattern.cols, 12, "int"), "numbers_static": numbers_static, "assemble": assemble,
         "need_ptr": nnz > 0 or assemble,
-        "perm_arg": "0" if identity else f"{name}_lu_perm",
         "ptr_arg": f"{name}_lu_ptr" if nnz else "0",
         "cols_arg": f"{name}_lu_cols" if nnz else "0",
+        # vg_sparse_solve takes the permutation folded into offsets (one load per entry).
+        "roff": _c_array([v * sv.width for v in pattern.perm], 12, "int"),
+        "off": _c_array([pattern.perm[c] * sv.width for c in pattern.cols], 12, "int"),
+        "need_roff": not identity,
+        "need_off": nnz > 0 and not (identity and sv.width == 1),
+        # cols: read by the factor at init (and Newton), or as the offsets of an identity width-1 solve.
+        "need_cols": nnz > 0 and (assemble or (identity and sv.width == 1)),
+        "roff_arg": "0" if identity else f"{name}_lu_roff",
+        "off_arg": ("0" if not nnz else f"{name}_lu_cols" if identity and sv.width == 1 else f"{name}_lu_off"),
     }
     if numbers_static:
         assert f is not None
