@@ -1,7 +1,8 @@
 """Real specs built through vigen's size ceilings and solve paths (vigen.build.build):
 
-- the implicit C ceiling (IMPLICIT_MAX_UNKNOWNS, lowered here to CEILING so that one above it
-  stays small; the real one is 60000): one unknown above it the folder has no C files, the manifest says why, the Python stepper still runs and verifies, and
+- the implicit C ceiling (IMPLICIT_MAX_UNKNOWNS, lowered here so that one above it stays
+  small; the real one is 60000): one unknown above it the folder has no C files, the
+  manifest says why, the Python stepper still runs and verifies, and
   ``vigen.load(folder, "c")`` fails with a clear error; at the ceiling C is generated;
 - a non-Kronecker B (an anisotropic, coupled kinetic term): manifest ``"kronecker": false``,
   python, c and casadi agree per step, and the trajectory satisfies a hand-written

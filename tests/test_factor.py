@@ -424,3 +424,24 @@ def test_a_build_with_b_out_of_range_is_a_user_error(tmp_path: Path, mass: str, 
     with pytest.raises(UserError):
         build(_spec(tmp_path, mass, gain, step, force), tmp_path / "out")
     assert not (tmp_path / "out" / "ov").exists()
+
+
+def test_slot_array_matches_slots_and_refuses_entries_outside() -> None:
+    rng = np.random.default_rng(21)
+    a = sparse(ring_laplacian(rng, 40, 12, 1.0))
+    p = pattern_for(40, a)
+    where = p.slots()
+    keys = sorted(where)
+    got = p.slot_array([r for r, _ in keys], [c for _, c in keys])
+    assert got.tolist() == [where[k] for k in keys]
+    outside = next((r, c) for r in range(40) for c in range(40) if (r, c) not in where)
+    with pytest.raises(KeyError):
+        p.slot_array([outside[0]], [outside[1]])
+
+
+def test_constant_matrix_sums_exactly_once_rounded(tmp_path: Path) -> None:
+    """B's entries are the correctly rounded exact sums of their terms (math.fsum), so an
+    entry of many tiny terms and a big one does not depend on the order of the edges."""
+    cm = _constant_matrix(_spec(tmp_path, "1.0", "0.1", "0.3"))
+    want = 1.0 / 0.3 + 2 * (0.1 / 2)   # m/h + w/2 per incident edge, each term a double
+    assert cm.entries[(0, 0)] == math.fsum([1.0 / 0.3, 0.1 / 2, 0.1 / 2]) and abs(cm.entries[(0, 0)] - want) < 1e-15

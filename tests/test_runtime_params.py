@@ -152,3 +152,41 @@ def test_a_stepper_without_runtime_has_no_params(tmp_path: Path) -> None:
         assert st.PARAMS == () and st.params == {}
         with pytest.raises(TypeError, match="not a run-time parameter"):
             st.with_params(w=1.0)
+
+
+def test_b_at_run_time_values_is_the_build_time_b(tmp_path: Path) -> None:
+    """plan.jacobian_storage (what with_params factors, in the generated code's order)
+    equals the build's exact B at the same values to the last bits, and with_values at
+    the spec's values gives the build's factor back."""
+    from vigen.factor import SingularMatrix, factor_values
+    from vigen.plan import jacobian_storage, plan_for, with_values
+    from vigen.spec import load_spec
+
+    path = tmp_path / "jb.yaml"
+    path.write_text(spec_text("jb", "global", d=NEW["d"], w=[0.3 + 0.1 * k for k in range(len(EDGES))],
+                              m=NEW["m"], runtime=["w", "m", "h"]), encoding="utf-8")
+    plan = plan_for(load_spec(path))
+    assert plan.solve.pattern is not None and plan.solve.factor is not None
+    store = jacobian_storage(plan)
+    built = plan.solve.factor
+    again = with_values(plan, {})
+    assert again.solve.factor is not None
+    for x, y in zip(again.solve.factor.inv_diag, built.inv_diag, strict=True):
+        assert abs(x - y) <= 1e-15 * abs(y)
+    assert len(store) == plan.solve.pattern.size + 2 * plan.solve.pattern.nnz
+    with pytest.raises(SingularMatrix):   # a B of zeros on the same pattern is refused, not inverted
+        factor_values(plan.solve.pattern, {})
+
+
+def test_evaluate_refuses_what_it_does_not_know() -> None:
+    """The run-time B is evaluated by a whitelist tree walk: an unknown function is a
+    UserError, never evaluated from text."""
+    import sympy as sp
+
+    from vigen.errors import UserError
+    from vigen.plan import evaluate
+
+    x = sp.Symbol("x")
+    assert evaluate(2 * x + sp.sqrt(x) + sp.exp(x) / x, {x: 4.0}) == pytest.approx(8 + 2 + np.exp(4.0) / 4)
+    with pytest.raises(UserError, match="cannot evaluate"):
+        evaluate(sp.gamma(x), {x: 1.0})

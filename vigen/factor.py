@@ -22,7 +22,9 @@ import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
+from typing import Any
 
+import numpy as np
 import sympy as sp
 
 from . import sparse
@@ -120,14 +122,20 @@ def constant_matrix(scheme: Scheme, step: float) -> ConstantMatrix:
     a_eval = _evaluator([jac.agent_out["aa"][k] for k in pick], sy.agent_params, state, step)
     tags = ("ii", "ij", "ji", "jj")
     e_eval = _evaluator([jac.edge_out[t][k] for t in tags for k in pick], sy.edge_params, state, step)
-    acc: dict[tuple[int, int], Fraction] = {}
+    # Terms per entry, summed exactly and rounded once (math.fsum is correctly rounded:
+    # the float of the exact rational sum, whatever the order).
+    acc: dict[tuple[int, int], list[float]] = {}
 
     def add(bi: int, bj: int, vals: Sequence[float]) -> None:
         for idx, k in enumerate(pick):
             r, c = (bi, bj) if kron else (bi * n + k // n, bj * n + k % n)
             v = vals[idx]
             if v != 0.0:
-                acc[(r, c)] = acc.get((r, c), Fraction(0)) + Fraction(v)
+                got = acc.get((r, c))
+                if got is None:
+                    acc[(r, c)] = [v]
+                else:
+                    got.append(v)
 
     a_values = [tuple(col[i] for col in model.agent.values) for i in range(model.agents)]
     for i in range(model.agents):
@@ -139,7 +147,8 @@ def constant_matrix(scheme: Scheme, step: float) -> ConstantMatrix:
             add(bi, bj, vals[blk * width:(blk + 1) * width])
     size = model.agents if kron else model.agents * n
     try:
-        entries = {rc: float(v) for rc, v in sorted(acc.items()) if v != 0}
+        sums = {rc: math.fsum(vs) for rc, vs in sorted(acc.items())}
+        entries = {rc: v for rc, v in sums.items() if v != 0}
     except OverflowError:  # a sum of agent and edge terms beyond the largest double
         raise SingularMatrix(_not_finite([], step)) from None
     return ConstantMatrix(size, kron, entries)
@@ -162,6 +171,30 @@ class Pattern:
     def nnz(self) -> int:
         """Stored entries of L (U holds as many)."""
         return len(self.cols)
+
+    def slot_array(self, rows: Any, cols: Any) -> Any:
+        """:meth:`slots` for arrays of entries (original indices), vectorized: the diagonal
+        at ``pos[r]``, an entry below it at ``size + p`` (p its place in row pos[r]), one
+        above at ``size + nnz + p`` (p its place in row pos[c]). Raises KeyError for an
+        entry outside the pattern."""
+        pos = np.empty(self.size, dtype=np.int64)
+        pos[np.asarray(self.perm, dtype=np.int64)] = np.arange(self.size, dtype=np.int64)
+        r = pos[np.asarray(rows, dtype=np.int64)]
+        c = pos[np.asarray(cols, dtype=np.int64)]
+        ptr = np.asarray(self.ptr, dtype=np.int64)
+        keys = np.repeat(np.arange(self.size, dtype=np.int64), np.diff(ptr)) * self.size + np.asarray(
+            self.cols, dtype=np.int64)
+        hi, lo = np.maximum(r, c), np.minimum(r, c)
+        want = hi * self.size + lo
+        p = np.searchsorted(keys, want)
+        off = r != c
+        found = np.zeros(len(want), dtype=bool)
+        inside = p < len(keys)
+        found[inside] = keys[p[inside]] == want[inside]
+        if np.any(off & ~found):
+            k = int(np.argmax(off & ~found))
+            raise KeyError((int(np.asarray(rows)[k]), int(np.asarray(cols)[k])))
+        return np.where(~off, r, np.where(r > c, self.size + p, self.size + self.nnz + p))
 
     def slots(self) -> dict[tuple[int, int], int]:
         """Where entry (r, c) of B (original indices) lives in the factor's storage: the
@@ -232,11 +265,17 @@ def pattern_for(size: int, pairs: Iterable[tuple[int, int]]) -> Pattern:
 
 def factor_values(pattern: Pattern, entries: dict[tuple[int, int], float]) -> SparseFactor:
     """The numbers of the factor of B (its nonzero ``entries``, original indices) on ``pattern``."""
+    a = [0.0] * (pattern.size + 2 * pattern.nnz)
+    keys = list(entries)
+    where = pattern.slot_array([r for r, _ in keys], [c for _, c in keys]).tolist() if keys else []
+    for slot, v in zip(where, entries.values(), strict=True):
+        a[slot] += v
+    return factor_storage(pattern, a)
+
+
+def factor_storage(pattern: Pattern, a: list[float]) -> SparseFactor:
+    """The factor from B scattered on the pattern's storage ``[diag | lower | upper]``."""
     size, nnz = pattern.size, pattern.nnz
-    a = [0.0] * (size + 2 * nnz)
-    where = pattern.slots()
-    for rc, v in entries.items():
-        a[where[rc]] += v
     diag, lower, upper = a[:size], a[size:size + nnz], a[size + nnz:]
     try:
         inv = sparse.factor_numbers(size, pattern.ptr, pattern.cols, diag, lower, upper)

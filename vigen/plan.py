@@ -7,7 +7,7 @@ The pipeline runs one way (docs/architecture.md):
 :func:`make_plan` turns a derived :class:`~vigen.scheme.Scheme` into a frozen
 :class:`Plan`: the kernels in one tidied, CSE'd intermediate form with the names the
 generated code uses (:class:`KernelPlan`), the parameter tables (:class:`Params`), the
-solve (:class:`Solve`: a diagonal scaling or a constant envelope factor of B for
+solve (:class:`Solve`: a diagonal scaling or a constant sparse factor of B for
 explicit schemes, Newton for implicit ones, its data computed here and nowhere else),
 the unrolled step of small explicit formations (:class:`Unrolled`), the sizes and the
 facts (class, order, reason). The Python, C and CasADi backends and ``equations.md``
@@ -31,7 +31,15 @@ import sympy as sp
 from .codeform import Block, agent_inputs, code_name, cse_block, edge_inputs, rename_map, tidy
 from .discrete import H, Kernel
 from .errors import UserError
-from .factor import Pattern, SingularMatrix, SparseFactor, constant_matrix, factor_values, pattern_for
+from .factor import (
+    Pattern,
+    SingularMatrix,
+    SparseFactor,
+    constant_matrix,
+    factor_storage,
+    factor_values,
+    pattern_for,
+)
 from .model import display_name
 from .scheme import Scheme
 from .spec_model import Spec
@@ -356,13 +364,17 @@ def _assembly_pattern(scheme: Scheme, kron: bool) -> tuple[Pattern, Assembly]:
         return (bi, bj) if kron else (bi * n + k // n, bj * n + k % n)
 
     blocks = [((i, i), (i, j), (j, i), (j, j)) for i, j in model.edges]
-    pairs: list[tuple[int, int]] = [(r, r) for r in range(size)]
-    pairs += [at(i, i, k) for i in range(s) for k in agent_entries]
-    pairs += [at(*blk[t], k) for blk in blocks for t, k in edge_entries]
-    pattern = pattern_for(size, pairs)
-    where = pattern.slots()
-    agent_slots = tuple(where[at(i, i, k)] for i in range(s) for k in agent_entries)
-    edge_slots = tuple(where[at(*blk[t], k)] for blk in blocks for t, k in edge_entries)
+    agent_pairs = [at(i, i, k) for i in range(s) for k in agent_entries]
+    edge_pairs = [at(*blk[t], k) for blk in blocks for t, k in edge_entries]
+    pattern = pattern_for(size, [(r, r) for r in range(size)] + agent_pairs + edge_pairs)
+
+    def slots_of(entries: list[tuple[int, int]]) -> tuple[int, ...]:
+        if not entries:
+            return ()
+        return tuple(pattern.slot_array([r for r, _ in entries], [c for _, c in entries]).tolist())
+
+    agent_slots = slots_of(agent_pairs)
+    edge_slots = slots_of(edge_pairs)
     return pattern, Assembly(agent_entries, edge_entries, agent_slots, edge_slots)
 
 
@@ -547,10 +559,11 @@ def _block_values(block: Block, params: Params, step: float, rows: int) -> dict[
                 for tag, es in block.outputs.items()}
 
 
-def jacobian_entries(plan: Plan) -> dict[tuple[int, int], float]:
-    """B of an explicit plan at the plan's values, entry (r, c) -> value, from the plan's own
-    ``jacobian`` kernel (state-independent), summed in the assembly's order (agents, then
-    edges) as the generated init code sums them."""
+def jacobian_storage(plan: Plan) -> list[float]:
+    """B of an explicit plan at the plan's values, scattered on the pattern's storage
+    ``[diag | lower | upper]``, from the plan's own ``jacobian`` kernel (state-independent),
+    summed in the assembly's order (agents, then edges) as the generated init code sums
+    them."""
     sv = plan.solve
     assert sv.pattern is not None and sv.assembly is not None
     kp = plan.kernels["jacobian"]
@@ -569,14 +582,11 @@ def jacobian_entries(plan: Plan) -> dict[tuple[int, int], float]:
         slots.append(np.array(asm.edge_slots, dtype=np.int64))
     size, nnz = sv.pattern.size, sv.pattern.nnz
     if not parts:
-        return {}
+        return [0.0] * (size + 2 * nnz)
     values = np.concatenate(parts)
     if not np.all(np.isfinite(values)):
         raise SingularMatrix("the matrix B = dp^-/dq_{k+1} has an entry that is not a finite double at these values")
-    total = np.bincount(np.concatenate(slots), weights=values, minlength=size + 2 * nnz)
-    inverse = {v: rc for rc, v in sv.pattern.slots().items()}
-    used = np.unique(np.concatenate(slots))
-    return {inverse[int(k)]: float(total[k]) for k in used}
+    return [float(x) for x in np.bincount(np.concatenate(slots), weights=values, minlength=size + 2 * nnz)]
 
 
 def with_values(plan: Plan, values: dict[str, float | tuple[float, ...]]) -> Plan:
@@ -605,5 +615,5 @@ def with_values(plan: Plan, values: dict[str, float | tuple[float, ...]]) -> Pla
     sv = plan.solve
     if sv.runtime_factor and sv.kind != "newton":
         assert sv.pattern is not None
-        new = replace(new, solve=replace(sv, factor=factor_values(sv.pattern, jacobian_entries(new))))
+        new = replace(new, solve=replace(sv, factor=factor_storage(sv.pattern, jacobian_storage(new))))
     return new

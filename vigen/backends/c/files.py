@@ -14,22 +14,25 @@ Layout of the generated C (``templates/c/stepper.c.jinja``):
   and the code size do not grow with the formation);
 - for a small formation, the whole explicit step as one unrolled SX function, the plan's
   factor applied by substitution with its numbers folded in (faster than any loop);
-- the constant solve of explicit schemes: the plan's envelope factor ``P B P^T = L U``
-  (computed once by :mod:`vigen.factor`) as named ``static const`` tables. With
+- the constant solve of explicit schemes: the plan's sparse factor ``P B P^T = L U``
+  (ordered and computed by :mod:`vigen.factor`, docs/math.md §4.7) as named
+  ``static const`` tables, the permutation folded into row and entry offsets. With
   ``B = B_s ⊗ I_n`` the s x s factor serves all n coordinates; a local scheme has an
-  empty envelope (a diagonal scaling);
+  empty pattern (a diagonal scaling). With run-time parameters the numbers are computed
+  by ``<name>_init`` into the caller's work struct (docs/contract.md §4.2.1);
 - for implicit schemes, Newton on ``p^-(q_k, x) = p`` with the exact Jacobian
-  assembled densely on the stack and an LU with partial pivoting, returning a real
-  status when the iteration cap is hit;
-- the numerics themselves (the envelope substitution, the dense LU, Newton, the
-  finiteness check, the batch driver) are hand-written C in ``numerics.c``, pasted
-  verbatim by sections (:func:`numerics_source`): only the sections a stepper calls,
-  so the file stays warning-free and self-contained (``<math.h>`` only).
+  assembled into the plan's pattern and factored with the same sparse LU each
+  iteration, returning a real status when the iteration cap is hit; its scratch is on
+  the stack for small steppers and in the work struct above 64 KiB;
+- the numerics themselves (the sparse substitution and factor, Newton, the finiteness
+  check, the batch driver) are hand-written C in ``numerics.c``, pasted verbatim by
+  sections (:func:`numerics_source`): only the sections a stepper calls, so the file
+  stays warning-free and self-contained (``<math.h>`` only).
 
 Ceiling (:func:`unsupported`): implicit schemes need ``s*n <=``
-:data:`IMPLICIT_MAX_UNKNOWNS` (dense Jacobian on the stack); above it the build writes the
-other backends and says why there is no C. The factor's own ceilings are the plan's
-(:mod:`vigen.factor`) and apply to every backend.
+:data:`IMPLICIT_MAX_UNKNOWNS`; above it the build writes the other backends and says why
+there is no C. The factor's own ceilings are the plan's (:mod:`vigen.factor`) and apply
+to every backend.
 """
 
 from __future__ import annotations

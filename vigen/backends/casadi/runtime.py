@@ -108,7 +108,7 @@ class _Assembler:
 
 
 def _factor_apply(plan: Plan) -> Callable[[ca.SX], ca.SX]:
-    """``rhs -> B^{-1} rhs`` for the constant B of an explicit plan: the plan's envelope
+    """``rhs -> B^{-1} rhs`` for the constant B of an explicit plan: the plan's sparse
     factor applied by substitution, its numbers folded into the SX graph."""
     f = plan.solve.factor
     assert f is not None
