@@ -412,6 +412,13 @@ def _device(tmp_path: Path) -> str:
     return "zero.npy"
 
 
+def _outside(tmp_path: Path) -> str:
+    """A link out of the folder: its content (and so any part of it an error would quote)
+    must not be read (found from the outside: /etc/passwd lines echoed in errors)."""
+    os.symlink("/etc/passwd", tmp_path / "passwd.csv")
+    return "passwd.csv"
+
+
 def _loop(tmp_path: Path) -> str:
     os.symlink("loop.csv", tmp_path / "loop.csv")
     return "loop.csv"
@@ -428,8 +435,10 @@ REF_CASES = {
                 "file relative to the spec's folder"),
     "directory": (_folder, "the data file '{d}/dir.csv' is a directory; expected a regular .csv or .npy file"),
     "fifo": (_fifo, "the data file '{d}/fifo.csv' is a FIFO (named pipe); expected a regular .csv or .npy file"),
-    "device": (_device, "the data file '{d}/zero.npy' is a character device; expected a regular .csv or .npy "
-               "file"),
+    "device": (_device, "the data file '{d}/zero.npy' is a link to '/dev/zero', outside the spec's folder; "
+               "expected a file inside the spec's folder"),
+    "outside": (_outside, "the data file '{d}/passwd.csv' is a link to '/etc/passwd', outside the spec's folder; "
+                "expected a file inside the spec's folder"),
     "loop": (_loop, "the data file '{d}/loop.csv' is a symbolic link loop; expected a regular .csv or .npy file"),
     "absolute": (lambda p: str(p / "distance.csv"), "'{d}/distance.csv' is an absolute path; expected a path "
                  "relative to the spec's folder"),
@@ -449,9 +458,7 @@ def test_bad_reference(tmp_path: Path, case: str) -> None:
     make, expected = REF_CASES[case]
     write_files(tmp_path, "csv")
     ref = make(tmp_path)
-    start = time.monotonic()
-    stderr = refused(tmp_path, spec_text(distance=ref))
-    assert time.monotonic() - start < 60   # a FIFO or a device is never read
+    stderr = refused(tmp_path, spec_text(distance=ref))   # a FIFO or a device is never read: no hang
     prefix = f"{tmp_path / 'spec.yaml'}:8: potential.distance"
     if case == "bad_sha":
         assert stderr.startswith(f"{prefix}.sha256: got string 'abc'; expected the sha256 of the data file: 64 "
@@ -576,3 +583,13 @@ def test_moderate_size_benchmark(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_hundred_thousand_agents_benchmark(tmp_path: Path) -> None:
     _measure(tmp_path, 100_000)
+
+
+def test_a_link_inside_the_folder_is_followed(tmp_path: Path) -> None:
+    """A symbolic link that stays inside the spec's folder names the file it points to."""
+    write_files(tmp_path, "csv")
+    (tmp_path / "data").mkdir()
+    os.replace(tmp_path / "distance.csv", tmp_path / "data" / "real.csv")
+    os.symlink("data/real.csv", tmp_path / "distance.csv")
+    _, result = build(tmp_path, spec_text(distance="distance.csv"), None)
+    assert result.exit_code == 0, result.stderr

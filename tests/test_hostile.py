@@ -288,7 +288,7 @@ def test_cache_refuses_a_hostile_manifest_name(tmp_path: Path) -> None:
 
 LIMIT_CASES: dict[str, tuple[str, dict[str, str], str, str]] = {
     # case: (spec text, environment, field, ceiling text)
-    "agents": (spec_with(agents="1000001", initial="null"), {}, "agents:", "1000000"),
+    "agents": (spec_with(agents="200001", initial="null"), {}, "agents:", "200000"),
     "agents_env": (TRIANGLE, {"VIGEN_MAX_AGENTS": "2"}, "agents:", "2"),
     "edges_env": (TRIANGLE, {"VIGEN_MAX_EDGES": "2"}, "graph.edges:", "2"),
     "dimension": (spec_with(dimension="7"), {}, "dimension:", "6"),

@@ -493,7 +493,7 @@ def test_agent_and_edge_limits() -> None:
 def test_huge_agent_count_fails_fast() -> None:
     text = PAPER.replace("agents: 3", "agents: 1000000000000")
     message = error_of(text)
-    assert message.startswith(f"{F}:3: agents: got 1000000000000, above the limit 1000000")
+    assert message.startswith(f"{F}:3: agents: got 1000000000000, above the limit 200000")
     assert "\n" not in message   # nothing else is checked once a size limit is exceeded
 
 
@@ -550,7 +550,7 @@ def test_yaml12_scalars() -> None:
 
 
 def test_limits_defaults_and_env() -> None:
-    assert DEFAULT_LIMITS == Limits(agents=1_000_000, edges=4_000_000, dimension=6, steps=10**8,
+    assert DEFAULT_LIMITS == Limits(agents=200_000, edges=2_000_000, dimension=6, steps=10**8,
                                     expression_length=2000, expression_depth=50, exponent=64,
                                     spec_bytes=1 << 20, yaml_nodes=200000, data_bytes=1 << 28)
     env = {"VIGEN_MAX_AGENTS": "50", "VIGEN_MAX_SPEC_BYTES": " 4096 "}

@@ -136,7 +136,7 @@ def _check_reference(name: str) -> None:
     if "\0" in name:
         raise DataProblem(f"the file name {shown} holds a NUL character; expected a file name relative to the "
                           "spec's folder")
-    if os.path.isabs(name) or name.startswith(("/", "\\")) or re.match(r"[A-Za-z]:", name):
+    if os.path.isabs(name) or name.startswith(("/", "\\")) or (os.name == "nt" and re.match(r"[A-Za-z]:", name)):
         raise DataProblem(f"{shown} is an absolute path; expected a path relative to the spec's folder")
     if ".." in re.split(r"[/\\]", name):
         raise DataProblem(f"{shown} leaves the spec's folder ('..'); expected a path inside the spec's folder")
@@ -162,6 +162,19 @@ def _os_problem(shown: str, exc: OSError) -> DataProblem:
         return DataProblem(f"the data file {shown} does not exist; expected a .csv or .npy file relative to the "
                            "spec's folder")
     return DataProblem(f"cannot read the data file {shown}: {exc.strerror or exc}; expected a readable regular file")
+
+
+def _inside(path: str, base: str, shown: str) -> None:
+    """A symbolic link may rename a file, not reach outside the spec's folder: the file's
+    real path must lie below the folder's real path (else its content, or a part of it in
+    an error message, would come from anywhere: /etc/passwd, /proc/self/environ)."""
+    try:
+        real, root = os.path.realpath(path, strict=True), os.path.realpath(base)
+    except OSError as exc:
+        raise _os_problem(shown, exc) from None
+    if os.path.commonpath([real, root]) != root:
+        raise DataProblem(f"the data file {shown} is a link to {real!r}, outside the spec's folder; expected a "
+                          "file inside the spec's folder")
 
 
 def read_data_bytes(path: str, shown: str, limits: Limits) -> bytes:
@@ -213,6 +226,7 @@ def load_data(name: str, sha256: str | None, kind: Kind, field_path: str, base: 
     _check_reference(name)
     path = os.path.join(base, name)
     shown = repr(path)
+    _inside(path, base, shown)
     data = read_data_bytes(path, shown, limits)
     digest = sha256_hex(data)
     if sha256 is not None and digest != sha256:

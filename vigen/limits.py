@@ -10,8 +10,8 @@ environment with :func:`limits_from_env`:
 =================  ======================  =======  ====================================
 field              environment variable    default  what it bounds
 =================  ======================  =======  ====================================
-agents             VIGEN_MAX_AGENTS        1000000  number of agents s
-edges              VIGEN_MAX_EDGES         4000000  number of graph edges
+agents             VIGEN_MAX_AGENTS        200000   number of agents s
+edges              VIGEN_MAX_EDGES         2000000  number of graph edges
 dimension          VIGEN_MAX_DIMENSION     6        dimension n of each agent's space
 steps              VIGEN_MAX_STEPS         10**8    simulated steps (horizon / step)
 expression_length  VIGEN_MAX_EXPR_LENGTH   2000     characters in one expr
@@ -51,8 +51,8 @@ from .errors import UserError
 class Limits:
     """Upper bounds on spec sizes; see the module docstring for the meaning of each field."""
 
-    agents: int = 1_000_000
-    edges: int = 4_000_000
+    agents: int = 200_000
+    edges: int = 2_000_000
     dimension: int = 6
     steps: int = 10**8
     expression_length: int = 2000

@@ -40,7 +40,7 @@ from .factor import (
     factor_values,
     pattern_for,
 )
-from .model import display_name
+from .model import USER_PREFIX, display_name
 from .scheme import Scheme
 from .spec_model import Spec
 
@@ -87,6 +87,8 @@ class Params:
     values: tuple[tuple[float, ...], ...]
     runtime: tuple[bool, ...] = ()
     bounds: tuple[Bound, ...] = ()
+    builtin: tuple[bool, ...] = ()
+    """Column k is vigen's own parameter (the mass, distance, gain, step), not a user's."""
 
     def row(self, index: int) -> tuple[float, ...]:
         """The parameters of agent (or edge) ``index``, in table order."""
@@ -270,7 +272,8 @@ def _params(kind: Literal["agent", "edge"], symbols: tuple[sp.Symbol, ...],
     prefix = "_A" if kind == "agent" else "_E"
     names = tuple(display_name(p) for p in symbols)
     return Params(kind, tuple(code_name(prefix, k, p) for k, p in enumerate(symbols)), names, tuple(values),
-                  tuple(n in runtime for n in names), tuple(_bound(p) for p in symbols))
+                  tuple(n in runtime for n in names), tuple(_bound(p) for p in symbols),
+                  tuple(not str(p).startswith(USER_PREFIX) for p in symbols))
 
 
 def runtime_columns(spec: Spec, agent_names: tuple[str, ...], edge_names: tuple[str, ...]) -> tuple[set[str], bool]:

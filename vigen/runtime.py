@@ -182,10 +182,6 @@ class Stepper:
         self.NAME: str = manifest.name
         self.AGENTS: int = manifest.agents
         self.DIM: int = manifest.dimension
-        # A run-time step is the bound value; the manifest holds its default.
-        self.STEP: float = manifest.step
-        if "h" in getattr(module, "PARAMS", ()):
-            self.STEP = float(self._params()["h"])
         self.EDGES: int = manifest.edges
         self.SCHEME: str = manifest.scheme
         self.ORDER: int = manifest.order
@@ -197,6 +193,14 @@ class Stepper:
             if hasattr(module, attr) and getattr(module, attr) != value:
                 raise VigenError(f"{folder}: the {backend} stepper has {attr} = {getattr(module, attr)!r} "
                                  f"but manifest.json says {value!r}; rebuild the folder")
+
+    @property
+    def STEP(self) -> float:  # noqa: N802 (the protocol's constant-style name)
+        """h: the manifest's, or the bound value of a run-time step (read from the backend,
+        so it cannot go stale)."""
+        if "h" in self.PARAMS:
+            return float(self._params()["h"])
+        return float(self.manifest.step)
 
     # ---------------------------------------------------------------- run-time parameters
 

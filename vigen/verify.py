@@ -29,8 +29,14 @@ class Report:
     ``one_step``: max over k of |step(q_{k-1}, q_k) - q_{k+1}| / max|q| along the
     reference trajectory (no amplification of round-off);
     ``start``: the same for q_1; ``trajectory``: max relative difference of the whole
-    simulated trajectory; ``momentum_drift``: max |sum_i p_k,i - sum_i p_1,i| / max|p|
-    of the stepper's own trajectory (None when external forces act).
+    simulated trajectory; ``momentum_drift``: max |sum_i p_k,i - sum_i p_1,i| over the
+    largest sum_i |p_k,i| (the scale of the sum's round-off, which grows with the number
+    of agents) of the stepper's own trajectory (None when external forces act).
+
+    For a formation too large for the reference's dense Newton (:data:`REFERENCE_MAX_UNKNOWNS`)
+    ``one_step`` is the reference's DEL residual along the stepper's trajectory (relative to
+    the terms that cancel in it), ``start`` that of the start, and ``trajectory`` 0: the
+    reference's equations are checked, not its integrator's states.
     """
 
     name: str
@@ -114,8 +120,47 @@ def against(stepper: Any, traj: Array, q0: Array, v0: Array) -> tuple[float, flo
     return one, float(np.max(np.abs(stepper.start(q0, v0) - traj[1])))
 
 
+REFERENCE_MAX_UNKNOWNS = 1200
+"""Above this s*n the reference integrator (dense Newton matrices, (s n)^2 numbers) is not
+run; :func:`verify` checks the reference's residual along the stepper instead."""
+
+
+def _drift(stepper: Stepper, traj: Array, steps: int) -> float:
+    moms = [stepper.momentum(traj[k - 1], traj[k]) for k in range(1, steps + 1)]
+    totals = np.array([p.sum(axis=0) for p in moms])
+    pscale = max(1.0, max(float(np.max(np.abs(p).sum(axis=0))) for p in moms))
+    return float(np.max(np.abs(totals - totals[0]))) / pscale
+
+
+def residual_report(stepper: Stepper, spec: Spec, steps: int) -> Report:
+    """The reference's forced DEL residual along the stepper's trajectory (no dense matrix):
+    for formations above :data:`REFERENCE_MAX_UNKNOWNS`."""
+    q0, v0 = initial_data(spec)
+    integ = reference_integrator(spec)
+    traj = stepper.simulate(q0, v0, steps)
+    worst = 0.0
+    for k in range(1, steps):
+        r = integ.residual(traj[k - 1], traj[k], traj[k + 1])
+        terms = [integ.D2_Ld(traj[k - 1], traj[k]), integ.D1_Ld(traj[k], traj[k + 1]),
+                 integ.Fd_plus(traj[k - 1], traj[k]), integ.Fd_minus(traj[k], traj[k + 1])]
+        scale = 1.0 + max(float(np.max(np.abs(x))) for x in terms)
+        worst = max(worst, float(np.max(np.abs(r))) / scale)
+    first = 0.0
+    if steps >= 1:
+        if spec.discretization.start.value == "legendre":
+            p0 = integ.momentum_minus(q0, traj[1]) - np.asarray(spec.masses)[:, None] * v0
+            first = float(np.max(np.abs(p0))) / (1.0 + float(np.max(np.abs(integ.momentum_minus(q0, traj[1])))))
+        else:
+            step = float(spec.discretization.step)
+            first = float(np.max(np.abs(traj[1] - q0 - step * v0))) / max(1.0, float(np.max(np.abs(q0))))
+    drift = _drift(stepper, traj, steps) if spec.agent_force is None and spec.lagrangian is None else None
+    return Report(spec.name, f"{stepper.backend}: reference residual", steps, worst, first, 0.0, drift)
+
+
 def verify(stepper: Stepper, spec: Spec, steps: int = 200) -> Report:
     """Compare ``stepper`` with the reference on the spec's initial data."""
+    if spec.agents * spec.dimension > REFERENCE_MAX_UNKNOWNS:
+        return residual_report(stepper, spec, steps)
     q0, v0 = initial_data(spec)
     integ = reference_integrator(spec)
     start = spec.discretization.start.value
@@ -126,10 +171,7 @@ def verify(stepper: Stepper, spec: Spec, steps: int = 200) -> Report:
     whole = float(np.max(np.abs(traj - traj_ref))) / scale
     drift: float | None = None
     if spec.agent_force is None and spec.lagrangian is None:  # else external forces act
-        totals = np.array([stepper.momentum(traj[k - 1], traj[k]).sum(axis=0) for k in range(1, steps + 1)])
-        pscale = max(1.0, float(np.max(np.abs([stepper.momentum(traj[k - 1], traj[k])
-                                               for k in range(1, steps + 1)]))))
-        drift = float(np.max(np.abs(totals - totals[0]))) / pscale
+        drift = _drift(stepper, traj, steps)
     return Report(spec.name, stepper.backend, steps, one / scale, first / scale, whole, drift)
 
 

@@ -194,14 +194,21 @@ typedef int (*vg_step_fn)(const void *ctx, const double *q_prev, const double *q
  * q_final + b * n) = q_steps of the run from (q0s[b], v0s[b]). Stops at the first run
  * whose start or step returns a status other than VG_OK and returns that status with
  * *failed_index = b and *failed_step = k (the index of the state that failed); on
- * success both are -1 and 0. VG_BAD_ARGUMENT if count or steps < 0. work holds 2 n
+ * success both are -1 and 0 (either pointer may be 0: not reported). VG_BAD_ARGUMENT if
+ * count or steps < 0. work holds 2 n
  * values: the states live in three rotating slots, q_k in slot (steps - k) mod 3, and
  * slot 0 is q_final[b], so nothing is copied.
  */
 static int vg_simulate_batch(long n, vg_start_fn start, vg_step_fn step, const void *ctx, long count,
                              const double *q0s, const double *v0s, long steps, double *q_final, double *work,
                              long *failed_index, long *failed_step) {
-    long b, k;
+    long b, k, unused_index, unused_step;
+    if (failed_index == 0) {
+        failed_index = &unused_index;
+    }
+    if (failed_step == 0) {
+        failed_step = &unused_step;
+    }
     *failed_index = -1;
     *failed_step = 0;
     if (count < 0 || steps < 0) {
@@ -928,8 +935,11 @@ int paper_triangle_step(const double *q_prev, const double *q, double *q_next) {
 
 int paper_triangle_simulate_status(const double *q0, const double *v0, long steps, double *traj,
                                long *failed_step) {
-    long k;
+    long k, unused_step;
     int status;
+    if (failed_step == 0) {  /* the caller does not want it */
+        failed_step = &unused_step;
+    }
     *failed_step = 0;
     if (steps < 0) {
         return PAPER_TRIANGLE_BAD_ARGUMENT;

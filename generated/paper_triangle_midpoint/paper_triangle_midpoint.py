@@ -275,15 +275,17 @@ def check_params(values, kinds, bounds, agents, edges, where):
                             f"(run-time parameters: {known}; list them under `runtime:` "
                             "in the spec)")
         kind = kinds[name]
-        if isinstance(raw, (bool, np.bool_)) or (isinstance(raw, np.ndarray)
-                                                  and raw.dtype == np.bool_):
-            raise ValueError(f"{where}: parameter {name!r} must be a number, got {raw!r}")
         try:
-            a = np.array(raw, dtype=np.float64)
+            given = np.asarray(raw)
         except (TypeError, ValueError):
+            given = None
+        # Real numbers only: no bool, no complex (its imaginary part would be dropped), no
+        # strings or bytes that numpy would parse, no objects.
+        if given is None or given.dtype.kind not in "iuf":
+            shown = f"an array of dtype {raw.dtype}" if isinstance(raw, np.ndarray) else repr(raw)[:60]
             raise ValueError(f"{where}: parameter {name!r} must be a number or an array of "
-                             "numbers, "
-                             f"got {type(raw).__name__}") from None
+                             f"real numbers, got {shown}")
+        a = np.array(given, dtype=np.float64)
         if kind == "step":
             if a.ndim != 0:
                 raise ValueError(f"{where}: parameter {name!r} (the step) must be one number, "

@@ -1,7 +1,7 @@
 # expect: 4: agents
 name: paper_triangle
 dimension: 2
-agents: 1000001
+agents: 200001
 graph:
   edges: [[0, 1], [1, 2], [0, 2]]
 potential:

@@ -290,15 +290,6 @@ STACK_BUDGET = 65536
 """Bytes of Newton's scratch an implicit stepper may put on the stack; above it (or with
 run-time parameters) the scratch lives in the caller's ``<name>_work``."""
 
-C_KEYWORDS = frozenset("""auto break case char const continue default do double else enum extern float for goto if
-inline int long register restrict return short signed sizeof static struct switch typedef union unsigned void
-volatile while _Bool _Complex _Imaginary _Alignas _Alignof _Atomic _Generic _Noreturn _Static_assert
-_Thread_local alignas alignof bool constexpr false nullptr static_assert thread_local true typeof typeof_unqual
-_BitInt _Decimal32 _Decimal64 _Decimal128 asm""".split())
-"""C99 to C23 keywords (and ``asm``): a run-time parameter named so gets a trailing ``_``
-as its field name in ``<name>_params``."""
-
-
 def unsupported(plan: Plan) -> str | None:
     """Why the C backend cannot build ``plan``, or None."""
     s, n = plan.agents, plan.dim
@@ -311,8 +302,15 @@ def unsupported(plan: Plan) -> str | None:
     return None
 
 
-def _field(name: str) -> str:
-    return f"{name}_" if name in C_KEYWORDS else name
+def _field(name: str, index: int, builtin: bool) -> str:
+    """The field of run-time parameter ``index`` (its place in ``runtime:``) in ``<name>_params``.
+
+    vigen's own parameters keep their names (``m``, ``d``, ``w``, ``h``); a user's parameter
+    is ``p<index>_<name>``: the position makes it unique and keeps it clear of C keywords,
+    of macros of the C library (``errno``, ``math_errhandling``) and of other fields
+    (``int`` next to ``int_``), the way kernels name parameters by position.
+    """
+    return name if builtin else f"p{index}_{name}"
 
 
 _TESTS = {"positive": "(isfinite(VALUE) && VALUE > 0.0)", "nonnegative": "(isfinite(VALUE) && VALUE >= 0.0)",
@@ -323,16 +321,17 @@ def runtime_fields(plan: Plan) -> list[dict[str, object]]:
     """The fields of ``<name>_params`` in spec order: name, C field, kind (agent, edge,
     step), bound, count of values, the column of its table, and the C test of a value."""
     out: list[dict[str, object]] = []
-    for name in plan.runtime:
-        if name == "h":
-            out.append({"name": "h", "field": _field("h"), "kind": "step", "bound": "positive", "count": 1,
-                        "column": -1, "test": _TESTS["positive"]})
+    for index, name in enumerate(plan.runtime):
+        if name == "h" and plan.runtime_step:
+            out.append({"name": "h", "field": _field("h", index, True), "kind": "step", "bound": "positive",
+                        "count": 1, "column": -1, "test": _TESTS["positive"]})
             continue
         for table, count in ((plan.agent_params, plan.agents), (plan.edge_params, len(plan.edges))):
             if name in table.names:
                 k = table.names.index(name)
-                out.append({"name": name, "field": _field(name), "kind": table.kind, "bound": table.bounds[k],
-                            "count": count, "column": k, "test": _TESTS[table.bounds[k]]})
+                builtin = bool(table.builtin[k]) if table.builtin else False
+                out.append({"name": name, "field": _field(name, index, builtin), "kind": table.kind,
+                            "bound": table.bounds[k], "count": count, "column": k, "test": _TESTS[table.bounds[k]]})
                 break
         else:  # the plan validated the names
             raise ValueError(f"run-time parameter {name!r} is in no table")

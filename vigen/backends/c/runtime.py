@@ -352,7 +352,7 @@ def header_facts(header: Path, name: str) -> dict[str, Any]:
         if m is None:
             raise VigenError(f"{header}: no {up}_{key}; rebuild the folder")
         facts[field] = m.group(1)
-    m = re.search(rf'(?m)^#define {up}_PARAMS "([a-z0-9_: ]*)"$', text)
+    m = re.search(rf'(?m)^#define {up}_PARAMS "([A-Za-z0-9_: ]*)"$', text)
     if m is None:
         raise VigenError(f"{header}: no {up}_PARAMS; rebuild the folder")
     params = []

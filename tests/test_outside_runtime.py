@@ -1,0 +1,171 @@
+"""Defects an outside tester found in run-time parameters and large formations, kept fixed.
+
+Each test names the finding it guards (the tester's note number) and what went wrong:
+
+- N1: ``stepper.STEP`` went stale once the module's step changed (wrong answer, exit 0);
+- N2: an upper-case run-time parameter (``K``) made every build fail (``no U1_PARAMS``);
+- N3/N4: run-time parameters named ``int`` and ``int_`` (one C field twice) or
+  ``math_errhandling`` (a <math.h> macro) broke the C compile: no user name is a C
+  identifier now;
+- N5: ``with_params`` took strings, bytes and complex numbers (dropping the imaginary part);
+- N10: the C batch with per-run values crashed on NULL failure pointers;
+- N11: ``vigen check`` failed a correct 2000-agent stepper: the momentum drift was scaled
+  by one agent's momentum, not by the sum's;
+- N12: ``vigen check`` of a 10^4-agent folder ran the reference's dense Newton (15.8 GB).
+"""
+
+from __future__ import annotations
+
+import ctypes
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import vigen
+from vigen.build import build
+from vigen.spec import load_spec
+from vigen.verify import REFERENCE_MAX_UNKNOWNS, verify
+
+BACKENDS = ("python", "c", "casadi")
+
+
+def _spec(tmp_path: Path, name: str, params: str, expr: str, runtime: str, agents: int = 3,
+          edges: str = "[[0, 1], [1, 2], [0, 2]]") -> Path:
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(f"""name: {name}
+dimension: 2
+agents: {agents}
+graph:
+  edges: {edges}
+potential:
+  type: expression
+  expr: "{expr}"
+  parameters: {{{params}}}
+force: {{type: consensus, gain: 1.0}}
+discretization: {{step: 0.01, lagrangian: trapezoidal, force: trapezoidal}}
+runtime: [{runtime}]
+""", encoding="utf-8")
+    return path
+
+
+def _states(s: int) -> tuple[np.ndarray, np.ndarray]:
+    ang = np.linspace(0, 2 * np.pi, s, endpoint=False)
+    q0 = 2.0 * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    return q0, 0.1 * np.stack([np.sin(3 * ang), np.cos(2 * ang)], axis=1)
+
+
+def test_n1_step_follows_the_bound_value(tmp_path: Path) -> None:
+    spec = _spec(tmp_path, "n1", "d: 2.0", "(dot(r, r) - d**2)**2/4", "d, h")
+    build(spec, tmp_path / "out")
+    for backend in BACKENDS:
+        st = vigen.load(tmp_path / "out" / "n1", backend)
+        assert st.STEP == 0.01
+        assert st.with_params(h=0.02).STEP == 0.02
+    st = vigen.load(tmp_path / "out" / "n1", "python")
+    st.module.set_params(h=0.03)   # the module itself changed: the facade reads it, never a copy
+    assert st.STEP == 0.03 == st.params["h"]
+
+
+@pytest.mark.parametrize("names, params, expr", [
+    ("K", "K: 2.0", "(dot(r, r) - K**2)**2/4"),
+    ("int, int_, math_errhandling", "int: 2.0, int_: 1.0, math_errhandling: 3.0",
+     "(dot(r, r) - int**2)**2/4 + int_*dot(r, r)/100 + math_errhandling/dot(r, r)"),
+    ("errno, NAN, p0_K", "errno: 2.0, NAN: 0.1, p0_K: 0.0", "(dot(r, r) - errno**2)**2/4 + NAN*dot(r, r) + p0_K"),
+], ids=["upper-case", "keyword-and-macro", "libc-names"])
+def test_n2_n3_n4_user_names_never_become_c_identifiers(tmp_path: Path, names: str, params: str,
+                                                        expr: str) -> None:
+    spec = _spec(tmp_path, "nm", params, expr, names)
+    build(spec, tmp_path / "out")
+    q0, v0 = _states(3)
+    first = names.split(", ")[0]
+    c, py = vigen.load(tmp_path / "out" / "nm", "c"), vigen.load(tmp_path / "out" / "nm", "python")
+    assert c.PARAMS == tuple(names.split(", "))
+    a = c.with_params(**{first: 2.5}).simulate(q0, v0, 30)
+    b = py.with_params(**{first: 2.5}).simulate(q0, v0, 30)
+    assert np.max(np.abs(a - b)) <= 1e-12 * np.max(np.abs(b))
+    header = (tmp_path / "out" / "nm" / "nm.h").read_text(encoding="utf-8")
+    assert f"double p0_{first}[3];" in header
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("value", ["2.0", b"2.0", 2.0 + 1.0j, np.complex128(2.0), True, np.array(["1", "2", "3"]),
+                                   [1.0, "x", 3.0], None, object()],
+                         ids=["str", "bytes", "complex", "np-complex", "bool", "str-array", "mixed-list", "none",
+                              "object"])
+def test_n5_only_real_numbers_are_values(tmp_path: Path, backend: str, value: object) -> None:
+    spec = _spec(tmp_path, "n5", "k: 2.0", "(dot(r, r) - k**2)**2/4", "k")
+    build(spec, tmp_path / "out")
+    st = vigen.load(tmp_path / "out" / "n5", backend)
+    with pytest.raises(ValueError, match="must be a number or an array of real numbers"):
+        st.with_params(k=value)
+    assert st.params["k"].tolist() == [2.0, 2.0, 2.0]
+
+
+def test_n10_c_batch_with_params_takes_null_failure_pointers(tmp_path: Path) -> None:
+    spec = _spec(tmp_path, "n10", "k: 2.0", "(dot(r, r) - k**2)**2/4", "k")
+    build(spec, tmp_path / "out")
+    st = vigen.load(tmp_path / "out" / "n10", "c")
+    lib = st.module._lib  # type: ignore[attr-defined]  # the loaded library itself
+    fn = lib.n10_simulate_batch_params
+    size = 3 * 2
+    q0, v0 = _states(3)
+    params = (ctypes.c_double * 3)(2.0, 2.0, 2.0)
+    out = (ctypes.c_double * size)()
+    work = ctypes.create_string_buffer(st.module._facts["work_bytes"])  # type: ignore[attr-defined]
+    dq = (ctypes.c_double * size)(*q0.ravel())
+    dv = (ctypes.c_double * size)(*v0.ravel())
+    fn.restype = ctypes.c_int
+    status = fn(ctypes.c_long(1), params, dq, dv, ctypes.c_long(10), out, work, None, None)
+    assert status == 0
+    want = vigen.load(tmp_path / "out" / "n10", "python").simulate(q0, v0, 10)[-1]
+    assert np.max(np.abs(np.array(out[:]).reshape(3, 2) - want)) <= 1e-12 * np.max(np.abs(want))
+    # a NULL params or work array is refused, not dereferenced
+    assert fn(ctypes.c_long(1), None, dq, dv, ctypes.c_long(10), out, work, None, None) == 3
+    assert fn(ctypes.c_long(1), params, dq, dv, ctypes.c_long(10), out, None, None, None) == 3
+
+
+def _ring(tmp_path: Path, s: int) -> Path:
+    edges = [[i, (i + 1) % s] for i in range(s)] + [[i, (i + 7) % s] for i in range(0, s, 3)]
+    np.save(tmp_path / "edges.npy", np.array(sorted({(min(a, b), max(a, b)) for a, b in edges}), dtype=np.int64))
+    path = tmp_path / f"ring{s}.yaml"
+    path.write_text(f"name: ring{s}\ndimension: 2\nagents: {s}\ngraph: {{edges: edges.npy}}\n"
+                    "potential: {type: distance, distance: 1.0}\nforce: {type: consensus, gain: 1.0}\n"
+                    "discretization: {step: 0.01, lagrangian: trapezoidal, force: trapezoidal}\n", encoding="utf-8")
+    return path
+
+
+@pytest.mark.slow
+def test_n11_n12_a_large_correct_stepper_verifies_without_dense_matrices(tmp_path: Path) -> None:
+    """2000 agents (s n = 4000, above REFERENCE_MAX_UNKNOWNS): verify checks the reference's
+    residual along the stepper and the momentum drift relative to the sum of |p|; a
+    correct stepper passes, on C and Python."""
+    s = 2000
+    assert s * 2 > REFERENCE_MAX_UNKNOWNS
+    spec_path = _ring(tmp_path, s)
+    build(spec_path, tmp_path / "out")
+    spec = load_spec(spec_path)
+    for backend in ("c", "python"):
+        report = verify(vigen.load(tmp_path / "out" / f"ring{s}", backend), spec, steps=60)
+        assert report.backend.endswith("reference residual")
+        assert report.ok(), report.line()
+        assert report.one_step <= 1e-12 and report.momentum_drift is not None and report.momentum_drift <= 1e-13
+
+
+def test_n12_a_wrong_large_stepper_fails_the_residual_check(tmp_path: Path) -> None:
+    """The residual mode is a real check: a stepper bound to another distance than the
+    spec's fails it (one_step is the reference's DEL residual along the trajectory)."""
+    s = 700
+    path = tmp_path / "wrong.yaml"
+    edges = [[i, (i + 1) % s] for i in range(s)]
+    np.save(tmp_path / "edges.npy", np.array(edges, dtype=np.int64))
+    path.write_text(f"name: wrong\ndimension: 2\nagents: {s}\ngraph: {{edges: edges.npy}}\n"
+                    "potential: {type: distance, distance: 1.0}\nforce: {type: consensus, gain: 1.0}\n"
+                    "discretization: {step: 0.01, lagrangian: trapezoidal, force: trapezoidal}\nruntime: [d]\n",
+                    encoding="utf-8")
+    build(path, tmp_path / "out")
+    spec = load_spec(path)
+    st = vigen.load(tmp_path / "out" / "wrong", "c")
+    assert verify(st, spec, steps=20).ok()
+    bad = verify(st.with_params(d=1.3), spec, steps=20)
+    assert bad.backend.endswith("reference residual") and not bad.ok() and bad.one_step > 1e-6
