@@ -169,3 +169,89 @@ def test_n12_a_wrong_large_stepper_fails_the_residual_check(tmp_path: Path) -> N
     assert verify(st, spec, steps=20).ok()
     bad = verify(st.with_params(d=1.3), spec, steps=20)
     assert bad.backend.endswith("reference residual") and not bad.ok() and bad.one_step > 1e-6
+
+
+def test_a_refused_init_leaves_the_work_as_it_was_and_singular_poisons_it(tmp_path: Path) -> None:
+    """Outside finding: after an init refused with BAD_ARGUMENT the work held half-new
+    values with a stale factor, and simulate returned OK with a trajectory of no parameter
+    set. Now a refused init writes nothing, and a SINGULAR one poisons the work."""
+    path = tmp_path / "pz.yaml"
+    path.write_text("name: pz\ndimension: 2\nagents: [{mass: 1.0}, {mass: 2.0}, {mass: 0.5}]\n"
+                    "graph: {edges: [[0, 1], [1, 2], [0, 2]]}\npotential: {type: distance, distance: 2.0}\n"
+                    "force: {type: consensus, gain: 1.0}\n"
+                    "discretization: {step: 0.01, lagrangian: trapezoidal, force: trapezoidal}\nruntime: [h, m]\n",
+                    encoding="utf-8")
+    build(path, tmp_path / "out")
+    st = vigen.load(tmp_path / "out" / "pz", "c")
+    lib, facts = st.module._lib, st.module._facts  # type: ignore[attr-defined]
+    size = 6
+    params = (ctypes.c_double * 4)()
+    work = ctypes.create_string_buffer(facts["work_bytes"])
+    q0, v0 = _states(3)
+    dq, dv = (ctypes.c_double * size)(*q0.ravel()), (ctypes.c_double * size)(*v0.ravel())
+    traj = (ctypes.c_double * (11 * size))()
+
+    def run() -> tuple[int, np.ndarray]:
+        status = lib.pz_simulate(work, dq, dv, ctypes.c_long(10), traj)
+        return status, np.array(traj[:]).reshape(11, 3, 2)
+
+    lib.pz_default_params(params)
+    params[0] = 0.02                                   # h
+    assert lib.pz_init(params, work) == 0
+    status, good = run()
+    assert status == 0
+    want = st.with_params(h=0.02).simulate(q0, v0, 10)
+    assert np.max(np.abs(good - want)) <= 1e-12 * np.max(np.abs(want))
+    params[0], params[3] = 0.05, -1.0                  # a new h and a refused mass
+    assert lib.pz_init(params, work) == 3              # BAD_ARGUMENT
+    status, again = run()
+    assert status == 0 and np.array_equal(again, good)  # w as it was: h = 0.02, the old masses
+    params[1] = params[2] = params[3] = 1e-300         # admissible, but B = M/h + L/2 is then singular
+    assert lib.pz_init(params, work) == 4              # SINGULAR
+    assert run()[0] == 1                               # poisoned: NONFINITE, never a wrong OK
+
+
+def _triangle_with_mass_file(tmp_path: Path, mass_ref: str) -> Path:
+    path = tmp_path / "hl.yaml"
+    path.write_text(f"name: hl\ndimension: 2\nagents: {{mass: \"{mass_ref}\"}}\n"
+                    "graph: {edges: [[0, 1], [1, 2], [0, 2]]}\npotential: {type: distance, distance: 2.0}\n"
+                    "force: {type: consensus, gain: 1.0}\n"
+                    "discretization: {step: 0.01, lagrangian: trapezoidal, force: trapezoidal}\n", encoding="utf-8")
+    return path
+
+
+def test_a_hard_linked_data_file_is_refused_and_a_colon_is_a_name(tmp_path: Path) -> None:
+    """A hard link can name a file outside the folder (its lines were quoted in errors):
+    a data file must have one name. 'm:x.csv' is a relative name on POSIX, not a drive."""
+    import os
+
+    from click.testing import CliRunner
+
+    from vigen.cli import main
+
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    (outside / "secret.csv").write_text("root:x:0:0\n", encoding="utf-8")
+    spec_dir = tmp_path / "spec"
+    spec_dir.mkdir()
+    os.link(outside / "secret.csv", spec_dir / "m.csv")
+    result = CliRunner().invoke(main, ["build", str(_triangle_with_mass_file(spec_dir, "m.csv")), "-o",
+                                       str(tmp_path / "out")])
+    assert result.exit_code == 2 and "hard links" in result.output and "root:x" not in result.output
+    (spec_dir / "m:x.csv").write_text("1.0\n2.0\n0.5\n", encoding="utf-8")
+    result = CliRunner().invoke(main, ["build", str(_triangle_with_mass_file(spec_dir, "m:x.csv")), "-o",
+                                       str(tmp_path / "out")])
+    assert result.exit_code == 0, result.output
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_batch_values_are_all_checked_before_any_run(tmp_path: Path, backend: str) -> None:
+    """Outside finding: casadi ran run 1 (which blew up) before refusing run 2's h = -1;
+    every backend now refuses the bad value first, with a ValueError."""
+    spec = _spec(tmp_path, "bv", "k: 2.0", "(dot(r, r) - k**2)**2/4", "k, h")
+    build(spec, tmp_path / "out")
+    st = vigen.load(tmp_path / "out" / "bv", backend)
+    q0, v0 = _states(3)
+    qs, vs = np.stack([q0, q0 * 1e8, q0]), np.stack([v0, v0, v0])
+    with pytest.raises(ValueError, match="h"):
+        st.simulate_batch(qs, vs, 20, params={"h": np.array([0.02, 0.03, -1.0])})

@@ -192,6 +192,11 @@ def read_data_bytes(path: str, shown: str, limits: Limits) -> bytes:
     try:
         st = os.fstat(fd)
         _regular(shown, st.st_mode)  # the file opened is the file checked
+        if st.st_nlink > 1:
+            # A hard link is another name of a file that may live anywhere on the file
+            # system: no path check can tell, so a data file must have one name.
+            raise DataProblem(f"the data file {shown} has {st.st_nlink} hard links; expected a file with one "
+                              "name, inside the spec's folder (copy it instead of linking it)")
         cap = limits.data_bytes
         if st.st_size > cap:
             raise DataProblem(f"the data file {shown} has {st.st_size} bytes, above the limit {cap}; expected a "
@@ -263,8 +268,10 @@ def _read_npy(data: bytes, file: str, field_path: str, kind: Kind, cols: int | N
         else:
             raise bad(f".npy format version {version[0]}.{version[1]}; expected version 1.0 or 2.0 (numpy.save)")
     except (ValueError, SyntaxError, TypeError) as exc:
-        raise bad(f"invalid .npy header ({str(exc).splitlines()[0][:120]}); expected a file written by "
-                  "numpy.save") from None
+        # numpy's own text may name Python internals (an AST node and its address): keep
+        # only what says which part of the header is wrong, and nothing that changes by run.
+        said = re.sub(r"<[^<>]* at 0x[0-9a-fA-F]+>", "an expression", str(exc).splitlines()[0])[:120]
+        raise bad(f"invalid .npy header ({said}); expected a file written by numpy.save") from None
     if dtype.hasobject:
         raise bad(f"an array of Python objects (dtype {dtype.str}, loaded only by unpickling); expected a numeric "
                   "array (pickles are never loaded)")

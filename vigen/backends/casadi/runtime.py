@@ -389,6 +389,10 @@ class CasadiStepper:
         a, b = np.asarray(q0s, dtype=np.float64), np.asarray(v0s, dtype=np.float64)
         out = np.empty_like(a)
         samples = batch_samples(params, a.shape[0], self.NAME)
+        if samples is not None:  # every run's values first, as the other backends check them
+            kinds, bounds = runtime_kinds(self.plan)
+            for k, sample in enumerate(samples):
+                check_params(sample, kinds, bounds, self.AGENTS, self.EDGES, f"{self.NAME}: simulate_batch (run {k})")
         for k in range(a.shape[0]):
             runner = self if samples is None else self.with_params(samples[k])
             try:
