@@ -255,3 +255,83 @@ def test_batch_values_are_all_checked_before_any_run(tmp_path: Path, backend: st
     qs, vs = np.stack([q0, q0 * 1e8, q0]), np.stack([v0, v0, v0])
     with pytest.raises(ValueError, match="h"):
         st.simulate_batch(qs, vs, 20, params={"h": np.array([0.02, 0.03, -1.0])})
+
+
+class _Tampered:
+    """A stepper whose step is right but one other entry point is wrong (the outside tester
+    did this with a compiler wrapper that edited the C: check passed it)."""
+
+    def __init__(self, inner: vigen.Stepper, what: str) -> None:
+        self._inner, self._what = inner, what
+        self.backend = inner.backend
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._inner, name)
+
+    def momentum(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        p = self._inner.momentum(a, b)
+        return p * 1.01 if self._what == "momentum" else p
+
+    def energy_discrete(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        e = self._inner.energy_discrete(a, b)
+        return e * 2.0 if self._what == "energy" else e
+
+    def residual(self, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+        r = self._inner.residual(a, b, c)
+        return 0.0 * r if self._what == "residual" else r
+
+
+@pytest.mark.parametrize("agents", [3, 700], ids=["reference-integrator", "residual-mode"])
+@pytest.mark.parametrize("what", ["momentum", "energy", "residual"])
+def test_verify_fails_a_stepper_whose_other_functions_are_wrong(tmp_path: Path, agents: int, what: str) -> None:
+    edges = [[i, (i + 1) % agents] for i in range(agents)]
+    path = tmp_path / "tm.yaml"
+    path.write_text(f"name: tm\ndimension: 2\nagents: {agents}\ngraph: {{edges: {edges}}}\n"
+                    "potential: {type: distance, distance: 1.5}\nforce: {type: consensus, gain: 0.5}\n"
+                    "discretization: {step: 0.01, lagrangian: trapezoidal, force: trapezoidal}\n", encoding="utf-8")
+    build(path, tmp_path / "out")
+    spec = load_spec(path)
+    st = vigen.load(tmp_path / "out" / "tm", "c")
+    assert verify(st, spec, steps=12).ok()
+    bad = verify(_Tampered(st, what), spec, steps=12)  # type: ignore[arg-type]
+    assert not bad.ok(), bad.line()
+    if agents > 100:
+        assert "trajectory n/a" in bad.line()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("count", [0, 2])
+def test_batch_params_are_checked_alike_for_every_count(tmp_path: Path, backend: str, count: int) -> None:
+    """Outside finding: with count = 0 the C and CasADi backends accepted unknown names and
+    wrong trailing shapes that Python refused; the facade now checks them first."""
+    spec = _spec(tmp_path, "bc", "k: 2.0", "(dot(r, r) - k**2)**2/4", "k, h")
+    build(spec, tmp_path / "out")
+    st = vigen.load(tmp_path / "out" / "bc", backend)
+    qs = np.zeros((count, 3, 2))
+    with pytest.raises(TypeError, match="not a run-time parameter"):
+        st.simulate_batch(qs, qs, 5, params={"z": np.zeros(count)})
+    with pytest.raises(ValueError, match="takes one number or 3 per run"):
+        st.simulate_batch(qs, qs, 5, params={"k": np.zeros((count, 7))})
+    with pytest.raises(ValueError, match="takes one number per run"):
+        st.simulate_batch(qs, qs, 5, params={"h": np.zeros((count, 3))})
+    with pytest.raises(ValueError, match="real numbers"):
+        st.simulate_batch(qs, qs, 5, params={"k": np.array(["1"] * count, dtype=str)})
+    assert st.simulate_batch(qs, qs, 0, params={"k": np.full(count, 2.0)}).shape == (count, 3, 2)
+
+
+def test_a_zero_gain_at_run_time_is_the_model_without_consensus(tmp_path: Path) -> None:
+    """The spec refuses gain 0, so the folded comparison for with_params(w=0) is
+    force: none: the same trajectory on every backend."""
+    text = ("name: {name}\ndimension: 2\nagents: [{{mass: 1.0}}, {{mass: 2.0}}, {{mass: 0.5}}]\n"
+            "graph: {{edges: [[0, 1], [1, 2], [0, 2]]}}\npotential: {{type: distance, distance: 2.0}}\n"
+            "force: {force}\ndiscretization: {{step: 0.01, lagrangian: trapezoidal, force: trapezoidal}}\n{rt}")
+    (tmp_path / "wz.yaml").write_text(text.format(name="wz", force="{type: consensus, gain: 1.0}",
+                                                  rt="runtime: [w]\n"), encoding="utf-8")
+    (tmp_path / "nf.yaml").write_text(text.format(name="nf", force="{type: none}", rt=""), encoding="utf-8")
+    build(tmp_path / "wz.yaml", tmp_path / "out")
+    build(tmp_path / "nf.yaml", tmp_path / "out")
+    q0, v0 = _states(3)
+    for backend in BACKENDS:
+        got = vigen.load(tmp_path / "out" / "wz", backend).with_params(w=0.0).simulate(q0, v0, 100)
+        want = vigen.load(tmp_path / "out" / "nf", backend).simulate(q0, v0, 100)
+        assert np.max(np.abs(got - want)) <= 1e-12 * np.max(np.abs(want)), backend

@@ -241,6 +241,35 @@ class Stepper:
             obj = self._call("with_params")(values)
         return Stepper(cast(Backend, obj), self.backend, self.folder, self.manifest, self._source)
 
+    def _batch_params(self, params: Any, count: int) -> None:
+        """The checks of ``simulate_batch(..., params=...)`` that need no run, the same on
+        every backend and for every count (0 included): a dict of run-time names, real
+        values, a leading axis of ``count``, then nothing or one value per agent or edge."""
+        if not isinstance(params, dict):
+            raise TypeError(f"{self.NAME}: params must be a dict of run-time parameter values, "
+                            f"got {type(params).__name__}")
+        current = self._params()
+        for name, raw in params.items():
+            if name not in current:
+                known = ", ".join(self.PARAMS) or "none"
+                raise TypeError(f"{self.NAME}: simulate_batch: {name!r} is not a run-time parameter of this stepper "
+                                f"(run-time parameters: {known})")
+            try:
+                arr = np.asarray(raw)
+            except (TypeError, ValueError):
+                arr = np.asarray(object())
+            if arr.dtype.kind not in "iuf":
+                raise ValueError(f"{self.NAME}: simulate_batch: params[{name!r}] must be an array of real numbers, "
+                                 f"got dtype {arr.dtype}")
+            if arr.ndim == 0 or arr.shape[0] != count:
+                raise ValueError(f"{self.NAME}: simulate_batch: params[{name!r}] needs a leading batch axis of "
+                                 f"length {count} (one value per run), got shape {arr.shape}")
+            value = current[name]
+            tails: tuple[tuple[int, ...], ...] = ((),) if isinstance(value, float) else ((), (len(value),))
+            if arr.shape[1:] not in tails:
+                per = "one number per run" if len(tails) == 1 else f"one number or {tails[1][0]} per run"
+                raise ValueError(f"{self.NAME}: simulate_batch: params[{name!r}] takes {per}, got shape {arr.shape}")
+
     @property
     def casadi(self) -> CasadiStepper:
         """The CasADi backend object: ``step_function``, ``start_function``,
@@ -363,9 +392,8 @@ class Stepper:
             failure.batch_index = index  # type: ignore[attr-defined]
             raise failure
         fn = self._call("simulate_batch")
-        if params is not None and not isinstance(params, dict):
-            raise TypeError(f"{self.NAME}: params must be a dict of run-time parameter values, "
-                            f"got {type(params).__name__}")
+        if params is not None:
+            self._batch_params(params, a.shape[0])
         with _quiet():
             out = fn(a, b, n) if not params else fn(a, b, n, params=params)
         final = self._result(out, "simulate_batch", a.shape)

@@ -27,7 +27,8 @@ class Report:
     """Measured agreement of a stepper with the reference over ``steps`` steps.
 
     ``one_step``: max over k of |step(q_{k-1}, q_k) - q_{k+1}| / max|q| along the
-    reference trajectory (no amplification of round-off);
+    reference trajectory (no amplification of round-off), and of the relative gaps of the
+    stepper's momentum, residual and energies from the reference's (:func:`functions_gap`);
     ``start``: the same for q_1; ``trajectory``: max relative difference of the whole
     simulated trajectory; ``momentum_drift``: max |sum_i p_k,i - sum_i p_1,i| over the
     largest sum_i |p_k,i| (the scale of the sum's round-off, which grows with the number
@@ -35,8 +36,8 @@ class Report:
 
     For a formation too large for the reference's dense Newton (:data:`REFERENCE_MAX_UNKNOWNS`)
     ``one_step`` is the reference's DEL residual along the stepper's trajectory (relative to
-    the terms that cancel in it), ``start`` that of the start, and ``trajectory`` 0: the
-    reference's equations are checked, not its integrator's states.
+    the terms that cancel in it), ``start`` that of the start, and ``trajectory`` None
+    (shown n/a): the reference's equations are checked, not its integrator's states.
     """
 
     name: str
@@ -44,18 +45,20 @@ class Report:
     steps: int
     one_step: float
     start: float
-    trajectory: float
+    trajectory: float | None
     momentum_drift: float | None
 
     def ok(self, one_step_tol: float = 1e-10, trajectory_tol: float = 1e-8,
            momentum_tol: float = 1e-10) -> bool:
-        good = self.one_step <= one_step_tol and self.start <= one_step_tol and self.trajectory <= trajectory_tol
+        good = self.one_step <= one_step_tol and self.start <= one_step_tol and (
+            self.trajectory is None or self.trajectory <= trajectory_tol)
         return good and (self.momentum_drift is None or self.momentum_drift <= momentum_tol)
 
     def line(self) -> str:
         mom = "n/a" if self.momentum_drift is None else f"{self.momentum_drift:.1e}"
+        whole = "n/a" if self.trajectory is None else f"{self.trajectory:.1e}"
         return (f"{self.name} [{self.backend}]: {self.steps} steps, one-step {self.one_step:.1e}, "
-                f"start {self.start:.1e}, trajectory {self.trajectory:.1e}, momentum drift {mom}")
+                f"start {self.start:.1e}, trajectory {whole}, momentum drift {mom}")
 
 
 def formation_of(spec: Spec) -> ref.Formation:
@@ -90,8 +93,12 @@ def reference_integrator(spec: Spec) -> ref.ResidualVI:
                 return f.force_jac(q, v)
             return np.zeros((q.size, q.size)), np.zeros((q.size, q.size))
 
+        def agent_potential(q: Array) -> Array:
+            return f.agent_potential(q) if spec.potential.kind == "distance" else np.zeros(spec.agents)
+
         return ref.ResidualVI(np.asarray(spec.masses, dtype=np.float64), grad_v, force, float(d.step),
-                              d.lagrangian, d.force, hess_V=hess_v, force_jac=force_jac)
+                              d.lagrangian, d.force, hess_V=hess_v, force_jac=force_jac,
+                              agent_potential=agent_potential)
     from .reference_expr import expression_callables
 
     grad_v2, force2 = expression_callables(spec)
@@ -132,6 +139,35 @@ def _drift(stepper: Stepper, traj: Array, steps: int) -> float:
     return float(np.max(np.abs(totals - totals[0]))) / pscale
 
 
+def _rel_gap(got: Array, want: Array) -> float:
+    return float(np.max(np.abs(np.asarray(got) - want))) / (1.0 + float(np.max(np.abs(want))))
+
+
+def functions_gap(stepper: Stepper, integ: ref.ResidualVI, traj: Array, samples: int = 8) -> float:
+    """The largest relative difference between the stepper's own ``momentum``, ``residual``
+    and energies and the reference's, at a few points of the trajectory ``traj``: the
+    entry points other than the step (a wrong momentum or a residual that is always 0
+    must fail a check as a wrong step does). Energies only where the reference has the
+    model's potential."""
+    worst = 0.0
+    last = len(traj) - 1
+    for k in sorted({max(1, min(last - 1, round(x))) for x in np.linspace(1, last - 1, samples)}):
+        if last < 2:
+            break
+        a, b, c = traj[k - 1], traj[k], traj[k + 1]
+        # Off the trajectory too, where the residual is not zero (a residual that is
+        # always 0 would match along it).
+        c = c + 1e-3 * (1.0 + float(np.max(np.abs(c)))) * np.sin(np.arange(c.size, dtype=np.float64)).reshape(c.shape)
+        worst = max(worst, _rel_gap(stepper.momentum(a, b), integ.momentum_plus(a, b)))
+        terms = [integ.D2_Ld(a, b), integ.D1_Ld(b, c), integ.Fd_plus(a, b), integ.Fd_minus(b, c)]
+        scale = 1.0 + max(float(np.max(np.abs(x))) for x in terms)
+        worst = max(worst, float(np.max(np.abs(stepper.residual(a, b, c) - integ.residual(a, b, c)))) / scale)
+        if integ.agent_potential is not None:
+            worst = max(worst, _rel_gap(stepper.energy_discrete(b, c), integ.energy(b, c)))
+            worst = max(worst, _rel_gap(stepper.energy_paper(b, c), integ.energy_paper(b, c)))
+    return worst
+
+
 def residual_report(stepper: Stepper, spec: Spec, steps: int) -> Report:
     """The reference's forced DEL residual along the stepper's trajectory (no dense matrix):
     for formations above :data:`REFERENCE_MAX_UNKNOWNS`."""
@@ -153,8 +189,9 @@ def residual_report(stepper: Stepper, spec: Spec, steps: int) -> Report:
         else:
             step = float(spec.discretization.step)
             first = float(np.max(np.abs(traj[1] - q0 - step * v0))) / max(1.0, float(np.max(np.abs(q0))))
+    worst = max(worst, functions_gap(stepper, integ, traj))
     drift = _drift(stepper, traj, steps) if spec.agent_force is None and spec.lagrangian is None else None
-    return Report(spec.name, f"{stepper.backend}: reference residual", steps, worst, first, 0.0, drift)
+    return Report(spec.name, f"{stepper.backend}: reference residual", steps, worst, first, None, drift)
 
 
 def verify(stepper: Stepper, spec: Spec, steps: int = 200) -> Report:
@@ -169,6 +206,7 @@ def verify(stepper: Stepper, spec: Spec, steps: int = 200) -> Report:
     one, first = against(stepper, traj_ref, q0, v0)
     traj = stepper.simulate(q0, v0, steps)
     whole = float(np.max(np.abs(traj - traj_ref))) / scale
+    one = max(one / scale, functions_gap(stepper, integ, traj_ref)) * scale
     drift: float | None = None
     if spec.agent_force is None and spec.lagrangian is None:  # else external forces act
         drift = _drift(stepper, traj, steps)

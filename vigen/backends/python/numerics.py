@@ -144,7 +144,8 @@ def check_params(values, kinds, bounds, agents, edges, where):
         # Real numbers only: no bool, no complex (its imaginary part would be dropped), no
         # strings or bytes that numpy would parse, no objects.
         if given is None or given.dtype.kind not in "iuf":
-            shown = f"an array of dtype {raw.dtype}" if isinstance(raw, np.ndarray) else repr(raw)[:60]
+            shown = (f"an array of dtype {raw.dtype}" if isinstance(raw, np.ndarray)
+                     else repr(raw)[:60])
             raise ValueError(f"{where}: parameter {name!r} must be a number or an array of "
                              f"real numbers, got {shown}")
         a = np.array(given, dtype=np.float64)
