@@ -209,6 +209,11 @@ def test_a_refused_init_leaves_the_work_as_it_was_and_singular_poisons_it(tmp_pa
     params[1] = params[2] = params[3] = 1e-300         # admissible, but B = M/h + L/2 is then singular
     assert lib.pz_init(params, work) == 4              # SINGULAR
     assert run()[0] == 1                               # poisoned: NONFINITE, never a wrong OK
+    out = (ctypes.c_double * size)()
+    e = (ctypes.c_double * 3)()
+    assert lib.pz_momentum(work, dq, dq, out) == 1     # every call that computes, not only the step
+    assert lib.pz_energy(work, dq, dq, e) == 1
+    assert lib.pz_start(work, dq, dv, out) == 1
 
 
 def _triangle_with_mass_file(tmp_path: Path, mass_ref: str) -> Path:
