@@ -340,3 +340,18 @@ def test_a_zero_gain_at_run_time_is_the_model_without_consensus(tmp_path: Path) 
         got = vigen.load(tmp_path / "out" / "wz", backend).with_params(w=0.0).simulate(q0, v0, 100)
         want = vigen.load(tmp_path / "out" / "nf", backend).simulate(q0, v0, 100)
         assert np.max(np.abs(got - want)) <= 1e-12 * np.max(np.abs(want)), backend
+
+
+def test_the_build_checks_run_time_values_too(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The self check binds moved run-time values on both steppers: a C init that ignored
+    them (faked here) is a wrong stepper, and nothing is written."""
+    from vigen.backends.c.runtime import CStepper
+    from vigen.errors import VigenError
+
+    spec = _spec(tmp_path, "sc", "k: 2.0", "(dot(r, r) - k**2)**2/4", "k, h")
+    build(spec, tmp_path / "good")
+    monkeypatch.setattr(CStepper, "with_params", lambda self, values: self)
+    monkeypatch.setenv("VIGEN_CACHE", str(tmp_path / "cache"))
+    with pytest.raises(VigenError, match="at run-time values"):
+        build(spec, tmp_path / "out")
+    assert not (tmp_path / "out" / "sc").exists()

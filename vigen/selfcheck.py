@@ -10,7 +10,9 @@ temporary folder:
   round-off relative to the momenta (the reference is written from the spec's numbers,
   not from the plan, so a name or a parameter bound to the wrong value shows here);
 - the compiled C, when there is a C file and a compiler, against the Python module
-  step for step (the library lands in the compile cache, so a later load reuses it).
+  step for step (the library lands in the compile cache, so a later load reuses it);
+  with run-time parameters, again at values moved off the defaults, through the C
+  init and the module's ``set_params``.
 
 A disagreement is a vigen bug, reported as :class:`~vigen.errors.VigenError` (exit 1)
 with nothing written.
@@ -115,4 +117,43 @@ def self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
             elif not diff <= WRONG:
                 raise VigenError(f"{name}: internal error: the generated C and Python steppers differ by "
                                  f"{diff:.3e} (relative) in one step; nothing was written")
+            notes += _runtime_check(name, module, c, folder, q0, v0)
     return notes
+
+
+def _moved(value: Any) -> Any:
+    """A run-time value moved off its default, inside its range (a step shortened, others
+    scaled up), so the init path is run at values no table holds."""
+    if isinstance(value, float):
+        return 0.9 * value
+    return np.asarray(value, dtype=np.float64) * 1.1
+
+
+def _runtime_check(name: str, module: Any, c: Any, folder: Path, q0: np.ndarray, v0: np.ndarray) -> list[str]:
+    """With run-time parameters: the C init and the Python set_params at moved values
+    (:func:`_moved`) must step alike, as at the defaults (the folded tables hide a wrong
+    init; this does not)."""
+    from .verify import against
+
+    names = tuple(getattr(module, "PARAMS", ()))
+    if not names:
+        return []
+    values = {k: _moved(v) for k, v in module.params().items()}
+    try:
+        other = load_python_module(folder / f"{name}.py")
+        other.set_params(**values)
+        c_other = c.with_params(values)
+    except ValueError as exc:  # e.g. B singular at the moved values: nothing to compare there
+        return [f"self check of run-time parameters skipped at moved values: {exc}"]
+    traj = _trajectory(other, q0, v0)
+    if traj is None:
+        return ["self check of run-time parameters skipped: the initial data fail at moved values"]
+    try:
+        diff = max(against(c_other, traj, q0, v0)) / (1.0 + float(np.max(np.abs(traj))))
+    except StepFailure as exc:
+        raise VigenError(f"{name}: internal error: at run-time values the C stepper fails where the Python one "
+                         f"does not ({exc}); nothing was written") from exc
+    if not diff <= WRONG:
+        raise VigenError(f"{name}: internal error: at run-time values the generated C and Python steppers differ "
+                         f"by {diff:.3e} (relative) in one step; nothing was written")
+    return []
