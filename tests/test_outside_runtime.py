@@ -355,3 +355,28 @@ def test_the_build_checks_run_time_values_too(tmp_path: Path, monkeypatch: pytes
     with pytest.raises(VigenError, match="at run-time values"):
         build(spec, tmp_path / "out")
     assert not (tmp_path / "out" / "sc").exists()
+
+
+def test_one_name_in_agent_force_and_lagrangian_is_one_parameter(tmp_path: Path) -> None:
+    """Outside finding: the same parameter in agent_force and lagrangian was refused with
+    'clashes with a model variable' (no field). With equal values it is one parameter (as
+    for potential and force), usable as a run-time parameter; with other values, an
+    error naming the field."""
+    from click.testing import CliRunner
+
+    from vigen.cli import main
+
+    base = ("name: {name}\ndimension: 2\nagents: 3\ngraph: {{edges: [[0, 1], [1, 2], [0, 2]]}}\n"
+            "potential: {{type: distance, distance: 2.0}}\nforce: {{type: consensus, gain: 1.0}}\n"
+            "agent_force: {{type: expression, expr: '-b*v', parameters: {{b: 0.3}}}}\n"
+            "lagrangian: {{type: expression, expr: 'b*dot(v, v)/2 + m*dot(v, v)/2', parameters: {{b: {b}}}}}\n"
+            "discretization: {{step: 0.01, lagrangian: trapezoidal, force: trapezoidal}}\nruntime: [b]\n")
+    (tmp_path / "same.yaml").write_text(base.format(name="same", b="0.3"), encoding="utf-8")
+    build(tmp_path / "same.yaml", tmp_path / "out")
+    q0, v0 = np.array([[0.0, 0.0], [2.0, 0.0], [1.0, 1.7]]), np.full((3, 2), 0.1)
+    got = {b: vigen.load(tmp_path / "out" / "same", b).with_params(b=0.5).simulate(q0, v0, 20) for b in BACKENDS}
+    assert max(float(np.max(np.abs(got[b] - got["python"]))) for b in BACKENDS) <= 1e-12
+    (tmp_path / "other.yaml").write_text(base.format(name="other", b="0.4"), encoding="utf-8")
+    result = CliRunner().invoke(main, ["build", str(tmp_path / "other.yaml"), "-o", str(tmp_path / "out")])
+    assert result.exit_code == 2
+    assert "agent_force.parameters.b: also a lagrangian parameter with other values" in result.output

@@ -152,20 +152,31 @@ def build_model(spec: Spec) -> Model:
     agent_values: list[tuple[float, ...]] = [spec.masses]
     agent_vars: dict[str, object] = {"q": q, "v": v, "m": m}
 
-    def agent_term(term: AgentTerm, shape: Literal["scalar", "vector"]) -> sp.Expr | sp.Matrix:
-        syms, vals = _param_symbols(term.parameters, set(agent_vars) | {display_name(p) for p in agent_params[1:]})
+    def agent_term(term: AgentTerm, shape: Literal["scalar", "vector"], section: str) -> sp.Expr | sp.Matrix:
+        # A parameter of agent_force and lagrangian with one name is one parameter when
+        # its values agree (as for potential and force parameters), else an error.
+        known = {display_name(p): v for p, v in zip(agent_params[1:], agent_values[1:], strict=True)}
+        new = []
+        for par in term.parameters:
+            if par.name not in known:
+                new.append(par)
+            elif known[par.name] != par.values:
+                other = "lagrangian" if section == "agent_force" else "agent_force"
+                raise UserError(f"{spec.source}: {section}.parameters.{par.name}: also a {other} parameter "
+                                "with other values; expected one name per meaning (or the same values)")
+        syms, vals = _param_symbols(tuple(new), set(agent_vars) | set(known))
         agent_params.extend(syms)
         agent_values.extend(vals)
         return _parse(term.expr, spec, agent_vars, agent_params, shape)
 
     if spec.lagrangian is not None:
-        lagrangian = agent_term(spec.lagrangian, "scalar")
+        lagrangian = agent_term(spec.lagrangian, "scalar", "lagrangian")
         lagrangian_text = spec.lagrangian.expr.text
     else:
         lagrangian = m * dot(v, v) / 2
         lagrangian_text = "m/2 |v|^2"
     if spec.agent_force is not None:
-        agent_force = agent_term(spec.agent_force, "vector")
+        agent_force = agent_term(spec.agent_force, "vector", "agent_force")
         agent_force_text: str | None = spec.agent_force.expr.text
     else:
         agent_force = sp.zeros(n, 1)

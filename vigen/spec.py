@@ -654,7 +654,8 @@ def _check_runtime(names: list[str], potential: Potential, force: Force, terms: 
     """The ``runtime`` names: each one names exactly one parameter of this spec, once.
 
     A potential parameter and a force parameter of the same name are one parameter (they
-    must have the same values); any other two parameters of one name make it ambiguous.
+    must have the same values), and so are an agent_force and a lagrangian parameter; any
+    other two parameters of one name make it ambiguous.
     """
     places: dict[str, dict[str, str]] = {}  # name -> {parameter identity: where it is}
 
@@ -672,7 +673,7 @@ def _check_runtime(names: list[str], potential: Potential, force: Force, terms: 
             add(par.name, f"edge:{par.name}", f"{key}.parameters.{par.name}")
     for key, term in terms.items():
         for par in term.parameters if term is not None else ():
-            add(par.name, f"{key}:{par.name}", f"{key}.parameters.{par.name}")
+            add(par.name, f"agent:{par.name}", f"{key}.parameters.{par.name}")
     builtin = [n for n in RUNTIME_BUILTINS if n in places]
     choices = ", ".join(builtin + sorted(n for n in places if n not in RUNTIME_BUILTINS))
     first: dict[str, int] = {}
