@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from .errors import SpecError, SpecErrors
+from .fsio import read_at_most
 from .limits import Limits
 
 __all__ = ["INLINE_MAX", "MAX_REPORTED", "DataArray", "DataProblem", "Kind", "agent_field", "data_file_bytes",
@@ -201,19 +202,11 @@ def read_data_bytes(path: str, shown: str, limits: Limits) -> bytes:
         if st.st_size > cap:
             raise DataProblem(f"the data file {shown} has {st.st_size} bytes, above the limit {cap}; expected a "
                               f"smaller file (raise it with VIGEN_MAX_DATA_BYTES)")
-        chunks: list[bytes] = []
-        left = cap + 1
-        while left > 0:
-            chunk = os.read(fd, min(left, 1 << 24))
-            if not chunk:
-                break
-            chunks.append(chunk)
-            left -= len(chunk)
+        data = read_at_most(fd, cap, 1 << 24)
     except OSError as exc:
         raise _os_problem(shown, exc) from None
     finally:
         os.close(fd)
-    data = b"".join(chunks)
     if len(data) > cap:  # it grew while it was read
         raise DataProblem(f"the data file {shown} has more than {cap} bytes; expected a smaller file "
                           f"(raise it with VIGEN_MAX_DATA_BYTES)")

@@ -216,6 +216,20 @@ def _umask() -> int:
     return mask
 
 
+def read_at_most(fd: int, limit: int, block: int = 1 << 20) -> bytes:
+    """The bytes of ``fd`` up to its end, but never more than ``limit + 1``: a result longer
+    than ``limit`` says the file is (or grew) over the limit, without reading all of it."""
+    chunks: list[bytes] = []
+    left = limit + 1
+    while left > 0:
+        chunk = os.read(fd, min(left, block))
+        if not chunk:
+            break
+        chunks.append(chunk)
+        left -= len(chunk)
+    return b"".join(chunks)
+
+
 def _read_fd(fd: int, size_hint: int = 0) -> bytes:
     chunks: list[bytes] = []
     while True:

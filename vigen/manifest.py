@@ -42,6 +42,7 @@ from types import MappingProxyType
 from typing import Any, NoReturn
 
 from .errors import UserError
+from .fsio import read_at_most
 
 FORMAT_VERSION = 2
 """The format :meth:`Manifest.create` writes. Version 2 added ``format_version`` and ``backends``."""
@@ -621,17 +622,10 @@ def _read_plain(path: Path, limit: int, where: str, field: str) -> bytes:
             raise ManifestError(where, field, f"{kind}, not a regular file", expected)
         if st.st_size > limit:
             raise ManifestError(where, field, f"{st.st_size} bytes", expected)
-        chunks: list[bytes] = []
-        total = 0
-        while True:
-            chunk = os.read(fd, min(1 << 20, limit + 1 - total))
-            if not chunk:
-                break
-            chunks.append(chunk)
-            total += len(chunk)
-            if total > limit:  # grew while being read
-                raise ManifestError(where, field, f"more than {limit} bytes", expected)
-        return b"".join(chunks)
+        data = read_at_most(fd, limit)
+        if len(data) > limit:  # grew while being read
+            raise ManifestError(where, field, f"more than {limit} bytes", expected)
+        return data
     finally:
         os.close(fd)
 

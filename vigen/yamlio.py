@@ -47,6 +47,7 @@ from ruamel.yaml.reader import ReaderError
 from ruamel.yaml.resolver import VersionedResolver
 
 from .errors import SpecError
+from .fsio import read_at_most
 from .limits import DEFAULT_LIMITS, Limits
 
 PathPart = str | int
@@ -150,19 +151,11 @@ def read_spec_bytes(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> bytes:
         bad = _not_regular(name, os.fstat(fd).st_mode)
         if bad is not None:
             raise bad
-        chunks: list[bytes] = []
-        left = limits.spec_bytes + 1
-        while left > 0:
-            chunk = os.read(fd, min(left, 1 << 16))
-            if not chunk:
-                break
-            chunks.append(chunk)
-            left -= len(chunk)
+        data = read_at_most(fd, limits.spec_bytes, 1 << 16)
     except OSError as exc:
         raise unreadable(exc) from None
     finally:
         os.close(fd)
-    data = b"".join(chunks)
     if len(data) > limits.spec_bytes:
         raise SpecError(name, None, "",
                         f"the spec file is larger than {limits.spec_bytes} bytes; "

@@ -78,6 +78,7 @@ from functools import lru_cache
 from pathlib import Path
 
 from ...errors import CompilerNotFound, UserError, VigenError
+from ...fsio import read_at_most
 
 FLAGS = ("-O2", "-fPIC", "-shared", "-std=c99")
 """Flags of the cached shared library."""
@@ -235,14 +236,7 @@ def _read_regular(path: Path, limit: int) -> bytes | None:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode) or st.st_uid != os.geteuid() or st.st_size > limit:
             return None
-        chunks, left = [], st.st_size + 1  # one byte more reveals a file that grew
-        while left > 0:
-            chunk = os.read(fd, min(left, 1 << 20))
-            if not chunk:
-                break
-            chunks.append(chunk)
-            left -= len(chunk)
-        data = b"".join(chunks)
+        data = read_at_most(fd, st.st_size)  # one byte more reveals a file that grew
         return data if len(data) <= limit else None
     except OSError:
         return None
