@@ -153,8 +153,8 @@ class Solve:
     With ``kronecker`` (``B = B_s ⊗ I_n``) the factor is ``s x s`` and acts on the n
     coordinates of each agent at once (``width = n``); otherwise it is ``s n x s n``
     (``width = 1``). ``pattern`` and ``assembly`` are fixed at build time; ``factor``
-    holds the numbers for the spec's values (explicit schemes), and ``runtime_factor``
-    says the generated code recomputes them at init from run-time values.
+    holds the numbers for the spec's values (explicit schemes), and ``factor_params`` are
+    the run-time parameters B's numbers depend on (spec order).
     """
 
     kind: Literal["diagonal", "factor", "newton"]
@@ -166,7 +166,13 @@ class Solve:
     max_iterations: int
     pattern: Pattern | None = None
     assembly: Assembly | None = None
-    runtime_factor: bool = False
+    factor_params: tuple[str, ...] = ()
+
+    @property
+    def runtime_factor(self) -> bool:
+        """The generated code factors at run time: Newton's matrix always, B of an explicit
+        scheme when it depends on a run-time value."""
+        return self.kind == "newton" or bool(self.factor_params)
 
 
 @dataclass(frozen=True)
@@ -276,27 +282,6 @@ def _params(kind: Literal["agent", "edge"], symbols: tuple[sp.Symbol, ...],
                   tuple(not str(p).startswith(USER_PREFIX) for p in symbols))
 
 
-def runtime_columns(spec: Spec, agent_names: tuple[str, ...], edge_names: tuple[str, ...]) -> tuple[set[str], bool]:
-    """The run-time parameter names of ``spec`` as table names, and whether ``h`` is one.
-
-    Every name must name exactly one thing: the step, or the parameter of that (display)
-    name in exactly one of the tables (the spec stage reports the same with a line).
-    """
-    names: set[str] = set()
-    step = False
-    for k, name in enumerate(getattr(spec, "runtime", ())):
-        hits = (name == "h") + (name in agent_names) + (name in edge_names)
-        if hits != 1:
-            what = "no parameter" if hits == 0 else "more than one parameter"
-            raise UserError(f"{spec.source}: runtime[{k}]: {name!r} names {what} of this model; expected h, "
-                            "m, d (distance potential), w (consensus force) or one expression parameter")
-        if name == "h":
-            step = True
-        else:
-            names.add(name)
-    return names, step
-
-
 def _unrolled(scheme: Scheme, step_rhs: Kernel, rename: dict[sp.Symbol, sp.Symbol]) -> Unrolled:
     """The whole-formation right-hand side of the explicit step (see :class:`Unrolled`)."""
     system = scheme.system
@@ -381,32 +366,33 @@ def _assembly_pattern(scheme: Scheme, kron: bool) -> tuple[Pattern, Assembly]:
     return pattern, Assembly(agent_entries, edge_entries, agent_slots, edge_slots)
 
 
-def _depends(scheme: Scheme, runtime: set[str], runtime_step: bool) -> bool:
-    """B's numbers depend on a run-time value (then the generated code factors at init)."""
+def _factor_params(scheme: Scheme, runtime: tuple[str, ...]) -> tuple[str, ...]:
+    """The run-time names B's numbers depend on, in ``runtime``'s order (the generated code
+    factors at init when there is one)."""
     jac = scheme.system.jacobian
     free: set[sp.Basic] = set()
     for es in [jac.agent_out["aa"], *jac.edge_out.values()]:
         for e in es:
             free |= e.free_symbols
-    return (runtime_step and H in free) or any(display_name(p) in runtime for p in free if isinstance(p, sp.Symbol)
-                                              and p != H)
+    used = {"h" if p == H else display_name(p) for p in free if isinstance(p, sp.Symbol)}
+    return tuple(name for name in runtime if name in used)
 
 
-def _solve(scheme: Scheme, spec: Spec, runtime: set[str], runtime_step: bool) -> Solve:
+def _solve(scheme: Scheme, spec: Spec) -> Solve:
     d = spec.discretization
     model = scheme.system.model
     tol, maxit = float(d.newton.tolerance), int(d.newton.max_iterations)
     if not scheme.explicit:
         pattern, assembly = _assembly_pattern(scheme, False)
         return Solve("newton", model.agents * model.dim, 1, scheme.kronecker, None, tol, maxit, pattern, assembly,
-                     True)
+                     _factor_params(scheme, spec.runtime))
     pattern, assembly = _assembly_pattern(scheme, scheme.kronecker)
     cm = constant_matrix(scheme, float(d.step))
     factor = factor_values(pattern, cm.entries)
     width = model.dim if cm.kronecker else 1
     kind: Literal["diagonal", "factor"] = "diagonal" if not pattern.nnz else "factor"
     return Solve(kind, cm.size, width, cm.kronecker, factor, tol, maxit, pattern, assembly,
-                 _depends(scheme, runtime, runtime_step))
+                 _factor_params(scheme, spec.runtime))
 
 
 def make_plan(spec: Spec, scheme: Scheme) -> Plan:
@@ -424,8 +410,9 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
         raise UserError(f"{spec.source}: discretization.step: {step!r} is not a positive finite number")
     agent_syms, edge_syms = tuple(sy.agent_params), tuple(sy.edge_params)
     agent_values, edge_values = tuple(model.agent.values), tuple(model.edge.values)
-    runtime, runtime_step = runtime_columns(spec, tuple(display_name(p) for p in agent_syms),
-                                            tuple(display_name(p) for p in edge_syms))
+    # spec.runtime names one parameter each (the spec stage checks it, with the line).
+    runtime_step = "h" in spec.runtime
+    runtime = set(spec.runtime) - {"h"}
     rename = rename_map(sy, "_A", "_E", STEP_NAME)
     agent_rename, edge_rename = dict(rename), dict(rename)
     if runtime_step:
@@ -454,7 +441,7 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
         if s + len(model.edges) <= UNROLL_MAX_TERMS and s * n <= UNROLL_MAX_UNKNOWNS and not runtime_names:
             unrolled = _unrolled(scheme, step_rhs, rename)
     try:
-        solve = _solve(scheme, spec, runtime, runtime_step)
+        solve = _solve(scheme, spec)
     except UserError as exc:  # B singular, badly scaled or over a ceiling: say which spec
         raise type(exc)(f"{spec.source}: discretization: {exc}") from None
     text = {
@@ -473,7 +460,7 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
         agent_params=_params("agent", agent_syms, agent_values, runtime_names),
         edge_params=_params("edge", edge_syms, edge_values, runtime_names),
         kernels=kernels, solve=solve, unrolled=unrolled, model_text=text,
-        runtime=tuple(getattr(spec, "runtime", ())), runtime_step=runtime_step,
+        runtime=spec.runtime, runtime_step=runtime_step,
     )
 
 

@@ -32,7 +32,7 @@ import sympy as sp
 from sympy.printing.numpy import NumPyPrinter
 
 from ...codeform import Block
-from ...plan import Plan
+from ...plan import Plan, runtime_kinds
 from ...templating import render
 
 TEMPLATE = "python/stepper.py.jinja"
@@ -306,23 +306,6 @@ def data_file(plan: Plan) -> bytes:
     return buf.getvalue()
 
 
-def _factor_names(plan: Plan) -> list[str]:
-    """The run-time names B's numbers depend on: those whose columns the ``jacobian``
-    kernel reads."""
-    kp = plan.kernels["jacobian"]
-    used: set[str] = set()
-    for block in (kp.agent, kp.edge):
-        if block is None:
-            continue
-        for _, expr in block.temps:
-            used |= {str(s) for s in expr.free_symbols}
-        for es in block.outputs.values():
-            for e in es:
-                used |= {str(s) for s in e.free_symbols}
-    columns = _param_columns(plan)
-    return [name for name in plan.runtime if any(c in used for c in columns[name])]
-
-
 def _param_columns(plan: Plan) -> dict[str, tuple[str, ...]]:
     """Run-time name -> the table columns holding it (the step: the last column of both tables)."""
     out: dict[str, tuple[str, ...]] = {}
@@ -337,23 +320,6 @@ def _param_columns(plan: Plan) -> dict[str, tuple[str, ...]]:
     return out
 
 
-def _param_meta(plan: Plan) -> dict[str, tuple[str, str]]:
-    """Run-time name -> (kind: ``agent``/``edge``/``step``, bound)."""
-    out: dict[str, tuple[str, str]] = {}
-    for name in plan.runtime:
-        if name == "h" and plan.runtime_step:
-            out[name] = ("step", "positive")
-            continue
-        for table in (plan.agent_params, plan.edge_params):
-            for k, (n, rt) in enumerate(zip(table.names, table.runtime, strict=True)):
-                if n == name and rt:
-                    out[name] = (table.kind, table.bounds[k] if table.bounds else "finite")
-    missing = [n for n in plan.runtime if n not in out]
-    if missing:
-        raise AssertionError(f"run-time parameters without a table column: {missing}")
-    return out
-
-
 def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_iterations: int,
             data_sha: str | None) -> str:
     kernels = _kernels(plan)
@@ -362,7 +328,7 @@ def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_itera
         table_lines = [line for t in all_tables for line in _table_literal(t)]
     else:
         table_lines = [f"{t.name} = _table({t.name!r}, np.{t.kind})" for t in all_tables]
-    meta = _param_meta(plan)
+    kinds, bounds = runtime_kinds(plan)
     columns = _param_columns(plan)
     assembly = plan.solve.assembly if _assembled(plan) else None
     refactor = plan.explicit and plan.solve.runtime_factor and plan.solve.factor is not None
@@ -389,10 +355,10 @@ def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_itera
         params_all=[code for t in (plan.agent_params, plan.edge_params) for code in t.code],
         param_lines=[
             *assign("PARAMS", repr(tuple(plan.runtime))),
-            *assign("_PARAM_KINDS", repr({n: meta[n][0] for n in plan.runtime})),
-            *assign("_PARAM_BOUNDS", repr({n: meta[n][1] for n in plan.runtime})),
+            *assign("_PARAM_KINDS", repr(kinds)),
+            *assign("_PARAM_BOUNDS", repr(bounds)),
             *assign("_PARAM_COLUMNS", repr(columns)),
-            *assign("_FACTOR_PARAMS", f"frozenset({tuple(_factor_names(plan))!r})"),
+            *assign("_FACTOR_PARAMS", f"frozenset({plan.solve.factor_params!r})"),
             *assign("_MUTABLE", repr(tuple(mutable))),
         ],
         refactor=refactor,
