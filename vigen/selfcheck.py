@@ -57,7 +57,7 @@ def self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
     Returns notes (what could not be checked, e.g. no C compiler); raises VigenError on
     a wrong stepper.
     """
-    from .verify import against, initial_data, reference_integrator
+    from .verify import against, initial_data, reference_integrator, relative_residual
 
     notes: list[str] = []
     name = spec.name
@@ -81,14 +81,8 @@ def self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
                 ref = None
                 notes.append(f"no reference residual: {exc}")
             if ref is not None:
-                worst = 0.0
-                for k in range(1, len(traj) - 1):
-                    r = ref.residual(traj[k - 1], traj[k], traj[k + 1])
-                    # Relative to the terms that cancel in the residual, not only to p.
-                    terms = [ref.D2_Ld(traj[k - 1], traj[k]), ref.D1_Ld(traj[k], traj[k + 1]),
-                             ref.Fd_plus(traj[k - 1], traj[k]), ref.Fd_minus(traj[k], traj[k + 1])]
-                    scale = 1.0 + max(float(np.max(np.abs(x))) for x in terms)
-                    worst = max(worst, float(np.max(np.abs(r))) / scale)
+                # Relative to the terms that cancel in the residual, not only to p.
+                worst = relative_residual(ref, traj)
                 if RESIDUAL_TOL < worst <= WRONG:
                     notes.append(f"the reference's DEL residual along the Python stepper is {worst:.1e} (relative), "
                                  f"above {RESIDUAL_TOL}: an ill-conditioned model; results carry that error")

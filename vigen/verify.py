@@ -139,6 +139,22 @@ def _drift(stepper: Stepper, traj: Array, steps: int) -> float:
     return float(np.max(np.abs(totals - totals[0]))) / pscale
 
 
+def residual_scale(integ: ref.ResidualVI, a: Array, b: Array, c: Array) -> float:
+    """1 + the largest of the terms that cancel in the DEL residual at (a, b, c): the scale
+    a residual is relative to (not only p, which can be small where the terms are not)."""
+    terms = [integ.D2_Ld(a, b), integ.D1_Ld(b, c), integ.Fd_plus(a, b), integ.Fd_minus(b, c)]
+    return 1.0 + max(float(np.max(np.abs(x))) for x in terms)
+
+
+def relative_residual(integ: ref.ResidualVI, traj: Array) -> float:
+    """max over k of the reference's DEL residual along ``traj``, relative (:func:`residual_scale`)."""
+    worst = 0.0
+    for k in range(1, len(traj) - 1):
+        r = integ.residual(traj[k - 1], traj[k], traj[k + 1])
+        worst = max(worst, float(np.max(np.abs(r))) / residual_scale(integ, traj[k - 1], traj[k], traj[k + 1]))
+    return worst
+
+
 def _rel_gap(got: Array, want: Array) -> float:
     return float(np.max(np.abs(np.asarray(got) - want))) / (1.0 + float(np.max(np.abs(want))))
 
@@ -151,17 +167,16 @@ def functions_gap(stepper: Stepper, integ: ref.ResidualVI, traj: Array, samples:
     model's potential."""
     worst = 0.0
     last = len(traj) - 1
+    if last < 2:
+        return worst
     for k in sorted({max(1, min(last - 1, round(x))) for x in np.linspace(1, last - 1, samples)}):
-        if last < 2:
-            break
         a, b, c = traj[k - 1], traj[k], traj[k + 1]
         # Off the trajectory too, where the residual is not zero (a residual that is
         # always 0 would match along it).
         c = c + 1e-3 * (1.0 + float(np.max(np.abs(c)))) * np.sin(np.arange(c.size, dtype=np.float64)).reshape(c.shape)
         worst = max(worst, _rel_gap(stepper.momentum(a, b), integ.momentum_plus(a, b)))
-        terms = [integ.D2_Ld(a, b), integ.D1_Ld(b, c), integ.Fd_plus(a, b), integ.Fd_minus(b, c)]
-        scale = 1.0 + max(float(np.max(np.abs(x))) for x in terms)
-        worst = max(worst, float(np.max(np.abs(stepper.residual(a, b, c) - integ.residual(a, b, c)))) / scale)
+        gap = float(np.max(np.abs(stepper.residual(a, b, c) - integ.residual(a, b, c))))
+        worst = max(worst, gap / residual_scale(integ, a, b, c))
         if integ.agent_potential is not None:
             worst = max(worst, _rel_gap(stepper.energy_discrete(b, c), integ.energy(b, c)))
             worst = max(worst, _rel_gap(stepper.energy_paper(b, c), integ.energy_paper(b, c)))
@@ -174,13 +189,7 @@ def residual_report(stepper: Stepper, spec: Spec, steps: int) -> Report:
     q0, v0 = initial_data(spec)
     integ = reference_integrator(spec)
     traj = stepper.simulate(q0, v0, steps)
-    worst = 0.0
-    for k in range(1, steps):
-        r = integ.residual(traj[k - 1], traj[k], traj[k + 1])
-        terms = [integ.D2_Ld(traj[k - 1], traj[k]), integ.D1_Ld(traj[k], traj[k + 1]),
-                 integ.Fd_plus(traj[k - 1], traj[k]), integ.Fd_minus(traj[k], traj[k + 1])]
-        scale = 1.0 + max(float(np.max(np.abs(x))) for x in terms)
-        worst = max(worst, float(np.max(np.abs(r))) / scale)
+    worst = relative_residual(integ, traj)
     first = 0.0
     if steps >= 1:
         if spec.discretization.start.value == "legendre":
