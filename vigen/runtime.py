@@ -199,7 +199,7 @@ class Stepper:
         """h: the manifest's, or the bound value of a run-time step (read from the backend,
         so it cannot go stale)."""
         if "h" in self.PARAMS:
-            return float(self._params()["h"])
+            return float(self.module.STEP)  # the backend's bound step, no copy of the tables
         return float(self.manifest.step)
 
     # ---------------------------------------------------------------- run-time parameters
