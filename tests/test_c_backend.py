@@ -213,7 +213,9 @@ def test_generated_c_is_self_contained(built: dict[str, Path]) -> None:
             assert not re.search(r"\b(malloc|calloc|realloc|free|alloca)\s*\(", text), name
             assert "casadi" not in text.replace("CasADi", ""), name
             includes = set(re.findall(r"#include\s*[<\"]([^>\"]+)[>\"]", text))
-            assert includes <= {"math.h", f"{name}.h"}, includes
+            assert includes <= {"math.h", f"{name}.h", "omp.h"}, includes
+            # OpenMP only where the sweep library is compiled with it (-fopenmp defines _OPENMP)
+            assert "omp.h" not in includes or "#ifdef _OPENMP\n#include <omp.h>\n#endif" in text
             assert "\r" not in text
         c_text = (folder / f"{name}.c").read_text(encoding="utf-8")
         # No mutable file-scope state: every file-scope object is static const.

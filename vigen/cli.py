@@ -88,6 +88,10 @@ from .cli_study import register  # noqa: E402
 
 register(main)
 
+from .cli_sweep import register as register_sweep  # noqa: E402
+
+register_sweep(main)
+
 def entry() -> None:
     """The ``vigen`` program (``[project.scripts]``): :func:`main` in a process of its own."""
     from . import cli_run

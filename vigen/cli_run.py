@@ -15,7 +15,7 @@ from typing import Any, TypeVar
 
 import click
 
-from .errors import SpecError, SpecErrors, UserError, VigenError
+from .errors import Interrupted, SpecError, SpecErrors, UserError, VigenError
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -44,9 +44,10 @@ def _run(debug: bool, fn: Callable[[], int | None]) -> None:
         # Spec errors already start with FILE:LINE; other input errors get a prefix.
         click.echo(str(exc) if isinstance(exc, (SpecError, SpecErrors)) else f"vigen: {exc}", err=True)
         sys.exit(2)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         _settled()
-        click.echo("vigen: interrupted; nothing was changed", err=True)
+        said = str(exc) if isinstance(exc, Interrupted) else ""
+        click.echo(f"vigen: {said or 'interrupted; nothing was changed'}", err=True)
         sys.exit(130)
     except VigenError as exc:
         if debug:

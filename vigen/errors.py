@@ -64,3 +64,8 @@ class CheckFailure(VigenError):
 
 class CompilerNotFound(VigenError):
     """No C compiler could be found to build the C backend."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """An interrupt after which something was kept: the message says what and how to go on
+    (``vigen sweep`` keeps its finished chunks for ``--resume``). Exit status 130."""

@@ -436,14 +436,18 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
         step_rhs, start_rhs = system.increment_kernels()
         kernels["step_rhs"] = _kernel_plan(step_rhs, "step_rhs", scheme, renames, with_edges)
         kernels["start_rhs"] = _kernel_plan(start_rhs, "start_rhs", scheme, renames, with_edges)
-        s, n = model.agents, model.dim
-        # The unrolled step writes the factor's numbers in: only where they are fixed.
-        if s + len(model.edges) <= UNROLL_MAX_TERMS and s * n <= UNROLL_MAX_UNKNOWNS and not runtime_names:
-            unrolled = _unrolled(scheme, step_rhs, rename)
     try:
         solve = _solve(scheme, spec)
     except UserError as exc:  # B singular, badly scaled or over a ceiling: say which spec
         raise type(exc)(f"{spec.source}: discretization: {exc}") from None
+    if scheme.explicit:
+        s, n = model.agents, model.dim
+        # The unrolled step writes the factor's numbers (and h) in: only where they are fixed.
+        # Run-time parameters B does not depend on (a distance, a potential's parameter) stay
+        # inputs of the unrolled step (Unrolled.params, read from the tables at run time).
+        if (s + len(model.edges) <= UNROLL_MAX_TERMS and s * n <= UNROLL_MAX_UNKNOWNS and not runtime_step
+                and not solve.factor_params):
+            unrolled = _unrolled(scheme, step_rhs, rename)
     text = {
         "lagrangian": model.agent.lagrangian_text,
         "agent_force": model.agent.force_text or "",

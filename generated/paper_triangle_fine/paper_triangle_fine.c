@@ -15,8 +15,18 @@
  * C99, standard library only, no dynamic allocation, no mutable global state.
  */
 #include <math.h>
+#ifdef _OPENMP
+#include <omp.h>
+#endif
 
 #include "paper_triangle_fine.h"
+
+/* The unrolled step is inlined into the sweep's lane loop, which then vectorizes. */
+#if defined(__GNUC__)
+#define VG_INLINE inline __attribute__((always_inline))
+#else
+#define VG_INLINE inline
+#endif
 
 #define N_ (PAPER_TRIANGLE_FINE_AGENTS * PAPER_TRIANGLE_FINE_DIM)
 
@@ -602,7 +612,7 @@ static void paper_triangle_fine_k_p_initial_agent(const double *restrict q, cons
 }
 
 /* step_full: (q_prev[6], q[6]) -> (q_next[6]) */
-static void paper_triangle_fine_k_step_full(const double *restrict q_prev, const double *restrict q, double *restrict out_q_next) {
+static VG_INLINE void paper_triangle_fine_k_step_full(const double *restrict q_prev, const double *restrict q, double *restrict out_q_next) {
     double a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
     double a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
     double a24, a25, a26, a27, a28, a29;
@@ -992,6 +1002,236 @@ int paper_triangle_fine_simulate_batch(long count, const double *q0s, const doub
     long failed_index, failed_step;
     return paper_triangle_fine_simulate_batch_status(count, q0s, v0s, steps, q_final, &failed_index,
                                             &failed_step);
+}
+
+/* ------------------------------------------------------------------- the sweep */
+
+/*
+ * One check of a run at a state (cur, prev), values at cur[k * stride]: SWEEP_DIVERGED, or
+ * SWEEP_TARGET / SWEEP_ELSEWHERE by the edge lengths with *moving = 0 when every relative
+ * speed is within speed_tol (the header's paper_triangle_fine_sweep_options says what each means).
+ */
+static int paper_triangle_fine_sweep_check(const paper_triangle_fine_sweep_options *o, const double *cur, const double *prev,
+                                  long stride, double h, const double *target, int *moving) {
+    long e, a, k;
+    int shape = 1;
+    *moving = 0;
+    for (k = 0; k < N_; ++k) {
+        if (!isfinite(cur[k * stride])) {
+            return PAPER_TRIANGLE_FINE_SWEEP_DIVERGED;
+        }
+    }
+    for (e = 0; e < PAPER_TRIANGLE_FINE_EDGES; ++e) {
+        const long i = paper_triangle_fine_edge_i[e], j = paper_triangle_fine_edge_j[e];
+        double len2 = 0.0, rel2 = 0.0, len;
+        for (a = 0; a < PAPER_TRIANGLE_FINE_DIM; ++a) {
+            const double dx = cur[(i * PAPER_TRIANGLE_FINE_DIM + a) * stride] - cur[(j * PAPER_TRIANGLE_FINE_DIM + a) * stride];
+            const double dp = prev[(i * PAPER_TRIANGLE_FINE_DIM + a) * stride] - prev[(j * PAPER_TRIANGLE_FINE_DIM + a) * stride];
+            len2 += dx * dx;
+            rel2 += (dx - dp) * (dx - dp);
+        }
+        len = sqrt(len2);
+        if (!(len <= o->bound * target[e])) {
+            return PAPER_TRIANGLE_FINE_SWEEP_DIVERGED;
+        }
+        if (!(fabs(len - target[e]) <= o->shape_tol * target[e])) {
+            shape = 0;
+        }
+        if (!(sqrt(rel2) <= o->speed_tol * target[e] * h)) {
+            *moving = 1;
+        }
+    }
+    return shape ? PAPER_TRIANGLE_FINE_SWEEP_TARGET : PAPER_TRIANGLE_FINE_SWEEP_ELSEWHERE;
+}
+
+/* Where run b stopped: q_final[b] = cur, v_final[b] = (cur - prev) / h, steps_run[b], outcome[b]. */
+static void paper_triangle_fine_sweep_finish(const double *cur, const double *prev, long stride, double h, long b, long k,
+                                    int code, double *q_final, double *v_final, long *steps_run, int *outcome) {
+    long c;
+    for (c = 0; c < N_; ++c) {
+        q_final[b * N_ + c] = cur[c * stride];
+        v_final[b * N_ + c] = (cur[c * stride] - prev[c * stride]) / h;
+    }
+    steps_run[b] = k;
+    outcome[b] = code;
+}
+
+/*
+ * The decision at state k of a run after a check that gave code (and moving): 1 when the run
+ * stops here, with *code_out its outcome. *settled carries "not moving at the previous check".
+ */
+static int paper_triangle_fine_sweep_decide(const paper_triangle_fine_sweep_options *o, long k, int code, int moving, int *settled,
+                                   int *code_out) {
+    const int both = !moving && *settled;
+    *settled = !moving;
+    if (code == PAPER_TRIANGLE_FINE_SWEEP_DIVERGED) {
+        *code_out = code;
+        return 1;
+    }
+    if (both && o->early_exit) {
+        *code_out = code;
+        return 1;
+    }
+    if (k >= o->steps) {
+        *code_out = both ? code : PAPER_TRIANGLE_FINE_SWEEP_UNSETTLED;
+        return 1;
+    }
+    return 0;
+}
+
+/* The next state index at which a run at state k is checked. */
+static long paper_triangle_fine_sweep_next_check(const paper_triangle_fine_sweep_options *o, long k) {
+    const long next = (k / o->check_every + 1) * o->check_every;
+    return next < o->steps ? next : o->steps;
+}
+
+#define L_ PAPER_TRIANGLE_FINE_SWEEP_LANES
+
+/* One step of L_ runs at once: x[c * L_ + l] is value c of lane l. The lane loop has no
+ * branch and no call (the unrolled step is inlined), so the compiler vectorizes it; every
+ * lane does the operations of paper_triangle_fine_step, so the numbers are the same. */
+static void paper_triangle_fine_lanes_step(const double *restrict qp,
+                                  const double *restrict qc, double *restrict qn) {
+    long l;
+    int c;
+    for (l = 0; l < L_; ++l) {
+        double a[N_], b[N_], x[N_];
+        for (c = 0; c < N_; ++c) {
+            a[c] = qp[c * L_ + l];
+            b[c] = qc[c * L_ + l];
+        }
+        paper_triangle_fine_k_step_full(a, b, x);
+        for (c = 0; c < N_; ++c) {
+            qn[c * L_ + l] = x[c];
+        }
+    }
+}
+
+/*
+ * Runs [b0, b1) in L_ lanes. A lane whose run stops takes the next run of the range, so lanes
+ * stay busy under early exit; idle lanes (the range is used up) keep stepping their last run,
+ * whose results are not read again.
+ */
+static void paper_triangle_fine_sweep_lanes(const paper_triangle_fine_sweep_options *o, long b0, long b1,
+                                   const double *q0s, const double *v0s, const void *params,
+                                   const double *targets, long target_stride, double *q_final, double *v_final,
+                                   long *steps_run, int *outcome) {
+    double x[3][N_ * L_];
+    double one_prev[N_], one_cur[N_];
+    /* Lane l holds run[l] (-1: idle) at state index k = t - base[l], t counting the block's
+     * steps; it is checked next when t reaches due_at[l]; due is the least due_at of busy lanes. */
+    long run[L_], base[L_], due_at[L_];
+    int settled[L_];
+    (void)params;
+    long next_run = b0, l, t = 0, due = 0;
+    int busy = 0, p0 = 0, p1 = 1, p2 = 2;
+    for (l = 0; l < L_; ++l) {
+        run[l] = -1;
+        base[l] = 0;
+        due_at[l] = 0;
+        settled[l] = 0;
+    }
+    for (l = 0; l < L_ * N_; ++l) {
+        x[0][l] = x[1][l] = x[2][l] = 0.0;
+    }
+    for (;;) {
+        if (t >= due) {
+            /* Fill idle lanes with the next runs (q_0 in the slot of q_{k-1}, q_1 in that of q_k),
+             * then check the lanes that are due (a check at k = 1 when check_every is 1). */
+            for (l = 0; l < L_; ++l) {
+                long b, c;
+                int status;
+                double hl;
+                while (run[l] < 0 && next_run < b1) {
+                    b = next_run++;
+                    hl = PAPER_TRIANGLE_FINE_STEP;
+                    status = paper_triangle_fine_start(q0s + b * N_, v0s + b * N_, one_cur);
+                    for (c = 0; c < N_; ++c) {
+                        one_prev[c] = q0s[b * N_ + c];
+                    }
+                    if (status != PAPER_TRIANGLE_FINE_OK) {
+                        paper_triangle_fine_sweep_finish(one_cur, one_prev, 1, hl, b, 1, PAPER_TRIANGLE_FINE_SWEEP_DIVERGED, q_final,
+                                                v_final, steps_run, outcome);
+                        continue;
+                    }
+                    for (c = 0; c < N_; ++c) {
+                        x[p0][c * L_ + l] = one_prev[c];
+                        x[p1][c * L_ + l] = one_cur[c];
+                    }
+                    run[l] = b;
+                    base[l] = t - 1;
+                    due_at[l] = base[l] + paper_triangle_fine_sweep_next_check(o, 0);
+                    settled[l] = 0;
+                    ++busy;
+                }
+                if (run[l] >= 0 && due_at[l] == t) {
+                    const long k = t - base[l];
+                    int code, moving;
+                    code = paper_triangle_fine_sweep_check(o, &x[p1][l], &x[p0][l], L_, PAPER_TRIANGLE_FINE_STEP,
+                                                  targets + run[l] * target_stride, &moving);
+                    if (paper_triangle_fine_sweep_decide(o, k, code, moving, &settled[l], &code)) {
+                        paper_triangle_fine_sweep_finish(&x[p1][l], &x[p0][l], L_, PAPER_TRIANGLE_FINE_STEP, run[l], k,
+                                                code, q_final, v_final, steps_run, outcome);
+                        run[l] = -1;
+                        --busy;
+                        --l;  /* refill this lane now */
+                        continue;
+                    }
+                    due_at[l] = base[l] + paper_triangle_fine_sweep_next_check(o, k);
+                }
+            }
+            if (busy == 0) {
+                return;
+            }
+            due = -1;
+            for (l = 0; l < L_; ++l) {
+                if (run[l] >= 0 && (due < 0 || due_at[l] < due)) {
+                    due = due_at[l];
+                }
+            }
+        }
+        paper_triangle_fine_lanes_step(x[p0], x[p1], x[p2]);
+        {
+            const int spare = p0;
+            p0 = p1;
+            p1 = p2;
+            p2 = spare;
+        }
+        ++t;
+    }
+}
+#undef L_
+
+int paper_triangle_fine_sweep(const paper_triangle_fine_sweep_options *opt, long count, const double *q0s,
+                     const double *v0s, const void *params, const double *targets, long target_stride,
+                     double *q_final, double *v_final, long *steps_run, int *outcome, double *scratch) {
+    const long unit = PAPER_TRIANGLE_FINE_SWEEP_LANES * 16;  /* runs per task: lanes stay full, threads balance */
+    long units, u, threads;
+    if (opt == 0 || count < 0 || target_stride < 0 || opt->steps < 1 || opt->check_every < 1
+        || !(opt->shape_tol >= 0.0) || !(opt->speed_tol >= 0.0) || !(opt->bound > 0.0)
+        || !isfinite(opt->shape_tol) || !isfinite(opt->speed_tol) || !isfinite(opt->bound)) {
+        return PAPER_TRIANGLE_FINE_BAD_ARGUMENT;
+    }
+    if (count > 0 && (q0s == 0 || v0s == 0 || targets == 0 || q_final == 0 || v_final == 0 || steps_run == 0
+                      || outcome == 0)) {
+        return PAPER_TRIANGLE_FINE_BAD_ARGUMENT;
+    }
+    if (params != 0) {
+        return PAPER_TRIANGLE_FINE_BAD_ARGUMENT;  /* no run-time parameters to vary */
+    }
+    threads = opt->threads < 1 ? 1 : opt->threads;
+    units = (count + unit - 1) / unit;
+#ifdef _OPENMP
+#pragma omp parallel for schedule(dynamic, 1) num_threads((int)threads)
+#endif
+    for (u = 0; u < units; ++u) {
+        const long b0 = u * unit, b1 = b0 + unit < count ? b0 + unit : count;
+        paper_triangle_fine_sweep_lanes(opt, b0, b1, q0s, v0s, params, targets, target_stride, q_final, v_final,
+                               steps_run, outcome);
+    }
+    (void)scratch;
+    (void)threads;
+    return PAPER_TRIANGLE_FINE_OK;
 }
 
 int paper_triangle_fine_momentum(const double *q_prev, const double *q, double *p) {

@@ -62,6 +62,46 @@ int paper_triangle_fine_simulate_batch(long count, const double *q0s, const doub
 int paper_triangle_fine_simulate_batch_status(long count, const double *q0s, const double *v0s, long steps,
                                      double *q_final, long *failed_index, long *failed_step);
 
+/* ---------------------------------------------------------------- the sweep (contract 4.4)
+ * Many independent runs with early exit and an outcome each: regions of attraction.
+ * PAPER_TRIANGLE_FINE_SWEEP_LANES runs advance together in structure-of-arrays blocks (1: one at a time,
+ * the stepper has no unrolled step); compiled with -fopenmp, opt->threads threads share the
+ * work, otherwise the calling thread does it all. Outcome codes: */
+#define PAPER_TRIANGLE_FINE_SWEEP_LANES 32
+#define PAPER_TRIANGLE_FINE_SWEEP_TARGET 0        /* settled with every edge length within shape_tol of its target */
+#define PAPER_TRIANGLE_FINE_SWEEP_ELSEWHERE 1     /* settled in another shape (an undesired equilibrium) */
+#define PAPER_TRIANGLE_FINE_SWEEP_DIVERGED 2      /* a state not finite, or an edge longer than bound * target */
+#define PAPER_TRIANGLE_FINE_SWEEP_UNSETTLED 3     /* still moving at the horizon */
+#define PAPER_TRIANGLE_FINE_SWEEP_FAILED 4        /* a step failed (Newton), or the run's parameters were refused */
+/* Doubles of scratch per thread: the caller passes max(threads, 1) times this. */
+#define PAPER_TRIANGLE_FINE_SWEEP_SCRATCH_DOUBLES 0
+
+/* The sweep's settings. Every check_every steps, and at the horizon, each run is checked: per
+ * edge e = (i, j) with target length d_e, the length l_e = |q_i - q_j| and the relative speed
+ * u_e = |(q_i - q_j)_k - (q_i - q_j)_{k-1}| / h. Diverged: a value not finite or some l_e > bound d_e.
+ * Settled: u_e <= speed_tol d_e for every e at this check and at the one before; then target when
+ * every |l_e - d_e| <= shape_tol d_e, elsewhere otherwise. early_exit 0: only a divergence or a
+ * failure stops a run before the horizon. */
+typedef struct {
+    long steps;        /* the horizon, >= 1 */
+    long check_every;  /* >= 1 */
+    long early_exit;   /* nonzero: a settled run stops at its check */
+    long threads;      /* < 1 counts as 1; ignored without OpenMP */
+    double shape_tol;  /* >= 0, relative to d_e */
+    double speed_tol;  /* >= 0, relative to d_e, per unit time */
+    double bound;      /* > 0, relative to d_e */
+} paper_triangle_fine_sweep_options;
+
+/* count runs; run b starts from (q0s[b], v0s[b]), with the parameters params[b] (params == 0:
+ * the spec's; w is not written), the target lengths targets[b * target_stride + e] (stride
+ * 0: one set for all). Writes q_final[b] and v_final[b] = (q_k - q_{k-1}) / h at the state k =
+ * steps_run[b] where the run stopped, and outcome[b]. scratch: max(threads, 1) *
+ * PAPER_TRIANGLE_FINE_SWEEP_SCRATCH_DOUBLES doubles. PAPER_TRIANGLE_FINE_BAD_ARGUMENT (nothing written) for a count < 0,
+ * a null pointer or options out of range; otherwise PAPER_TRIANGLE_FINE_OK. */
+int paper_triangle_fine_sweep(const paper_triangle_fine_sweep_options *opt, long count, const double *q0s,
+                     const double *v0s, const void *params, const double *targets, long target_stride,
+                     double *q_final, double *v_final, long *steps_run, int *outcome, double *scratch);
+
 /* p_k^+ = D2 L_d(q_{k-1}, q_k) + F_d^+(q_{k-1}, q_k), AGENTS * DIM values. */
 int paper_triangle_fine_momentum(const double *q_prev, const double *q, double *p);
 

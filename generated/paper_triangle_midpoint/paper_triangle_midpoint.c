@@ -16,8 +16,18 @@
  * C99, standard library only, no dynamic allocation, no mutable global state.
  */
 #include <math.h>
+#ifdef _OPENMP
+#include <omp.h>
+#endif
 
 #include "paper_triangle_midpoint.h"
+
+/* The unrolled step is inlined into the sweep's lane loop, which then vectorizes. */
+#if defined(__GNUC__)
+#define VG_INLINE inline __attribute__((always_inline))
+#else
+#define VG_INLINE inline
+#endif
 
 #define N_ (PAPER_TRIANGLE_MIDPOINT_AGENTS * PAPER_TRIANGLE_MIDPOINT_DIM)
 
@@ -1346,6 +1356,185 @@ int paper_triangle_midpoint_simulate_batch(long count, const double *q0s, const 
     long failed_index, failed_step;
     return paper_triangle_midpoint_simulate_batch_status(count, q0s, v0s, steps, q_final, &failed_index,
                                             &failed_step);
+}
+
+/* ------------------------------------------------------------------- the sweep */
+
+/*
+ * One check of a run at a state (cur, prev), values at cur[k * stride]: SWEEP_DIVERGED, or
+ * SWEEP_TARGET / SWEEP_ELSEWHERE by the edge lengths with *moving = 0 when every relative
+ * speed is within speed_tol (the header's paper_triangle_midpoint_sweep_options says what each means).
+ */
+static int paper_triangle_midpoint_sweep_check(const paper_triangle_midpoint_sweep_options *o, const double *cur, const double *prev,
+                                  long stride, double h, const double *target, int *moving) {
+    long e, a, k;
+    int shape = 1;
+    *moving = 0;
+    for (k = 0; k < N_; ++k) {
+        if (!isfinite(cur[k * stride])) {
+            return PAPER_TRIANGLE_MIDPOINT_SWEEP_DIVERGED;
+        }
+    }
+    for (e = 0; e < PAPER_TRIANGLE_MIDPOINT_EDGES; ++e) {
+        const long i = paper_triangle_midpoint_edge_i[e], j = paper_triangle_midpoint_edge_j[e];
+        double len2 = 0.0, rel2 = 0.0, len;
+        for (a = 0; a < PAPER_TRIANGLE_MIDPOINT_DIM; ++a) {
+            const double dx = cur[(i * PAPER_TRIANGLE_MIDPOINT_DIM + a) * stride] - cur[(j * PAPER_TRIANGLE_MIDPOINT_DIM + a) * stride];
+            const double dp = prev[(i * PAPER_TRIANGLE_MIDPOINT_DIM + a) * stride] - prev[(j * PAPER_TRIANGLE_MIDPOINT_DIM + a) * stride];
+            len2 += dx * dx;
+            rel2 += (dx - dp) * (dx - dp);
+        }
+        len = sqrt(len2);
+        if (!(len <= o->bound * target[e])) {
+            return PAPER_TRIANGLE_MIDPOINT_SWEEP_DIVERGED;
+        }
+        if (!(fabs(len - target[e]) <= o->shape_tol * target[e])) {
+            shape = 0;
+        }
+        if (!(sqrt(rel2) <= o->speed_tol * target[e] * h)) {
+            *moving = 1;
+        }
+    }
+    return shape ? PAPER_TRIANGLE_MIDPOINT_SWEEP_TARGET : PAPER_TRIANGLE_MIDPOINT_SWEEP_ELSEWHERE;
+}
+
+/* Where run b stopped: q_final[b] = cur, v_final[b] = (cur - prev) / h, steps_run[b], outcome[b]. */
+static void paper_triangle_midpoint_sweep_finish(const double *cur, const double *prev, long stride, double h, long b, long k,
+                                    int code, double *q_final, double *v_final, long *steps_run, int *outcome) {
+    long c;
+    for (c = 0; c < N_; ++c) {
+        q_final[b * N_ + c] = cur[c * stride];
+        v_final[b * N_ + c] = (cur[c * stride] - prev[c * stride]) / h;
+    }
+    steps_run[b] = k;
+    outcome[b] = code;
+}
+
+/*
+ * The decision at state k of a run after a check that gave code (and moving): 1 when the run
+ * stops here, with *code_out its outcome. *settled carries "not moving at the previous check".
+ */
+static int paper_triangle_midpoint_sweep_decide(const paper_triangle_midpoint_sweep_options *o, long k, int code, int moving, int *settled,
+                                   int *code_out) {
+    const int both = !moving && *settled;
+    *settled = !moving;
+    if (code == PAPER_TRIANGLE_MIDPOINT_SWEEP_DIVERGED) {
+        *code_out = code;
+        return 1;
+    }
+    if (both && o->early_exit) {
+        *code_out = code;
+        return 1;
+    }
+    if (k >= o->steps) {
+        *code_out = both ? code : PAPER_TRIANGLE_MIDPOINT_SWEEP_UNSETTLED;
+        return 1;
+    }
+    return 0;
+}
+
+/* The next state index at which a run at state k is checked. */
+static long paper_triangle_midpoint_sweep_next_check(const paper_triangle_midpoint_sweep_options *o, long k) {
+    const long next = (k / o->check_every + 1) * o->check_every;
+    return next < o->steps ? next : o->steps;
+}
+
+/* Runs [b0, b1) one at a time (any stepper): the sweep's reference path. */
+static void paper_triangle_midpoint_sweep_serial(const paper_triangle_midpoint_sweep_options *o, long b0, long b1,
+                                    const double *q0s, const double *v0s, const void *params,
+                                    const double *targets, long target_stride, double *q_final, double *v_final,
+                                    long *steps_run, int *outcome, double *mine) {
+    double *slot[3];
+    long b;
+    (void)params;
+    slot[0] = mine;
+    slot[1] = mine + N_;
+    slot[2] = mine + 2 * N_;
+    for (b = b0; b < b1; ++b) {
+        const double *target = targets + b * target_stride;
+        double *prev = slot[0], *cur = slot[1], *next = slot[2];
+        long k, check, c;
+        int status, settled = 0, code = PAPER_TRIANGLE_MIDPOINT_SWEEP_UNSETTLED, moving;
+        double h;
+        h = PAPER_TRIANGLE_MIDPOINT_STEP;
+        for (c = 0; c < N_; ++c) {
+            prev[c] = q0s[b * N_ + c];
+        }
+        status = paper_triangle_midpoint_start(prev, v0s + b * N_, cur);
+        k = 1;
+        if (status != PAPER_TRIANGLE_MIDPOINT_OK) {
+            code = status == PAPER_TRIANGLE_MIDPOINT_NONFINITE ? PAPER_TRIANGLE_MIDPOINT_SWEEP_DIVERGED : PAPER_TRIANGLE_MIDPOINT_SWEEP_FAILED;
+            paper_triangle_midpoint_sweep_finish(cur, prev, 1, h, b, k, code, q_final, v_final, steps_run, outcome);
+            continue;
+        }
+        check = paper_triangle_midpoint_sweep_next_check(o, 0);
+        for (;;) {
+            if (status == PAPER_TRIANGLE_MIDPOINT_NONFINITE) {
+                k = check;  /* a state that is not finite stays so: the check at `check` says diverged */
+            } else if (status != PAPER_TRIANGLE_MIDPOINT_OK) {
+                code = PAPER_TRIANGLE_MIDPOINT_SWEEP_FAILED;
+                break;
+            }
+            if (k == check) {
+                int stop;
+                if (status == PAPER_TRIANGLE_MIDPOINT_NONFINITE) {
+                    code = PAPER_TRIANGLE_MIDPOINT_SWEEP_DIVERGED;
+                    break;
+                }
+                code = paper_triangle_midpoint_sweep_check(o, cur, prev, 1, h, target, &moving);
+                stop = paper_triangle_midpoint_sweep_decide(o, k, code, moving, &settled, &code);
+                if (stop) {
+                    break;
+                }
+                check = paper_triangle_midpoint_sweep_next_check(o, k);
+            }
+            status = paper_triangle_midpoint_step(prev, cur, next);
+            {
+                double *spare = prev;
+                prev = cur;
+                cur = next;
+                next = spare;
+            }
+            ++k;
+        }
+        paper_triangle_midpoint_sweep_finish(cur, prev, 1, h, b, k, code, q_final, v_final, steps_run, outcome);
+    }
+}
+
+int paper_triangle_midpoint_sweep(const paper_triangle_midpoint_sweep_options *opt, long count, const double *q0s,
+                     const double *v0s, const void *params, const double *targets, long target_stride,
+                     double *q_final, double *v_final, long *steps_run, int *outcome, double *scratch) {
+    const long unit = PAPER_TRIANGLE_MIDPOINT_SWEEP_LANES * 16;  /* runs per task: lanes stay full, threads balance */
+    long units, u, threads;
+    if (opt == 0 || count < 0 || target_stride < 0 || opt->steps < 1 || opt->check_every < 1
+        || !(opt->shape_tol >= 0.0) || !(opt->speed_tol >= 0.0) || !(opt->bound > 0.0)
+        || !isfinite(opt->shape_tol) || !isfinite(opt->speed_tol) || !isfinite(opt->bound)) {
+        return PAPER_TRIANGLE_MIDPOINT_BAD_ARGUMENT;
+    }
+    if (count > 0 && (q0s == 0 || v0s == 0 || targets == 0 || q_final == 0 || v_final == 0 || steps_run == 0
+                      || outcome == 0 || scratch == 0)) {
+        return PAPER_TRIANGLE_MIDPOINT_BAD_ARGUMENT;
+    }
+    if (params != 0) {
+        return PAPER_TRIANGLE_MIDPOINT_BAD_ARGUMENT;  /* no run-time parameters to vary */
+    }
+    threads = opt->threads < 1 ? 1 : opt->threads;
+    units = (count + unit - 1) / unit;
+#ifdef _OPENMP
+#pragma omp parallel for schedule(dynamic, 1) num_threads((int)threads)
+#endif
+    for (u = 0; u < units; ++u) {
+        const long b0 = u * unit, b1 = b0 + unit < count ? b0 + unit : count;
+#ifdef _OPENMP
+        double *mine = scratch + (long)omp_get_thread_num() * PAPER_TRIANGLE_MIDPOINT_SWEEP_SCRATCH_DOUBLES;
+#else
+        double *mine = scratch;
+#endif
+        paper_triangle_midpoint_sweep_serial(opt, b0, b1, q0s, v0s, params, targets, target_stride, q_final, v_final,
+                                steps_run, outcome, mine);
+    }
+    (void)threads;
+    return PAPER_TRIANGLE_MIDPOINT_OK;
 }
 
 int paper_triangle_midpoint_momentum(const double *q_prev, const double *q, double *p) {

@@ -389,6 +389,11 @@ def _factor_context(plan: Plan, work: bool) -> dict[str, object] | None:
     return ctx
 
 
+SWEEP_LANES = 32
+"""Runs the sweep advances together when the stepper has an unrolled step (a multiple of
+the vector width; 32 measured fastest for the triangle on AVX-512, benchmarks/bench_sweep.py)."""
+
+
 def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -> dict[str, object]:
     """Everything the C templates need; every decision is the plan's, this only prints."""
     name = plan.name
@@ -458,6 +463,14 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
             raise RuntimeError("the jacobian kernel has edge entries but no edge block")
     if unrolled:
         functions.append(sx_step_function(plan, plan.step, "step_full"))
+    kernels_text = casadi_c(functions, f"{name}_k_")
+    if unrolled:
+        kernels_text = kernels_text.replace(f"static void {name}_k_step_full(",
+                                            f"static VG_INLINE void {name}_k_step_full(")
+    # The sweep (docs/contract.md section 4.6): lanes of the unrolled step, or runs one at a time with
+    # their own work (run-time parameters, Newton's scratch) and three states each.
+    sweep_lanes = SWEEP_LANES if unrolled else 1
+    sweep_scratch = 0 if unrolled else (8 * work_doubles if work else 0) // 8 + 3 * s * n
     assemblers = [_assembler(name, kf, has_edge_par, apar, epar, add=explicit and kf.kernel.name == "p_initial")
                   for kf in kfs]
     sections = numerics_for(plan)
@@ -488,7 +501,9 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
         "unrolled": unrolled,
         "needs_solve": "sparse_solve" in sections and explicit,
         "numerics": numerics_source(sections),
-        "kernels_c": casadi_c(functions, f"{name}_k_"),
+        "kernels_c": kernels_text,
+        "sweep_lanes": sweep_lanes,
+        "sweep_scratch": sweep_scratch,
         "agent_param_count": len(ap),
         "agent_param_names": ", ".join(f"{c} = {nm}" for c, nm in zip(ap.code, ap.names, strict=True)),
         "edge_param_count": len(ep),

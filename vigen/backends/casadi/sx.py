@@ -233,8 +233,12 @@ def sx_step_function(plan: Plan, step: float, name: str = "step_full") -> ca.Fun
 
     ``rhs = p^+(q_{k-1}, q_k) - p^-(q_k, q_k)`` from the plan's :class:`~vigen.plan.Unrolled`
     (every agent and edge written out, one CSE), ``B^{-1}`` applied by substitution with
-    the plan's factor; parameters, h and the factor's entries are numbers. Inputs
-    ``q_prev``, ``q`` and output ``q_next``, each ``s*n`` agent-major.
+    the plan's factor; h and the factor's entries are numbers. Inputs ``q_prev``,
+    ``q`` and output ``q_next``, each ``s*n`` agent-major. Parameters are numbers too,
+    except run-time ones (B does not depend on them, or there would be no unrolled
+    step): their columns are read from two more inputs, ``apar`` (the agent table,
+    row-major, ``s * len(agent_params)``) and, with edge parameters, ``epar`` (likewise),
+    the layout of the C work struct's tables.
     """
     un, f = plan.unrolled, plan.solve.factor
     if un is None or f is None:
@@ -248,13 +252,25 @@ def sx_step_function(plan: Plan, step: float, name: str = "step_full") -> ca.Fun
             table[un.qp[i][a]] = qp[i * n + a]
             table[un.qc[i][a]] = qc[i * n + a]
     tables = {t.code[k]: t for t in (plan.agent_params, plan.edge_params) for k in range(len(t))}
+    inputs, names = [qp, qc], ["q_prev", "q"]
+    arrays: dict[str, ca.SX] = {}
+    if plan.has_runtime:
+        for t, count, key in ((plan.agent_params, s, "apar"), (plan.edge_params, len(plan.edges), "epar")):
+            if len(t) and count:
+                arrays[t.kind] = ca.SX.sym(key, count * len(t))
+                inputs.append(arrays[t.kind])
+                names.append(key)
     for local, code, index in un.params:
         t = tables[code]
-        table[sp.Symbol(local)] = ca.SX(float(t.values[t.code.index(code)][index]))
+        col = t.code.index(code)
+        if t.runtime and t.runtime[col]:
+            table[sp.Symbol(local)] = arrays[t.kind][index * len(t) + col]
+        else:
+            table[sp.Symbol(local)] = ca.SX(float(t.values[col][index]))
     memo: dict[sp.Expr, ca.SX] = {}
     for sym, e in un.temps:
         table[sym] = to_sx(e, table, memo)
     rhs = [to_sx(e, table, memo) for e in un.rhs]
     inc = apply_factor(f, rhs, plan.solve.width)
     out = [qc[r] + inc[r] for r in range(s * n)]
-    return ca.Function(name, [qp, qc], [ca.vertcat(*out)], ["q_prev", "q"], ["q_next"])
+    return ca.Function(name, inputs, [ca.vertcat(*out)], names, ["q_next"])

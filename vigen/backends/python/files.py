@@ -351,7 +351,7 @@ def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_itera
         data_sha=data_sha,
         data_file=f"{plan.name}.npz",
         table_lines=table_lines,
-        unrolled=_unrolled_body(plan) if plan.unrolled is not None else None,
+        unrolled=_unrolled_body(plan) if plan.unrolled is not None and not plan.has_runtime else None,
         params_all=[code for t in (plan.agent_params, plan.edge_params) for code in t.code],
         param_lines=[
             *assign("PARAMS", repr(tuple(plan.runtime))),

@@ -1,0 +1,134 @@
+"""The generated C sweep (``<name>_sweep``, docs/contract.md section 4.6) from Python.
+
+:func:`sweep_library` compiles a stepper's ``<name>.c`` with :data:`SWEEP_FLAGS` (OpenMP,
+the machine's vector unit, and no floating-point contraction, so every lane does the
+operations of ``<name>_step`` and the numbers are the same as the embedded library's)
+into the compile cache, and :class:`SweepKernel` calls it on numpy arrays.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import platform
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ...errors import VigenError
+from .compile import BAD_ARGUMENT, OK, load_library
+from .runtime import C_SYMBOLS, PARAMS_SYMBOLS, WORK_SYMBOLS, CStepper, header_facts
+
+_WIDE = ("-mprefer-vector-width=512",) if platform.machine().lower() in ("x86_64", "amd64") else ()
+"""On x86-64, 512-bit vectors where the machine has them (gcc prefers 256 even there; 512 was
+25% faster for the triangle on AVX-512, benchmarks/bench_sweep.py); harmless elsewhere."""
+
+OPENMP_FLAGS = ("-O3", "-march=native", *_WIDE, "-fopenmp", "-ffp-contract=off", "-fno-math-errno")
+"""The sweep library's flags: ``-ffp-contract=off`` keeps a * b + c two roundings, as in the
+embedded library (``-std=c99`` implies it there), so lanes and ``<name>_step`` agree to the bit."""
+
+SERIAL_FLAGS = ("-O3", "-march=native", *_WIDE, "-ffp-contract=off", "-fno-math-errno")
+"""The flags without OpenMP, for a compiler that has none (one thread)."""
+
+OUTCOMES = ("target", "elsewhere", "diverged", "unsettled", "failed")
+"""The outcome codes of ``<NAME>_SWEEP_TARGET`` .. ``<NAME>_SWEEP_FAILED``, in code order."""
+
+_DP = ctypes.POINTER(ctypes.c_double)
+_LP = ctypes.POINTER(ctypes.c_long)
+_IP = ctypes.POINTER(ctypes.c_int)
+
+
+class SweepOptions(ctypes.Structure):
+    """``<name>_sweep_options`` (the header's field order; longs, then doubles)."""
+
+    _fields_ = [("steps", ctypes.c_long), ("check_every", ctypes.c_long), ("early_exit", ctypes.c_long),
+                ("threads", ctypes.c_long), ("shape_tol", ctypes.c_double), ("speed_tol", ctypes.c_double),
+                ("bound", ctypes.c_double)]
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """What ``<name>_sweep`` wrote for ``count`` runs: states (count, s, n), the rest (count,)."""
+
+    q_final: NDArray[np.float64]
+    v_final: NDArray[np.float64]
+    steps_run: NDArray[np.int64]
+    outcome: NDArray[np.int8]
+
+
+def _define(text: str, up: str, key: str) -> int:
+    m = re.search(rf"(?m)^#define {up}_{key} (\d+)", text)
+    if m is None:
+        raise VigenError(f"the header has no {up}_{key}; rebuild the stepper")
+    return int(m.group(1))
+
+
+class SweepKernel:
+    """``<name>_sweep`` of one compiled library, with the stepper's default work struct."""
+
+    def __init__(self, lib: ctypes.CDLL, name: str, facts: dict[str, Any], lanes: int, scratch: int,
+                 openmp: bool) -> None:
+        self.stepper = CStepper(lib, name, facts)
+        self.name = name
+        self.lanes = lanes
+        self.scratch_doubles = scratch
+        self.openmp = openmp
+        self._fn = getattr(lib, f"{name}_sweep")
+        w = [ctypes.c_void_p] if self.stepper.HAS_WORK else []
+        self._fn.argtypes = [*w, ctypes.POINTER(SweepOptions), ctypes.c_long, _DP, _DP, _DP, _DP, ctypes.c_long,
+                             _DP, _DP, _LP, _IP, _DP]
+        self._fn.restype = ctypes.c_int
+
+    def run(self, q0s: NDArray[np.float64], v0s: NDArray[np.float64], params: NDArray[np.float64] | None,
+            targets: NDArray[np.float64], target_stride: int, *, steps: int, check_every: int, early_exit: bool,
+            threads: int, shape_tol: float, speed_tol: float, bound: float) -> SweepResult:
+        """Run ``len(q0s)`` samples (arrays already validated: C-contiguous float64 of the
+        right shapes; ``params`` (count, PARAMS_SIZE) or None; ``targets`` (count or 1, E))."""
+        count = int(q0s.shape[0])
+        st = self.stepper
+        shape = (count, st.AGENTS, st.DIM)
+        q_final = np.empty(shape)
+        v_final = np.empty(shape)
+        steps_run = np.empty(count, dtype=np.int64 if ctypes.sizeof(ctypes.c_long) == 8 else np.int32)
+        outcome = np.empty(count, dtype=np.intc)
+        nthreads = max(1, int(threads)) if self.openmp else 1
+        scratch = np.empty(max(1, nthreads * self.scratch_doubles))
+        opt = SweepOptions(int(steps), int(check_every), int(bool(early_exit)), nthreads, float(shape_tol),
+                           float(speed_tol), float(bound))
+        ptr = CStepper._ptr
+        pre = list(st._pre)
+        status = self._fn(*pre, ctypes.byref(opt), count, ptr(q0s), ptr(v0s),
+                          ptr(params) if params is not None else None, ptr(targets), int(target_stride),
+                          ptr(q_final), ptr(v_final), steps_run.ctypes.data_as(_LP), outcome.ctypes.data_as(_IP),
+                          ptr(scratch))
+        if status == BAD_ARGUMENT:
+            raise ValueError(f"{self.name}_sweep refused its arguments (BAD_ARGUMENT): options out of range")
+        if status != OK:
+            raise VigenError(f"{self.name}_sweep returned status {status}")
+        return SweepResult(q_final, v_final, steps_run.astype(np.int64), outcome.astype(np.int8))
+
+
+SWEEP_SYMBOLS = ("sweep",)
+
+
+def sweep_library(folder: Path, name: str) -> SweepKernel:
+    """The sweep kernel of the C stepper in ``folder``, compiled with OpenMP where the
+    compiler has it (otherwise :data:`SERIAL_FLAGS`, one thread)."""
+    facts = header_facts(folder / f"{name}.h", name)
+    text = (folder / f"{name}.h").read_text(encoding="utf-8")
+    up = name.upper()
+    lanes, scratch = _define(text, up, "SWEEP_LANES"), _define(text, up, "SWEEP_SCRATCH_DOUBLES")
+    symbols = (C_SYMBOLS + SWEEP_SYMBOLS + (WORK_SYMBOLS if facts["has_work"] else ())
+               + (PARAMS_SYMBOLS if facts["params"] else ()))
+    try:
+        lib = load_library(folder, name, symbols, extra_flags=OPENMP_FLAGS)
+        openmp = True
+    except VigenError as exc:
+        if "fopenmp" not in str(exc) and "omp" not in str(exc):
+            raise
+        lib = load_library(folder, name, symbols, extra_flags=SERIAL_FLAGS)
+        openmp = False
+    return SweepKernel(lib, name, facts, lanes, scratch, openmp)
