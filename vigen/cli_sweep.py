@@ -1,4 +1,4 @@
-"""``vigen sweep``: regions of attraction (:mod:`vigen.sweep`)."""
+"""``vigen sweep``: regions of attraction (:mod:`vigen.sweeper`)."""
 
 from __future__ import annotations
 
@@ -65,8 +65,8 @@ def register(main: click.Group) -> None:
               slice_agent: int | None, grid: int, chunk: int, threads: int | None, scheduler: str | None,
               workers: int, resume: bool, no_pictures: bool, quiet: bool) -> int:
         """Run many initial conditions of SPEC until each settles; classify, count and draw them."""
-        from .sweep import progress_bar
-        from .sweep import sweep as run
+        from .sweeper import progress_bar
+        from .sweeper import sweep as run
 
         res = run(spec, out, samples=samples, seed=seed, steps=steps, check_every=check_every,
                   early_exit=not no_early_exit, q_spread=q_spread, v_spread=v_spread, distribution=distribution,

@@ -636,8 +636,11 @@ def _run_dask(bundle: Bundle, todo: Sequence[int], scheduler: str | None, worker
             shared = client.scatter(bundle, broadcast=True)
             # pure=False: a chunk is recomputed if its worker is lost, and never merged with
             # another sweep's task of the same arguments.
+            # A task's key names the sweep (sources and settings) and the chunk: two clients
+            # running the same sweep share its tasks, different sweeps never do.
+            ident = hashlib.sha256((bundle.key + json.dumps(bundle.settings.to_json(), sort_keys=True)).encode())
             futures = [client.submit(run_chunk, shared, index, 1, pure=False, retries=2,
-                                     key=f"vigen-sweep-{bundle.key[:12]}-{bundle.settings.seed}-{index}")
+                                     key=f"vigen-sweep-{ident.hexdigest()[:20]}-{index}")
                        for index in todo]
             for fut in as_completed(futures):
                 done(fut.result())
