@@ -6,14 +6,18 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 __version__ = "0.1.0"
 
 from .runtime import load  # noqa: E402
 
 
+def sweep(spec: Any, out: Any = None, **options: Any) -> Any:
+    """Run a sweep of ``spec``: :func:`vigen.sweeper.sweep` (same arguments, same result).
 
-def sweep(spec, out=None, **options):  # type: ignore[no-untyped-def]
-    """Run a sweep of ``spec``: :func:`vigen.sweeper.sweep` (same arguments, same result)."""
+    Imported on first use: ``import vigen`` stays as light as it was.
+    """
     from .sweeper import sweep as run
 
     return run(spec, out, **options)
