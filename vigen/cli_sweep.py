@@ -48,8 +48,9 @@ def register(main: click.Group) -> None:
                   help="Basin map: a grid of AGENT's initial position (first two coordinates, +- q-spread), "
                   "the others at the spec's; --samples is then grid^2.")
     @click.option("--grid", default=200, show_default=True, type=int, help="Points per side of the --slice grid.")
-    @click.option("--chunk", default=65536, show_default=True, type=int,
-                  help="Samples per chunk (the unit of --resume and of Dask tasks).")
+    @click.option("--chunk", default=None, type=int,
+                  help="Samples per chunk, the unit of --resume and of Dask tasks [default: 65536, fewer for "
+                  "large formations].")
     @click.option("--threads", default=None, type=int, help="Threads of the local kernel [default: every core].")
     @click.option("--scheduler", default=None, metavar="ADDRESS",
                   help="Run the chunks on this Dask scheduler (tcp://host:port).")
@@ -62,7 +63,7 @@ def register(main: click.Group) -> None:
     def sweep(spec: Path, out: str, samples: int, seed: int, steps: int | None, check_every: int,
               no_early_exit: bool, q_spread: float | None, v_spread: float | None, distribution: str,
               vary: tuple[str, ...], shape_tol: float, speed_tol: float, bound: float, targets: tuple[float, ...],
-              slice_agent: int | None, grid: int, chunk: int, threads: int | None, scheduler: str | None,
+              slice_agent: int | None, grid: int, chunk: int | None, threads: int | None, scheduler: str | None,
               workers: int, resume: bool, no_pictures: bool, quiet: bool) -> int:
         """Run many initial conditions of SPEC until each settles; classify, count and draw them."""
         from .sweeper import progress_bar

@@ -27,7 +27,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -40,7 +40,11 @@ from .backends.c.sweep import OUTCOMES  # noqa: E402  (names by code: <NAME>_SWE
 from .errors import Interrupted, UserError, VigenError
 
 DEFAULT_CHUNK = 65536
-"""Samples per chunk: the unit of resumption, of Dask tasks and of progress."""
+"""Samples per chunk (the unit of resumption, of Dask tasks and of progress) for formations
+of up to :data:`CHUNK_VALUES` / 65536 values; larger ones get fewer, so that a chunk (and
+the wait for Ctrl-C to be seen, which happens between chunks) stays short."""
+CHUNK_VALUES = 4_000_000
+"""The default chunk holds about this many state values: ``min(65536, CHUNK_VALUES // (s n))``."""
 
 MAX_VALUES = 100_000_000
 """At most samples * agents * dim values per state array (4 of them are kept: 3.2 GB)."""
@@ -419,7 +423,7 @@ def settings_for(spec: Any, *, samples: int = 100_000, seed: int = 0, steps: int
                  check_every: int = 50, early_exit: bool = True, q_spread: float | None = None,
                  v_spread: float | None = None, distribution: str = "uniform", vary: Iterable[Vary | str] = (),
                  shape_tol: float = 1e-2, speed_tol: float = 1e-2, bound: float = 100.0,
-                 chunk: int = DEFAULT_CHUNK, slice_agent: int | None = None, grid: int = 200,
+                 chunk: int | None = None, slice_agent: int | None = None, grid: int = 200,
                  target: float | Sequence[float] | None = None) -> SweepSettings:
     """Validated settings, defaults filled in from ``spec`` (UserError, exit 2, otherwise)."""
     vary_t = tuple(parse_vary(v) if isinstance(v, str) else v for v in vary)
@@ -434,6 +438,8 @@ def settings_for(spec: Any, *, samples: int = 100_000, seed: int = 0, steps: int
     steps = _integer(steps, "steps", 1, 10**9)
     check_every = _integer(check_every, "check_every", 1, 10**9)
     seed = _integer(seed, "seed", 0, 2**63 - 1)
+    if chunk is None:
+        chunk = max(16, min(DEFAULT_CHUNK, CHUNK_VALUES // (spec.agents * spec.dimension)))
     chunk = _integer(chunk, "chunk", 1, 10**6)
     if distribution not in ("uniform", "normal"):
         raise UserError(f"distribution: {distribution!r}; expected uniform or normal")
@@ -695,7 +701,7 @@ def _summary(spec: Any, bundle: Bundle, arrays: dict[str, NDArray[Any]], spec_sh
 def sweep(spec: str | Path | Any, out: str | Path | None = None, *, samples: int = 100_000, seed: int = 0,
           steps: int | None = None, check_every: int = 50, early_exit: bool = True, q_spread: float | None = None,
           v_spread: float | None = None, distribution: str = "uniform", vary: Iterable[Vary | str] = (),
-          shape_tol: float = 1e-2, speed_tol: float = 1e-2, bound: float = 100.0, chunk: int = DEFAULT_CHUNK,
+          shape_tol: float = 1e-2, speed_tol: float = 1e-2, bound: float = 100.0, chunk: int | None = None,
           slice_agent: int | None = None, grid: int = 200, target: float | Sequence[float] | None = None,
           threads: int | None = None, scheduler: str | None = None, workers: int = 0, resume: bool = False,
           pictures: bool = True, progress: Progress | None = None) -> SweepOutcome:
@@ -734,6 +740,39 @@ def sweep(spec: str | Path | Any, out: str | Path | None = None, *, samples: int
         # matplotlib takes about a second to import: on the other core, while the stepper is made.
         threading.Thread(target=_import_pictures, daemon=True).start()
     spec_obj, bundle = prepare(spec_obj, settings)
+    with contextlib.ExitStack() as held:
+        if out_dir is not None:
+            held.enter_context(_sweep_lock(out_dir, spec_obj.name))
+        return _sweep_locked(spec_obj, bundle, settings, out_dir, target_dir, threads, scheduler, workers, resume,
+                             pictures, progress)
+
+
+@contextlib.contextmanager
+def _sweep_lock(out_dir: Path, name: str) -> Iterator[None]:
+    """One sweep at a time per ``OUT/<name>``: the ``flock`` of ``OUT/.<name>.sweep.lock``
+    (a second run is refused at once, not queued: it would redo the same chunks)."""
+    import fcntl
+
+    path = out_dir / f".{name}.sweep.lock"
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+    except OSError as exc:
+        raise UserError(f"{path}: cannot open the sweep's lock ({exc.strerror or exc}); expected a regular file "
+                        "vigen can create") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise UserError(f"{out_dir / name}: another vigen sweep of {name} is running into {out_dir}; expected "
+                            "one at a time per output folder (wait for it, or use another -o)") from None
+        yield
+    finally:
+        os.close(fd)
+
+
+def _sweep_locked(spec_obj: Any, bundle: Bundle, settings: SweepSettings, out_dir: Path | None,
+                  target_dir: Path | None, threads: int, scheduler: str | None, workers: int, resume: bool,
+                  pictures: bool, progress: Progress | None) -> SweepOutcome:
     spec_sha = _spec_sha(spec_obj)
     key = settings.key(spec_sha)
     chunks: dict[int, dict[str, Any]] = {}
