@@ -16,6 +16,7 @@ from .build import generate_from_folder
 from .errors import CheckFailure, StepFailure, UserError
 from .manifest import read_manifest
 from .runtime import load
+from .sweep_verify import SweepReport
 from .verify import Report, cross_verify, verify
 
 
@@ -23,7 +24,7 @@ from .verify import Report, cross_verify, verify
 class CheckResult:
     folder: Path
     diffs: list[str] = field(default_factory=list)
-    reports: list[Report] = field(default_factory=list)
+    reports: list[Report | SweepReport] = field(default_factory=list)
     failures: list[str] = field(default_factory=list)
 
     @property
@@ -92,4 +93,12 @@ def check_folder(folder: Path, backends: tuple[str, ...] = ("python", "c"), step
         result.reports.append(report)
         if not report.ok():
             result.failures.append(f"verification failed: {report.line()}")
+        if backend == "c":
+            from .sweep_verify import sweep_report  # noqa: I001
+
+            sweep = sweep_report(folder, art.spec)
+            if sweep is not None:
+                result.reports.append(sweep)
+                if not sweep.ok():
+                    result.failures.append(f"sweep kernel: {sweep.line()}: " + "; ".join(sweep.problems[:5]))
     return result

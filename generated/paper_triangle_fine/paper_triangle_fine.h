@@ -62,7 +62,7 @@ int paper_triangle_fine_simulate_batch(long count, const double *q0s, const doub
 int paper_triangle_fine_simulate_batch_status(long count, const double *q0s, const double *v0s, long steps,
                                      double *q_final, long *failed_index, long *failed_step);
 
-/* ---------------------------------------------------------------- the sweep (contract 4.4)
+/* ---------------------------------------------------------------- the sweep (docs/contract.md section 4.6)
  * Many independent runs with early exit and an outcome each: regions of attraction.
  * PAPER_TRIANGLE_FINE_SWEEP_LANES runs advance together in structure-of-arrays blocks (1: one at a time,
  * the stepper has no unrolled step); compiled with -fopenmp, opt->threads threads share the

@@ -114,13 +114,18 @@ class SweepKernel:
 SWEEP_SYMBOLS = ("sweep",)
 
 
+def sweep_defines(header: Path, name: str) -> tuple[int, int]:
+    """``<NAME>_SWEEP_LANES`` and ``<NAME>_SWEEP_SCRATCH_DOUBLES`` of the stepper's header."""
+    text = header.read_text(encoding="utf-8")
+    up = name.upper()
+    return _define(text, up, "SWEEP_LANES"), _define(text, up, "SWEEP_SCRATCH_DOUBLES")
+
+
 def sweep_library(folder: Path, name: str) -> SweepKernel:
     """The sweep kernel of the C stepper in ``folder``, compiled with OpenMP where the
     compiler has it (otherwise :data:`SERIAL_FLAGS`, one thread)."""
     facts = header_facts(folder / f"{name}.h", name)
-    text = (folder / f"{name}.h").read_text(encoding="utf-8")
-    up = name.upper()
-    lanes, scratch = _define(text, up, "SWEEP_LANES"), _define(text, up, "SWEEP_SCRATCH_DOUBLES")
+    lanes, scratch = sweep_defines(folder / f"{name}.h", name)
     symbols = (C_SYMBOLS + SWEEP_SYMBOLS + (WORK_SYMBOLS if facts["has_work"] else ())
                + (PARAMS_SYMBOLS if facts["params"] else ()))
     try:
