@@ -22,11 +22,14 @@ import hashlib
 import json
 import math
 import os
+import re
 import stat
 import sys
 import tempfile
 import threading
 import time
+import zipfile
+import zlib
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -121,11 +124,14 @@ def parse_vary(text: str) -> Vary:
     lo_s, colon, hi_s = rng.partition(":")
     if not eq or not colon or not name.strip():
         raise UserError(f"--vary {text!r}: expected NAME=LO:HI, e.g. d=8:12")
-    try:
-        lo, hi = float(lo_s), float(hi_s)
-    except ValueError:
-        raise UserError(f"--vary {text!r}: {lo_s!r} and {hi_s!r} must be numbers; expected NAME=LO:HI") from None
-    return Vary(name.strip(), lo, hi)
+    ends = []
+    for end, part in (("LO", lo_s), ("HI", hi_s)):
+        try:
+            ends.append(float(part))
+        except ValueError:
+            raise UserError(f"--vary {text!r}: {end} = {part!r} is not a number; expected NAME=LO:HI, "
+                            "e.g. d=8:12") from None
+    return Vary(name.strip(), ends[0], ends[1])
 
 
 def _finite(value: Any, what: str, low: float | None = None, strict: bool = False) -> float:
@@ -575,7 +581,7 @@ def _load_chunk(path: Path, key: str, bundle: Bundle, index: int) -> dict[str, A
             if bytes(z["key"].tobytes()).decode() != key or int(z["index"]) != index:
                 return None
             out: dict[str, Any] = {k: z[k] for k in _SAVED_KEYS}
-    except (OSError, ValueError, KeyError, EOFError, UnicodeDecodeError):
+    except (OSError, ValueError, KeyError, EOFError, UnicodeDecodeError, zipfile.BadZipFile, zlib.error):
         return None
     if any(out[k].shape != shapes[k] for k in _SAVED_KEYS) or not np.isin(out["outcome"], range(len(OUTCOMES))).all():
         return None
@@ -619,43 +625,52 @@ def _run_local(bundle: Bundle, todo: Sequence[int], threads: int, done: Callable
         done(run_chunk(bundle, index, threads))
 
 
-def _run_dask(bundle: Bundle, todo: Sequence[int], scheduler: str | None, workers: int,
-              done: Callable[[dict[str, Any]], None]) -> None:
-    """Chunks as Dask tasks: on the scheduler at ``scheduler``, or a LocalCluster of ``workers``."""
+@contextlib.contextmanager
+def _dask_client(scheduler: str | None, workers: int) -> Iterator[Any]:
+    """A Dask client: of the scheduler at ``scheduler`` (connected now, so that a wrong
+    address is exit 2 before any work), or of a LocalCluster of ``workers`` processes."""
     try:
-        from distributed import Client, LocalCluster, as_completed
+        from distributed import Client, LocalCluster
     except ImportError as exc:  # pragma: no cover - a core dependency
         raise VigenError(f"dask.distributed is not installed ({exc}); pip install 'dask[distributed]'") from exc
-    cluster = None
-    try:
-        if scheduler is not None:
-            try:
-                client = Client(scheduler, timeout="20s")
-            except (OSError, TimeoutError, ValueError) as exc:
-                raise UserError(f"--scheduler {scheduler}: cannot connect ({exc}); expected the address of a "
-                                "running Dask scheduler, e.g. tcp://127.0.0.1:8786") from None
-        else:
-            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                   dashboard_address=None, silence_logs=40)
-            client = Client(cluster)
+    if scheduler is not None:
         try:
-            shared = client.scatter(bundle, broadcast=True)
-            # pure=False: a chunk is recomputed if its worker is lost, and never merged with
-            # another sweep's task of the same arguments.
-            # A task's key names the sweep (sources and settings) and the chunk: two clients
-            # running the same sweep share its tasks, different sweeps never do.
-            ident = hashlib.sha256((bundle.key + json.dumps(bundle.settings.to_json(), sort_keys=True)).encode())
-            futures = [client.submit(run_chunk, shared, index, 1, pure=False, retries=2,
-                                     key=f"vigen-sweep-{ident.hexdigest()[:20]}-{index}")
-                       for index in todo]
-            for fut in as_completed(futures):
-                done(fut.result())
-                fut.release()
+            client = Client(scheduler, timeout="10s")
+        except (OSError, TimeoutError, ValueError, TypeError) as exc:
+            raise UserError(f"--scheduler {scheduler}: cannot connect ({exc}); expected the address of a running "
+                            "Dask scheduler, e.g. tcp://127.0.0.1:8786") from None
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                           silence_logs=40)
+    try:
+        client = Client(cluster)
+        try:
+            yield client
         finally:
             client.close()
     finally:
-        if cluster is not None:
-            cluster.close()
+        cluster.close()
+
+
+def _run_dask(bundle: Bundle, todo: Sequence[int], client: Any, done: Callable[[dict[str, Any]], None]) -> None:
+    """Chunks as Dask tasks of ``client``, each chunk handed to ``done`` as it finishes."""
+    from distributed import as_completed
+
+    shared = client.scatter(bundle, broadcast=True)
+    # A task's key names the sweep (sources and settings) and the chunk: two clients running
+    # the same sweep share its tasks, different sweeps never do; pure=False and retries:
+    # a chunk whose worker is lost is run again.
+    ident = hashlib.sha256((bundle.key + json.dumps(bundle.settings.to_json(), sort_keys=True)).encode())
+    futures = [client.submit(run_chunk, shared, index, 1, pure=False, retries=2,
+                             key=f"vigen-sweep-{ident.hexdigest()[:20]}-{index}")
+               for index in todo]
+    for fut in as_completed(futures):
+        done(fut.result())
+        fut.release()
 
 
 def _assemble(bundle: Bundle, chunks: dict[int, dict[str, Any]]) -> dict[str, NDArray[Any]]:
@@ -739,11 +754,16 @@ def sweep(spec: str | Path | Any, out: str | Path | None = None, *, samples: int
     if pictures and target_dir is not None:
         # matplotlib takes about a second to import: on the other core, while the stepper is made.
         threading.Thread(target=_import_pictures, daemon=True).start()
-    spec_obj, bundle = prepare(spec_obj, settings)
     with contextlib.ExitStack() as held:
+        client = held.enter_context(_dask_client(scheduler, 0)) if scheduler is not None else None
+        spec_obj, bundle = prepare(spec_obj, settings)
         if out_dir is not None:
             held.enter_context(_sweep_lock(out_dir, spec_obj.name))
-        return _sweep_locked(spec_obj, bundle, settings, out_dir, target_dir, threads, scheduler, workers, resume,
+        if client is None and workers > 0:
+            client = held.enter_context(_dask_client(None, workers))
+        mode = "local" if client is None else (f"dask {scheduler}" if scheduler is not None
+                                               else f"dask LocalCluster({workers})")
+        return _sweep_locked(spec_obj, bundle, settings, out_dir, target_dir, threads, client, mode, resume,
                              pictures, progress)
 
 
@@ -771,7 +791,7 @@ def _sweep_lock(out_dir: Path, name: str) -> Iterator[None]:
 
 
 def _sweep_locked(spec_obj: Any, bundle: Bundle, settings: SweepSettings, out_dir: Path | None,
-                  target_dir: Path | None, threads: int, scheduler: str | None, workers: int, resume: bool,
+                  target_dir: Path | None, threads: int, client: Any, mode: str, resume: bool,
                   pictures: bool, progress: Progress | None) -> SweepOutcome:
     spec_sha = _spec_sha(spec_obj)
     key = settings.key(spec_sha)
@@ -787,6 +807,23 @@ def _sweep_locked(spec_obj: Any, bundle: Bundle, settings: SweepSettings, out_di
         elif os.path.lexists(work):
             _remove_work(work)
         work.mkdir(exist_ok=True)
+    try:
+        return _run_and_write(spec_obj, bundle, settings, work, target_dir, key, spec_sha, chunks, threads,
+                              client, mode, pictures, progress)
+    except BaseException:
+        # A sweep that failed before keeping any chunk leaves no trace (an interrupted one
+        # keeps its chunks for --resume).
+        if work is not None:
+            with contextlib.suppress(OSError):
+                work.rmdir()  # only if empty
+        raise
+
+
+def _run_and_write(spec_obj: Any, bundle: Bundle, settings: SweepSettings, work: Path | None,
+                   target_dir: Path | None, key: str, spec_sha: str, chunks: dict[int, dict[str, Any]],
+                   threads: int, client: Any, mode: str, pictures: bool,
+                   progress: Progress | None) -> SweepOutcome:
+    total = chunk_count(settings)
     kernel_for(bundle)  # compile before the clock and the progress start
     start = time.perf_counter()
     samples_done = sum(len(c["outcome"]) for c in chunks.values())
@@ -799,19 +836,17 @@ def _sweep_locked(spec_obj: Any, bundle: Bundle, settings: SweepSettings, out_di
             raise VigenError(f"a worker ran vigen {chunk_out.get('vigen')}, this is {__version__}; install the "
                              "same version on every worker")
         index = int(chunk_out["index"])
-        chunks[index] = chunk_out
         if work is not None:
             _save_chunk(work, key, chunk_out)
+        chunks[index] = chunk_out  # counted as kept only once its file is in place
         samples_done += len(chunk_out["outcome"])
         if progress is not None:
             progress(len(chunks), total, samples_done)
 
     todo = [i for i in range(total) if i not in chunks]
-    mode = "local"
     try:
-        if scheduler is not None or workers > 0:
-            mode = f"dask {scheduler}" if scheduler is not None else f"dask LocalCluster({workers})"
-            _run_dask(bundle, todo, scheduler, workers, done)
+        if client is not None:
+            _run_dask(bundle, todo, client, done)
         else:
             _run_local(bundle, todo, threads, done)
     except KeyboardInterrupt:
@@ -840,13 +875,25 @@ def _import_pictures() -> None:
             import matplotlib.figure  # noqa: F401
 
 
+_WORK_FILE = re.compile(r"(chunk_\d{6}\.npz|\.chunk_\d{6}\.npz\.\w+\.tmp)")
+"""What a sweep's work folder holds: chunk files and the temporary files of their writes."""
+
+
 def _remove_work(work: Path) -> None:
+    """Remove ``OUT/.<name>.sweep``: a link or file there, or a folder of chunk files only
+    (anything else in it is the user's: refused, exit 2)."""
     import shutil
 
     if work.is_symlink() or not work.is_dir():
         os.unlink(work)
-    else:
-        shutil.rmtree(work)
+        return
+    foreign = sorted(p.name for p in work.iterdir() if p.is_symlink() or not p.is_file()
+                     or not _WORK_FILE.fullmatch(p.name))
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
+        raise UserError(f"{work}: holds files that are not a sweep's chunks ({shown}); a new sweep would delete "
+                        "them; expected only chunk_NNNNNN.npz files there (move the others away)")
+    shutil.rmtree(work)
 
 
 def _write_outputs(target: Path, bundle: Bundle, arrays: dict[str, NDArray[Any]], summary: dict[str, Any],
