@@ -180,7 +180,7 @@ def test_the_graph_sees_every_kind_of_import() -> None:
     assert "vigen.backends.c.runtime" in graph["vigen.runtime"]  # inside load(): function level
     assert "vigen.runtime" in graph["vigen"]                   # a package __init__'s import
     assert "vigen.errors" in graph["vigen.backends.c.runtime"]   # from ...errors (three dots)
-    assert "vigen" in graph["vigen.build"]                     # from . import __version__: a name
+    assert "vigen._version" in graph["vigen.build"]            # from ._version import __version__: a name
     assert "vigen" not in graph["vigen.spec"]                  # from . import schema: a submodule
 
 

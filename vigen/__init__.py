@@ -8,9 +8,8 @@ from __future__ import annotations
 
 from typing import Any
 
-__version__ = "0.1.0"
-
-from .runtime import load  # noqa: E402
+from ._version import __version__
+from .runtime import load
 
 
 def sweep(spec: Any, out: Any = None, **options: Any) -> Any:

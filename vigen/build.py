@@ -15,7 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from . import __version__
+from ._version import __version__
 from .backends.c import files as c_backend
 from .backends.python import files as python_files
 from .consistency import consistency_of

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from . import __version__
+from ._version import __version__
 from .backends.c.sweep import OUTCOMES  # noqa: E402  (names by code: <NAME>_SWEEP_TARGET .. _FAILED)
 from .errors import Interrupted, UserError, VigenError
 
