@@ -603,8 +603,11 @@ def test_an_interrupted_save_is_not_counted(tmp_path: Path, monkeypatch: pytest.
     with pytest.raises(Interrupted) as caught:
         sweep(PAPER, tmp_path, **RESUME)
     files = sorted((tmp_path / ".paper_triangle.sweep").glob("chunk_*.npz"))
-    assert len(files) == 2
-    assert "2 of 5 chunks are saved" in str(caught.value), str(caught.value)
+    # Chunk files are written by a background thread while the next chunk runs: the others
+    # may be written, the interrupted one is not, and the message counts what is there.
+    assert 2 <= len(files) <= 4 and len(saves) >= 3
+    assert f"{len(files)} of 5 chunks are saved" in str(caught.value), str(caught.value)
+    assert not (tmp_path / ".paper_triangle.sweep" / f"chunk_{saves[2]:06d}.npz").exists()
 
 
 # ------------------------------------------------------------------ the output folder

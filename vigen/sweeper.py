@@ -535,7 +535,6 @@ def prepare(spec_path: str | Path | Any, settings: SweepSettings | None = None, 
 
 # ------------------------------------------------------------------ chunks on disk
 
-_CHUNK_KEYS = ("q0", "v0", "q_final", "v_final", "steps_run", "outcome")
 
 
 def _work_folder(out: Path, name: str) -> Path:
@@ -644,7 +643,8 @@ def _dask_client(scheduler: str | None, workers: int) -> Iterator[Any]:
         finally:
             client.close()
         return
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+    # dashboard_address ":0": no fixed port to clash with another scheduler on this machine.
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
                            silence_logs=40)
     try:
         client = Client(cluster)
@@ -673,20 +673,75 @@ def _run_dask(bundle: Bundle, todo: Sequence[int], client: Any, done: Callable[[
         fut.release()
 
 
-def _assemble(bundle: Bundle, chunks: dict[int, dict[str, Any]]) -> dict[str, NDArray[Any]]:
-    st = bundle.settings
-    order = [chunks[i] for i in range(chunk_count(st))]
-    arrays: dict[str, NDArray[Any]] = {k: np.concatenate([c[k] for c in order]) for k in _CHUNK_KEYS}
-    for v in st.vary:
-        arrays[f"param_{v.name}"] = np.concatenate([c[f"param_{v.name}"] for c in order])
-    arrays["outcome_names"] = np.array(OUTCOMES)
-    if st.slice_agent is not None:
+class _Collector:
+    """The sweep's arrays, allocated once and filled in place chunk by chunk (no copy at the
+    end), and the chunk files, written by one background thread while the next chunk runs
+    (the kernel releases the GIL). ``placed``: chunks in the arrays; ``saved``: chunks
+    whose files are in place (what an interrupt can promise to keep)."""
+
+    def __init__(self, bundle: Bundle, work: Path | None, key: str) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        st = bundle.settings
         s, n = bundle.shape
-        axis = np.linspace(-1.0, 1.0, st.grid) * st.q_spread
-        arrays["grid_x"] = bundle.base_q[st.slice_agent][0] + axis
-        arrays["grid_y"] = bundle.base_q[st.slice_agent][1] + axis
-        arrays["basin"] = arrays["outcome"].reshape(st.grid, st.grid)
-    return arrays
+        m = st.samples
+        self.bundle, self.work, self.key = bundle, work, key
+        self.arrays: dict[str, NDArray[Any]] = {
+            "q0": np.empty((m, s, n)), "v0": np.empty((m, s, n)), "q_final": np.empty((m, s, n)),
+            "v_final": np.empty((m, s, n)), "steps_run": np.empty(m, dtype=np.int64),
+            "outcome": np.empty(m, dtype=np.int8)}
+        for v in st.vary:
+            self.arrays[f"param_{v.name}"] = np.empty(m)
+        self.placed: set[int] = set()
+        self.saved: set[int] = set()
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vigen-sweep-save") if work else None
+        self._pending: list[Any] = []
+
+    def place(self, chunk: dict[str, Any], saved: bool = False) -> None:
+        index = int(chunk["index"])
+        lo, hi = chunk_range(self.bundle.settings, index)
+        for k, arr in self.arrays.items():
+            arr[lo:hi] = chunk[k]
+        self.placed.add(index)
+        if saved:
+            self.saved.add(index)
+        elif self._pool is not None and self.work is not None:
+            fut = self._pool.submit(self._save, chunk, index)
+            self._pending.append(fut)
+
+    def _save(self, chunk: dict[str, Any], index: int) -> None:
+        assert self.work is not None
+        try:
+            _save_chunk(self.work, self.key, chunk)
+        except OSError as exc:
+            raise VigenError(f"{self.work}: cannot write chunk {index} ({exc.strerror or exc}); the chunks "
+                             "written so far are kept for --resume") from None
+        self.saved.add(index)
+
+    def drain(self) -> None:
+        """Wait for every chunk file; a failed write (a full disk) is raised here."""
+        pending, self._pending = self._pending, []
+        for fut in pending:
+            fut.result()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            for fut in self._pending:
+                with contextlib.suppress(BaseException):
+                    fut.result()
+            self._pool.shutdown(wait=True)
+
+    def finish(self) -> dict[str, NDArray[Any]]:
+        """The arrays of ``sweep.npz``."""
+        st = self.bundle.settings
+        arrays = dict(self.arrays)
+        arrays["outcome_names"] = np.array(OUTCOMES)
+        if st.slice_agent is not None:
+            axis = np.linspace(-1.0, 1.0, st.grid) * st.q_spread
+            arrays["grid_x"] = self.bundle.base_q[st.slice_agent][0] + axis
+            arrays["grid_y"] = self.bundle.base_q[st.slice_agent][1] + axis
+            arrays["basin"] = arrays["outcome"].reshape(st.grid, st.grid)
+        return arrays
 
 
 def _summary(spec: Any, bundle: Bundle, arrays: dict[str, NDArray[Any]], spec_sha: str, seconds: float,
@@ -795,24 +850,29 @@ def _sweep_locked(spec_obj: Any, bundle: Bundle, settings: SweepSettings, out_di
                   pictures: bool, progress: Progress | None) -> SweepOutcome:
     spec_sha = _spec_sha(spec_obj)
     key = settings.key(spec_sha)
-    chunks: dict[int, dict[str, Any]] = {}
     work = _work_folder(out_dir, spec_obj.name) if out_dir is not None else None
     total = chunk_count(settings)
+    found: list[dict[str, Any]] = []
     if work is not None:
         if resume and work.is_dir() and not work.is_symlink():
             for index in range(total):
                 got = _load_chunk(work / f"chunk_{index:06d}.npz", key, bundle, index)
                 if got is not None:
-                    chunks[index] = got
+                    found.append(got)
         elif os.path.lexists(work):
             _remove_work(work)
         work.mkdir(exist_ok=True)
+    collector = _Collector(bundle, work, key)
     try:
-        return _run_and_write(spec_obj, bundle, settings, work, target_dir, key, spec_sha, chunks, threads,
+        for got in found:
+            collector.place(got, saved=True)
+        found.clear()
+        return _run_and_write(spec_obj, bundle, settings, work, target_dir, spec_sha, collector, threads,
                               client, mode, pictures, progress)
     except BaseException:
         # A sweep that failed before keeping any chunk leaves no trace (an interrupted one
         # keeps its chunks for --resume).
+        collector.close()
         if work is not None:
             with contextlib.suppress(OSError):
                 work.rmdir()  # only if empty
@@ -820,48 +880,48 @@ def _sweep_locked(spec_obj: Any, bundle: Bundle, settings: SweepSettings, out_di
 
 
 def _run_and_write(spec_obj: Any, bundle: Bundle, settings: SweepSettings, work: Path | None,
-                   target_dir: Path | None, key: str, spec_sha: str, chunks: dict[int, dict[str, Any]],
-                   threads: int, client: Any, mode: str, pictures: bool,
-                   progress: Progress | None) -> SweepOutcome:
+                   target_dir: Path | None, spec_sha: str, collector: _Collector, threads: int, client: Any,
+                   mode: str, pictures: bool, progress: Progress | None) -> SweepOutcome:
     total = chunk_count(settings)
     kernel_for(bundle)  # compile before the clock and the progress start
     start = time.perf_counter()
-    samples_done = sum(len(c["outcome"]) for c in chunks.values())
+
+    def samples_done() -> int:
+        return sum(chunk_range(settings, i)[1] - chunk_range(settings, i)[0] for i in collector.placed)
+
     if progress is not None:
-        progress(len(chunks), total, samples_done)
+        progress(len(collector.placed), total, samples_done())
 
     def done(chunk_out: dict[str, Any]) -> None:
-        nonlocal samples_done
         if chunk_out.get("vigen") != __version__:
             raise VigenError(f"a worker ran vigen {chunk_out.get('vigen')}, this is {__version__}; install the "
                              "same version on every worker")
-        index = int(chunk_out["index"])
-        if work is not None:
-            _save_chunk(work, key, chunk_out)
-        chunks[index] = chunk_out  # counted as kept only once its file is in place
-        samples_done += len(chunk_out["outcome"])
+        collector.place(chunk_out)
         if progress is not None:
-            progress(len(chunks), total, samples_done)
+            progress(len(collector.placed), total, samples_done())
 
-    todo = [i for i in range(total) if i not in chunks]
+    todo = [i for i in range(total) if i not in collector.placed]
     try:
         if client is not None:
             _run_dask(bundle, todo, client, done)
         else:
             _run_local(bundle, todo, threads, done)
+        collector.drain()
     except KeyboardInterrupt:
         if work is None:
             raise
-        raise Interrupted(f"interrupted; {len(chunks)} of {total} chunks are saved in {work}; run the same "
+        collector.close()  # the chunk files being written are finished, and counted
+        raise Interrupted(f"interrupted; {len(collector.saved)} of {total} chunks are saved in {work}; run the same "
                           f"command with --resume to compute only the others") from None
     seconds = time.perf_counter() - start
-    arrays = _assemble(bundle, chunks)
+    arrays = collector.finish()
     summary = _summary(spec_obj, bundle, arrays, spec_sha, seconds, mode,
                        threads if mode == "local" else 1)
     result = SweepOutcome(spec_obj.name, arrays, summary)
     if target_dir is not None and work is not None:
         result.files = _write_outputs(target_dir, bundle, arrays, summary, pictures)
         _remove_work(work)
+    collector.close()
     return result
 
 

@@ -1496,7 +1496,8 @@ static void barrier_triangle_sweep_serial(const barrier_triangle_sweep_options *
 int barrier_triangle_sweep(const barrier_triangle_sweep_options *opt, long count, const double *q0s,
                      const double *v0s, const void *params, const double *targets, long target_stride,
                      double *q_final, double *v_final, long *steps_run, int *outcome, double *scratch) {
-    const long unit = BARRIER_TRIANGLE_SWEEP_LANES * 16;  /* runs per task: lanes stay full, threads balance */
+    const long unit = BARRIER_TRIANGLE_SWEEP_LANES * 64;  /* runs per task: lanes stay full (the tail, where
+                                                       lanes run out of runs, is short), threads balance */
     long units, u, threads;
     if (opt == 0 || count < 0 || target_stride < 0 || opt->steps < 1 || opt->check_every < 1
         || !(opt->shape_tol >= 0.0) || !(opt->speed_tol >= 0.0) || !(opt->bound > 0.0)

@@ -1142,7 +1142,9 @@ static void paper_triangle_sweep_lanes(const paper_triangle_sweep_options *o, lo
                 long b, c;
                 int status;
                 double hl;
-                while (run[l] < 0 && next_run < b1) {
+                /* Runs start only at t = 0 mod check_every, so that every lane's checks fall on
+                 * the same steps of the block (two scans per check_every steps, not one per step). */
+                while (run[l] < 0 && next_run < b1 && t % o->check_every == 0) {
                     b = next_run++;
                     hl = PAPER_TRIANGLE_STEP;
                     status = paper_triangle_start(q0s + b * N_, v0s + b * N_, one_cur);
@@ -1174,19 +1176,29 @@ static void paper_triangle_sweep_lanes(const paper_triangle_sweep_options *o, lo
                                                 code, q_final, v_final, steps_run, outcome);
                         run[l] = -1;
                         --busy;
-                        --l;  /* refill this lane now */
+                        if (t % o->check_every == 0) {
+                            --l;  /* refill this lane now */
+                        }
                         continue;
                     }
                     due_at[l] = base[l] + paper_triangle_sweep_next_check(o, k);
                 }
             }
-            if (busy == 0) {
-                return;
-            }
-            due = -1;
-            for (l = 0; l < L_; ++l) {
-                if (run[l] >= 0 && (due < 0 || due_at[l] < due)) {
-                    due = due_at[l];
+            {
+                /* The next scan: the first check due, or the next start time if a lane is idle. */
+                const long start_at = (t / o->check_every + 1) * o->check_every;
+                due = busy < L_ && next_run < b1 ? start_at : -1;
+                for (l = 0; l < L_; ++l) {
+                    if (run[l] >= 0 && (due < 0 || due_at[l] < due)) {
+                        due = due_at[l];
+                    }
+                }
+                if (busy == 0) {
+                    if (due < 0) {
+                        return;
+                    }
+                    t = due;  /* every lane idle: nothing to step until the next start */
+                    continue;
                 }
             }
         }
@@ -1205,7 +1217,8 @@ static void paper_triangle_sweep_lanes(const paper_triangle_sweep_options *o, lo
 int paper_triangle_sweep(const paper_triangle_sweep_options *opt, long count, const double *q0s,
                      const double *v0s, const void *params, const double *targets, long target_stride,
                      double *q_final, double *v_final, long *steps_run, int *outcome, double *scratch) {
-    const long unit = PAPER_TRIANGLE_SWEEP_LANES * 16;  /* runs per task: lanes stay full, threads balance */
+    const long unit = PAPER_TRIANGLE_SWEEP_LANES * 64;  /* runs per task: lanes stay full (the tail, where
+                                                       lanes run out of runs, is short), threads balance */
     long units, u, threads;
     if (opt == 0 || count < 0 || target_stride < 0 || opt->steps < 1 || opt->check_every < 1
         || !(opt->shape_tol >= 0.0) || !(opt->speed_tol >= 0.0) || !(opt->bound > 0.0)
