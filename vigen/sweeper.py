@@ -360,12 +360,14 @@ def draw(bundle: Bundle, index: int) -> tuple[NDArray[np.float64], NDArray[np.fl
     return q0, v0, values
 
 
-def run_chunk(bundle: Bundle, index: int, threads: int = 1) -> dict[str, Any]:
+def run_chunk(bundle: Bundle, index: int, threads: int = 1,
+              out: dict[str, NDArray[Any]] | None = None) -> dict[str, Any]:
     """Chunk ``index`` of the sweep: its samples drawn (:func:`draw`) and run in the C kernel.
 
     Returns the chunk's arrays (``q0``, ``v0``, ``q_final``, ``v_final``, ``steps_run``,
     ``outcome``, ``param_<name>``) and ``index``, ``vigen`` (this process's version, which
     must be the caller's). The function Dask workers run: it needs only vigen installed.
+    ``out``: arrays the kernel writes its results into (the in-process sweep's own slices).
     """
     if bundle.vigen != __version__:
         raise VigenError(f"this worker runs vigen {__version__}, the sweep was planned by vigen {bundle.vigen}; "
@@ -396,12 +398,12 @@ def run_chunk(bundle: Bundle, index: int, threads: int = 1) -> dict[str, Any]:
         stride = 0
     res = kernel.run(np.ascontiguousarray(q0), np.ascontiguousarray(v0), params, targets, stride,
                      steps=st.steps, check_every=st.check_every, early_exit=st.early_exit, threads=threads,
-                     shape_tol=st.shape_tol, speed_tol=st.speed_tol, bound=st.bound)
-    out: dict[str, Any] = {"index": index, "vigen": __version__, "q0": q0, "v0": v0, "q_final": res.q_final,
-                           "v_final": res.v_final, "steps_run": res.steps_run, "outcome": res.outcome}
+                     shape_tol=st.shape_tol, speed_tol=st.speed_tol, bound=st.bound, out=out)
+    result: dict[str, Any] = {"index": index, "vigen": __version__, "q0": q0, "v0": v0, "q_final": res.q_final,
+                              "v_final": res.v_final, "steps_run": res.steps_run, "outcome": res.outcome}
     for name, vals in values.items():
-        out[f"param_{name}"] = vals
-    return out
+        result[f"param_{name}"] = vals
+    return result
 
 
 # ------------------------------------------------------------------ planning
@@ -619,9 +621,12 @@ Progress = Callable[[int, int, int], None]
 """``progress(chunks_done, chunks_total, samples_done)``."""
 
 
-def _run_local(bundle: Bundle, todo: Sequence[int], threads: int, done: Callable[[dict[str, Any]], None]) -> None:
+def _run_local(bundle: Bundle, todo: Sequence[int], threads: int, done: Callable[[dict[str, Any]], None],
+               arrays: dict[str, NDArray[Any]]) -> None:
+    """Chunks in this process, the kernel writing straight into the sweep's ``arrays``."""
     for index in todo:
-        done(run_chunk(bundle, index, threads))
+        lo, hi = chunk_range(bundle.settings, index)
+        done(run_chunk(bundle, index, threads, {k: arrays[k][lo:hi] for k in ("q_final", "v_final", "steps_run")}))
 
 
 @contextlib.contextmanager
@@ -701,7 +706,10 @@ class _Collector:
         index = int(chunk["index"])
         lo, hi = chunk_range(self.bundle.settings, index)
         for k, arr in self.arrays.items():
-            arr[lo:hi] = chunk[k]
+            part = arr[lo:hi]
+            if not (isinstance(chunk[k], np.ndarray) and chunk[k].ctypes.data == part.ctypes.data
+                    and chunk[k].shape == part.shape):  # the kernel wrote it in place already
+                part[...] = chunk[k]
         self.placed.add(index)
         if saved:
             self.saved.add(index)
@@ -905,7 +913,7 @@ def _run_and_write(spec_obj: Any, bundle: Bundle, settings: SweepSettings, work:
         if client is not None:
             _run_dask(bundle, todo, client, done)
         else:
-            _run_local(bundle, todo, threads, done)
+            _run_local(bundle, todo, threads, done, collector.arrays)
         collector.drain()
     except KeyboardInterrupt:
         if work is None:

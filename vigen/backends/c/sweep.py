@@ -84,15 +84,28 @@ class SweepKernel:
 
     def run(self, q0s: NDArray[np.float64], v0s: NDArray[np.float64], params: NDArray[np.float64] | None,
             targets: NDArray[np.float64], target_stride: int, *, steps: int, check_every: int, early_exit: bool,
-            threads: int, shape_tol: float, speed_tol: float, bound: float) -> SweepResult:
+            threads: int, shape_tol: float, speed_tol: float, bound: float,
+            out: dict[str, NDArray[Any]] | None = None) -> SweepResult:
         """Run ``len(q0s)`` samples (arrays already validated: C-contiguous float64 of the
-        right shapes; ``params`` (count, PARAMS_SIZE) or None; ``targets`` (count or 1, E))."""
+        right shapes; ``params`` (count, PARAMS_SIZE) or None; ``targets`` (count or 1, E)).
+
+        ``out`` may hold C-contiguous ``q_final``, ``v_final`` (float64) and ``steps_run``
+        (int64) arrays of the right shapes to write into (the sweep's own arrays: no copy)."""
         count = int(q0s.shape[0])
         st = self.stepper
         shape = (count, st.AGENTS, st.DIM)
-        q_final = np.empty(shape)
-        v_final = np.empty(shape)
-        steps_run = np.empty(count, dtype=np.int64 if ctypes.sizeof(ctypes.c_long) == 8 else np.int32)
+        out = out or {}
+        q_final = out.get("q_final")
+        v_final = out.get("v_final")
+        steps_run = out.get("steps_run")
+        long_type = np.int64 if ctypes.sizeof(ctypes.c_long) == 8 else np.int32
+        if q_final is None or q_final.shape != shape or q_final.dtype != np.float64 or not q_final.flags.c_contiguous:
+            q_final = np.empty(shape)
+        if v_final is None or v_final.shape != shape or v_final.dtype != np.float64 or not v_final.flags.c_contiguous:
+            v_final = np.empty(shape)
+        if (steps_run is None or steps_run.shape != (count,) or steps_run.dtype != long_type
+                or not steps_run.flags.c_contiguous):
+            steps_run = np.empty(count, dtype=long_type)
         outcome = np.empty(count, dtype=np.intc)
         nthreads = max(1, int(threads)) if self.openmp else 1
         scratch = np.empty(max(1, nthreads * self.scratch_doubles))
@@ -108,7 +121,7 @@ class SweepKernel:
             raise ValueError(f"{self.name}_sweep refused its arguments (BAD_ARGUMENT): options out of range")
         if status != OK:
             raise VigenError(f"{self.name}_sweep returned status {status}")
-        return SweepResult(q_final, v_final, steps_run.astype(np.int64), outcome.astype(np.int8))
+        return SweepResult(q_final, v_final, steps_run.astype(np.int64, copy=False), outcome.astype(np.int8))
 
 
 SWEEP_SYMBOLS = ("sweep",)
