@@ -104,14 +104,20 @@ def classify(traj: np.ndarray, newton_failed: int | None, edges: list[tuple[int,
     """(steps_run, outcome) by the rule of ``<name>_sweep_options`` (stepper.h), the C
     formulas transcribed one operation at a time."""
     if newton_failed is not None and newton_failed == 1:
-        return 1, FAILED
+        return 0, FAILED  # no q_1: the run stopped at q_0
     if not np.isfinite(traj[1]).all():
         return 1, DIVERGED  # a start that is not finite
-    checks = [*range(check_every, steps, check_every), steps]
+    shadow = steps - check_every  # the check the horizon is compared with, K steps before it
+    checks = sorted({*range(check_every, steps, check_every), steps} | ({shadow} if shadow >= 1 else set()))
     quiet_before = False
     for k in checks:
         if newton_failed is not None and newton_failed <= k:
-            return newton_failed, FAILED
+            # Newton failed computing q_j: the run stopped at q_(j-1), diverged if that is beyond the bound
+            last = newton_failed - 1
+            beyond = any(not np.sqrt(sum(float(traj[last, i, a] - traj[last, j, a]) ** 2
+                                         for a in range(traj.shape[2]))) <= bound * float(targets[e])
+                         for e, (i, j) in enumerate(edges))
+            return last, DIVERGED if beyond else FAILED
         cur, prev = traj[k], traj[k - 1]
         if not np.isfinite(cur).all():
             return k, DIVERGED
@@ -135,10 +141,10 @@ def classify(traj: np.ndarray, newton_failed: int | None, edges: list[tuple[int,
         settled = not moving and quiet_before
         quiet_before = not moving
         code = TARGET if shape else ELSEWHERE
-        if settled and early_exit:
-            return k, code
         if k >= steps:
             return k, code if settled else UNSETTLED
+        if settled and early_exit and k != shadow:
+            return k, code
     raise AssertionError("unreachable")
 
 
@@ -165,7 +171,7 @@ def check_against_reference(res: Any, stepper: Stepper, spec_path: Path, *, step
         got = (int(res["steps_run"][b]), int(res["outcome"][b]))
         assert got == want, f"sample {b}: sweep {got}, reference {want}"
         seen[OUTCOMES[got[1]]] += 1
-        if got[1] in (TARGET, ELSEWHERE, UNSETTLED):
+        if got[1] in (TARGET, ELSEWHERE, UNSETTLED) or (got[1] == FAILED and got[0] >= 1):
             k = got[0]
             assert np.array_equal(res["q_final"][b], traj[k]), f"sample {b}: q_final is not q_{k}"
             assert np.array_equal(res["v_final"][b], (traj[k] - traj[k - 1]) / st.STEP), f"sample {b}: v_final"
@@ -319,7 +325,9 @@ def test_few_steps_are_unsettled_and_newton_failures_are_failed() -> None:
     res = sweep(PAPER, samples=20, steps=30, q_spread=0.0, v_spread=0.0, speed_tol=1e6, shape_tol=1e6)
     assert (res["outcome"] == UNSETTLED).all() and (res["steps_run"] == 30).all()
     res = sweep(MIDPOINT, samples=20, steps=100, q_spread=1e10, threads=2)
-    assert (res["outcome"] == FAILED).all() and (res["steps_run"] == 1).all()
+    # Newton fails computing q_1: the run stopped at q_0, which is where it says it is
+    assert (res["outcome"] == FAILED).all() and (res["steps_run"] == 0).all()
+    assert np.array_equal(res["q_final"], res["q0"]) and np.array_equal(res["v_final"], res["v0"])
     # a horizon of one step: the only check is at q_1
     for spec_path, folder in ((PAPER, GENERATED / "paper_triangle"), (MIDPOINT, GENERATED / "paper_triangle_midpoint")):
         res = sweep(spec_path, samples=40, steps=1, check_every=1)

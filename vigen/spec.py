@@ -649,15 +649,11 @@ RUNTIME_BUILTINS = {"h": "discretization.step (the step)", "m": "the masses (age
 """The built-in parameters a ``runtime`` entry may name, and what each one is."""
 
 
-def _check_runtime(names: list[str], potential: Potential, force: Force, terms: dict[str, AgentTerm | None],
-                   report: _Report) -> tuple[str, ...] | None:
-    """The ``runtime`` names: each one names exactly one parameter of this spec, once.
-
-    A potential parameter and a force parameter of the same name are one parameter (they
-    must have the same values), and so are an agent_force and a lagrangian parameter; any
-    other two parameters of one name make it ambiguous.
-    """
-    places: dict[str, dict[str, str]] = {}  # name -> {parameter identity: where it is}
+def _runtime_places(potential: Potential, force: Force,
+                    terms: dict[str, AgentTerm | None]) -> dict[str, dict[str, str]]:
+    """Every name a ``runtime`` entry may give -> {parameter identity: where it is}; a name
+    with two identities is ambiguous."""
+    places: dict[str, dict[str, str]] = {}
 
     def add(name: str, identity: str, where: str) -> None:
         places.setdefault(name, {}).setdefault(identity, where)
@@ -674,6 +670,25 @@ def _check_runtime(names: list[str], potential: Potential, force: Force, terms: 
     for key, term in terms.items():
         for par in term.parameters if term is not None else ():
             add(par.name, f"agent:{par.name}", f"{key}.parameters.{par.name}")
+    return places
+
+
+def runtime_places(spec: Spec) -> dict[str, tuple[str, ...]]:
+    """The names ``runtime`` (or ``vigen sweep --vary``) accepts for ``spec`` -> where each
+    names a parameter (two places or more: the name is ambiguous and refused)."""
+    terms = {"agent_force": spec.agent_force, "lagrangian": spec.lagrangian}
+    return {name: tuple(where.values()) for name, where in _runtime_places(spec.potential, spec.force, terms).items()}
+
+
+def _check_runtime(names: list[str], potential: Potential, force: Force, terms: dict[str, AgentTerm | None],
+                   report: _Report) -> tuple[str, ...] | None:
+    """The ``runtime`` names: each one names exactly one parameter of this spec, once.
+
+    A potential parameter and a force parameter of the same name are one parameter (they
+    must have the same values), and so are an agent_force and a lagrangian parameter; any
+    other two parameters of one name make it ambiguous.
+    """
+    places = _runtime_places(potential, force, terms)
     builtin = [n for n in RUNTIME_BUILTINS if n in places]
     choices = ", ".join(builtin + sorted(n for n in places if n not in RUNTIME_BUILTINS))
     first: dict[str, int] = {}

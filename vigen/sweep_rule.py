@@ -45,22 +45,26 @@ def reference_outcome(traj: NDArray[np.float64], edges: Sequence[tuple[int, int]
                       bound: float) -> tuple[int, int]:
     """``(steps_run, outcome)`` of the run whose states are ``traj`` (steps + 1, s, n).
 
-    Checks at k = K, 2K, ... and at the horizon N = len(traj) - 1; settled = not moving at
-    this check and the previous one; early exit stops at the first settled check; any
-    check may say diverged; at the horizon a run that is not settled is unsettled.
-    A non-finite q_1 is diverged at k = 1.
+    Checks at k = K, 2K, ... below the horizon N = len(traj) - 1, at N - K (when N is not a
+    multiple of K: the check the horizon is compared with) and at N; settled = not moving at
+    this check and the previous one, which are K steps apart; early exit stops at the first
+    settled check (not at N - K); any check may say diverged; at the horizon a run that is
+    not settled is unsettled. A non-finite q_1 is diverged at k = 1.
     """
     steps = len(traj) - 1
     if not np.all(np.isfinite(traj[1])):
         return 1, DIVERGED
+    shadow = steps - check_every
+    checks = sorted({*range(check_every, steps, check_every), steps} | ({shadow} if shadow >= 1 else set()))
     settled_before = False
-    k = min(check_every, steps)
-    while True:
+    for k in checks:
         code, moving = _check(traj[k], traj[k - 1], edges, targets, h, shape_tol, speed_tol, bound)
         both = not moving and settled_before
         settled_before = not moving
-        if code == DIVERGED or (both and early_exit):
+        if code == DIVERGED:
             return k, code
         if k >= steps:
             return k, code if both else UNSETTLED
-        k = min((k // check_every + 1) * check_every, steps)
+        if both and early_exit and k != shadow:
+            return k, code
+    raise AssertionError("the horizon is always checked")

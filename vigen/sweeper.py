@@ -118,6 +118,9 @@ class SweepOutcome:
 # ------------------------------------------------------------------ settings
 
 
+_NUMBER = re.compile(r"[+-]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?", re.ASCII)
+
+
 def parse_vary(text: str) -> Vary:
     """``NAME=LO:HI`` -> :class:`Vary` (UserError for anything else)."""
     name, eq, rng = text.partition("=")
@@ -126,11 +129,10 @@ def parse_vary(text: str) -> Vary:
         raise UserError(f"--vary {text!r}: expected NAME=LO:HI, e.g. d=8:12")
     ends = []
     for end, part in (("LO", lo_s), ("HI", hi_s)):
-        try:
-            ends.append(float(part))
-        except ValueError:
-            raise UserError(f"--vary {text!r}: {end} = {part!r} is not a number; expected NAME=LO:HI, "
-                            "e.g. d=8:12") from None
+        if not _NUMBER.fullmatch(part.strip()):  # float() would also take 1_0 and other digits
+            raise UserError(f"--vary {text!r}: {end} = {part!r} is not a finite number; expected NAME=LO:HI, "
+                            "e.g. d=8:12")
+        ends.append(float(part))
     return Vary(name.strip(), ends[0], ends[1])
 
 
@@ -183,37 +185,41 @@ class Bundle:
         return hashlib.sha256(self.c_source + b"\0" + self.h_source).hexdigest()
 
 
-def _choices(spec: Any) -> dict[str, str]:
-    """Run-time parameter names of ``spec`` -> their bound (as ``runtime`` accepts them)."""
-    out = {"h": "positive", "m": "positive"}
-    if spec.potential.kind == "distance":
-        out["d"] = "positive"
-    if spec.force.kind == "consensus":
-        out["w"] = "nonnegative"
-    for term in (spec.potential, spec.force, spec.lagrangian, spec.agent_force):
-        for par in getattr(term, "parameters", ()) if term is not None else ():
-            out.setdefault(par.name, "finite")
-    return out
-
-
 def _check_vary(spec: Any, vary: Sequence[Vary]) -> None:
-    choices = _choices(spec)
+    """Each varied name names exactly one parameter of ``spec`` (the rules of ``runtime``,
+    contract 1.17), once, with a range inside the parameter's bound."""
+    from .spec import RUNTIME_BUILTINS, runtime_places
+
+    places = runtime_places(spec)
+    bounds = {"h": "positive", "m": "positive", "d": "positive", "w": "nonnegative"}
     seen: set[str] = set()
     for v in vary:
         if v.name in seen:
             raise UserError(f"--vary {v.name}: given twice; expected each parameter once")
         seen.add(v.name)
-        if v.name not in choices:
+        if v.name not in places:
             raise UserError(f"--vary {v.name}: not a parameter of {spec.name}; expected one of: "
-                            f"{', '.join(sorted(choices))}")
+                            f"{', '.join(sorted(places))}")
+        if len(places[v.name]) > 1:
+            raise UserError(f"--vary {v.name}: ambiguous, it names {' and '.join(places[v.name])}; expected the "
+                            "name of one parameter (rename the other in the spec)")
         for end, val in (("LO", v.lo), ("HI", v.hi)):
             _finite(val, f"--vary {v.name} {end}")
         if not v.lo <= v.hi:
             raise UserError(f"--vary {v.name}={v.lo:g}:{v.hi:g}: LO is above HI; expected LO <= HI")
-        bound = choices[v.name]
+        builtin = v.name in RUNTIME_BUILTINS and places[v.name][0] == RUNTIME_BUILTINS[v.name]
+        bound = bounds[v.name] if builtin else "finite"  # an expression parameter: any finite value
         if (bound == "positive" and v.lo <= 0) or (bound == "nonnegative" and v.lo < 0):
             raise UserError(f"--vary {v.name}={v.lo:g}:{v.hi:g}: {v.name} must be {bound}; expected LO "
                             f"{'> 0' if bound == 'positive' else '>= 0'}")
+
+
+def vary_meanings(spec: Any, vary: Sequence[Vary]) -> dict[str, str]:
+    """What each varied name is, for sweep.json (``w``: the consensus gain, ...)."""
+    from .spec import runtime_places
+
+    places = runtime_places(spec)
+    return {v.name: places[v.name][0] for v in vary}
 
 
 def _code_identity() -> str:
@@ -434,6 +440,8 @@ def settings_for(spec: Any, *, samples: int = 100_000, seed: int = 0, steps: int
                  chunk: int | None = None, slice_agent: int | None = None, grid: int = 200,
                  target: float | Sequence[float] | None = None) -> SweepSettings:
     """Validated settings, defaults filled in from ``spec`` (UserError, exit 2, otherwise)."""
+    if isinstance(vary, (str, bytes)):
+        raise UserError(f"vary: {vary!r} is one string; expected a list of NAME=LO:HI strings, e.g. ['d=8:12']")
     vary_t = tuple(parse_vary(v) if isinstance(v, str) else v for v in vary)
     for v in vary_t:
         if not isinstance(v, Vary):
@@ -493,6 +501,8 @@ def _targets(spec: Any, target: float | Sequence[float] | None, vary: Sequence[V
         raise UserError(f"{spec.source}: the sweep classifies runs by their edge lengths and {spec.name} has no "
                         "edges; expected a formation with a graph")
     if target is not None:
+        if isinstance(target, (str, bytes, bool)):
+            raise UserError(f"target: {target!r}; expected a number, or a list of numbers (one per edge)")
         vals = [target] if isinstance(target, (int, float, np.integer, np.floating)) else list(target)
         if len(vals) not in (1, edges):
             raise UserError(f"target: {len(vals)} values; expected one, or one per edge ({edges})")
@@ -637,6 +647,12 @@ def _dask_client(scheduler: str | None, workers: int) -> Iterator[Any]:
         from distributed import Client, LocalCluster
     except ImportError as exc:  # pragma: no cover - a core dependency
         raise VigenError(f"dask.distributed is not installed ({exc}); pip install 'dask[distributed]'") from exc
+    import logging
+
+    # The client's own log lines (a lost connection, a retried task) would be tracebacks on
+    # stderr; vigen reports what matters in one line.
+    for logger in ("distributed", "distributed.client", "distributed.comm", "distributed.worker"):
+        logging.getLogger(logger).setLevel(logging.CRITICAL)
     if scheduler is not None:
         try:
             client = Client(scheduler, timeout="10s")
@@ -673,9 +689,15 @@ def _run_dask(bundle: Bundle, todo: Sequence[int], client: Any, done: Callable[[
     futures = [client.submit(run_chunk, shared, index, 1, pure=False, retries=2,
                              key=f"vigen-sweep-{ident.hexdigest()[:20]}-{index}")
                for index in todo]
-    for fut in as_completed(futures):
-        done(fut.result())
-        fut.release()
+    try:
+        for fut in as_completed(futures):
+            done(fut.result())
+            fut.release()
+    except (VigenError, KeyboardInterrupt):
+        raise
+    except Exception as exc:  # the scheduler lost, a worker killed too often, a task error
+        raise VigenError(f"the Dask cluster failed: {type(exc).__name__}: {str(exc)[:300]}; the chunks finished so "
+                         "far are kept: run the same command with --resume to go on") from None
 
 
 class _Collector:
@@ -768,6 +790,7 @@ def _summary(spec: Any, bundle: Bundle, arrays: dict[str, NDArray[Any]], spec_sh
         "outcome_codes": {name: k for k, name in enumerate(OUTCOMES)},
         "steps_run_mean": float(arrays["steps_run"].mean()),
         "settings": st.to_json(),
+        "varied": vary_meanings(spec, st.vary),
         "seed": st.seed,
         "chunks": chunk_count(st),
         "versions": versions,
@@ -806,9 +829,16 @@ def sweep(spec: str | Path | Any, out: str | Path | None = None, *, samples: int
     workers = _integer(workers, "workers", 0, 4096)
     if scheduler is not None and (not isinstance(scheduler, str) or not scheduler.strip()):
         raise UserError(f"--scheduler {scheduler!r}: expected an address such as tcp://127.0.0.1:8786")
+    if scheduler is not None and workers:
+        raise UserError(f"--workers {workers} and --scheduler {scheduler}: expected one of them (--workers starts "
+                        "a local cluster, --scheduler uses a running one)")
+    for flag, value in (("resume", resume), ("pictures", pictures)):
+        if not isinstance(value, bool):
+            raise UserError(f"{flag}: expected true or false, got {value!r}")
     from .fsio import output_folder
 
-    out_dir = output_folder(out) if out is not None else None
+    # Checked now, made only once the work can start (a refused run leaves nothing).
+    out_dir = output_folder(out, create=False) if out is not None else None
     target_dir = out_dir / spec_obj.name if out_dir is not None else None
     if target_dir is not None:
         _check_out_folder(target_dir)
@@ -821,6 +851,7 @@ def sweep(spec: str | Path | Any, out: str | Path | None = None, *, samples: int
         client = held.enter_context(_dask_client(scheduler, 0)) if scheduler is not None else None
         spec_obj, bundle = prepare(spec_obj, settings)
         if out_dir is not None:
+            out_dir = output_folder(out_dir)
             held.enter_context(_sweep_lock(out_dir, spec_obj.name))
         if client is None and workers > 0:
             client = held.enter_context(_dask_client(None, workers))
@@ -863,6 +894,7 @@ def _sweep_locked(spec_obj: Any, bundle: Bundle, settings: SweepSettings, out_di
     found: list[dict[str, Any]] = []
     if work is not None:
         if resume and work.is_dir() and not work.is_symlink():
+            _check_work(work)
             for index in range(total):
                 got = _load_chunk(work / f"chunk_{index:06d}.npz", key, bundle, index)
                 if got is not None:
@@ -955,13 +987,19 @@ def _remove_work(work: Path) -> None:
     if work.is_symlink() or not work.is_dir():
         os.unlink(work)
         return
+    _check_work(work)
+    shutil.rmtree(work)
+
+
+def _check_work(work: Path) -> None:
+    """``OUT/.<name>.sweep`` holds only regular chunk files (and their temporary files):
+    anything else is the user's, never deleted or read as a chunk (exit 2 before any work)."""
     foreign = sorted(p.name for p in work.iterdir() if p.is_symlink() or not p.is_file()
                      or not _WORK_FILE.fullmatch(p.name))
     if foreign:
         shown = ", ".join(foreign[:5]) + (", ..." if len(foreign) > 5 else "")
-        raise UserError(f"{work}: holds files that are not a sweep's chunks ({shown}); a new sweep would delete "
-                        "them; expected only chunk_NNNNNN.npz files there (move the others away)")
-    shutil.rmtree(work)
+        raise UserError(f"{work}: holds files that are not a sweep's chunks ({shown}); expected only "
+                        "chunk_NNNNNN.npz files there (move the others away)")
 
 
 def _write_outputs(target: Path, bundle: Bundle, arrays: dict[str, NDArray[Any]], summary: dict[str, Any],

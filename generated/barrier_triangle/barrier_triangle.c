@@ -1402,9 +1402,17 @@ static void barrier_triangle_sweep_finish(const double *cur, const double *prev,
     outcome[b] = code;
 }
 
+/* The check N - K that the horizon N is compared with when N is not a multiple of K (0: none):
+ * "settled" always means not moving at two checks K steps apart. */
+static long barrier_triangle_sweep_shadow(const barrier_triangle_sweep_options *o) {
+    const long s = o->steps - o->check_every;
+    return s >= 1 && s % o->check_every != 0 ? s : 0;
+}
+
 /*
  * The decision at state k of a run after a check that gave code (and moving): 1 when the run
  * stops here, with *code_out its outcome. *settled carries "not moving at the previous check".
+ * The shadow check N - K only records whether the run moves (and may say diverged).
  */
 static int barrier_triangle_sweep_decide(const barrier_triangle_sweep_options *o, long k, int code, int moving, int *settled,
                                    int *code_out) {
@@ -1414,21 +1422,26 @@ static int barrier_triangle_sweep_decide(const barrier_triangle_sweep_options *o
         *code_out = code;
         return 1;
     }
-    if (both && o->early_exit) {
-        *code_out = code;
-        return 1;
-    }
     if (k >= o->steps) {
         *code_out = both ? code : BARRIER_TRIANGLE_SWEEP_UNSETTLED;
+        return 1;
+    }
+    if (both && o->early_exit && k != barrier_triangle_sweep_shadow(o)) {
+        *code_out = code;
         return 1;
     }
     return 0;
 }
 
-/* The next state index at which a run at state k is checked. */
+/* The next state index after k at which a run is checked: K, 2K, ... below the horizon N, the
+ * shadow N - K, and N. */
 static long barrier_triangle_sweep_next_check(const barrier_triangle_sweep_options *o, long k) {
-    const long next = (k / o->check_every + 1) * o->check_every;
-    return next < o->steps ? next : o->steps;
+    const long grid = (k / o->check_every + 1) * o->check_every, shadow = barrier_triangle_sweep_shadow(o);
+    long next = grid < o->steps ? grid : o->steps;
+    if (shadow > k && shadow < next) {
+        next = shadow;
+    }
+    return next;
 }
 
 /* Runs [b0, b1) one at a time (any stepper): the sweep's reference path. */
@@ -1453,34 +1466,36 @@ static void barrier_triangle_sweep_serial(const barrier_triangle_sweep_options *
             prev[c] = q0s[b * N_ + c];
         }
         status = barrier_triangle_start(prev, v0s + b * N_, cur);
-        k = 1;
         if (status != BARRIER_TRIANGLE_OK) {
-            code = status == BARRIER_TRIANGLE_NONFINITE ? BARRIER_TRIANGLE_SWEEP_DIVERGED : BARRIER_TRIANGLE_SWEEP_FAILED;
-            barrier_triangle_sweep_finish(cur, prev, 1, h, b, k, code, q_final, v_final, steps_run, outcome);
+            if (status == BARRIER_TRIANGLE_NONFINITE) {  /* q_1 not finite: diverged at k = 1 */
+                barrier_triangle_sweep_finish(cur, prev, 1, h, b, 1, BARRIER_TRIANGLE_SWEEP_DIVERGED, q_final, v_final, steps_run,
+                                        outcome);
+            } else {  /* no q_1 (Newton): the run stopped at q_0 */
+                barrier_triangle_sweep_finish(prev, prev, 1, 1.0, b, 0, BARRIER_TRIANGLE_SWEEP_FAILED, q_final, v_final,
+                                        steps_run, outcome);
+                for (c = 0; c < N_; ++c) {
+                    v_final[b * N_ + c] = v0s[b * N_ + c];
+                }
+            }
             continue;
         }
+        k = 1;
         check = barrier_triangle_sweep_next_check(o, 0);
         for (;;) {
-            if (status == BARRIER_TRIANGLE_NONFINITE) {
-                k = check;  /* a state that is not finite stays so: the check at `check` says diverged */
-            } else if (status != BARRIER_TRIANGLE_OK) {
-                code = BARRIER_TRIANGLE_SWEEP_FAILED;
-                break;
-            }
             if (k == check) {
-                int stop;
-                if (status == BARRIER_TRIANGLE_NONFINITE) {
-                    code = BARRIER_TRIANGLE_SWEEP_DIVERGED;
-                    break;
-                }
                 code = barrier_triangle_sweep_check(o, cur, prev, 1, h, target, &moving);
-                stop = barrier_triangle_sweep_decide(o, k, code, moving, &settled, &code);
-                if (stop) {
+                if (barrier_triangle_sweep_decide(o, k, code, moving, &settled, &code)) {
                     break;
                 }
                 check = barrier_triangle_sweep_next_check(o, k);
             }
             status = barrier_triangle_step(prev, cur, next);
+            if (status != BARRIER_TRIANGLE_OK && status != BARRIER_TRIANGLE_NONFINITE) {
+                /* Newton failed: the run stopped at its last state, q_k (or, beyond the bound, diverged) */
+                code = barrier_triangle_sweep_check(o, cur, prev, 1, h, target, &moving) == BARRIER_TRIANGLE_SWEEP_DIVERGED
+                    ? BARRIER_TRIANGLE_SWEEP_DIVERGED : BARRIER_TRIANGLE_SWEEP_FAILED;
+                break;
+            }
             {
                 double *spare = prev;
                 prev = cur;
@@ -1488,6 +1503,12 @@ static void barrier_triangle_sweep_serial(const barrier_triangle_sweep_options *
                 next = spare;
             }
             ++k;
+            if (status == BARRIER_TRIANGLE_NONFINITE) {
+                /* a state that is not finite stays so: reported at the next check, as the lanes do */
+                k = check;
+                code = BARRIER_TRIANGLE_SWEEP_DIVERGED;
+                break;
+            }
         }
         barrier_triangle_sweep_finish(cur, prev, 1, h, b, k, code, q_final, v_final, steps_run, outcome);
     }

@@ -1056,9 +1056,17 @@ static void paper_triangle_fine_sweep_finish(const double *cur, const double *pr
     outcome[b] = code;
 }
 
+/* The check N - K that the horizon N is compared with when N is not a multiple of K (0: none):
+ * "settled" always means not moving at two checks K steps apart. */
+static long paper_triangle_fine_sweep_shadow(const paper_triangle_fine_sweep_options *o) {
+    const long s = o->steps - o->check_every;
+    return s >= 1 && s % o->check_every != 0 ? s : 0;
+}
+
 /*
  * The decision at state k of a run after a check that gave code (and moving): 1 when the run
  * stops here, with *code_out its outcome. *settled carries "not moving at the previous check".
+ * The shadow check N - K only records whether the run moves (and may say diverged).
  */
 static int paper_triangle_fine_sweep_decide(const paper_triangle_fine_sweep_options *o, long k, int code, int moving, int *settled,
                                    int *code_out) {
@@ -1068,21 +1076,26 @@ static int paper_triangle_fine_sweep_decide(const paper_triangle_fine_sweep_opti
         *code_out = code;
         return 1;
     }
-    if (both && o->early_exit) {
-        *code_out = code;
-        return 1;
-    }
     if (k >= o->steps) {
         *code_out = both ? code : PAPER_TRIANGLE_FINE_SWEEP_UNSETTLED;
+        return 1;
+    }
+    if (both && o->early_exit && k != paper_triangle_fine_sweep_shadow(o)) {
+        *code_out = code;
         return 1;
     }
     return 0;
 }
 
-/* The next state index at which a run at state k is checked. */
+/* The next state index after k at which a run is checked: K, 2K, ... below the horizon N, the
+ * shadow N - K, and N. */
 static long paper_triangle_fine_sweep_next_check(const paper_triangle_fine_sweep_options *o, long k) {
-    const long next = (k / o->check_every + 1) * o->check_every;
-    return next < o->steps ? next : o->steps;
+    const long grid = (k / o->check_every + 1) * o->check_every, shadow = paper_triangle_fine_sweep_shadow(o);
+    long next = grid < o->steps ? grid : o->steps;
+    if (shadow > k && shadow < next) {
+        next = shadow;
+    }
+    return next;
 }
 
 #define L_ PAPER_TRIANGLE_FINE_SWEEP_LANES
