@@ -108,8 +108,9 @@ def classify(traj: np.ndarray, newton_failed: int | None, edges: list[tuple[int,
     if not np.isfinite(traj[1]).all():
         return 1, DIVERGED  # a start that is not finite
     shadow = steps - check_every  # the check the horizon is compared with, K steps before it
-    checks = sorted({*range(check_every, steps, check_every), steps} | ({shadow} if shadow >= 1 else set()))
-    quiet_before = False
+    shadow = shadow if shadow >= 1 and shadow % check_every else -1  # on the grid: an ordinary check
+    checks = sorted({*range(check_every, steps, check_every), steps} | ({shadow} if shadow >= 1 and shadow % check_every else set()))
+    quiet_grid = quiet_shadow = False
     for k in checks:
         if newton_failed is not None and newton_failed <= k:
             # Newton failed computing q_j: the run stopped at q_(j-1), diverged if that is beyond the bound
@@ -138,12 +139,16 @@ def classify(traj: np.ndarray, newton_failed: int | None, edges: list[tuple[int,
                 shape = False
             if not np.sqrt(rel2) <= speed_tol * d * h:
                 moving = True
-        settled = not moving and quiet_before
-        quiet_before = not moving
         code = TARGET if shape else ELSEWHERE
-        if k >= steps:
-            return k, code if settled else UNSETTLED
-        if settled and early_exit and k != shadow:
+        if k >= steps:  # compared with the check K steps before: the last grid check or the shadow
+            before = quiet_grid if steps % check_every == 0 else quiet_shadow
+            return k, code if (not moving and before) else UNSETTLED
+        if k == shadow:
+            quiet_shadow = not moving
+            continue
+        settled = not moving and quiet_grid
+        quiet_grid = not moving
+        if settled and early_exit:
             return k, code
     raise AssertionError("unreachable")
 

@@ -46,25 +46,31 @@ def reference_outcome(traj: NDArray[np.float64], edges: Sequence[tuple[int, int]
     """``(steps_run, outcome)`` of the run whose states are ``traj`` (steps + 1, s, n).
 
     Checks at k = K, 2K, ... below the horizon N = len(traj) - 1, at N - K (when N is not a
-    multiple of K: the check the horizon is compared with) and at N; settled = not moving at
-    this check and the previous one, which are K steps apart; early exit stops at the first
-    settled check (not at N - K); any check may say diverged; at the horizon a run that is
-    not settled is unsettled. A non-finite q_1 is diverged at k = 1.
+    multiple of K: the shadow check, which only the horizon is compared with) and at N;
+    settled = not moving at a check and at the one K steps before it (the previous grid
+    check; for N, the shadow or N - K); early exit stops at the first settled grid check;
+    any check may say diverged; at the horizon a run that is not settled is unsettled. A
+    non-finite q_1 is diverged at k = 1.
     """
     steps = len(traj) - 1
     if not np.all(np.isfinite(traj[1])):
         return 1, DIVERGED
-    shadow = steps - check_every
-    checks = sorted({*range(check_every, steps, check_every), steps} | ({shadow} if shadow >= 1 else set()))
-    settled_before = False
+    shadow = steps - check_every  # a check of its own only when it is not on the grid
+    shadow = shadow if shadow >= 1 and shadow % check_every else -1
+    checks = sorted({*range(check_every, steps, check_every), steps} | ({shadow} if shadow >= 1 and shadow % check_every else set()))
+    quiet_grid = quiet_shadow = False  # not moving at the last grid check / at the shadow N - K
     for k in checks:
         code, moving = _check(traj[k], traj[k - 1], edges, targets, h, shape_tol, speed_tol, bound)
-        both = not moving and settled_before
-        settled_before = not moving
         if code == DIVERGED:
             return k, code
         if k >= steps:
-            return k, code if both else UNSETTLED
-        if both and early_exit and k != shadow:
+            before = quiet_grid if steps % check_every == 0 else quiet_shadow
+            return k, code if (not moving and before) else UNSETTLED
+        if k == shadow:
+            quiet_shadow = not moving
+            continue
+        both = not moving and quiet_grid
+        quiet_grid = not moving
+        if both and early_exit:
             return k, code
     raise AssertionError("the horizon is always checked")

@@ -366,21 +366,12 @@ def draw(bundle: Bundle, index: int) -> tuple[NDArray[np.float64], NDArray[np.fl
     return q0, v0, values
 
 
-def run_chunk(bundle: Bundle, index: int, threads: int = 1,
-              out: dict[str, NDArray[Any]] | None = None) -> dict[str, Any]:
-    """Chunk ``index`` of the sweep: its samples drawn (:func:`draw`) and run in the C kernel.
-
-    Returns the chunk's arrays (``q0``, ``v0``, ``q_final``, ``v_final``, ``steps_run``,
-    ``outcome``, ``param_<name>``) and ``index``, ``vigen`` (this process's version, which
-    must be the caller's). The function Dask workers run: it needs only vigen installed.
-    ``out``: arrays the kernel writes its results into (the in-process sweep's own slices).
-    """
-    if bundle.vigen != __version__:
-        raise VigenError(f"this worker runs vigen {__version__}, the sweep was planned by vigen {bundle.vigen}; "
-                         "install the same version on every worker")
+def run_samples(bundle: Bundle, q0: NDArray[np.float64], v0: NDArray[np.float64],
+                values: dict[str, NDArray[np.float64]], threads: int = 1,
+                out: dict[str, NDArray[Any]] | None = None) -> Any:
+    """Runs from (q0, v0) (m, s, n) with the varied values (m,) each, in the C kernel."""
     kernel = kernel_for(bundle)
     st = bundle.settings
-    q0, v0, values = draw(bundle, index)
     m = q0.shape[0]
     params = None
     if st.vary:
@@ -402,9 +393,38 @@ def run_chunk(bundle: Bundle, index: int, threads: int = 1,
     else:
         targets = np.asarray(bundle.targets, dtype=np.float64)
         stride = 0
-    res = kernel.run(np.ascontiguousarray(q0), np.ascontiguousarray(v0), params, targets, stride,
-                     steps=st.steps, check_every=st.check_every, early_exit=st.early_exit, threads=threads,
-                     shape_tol=st.shape_tol, speed_tol=st.speed_tol, bound=st.bound, out=out)
+    return kernel.run(np.ascontiguousarray(q0), np.ascontiguousarray(v0), params, targets, stride,
+                      steps=st.steps, check_every=st.check_every, early_exit=st.early_exit, threads=threads,
+                      shape_tol=st.shape_tol, speed_tol=st.speed_tol, bound=st.bound, out=out)
+
+
+def spot_check(bundle: Bundle, chunk: dict[str, Any], runs: int = 3) -> bool:
+    """A kept chunk agrees with its first, middle and last runs computed again (a chunk file
+    rewritten with other numbers, but well formed, is then not trusted)."""
+    m = len(chunk["outcome"])
+    pick = np.unique(np.linspace(0, m - 1, min(runs, m)).astype(np.int64))
+    values = {v.name: np.asarray(chunk[f"param_{v.name}"])[pick] for v in bundle.settings.vary}
+    res = run_samples(bundle, np.asarray(chunk["q0"])[pick], np.asarray(chunk["v0"])[pick], values)
+    return bool(np.array_equal(res.q_final, chunk["q_final"][pick], equal_nan=True)
+                and np.array_equal(res.v_final, chunk["v_final"][pick], equal_nan=True)
+                and np.array_equal(res.steps_run, chunk["steps_run"][pick])
+                and np.array_equal(res.outcome, chunk["outcome"][pick]))
+
+
+def run_chunk(bundle: Bundle, index: int, threads: int = 1,
+              out: dict[str, NDArray[Any]] | None = None) -> dict[str, Any]:
+    """Chunk ``index`` of the sweep: its samples drawn (:func:`draw`) and run in the C kernel.
+
+    Returns the chunk's arrays (``q0``, ``v0``, ``q_final``, ``v_final``, ``steps_run``,
+    ``outcome``, ``param_<name>``) and ``index``, ``vigen`` (this process's version, which
+    must be the caller's). The function Dask workers run: it needs only vigen installed.
+    ``out``: arrays the kernel writes its results into (the in-process sweep's own slices).
+    """
+    if bundle.vigen != __version__:
+        raise VigenError(f"this worker runs vigen {__version__}, the sweep was planned by vigen {bundle.vigen}; "
+                         "install the same version on every worker")
+    q0, v0, values = draw(bundle, index)
+    res = run_samples(bundle, q0, v0, values, threads, out)
     result: dict[str, Any] = {"index": index, "vigen": __version__, "q0": q0, "v0": v0, "q_final": res.q_final,
                               "v_final": res.v_final, "steps_run": res.steps_run, "outcome": res.outcome}
     for name, vals in values.items():
@@ -897,7 +917,7 @@ def _sweep_locked(spec_obj: Any, bundle: Bundle, settings: SweepSettings, out_di
             _check_work(work)
             for index in range(total):
                 got = _load_chunk(work / f"chunk_{index:06d}.npz", key, bundle, index)
-                if got is not None:
+                if got is not None and spot_check(bundle, got):
                     found.append(got)
         elif os.path.lexists(work):
             _remove_work(work)

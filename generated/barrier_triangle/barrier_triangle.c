@@ -1411,24 +1411,32 @@ static long barrier_triangle_sweep_shadow(const barrier_triangle_sweep_options *
 
 /*
  * The decision at state k of a run after a check that gave code (and moving): 1 when the run
- * stops here, with *code_out its outcome. *settled carries "not moving at the previous check".
- * The shadow check N - K only records whether the run moves (and may say diverged).
+ * stops here, with *code_out its outcome. *quiet carries, in bit 0, "not moving at the
+ * previous check of the grid K, 2K, ..." and, in bit 1, "not moving at the shadow check
+ * N - K", which only the horizon N reads: settled is never decided across fewer than K steps.
  */
-static int barrier_triangle_sweep_decide(const barrier_triangle_sweep_options *o, long k, int code, int moving, int *settled,
+static int barrier_triangle_sweep_decide(const barrier_triangle_sweep_options *o, long k, int code, int moving, int *quiet,
                                    int *code_out) {
-    const int both = !moving && *settled;
-    *settled = !moving;
     if (code == BARRIER_TRIANGLE_SWEEP_DIVERGED) {
         *code_out = code;
         return 1;
     }
     if (k >= o->steps) {
-        *code_out = both ? code : BARRIER_TRIANGLE_SWEEP_UNSETTLED;
+        const int before = o->steps % o->check_every == 0 ? (*quiet & 1) : (*quiet & 2);
+        *code_out = !moving && before ? code : BARRIER_TRIANGLE_SWEEP_UNSETTLED;
         return 1;
     }
-    if (both && o->early_exit && k != barrier_triangle_sweep_shadow(o)) {
-        *code_out = code;
-        return 1;
+    if (k == barrier_triangle_sweep_shadow(o)) {
+        *quiet = moving ? (*quiet & 1) : (*quiet | 2);
+        return 0;
+    }
+    {
+        const int both = !moving && (*quiet & 1);
+        *quiet = moving ? (*quiet & 2) : (*quiet | 1);
+        if (both && o->early_exit) {
+            *code_out = code;
+            return 1;
+        }
     }
     return 0;
 }

@@ -76,12 +76,13 @@ int barrier_triangle_simulate_batch_status(long count, const double *q0s, const 
 /* Doubles of scratch per thread: the caller passes max(threads, 1) times this. */
 #define BARRIER_TRIANGLE_SWEEP_SCRATCH_DOUBLES 18
 
-/* The sweep's settings. Every check_every steps, and at the horizon, each run is checked: per
- * edge e = (i, j) with target length d_e, the length l_e = |q_i - q_j| and the relative speed
- * u_e = |(q_i - q_j)_k - (q_i - q_j)_{k-1}| / h. Diverged: a value not finite or some l_e > bound d_e.
- * Settled: u_e <= speed_tol d_e for every e at this check and at the one before; then target when
- * every |l_e - d_e| <= shape_tol d_e, elsewhere otherwise. early_exit 0: only a divergence or a
- * failure stops a run before the horizon. */
+/* The sweep's settings (docs/math.md section 8). Each run is checked at k = K, 2K, ... (K =
+ * check_every), at the horizon N and at N - K: per edge e = (i, j) with target length d_e, the
+ * length l_e = |q_i - q_j| and the relative speed u_e = |(q_i - q_j)_k - (q_i - q_j)_{k-1}| / h.
+ * Diverged: a value not finite or some l_e > bound d_e. Settled: u_e <= speed_tol d_e for every e
+ * at this check and at the check K steps before; then target when every |l_e - d_e| <= shape_tol
+ * d_e, elsewhere otherwise. early_exit 0: only a divergence or a failure stops a run before the
+ * horizon. */
 typedef struct {
     long steps;        /* the horizon, >= 1 */
     long check_every;  /* >= 1 */
