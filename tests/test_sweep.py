@@ -109,7 +109,7 @@ def classify(traj: np.ndarray, newton_failed: int | None, edges: list[tuple[int,
         return 1, DIVERGED  # a start that is not finite
     shadow = steps - check_every  # the check the horizon is compared with, K steps before it
     shadow = shadow if shadow >= 1 and shadow % check_every else -1  # on the grid: an ordinary check
-    checks = sorted({*range(check_every, steps, check_every), steps} | ({shadow} if shadow >= 1 and shadow % check_every else set()))
+    checks = sorted({*range(check_every, steps, check_every), steps} | ({shadow} if shadow > 0 else set()))
     quiet_grid = quiet_shadow = False
     for k in checks:
         if newton_failed is not None and newton_failed <= k:

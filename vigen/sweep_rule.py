@@ -57,7 +57,7 @@ def reference_outcome(traj: NDArray[np.float64], edges: Sequence[tuple[int, int]
         return 1, DIVERGED
     shadow = steps - check_every  # a check of its own only when it is not on the grid
     shadow = shadow if shadow >= 1 and shadow % check_every else -1
-    checks = sorted({*range(check_every, steps, check_every), steps} | ({shadow} if shadow >= 1 and shadow % check_every else set()))
+    checks = sorted({*range(check_every, steps, check_every), steps} | ({shadow} if shadow > 0 else set()))
     quiet_grid = quiet_shadow = False  # not moving at the last grid check / at the shadow N - K
     for k in checks:
         code, moving = _check(traj[k], traj[k - 1], edges, targets, h, shape_tol, speed_tol, bound)
