@@ -191,3 +191,27 @@ def test_an_unreachable_scheduler_leaves_nothing(tmp_path: Path) -> None:
                      "--quiet")
     assert proc.returncode == 2 and "cannot connect" in proc.stderr
     assert not (tmp_path / "new").exists()
+
+
+@pytest.mark.slow
+def test_ctrl_c_at_the_terminal_with_workers_is_one_line(tmp_path: Path) -> None:
+    """A terminal's Ctrl-C signals the whole process group, Dask's workers included: they
+    must not print a traceback each; the sweep says what it kept, in one line."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "vigen.cli", "sweep", str(PAPER), "-o", str(out), "--samples",
+                             "3000000", "--no-early-exit", "--workers", "2", "--quiet"],
+                            start_new_session=True, stderr=subprocess.PIPE, text=True)
+    work = out / ".paper_triangle.sweep"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (work.is_dir() and any(work.glob("chunk_*.npz"))):
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert len(err.strip().splitlines()) == 1 and "--resume" in err and "Traceback" not in err, err

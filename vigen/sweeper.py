@@ -685,8 +685,19 @@ def _dask_client(scheduler: str | None, workers: int) -> Iterator[Any]:
             client.close()
         return
     # dashboard_address ":0": no fixed port to clash with another scheduler on this machine.
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
-                           silence_logs=40)
+    import signal
+
+    # The worker processes inherit SIGINT ignored: a Ctrl-C at the terminal (which signals
+    # the whole process group) interrupts this process only, which closes the cluster, rather
+    # than printing a traceback from every worker.
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    try:
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=":0",
+                               silence_logs=50)  # CRITICAL only: a closing cluster logs errors
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, previous)
     try:
         client = Client(cluster)
         try:
