@@ -526,7 +526,8 @@ def test_folder_from_data_files_passes_check(tmp_path: Path) -> None:
     runner = CliRunner()
     check = runner.invoke(cli_main, ["check", str(tmp_path / "out")], catch_exceptions=False)  # every backend
     assert check.exit_code == 0, check.stderr
-    assert check.stdout.count("ok    square [") == 3, check.stdout
+    assert check.stdout.count("ok    square [") == 4, check.stdout  # python, c, its sweep kernel, casadi
+    assert "ok    square [c sweep]" in check.stdout, check.stdout
     # A data file changed behind the spec's back is refused, not used.
     np.save(folder / "data.force.gain.npy", GAINS * 2)
     check = runner.invoke(cli_main, ["check", str(tmp_path / "out"), "--backend", "python"], catch_exceptions=False)

@@ -249,7 +249,9 @@ def test_user_names_cannot_reach_generated_code_unchecked(tmp_path: Path, cache:
     assert "np" not in top and top >= {"AGENTS", "STEP"}
     assert not re.search(r"\bnp\s*=", py)  # numpy is never rebound
     c_text = art.files.get("names_ok.c", b"").decode()
-    assert set(re.findall(r"#\s*include\s*[<\"]([^>\"]+)", c_text)) <= {"math.h", "names_ok.h"}
+    # omp.h only under #ifdef _OPENMP (the sweep library is compiled with -fopenmp)
+    assert set(re.findall(r"#\s*include\s*[<\"]([^>\"]+)", c_text)) <= {"math.h", "names_ok.h", "omp.h"}
+    assert "#ifdef _OPENMP\n#include <omp.h>\n#endif" in c_text
     backends = ["python", "c"] if GCC else ["python"]
     for backend in backends:
         report = verify(vigen.load(tmp_path / "names_ok", backend=backend), spec, steps=30)
