@@ -103,8 +103,10 @@ def classify(traj: np.ndarray, newton_failed: int | None, edges: list[tuple[int,
              early_exit: bool) -> tuple[int, int]:
     """(steps_run, outcome) by the rule of ``<name>_sweep_options`` (stepper.h), the C
     formulas transcribed one operation at a time."""
-    if newton_failed is not None and newton_failed == 1:
-        return 0, FAILED  # no q_1: the run stopped at q_0
+    if newton_failed is not None and newton_failed == 1:  # no q_1: the run stopped at q_0
+        beyond = any(not np.sqrt(sum(float(traj[0, i, a] - traj[0, j, a]) ** 2 for a in range(traj.shape[2])))
+                     <= bound * float(targets[e]) for e, (i, j) in enumerate(edges))
+        return 0, DIVERGED if beyond else FAILED
     if not np.isfinite(traj[1]).all():
         return 1, DIVERGED  # a start that is not finite
     shadow = steps - check_every  # the check the horizon is compared with, K steps before it
@@ -329,9 +331,11 @@ def test_few_steps_are_unsettled_and_newton_failures_are_failed() -> None:
     # a horizon shorter than check_every: one check, never two quiet ones
     res = sweep(PAPER, samples=20, steps=30, q_spread=0.0, v_spread=0.0, speed_tol=1e6, shape_tol=1e6)
     assert (res["outcome"] == UNSETTLED).all() and (res["steps_run"] == 30).all()
-    res = sweep(MIDPOINT, samples=20, steps=100, q_spread=1e10, threads=2)
-    # Newton fails computing q_1: the run stopped at q_0, which is where it says it is
+    res = sweep(MIDPOINT, samples=20, steps=100, q_spread=0.0, v_spread=1e155, threads=2)
+    # Newton fails computing q_1: the run stopped at q_0 (within the bound), which is where it says it is
     assert (res["outcome"] == FAILED).all() and (res["steps_run"] == 0).all()
+    res = sweep(MIDPOINT, samples=20, steps=100, q_spread=1e10, threads=2)
+    assert (res["outcome"] == DIVERGED).all() and (res["steps_run"] == 0).all()  # q_0 beyond the bound
     assert np.array_equal(res["q_final"], res["q0"]) and np.array_equal(res["v_final"], res["v0"])
     # a horizon of one step: the only check is at q_1
     for spec_path, folder in ((PAPER, GENERATED / "paper_triangle"), (MIDPOINT, GENERATED / "paper_triangle_midpoint")):

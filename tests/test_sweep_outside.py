@@ -215,3 +215,61 @@ def test_ctrl_c_at_the_terminal_with_workers_is_one_line(tmp_path: Path) -> None
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert len(err.strip().splitlines()) == 1 and "--resume" in err and "Traceback" not in err, err
+
+
+# ------------------------------------------------------------------ the second outside try
+
+
+def test_a_run_that_fails_at_q0_beyond_the_bound_is_diverged(tmp_path: Path) -> None:
+    """Newton fails computing q_1 (huge velocities); q_0 has an edge of 20.2 > 1.5 x 10."""
+    res = sweep(MIDPOINT, samples=10, q_spread=0.0, v_spread=1e155, bound=1.5, steps=100)
+    assert (res["outcome"] == 2).all() and (res["steps_run"] == 0).all()
+    res = sweep(MIDPOINT, samples=10, q_spread=0.0, v_spread=1e155, bound=100.0, steps=100)
+    assert (res["outcome"] == FAILED).all()
+
+
+def test_a_folder_that_appears_during_the_sweep_is_not_replaced(tmp_path: Path) -> None:
+    """`vigen build` (or a user) writes OUT/<name> while the sweep runs: the sweep refuses to
+    replace it at the end and keeps its chunks for --resume."""
+    from vigen.build import build
+
+    made: list[bool] = []
+
+    def meanwhile(done: int, total: int, samples: int) -> None:
+        if done == 1 and not made:
+            build(PAPER, tmp_path)  # a stepper folder at tmp_path/paper_triangle
+            made.append(True)
+
+    with pytest.raises(UserError, match="changed while the sweep ran"):
+        sweep(PAPER, tmp_path, samples=300, chunk=100, steps=200, progress=meanwhile)
+    assert (tmp_path / "paper_triangle" / "manifest.json").exists()
+    assert len(list((tmp_path / ".paper_triangle.sweep").glob("chunk_*.npz"))) == 3
+
+
+def test_a_chunk_edited_in_place_is_computed_again(tmp_path: Path) -> None:
+    """One float of q_final changed, the file rewritten well formed (new CRCs)."""
+    fresh = sweep(PAPER, samples=500, chunk=100, steps=300)
+    _interrupted(tmp_path)
+    path = tmp_path / ".paper_triangle.sweep" / "chunk_000001.npz"
+    with np.load(path) as z:
+        data = {k: z[k] for k in z.files}
+    data["q_final"][50, 1, 0] += 1.0
+    data["steps_run"][7] = -1
+    with open(path, "wb") as fh:
+        np.savez(fh, **data)
+    res = sweep(PAPER, tmp_path, samples=500, chunk=100, steps=300, resume=True)
+    for key in ("q_final", "v_final", "steps_run", "outcome"):
+        assert np.array_equal(res[key], fresh[key]), key
+
+
+@pytest.mark.parametrize("bad,match", [
+    ({"spec": None}, "spec"), ({"spec": 5}, "spec"), ({"spec": b"x.yaml"}, "spec"),
+    ({"out": 5}, "out"), ({"out": b"x"}, "out"), ({"progress": 5}, "progress"),
+])
+def test_api_arguments_of_the_wrong_type(tmp_path: Path, bad: dict[str, object], match: str) -> None:
+    args: dict[str, object] = {"spec": PAPER, "samples": 10} | bad
+    if "out" not in bad:
+        args["out"] = tmp_path / "o"
+    with pytest.raises(UserError, match=match):
+        sweep(**args)  # type: ignore[arg-type]
+    assert not (tmp_path / "o").exists()

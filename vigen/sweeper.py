@@ -529,7 +529,7 @@ def _targets(spec: Any, target: float | Sequence[float] | None, vary: Sequence[V
         out = [_finite(v, "target", 0.0, strict=True) for v in vals]
         return out * edges if len(out) == 1 else out
     if spec.potential.kind != "distance":
-        raise UserError(f"{spec.source}: potential: the sweep needs target edge lengths and a "
+        raise UserError(f"{spec.source}: potential: the sweep needs target edge lengths and the "
                         f"{spec.potential.kind} potential has none; expected --target D (one length, or one "
                         "per edge)")
     d = [v for v in vary if v.name == "d"]
@@ -591,11 +591,22 @@ _SAVED_KEYS = ("q_final", "v_final", "steps_run", "outcome")
 """What a chunk file keeps: the inputs (q0, v0, varied values) are drawn again from the seed."""
 
 
+def _digest(key: str, index: int, arrays: dict[str, Any]) -> bytes:
+    """sha256 of a chunk's key, index and saved arrays (their dtype, shape and bytes)."""
+    h = hashlib.sha256(f"{key}\0{index}".encode())
+    for k in _SAVED_KEYS:
+        a = np.ascontiguousarray(arrays[k])
+        h.update(f"\0{k}\0{a.dtype.str}\0{a.shape}\0".encode())
+        h.update(a.tobytes())
+    return h.digest()
+
+
 def _save_chunk(work: Path, key: str, chunk: dict[str, Any]) -> None:
     index = int(chunk["index"])
     arrays = {k: chunk[k] for k in _SAVED_KEYS}
     arrays["key"] = np.frombuffer(key.encode(), dtype=np.uint8)
     arrays["index"] = np.array(index)
+    arrays["digest"] = np.frombuffer(_digest(key, index, arrays), dtype=np.uint8)
     _write_atomic(work / f"chunk_{index:06d}.npz", lambda fh: np.savez(fh, **arrays))
 
 
@@ -612,9 +623,15 @@ def _load_chunk(path: Path, key: str, bundle: Bundle, index: int) -> dict[str, A
             if bytes(z["key"].tobytes()).decode() != key or int(z["index"]) != index:
                 return None
             out: dict[str, Any] = {k: z[k] for k in _SAVED_KEYS}
+            if bytes(z["digest"].tobytes()) != _digest(key, index, out):
+                return None
     except (OSError, ValueError, KeyError, EOFError, UnicodeDecodeError, zipfile.BadZipFile, zlib.error):
         return None
-    if any(out[k].shape != shapes[k] for k in _SAVED_KEYS) or not np.isin(out["outcome"], range(len(OUTCOMES))).all():
+    steps = bundle.settings.steps
+    if (any(out[k].shape != shapes[k] for k in _SAVED_KEYS) or out["q_final"].dtype != np.float64
+            or out["v_final"].dtype != np.float64 or out["steps_run"].dtype != np.int64
+            or out["outcome"].dtype != np.int8 or not np.isin(out["outcome"], range(len(OUTCOMES))).all()
+            or not ((out["steps_run"] >= 0) & (out["steps_run"] <= steps)).all()):
         return None
     q0, v0, values = draw(bundle, index)
     out |= {"q0": q0, "v0": v0, "index": index} | {f"param_{k}": v for k, v in values.items()}
@@ -727,8 +744,9 @@ def _run_dask(bundle: Bundle, todo: Sequence[int], client: Any, done: Callable[[
     except (VigenError, KeyboardInterrupt):
         raise
     except Exception as exc:  # the scheduler lost, a worker killed too often, a task error
-        raise VigenError(f"the Dask cluster failed: {type(exc).__name__}: {str(exc)[:300]}; the chunks finished so "
-                         "far are kept: run the same command with --resume to go on") from None
+        said = " ".join(str(exc).split())[:300]  # Dask's messages span lines
+        raise VigenError(f"the Dask cluster failed: {type(exc).__name__}: {said}; the chunks finished so far are "
+                         "kept: run the same command with --resume to go on") from None
 
 
 class _Collector:
@@ -848,7 +866,15 @@ def sweep(spec: str | Path | Any, out: str | Path | None = None, *, samples: int
     settings saved in ``out``. Bad settings raise :class:`UserError` before any work.
     """
     from .spec import load_spec
+    from .spec_model import Spec
 
+    if not isinstance(spec, (str, Path, Spec)):
+        raise UserError(f"spec: expected a path (str or Path) or a loaded Spec, got {type(spec).__name__}")
+    if out is not None and not isinstance(out, (str, Path)):
+        raise UserError(f"out: expected a folder path (str or Path) or None, got {type(out).__name__}")
+    if progress is not None and not callable(progress):
+        raise UserError(f"progress: expected a callable (chunks_done, chunks_total, samples_done), got "
+                        f"{type(progress).__name__}")
     spec_obj = load_spec(spec) if isinstance(spec, (str, Path)) else spec
     settings = settings_for(spec_obj, samples=samples, seed=seed, steps=steps, check_every=check_every,
                             early_exit=early_exit, q_spread=q_spread, v_spread=v_spread,
@@ -972,26 +998,31 @@ def _run_and_write(spec_obj: Any, bundle: Bundle, settings: SweepSettings, work:
             progress(len(collector.placed), total, samples_done())
 
     todo = [i for i in range(total) if i not in collector.placed]
+    written = False
     try:
         if client is not None:
             _run_dask(bundle, todo, client, done)
         else:
             _run_local(bundle, todo, threads, done, collector.arrays)
         collector.drain()
+        seconds = time.perf_counter() - start
+        arrays = collector.finish()
+        summary = _summary(spec_obj, bundle, arrays, spec_sha, seconds, mode,
+                           threads if mode == "local" else 1)
+        result = SweepOutcome(spec_obj.name, arrays, summary)
+        if target_dir is not None and work is not None:
+            result.files = _write_outputs(target_dir, bundle, arrays, summary, pictures)
+            written = True
+            _remove_work(work)
     except KeyboardInterrupt:
         if work is None:
             raise
         collector.close()  # the chunk files being written are finished, and counted
+        if written:
+            raise Interrupted(f"interrupted after {target_dir} was written (complete); the chunks in {work} are no "
+                              "longer needed") from None
         raise Interrupted(f"interrupted; {len(collector.saved)} of {total} chunks are saved in {work}; run the same "
                           f"command with --resume to compute only the others") from None
-    seconds = time.perf_counter() - start
-    arrays = collector.finish()
-    summary = _summary(spec_obj, bundle, arrays, spec_sha, seconds, mode,
-                       threads if mode == "local" else 1)
-    result = SweepOutcome(spec_obj.name, arrays, summary)
-    if target_dir is not None and work is not None:
-        result.files = _write_outputs(target_dir, bundle, arrays, summary, pictures)
-        _remove_work(work)
     collector.close()
     return result
 
@@ -1040,6 +1071,13 @@ def _write_outputs(target: Path, bundle: Bundle, arrays: dict[str, NDArray[Any]]
 
     files = ["sweep.npz", "sweep.json"]
     with staged_folder(target) as stage:
+        # Again, under the folder's lock: a `vigen build` (or a user) may have put something
+        # there while the sweep ran; it is never replaced.
+        try:
+            _check_out_folder(target)
+        except UserError as exc:
+            raise UserError(f"{exc}; it changed while the sweep ran: the chunks are kept, move it away and run the "
+                            "same command with --resume") from None
         with stage.open("sweep.npz") as fh:
             np.savez(fh, **arrays)  # type: ignore[arg-type]
         stage.write("sweep.json", (json.dumps(summary, indent=2, sort_keys=True) + "\n").encode())

@@ -1390,6 +1390,15 @@ static int barrier_triangle_sweep_check(const barrier_triangle_sweep_options *o,
     return shape ? BARRIER_TRIANGLE_SWEEP_TARGET : BARRIER_TRIANGLE_SWEEP_ELSEWHERE;
 }
 
+/* The outcome of a run that failed before q_1 (Newton, or its parameters refused): diverged
+ * when q_0 itself is beyond the bound (or not finite), failed otherwise. */
+static int barrier_triangle_sweep_failed_at_start(const barrier_triangle_sweep_options *o, const double *q0,
+                                            const double *target) {
+    int moving;
+    return barrier_triangle_sweep_check(o, q0, q0, 1, 1.0, target, &moving) == BARRIER_TRIANGLE_SWEEP_DIVERGED
+        ? BARRIER_TRIANGLE_SWEEP_DIVERGED : BARRIER_TRIANGLE_SWEEP_FAILED;
+}
+
 /* Where run b stopped: q_final[b] = cur, v_final[b] = (cur - prev) / h, steps_run[b], outcome[b]. */
 static void barrier_triangle_sweep_finish(const double *cur, const double *prev, long stride, double h, long b, long k,
                                     int code, double *q_final, double *v_final, long *steps_run, int *outcome) {
@@ -1479,8 +1488,8 @@ static void barrier_triangle_sweep_serial(const barrier_triangle_sweep_options *
                 barrier_triangle_sweep_finish(cur, prev, 1, h, b, 1, BARRIER_TRIANGLE_SWEEP_DIVERGED, q_final, v_final, steps_run,
                                         outcome);
             } else {  /* no q_1 (Newton): the run stopped at q_0 */
-                barrier_triangle_sweep_finish(prev, prev, 1, 1.0, b, 0, BARRIER_TRIANGLE_SWEEP_FAILED, q_final, v_final,
-                                        steps_run, outcome);
+                barrier_triangle_sweep_finish(prev, prev, 1, 1.0, b, 0, barrier_triangle_sweep_failed_at_start(o, prev, target),
+                                        q_final, v_final, steps_run, outcome);
                 for (c = 0; c < N_; ++c) {
                     v_final[b * N_ + c] = v0s[b * N_ + c];
                 }
