@@ -273,3 +273,19 @@ def test_api_arguments_of_the_wrong_type(tmp_path: Path, bad: dict[str, object],
     with pytest.raises(UserError, match=match):
         sweep(**args)  # type: ignore[arg-type]
     assert not (tmp_path / "o").exists()
+
+
+def test_one_name_for_an_agent_and_an_edge_parameter_is_refused(tmp_path: Path) -> None:
+    """It was an internal error (a symbol with no value in the CasADi kernels) in build,
+    simulate and sweep alike."""
+    text = PAPER.read_text().replace("name: paper_triangle", "name: amb_b").replace(
+        "force:\n  type: consensus\n  gain: 1.0",
+        'force:\n  type: expression\n  expr: "-b*(v_i - v_j)"\n  parameters: {b: 1.0}\n'
+        'agent_force:\n  type: expression\n  expr: "-b*v"\n  parameters: {b: 0.5}')
+    spec = tmp_path / "amb_b.yaml"
+    spec.write_text(text)
+    for args in (("build", str(spec), "-o", str(tmp_path / "b")),
+                 ("sweep", str(spec), "-o", str(tmp_path / "s"), "--samples", "10", "--quiet")):
+        proc = run_vigen(*args)
+        assert proc.returncode == 2, proc.stderr
+        assert "agent_force.parameters.b: also a force parameter" in proc.stderr and "Traceback" not in proc.stderr

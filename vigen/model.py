@@ -156,8 +156,14 @@ def build_model(spec: Spec) -> Model:
         # A parameter of agent_force and lagrangian with one name is one parameter when
         # its values agree (as for potential and force parameters), else an error.
         known = {display_name(p): v for p, v in zip(agent_params[1:], agent_values[1:], strict=True)}
+        edge_names = {par.name: where for where, t in (("potential", spec.potential), ("force", spec.force))
+                      for par in t.parameters}
         new = []
         for par in term.parameters:
+            if par.name in edge_names:
+                # One symbol cannot be a per-agent value and a per-edge value at once.
+                raise UserError(f"{spec.source}: {section}.parameters.{par.name}: also a {edge_names[par.name]} "
+                                "parameter; expected distinct names for an agent's and an edge's parameters")
             if par.name not in known:
                 new.append(par)
             elif known[par.name] != par.values:
