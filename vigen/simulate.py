@@ -348,7 +348,7 @@ def _fresh_stepper(files: dict[str, bytes] | None, spec: Spec) -> bool:
     import hashlib
     import json
 
-    from .build import tool_versions
+    from ._version import tool_versions
     from .spec import normalized_yaml
 
     if files is None or files.get("spec.yaml") != normalized_yaml(spec).encode():

@@ -34,18 +34,12 @@ class SweepReport:
 
 def sweep_report(folder: Path, spec: Spec, runs: int = 40, steps: int = 1500, seed: int = 3) -> SweepReport | None:
     """The report, or None when the stepper has no sweep to test (no edges, no initial data)."""
-    from .backends.c.compile import load_library
-    from .backends.c.runtime import C_SYMBOLS, PARAMS_SYMBOLS, WORK_SYMBOLS, header_facts
-    from .backends.c.sweep import SweepKernel, sweep_defines
+    from .backends.c.sweep import sweep_kernel
 
     if not spec.edges or spec.initial is None:
         return None
     name = spec.name
-    facts = header_facts(folder / f"{name}.h", name)
-    lanes, scratch = sweep_defines(folder / f"{name}.h", name)
-    symbols = (*C_SYMBOLS, "sweep", *(WORK_SYMBOLS if facts["has_work"] else ()),
-               *(PARAMS_SYMBOLS if facts["params"] else ()))
-    kernel = SweepKernel(load_library(folder, name, symbols), name, facts, lanes, scratch, openmp=False)
+    kernel = sweep_kernel(folder, name)  # the embedded library (contract 4.5 flags, no OpenMP)
     stepper = kernel.stepper
     rng = np.random.default_rng(seed)
     q = np.asarray(spec.initial.positions, dtype=np.float64)

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ._version import __version__
+from ._version import __version__, tool_versions
 from .backends.c.sweep import OUTCOMES  # noqa: E402  (names by code: <NAME>_SWEEP_TARGET .. _FAILED)
 from .errors import Interrupted, UserError, VigenError
 
@@ -235,26 +235,13 @@ def _code_identity() -> str:
     return h.hexdigest()
 
 
-def _versions(packages: Sequence[str]) -> dict[str, str]:
-    """Installed versions (without importing the packages: sympy alone takes half a second)."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {}
-    for pkg in packages:
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            out[pkg] = "absent"
-    return out
-
-
 def _source_cache_path(spec: Any) -> Path | None:
     """Where the C sources of ``spec`` are kept between sweeps (the C compile cache's folder)."""
     from .backends.c.compile import _cache_root
     from .spec import normalized_spec
 
     text, _ = normalized_spec(spec)
-    parts = [text, _code_identity(), __version__, *_versions(("sympy", "casadi")).values()]
+    parts = [text, _code_identity(), *tool_versions().values()]
     key = hashlib.sha256("\0".join(parts).encode()).hexdigest()
     try:
         root = _cache_root() / "sweep-sources"
@@ -638,15 +625,13 @@ def _load_chunk(path: Path, key: str, bundle: Bundle, index: int) -> dict[str, A
     return out
 
 
-def _check_out_folder(target: Path) -> None:
-    """``OUT/<name>`` is replaced whole: it must be absent, empty or an earlier sweep's."""
-    if not os.path.lexists(target):
-        return
-    if target.is_symlink() or not target.is_dir():
-        raise UserError(f"{target}: not a folder; expected OUT/<name> absent, empty or an earlier sweep's output")
-    names = {p.name for p in target.iterdir()}
+def _not_replaceable(target: Path, names: Iterable[str]) -> str | None:
+    """Why an existing ``OUT/<name>`` holding ``names`` must not be replaced by a sweep (None:
+    it may): it must be empty or an earlier sweep's. The ``replaceable`` test that
+    :func:`vigen.fsio.staged_folder` applies before it starts and again under the lock."""
+    names = set(names)
     if not names:
-        return
+        return None
     try:
         data = json.loads((target / "sweep.json").read_text(encoding="utf-8")) if "sweep.json" in names else None
     except (OSError, ValueError):
@@ -654,11 +639,22 @@ def _check_out_folder(target: Path) -> None:
     ours = isinstance(data, dict) and data.get("kind") == "vigen-sweep" and data.get("name") == target.name
     extra = sorted(names - _OURS)
     if ours and not extra:
-        return
+        return None
     why = f"holds files that are not a sweep's ({', '.join(extra[:5])})" if ours else \
         "not a vigen sweep folder (no sweep.json of this name)"
-    raise UserError(f"{target}: {why}; a sweep replaces the whole folder; expected OUT/<name> absent, empty or an "
-                    "earlier sweep's output (a stepper folder from vigen build is not: use another -o)")
+    return (f"{why}; a sweep replaces the whole folder; expected OUT/<name> absent, empty or an earlier sweep's "
+            "output (a stepper folder from vigen build is not: use another -o)")
+
+
+def _check_out_folder(target: Path) -> None:
+    """Refuse, before any work, an ``OUT/<name>`` the sweep could not replace at the end."""
+    if not os.path.lexists(target):
+        return
+    if target.is_symlink() or not target.is_dir():
+        raise UserError(f"{target}: not a folder; expected OUT/<name> absent, empty or an earlier sweep's output")
+    problem = _not_replaceable(target, (p.name for p in target.iterdir()))
+    if problem:
+        raise UserError(f"{target}: {problem}")
 
 
 # ------------------------------------------------------------------ running
@@ -769,6 +765,7 @@ class _Collector:
         for v in st.vary:
             self.arrays[f"param_{v.name}"] = np.empty(m)
         self.placed: set[int] = set()
+        self.samples = 0  # in the placed chunks
         self.saved: set[int] = set()
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vigen-sweep-save") if work else None
         self._pending: list[Any] = []
@@ -782,6 +779,7 @@ class _Collector:
                     and chunk[k].shape == part.shape):  # the kernel wrote it in place already
                 part[...] = chunk[k]
         self.placed.add(index)
+        self.samples += hi - lo
         if saved:
             self.saved.add(index)
         elif self._pool is not None and self.work is not None:
@@ -828,7 +826,7 @@ def _summary(spec: Any, bundle: Bundle, arrays: dict[str, NDArray[Any]], spec_sh
     st = bundle.settings
     counts = np.bincount(arrays["outcome"].astype(np.int64), minlength=len(OUTCOMES))
     total = int(counts.sum())
-    versions = {"vigen": __version__, "numpy": np.__version__} | _versions(("sympy", "casadi"))
+    versions = tool_versions() | {"numpy": np.__version__}
     return {
         "kind": "vigen-sweep",
         "name": spec.name,
@@ -983,11 +981,8 @@ def _run_and_write(spec_obj: Any, bundle: Bundle, settings: SweepSettings, work:
     kernel_for(bundle)  # compile before the clock and the progress start
     start = time.perf_counter()
 
-    def samples_done() -> int:
-        return sum(chunk_range(settings, i)[1] - chunk_range(settings, i)[0] for i in collector.placed)
-
     if progress is not None:
-        progress(len(collector.placed), total, samples_done())
+        progress(len(collector.placed), total, collector.samples)
 
     def done(chunk_out: dict[str, Any]) -> None:
         if chunk_out.get("vigen") != __version__:
@@ -995,7 +990,7 @@ def _run_and_write(spec_obj: Any, bundle: Bundle, settings: SweepSettings, work:
                              "same version on every worker")
         collector.place(chunk_out)
         if progress is not None:
-            progress(len(collector.placed), total, samples_done())
+            progress(len(collector.placed), total, collector.samples)
 
     todo = [i for i in range(total) if i not in collector.placed]
     written = False
@@ -1070,14 +1065,13 @@ def _write_outputs(target: Path, bundle: Bundle, arrays: dict[str, NDArray[Any]]
     from .fsio import interrupts_deferred, staged_folder
 
     files = ["sweep.npz", "sweep.json"]
-    with staged_folder(target) as stage:
-        # Again, under the folder's lock: a `vigen build` (or a user) may have put something
-        # there while the sweep ran; it is never replaced.
+    with contextlib.ExitStack() as held:
         try:
-            _check_out_folder(target)
+            stage = held.enter_context(staged_folder(target, replaceable=lambda names: _not_replaceable(target, names)))
         except UserError as exc:
-            raise UserError(f"{exc}; it changed while the sweep ran: the chunks are kept, move it away and run the "
-                            "same command with --resume") from None
+            # A `vigen build` (or a user) put something there while the sweep ran: never replaced.
+            raise UserError(f"{exc}; it changed while the sweep ran: the chunks are kept, move it away and run "
+                            "the same command with --resume") from None
         with stage.open("sweep.npz") as fh:
             np.savez(fh, **arrays)  # type: ignore[arg-type]
         stage.write("sweep.json", (json.dumps(summary, indent=2, sort_keys=True) + "\n").encode())

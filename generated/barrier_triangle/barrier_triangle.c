@@ -1390,15 +1390,6 @@ static int barrier_triangle_sweep_check(const barrier_triangle_sweep_options *o,
     return shape ? BARRIER_TRIANGLE_SWEEP_TARGET : BARRIER_TRIANGLE_SWEEP_ELSEWHERE;
 }
 
-/* The outcome of a run that failed before q_1 (Newton, or its parameters refused): diverged
- * when q_0 itself is beyond the bound (or not finite), failed otherwise. */
-static int barrier_triangle_sweep_failed_at_start(const barrier_triangle_sweep_options *o, const double *q0,
-                                            const double *target) {
-    int moving;
-    return barrier_triangle_sweep_check(o, q0, q0, 1, 1.0, target, &moving) == BARRIER_TRIANGLE_SWEEP_DIVERGED
-        ? BARRIER_TRIANGLE_SWEEP_DIVERGED : BARRIER_TRIANGLE_SWEEP_FAILED;
-}
-
 /* Where run b stopped: q_final[b] = cur, v_final[b] = (cur - prev) / h, steps_run[b], outcome[b]. */
 static void barrier_triangle_sweep_finish(const double *cur, const double *prev, long stride, double h, long b, long k,
                                     int code, double *q_final, double *v_final, long *steps_run, int *outcome) {
@@ -1409,6 +1400,22 @@ static void barrier_triangle_sweep_finish(const double *cur, const double *prev,
     }
     steps_run[b] = k;
     outcome[b] = code;
+}
+
+/* Run b stopped before q_1 (Newton failed, or its parameters were refused): at q_0 with v_0,
+ * k = 0; diverged when q_0 itself is beyond the bound (or not finite), failed otherwise. */
+static void barrier_triangle_sweep_stop_at_start(const barrier_triangle_sweep_options *o, long b, const double *q0s,
+                                           const double *v0s, const double *target, double *q_final,
+                                           double *v_final, long *steps_run, int *outcome) {
+    const double *q0 = q0s + b * N_;
+    long c;
+    int moving;
+    const int code = barrier_triangle_sweep_check(o, q0, q0, 1, 1.0, target, &moving) == BARRIER_TRIANGLE_SWEEP_DIVERGED
+        ? BARRIER_TRIANGLE_SWEEP_DIVERGED : BARRIER_TRIANGLE_SWEEP_FAILED;
+    barrier_triangle_sweep_finish(q0, q0, 1, 1.0, b, 0, code, q_final, v_final, steps_run, outcome);
+    for (c = 0; c < N_; ++c) {
+        v_final[b * N_ + c] = v0s[b * N_ + c];
+    }
 }
 
 /* The check N - K that the horizon N is compared with when N is not a multiple of K (0: none):
@@ -1488,11 +1495,7 @@ static void barrier_triangle_sweep_serial(const barrier_triangle_sweep_options *
                 barrier_triangle_sweep_finish(cur, prev, 1, h, b, 1, BARRIER_TRIANGLE_SWEEP_DIVERGED, q_final, v_final, steps_run,
                                         outcome);
             } else {  /* no q_1 (Newton): the run stopped at q_0 */
-                barrier_triangle_sweep_finish(prev, prev, 1, 1.0, b, 0, barrier_triangle_sweep_failed_at_start(o, prev, target),
-                                        q_final, v_final, steps_run, outcome);
-                for (c = 0; c < N_; ++c) {
-                    v_final[b * N_ + c] = v0s[b * N_ + c];
-                }
+                barrier_triangle_sweep_stop_at_start(o, b, q0s, v0s, target, q_final, v_final, steps_run, outcome);
             }
             continue;
         }

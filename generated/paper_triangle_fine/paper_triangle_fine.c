@@ -1044,7 +1044,6 @@ static int paper_triangle_fine_sweep_check(const paper_triangle_fine_sweep_optio
     return shape ? PAPER_TRIANGLE_FINE_SWEEP_TARGET : PAPER_TRIANGLE_FINE_SWEEP_ELSEWHERE;
 }
 
-
 /* Where run b stopped: q_final[b] = cur, v_final[b] = (cur - prev) / h, steps_run[b], outcome[b]. */
 static void paper_triangle_fine_sweep_finish(const double *cur, const double *prev, long stride, double h, long b, long k,
                                     int code, double *q_final, double *v_final, long *steps_run, int *outcome) {

@@ -334,7 +334,8 @@ _BOUNDS = ("positive", "nonnegative", "finite")
 def header_facts(header: Path, name: str) -> dict[str, Any]:
     """``AGENTS, DIM, EDGES, STEP, SCHEME, ORDER, START, ENERGY`` and the work-struct facts
     ``HAS_WORK, WORK_BYTES, PARAMS, PARAMS_SIZE`` as ``#define``d in the stepper's header;
-    ``params`` is a tuple of (name, kind, bound)."""
+    ``params`` is a tuple of (name, kind, bound); ``sweep_lanes`` and ``sweep_scratch`` the
+    sweep kernel's ``SWEEP_LANES`` and ``SWEEP_SCRATCH_DOUBLES`` (None without one)."""
     import re
 
     text = header.read_text(encoding="utf-8")
@@ -362,6 +363,10 @@ def header_facts(header: Path, name: str) -> dict[str, Any]:
             raise VigenError(f"{header}: {up}_PARAMS has a malformed entry {item!r}; rebuild the folder")
         params.append(parts)
     facts["params"] = tuple(params)
+    for key, field in (("SWEEP_LANES", "sweep_lanes"), ("SWEEP_SCRATCH_DOUBLES", "sweep_scratch")):
+        # The sweep kernel's sizes (contract section 4.6); absent in a header without one.
+        m = re.search(rf"(?m)^#define {up}_{key} (\d+)", text)
+        facts[field] = int(m.group(1)) if m else None
     size = sum({"agent": facts["agents"], "edge": facts["edges"], "step": 1}[k] for _, k, _ in params)
     if size != facts["params_size"] or (params and not facts["has_work"]) or (facts["has_work"]
                                                                            and facts["work_bytes"] <= 0):

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import ctypes
 import platform
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -59,13 +58,6 @@ class SweepResult:
     outcome: NDArray[np.int8]
 
 
-def _define(text: str, up: str, key: str) -> int:
-    m = re.search(rf"(?m)^#define {up}_{key} (\d+)", text)
-    if m is None:
-        raise VigenError(f"the header has no {up}_{key}; rebuild the stepper")
-    return int(m.group(1))
-
-
 class SweepKernel:
     """``<name>_sweep`` of one compiled library, with the stepper's default work struct."""
 
@@ -95,17 +87,17 @@ class SweepKernel:
         st = self.stepper
         shape = (count, st.AGENTS, st.DIM)
         out = out or {}
-        q_final = out.get("q_final")
-        v_final = out.get("v_final")
-        steps_run = out.get("steps_run")
         long_type = np.int64 if ctypes.sizeof(ctypes.c_long) == 8 else np.int32
-        if q_final is None or q_final.shape != shape or q_final.dtype != np.float64 or not q_final.flags.c_contiguous:
-            q_final = np.empty(shape)
-        if v_final is None or v_final.shape != shape or v_final.dtype != np.float64 or not v_final.flags.c_contiguous:
-            v_final = np.empty(shape)
-        if (steps_run is None or steps_run.shape != (count,) or steps_run.dtype != long_type
-                or not steps_run.flags.c_contiguous):
-            steps_run = np.empty(count, dtype=long_type)
+
+        def buffer(key: str, shape: tuple[int, ...], dtype: Any) -> NDArray[Any]:
+            """``out[key]`` where it fits what C writes, else a new array."""
+            a = out.get(key)
+            fits = a is not None and a.shape == shape and a.dtype == dtype and a.flags.c_contiguous
+            return a if fits else np.empty(shape, dtype=dtype)  # type: ignore[return-value]
+
+        q_final = buffer("q_final", shape, np.float64)
+        v_final = buffer("v_final", shape, np.float64)
+        steps_run = buffer("steps_run", (count,), long_type)
         outcome = np.empty(count, dtype=np.intc)
         nthreads = max(1, int(threads)) if self.openmp else 1
         scratch = np.empty(max(1, nthreads * self.scratch_doubles))
@@ -127,26 +119,25 @@ class SweepKernel:
 SWEEP_SYMBOLS = ("sweep",)
 
 
-def sweep_defines(header: Path, name: str) -> tuple[int, int]:
-    """``<NAME>_SWEEP_LANES`` and ``<NAME>_SWEEP_SCRATCH_DOUBLES`` of the stepper's header."""
-    text = header.read_text(encoding="utf-8")
-    up = name.upper()
-    return _define(text, up, "SWEEP_LANES"), _define(text, up, "SWEEP_SCRATCH_DOUBLES")
+def sweep_kernel(folder: Path, name: str, flags: tuple[str, ...] = ()) -> SweepKernel:
+    """The sweep kernel of the C stepper in ``folder``, compiled with ``flags`` added to the
+    embedded library's (none: the embedded library itself, one thread)."""
+    facts = header_facts(folder / f"{name}.h", name)
+    if facts["sweep_lanes"] is None or facts["sweep_scratch"] is None:
+        raise VigenError(f"{folder / (name + '.h')}: no {name.upper()}_SWEEP_LANES; rebuild the stepper")
+    symbols = (C_SYMBOLS + SWEEP_SYMBOLS + (WORK_SYMBOLS if facts["has_work"] else ())
+               + (PARAMS_SYMBOLS if facts["params"] else ()))
+    lib = load_library(folder, name, symbols, extra_flags=flags)
+    return SweepKernel(lib, name, facts, int(facts["sweep_lanes"]), int(facts["sweep_scratch"]),
+                       openmp="-fopenmp" in flags)
 
 
 def sweep_library(folder: Path, name: str) -> SweepKernel:
     """The sweep kernel of the C stepper in ``folder``, compiled with OpenMP where the
     compiler has it (otherwise :data:`SERIAL_FLAGS`, one thread)."""
-    facts = header_facts(folder / f"{name}.h", name)
-    lanes, scratch = sweep_defines(folder / f"{name}.h", name)
-    symbols = (C_SYMBOLS + SWEEP_SYMBOLS + (WORK_SYMBOLS if facts["has_work"] else ())
-               + (PARAMS_SYMBOLS if facts["params"] else ()))
     try:
-        lib = load_library(folder, name, symbols, extra_flags=OPENMP_FLAGS)
-        openmp = True
+        return sweep_kernel(folder, name, OPENMP_FLAGS)
     except VigenError as exc:
         if "fopenmp" not in str(exc) and "omp" not in str(exc):
             raise
-        lib = load_library(folder, name, symbols, extra_flags=SERIAL_FLAGS)
-        openmp = False
-    return SweepKernel(lib, name, facts, lanes, scratch, openmp)
+        return sweep_kernel(folder, name, SERIAL_FLAGS)
