@@ -29,7 +29,15 @@ from tests.helpers import EXAMPLES, SPECS
 from vigen.build import build
 from vigen.errors import StepFailure
 from vigen.manifest import Manifest
-from vigen.runtime import BACKENDS, MAX_STEPS, PROTOCOL_ATTRIBUTES, PROTOCOL_METHODS, Stepper, protocol_gaps
+from vigen.runtime import (
+    BACKENDS,
+    DERIVATIVE_METHODS,
+    MAX_STEPS,
+    PROTOCOL_ATTRIBUTES,
+    PROTOCOL_METHODS,
+    Stepper,
+    protocol_gaps,
+)
 from vigen.spec import load_spec
 
 TETRA_PAPER = """
@@ -124,7 +132,8 @@ def test_stepper_declares_exactly_the_protocol() -> None:
     """The protocol's methods, plus with_params (run-time parameters: the facade binds them,
     each backend its own way)."""
     public = {n for n, v in vars(Stepper).items() if callable(v) and not n.startswith("_")}
-    assert public == set(PROTOCOL_METHODS) | {"with_params"}
+    derivatives = (set(DERIVATIVE_METHODS) - {"jacobian_blocks"}) | {"jacobian_terms", "jacobian_sparse"}
+    assert public == set(PROTOCOL_METHODS) | derivatives | {"with_params"}
     assert "__getattr__" not in vars(Stepper)  # no silent forwarding to the backend
     assert set(PROTOCOL_METHODS) == {"start", "step", "simulate", "simulate_batch", "momentum", "energy",
                                      "energy_discrete", "energy_paper", "residual"}

@@ -210,10 +210,23 @@ class DiscreteSystem:
     energy: Kernel
     energy_paper: Kernel
     p_initial: Kernel
+    dr_dqprev: Kernel
+    dr_dq: Kernel
+    dstart_dq: Kernel
+    dstart_dv0: Kernel
 
     def kernels(self) -> tuple[Kernel, ...]:
         return (self.p_minus, self.p_plus, self.jacobian, self.residual, self.energy,
-                self.energy_paper, self.p_initial)
+                self.energy_paper, self.p_initial, self.dr_dqprev, self.dr_dq, self.dstart_dq,
+                self.dstart_dv0)
+
+    def residual_derivative(self, symbol: sp.Symbol, name: str) -> Kernel:
+        """``dR/d theta`` for one model parameter (or the step ``H``): per agent and per edge,
+        over (q_prev, q, q_next); with B it gives ``dq_{k+1}/d theta = B^{-1} dR/d theta``
+        (docs/math.md section 9)."""
+        r = self.residual
+        return Kernel(name, ROLES, {"i": tuple(sp.diff(e, symbol) for e in r.agent_out["i"])},
+                      {t: tuple(sp.diff(e, symbol) for e in r.edge_out[t]) for t in ("i", "j")})
 
     def increment_kernels(self) -> tuple[Kernel, Kernel]:
         """The two kernels of an explicit update, p^- being affine in q_{k+1}.
@@ -319,10 +332,28 @@ def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule,
     # p_0 = dL/dv(q_0, v_0): the momentum the Legendre start matches.
     ag = model.agent
     sub = {ag.q[a]: A["q"][a] for a in range(model.dim)} | {ag.v[a]: A["v0"][a] for a in range(model.dim)}
-    p_initial = Kernel("p_initial", ("q", "v0"),
-                       {"i": _tup(_grad(ag.lagrangian, ag.v).xreplace(sub))}, {})
+    p0 = _grad(ag.lagrangian, ag.v).xreplace(sub)
+    p_initial = Kernel("p_initial", ("q", "v0"), {"i": _tup(p0)}, {})
+    # The step's derivatives by the implicit function theorem (docs/math.md section 9): with
+    # R(q_{k-1}, q_k, q_{k+1}) = p^+(q_{k-1}, q_k) - p^-(q_k, q_{k+1}) = 0 and B = dp^-/dq_{k+1},
+    # dq_{k+1}/dq_{k-1} = B^{-1} dR/dq_{k-1} and dq_{k+1}/dq_k = B^{-1} dR/dq_k. The Legendre start
+    # p^-(q_0, q_1) = p_0(q_0, v_0) likewise with S = p_0 - p^-(q_0, q_1).
+    pp_a, pp_i, pp_j = prv.agent_plus, prv.edge_plus_i, prv.edge_plus_j
+    r_a, r_i, r_j = pp_a - nxt.agent_minus, pp_i - nxt.edge_minus_i, pp_j - nxt.edge_minus_j
+
+    def blocks(fa: sp.Matrix | None, fi: sp.Matrix, fj: sp.Matrix, role: str) -> tuple[dict[str, tuple[sp.Expr, ...]],
+                                                                                   dict[str, tuple[sp.Expr, ...]]]:
+        agent = {} if fa is None else {"aa": _jac(fa, A[role])}
+        return agent, {"ii": _jac(fi, Ei[role]), "ij": _jac(fi, Ej[role]), "ji": _jac(fj, Ei[role]),
+                       "jj": _jac(fj, Ej[role])}
+
+    dr_dqprev = Kernel("dr_dqprev", ("q_prev", "q"), *blocks(pp_a, pp_i, pp_j, "q_prev"))
+    dr_dq = Kernel("dr_dq", ROLES, *blocks(r_a, r_i, r_j, "q"))
+    dstart_dq = Kernel("dstart_dq", ("q", "q_next", "v0"),
+                       *blocks(p0 - nxt.agent_minus, -nxt.edge_minus_i, -nxt.edge_minus_j, "q"))
+    dstart_dv0 = Kernel("dstart_dv0", ("q", "v0"), {"aa": _jac(p0, A["v0"])}, {})
     return DiscreteSystem(model, lag, frc, pot, sy, p_minus, p_plus, jacobian, residual, energy,
-                          energy_paper, p_initial)
+                          energy_paper, p_initial, dr_dqprev, dr_dq, dstart_dq, dstart_dv0)
 
 
 def _energy_kernels(model: Model, sy: Symbols) -> tuple[Kernel, Kernel]:

@@ -37,6 +37,7 @@ import re
 import stat
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
+from fractions import Fraction
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any, NoReturn
@@ -263,6 +264,15 @@ class Rule:
         """The JSON object of the rule."""
         return {"name": self.name, "nodes": list(self.nodes), "weights": list(self.weights),
                 "symmetric": self.symmetric}
+
+    def control_factors(self) -> tuple[float, float]:
+        """(c_minus, c_plus) = (sum_m w_m (1 - tau_m), sum_m w_m tau_m), exactly, then rounded:
+        the shares of a force held on an interval in F_d^- and F_d^+ (docs/math.md section 9)."""
+        nodes = [Fraction(x) for x in self.nodes]
+        weights = [Fraction(x) for x in self.weights]
+        c_minus = sum((w * (1 - t) for t, w in zip(nodes, weights, strict=True)), Fraction(0))
+        c_plus = sum((w * t for t, w in zip(nodes, weights, strict=True)), Fraction(0))
+        return float(c_minus), float(c_plus)
 
 
 def _check_rule(rule: Rule, field: str) -> None:

@@ -23,6 +23,7 @@ identifier, and no two parameters can share a name.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from fractions import Fraction
 from typing import Any, Literal
 
 import numpy as np
@@ -62,6 +63,12 @@ DOCS = {
     "p_initial": "p_0 = dL/dv(q_0, v_0)",
     "step_rhs": "p^+(q_{k-1}, q_k) - p^-(q_k, q_k): the right-hand side of B (q_{k+1} - q_k) = ...",
     "start_rhs": "-p^-(q_0, q_0): with p_0 the right-hand side of B (q_1 - q_0) = ...",
+    "dr_dqprev": "blocks of dR/dq_{k-1} = dp^+(q_{k-1}, q_k)/dq_{k-1}, row-major: "
+                 "dq_{k+1}/dq_{k-1} = B^{-1} dR/dq_{k-1}",
+    "dr_dq": "blocks of dR/dq_k = d(p^+(q_{k-1}, q_k) - p^-(q_k, q_{k+1}))/dq_k, row-major: "
+             "dq_{k+1}/dq_k = B^{-1} dR/dq_k",
+    "dstart_dq": "blocks of d(p_0(q_0, v_0) - p^-(q_0, q_1))/dq_0, row-major: dq_1/dq_0 = B^{-1} (this)",
+    "dstart_dv0": "blocks of dp_0(q_0, v_0)/dv_0, row-major: dq_1/dv_0 = B^{-1} (this)",
 }
 """One line per kernel: what it computes (docstrings and comments of every backend)."""
 
@@ -216,6 +223,9 @@ class Plan:
     model_text: dict[str, str]
     runtime: tuple[str, ...] = ()
     runtime_step: bool = False
+    control: Control | None = None
+    param_kernels: tuple[tuple[str, str], ...] = ()
+    """(run-time name, kernel name) of each ``dR/d theta`` kernel, in ``runtime``'s order."""
 
     @property
     def has_runtime(self) -> bool:
@@ -240,10 +250,14 @@ class Plan:
         return "energy_paper" if self.energy == "paper" else "energy"
 
 
+BLOCK_KERNELS = ("jacobian", "dr_dqprev", "dr_dq", "dstart_dq", "dstart_dv0")
+"""Kernels of n x n blocks (tags ``aa`` per agent, ``ii ij ji jj`` per edge), not of vectors."""
+
+
 def _width(kernel: Kernel, dim: int) -> int:
     if kernel.name.startswith("energy"):
         return 1
-    if kernel.name == "jacobian":
+    if kernel.name in BLOCK_KERNELS:
         return dim * dim
     return dim
 
@@ -253,13 +267,49 @@ def _has_edge(kernel: Kernel) -> bool:
 
 
 def _kernel_plan(kernel: Kernel, name: str, scheme: Scheme, renames: tuple[dict[sp.Symbol, sp.Symbol],
-                 dict[sp.Symbol, sp.Symbol]], with_edges: bool) -> KernelPlan:
+                 dict[sp.Symbol, sp.Symbol]], with_edges: bool, doc: str | None = None) -> KernelPlan:
     sy = scheme.system.symbols
     agent = cse_block(kernel.agent_out, agent_inputs(kernel, sy), renames[0])
     edge = None
     if with_edges and _has_edge(kernel):
         edge = cse_block(kernel.edge_out, edge_inputs(kernel, sy), renames[1])
-    return KernelPlan(name, DOCS[name], kernel.roles, _width(kernel, sy.dim), agent, edge)
+    return KernelPlan(name, DOCS[name] if doc is None else doc, kernel.roles, _width(kernel, sy.dim), agent, edge)
+
+
+@dataclass(frozen=True)
+class Control:
+    """Control inputs (the spec's ``control:``, docs/math.md section 9).
+
+    ``force``: a per-agent force u_k held constant on [t_k, t_{k+1}]. Through the force rule
+    (nodes tau_m, weights w_m) it adds F_d^- = h c_minus u_k and F_d^+ = h c_plus u_k, with
+    ``c_minus = sum_m w_m (1 - tau_m)`` and ``c_plus = sum_m w_m tau_m``, so the step solves
+    ``p^-(q_k, q_{k+1}) = p^+(q_{k-1}, q_k) + h (c_plus u_{k-1} + c_minus u_k)`` and the Legendre
+    start ``p^-(q_0, q_1) = p_0 + h c_minus u_0``.
+    """
+
+    kind: str
+    c_minus: float
+    c_plus: float
+
+
+def _control(spec: Spec) -> Control | None:
+    if spec.control is None:
+        return None
+    rule = spec.discretization.force
+    c_minus = sum((w * (1 - t) for t, w in zip(rule.nodes, rule.weights)), Fraction(0))
+    c_plus = sum((w * t for t, w in zip(rule.nodes, rule.weights)), Fraction(0))
+    return Control(spec.control, float(c_minus), float(c_plus))
+
+
+def _param_symbol(scheme: Scheme, name: str) -> sp.Symbol:
+    """The model symbol of run-time parameter ``name`` (``h``: the step)."""
+    if name == "h":
+        return H
+    sy = scheme.system.symbols
+    for p in (*sy.agent_params, *sy.edge_params):
+        if display_name(p) == name:
+            return p
+    raise ValueError(f"run-time parameter {name!r} is in no table")  # the spec stage checked it
 
 
 STEP_PARAM = sp.Symbol("h", positive=True)
@@ -429,8 +479,15 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
     renames = (agent_rename, edge_rename)
     with_edges = len(model.edges) > 0
     kernels: dict[str, KernelPlan] = {}
-    for k in system.kernels():
-        kernels[k.name] = _kernel_plan(k, k.name, scheme, renames, with_edges)
+    for kernel in system.kernels():
+        kernels[kernel.name] = _kernel_plan(kernel, kernel.name, scheme, renames, with_edges)
+    param_kernels: list[tuple[str, str]] = []
+    for k, name in enumerate(spec.runtime):
+        kname = f"dr_dp{k}"
+        kernels[kname] = _kernel_plan(system.residual_derivative(_param_symbol(scheme, name), kname), kname, scheme,
+                                      renames, with_edges,
+                                      doc=f"dR/d{name} per agent and edge: dq_{{k+1}}/d{name} = B^{{-1}} dR/d{name}")
+        param_kernels.append((name, kname))
     unrolled = None
     if scheme.explicit:
         step_rhs, start_rhs = system.increment_kernels()
@@ -464,7 +521,8 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
         agent_params=_params("agent", agent_syms, agent_values, runtime_names),
         edge_params=_params("edge", edge_syms, edge_values, runtime_names),
         kernels=kernels, solve=solve, unrolled=unrolled, model_text=text,
-        runtime=spec.runtime, runtime_step=runtime_step,
+        runtime=spec.runtime, runtime_step=runtime_step, control=_control(spec),
+        param_kernels=tuple(param_kernels),
     )
 
 

@@ -50,22 +50,29 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import StepFailure, UserError, VigenError
+from .jacobians import Csr, StartJacobian, StepJacobian, StepTerms, block_csr, local_jacobian
 from .manifest import BACKENDS, Manifest, read_files, read_manifest
 
 if TYPE_CHECKING:  # typing only: the CasADi runtime is imported when a casadi stepper is loaded
     from .backends.casadi.runtime import CasadiStepper
 
-__all__ = ["BACKENDS", "MAX_STEPS", "PROTOCOL_ATTRIBUTES", "PROTOCOL_METHODS", "Backend", "Stepper",
+__all__ = ["BACKENDS", "DENSE_MAX", "DERIVATIVE_METHODS", "MAX_STEPS", "PROTOCOL_ATTRIBUTES", "PROTOCOL_METHODS", "Backend", "Stepper",
            "load", "load_python_module", "protocol_gaps", "read_manifest"]
 
 Array = NDArray[np.float64]
 
 MAX_STEPS = 2**62
+DENSE_MAX = 4096
+"""Largest AGENTS * DIM of the dense Jacobians (``jacobian``, ``start_jacobian``)."""
 """Largest ``steps`` accepted (a C ``long`` holds it; larger counts would wrap)."""
 
 PROTOCOL_METHODS = ("start", "step", "simulate", "simulate_batch", "momentum", "energy",
                     "energy_discrete", "energy_paper", "residual")
 """The methods every backend object provides, called with validated arrays."""
+
+DERIVATIVE_METHODS = ("jacobian", "start_jacobian", "jacobian_params", "jacobian_blocks")
+"""The backends' derivatives of the step (docs/math.md section 9), called like the methods above;
+the facade's ``jacobian_terms`` and ``jacobian_sparse`` are built on ``jacobian_blocks``."""
 
 PROTOCOL_ATTRIBUTES = ("NAME", "AGENTS", "DIM", "STEP", "EDGES", "SCHEME", "ORDER")
 """The constants every backend object provides; they must equal the manifest's."""
@@ -329,40 +336,78 @@ class Stepper:
 
     # ---------------------------------------------------------------- the protocol
 
-    def start(self, q0: ArrayLike, v0: ArrayLike) -> Array:
-        """q_1 from the initial positions q_0 and velocities v_0, shape (AGENTS, DIM)."""
+    # ---------------------------------------------------------------- control inputs
+
+    @property
+    def CONTROL(self) -> str | None:  # noqa: N802 (the protocol's constant-style name)
+        """``"force"`` for a stepper with control inputs (the spec's ``control:``), else None."""
+        value = getattr(self.module, "CONTROL", None)
+        return None if value is None else str(value)
+
+    def _inputs(self, method: str, step: int, **inputs: ArrayLike | None) -> dict[str, Array]:
+        """The given control inputs as fresh (AGENTS, DIM) arrays (None ones left out); a
+        stepper without control refuses any with a TypeError, a non-finite one is StepFailure."""
+        given = {k: v for k, v in inputs.items() if v is not None}
+        if given and self.CONTROL is None:
+            raise TypeError(f"{self.NAME}: {method}() got {', '.join(given)} but this stepper has no control "
+                            "inputs; add `control: {type: force}` to the spec and rebuild")
+        out = {k: self._state(v, k) for k, v in given.items()}
+        self._finite_inputs(method, step, **out)
+        return out
+
+    def start(self, q0: ArrayLike, v0: ArrayLike, u: ArrayLike | None = None) -> Array:
+        """q_1 from the initial positions q_0 and velocities v_0, shape (AGENTS, DIM); ``u``
+        (controlled steppers) the input on [t_0, t_1]."""
         a, b = self._state(q0, "q0"), self._state(v0, "v0")
         self._finite_inputs("start", 1, q0=a, v0=b)
+        given = self._inputs("start", 1, u=u)
         fn = self._call("start")
         with _quiet():
-            out = fn(a, b)
+            out = fn(a, b, given["u"]) if given else fn(a, b)
         return self._finite_result(out, "start", (self.AGENTS, self.DIM), 1)
 
-    def step(self, q_prev: ArrayLike, q: ArrayLike) -> Array:
-        """q_{k+1} from (q_{k-1}, q_k): one forced discrete Euler-Lagrange step."""
+    def step(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
+             u: ArrayLike | None = None) -> Array:
+        """q_{k+1} from (q_{k-1}, q_k): one forced discrete Euler-Lagrange step; ``u_prev`` and
+        ``u`` (controlled steppers) the inputs on [t_{k-1}, t_k] and [t_k, t_{k+1}]."""
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
         self._finite_inputs("step", -1, q_prev=a, q=b)
+        given = self._inputs("step", -1, u_prev=u_prev, u=u)
         fn = self._call("step")
         with _quiet():
-            out = fn(a, b)
+            out = fn(a, b, given.get("u_prev"), given.get("u")) if given else fn(a, b)
         return self._finite_result(out, "step", (self.AGENTS, self.DIM), -1)
 
-    def simulate(self, q0: ArrayLike, v0: ArrayLike, steps: int) -> Array:
-        """The trajectory q_0 .. q_steps, shape (steps + 1, AGENTS, DIM).
+    def simulate(self, q0: ArrayLike, v0: ArrayLike, steps: int, u: ArrayLike | None = None) -> Array:
+        """The trajectory q_0 .. q_steps, shape (steps + 1, AGENTS, DIM); ``u`` (controlled
+        steppers) the inputs, shape (steps, AGENTS, DIM), ``u[k]`` held on [t_k, t_{k+1}].
 
         On failure raises StepFailure naming the step k; its ``trajectory`` attribute
         holds q_0 .. q_{k-1}.
         """
         n = _steps(steps)
         a, b = self._state(q0, "q0"), self._state(v0, "v0")
+        inputs = None
+        if u is not None:
+            if self.CONTROL is None:
+                self._inputs("simulate", 1, u=u)  # raises the TypeError
+            arr = _real_array(u, "u")
+            if arr.shape != (n, self.AGENTS, self.DIM):
+                raise ValueError(f"u must have shape ({n}, {self.AGENTS}, {self.DIM}) (one input per interval), "
+                                 f"got {arr.shape}")
+            inputs = np.array(arr, dtype=np.float64, order="C", copy=True)
         try:
             self._finite_inputs("simulate", 1, q0=a, v0=b)
+            if inputs is not None and not np.all(np.isfinite(inputs)):
+                k = int(np.argmin(np.isfinite(inputs).all(axis=(1, 2))))
+                raise StepFailure(f"{self.NAME}: non-finite input u[{k}] to simulate(), needed for q_{k + 1}",
+                                  step=k + 1)
         except StepFailure as refused:
             refused.trajectory = a[None].copy()  # type: ignore[attr-defined]
             raise
         fn = self._call("simulate")
         with _quiet():
-            out = fn(a, b, n)
+            out = fn(a, b, n) if inputs is None else fn(a, b, n, inputs)
         traj = self._result(out, "simulate", (n + 1, self.AGENTS, self.DIM))
         good = np.isfinite(traj).all(axis=(1, 2))
         if not good.all():
@@ -405,14 +450,141 @@ class Stepper:
             raise failure
         return final
 
-    def momentum(self, q_prev: ArrayLike, q: ArrayLike) -> Array:
-        """p_k^+ = D2 L_d(q_{k-1}, q_k) + F_d^+(q_{k-1}, q_k) per agent, shape (AGENTS, DIM)."""
+    def momentum(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None) -> Array:
+        """p_k^+ = D2 L_d(q_{k-1}, q_k) + F_d^+(q_{k-1}, q_k) per agent, shape (AGENTS, DIM)
+        (with ``u_prev``, the input on [t_{k-1}, t_k], adding h c_plus u_{k-1})."""
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
         self._finite_inputs("momentum", -1, q_prev=a, q=b)
+        given = self._inputs("momentum", -1, u_prev=u_prev)
         fn = self._call("momentum")
         with _quiet():
-            out = fn(a, b)
+            out = fn(a, b, given["u_prev"]) if given else fn(a, b)
         return self._finite_result(out, "momentum", (self.AGENTS, self.DIM), -1)
+
+    # ---------------------------------------------------------------- derivatives
+
+    def _square(self, out: Any, method: str) -> Array:
+        size = self.AGENTS * self.DIM
+        return self._finite_result(out, method, (size, size), -1)
+
+    def _control_factors(self) -> tuple[float, float]:
+        """(h c_plus, h c_minus): dq_{k+1}/du_{k-1} and dq_{k+1}/du_k are these times B^{-1}."""
+        c_minus, c_plus = self.manifest.rules.force.control_factors()
+        return self.STEP * c_plus, self.STEP * c_minus
+
+    def jacobian(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
+                 u: ArrayLike | None = None) -> StepJacobian:
+        """The step's exact derivatives ``(dq_{k+1}/dq_{k-1}, dq_{k+1}/dq_k)``, each of shape
+        (AGENTS*DIM, AGENTS*DIM), rows and columns agent-major (docs/math.md section 9), with
+        ``.q_next``, ``.impulse`` (B^{-1}) and, for a controlled stepper, ``.u_prev``, ``.u``
+        (:class:`vigen.jacobians.StepJacobian`)."""
+        a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        self._finite_inputs("jacobian", -1, q_prev=a, q=b)
+        given = self._inputs("jacobian", -1, u_prev=u_prev, u=u)
+        self._dense_size("jacobian")
+        fn = self._call("jacobian")
+        with _quiet():
+            out = fn(a, b, given.get("u_prev"), given.get("u")) if given else fn(a, b)
+        j_prev, j_cur, imp = (self._square(x, "jacobian") for x in out[:3])
+        q_next = self._finite_result(out[3], "jacobian", (self.AGENTS, self.DIM), -1)
+        extra: dict[str, Any] = {"q_next": q_next, "impulse": imp, "u_prev": None, "u": None}
+        if self.CONTROL is not None:
+            up, uc = self._control_factors()
+            extra |= {"u_prev": up * imp, "u": uc * imp}
+        return StepJacobian(j_prev, j_cur, **extra)
+
+    def start_jacobian(self, q0: ArrayLike, v0: ArrayLike, u: ArrayLike | None = None) -> StartJacobian:
+        """The start's exact derivatives ``(dq_1/dq_0, dq_1/dv_0)``, with ``.q_next`` (q_1),
+        ``.impulse`` (dq_1/dp_0) and for a controlled stepper ``.u`` (dq_1/du_0)."""
+        a, b = self._state(q0, "q0"), self._state(v0, "v0")
+        self._finite_inputs("start_jacobian", 1, q0=a, v0=b)
+        given = self._inputs("start_jacobian", 1, u=u)
+        self._dense_size("start_jacobian")
+        fn = self._call("start_jacobian")
+        with _quiet():
+            out = fn(a, b, given["u"]) if given else fn(a, b)
+        d_q, d_v, imp = (self._square(x, "start_jacobian") for x in out[:3])
+        q1 = self._finite_result(out[3], "start_jacobian", (self.AGENTS, self.DIM), 1)
+        extra: dict[str, Any] = {"q_next": q1, "impulse": imp, "u": None}
+        if self.CONTROL is not None:
+            extra["u"] = self._control_factors()[1] * imp
+        return StartJacobian(d_q, d_v, **extra)
+
+    def jacobian_params(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
+                        u: ArrayLike | None = None) -> dict[str, Array]:
+        """``dq_{k+1}/d theta`` for each run-time parameter (docs/math.md section 9): the step
+        ``h`` -> (AGENTS*DIM,), a per-agent parameter -> (AGENTS*DIM, AGENTS), a per-edge one
+        -> (AGENTS*DIM, EDGES); ``{}`` without run-time parameters."""
+        a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        self._finite_inputs("jacobian_params", -1, q_prev=a, q=b)
+        given = self._inputs("jacobian_params", -1, u_prev=u_prev, u=u)
+        fn = self._call("jacobian_params")
+        with _quiet():
+            out = fn(a, b, given.get("u_prev"), given.get("u")) if given else fn(a, b)
+        current = self._params()
+        result: dict[str, Array] = {}
+        size = self.AGENTS * self.DIM
+        for name in self.PARAMS:
+            value = current[name]
+            shape = (size,) if isinstance(value, float) else (size, len(value))
+            result[name] = self._finite_result(out[name], "jacobian_params", shape, -1)
+        return result
+
+    def _blocks(self, method: str, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None,
+                u: ArrayLike | None) -> tuple[Any, Any, Any, Array]:
+        a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        self._finite_inputs(method, -1, q_prev=a, q=b)
+        given = self._inputs(method, -1, u_prev=u_prev, u=u)
+        fn = self._call("jacobian_blocks")
+        with _quiet():
+            out = fn(a, b, given.get("u_prev"), given.get("u")) if given else fn(a, b)
+        s, n, m = self.AGENTS, self.DIM, self.EDGES
+        parts = []
+        for agent, edge in out[:3]:
+            ag = self._finite_result(agent, method, (s, n, n), -1)
+            ed = None if edge is None else self._finite_result(edge, method, (m, 4, n, n), -1)
+            parts.append((ag, ed))
+        q_next = self._finite_result(out[3], method, (s, n), -1)
+        return parts[0], parts[1], parts[2], q_next
+
+    def _edge_array(self) -> NDArray[np.int64]:
+        # EDGE_LIST (the C and CasADi objects) or the Python module's own table.
+        edges = getattr(self.module, "EDGE_LIST", None)
+        if edges is None:
+            edges = getattr(self.module, "_EDGE_LIST", None)
+        if edges is None:
+            raise NotImplementedError(f"{self.NAME}: the {self.backend} backend does not provide EDGE_LIST")
+        return np.asarray(edges, dtype=np.int64).reshape(self.EDGES, 2)
+
+    def jacobian_terms(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
+                       u: ArrayLike | None = None) -> StepTerms:
+        """``B``, ``dR/dq_{k-1}``, ``dR/dq_k`` at the step as sparse matrices on the graph's block
+        pattern (:mod:`vigen.jacobians`), for any scheme and size: ``dq_{k+1}/dq_{k-1} = B^{-1}
+        a_prev`` and ``dq_{k+1}/dq_k = B^{-1} a_cur``, solved with one's own sparse solver."""
+        b, a_prev, a_cur, q_next = self._blocks("jacobian_terms", q_prev, q, u_prev, u)
+        edges = self._edge_array()
+        return StepTerms(block_csr(b, edges, self.AGENTS), block_csr(a_prev, edges, self.AGENTS),
+                         block_csr(a_cur, edges, self.AGENTS), q_next)
+
+    def jacobian_sparse(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
+                        u: ArrayLike | None = None) -> tuple[Csr, Csr]:
+        """``(dq_{k+1}/dq_{k-1}, dq_{k+1}/dq_k)`` as :class:`vigen.jacobians.Csr` on the graph's
+        block pattern, for explicit-local schemes (B block diagonal, so the Jacobian has the
+        graph's pattern); other schemes couple every agent (use :meth:`jacobian_terms`)."""
+        if self.SCHEME != "explicit-local":
+            raise ValueError(f"{self.NAME}: jacobian_sparse() needs an explicit-local scheme (here {self.SCHEME}: "
+                             "B^{-1} couples agents beyond neighbours, so the Jacobian is dense); "
+                             "jacobian_terms() gives B, dR/dq_{k-1} and dR/dq_k on the graph")
+        b, a_prev, a_cur, _ = self._blocks("jacobian_sparse", q_prev, q, u_prev, u)
+        edges = self._edge_array()
+        return local_jacobian(b, a_prev, edges, self.AGENTS), local_jacobian(b, a_cur, edges, self.AGENTS)
+
+    def _dense_size(self, method: str) -> None:
+        size = self.AGENTS * self.DIM
+        if size > DENSE_MAX:
+            raise ValueError(f"{self.NAME}: {method}() would return dense {size} x {size} matrices (over "
+                             f"{DENSE_MAX} unknowns); use jacobian_terms() (or jacobian_sparse() for an "
+                             "explicit-local scheme), the blocks on the graph")
 
     def _energy(self, method: str, q: ArrayLike, q_next: ArrayLike) -> Array:
         a, b = self._state(q, "q"), self._state(q_next, "q_next")

@@ -238,6 +238,15 @@ class AgentsFileModel(_Model):
         Field(description="a data file of one mass m_i > 0 per agent (the number of agents is its length)")]
 
 
+class ControlModel(_Model):
+    """Control inputs: a per-agent force held constant on each interval."""
+
+    what: ClassVar[str] = "control: {type: force}"
+    type: Annotated[Literal["force"], Say("choice", "control type"), Field(
+        description="force: a per-agent force u_k in R^n held constant on [t_k, t_{k+1}] (zero-order hold), "
+                    "entering the discrete forces through the force rule (docs/math.md section 9)")]
+
+
 class GraphModel(_Model):
     """The interaction graph."""
 
@@ -412,6 +421,7 @@ class SpecModel(_Model):
     initial: InitialModel = _unset("initial conditions, needed by vigen simulate")
     horizon: Annotated[Positive, Say("number", "a horizon (simulated time)"), Field(
         description="simulated time for vigen simulate (> 0)")] = _unset("simulated time for vigen simulate (> 0)")
+    control: ControlModel = _unset("control inputs of the steppers, {type: force} (docs/math.md section 9)")
     runtime: Annotated[list[Annotated[Identifier, Say("runtime_name")]], Say("runtime"), Field(
         description="model parameters that become run-time inputs of the steppers (the spec's values are the "
                     "defaults): h (the step), m (the masses), d (distances), w (consensus gains) or a parameter "

@@ -192,7 +192,7 @@ def total_momentum(system: DiscreteSystem, step: float, traj: Array) -> Array:
     return out
 
 
-def edge_length_errors(traj: Array, edges: Array, distances: Array) -> Array:
+def edge_length_errors(traj: Array, edges: NDArray[np.integer[Any]], distances: Array) -> Array:
     """``| |q_i - q_j| - d_ij |`` per step and edge, shape (K, E)."""
     r = traj[:, edges[:, 0]] - traj[:, edges[:, 1]]
     out: Array = np.abs(np.linalg.norm(r, axis=-1) - distances[None, :])

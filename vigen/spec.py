@@ -778,6 +778,7 @@ def _spec_from_doc(doc: CommentedMap, filename: str, limits: Limits, base: str) 
     return Spec(name=name, dimension=dim, masses=masses, edges=edges, potential=potential, force=force,
                 discretization=disc, agent_force=terms["agent_force"], lagrangian=terms["lagrangian"],
                 initial=initial, horizon=None if horizon is None else float(horizon), runtime=runtime,
+                control=None if sound.get("control") is None else sound["control"].type,
                 source=filename, warnings=tuple(report.warnings), data_fields=tuple(sorted(report.origins)))
 
 
@@ -1000,4 +1001,6 @@ def normalized_spec(spec: Spec) -> tuple[str, dict[str, bytes]]:
         lines.append(f"horizon: {_float(spec.horizon)}")
     if spec.runtime:
         lines.append(f"runtime: [{', '.join(yaml_scalar(n) for n in spec.runtime)}]")
+    if spec.control is not None:
+        lines.append(f"control: {{type: {spec.control}}}")
     return "\n".join(lines) + "\n", data.files

@@ -162,6 +162,8 @@ class Spec:
     initial: Initial | None = None
     horizon: float | None = None
     runtime: tuple[str, ...] = ()
+    control: str | None = None
+    """``"force"``: per-agent force inputs held on each interval (docs/math.md section 9)."""
     source: str = "<spec>"
     warnings: tuple[str, ...] = field(default=(), compare=False)
     data_fields: tuple[str, ...] = field(default=(), compare=False)

@@ -32,7 +32,7 @@ import sympy as sp
 from sympy.printing.numpy import NumPyPrinter
 
 from ...codeform import Block
-from ...plan import Plan, runtime_kinds
+from ...plan import BLOCK_KERNELS, Plan, runtime_kinds
 from ...templating import render
 
 TEMPLATE = "python/stepper.py.jinja"
@@ -336,9 +336,28 @@ def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_itera
     mutable += [c for name in plan.runtime for c in columns[name]]
     if refactor:
         mutable += ["_LU_L", "_LU_U", "_LU_INV_DIAG", "_SOLVE_DATA"]
+    has_edge = kernels.edge
+
+    def edge_call(kernel: str, args: str) -> str:
+        """The edge part of a block kernel at the states ``args``, or None."""
+        return f"_edge_{kernel}(*_edge_args({args}))" if has_edge[kernel] else "None"
+
+    param_kernels = []
+    widths: list[tuple[str, int]] = []
+    for name, kernel in plan.param_kernels:
+        kind = kinds[name]
+        param_kernels.append({"name": name, "kind": kind, "kernel": kernel, "has_edge": has_edge[kernel]})
+        widths.append((name, 0 if kind == "step" else plan.agents if kind == "agent" else len(plan.edges)))
+    control = plan.control
     return render(
         TEMPLATE,
         plan=plan,
+        block_kernels=BLOCK_KERNELS,
+        edge_call=edge_call,
+        param_kernels=param_kernels,
+        param_widths=repr(tuple(widths)),
+        c_minus=repr(control.c_minus) if control else "None",
+        c_plus=repr(control.c_plus) if control else "None",
         preamble=preamble,
         name_literal=repr(plan.name),
         step=repr(float(plan.step)),

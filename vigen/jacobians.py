@@ -1,0 +1,137 @@
+"""The step's derivatives as the runtime returns them, on every backend (docs/contract.md §3.7).
+
+With the forced DEL residual ``R(q_{k-1}, q_k, q_{k+1}) = p^+(q_{k-1}, q_k) - p^-(q_k, q_{k+1})``
+(plus the inputs' impulse ``h (c_plus u_{k-1} + c_minus u_k)``) and ``B = dp^-/dq_{k+1}``, the
+implicit function theorem gives ``dq_{k+1}/dx = B^{-1} dR/dx`` (docs/math.md section 9). The
+backends compute the dense matrices (:class:`StepJacobian`, :class:`StartJacobian`) and the
+blocks of ``B``, ``dR/dq_{k-1}`` and ``dR/dq_k`` on the graph; this module lays the blocks out
+as compressed sparse rows (:class:`Csr`) and, for explicit-local schemes (B block diagonal),
+forms the sparse Jacobian itself.
+
+The block pattern: block row i holds block columns {i} ∪ N_i, each a full n x n block, so row
+``i n + a`` has the columns ``j n + b`` for j in sorted({i} ∪ N_i) and b = 0..n-1, in order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+Blocks = tuple[Array, Array | None]
+"""(agent blocks (s, n, n), edge blocks (E, 4, n, n) in the order ii, ij, ji, jj, or None)."""
+
+
+class StepJacobian(tuple):  # type: ignore[type-arg]
+    """``(dq_{k+1}/dq_{k-1}, dq_{k+1}/dq_k)``, each (s n, s n), with attributes ``q_next``
+    (the step's result), ``impulse`` (= B^{-1} = dq_{k+1}/dp: the response to an impulse xi
+    added to the momentum balance at t_k) and, for a controlled stepper, ``u_prev`` and ``u``
+    (dq_{k+1}/du_{k-1} = h c_plus B^{-1}, dq_{k+1}/du_k = h c_minus B^{-1}); None without control."""
+
+    q_next: Array
+    impulse: Array
+    u_prev: Array | None
+    u: Array | None
+
+    def __new__(cls, q_prev: Array, q: Array, **extra: Any) -> StepJacobian:
+        obj = super().__new__(cls, (q_prev, q))
+        for key, value in extra.items():
+            setattr(obj, key, value)
+        return obj
+
+
+class StartJacobian(tuple):  # type: ignore[type-arg]
+    """``(dq_1/dq_0, dq_1/dv_0)``, each (s n, s n), with ``q_next`` (q_1), ``impulse``
+    (dq_1/dp_0) and, for a controlled stepper, ``u`` (dq_1/du_0; zero for the Euler start)."""
+
+    q_next: Array
+    impulse: Array
+    u: Array | None
+
+    def __new__(cls, q0: Array, v0: Array, **extra: Any) -> StartJacobian:
+        obj = super().__new__(cls, (q0, v0))
+        for key, value in extra.items():
+            setattr(obj, key, value)
+        return obj
+
+
+@dataclass(frozen=True)
+class Csr:
+    """A sparse matrix in compressed sparse rows: row r has ``data[indptr[r]:indptr[r+1]]``
+    in the columns ``indices[...]`` (sorted). ``scipy.sparse.csr_matrix((data, indices,
+    indptr), shape)`` takes it as it is."""
+
+    data: Array
+    indices: NDArray[np.int64]
+    indptr: NDArray[np.int64]
+    shape: tuple[int, int]
+
+    def toarray(self) -> Array:
+        """The dense matrix (for checks on small formations)."""
+        out = np.zeros(self.shape)
+        rows = np.repeat(np.arange(self.shape[0]), np.diff(self.indptr))
+        out[rows, self.indices] = self.data
+        return out
+
+
+@dataclass(frozen=True)
+class StepTerms:
+    """``B``, ``dR/dq_{k-1}`` and ``dR/dq_k`` at a step, each a :class:`Csr` on the block
+    pattern, and ``q_next``: ``dq_{k+1}/dq_{k-1} = B^{-1} a_prev``, ``dq_{k+1}/dq_k = B^{-1} a_cur``."""
+
+    b: Csr
+    a_prev: Csr
+    a_cur: Csr
+    q_next: Array
+
+
+def _block_arrays(blocks: Blocks, edges: NDArray[np.int64], agents: int) -> tuple[Array, Array, Array]:
+    """(diagonal blocks (s, n, n), blocks (i, j) per edge (E, n, n), blocks (j, i) per edge)."""
+    agent, edge = blocks
+    n = agent.shape[1]
+    diag = np.array(agent, dtype=np.float64, copy=True)
+    m = len(edges)
+    if edge is None:
+        zero = np.zeros((m, n, n))
+        return diag, zero, zero.copy()
+    np.add.at(diag, edges[:, 0], edge[:, 0])
+    np.add.at(diag, edges[:, 1], edge[:, 3])
+    return diag, np.array(edge[:, 1]), np.array(edge[:, 2])
+
+
+def _csr(diag: Array, ij: Array, ji: Array, edges: NDArray[np.int64]) -> Csr:
+    """The block matrix with ``diag[i]`` at (i, i), ``ij[e]`` at (i, j), ``ji[e]`` at (j, i)."""
+    s, n, _ = diag.shape
+    m = len(edges)
+    # Every block (row block, column block, values), then sorted by (row block, column block).
+    brow = np.concatenate((np.arange(s), edges[:, 0], edges[:, 1])).astype(np.int64)
+    bcol = np.concatenate((np.arange(s), edges[:, 1], edges[:, 0])).astype(np.int64)
+    vals = np.concatenate((diag, ij, ji)) if m else diag
+    ar = np.arange(n)
+    rows = np.broadcast_to(brow[:, None, None] * n + ar[None, :, None], vals.shape).reshape(-1)
+    cols = np.broadcast_to(bcol[:, None, None] * n + ar[None, None, :], vals.shape).reshape(-1)
+    order = np.lexsort((cols, rows))
+    data = np.ascontiguousarray(vals.reshape(-1)[order], dtype=np.float64)
+    indices = cols[order].astype(np.int64)
+    indptr = np.concatenate(([0], np.cumsum(np.bincount(rows, minlength=s * n)))).astype(np.int64)
+    return Csr(data, indices, indptr, (s * n, s * n))
+
+
+def block_csr(blocks: Blocks, edges: NDArray[np.int64], agents: int) -> Csr:
+    """The matrix of a block kernel (agent blocks plus every edge's four blocks) as :class:`Csr`."""
+    return _csr(*_block_arrays(blocks, edges, agents), edges)
+
+
+def local_jacobian(b: Blocks, a: Blocks, edges: NDArray[np.int64], agents: int) -> Csr:
+    """``B^{-1} A`` for a block-diagonal B (explicit-local): block row i of A times the inverse
+    of B's diagonal block i (an n x n solve per agent); the pattern stays the graph's."""
+    b_diag, b_ij, b_ji = _block_arrays(b, edges, agents)
+    if np.any(b_ij) or np.any(b_ji):
+        raise ValueError("B has blocks between neighbours: the step is not explicit-local")
+    diag, ij, ji = _block_arrays(a, edges, agents)
+    inv = np.linalg.inv(b_diag)
+    return _csr(inv @ diag, inv[edges[:, 0]] @ ij if len(edges) else ij,
+                inv[edges[:, 1]] @ ji if len(edges) else ji, edges)
