@@ -301,6 +301,18 @@ def _control(spec: Spec) -> Control | None:
     return Control(spec.control, float(c_minus), float(c_plus))
 
 
+def _without_next(kernel: Kernel, sy: Any) -> Kernel:
+    """``kernel`` without its q_{k+1} input, for an explicit scheme: there p^- = g(q_k) + B q_{k+1}
+    with B constant, so d p^-/d q_k does not depend on q_{k+1} (set to q_k, any value would do),
+    and the derivative at a step needs only (q_{k-1}, q_k), as an agent's own step does."""
+    here: dict[sp.Basic, sp.Basic] = {}
+    for t in (sy.agent, sy.edge_i, sy.edge_j):
+        here |= dict(zip(t["q_next"], t["q"]))
+    roles = tuple(r for r in kernel.roles if r != "q_next")
+    return Kernel(kernel.name, roles, {t: tuple(e.xreplace(here) for e in es) for t, es in kernel.agent_out.items()},
+                  {t: tuple(e.xreplace(here) for e in es) for t, es in kernel.edge_out.items()})
+
+
 def _param_symbol(scheme: Scheme, name: str) -> sp.Symbol:
     """The model symbol of run-time parameter ``name`` (``h``: the step)."""
     if name == "h":
@@ -480,6 +492,8 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
     with_edges = len(model.edges) > 0
     kernels: dict[str, KernelPlan] = {}
     for kernel in system.kernels():
+        if scheme.explicit and kernel.name in ("dr_dq", "dstart_dq"):
+            kernel = _without_next(kernel, system.symbols)
         kernels[kernel.name] = _kernel_plan(kernel, kernel.name, scheme, renames, with_edges)
     param_kernels: list[tuple[str, str]] = []
     for k, name in enumerate(spec.runtime):

@@ -56,8 +56,8 @@ from .manifest import BACKENDS, Manifest, read_files, read_manifest
 if TYPE_CHECKING:  # typing only: the CasADi runtime is imported when a casadi stepper is loaded
     from .backends.casadi.runtime import CasadiStepper
 
-__all__ = ["BACKENDS", "DENSE_MAX", "DERIVATIVE_METHODS", "MAX_STEPS", "PROTOCOL_ATTRIBUTES", "PROTOCOL_METHODS", "Backend", "Stepper",
-           "load", "load_python_module", "protocol_gaps", "read_manifest"]
+__all__ = ["BACKENDS", "DENSE_MAX", "DERIVATIVE_METHODS", "MAX_STEPS", "PROTOCOL_ATTRIBUTES", "PROTOCOL_METHODS",
+           "Backend", "Stepper", "load", "load_python_module", "protocol_gaps", "read_manifest"]
 
 Array = NDArray[np.float64]
 

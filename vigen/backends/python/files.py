@@ -338,9 +338,16 @@ def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_itera
         mutable += ["_LU_L", "_LU_U", "_LU_INV_DIAG", "_SOLVE_DATA"]
     has_edge = kernels.edge
 
-    def edge_call(kernel: str, args: str) -> str:
-        """The edge part of a block kernel at the states ``args``, or None."""
-        return f"_edge_{kernel}(*_edge_args({args}))" if has_edge[kernel] else "None"
+    def args(kernel: str, names: str, edge: bool = False) -> str:
+        """The arguments of kernel ``kernel`` (its agent block, or with ``edge`` its edge block)
+        from ``names`` = "role=variable, ...": the variables of the roles it reads, in order."""
+        given = dict(pair.split("=") for pair in names.replace(" ", "").split(","))
+        kp = plan.kernels[kernel]
+        return ", ".join(given[r] for r in (kp.edge_roles if edge else kp.roles))
+
+    def edge_call(kernel: str, names: str) -> str:
+        """The edge part of a block kernel at the states ``names`` (as :func:`args`), or None."""
+        return f"_edge_{kernel}(*_edge_args({args(kernel, names, True)}))" if has_edge[kernel] else "None"
 
     param_kernels = []
     widths: list[tuple[str, int]] = []
@@ -354,6 +361,7 @@ def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_itera
         plan=plan,
         block_kernels=BLOCK_KERNELS,
         edge_call=edge_call,
+        args=args,
         param_kernels=param_kernels,
         param_widths=repr(tuple(widths)),
         c_minus=repr(control.c_minus) if control else "None",
