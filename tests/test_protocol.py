@@ -132,7 +132,7 @@ def test_stepper_declares_exactly_the_protocol() -> None:
     """The protocol's methods, plus with_params (run-time parameters: the facade binds them,
     each backend its own way)."""
     public = {n for n, v in vars(Stepper).items() if callable(v) and not n.startswith("_")}
-    derivatives = (set(DERIVATIVE_METHODS) - {"jacobian_blocks"}) | {"jacobian_terms", "jacobian_sparse"}
+    derivatives = (set(DERIVATIVE_METHODS) - {"jacobian_blocks"}) | {"jacobian_terms", "jacobian_sparse", "agent_step"}
     assert public == set(PROTOCOL_METHODS) | derivatives | {"with_params"}
     assert "__getattr__" not in vars(Stepper)  # no silent forwarding to the backend
     assert set(PROTOCOL_METHODS) == {"start", "step", "simulate", "simulate_batch", "momentum", "energy",

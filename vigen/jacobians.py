@@ -15,7 +15,7 @@ The block pattern: block row i holds block columns {i} ∪ N_i, each a full n x 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -56,6 +56,18 @@ class StartJacobian(tuple):  # type: ignore[type-arg]
         for key, value in extra.items():
             setattr(obj, key, value)
         return obj
+
+
+class AgentStep(NamedTuple):
+    """One agent's own step (explicit-local schemes): its next position (n,) and the blocks
+    of its derivatives, dq_{k+1,i}/dq_{k-1,i} and dq_{k+1,i}/dq_{k,i} (n, n), and per neighbour
+    j (in ``NEIGHBOURS[i]``'s order) dq_{k+1,i}/dq_{k-1,j} and dq_{k+1,i}/dq_{k,j} (k, n, n)."""
+
+    q_next: Array
+    d_q_prev: Array
+    d_q: Array
+    d_q_prev_nb: Array
+    d_q_nb: Array
 
 
 @dataclass(frozen=True)

@@ -50,7 +50,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import StepFailure, UserError, VigenError
-from .jacobians import Csr, StartJacobian, StepJacobian, StepTerms, block_csr, local_jacobian
+from .jacobians import AgentStep, Csr, StartJacobian, StepJacobian, StepTerms, block_csr, local_jacobian
 from .manifest import BACKENDS, Manifest, read_files, read_manifest
 
 if TYPE_CHECKING:  # typing only: the CasADi runtime is imported when a casadi stepper is loaded
@@ -578,6 +578,49 @@ class Stepper:
         b, a_prev, a_cur, _ = self._blocks("jacobian_sparse", q_prev, q, u_prev, u)
         edges = self._edge_array()
         return local_jacobian(b, a_prev, edges, self.AGENTS), local_jacobian(b, a_cur, edges, self.AGENTS)
+
+    @property
+    def NEIGHBOURS(self) -> tuple[tuple[int, ...], ...]:  # noqa: N802 (the protocol's constant-style name)
+        """Each agent's neighbours, sorted: the order ``agent_step`` takes their states in."""
+        nbrs: list[list[int]] = [[] for _ in range(self.AGENTS)]
+        for a, b in self._edge_array().tolist():
+            nbrs[a].append(b)
+            nbrs[b].append(a)
+        return tuple(tuple(sorted(row)) for row in nbrs)
+
+    def agent_step(self, i: int, q_prev_i: ArrayLike, q_i: ArrayLike, q_prev_nb: ArrayLike, q_nb: ArrayLike,
+                   u_prev_i: ArrayLike | None = None, u_i: ArrayLike | None = None) -> AgentStep:
+        """Agent ``i``'s own step for an explicit-local scheme, from what it can sense or receive:
+        its (q_{k-1,i}, q_{k,i}) of shape (DIM,) and its neighbours' of shape (len(NEIGHBOURS[i]),
+        DIM), in ``NEIGHBOURS[i]``'s order (and its own inputs, controlled steppers). Returns
+        :class:`vigen.jacobians.AgentStep`; for every agent together it is :meth:`step`."""
+        if self.SCHEME != "explicit-local":
+            raise ValueError(f"{self.NAME}: agent_step() needs an explicit-local scheme (here {self.SCHEME}: an "
+                             "agent's next position depends on agents beyond its neighbours)")
+        if isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)) or not 0 <= int(i) < self.AGENTS:
+            raise ValueError(f"{self.NAME}: agent_step: i must be an agent index 0..{self.AGENTS - 1}, got {i!r}")
+        i = int(i)
+        k = len(self.NEIGHBOURS[i])
+        n = self.DIM
+        own = {}
+        for what, x, shape in (("q_prev_i", q_prev_i, (n,)), ("q_i", q_i, (n,)), ("q_prev_nb", q_prev_nb, (k, n)),
+                               ("q_nb", q_nb, (k, n)), ("u_prev_i", u_prev_i, (n,)), ("u_i", u_i, (n,))):
+            if x is None:
+                continue
+            a = _real_array(x, what)
+            if a.shape != shape:
+                raise ValueError(f"{what} must have shape {shape} (agent {i} has {k} neighbours), got {a.shape}")
+            own[what] = np.array(a, dtype=np.float64, order="C", copy=True)
+        if ("u_prev_i" in own or "u_i" in own) and self.CONTROL is None:
+            raise TypeError(f"{self.NAME}: agent_step() got inputs but this stepper has no control inputs")
+        self._finite_inputs("agent_step", -1, **own)
+        fn = self._call("agent_step")
+        args = [own["q_prev_i"], own["q_i"], own["q_prev_nb"], own["q_nb"]]
+        with _quiet():
+            out = fn(i, *args, own.get("u_prev_i"), own.get("u_i")) if self.CONTROL is not None else fn(i, *args)
+        shapes = ((n,), (n, n), (n, n), (k, n, n), (k, n, n))
+        return AgentStep(*(self._finite_result(x, "agent_step", shape, -1)
+                           for x, shape in zip(out, shapes, strict=True)))
 
     def _dense_size(self, method: str) -> None:
         size = self.AGENTS * self.DIM

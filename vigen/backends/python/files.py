@@ -151,6 +151,10 @@ class Kernels:
     edge: dict[str, bool]
 
 
+AGENT_STEP_KERNELS = ("step_rhs", "jacobian", "dr_dqprev", "dr_dq")
+"""The kernels one agent's own step evaluates (explicit-local schemes)."""
+
+
 def _kernels(plan: Plan) -> Kernels:
     functions: list[PyFunction] = []
     edge: dict[str, bool] = {}
@@ -161,6 +165,16 @@ def _kernels(plan: Plan) -> Kernels:
             functions.append(_block_function(
                 f"_edge_{name}", kp.edge, kp.doc + ". Edge part: contributions to agents i, j (tags sorted).",
                 "EDGES"))
+    if plan.local:
+        # One agent's own step: the same blocks on one row, its parameters passed in (the
+        # arguments shadow the module's tables, so the body is the same text).
+        for name in AGENT_STEP_KERNELS:
+            kp = plan.kernels[name]
+            f = _block_function(f"_one_agent_{name}", kp.agent, kp.doc + ". Agent part, one agent.", "1")
+            functions.append(PyFunction(f.name, f.args + list(plan.agent_params.code), f.doc, f.body))
+            if kp.edge is not None:
+                f = _block_function(f"_one_edge_{name}", kp.edge, kp.doc + ". Edge part, one edge.", "1")
+                functions.append(PyFunction(f.name, f.args + list(plan.edge_params.code), f.doc, f.body))
     return Kernels(functions, edge)
 
 
@@ -360,6 +374,8 @@ def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_itera
         TEMPLATE,
         plan=plan,
         block_kernels=BLOCK_KERNELS,
+        agent_codes=", ".join(f"{c}[i:i + 1]" for c in plan.agent_params.code),
+        edge_codes=", ".join(f"{c}[e:e + 1]" for c in plan.edge_params.code),
         edge_call=edge_call,
         args=args,
         param_kernels=param_kernels,
