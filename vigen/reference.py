@@ -726,8 +726,20 @@ class ResidualVI:
             raise RuntimeError(f"hybr failed: {sol.message}")
         return guess + np.asarray(sol.x, dtype=np.float64).reshape(shape)
 
-    def start(self, q0: ArrayLike, v0: ArrayLike, start: Start = "legendre") -> Array:
-        """``q_1``: ``legendre`` solves ``M v_0 = p_0^-(q_0, q_1)``; ``euler`` is ``q_0 + h v_0``."""
+    def held_force(self, u: Array) -> tuple[Array, Array]:
+        """``(F_d^-, F_d^+)`` of a force ``u`` (s, n) held constant on one interval: the force
+        rule's sums ``h sum_m w'_m (1 - tau'_m) u`` and ``h sum_m w'_m tau'_m u`` (a control
+        input, docs/math.md section 9)."""
+        taus, ws = self.force_nodes_weights
+        minus = np.zeros_like(u, dtype=np.float64)
+        plus = np.zeros_like(u, dtype=np.float64)
+        for tau, w in zip(taus, ws, strict=True):
+            minus += self.h * w * (1 - tau) * u
+            plus += self.h * w * tau * u
+        return minus, plus
+
+    def start(self, q0: ArrayLike, v0: ArrayLike, start: Start = "legendre", u: Array | None = None) -> Array:
+        """``q_1``: ``legendre`` solves ``M v_0 + F_d^-(u_0) = p_0^-(q_0, q_1)``; ``euler`` is ``q_0 + h v_0``."""
         q0a = np.asarray(q0, dtype=np.float64)
         v0a = np.asarray(v0, dtype=np.float64)
         guess = q0a + self.h * v0a
@@ -735,22 +747,30 @@ class ResidualVI:
             return guess
         if start != "legendre":
             raise ValueError(f"unknown start {start!r}")
-        return self.solve_next(q0a, self._mv(v0a), guess)
+        p = self._mv(v0a) if u is None else self._mv(v0a) + self.held_force(u)[0]
+        return self.solve_next(q0a, p, guess)
 
-    def step(self, q_prev: Array, q: Array) -> Array:
-        """``q_{k+1}`` from ``R(q_{k-1}, q_k, q_{k+1}) = 0``, initial guess ``2 q_k - q_{k-1}``."""
-        return self.solve_next(q, self.momentum_plus(q_prev, q), 2.0 * q - q_prev)
+    def step(self, q_prev: Array, q: Array, u_prev: Array | None = None, u: Array | None = None) -> Array:
+        """``q_{k+1}`` from ``R(q_{k-1}, q_k, q_{k+1}) = 0``, initial guess ``2 q_k - q_{k-1}``;
+        with held inputs the balance gains ``F_d^+(u_{k-1}) + F_d^-(u_k)``."""
+        p = self.momentum_plus(q_prev, q)
+        if u_prev is not None:
+            p = p + self.held_force(u_prev)[1]
+        if u is not None:
+            p = p + self.held_force(u)[0]
+        return self.solve_next(q, p, 2.0 * q - q_prev)
 
-    def run(self, q0: ArrayLike, v0: ArrayLike, steps: int, start: Start = "legendre") -> Array:
-        """Positions ``(steps + 1, s, n)``."""
+    def run(self, q0: ArrayLike, v0: ArrayLike, steps: int, start: Start = "legendre",
+            u: Array | None = None) -> Array:
+        """Positions ``(steps + 1, s, n)``; ``u`` (steps, s, n) the held inputs, ``u[k]`` on [t_k, t_{k+1}]."""
         q0a = np.asarray(q0, dtype=np.float64)
         out = np.empty((steps + 1, *q0a.shape))
         out[0] = q0a
         if steps == 0:
             return out
-        out[1] = self.start(q0a, v0, start)
+        out[1] = self.start(q0a, v0, start, None if u is None else u[0])
         for k in range(1, steps):
-            out[k + 1] = self.step(out[k - 1], out[k])
+            out[k + 1] = self.step(out[k - 1], out[k], None if u is None else u[k - 1], None if u is None else u[k])
         return out
 
     # -- energy

@@ -1,0 +1,11 @@
+# A controlled implicit triangle with every built-in parameter at run time.
+name: control_runtime_implicit
+dimension: 2
+agents: 3
+graph: {edges: [[0, 1], [1, 2], [0, 2]]}
+potential: {type: distance, distance: 1.0}
+force: {type: consensus, gain: 1.0}
+discretization: {lagrangian: midpoint, force: midpoint, step: 0.01}
+initial: {positions: [[0,0],[1,0.1],[0.4,0.9]], velocities: [[0,0],[0,0],[0,0]]}
+control: {type: force}
+runtime: [h, m, d, w]
