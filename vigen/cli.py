@@ -92,6 +92,10 @@ from .cli_sweep import register as register_sweep  # noqa: E402
 
 register_sweep(main)
 
+from .cli_estimate import register as register_estimate  # noqa: E402
+
+register_estimate(main)
+
 def entry() -> None:
     """The ``vigen`` program (``[project.scripts]``): :func:`main` in a process of its own."""
     from . import cli_run

@@ -1,0 +1,297 @@
+"""``vigen estimate``: EKF with the VI and with RK4 prediction (docs/estimation.md).
+
+The truth against an independent DOP853 run, the measurement and model Jacobians against
+finite differences, the VI filter's RMSE against the RK4 filter's, the npz keys and shapes,
+determinism by seed, refusals (exit 2, nothing written).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from scipy.integrate import solve_ivp
+
+from tests.helpers import EXAMPLES
+from vigen import reference as ref
+from vigen.errors import UserError
+from vigen.estimation import (
+    MeasurementModel,
+    default_anchors,
+    errors_of,
+    estimate,
+    parse_anchors,
+    unobservable,
+)
+from vigen.estimation_models import BuiltinDynamics, ExpressionDynamics, dynamics_for, rk4_tangent
+from vigen.simulate import continuous_model
+from vigen.spec import load_spec
+
+SPEC = EXAMPLES / "paper_triangle.yaml"
+SPECS = Path(__file__).parent / "specs"
+STEPS = 200  # 1 s of the paper's triangle at h = 0.005: the violent transient and after
+
+
+def _cli():  # type: ignore[no-untyped-def]
+    from vigen.cli import main
+
+    return main
+
+
+def _fd(f, x: np.ndarray, eps: float = 1e-6) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """Central differences of f (array -> array) at x, columns over x.ravel()."""
+    cols = []
+    for j in range(x.size):
+        e = np.zeros(x.size)
+        e[j] = eps
+        e = e.reshape(x.shape)
+        cols.append((np.ravel(f(x + e)) - np.ravel(f(x - e))) / (2 * eps))
+    return np.array(cols).T
+
+
+# ---------------------------------------------------------------- measurements
+
+
+@pytest.mark.parametrize("kind", ["positions", "relative", "distances"])
+@pytest.mark.parametrize("anchors", [(), (0,), (0, 2)])
+def test_measurement_jacobian_is_the_derivative(kind: str, anchors: tuple[int, ...]) -> None:
+    rng = np.random.default_rng(3)
+    edges = np.array([[0, 1], [1, 2], [0, 2], [2, 3]])
+    meas = MeasurementModel(kind, 4, 2, edges, anchors, 0.1)
+    q = rng.normal(size=(4, 2)) * 5
+    H = meas.jacobian(q)
+    assert H.shape == (meas.size, 8)
+    assert np.allclose(H, _fd(meas, q), atol=1e-8)
+    y = meas(q)
+    r = q[edges[:, 0]] - q[edges[:, 1]]
+    main = {"positions": q.ravel(), "relative": r.ravel(), "distances": np.linalg.norm(r, axis=1)}[kind]
+    assert np.array_equal(y, np.concatenate([main, q[list(anchors)].ravel()]))
+
+
+def test_measurement_rows_of_an_agent() -> None:
+    edges = np.array([[0, 1], [1, 2], [0, 2], [2, 3]])
+    dist = MeasurementModel("distances", 4, 2, edges, (1,), 0.1)
+    assert list(dist.rows_of(3)) == [3]
+    assert list(dist.rows_of(1)) == [0, 1, 4, 5]  # edges (0, 1), (1, 2), its own anchor position
+    rel = MeasurementModel("relative", 4, 2, edges, (), 0.1)
+    assert list(rel.rows_of(0)) == [0, 1, 4, 5]
+    pos = MeasurementModel("positions", 4, 2, edges, (), 0.1)
+    assert list(pos.rows_of(2)) == [4, 5]
+
+
+def test_anchors_and_what_the_measurements_cannot_see() -> None:
+    assert default_anchors("positions", 2) == ()
+    assert default_anchors("relative", 3) == (0,)
+    assert default_anchors("distances", 3) == (0, 1, 2)
+    assert parse_anchors(None, "distances", 3, 2) == (0, 1)
+    assert parse_anchors("none", "relative", 3, 2) == ()
+    assert parse_anchors("2,0", "relative", 3, 2) == (2, 0)
+    for bad in ("3", "0,0", "a", "-1"):
+        with pytest.raises(UserError, match="--anchors"):
+            parse_anchors(bad, "relative", 3, 2)
+    q = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    assert unobservable("positions", (), q) is None
+    assert "translation" in str(unobservable("relative", (), q))
+    assert unobservable("relative", (3,), q) is None
+    assert "rotations" in str(unobservable("distances", (), q))
+    assert "collinear" in str(unobservable("distances", (0, 1, 2), q))
+    assert unobservable("distances", (0, 1, 3), q) is None
+
+
+# ------------------------------------------------------------ continuous model
+
+
+@pytest.mark.parametrize("path", [SPEC, EXAMPLES / "barrier_triangle.yaml", SPECS / "pentagon_local.yaml",
+                                  SPECS / "tetra3d.yaml"])
+def test_model_jacobians_and_rk4_tangent(path: Path) -> None:
+    spec = load_spec(path)
+    dyn = dynamics_for(spec)
+    truth_model = continuous_model(spec)
+    rng = np.random.default_rng(7)
+    q = np.array(spec.initial.positions) if spec.initial else rng.normal(size=(spec.agents, spec.dimension)) * 3
+    v = rng.normal(size=q.shape)
+    a = truth_model.acceleration(q, v)
+    assert np.allclose(dyn.acceleration(q, v), a, rtol=1e-12, atol=1e-12 * np.max(np.abs(a)))
+    a_q, a_v = dyn.jacobian(q, v)
+    scale = max(1.0, float(np.max(np.abs(a_q))))
+    assert np.allclose(a_q, _fd(lambda x: truth_model.acceleration(x, v), q), atol=1e-6 * scale)
+    assert np.allclose(a_v, _fd(lambda x: truth_model.acceleration(q, x), v), atol=1e-6 * scale)
+    if isinstance(dyn, BuiltinDynamics):  # the symbolic path gives the hand-written numbers
+        sym = ExpressionDynamics(spec)
+        assert np.allclose(sym.jacobian(q, v)[0], a_q, rtol=1e-12, atol=1e-10)
+        assert np.allclose(sym.jacobian(q, v)[1], a_v, rtol=1e-12, atol=1e-12)
+    h = 0.005
+    st = rk4_tangent(dyn, h, q, v)
+    qr, vr = ref.rk4(truth_model, h, q, v, 1, return_velocities=True)
+    assert np.allclose(st.q, qr[1], rtol=1e-13, atol=1e-12) and np.allclose(st.v, vr[1], rtol=1e-13, atol=1e-10)
+    N = q.size
+
+    def step(y: np.ndarray) -> np.ndarray:
+        r = rk4_tangent(dyn, h, y[:N].reshape(q.shape), y[N:].reshape(q.shape))
+        return np.concatenate([r.q.ravel(), r.v.ravel()])
+
+    y = np.concatenate([q.ravel(), v.ravel()])
+    assert np.allclose(st.phi, _fd(step, y), atol=1e-6 * max(1.0, float(np.max(np.abs(st.phi)))))
+
+
+def test_custom_lagrangian_is_refused() -> None:
+    with pytest.raises(UserError, match="lagrangian"):
+        dynamics_for(load_spec(SPECS / "readme_expr.yaml"))
+
+
+# ------------------------------------------------------------------- the run
+
+
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One output folder for the module: later runs reuse its stepper (no rebuild)."""
+    return tmp_path_factory.mktemp("est")
+
+
+def _load(folder: Path) -> dict[str, np.ndarray]:
+    with np.load(folder / "estimate.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+@pytest.fixture(scope="module")
+def run(shared: Path) -> tuple[Path, dict[str, np.ndarray], dict]:  # type: ignore[type-arg]
+    res = estimate(SPEC, shared, steps=STEPS, seed=5)
+    assert res.folder == shared / "paper_triangle"
+    return res.folder, _load(res.folder), json.loads((res.folder / "estimate.json").read_text())
+
+
+def test_npz_keys_shapes_and_json(run: tuple[Path, dict[str, np.ndarray], dict]) -> None:  # type: ignore[type-arg]
+    folder, d, summary = run
+    assert sorted(p.name for p in folder.iterdir()) == ["errors.png", "estimate.json", "estimate.npz", "stepper"]
+    K, s, n = STEPS, 3, 2
+    assert np.allclose(d["t"], 0.005 * np.arange(K + 1))
+    for key in ("truth", "estimate_vi", "estimate_rk4"):
+        assert d[key].shape == (K + 1, s, n)
+    for key in ("rmse_vi", "rmse_rk4", "seconds_vi", "seconds_rk4", "us_per_step_vi", "us_per_step_rk4"):
+        assert d[key].shape == () and np.isfinite(d[key]) and d[key] > 0
+    assert d["measurements"].shape == (K, 3 + 2 * 2)  # 3 distances, 2 anchors in the plane
+    assert list(d["anchors"]) == [0, 1] and str(d["measure"]) == "distances"
+    # both filters start from the same estimate q0_hat at t_0
+    assert np.array_equal(d["estimate_vi"][0], d["q0_hat"]) and np.array_equal(d["estimate_rk4"][0], d["q0_hat"])
+    for m in ("vi", "rk4"):
+        e, rmse = errors_of(d[f"estimate_{m}"], d["truth"])
+        assert np.array_equal(e, d[f"error_{m}"]) and rmse == float(d[f"rmse_{m}"])
+        assert summary["filters"][m]["rmse"] == pytest.approx(rmse)
+        assert summary["filters"][m]["us_per_step"] == pytest.approx(float(d[f"us_per_step_{m}"]), rel=1e-3)
+    assert summary["settings"]["seed"] == 5 and summary["settings"]["anchors"] == [0, 1]
+    assert summary["measurement"]["unobservable"] is None and summary["measurement"]["rank_at_t0"] == 6
+    assert summary["scheme"] == "explicit-global" and summary["versions"]["vigen"]
+    assert (folder / "errors.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_truth_is_an_independent_dop853_run(run: tuple[Path, dict[str, np.ndarray], dict]) -> None:  # type: ignore[type-arg]
+    _, d, _ = run
+    edges = np.array([[0, 1], [1, 2], [0, 2]])
+
+    def rhs(t: float, y: np.ndarray) -> np.ndarray:  # m qddot_i = -sum (|r|^2 - 100) r - sum (v_i - v_j)
+        q, v = y[:6].reshape(3, 2), y[6:].reshape(3, 2)
+        acc = np.zeros((3, 2))
+        for a, b in edges:
+            r, dv = q[a] - q[b], v[a] - v[b]
+            f = -(r @ r - 100.0) * r - dv
+            acc[a] += f
+            acc[b] -= f
+        return np.concatenate([v.ravel(), acc.ravel()])
+
+    spec = load_spec(SPEC)
+    y0 = np.concatenate([np.ravel(spec.initial.positions), np.ravel(spec.initial.velocities)])
+    t = d["t"]
+    sol = solve_ivp(rhs, (0.0, t[-1]), y0, method="DOP853", rtol=1e-12, atol=1e-12, t_eval=t)
+    mine = sol.y[:6].T.reshape(-1, 3, 2)
+    assert np.max(np.abs(mine - d["truth"])) < 1e-9 * max(1.0, float(np.max(np.abs(mine))))
+
+
+def test_vi_filter_rmse_within_ten_percent_of_rk4(run: tuple[Path, dict[str, np.ndarray], dict]) -> None:  # type: ignore[type-arg]
+    _, d, _ = run
+    assert d["rmse_vi"] <= 1.1 * d["rmse_rk4"]
+    # and the filter does its job: well below the initial error, near the noise level
+    assert d["rmse_vi"] < 0.15 and d["error_vi"][-1] < 0.1
+
+
+@pytest.mark.parametrize("measure", ["positions", "relative"])
+def test_other_measurements(shared: Path, measure: str) -> None:
+    res = estimate(SPEC, None if measure == "positions" else shared / measure, steps=100, measure=measure,
+                   pictures=False)
+    d = res.arrays
+    assert d["measurements"].shape == (100, 6 if measure == "positions" else 3 * 2 + 2)
+    assert list(d["anchors"]) == ([] if measure == "positions" else [0])
+    assert d["rmse_vi"] <= 1.1 * d["rmse_rk4"]
+
+
+def test_determinism_by_seed(shared: Path, run: tuple[Path, dict[str, np.ndarray], dict]) -> None:  # type: ignore[type-arg]
+    _, first, _ = run
+    again = estimate(SPEC, shared / "again", steps=STEPS, seed=5, pictures=False).arrays
+    timing = {k for k in first if k.startswith(("seconds_", "us_per_step_"))}
+    for key in set(first) - timing:
+        assert np.array_equal(first[key], again[key]), key
+    other = estimate(SPEC, None, steps=20, seed=6, pictures=False).arrays
+    assert not np.array_equal(other["measurements"], first["measurements"][:20])
+    assert not np.array_equal(other["q0_hat"], first["q0_hat"])
+    assert np.allclose(other["truth"], first["truth"][:21], rtol=0, atol=1e-9)  # DOP853 to another end
+
+
+def test_unobservable_directions_are_said(shared: Path) -> None:
+    said: list[str] = []
+    res = estimate(SPEC, shared / "blind", steps=20, measure="relative", anchors="none", pictures=False,
+                   warn=said.append)
+    assert len(said) == 1 and "common translation" in said[0]
+    assert "translation" in res.summary["measurement"]["unobservable"]
+    assert res.summary["measurement"]["rank_at_t0"] == 4
+
+
+# ------------------------------------------------------------------ refusals
+
+
+@pytest.mark.parametrize("args", [
+    ["--noise", "0"], ["--noise", "nan"], ["--anchors", "0,9"], ["--steps", "0"], ["--measure", "angles"],
+    ["--process-noise", "-1"], ["--q0-sigma", "inf"], ["--seed", "-3"], ["--backend", "fortran"],
+    ["--filter", "decentralized"],  # the paper's triangle is explicit-global
+])
+def test_bad_options_exit_2_and_write_nothing(tmp_path: Path, args: list[str]) -> None:
+    out = tmp_path / "out"
+    r = CliRunner().invoke(_cli(), ["estimate", str(SPEC), "-o", str(out), *args])
+    assert r.exit_code == 2, r.output
+    assert not out.exists()
+    assert "Traceback" not in r.output
+
+
+@pytest.mark.parametrize("case", ["lagrangian", "no initial", "no horizon"])
+def test_bad_specs_exit_2(tmp_path: Path, case: str) -> None:
+    if case == "lagrangian":  # a custom Lagrangian: no continuous truth
+        spec, extra = SPECS / "readme_expr.yaml", ["--steps", "5"]
+    else:
+        text = SPEC.read_text()
+        cut = "initial:" if case == "no initial" else "horizon:"
+        spec, extra = tmp_path / "spec.yaml", []
+        spec.write_text("\n".join(line for line in text.splitlines() if not line.startswith(cut)
+                                  and not (case == "no initial" and line.startswith("  ") and "ities" in line
+                                           or case == "no initial" and line.startswith("  positions"))) + "\n")
+    r = CliRunner().invoke(_cli(), ["estimate", str(spec), "-o", str(tmp_path / "out"), *extra])
+    assert r.exit_code == 2, r.output
+    assert {"lagrangian": "lagrangian", "no initial": "initial", "no horizon": "--steps"}[case] in r.output
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_foreign_folder_is_not_replaced(tmp_path: Path) -> None:
+    target = tmp_path / "paper_triangle"
+    target.mkdir()
+    (target / "notes.txt").write_text("mine")
+    r = CliRunner().invoke(_cli(), ["estimate", str(SPEC), "-o", str(tmp_path), "--steps", "5"])
+    assert r.exit_code == 2 and "notes.txt" in r.output
+    assert sorted(p.name for p in target.iterdir()) == ["notes.txt"]
+
+
+def test_cli_summary_line(shared: Path) -> None:
+    r = CliRunner().invoke(_cli(), ["estimate", str(SPEC), "-o", str(shared / "cli"), "--steps", "10",
+                                    "--no-pictures", "--measure", "positions"])
+    assert r.exit_code == 0, r.output
+    assert "vi RMSE" in r.output and "rk4 RMSE" in r.output
+    assert not (shared / "cli" / "paper_triangle" / "errors.png").exists()
