@@ -31,12 +31,32 @@ generated.
 - ``simulate_function(steps)``: ``(q0, v0) -> traj`` of shape ``(s*n, steps + 1)``,
   columns ``q_0 .. q_steps``, the step repeated with ``Function.mapaccum``.
 - ``momentum_function``: ``(q_prev, q) -> p^+(q_{k-1}, q_k)``; ``p_minus_function``:
-  ``(q, q_next) -> p^-(q_k, q_{k+1})``; ``energy_function``: ``(q, q_next) -> E_k``
+  ``(q, q_next) -> p^-(q_k, q_{k+1})``; ``residual_function``: ``(q_prev, q, q_next) ->
+  R = p^+(q_{k-1}, q_k) - p^-(q_k, q_{k+1})``; ``energy_function``: ``(q, q_next) -> E_k``
   (``s`` values: the energy that ``energy`` reports, per ``discretization.energy``).
+- ``jacobian_function``: ``(q_prev, q) -> (J_prev, J_cur)``, the step's derivatives
+  ``dq_{k+1}/dq_{k-1}``, ``dq_{k+1}/dq_k`` by the implicit function theorem on the plan's
+  kernels, ``B J = [dR/dq_{k-1} | dR/dq_k]`` (not by differentiating the Newton loop).
+
+Control inputs (the spec's ``control: {type: force}``, docs/math.md section 9): ``CONTROL`` is
+``"force"``, ``C_MINUS``/``C_PLUS`` the force rule's shares, and the forms take the inputs
+as the numpy methods do, each ``s*n`` agent-major: ``step_function(q_prev, q, u_prev, u)``
+solving ``p^-(q_k, q_{k+1}) = p^+(q_{k-1}, q_k) + h (c_plus u_{k-1} + c_minus u_k)``,
+``start_function(q0, v0, u)`` (Legendre: ``p^-(q_0, q_1) = p_0 + h c_minus u_0``; Euler
+ignores u), ``simulate_function(steps)(q0, v0, u)`` with ``u`` of shape ``(s*n, steps)``,
+``momentum_function(q_prev, q, u_prev)`` (``+ h c_plus u_{k-1}``),
+``residual_function(q_prev, q, q_next, u_prev, u)`` (``R`` plus the inputs' impulse: zero
+along a controlled trajectory, the dynamics constraint of a transcription) and
+``jacobian_function(q_prev, q, u_prev, u)``. Without control they keep the signatures above.
 
 The numpy-level API is the one of the generated Python module (docs/contract.md): ``AGENTS,
-DIM, STEP, start, step, simulate, momentum, energy`` (plus ``residual``,
-``energy_discrete``, ``energy_paper``), arrays of shape ``(AGENTS, DIM)``. A non-finite
+DIM, STEP, EDGES, EDGE_LIST, CONTROL, start, step, simulate, momentum, energy`` (plus
+``residual``, ``energy_discrete``, ``energy_paper``), arrays of shape ``(AGENTS, DIM)``, with
+the inputs ``u``/``u_prev`` of a controlled stepper (a zero or absent input takes the
+uncontrolled path: the same numbers bit for bit), and the derivatives ``jacobian``,
+``start_jacobian``, ``jacobian_params``, ``jacobian_blocks`` (:mod:`.blocks`: the plan's
+kernels over the graph, ``B X = dR/dx`` solved densely with numpy at the polished
+``q_{k+1}``), which :class:`vigen.runtime.Stepper` wraps. A non-finite
 state or a Newton solve that fails raises :class:`vigen.errors.StepFailure` with
 ``step``, ``iterations`` and ``residual`` (``max|p^-(q, x) - p|`` at the last iterate);
 after ``simulate`` it also carries the ``trajectory`` computed before the failure.
@@ -55,6 +75,7 @@ from numpy.typing import ArrayLike, NDArray
 from ...errors import StepFailure, UserError, VigenError
 from ...plan import Plan, current_values, make_plan, runtime_kinds, with_values
 from ..python.numerics import batch_samples, check_params
+from .blocks import BlockKernels
 from .sx import KernelFunctions, apply_factor, kernel_functions
 
 Array = NDArray[np.float64]
@@ -151,30 +172,57 @@ class CasadiStepper:
             return kernel_functions(plan, plan.kernels[kernel], self.STEP, prefix=f"{name}_")
 
         self.p_minus_function = asm.function("p_minus", kfun("p_minus"), ("q", "q_next"))
-        self.momentum_function = asm.function("p_plus", kfun("p_plus"), ("q_prev", "q"))
-        self.residual_function = asm.function("residual", kfun("residual"), ("q_prev", "q", "q_next"))
+        self._p_plus = asm.function("p_plus", kfun("p_plus"), ("q_prev", "q"))
+        self._residual = asm.function("residual", kfun("residual"), ("q_prev", "q", "q_next"))
         self.p_initial_function = asm.function("p_initial", kfun("p_initial"), ("q", "v0"))
         self.energy_discrete_function = asm.function("energy_discrete", kfun("energy"), ("q", "q_next"))
         self.energy_paper_function = asm.function("energy_paper", kfun("energy_paper"), ("q", "q_next"))
         self.energy_function = (self.energy_paper_function if energy_kind == "paper"
                                 else self.energy_discrete_function)
+        control = plan.control
+        self.CONTROL: str | None = None if control is None else control.kind
+        """``"force"`` for a stepper with control inputs (the spec's ``control:``), else None."""
+        self.C_MINUS: float | None = None if control is None else float(control.c_minus)
+        self.C_PLUS: float | None = None if control is None else float(control.c_plus)
+        """The input's shares of the momentum balance: an input u_k on [t_k, t_{k+1}] adds
+        ``h c_minus u_k`` at t_k and ``h c_plus u_k`` at t_{k+1} (None without control)."""
+        self.EDGE_LIST: NDArray[np.int64] = np.array(plan.edges, dtype=np.int64).reshape(len(plan.edges), 2)
+        """The graph's edges (i, j), shape (EDGES, 2): the order of the edge blocks."""
+        self._kfun = kfun
+        self._blocks = BlockKernels(plan, self.STEP, prefix=f"{name}_")
+        self._jacobian_function: ca.Function | None = None
+
+        cm = 0.0 if control is None else float(control.c_minus)
+        cp = 0.0 if control is None else float(control.c_plus)
+
+        def impulse(u_prev: Any, u: Any) -> Any:
+            """h (c_plus u_{k-1} + c_minus u_k), symbolically (control only)."""
+            return self.STEP * (cp * u_prev + cm * u)
 
         qp, qc = ca.SX.sym("q_prev", size), ca.SX.sym("q", size)
         q0, v0 = ca.SX.sym("q0", size), ca.SX.sym("v0", size)
+        up, uc = ca.SX.sym("u_prev", size), ca.SX.sym("u", size)
         self._rootfinder: ca.Function | None = None
         self._rootfinder_soft: ca.Function | None = None
         self._unknown: ca.Function | None = None
+        self._step_u: ca.Function | None = None
+        self._start_u: ca.Function | None = None
         if plan.explicit:
             solve = _factor_apply(plan)
             rhs = ca.vertcat(*asm.assemble(kfun("step_rhs"), {"q_prev": qp, "q": qc}))
-            self.step_function = ca.Function("step", [qp, qc], [qc + solve(rhs)], ["q_prev", "q"], ["q_next"])
+            self._step = ca.Function("step", [qp, qc], [qc + solve(rhs)], ["q_prev", "q"], ["q_next"])
             if start == "legendre":
                 p0 = self.p_initial_function(q0, v0)
                 srhs = ca.vertcat(*asm.assemble(kfun("start_rhs"), {"q": q0}))
                 q1 = q0 + solve(p0 + srhs)
+                q1_u = q0 + solve(p0 + srhs + self.STEP * cm * uc)
             else:
-                q1 = q0 + self.STEP * v0
-            self.start_function = ca.Function("start", [q0, v0], [q1], ["q0", "v0"], ["q1"])
+                q1 = q1_u = q0 + self.STEP * v0
+            self._start = ca.Function("start", [q0, v0], [q1], ["q0", "v0"], ["q1"])
+            if control is not None:
+                self._step_u = ca.Function("step", [qp, qc, up, uc], [qc + solve(rhs + impulse(up, uc))],
+                                           ["q_prev", "q", "u_prev", "u"], ["q_next"])
+                self._start_u = ca.Function("start", [q0, v0, uc], [q1_u], ["q0", "v0", "u"], ["q1"])
         else:
             # Unknown: the scaled correction y = (x - guess)/(1 + max|q|) of the initial
             # guess, so that abstolStep on y is the relative test |dx| <= tol (1 + max|q|).
@@ -200,18 +248,49 @@ class CasadiStepper:
                 return unknown(rf(ca.MX.zeros(size), q_mx, p_mx, guess), q_mx, guess)
 
             mqp, mqc = ca.MX.sym("q_prev", size), ca.MX.sym("q", size)
-            mp = self.momentum_function(mqp, mqc)
-            self.step_function = ca.Function("step", [mqp, mqc], [solve_mx(2 * mqc - mqp, mqc, mp)],
-                                             ["q_prev", "q"], ["q_next"])
+            mp = self._p_plus(mqp, mqc)
+            self._step = ca.Function("step", [mqp, mqc], [solve_mx(2 * mqc - mqp, mqc, mp)],
+                                     ["q_prev", "q"], ["q_next"])
             mq0, mv0 = ca.MX.sym("q0", size), ca.MX.sym("v0", size)
             guess = mq0 + self.STEP * mv0
-            mq1 = (solve_mx(guess, mq0, self.p_initial_function(mq0, mv0)) if start == "legendre"
-                   else guess)
-            self.start_function = ca.Function("start", [mq0, mv0], [mq1], ["q0", "v0"], ["q1"])
+            mp0 = self.p_initial_function(mq0, mv0)
+            mq1 = solve_mx(guess, mq0, mp0) if start == "legendre" else guess
+            self._start = ca.Function("start", [mq0, mv0], [mq1], ["q0", "v0"], ["q1"])
+            if control is not None:
+                mup, muc = ca.MX.sym("u_prev", size), ca.MX.sym("u", size)
+                self._step_u = ca.Function("step", [mqp, mqc, mup, muc],
+                                           [solve_mx(2 * mqc - mqp, mqc, mp + impulse(mup, muc))],
+                                           ["q_prev", "q", "u_prev", "u"], ["q_next"])
+                mq1_u = (solve_mx(guess, mq0, mp0 + self.STEP * cm * muc) if start == "legendre"
+                         else guess)
+                self._start_u = ca.Function("start", [mq0, mv0, muc], [mq1_u], ["q0", "v0", "u"], ["q1"])
+        # The public CasADi forms take the inputs when the stepper has control.
+        if control is None:
+            self.step_function: ca.Function = self._step
+            self.start_function: ca.Function = self._start
+            self.momentum_function: ca.Function = self._p_plus
+            self.residual_function: ca.Function = self._residual
+        else:
+            assert self._step_u is not None and self._start_u is not None
+            self.step_function = self._step_u
+            self.start_function = self._start_u
+            self.momentum_function = ca.Function(
+                "p_plus", [qp, qc, up], [self._p_plus(qp, qc) + self.STEP * cp * up],
+                ["q_prev", "q", "u_prev"], ["out"])
+            qn = ca.SX.sym("q_next", size)
+            self.residual_function = ca.Function(
+                "residual", [qp, qc, qn, up, uc], [self._residual(qp, qc, qn) + impulse(up, uc)],
+                ["q_prev", "q", "q_next", "u_prev", "u"], ["out"])
         del qp, qc, q0, v0
         pair = ca.MX.sym("pair", 2 * size)
-        mnext = self.step_function(pair[:size], pair[size:])
+        mnext = self._step(pair[:size], pair[size:])
         self._pair_step = ca.Function("step_pair", [pair], [ca.vertcat(pair[size:], mnext)], ["pair"], ["pair_next"])
+        self._pair_step_u: ca.Function | None = None
+        if self._step_u is not None:
+            ins = ca.MX.sym("inputs", 2 * size)  # (u_{k-1}; u_k)
+            mnext = self._step_u(pair[:size], pair[size:], ins[:size], ins[size:])
+            self._pair_step_u = ca.Function("step_pair", [pair, ins], [ca.vertcat(pair[size:], mnext)],
+                                            ["pair", "inputs"], ["pair_next"])
 
     def at_step(self, step: float, start: str = "legendre") -> CasadiStepper:
         """The same scheme planned at another step (and start): for convergence studies."""
@@ -257,21 +336,67 @@ class CasadiStepper:
 
     def simulate_function(self, steps: int) -> ca.Function:
         """``(q0, v0) -> traj``, shape ``(s*n, steps + 1)``: columns ``q_0 .. q_steps``,
-        with ``Function.mapaccum`` over the step (``steps >= 0``)."""
+        with ``Function.mapaccum`` over the step (``steps >= 0``). A controlled stepper's
+        takes the inputs too: ``(q0, v0, u) -> traj``, ``u`` of shape ``(s*n, steps)``,
+        column k the input u_k held on [t_k, t_{k+1}]."""
         steps = int(steps)
         if steps < 0:
             raise ValueError("steps must be >= 0")
         size = self.AGENTS * self.DIM
         q0, v0 = ca.MX.sym("q0", size), ca.MX.sym("v0", size)
+        controlled = self.CONTROL is not None
+        u = ca.MX.sym("u", size, steps)
         cols = [q0]
         if steps >= 1:
-            q1 = self.start_function(q0, v0)
+            q1 = self.start_function(q0, v0, u[:, 0]) if controlled else self.start_function(q0, v0)
             cols.append(q1)
         if steps >= 2:
-            acc = self._pair_step.mapaccum("simulate_steps", steps - 1)
-            pairs = acc(ca.vertcat(q0, q1))
+            if controlled:
+                assert self._pair_step_u is not None
+                acc = self._pair_step_u.mapaccum("simulate_steps", steps - 1)
+                pairs = acc(ca.vertcat(q0, q1), ca.vertcat(u[:, :steps - 1], u[:, 1:]))
+            else:
+                acc = self._pair_step.mapaccum("simulate_steps", steps - 1)
+                pairs = acc(ca.vertcat(q0, q1))
             cols.append(pairs[size:, :])
+        if controlled:
+            return ca.Function(f"simulate_{steps}", [q0, v0, u], [ca.horzcat(*cols)], ["q0", "v0", "u"], ["traj"])
         return ca.Function(f"simulate_{steps}", [q0, v0], [ca.horzcat(*cols)], ["q0", "v0"], ["traj"])
+
+    @property
+    def jacobian_function(self) -> ca.Function:
+        """``(q_prev, q) -> (J_prev, J_cur)`` (a controlled stepper's: ``(q_prev, q, u_prev,
+        u)``), the step's derivatives ``dq_{k+1}/dq_{k-1}`` and ``dq_{k+1}/dq_k``, each
+        ``(s*n, s*n)``, by the implicit function theorem ``B J = [dR/dq_{k-1} | dR/dq_k]``
+        on the plan's kernels (not by differentiating a Newton loop). Explicit schemes: B is
+        constant, its inverse folded in as numbers; implicit: B at ``(q_k, q_{k+1})`` with
+        ``q_{k+1}`` from :attr:`step_function`, solved by ``casadi.solve``. An MX function,
+        callable on symbols (Opti, ``nlpsol``); built on first use."""
+        if self._jacobian_function is None:
+            self._jacobian_function = self._make_jacobian_function()
+        return self._jacobian_function
+
+    def _make_jacobian_function(self) -> ca.Function:
+        size = self.AGENTS * self.DIM
+        qp, qc = ca.MX.sym("q_prev", size), ca.MX.sym("q", size)
+        up, uc = ca.MX.sym("u_prev", size), ca.MX.sym("u", size)
+        controlled = self.CONTROL is not None
+        ins, names = ([qp, qc, up, uc], ["q_prev", "q", "u_prev", "u"]) if controlled else ([qp, qc], ["q_prev", "q"])
+        blk = self._blocks
+        f_prev, f_cur, f_b = (blk.dense_function(k) for k in ("dr_dqprev", "dr_dq", "jacobian"))
+        if self.plan.explicit:
+            zero = np.zeros((self.AGENTS, self.DIM))
+            b_inv = ca.DM(np.linalg.inv(blk.dense("jacobian", {"q": zero, "q_next": zero})))
+            j_prev = ca.mtimes(b_inv, f_prev(qp, qc))
+            j_cur = ca.mtimes(b_inv, f_cur(qp, qc))
+        else:
+            qn = self.step_function(*ins)
+            states = {"q_prev": qp, "q": qc, "q_next": qn}
+            b = f_b(qc, qn)
+            a_cur = f_cur(*(states[r] for r in self.plan.kernels["dr_dq"].roles))
+            x = ca.solve(b, ca.horzcat(f_prev(qp, qc), a_cur))
+            j_prev, j_cur = x[:, :size], x[:, size:]
+        return ca.Function("jacobian", ins, [j_prev, j_cur], names, ["J_prev", "J_cur"])
 
     # -------------------------------------------------------------- numpy API
 
@@ -342,25 +467,73 @@ class CasadiStepper:
 
     def _begin(self, q0: Array, v0: Array) -> Array:
         if self._rootfinder is None or self.START != "legendre":
-            return self._vec(self.start_function, q0, v0)
+            return self._vec(self._start, q0, v0)
         p0 = self._vec(self.p_initial_function, q0, v0)
         return self._solve(q0 + self.STEP * v0, q0, p0, 1)
 
     def _advance(self, q_prev: Array, q: Array, k: int) -> Array:
         if self._rootfinder is None:
-            return self._vec(self.step_function, q_prev, q)
-        return self._solve(2.0 * q - q_prev, q, self._vec(self.momentum_function, q_prev, q), k)
+            return self._vec(self._step, q_prev, q)
+        return self._solve(2.0 * q - q_prev, q, self._vec(self._p_plus, q_prev, q), k)
 
-    def start(self, q0: ArrayLike, v0: ArrayLike) -> Array:
-        """q_1 from the initial positions q_0 and velocities v_0."""
-        return self._finite(self._begin(self._state(q0, "q0"), self._state(v0, "v0")), 1)
+    # Control inputs: a zero (or absent) input takes the uncontrolled path above, so it gives
+    # exactly the uncontrolled numbers (as the Python module does).
 
-    def step(self, q_prev: ArrayLike, q: ArrayLike) -> Array:
-        """q_{k+1} from (q_{k-1}, q_k): one forced discrete Euler-Lagrange step."""
-        return self._finite(self._advance(self._state(q_prev, "q_prev"), self._state(q, "q"), -1), -1)
+    def _control(self, method: str, **inputs: ArrayLike | None) -> dict[str, Array] | None:
+        """The inputs as (AGENTS, DIM) arrays (absent ones zero) if some is given and not all
+        zero, else None; a stepper without control refuses any with a TypeError."""
+        given = {k: v for k, v in inputs.items() if v is not None}
+        if given and self.CONTROL is None:
+            raise TypeError(f"{self.NAME}: {method}() got {', '.join(given)} but this stepper has no control "
+                            "inputs; add `control: {type: force}` to the spec and rebuild")
+        arrays = {k: self._state(v, k) for k, v in given.items()}
+        if not any(np.any(a != 0.0) for a in arrays.values()):
+            return None
+        zero = np.zeros((self.AGENTS, self.DIM))
+        return {k: arrays.get(k, zero) for k in inputs}
 
-    def simulate(self, q0: ArrayLike, v0: ArrayLike, steps: int) -> Array:
-        """Trajectory q_0 .. q_steps, shape (steps + 1, AGENTS, DIM).
+    def _impulse(self, u_prev: Array, u: Array) -> Array:
+        """h (c_plus u_{k-1} + c_minus u_k), added to the momentum balance at t_k."""
+        assert self.C_PLUS is not None and self.C_MINUS is not None
+        return self.STEP * (self.C_PLUS * u_prev + self.C_MINUS * u)
+
+    def _begin_u(self, q0: Array, v0: Array, u: Array) -> Array:
+        if self._rootfinder is None or self.START != "legendre":
+            assert self._start_u is not None
+            return self._vec(self._start_u, q0, v0, u)
+        assert self.C_MINUS is not None
+        p0 = self._vec(self.p_initial_function, q0, v0) + self.STEP * self.C_MINUS * u
+        return self._solve(q0 + self.STEP * v0, q0, p0, 1)
+
+    def _advance_u(self, q_prev: Array, q: Array, u_prev: Array, u: Array, k: int) -> Array:
+        if self._rootfinder is None:
+            assert self._step_u is not None
+            return self._vec(self._step_u, q_prev, q, u_prev, u)
+        p = self._vec(self._p_plus, q_prev, q) + self._impulse(u_prev, u)
+        return self._solve(2.0 * q - q_prev, q, p, k)
+
+    def start(self, q0: ArrayLike, v0: ArrayLike, u: ArrayLike | None = None) -> Array:
+        """q_1 from the initial positions q_0 and velocities v_0 (and, controlled, the input
+        u_0 on [t_0, t_1])."""
+        a, b = self._state(q0, "q0"), self._state(v0, "v0")
+        given = self._control("start", u=u)
+        if given is not None:
+            return self._finite(self._begin_u(a, b, given["u"]), 1)
+        return self._finite(self._begin(a, b), 1)
+
+    def step(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
+             u: ArrayLike | None = None) -> Array:
+        """q_{k+1} from (q_{k-1}, q_k): one forced discrete Euler-Lagrange step (controlled:
+        with the inputs u_{k-1} on [t_{k-1}, t_k] and u_k on [t_k, t_{k+1}])."""
+        a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        given = self._control("step", u_prev=u_prev, u=u)
+        if given is not None:
+            return self._finite(self._advance_u(a, b, given["u_prev"], given["u"], -1), -1)
+        return self._finite(self._advance(a, b, -1), -1)
+
+    def simulate(self, q0: ArrayLike, v0: ArrayLike, steps: int, u: ArrayLike | None = None) -> Array:
+        """Trajectory q_0 .. q_steps, shape (steps + 1, AGENTS, DIM); ``u`` (controlled
+        steppers) the inputs, shape (steps, AGENTS, DIM), u[k] held on [t_k, t_{k+1}].
 
         On failure raises StepFailure naming the step; its ``trajectory`` attribute holds
         the states computed before it.
@@ -368,14 +541,31 @@ class CasadiStepper:
         steps = int(steps)
         if steps < 0:
             raise ValueError("steps must be >= 0")
+        inputs: Array | None = None
+        if u is not None:
+            if self.CONTROL is None:
+                self._control("simulate", u=np.zeros((self.AGENTS, self.DIM)))  # the TypeError
+            inputs = np.asarray(u, dtype=np.float64)
+            if inputs.shape != (steps, self.AGENTS, self.DIM):
+                raise ValueError(f"u must have shape ({steps}, {self.AGENTS}, {self.DIM}) (one input per "
+                                 f"interval), got {inputs.shape}")
+            if not np.any(inputs != 0.0):
+                inputs = None
         traj = np.empty((steps + 1, self.AGENTS, self.DIM))
         traj[0] = self._state(q0, "q0")
         k = 1
         try:
-            if steps >= 1:
-                traj[1] = self._finite(self._begin(traj[0], self._state(v0, "v0")), 1)
-            for k in range(2, steps + 1):
-                traj[k] = self._finite(self._advance(traj[k - 2], traj[k - 1], k), k)
+            if inputs is None:
+                if steps >= 1:
+                    traj[1] = self._finite(self._begin(traj[0], self._state(v0, "v0")), 1)
+                for k in range(2, steps + 1):
+                    traj[k] = self._finite(self._advance(traj[k - 2], traj[k - 1], k), k)
+            else:
+                if steps >= 1:
+                    traj[1] = self._finite(self._begin_u(traj[0], self._state(v0, "v0"), inputs[0]), 1)
+                for k in range(2, steps + 1):
+                    traj[k] = self._finite(self._advance_u(traj[k - 2], traj[k - 1], inputs[k - 2],
+                                                           inputs[k - 1], k), k)
         except StepFailure as failure:
             failure.trajectory = traj[:k].copy()  # type: ignore[attr-defined]
             raise
@@ -403,13 +593,19 @@ class CasadiStepper:
                 raise
         return out
 
-    def momentum(self, q_prev: ArrayLike, q: ArrayLike) -> Array:
-        """p_k^+ = D2 L_d(q_{k-1}, q_k) + F_d^+(q_{k-1}, q_k) per agent, shape (AGENTS, DIM)."""
-        return self._vec(self.momentum_function, self._state(q_prev, "q_prev"), self._state(q, "q"))
+    def momentum(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None) -> Array:
+        """p_k^+ = D2 L_d(q_{k-1}, q_k) + F_d^+(q_{k-1}, q_k) per agent, shape (AGENTS, DIM)
+        (with ``u_prev``, the input on [t_{k-1}, t_k], adding h c_plus u_{k-1})."""
+        p = self._vec(self._p_plus, self._state(q_prev, "q_prev"), self._state(q, "q"))
+        given = self._control("momentum", u_prev=u_prev)
+        if given is not None:
+            assert self.C_PLUS is not None
+            p = p + self.STEP * self.C_PLUS * given["u_prev"]
+        return p
 
     def residual(self, q_prev: ArrayLike, q: ArrayLike, q_next: ArrayLike) -> Array:
-        """The forced DEL residual per agent; zero along a computed trajectory."""
-        return self._vec(self.residual_function, self._state(q_prev, "q_prev"), self._state(q, "q"),
+        """The forced DEL residual per agent (without inputs); zero along a computed trajectory."""
+        return self._vec(self._residual, self._state(q_prev, "q_prev"), self._state(q, "q"),
                          self._state(q_next, "q_next"))
 
     def energy_discrete(self, q: ArrayLike, q_next: ArrayLike) -> Array:
@@ -423,6 +619,115 @@ class CasadiStepper:
     def energy(self, q: ArrayLike, q_next: ArrayLike) -> Array:
         """The energy ``discretization.energy`` selects, per agent, shape (AGENTS,)."""
         return self._vec(self.energy_function, self._state(q, "q"), self._state(q_next, "q_next"))[:, 0]
+
+
+    # -------------------------------------------------------------- derivatives
+    # The implicit function theorem on the plan's kernels (docs/math.md section 9):
+    # B X = dR/dx with B = dp^-/dq_{k+1} at (q_k, q_{k+1}), as the Python module solves it.
+
+    def _checked(self, x: Array, what: str) -> Array:
+        if not np.all(np.isfinite(x)):
+            raise StepFailure(f"{self.NAME}: non-finite {what}", step=-1)
+        return x
+
+    def _solve_columns(self, b: Array, x: Array, what: str) -> Array:
+        """B^{-1} x; a singular or non-finite B is a StepFailure."""
+        try:
+            if not np.all(np.isfinite(b)):
+                raise np.linalg.LinAlgError("non-finite entries")
+            return self._checked(np.asarray(np.linalg.solve(b, x), dtype=np.float64), what)
+        except np.linalg.LinAlgError as exc:
+            raise StepFailure(f"{self.NAME}: B = dp^-/dq_(k+1) cannot be factored at this state ({exc})",
+                              step=-1) from None
+
+    def _at_step(self, method: str, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None,
+                 u: ArrayLike | None) -> tuple[dict[str, Array], dict[str, Array] | None]:
+        """The states of a step's derivatives (q_prev, q, q_next) and the inputs (None: zero)."""
+        a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        for what, x in (("q_prev", a), ("q", b)):
+            if not np.all(np.isfinite(x)):
+                raise StepFailure(f"{self.NAME}: non-finite input {what}", step=-1)
+        given = self._control(method, u_prev=u_prev, u=u)
+        q_next = self.step(a, b) if given is None else self.step(a, b, given["u_prev"], given["u"])
+        return {"q_prev": a, "q": b, "q_next": q_next}, given
+
+    def jacobian(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
+                 u: ArrayLike | None = None) -> tuple[Array, Array, Array, Array]:
+        """(dq_{k+1}/dq_{k-1}, dq_{k+1}/dq_k, B^{-1}, q_{k+1}), the matrices (AGENTS*DIM)^2,
+        rows and columns agent-major; B^{-1} = dq_{k+1}/dp is the response to an impulse in
+        the momentum balance at t_k (controlled: dq_{k+1}/du_{k-1} = h c_plus B^{-1},
+        dq_{k+1}/du_k = h c_minus B^{-1})."""
+        st, _ = self._at_step("jacobian", q_prev, q, u_prev, u)
+        size = self.AGENTS * self.DIM
+        blk = self._blocks
+        roles = self.plan.kernels["dr_dq"].roles
+        a_prev = blk.dense("dr_dqprev", st)
+        a_cur = blk.dense("dr_dq", {r: st[r] for r in roles})
+        b = blk.dense("jacobian", st)
+        x = self._solve_columns(b, np.concatenate((a_prev, a_cur, np.eye(size)), axis=1), "jacobian")
+        return x[:, :size], x[:, size:2 * size], x[:, 2 * size:], st["q_next"]
+
+    def start_jacobian(self, q0: ArrayLike, v0: ArrayLike,
+                       u: ArrayLike | None = None) -> tuple[Array, Array, Array, Array]:
+        """(dq_1/dq_0, dq_1/dv_0, dq_1/dp_0, q_1): the start's derivatives, (AGENTS*DIM)^2 each
+        (the Euler start q_1 = q_0 + h v_0: I, h I, 0)."""
+        a, b = self._state(q0, "q0"), self._state(v0, "v0")
+        for what, x in (("q0", a), ("v0", b)):
+            if not np.all(np.isfinite(x)):
+                raise StepFailure(f"{self.NAME}: non-finite input {what}", step=-1)
+        q1 = self.start(a, b, u) if u is not None else self.start(a, b)
+        size = self.AGENTS * self.DIM
+        if self.START != "legendre":
+            eye = np.eye(size)
+            return eye, self.STEP * eye, np.zeros((size, size)), q1
+        blk = self._blocks
+        st = {"q": a, "q_next": q1, "v0": b}
+        a_q = blk.dense("dstart_dq", {r: st[r] for r in self.plan.kernels["dstart_dq"].roles})
+        a_v = blk.dense("dstart_dv0", {"q": a, "v0": b})
+        bm = blk.dense("jacobian", {"q": a, "q_next": q1})
+        x = self._solve_columns(bm, np.concatenate((a_q, a_v, np.eye(size)), axis=1), "start_jacobian")
+        return x[:, :size], x[:, size:2 * size], x[:, 2 * size:], q1
+
+    def jacobian_params(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
+                        u: ArrayLike | None = None) -> dict[str, Array]:
+        """dq_{k+1}/d theta for each run-time parameter: name -> (AGENTS*DIM,) for the step h,
+        (AGENTS*DIM, AGENTS) for a per-agent one, (AGENTS*DIM, EDGES) for a per-edge one."""
+        st, given = self._at_step("jacobian_params", q_prev, q, u_prev, u)
+        if not self.plan.param_kernels:
+            return {}
+        kinds, _ = runtime_kinds(self.plan)
+        blk = self._blocks
+        parts: list[Array] = []
+        for name, kernel in self.plan.param_kernels:
+            col = blk.vector_columns(kernel, kinds[name], {r: st[r] for r in self.plan.kernels[kernel].roles})
+            if kinds[name] == "step" and given is not None:
+                # d/dh of the inputs' impulse h (c_plus u_{k-1} + c_minus u_k)
+                assert self.C_PLUS is not None and self.C_MINUS is not None
+                col = col + (self.C_PLUS * given["u_prev"] + self.C_MINUS * given["u"]).reshape(-1, 1)
+            parts.append(col)
+        x = self._solve_columns(blk.dense("jacobian", st), np.concatenate(parts, axis=1), "jacobian_params")
+        out: dict[str, Array] = {}
+        k = 0
+        for (name, _), col in zip(self.plan.param_kernels, parts, strict=True):
+            width = col.shape[1]
+            out[name] = x[:, k] if kinds[name] == "step" else x[:, k:k + width]
+            k += width
+        return out
+
+    def jacobian_blocks(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
+                        u: ArrayLike | None = None) -> tuple[Any, Any, Any, Array]:
+        """The blocks of B = dp^-/dq_{k+1}, dR/dq_{k-1} and dR/dq_k on the graph, and q_{k+1}:
+        each a pair (agent blocks (AGENTS, DIM, DIM), edge blocks (EDGES, 4, DIM, DIM) in the
+        order ii, ij, ji, jj, or None). No dense matrix: the form for large formations."""
+        st, _ = self._at_step("jacobian_blocks", q_prev, q, u_prev, u)
+        blk = self._blocks
+
+        def pair(name: str) -> tuple[Array, Array | None]:
+            a, e = blk.blocks(name, {r: st[r] for r in self.plan.kernels[name].roles})
+            return (self._checked(np.asarray(a, dtype=np.float64), "jacobian_blocks"),
+                    None if e is None else self._checked(np.asarray(e, dtype=np.float64), "jacobian_blocks"))
+
+        return pair("jacobian"), pair("dr_dqprev"), pair("dr_dq"), st["q_next"]
 
 
 def load_casadi(folder: str | Path, manifest: dict[str, Any]) -> CasadiStepper:
