@@ -249,3 +249,31 @@ def test_refusals(steppers: dict[str, Any], monkeypatch: pytest.MonkeyPatch) -> 
     with pytest.raises(ValueError, match="jacobian_terms"):
         plain.jacobian(q, q)
     assert plain.jacobian_terms(q, q).b.shape == (6, 6)  # the sparse form has no such limit
+
+
+def test_the_check_of_vigen_check_catches_a_wrong_derivative(steppers: dict[str, Any]) -> None:
+    """derivative_report passes the real stepper and fails one whose blocks are off by 1e-4."""
+    from dataclasses import replace
+
+    from vigen.derivative_verify import derivative_report
+
+    st = steppers["control_global"]
+    spec = load_spec(SPECS / "control_global.yaml")
+    good = derivative_report(st, spec)
+    assert good is not None and good.ok() and good.checks == 2 * 3 * 4
+
+    class Off:
+        """The stepper with dR/dq_k scaled by 1 + 1e-4."""
+
+        def __getattr__(self, name: str) -> Any:
+            return getattr(st, name)
+
+        def jacobian_terms(self, *args: Any) -> Any:
+            t = st.jacobian_terms(*args)
+            return replace(t, a_cur=replace(t.a_cur, data=t.a_cur.data * (1 + 1e-4)))
+
+        def jacobian(self, *args: Any) -> Any:
+            return st.jacobian(*args)
+
+    bad = derivative_report(Off(), spec)
+    assert bad is not None and not bad.ok() and bad.worst > 1e-5

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .build import generate_from_folder
+from .derivative_verify import DerivativeReport, derivative_report
 from .errors import CheckFailure, StepFailure, UserError
 from .manifest import read_manifest
 from .runtime import load
@@ -24,7 +25,7 @@ from .verify import Report, cross_verify, verify
 class CheckResult:
     folder: Path
     diffs: list[str] = field(default_factory=list)
-    reports: list[Report | SweepReport] = field(default_factory=list)
+    reports: list[Report | SweepReport | DerivativeReport] = field(default_factory=list)
     failures: list[str] = field(default_factory=list)
 
     @property
@@ -93,6 +94,15 @@ def check_folder(folder: Path, backends: tuple[str, ...] = ("python", "c"), step
         result.reports.append(report)
         if not report.ok():
             result.failures.append(f"verification failed: {report.line()}")
+        try:
+            derivatives = derivative_report(stepper, art.spec)
+        except StepFailure as exc:  # initial data that blow up within two steps
+            derivatives = None
+            result.failures.append(f"[{backend}] derivatives cannot be verified: {exc}")
+        if derivatives is not None:
+            result.reports.append(derivatives)
+            if not derivatives.ok():
+                result.failures.append(f"derivatives: {derivatives.line()}")
         if backend == "c":
             from .sweep_verify import sweep_report  # noqa: I001
 
