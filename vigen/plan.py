@@ -201,6 +201,24 @@ class Unrolled:
 
 
 @dataclass(frozen=True)
+class UnrolledJacobian:
+    """``dR/dq_{k-1}`` and ``dR/dq_k`` of a small explicit formation, every entry written out.
+
+    ``entries[t]`` is the value at ``(which, row, col)``: ``which`` 0 for dR/dq_{k-1}, 1 for
+    dR/dq_k, rows and columns agent-major (``i*n + a``), after one CSE over both matrices
+    (``temps`` first); inputs and parameter locals as in :class:`Unrolled`. Entries that are
+    identically zero are left out. The backends solve B X = [these | I] with the plan's factor.
+    """
+
+    qp: tuple[tuple[sp.Symbol, ...], ...]
+    qc: tuple[tuple[sp.Symbol, ...], ...]
+    params: tuple[tuple[str, str, int], ...]
+    temps: tuple[tuple[sp.Symbol, sp.Expr], ...]
+    entries: tuple[tuple[int, int, int], ...]
+    values: tuple[sp.Expr, ...]
+
+
+@dataclass(frozen=True)
 class Plan:
     """Everything a backend generates from (module docstring)."""
 
@@ -224,6 +242,7 @@ class Plan:
     runtime: tuple[str, ...] = ()
     runtime_step: bool = False
     control: Control | None = None
+    unrolled_jacobian: UnrolledJacobian | None = None
     param_kernels: tuple[tuple[str, str], ...] = ()
     """(run-time name, kernel name) of each ``dR/d theta`` kernel, in ``runtime``'s order."""
 
@@ -390,6 +409,58 @@ def _unrolled(scheme: Scheme, step_rhs: Kernel, rename: dict[sp.Symbol, sp.Symbo
     return Unrolled(qp, qc, kept, tuple(temps), tuple(reduced))
 
 
+def _unrolled_jacobian(scheme: Scheme, blocks: tuple[Kernel, Kernel],
+                       rename: dict[sp.Symbol, sp.Symbol]) -> UnrolledJacobian:
+    """dR/dq_{k-1} and dR/dq_k over the whole formation (see :class:`UnrolledJacobian`),
+    from the block kernels ``dr_dqprev`` and ``dr_dq`` of an explicit scheme (no q_{k+1})."""
+    system = scheme.system
+    model = system.model
+    sy = system.symbols
+    s, n, edges = model.agents, model.dim, model.edges
+    qp = tuple(tuple(sp.Symbol(f"qp{i}_{a}") for a in range(n)) for i in range(s))
+    qc = tuple(tuple(sp.Symbol(f"qc{i}_{a}") for a in range(n)) for i in range(s))
+    params: dict[str, tuple[str, str, int]] = {}
+
+    def locals_of(symbols: tuple[sp.Symbol, ...], kind: str, index: int) -> dict[sp.Basic, sp.Basic]:
+        out: dict[sp.Basic, sp.Basic] = {}
+        for k, p in enumerate(symbols):
+            local = sp.Symbol(f"p{kind}{k}_{index}")
+            params[str(local)] = (str(local), code_name(f"_{kind.upper()}", k, p), index)
+            out[rename[p]] = local
+        return out
+
+    sums: dict[tuple[int, int, int], sp.Expr] = {}
+
+    def add(which: int, bi: int, bj: int, block: tuple[sp.Expr, ...], sub: dict[sp.Basic, sp.Basic]) -> None:
+        for k, e in enumerate(block):
+            if e != 0:
+                key = (which, bi * n + k // n, bj * n + k % n)
+                sums[key] = sums.get(key, sp.Integer(0)) + tidy(e).xreplace(rename).xreplace(sub)
+
+    for which, kernel in enumerate(blocks):
+        for i in range(s):
+            sub = {sy.agent["q_prev"][a]: qp[i][a] for a in range(n)} | {sy.agent["q"][a]: qc[i][a] for a in range(n)}
+            sub |= locals_of(sy.agent_params, "a", i)
+            add(which, i, i, kernel.agent_out["aa"], sub)
+        for e, (i, j) in enumerate(edges):
+            sub = {}
+            for a in range(n):
+                sub |= {sy.edge_i["q_prev"][a]: qp[i][a], sy.edge_i["q"][a]: qc[i][a],
+                        sy.edge_j["q_prev"][a]: qp[j][a], sy.edge_j["q"][a]: qc[j][a]}
+            sub |= locals_of(sy.edge_params, "e", e)
+            for tag, (bi, bj) in (("ii", (i, i)), ("ij", (i, j)), ("ji", (j, i)), ("jj", (j, j))):
+                add(which, bi, bj, kernel.edge_out[tag], sub)
+    keys = tuple(k for k in sorted(sums) if sums[k] != 0)
+    temps, reduced = sp.cse([sums[k] for k in keys], symbols=sp.numbered_symbols("t"), order="canonical")
+    used: set[sp.Basic] = set()
+    for _, ex in temps:
+        used |= ex.free_symbols
+    for ex in reduced:
+        used |= ex.free_symbols
+    kept = tuple(p for name, p in params.items() if sp.Symbol(name) in used)
+    return UnrolledJacobian(qp, qc, kept, tuple(temps), keys, tuple(reduced))
+
+
 def _assembly_pattern(scheme: Scheme, kron: bool) -> tuple[Pattern, Assembly]:
     """B's pattern (symbolic: an entry is in it when its kernel expression is not
     identically zero, whatever the values) ordered and factored symbolically, and where
@@ -503,6 +574,7 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
                                       doc=f"dR/d{name} per agent and edge: dq_{{k+1}}/d{name} = B^{{-1}} dR/d{name}")
         param_kernels.append((name, kname))
     unrolled = None
+    unrolled_jacobian = None
     if scheme.explicit:
         step_rhs, start_rhs = system.increment_kernels()
         kernels["step_rhs"] = _kernel_plan(step_rhs, "step_rhs", scheme, renames, with_edges)
@@ -519,6 +591,8 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
         if (s + len(model.edges) <= UNROLL_MAX_TERMS and s * n <= UNROLL_MAX_UNKNOWNS and not runtime_step
                 and not solve.factor_params):
             unrolled = _unrolled(scheme, step_rhs, rename)
+            unrolled_jacobian = _unrolled_jacobian(
+                scheme, (system.dr_dqprev, _without_next(system.dr_dq, sy)), rename)
     text = {
         "lagrangian": model.agent.lagrangian_text,
         "agent_force": model.agent.force_text or "",
@@ -536,7 +610,7 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
         edge_params=_params("edge", edge_syms, edge_values, runtime_names),
         kernels=kernels, solve=solve, unrolled=unrolled, model_text=text,
         runtime=spec.runtime, runtime_step=runtime_step, control=_control(spec),
-        param_kernels=tuple(param_kernels),
+        param_kernels=tuple(param_kernels), unrolled_jacobian=unrolled_jacobian,
     )
 
 

@@ -228,6 +228,23 @@ def _unrolled_body(plan: Plan) -> list[str]:
     return body
 
 
+def _unrolled_jacobian_body(plan: Plan) -> tuple[list[str], list[int]]:
+    """``_jacobian_flat``: the nonzero entries of dR/dq_{k-1} and dR/dq_k of a small explicit
+    formation on plain floats (:class:`~vigen.plan.UnrolledJacobian`), and their flat
+    positions in the ``(s n, 3 s n)`` matrix ``[dR/dq_{k-1} | dR/dq_k | I]``."""
+    un = plan.unrolled_jacobian
+    assert un is not None
+    size = plan.agents * plan.dim
+    body = [f"({', '.join(str(x) for row in un.qp for x in row)},) = q_prev",
+            f"({', '.join(str(x) for row in un.qc for x in row)},) = q"]
+    body += [f"{name} = _U{arr}[{idx}]" for name, arr, idx in un.params]
+    body += [line for t, ex in un.temps for line in assign(str(t), py(ex), 4)]
+    body += assign("values", "(" + ", ".join(py(ex) for ex in un.values) + ",)", 4)
+    body.append("return values")
+    slots = [row * 3 * size + which * size + col for which, row, col in un.entries]
+    return body, slots
+
+
 _NOT_PASTED = re.compile(r"\n# >>> not pasted.*?# <<< not pasted\n", re.S)
 
 
@@ -370,6 +387,10 @@ def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_itera
         param_kernels.append({"name": name, "kind": kind, "kernel": kernel, "has_edge": has_edge[kernel]})
         widths.append((name, 0 if kind == "step" else plan.agents if kind == "agent" else len(plan.edges)))
     control = plan.control
+    unrolled_jac = None
+    if plan.unrolled_jacobian is not None and plan.unrolled is not None and not plan.has_runtime:
+        body, slots = _unrolled_jacobian_body(plan)
+        unrolled_jac = {"body": body, "slots": assign("_JAC_SLOTS", f"np.array({slots!r}, dtype=np.intp)")}
     return render(
         TEMPLATE,
         plan=plan,
@@ -395,6 +416,7 @@ def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_itera
         data_file=f"{plan.name}.npz",
         table_lines=table_lines,
         unrolled=_unrolled_body(plan) if plan.unrolled is not None and not plan.has_runtime else None,
+        unrolled_jac=unrolled_jac,
         params_all=[code for t in (plan.agent_params, plan.edge_params) for code in t.code],
         param_lines=[
             *assign("PARAMS", repr(tuple(plan.runtime))),
