@@ -581,12 +581,17 @@ class Stepper:
 
     @property
     def NEIGHBOURS(self) -> tuple[tuple[int, ...], ...]:  # noqa: N802 (the protocol's constant-style name)
-        """Each agent's neighbours, sorted: the order ``agent_step`` takes their states in."""
-        nbrs: list[list[int]] = [[] for _ in range(self.AGENTS)]
-        for a, b in self._edge_array().tolist():
-            nbrs[a].append(b)
-            nbrs[b].append(a)
-        return tuple(tuple(sorted(row)) for row in nbrs)
+        """Each agent's neighbours, sorted: the order ``agent_step`` takes their states in
+        (computed once per stepper from the edge list)."""
+        cached: tuple[tuple[int, ...], ...] | None = self.__dict__.get("_neighbours")
+        if cached is None:
+            nbrs: list[list[int]] = [[] for _ in range(self.AGENTS)]
+            for a, b in self._edge_array().tolist():
+                nbrs[a].append(b)
+                nbrs[b].append(a)
+            cached = tuple(tuple(sorted(row)) for row in nbrs)
+            self.__dict__["_neighbours"] = cached
+        return cached
 
     def agent_step(self, i: int, q_prev_i: ArrayLike, q_i: ArrayLike, q_prev_nb: ArrayLike, q_nb: ArrayLike,
                    u_prev_i: ArrayLike | None = None, u_i: ArrayLike | None = None) -> AgentStep:
