@@ -313,7 +313,7 @@ class Stepper:
 
     def _finite_inputs(self, method: str, step: int, **arrays: Array) -> None:
         for what, a in arrays.items():
-            if not np.all(np.isfinite(a)):
+            if not np.isfinite(a).all():
                 needed = f", needed for q_{step}" if step >= 0 else ""
                 raise StepFailure(f"{self.NAME}: non-finite input {what} to {method}(){needed}", step=step)
 
@@ -326,7 +326,7 @@ class Stepper:
 
     def _finite_result(self, out: Any, method: str, shape: tuple[int, ...], step: int) -> Array:
         a = self._result(out, method, shape)
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             if method in ("start", "step"):
                 what = f"state at q_{step}" if step >= 0 else "state at q_{k+1} in step()"
             else:
@@ -398,7 +398,7 @@ class Stepper:
             inputs = np.array(arr, dtype=np.float64, order="C", copy=True)
         try:
             self._finite_inputs("simulate", 1, q0=a, v0=b)
-            if inputs is not None and not np.all(np.isfinite(inputs)):
+            if inputs is not None and not np.isfinite(inputs).all():
                 k = int(np.argmin(np.isfinite(inputs).all(axis=(1, 2))))
                 raise StepFailure(f"{self.NAME}: non-finite input u[{k}] to simulate(), needed for q_{k + 1}",
                                   step=k + 1)
