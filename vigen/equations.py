@@ -125,4 +125,15 @@ def equations_markdown(plan: Plan) -> str:
     for name in order:
         if name in plan.kernels:
             lines += _kernel(plan.kernels[name])
+    if plan.control is not None:
+        c = plan.control
+        lines += ["## Control inputs", "",
+                  f"A force $u_k$ per agent held on $[t_k, t_{{k+1}}]$, through the force rule: $c_- = {c.c_minus!r}$, "
+                  f"$c_+ = {c.c_plus!r}$; the step solves $p^-(q_k, q_{{k+1}}) = p^+(q_{{k-1}}, q_k) + "
+                  "h (c_+ u_{k-1} + c_- u_k)$ (docs/math.md section 9.2).", ""]
+    lines += ["## Derivatives of the step", "",
+              "$dq_{k+1}/dx = B^{-1}\\, dR/dx$ for $x = q_{k-1}, q_k$, the start's inputs and the run-time "
+              "parameters (docs/math.md section 9.1):", ""]
+    for name in ("dr_dqprev", "dr_dq", "dstart_dq", "dstart_dv0", *(k for _, k in plan.param_kernels)):
+        lines += _kernel(plan.kernels[name])
     return "\n".join(lines).rstrip("\n") + "\n"
