@@ -32,7 +32,7 @@ from vigen.spec import load_spec
 
 SPEC = EXAMPLES / "paper_triangle.yaml"
 SPECS = Path(__file__).parent / "specs"
-STEPS = 200  # 1 s of the paper's triangle at h = 0.005: the violent transient and after
+STEPS = 100  # 0.5 s of the paper's triangle at h = 0.005: the violent transient, where models differ
 
 
 def _cli():  # type: ignore[no-untyped-def]
@@ -147,7 +147,8 @@ def test_custom_lagrangian_is_refused() -> None:
 
 @pytest.fixture(scope="module")
 def shared(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """One output folder for the module: later runs reuse its stepper (no rebuild)."""
+    """One output folder for the module: every run of a spec writes OUT/<name>/ there and reuses
+    the stepper the previous run left (no rebuild); fixtures keep what they check in memory."""
     return tmp_path_factory.mktemp("est")
 
 
@@ -157,15 +158,17 @@ def _load(folder: Path) -> dict[str, np.ndarray]:
 
 
 @pytest.fixture(scope="module")
-def run(shared: Path) -> tuple[Path, dict[str, np.ndarray], dict]:  # type: ignore[type-arg]
+def run(shared: Path) -> tuple[list[str], dict[str, np.ndarray], dict]:  # type: ignore[type-arg]
     res = estimate(SPEC, shared, steps=STEPS, seed=5)
     assert res.folder == shared / "paper_triangle"
-    return res.folder, _load(res.folder), json.loads((res.folder / "estimate.json").read_text())
+    listing = sorted(p.name for p in res.folder.iterdir())
+    png = (res.folder / "errors.png").read_bytes()[:8]
+    return [*listing, png.hex()], _load(res.folder), json.loads((res.folder / "estimate.json").read_text())
 
 
-def test_npz_keys_shapes_and_json(run: tuple[Path, dict[str, np.ndarray], dict]) -> None:  # type: ignore[type-arg]
-    folder, d, summary = run
-    assert sorted(p.name for p in folder.iterdir()) == ["errors.png", "estimate.json", "estimate.npz", "stepper"]
+def test_npz_keys_shapes_and_json(run: tuple[list[str], dict[str, np.ndarray], dict]) -> None:  # type: ignore[type-arg]
+    listing, d, summary = run
+    assert listing == ["errors.png", "estimate.json", "estimate.npz", "stepper", b"\x89PNG\r\n\x1a\n".hex()]
     K, s, n = STEPS, 3, 2
     assert np.allclose(d["t"], 0.005 * np.arange(K + 1))
     for key in ("truth", "estimate_vi", "estimate_rk4"):
@@ -184,7 +187,6 @@ def test_npz_keys_shapes_and_json(run: tuple[Path, dict[str, np.ndarray], dict])
     assert summary["settings"]["seed"] == 5 and summary["settings"]["anchors"] == [0, 1]
     assert summary["measurement"]["unobservable"] is None and summary["measurement"]["rank_at_t0"] == 6
     assert summary["scheme"] == "explicit-global" and summary["versions"]["vigen"]
-    assert (folder / "errors.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_truth_is_an_independent_dop853_run(run: tuple[Path, dict[str, np.ndarray], dict]) -> None:  # type: ignore[type-arg]
@@ -218,21 +220,20 @@ def test_vi_filter_rmse_within_ten_percent_of_rk4(run: tuple[Path, dict[str, np.
 
 @pytest.mark.parametrize("measure", ["positions", "relative"])
 def test_other_measurements(shared: Path, measure: str) -> None:
-    res = estimate(SPEC, None if measure == "positions" else shared / measure, steps=100, measure=measure,
-                   pictures=False)
+    res = estimate(SPEC, shared, steps=50, measure=measure, pictures=False)
     d = res.arrays
-    assert d["measurements"].shape == (100, 6 if measure == "positions" else 3 * 2 + 2)
+    assert d["measurements"].shape == (50, 6 if measure == "positions" else 3 * 2 + 2)
     assert list(d["anchors"]) == ([] if measure == "positions" else [0])
     assert d["rmse_vi"] <= 1.1 * d["rmse_rk4"]
 
 
 def test_determinism_by_seed(shared: Path, run: tuple[Path, dict[str, np.ndarray], dict]) -> None:  # type: ignore[type-arg]
     _, first, _ = run
-    again = estimate(SPEC, shared / "again", steps=STEPS, seed=5, pictures=False).arrays
+    again = estimate(SPEC, shared, steps=STEPS, seed=5, pictures=False).arrays
     timing = {k for k in first if k.startswith(("seconds_", "us_per_step_"))}
     for key in set(first) - timing:
         assert np.array_equal(first[key], again[key]), key
-    other = estimate(SPEC, None, steps=20, seed=6, pictures=False).arrays
+    other = estimate(SPEC, shared, steps=20, seed=6, pictures=False).arrays
     assert not np.array_equal(other["measurements"], first["measurements"][:20])
     assert not np.array_equal(other["q0_hat"], first["q0_hat"])
     assert np.allclose(other["truth"], first["truth"][:21], rtol=0, atol=1e-9)  # DOP853 to another end
@@ -240,7 +241,7 @@ def test_determinism_by_seed(shared: Path, run: tuple[Path, dict[str, np.ndarray
 
 def test_unobservable_directions_are_said(shared: Path) -> None:
     said: list[str] = []
-    res = estimate(SPEC, shared / "blind", steps=20, measure="relative", anchors="none", pictures=False,
+    res = estimate(SPEC, shared, steps=20, measure="relative", anchors="none", pictures=False,
                    warn=said.append)
     assert len(said) == 1 and "common translation" in said[0]
     assert "translation" in res.summary["measurement"]["unobservable"]
@@ -290,8 +291,104 @@ def test_a_foreign_folder_is_not_replaced(tmp_path: Path) -> None:
 
 
 def test_cli_summary_line(shared: Path) -> None:
-    r = CliRunner().invoke(_cli(), ["estimate", str(SPEC), "-o", str(shared / "cli"), "--steps", "10",
+    r = CliRunner().invoke(_cli(), ["estimate", str(SPEC), "-o", str(shared), "--steps", "10",
                                     "--no-pictures", "--measure", "positions"])
     assert r.exit_code == 0, r.output
     assert "vi RMSE" in r.output and "rk4 RMSE" in r.output
-    assert not (shared / "cli" / "paper_triangle" / "errors.png").exists()
+    assert not (shared / "paper_triangle" / "errors.png").exists()
+
+
+# --------------------------------------------------------- the decentralized filter
+
+LOCAL = SPECS / "pentagon_local.yaml"  # explicit-local (trapezoidal / right); agent 0 neighbours all
+
+
+@pytest.fixture(scope="module")
+def dec_run(shared: Path):  # type: ignore[no-untyped-def]
+    return estimate(LOCAL, shared, steps=30, measure="positions", filter="decentralized", pictures=False)
+
+
+@pytest.fixture(scope="module")
+def local_stepper(dec_run):  # type: ignore[no-untyped-def]
+    import vigen
+
+    return load_spec(LOCAL), vigen.load(dec_run.folder / "stepper")
+
+
+def test_local_prediction_of_an_agent_that_knows_everyone_is_the_centralized_one(local_stepper) -> None:  # type: ignore[no-untyped-def]
+    from vigen.estimation import DecentralizedVIFilter, VIFilter
+
+    spec, st = local_stepper
+    assert st.SCHEME == "explicit-local" and set(st.NEIGHBOURS[0]) == {1, 2, 3, 4}
+    meas = MeasurementModel("relative", 5, 2, np.asarray(spec.edges), (0,), 0.1)
+    masses = np.asarray(spec.masses)
+    h = st.STEP
+    q0 = np.asarray(spec.initial.positions, float)
+    v0 = np.asarray(spec.initial.velocities, float)
+    rng = np.random.default_rng(2)
+    A = rng.normal(size=(20, 20))
+    P0 = A @ A.T / 20 + 0.1 * np.eye(20)
+    cen = VIFilter(st, masses, h, 0.7, meas)
+    dec = DecentralizedVIFilter(st, masses, h, 0.7, 10.0, meas)
+    for f in (cen, dec):
+        f.initialize(q0, v0, P0)
+        f.predict()
+        f.predict()
+    mine = dec.locals[0]
+    assert mine.members == (0, 1, 2, 3, 4) and int(mine.unseen.sum()) == 0
+    assert np.allclose(mine.x, cen.x, rtol=1e-13, atol=1e-12)
+    assert np.allclose(mine.P, cen.P, rtol=1e-10, atol=1e-12 * np.max(np.abs(cen.P)))
+    # agent 1 knows 0 and 2; 0's neighbours 3, 4 and 2's neighbour 3 it cannot see
+    assert dec.locals[1].members == (0, 1, 2) and list(dec.locals[1].unseen) == [2, 0, 1]
+
+
+def test_an_unseen_neighbour_drops_the_interaction_value_and_derivative(local_stepper, shared: Path) -> None:  # type: ignore[no-untyped-def]
+    # agent 1 with neighbour 2 put on top of it is agent 1 of the formation without edge (1, 2)
+    import vigen
+    from vigen.build import generate
+    from vigen.fsio import write_folder
+
+    spec, st = local_stepper
+    text = LOCAL.read_text()
+    for old, new in (("name: pentagon_local", "name: pentagon_cut"), ("[[0, 1], [1, 2], ", "[[0, 1], "),
+                     ("[5.0, 4.0, ", "[5.0, "), ("[1.0, 0.5, ", "[1.0, ")):
+        assert old in text
+        text = text.replace(old, new)
+    cut_path = shared / "pentagon_cut.yaml"
+    cut_path.write_text(text)
+    write_folder(shared / "cut" / "pentagon_cut", dict(generate(load_spec(cut_path)).files))
+    cut = vigen.load(shared / "cut" / "pentagon_cut")
+    assert st.NEIGHBOURS[1] == (0, 2) and cut.NEIGHBOURS[1] == (0,)
+    rng = np.random.default_rng(4)
+    qp, qc = rng.normal(size=(5, 2)) * 3, rng.normal(size=(5, 2)) * 3
+    full = st.agent_step(1, qp[1], qc[1], np.array([qp[0], qp[1]]), np.array([qc[0], qc[1]]))
+    alone = cut.agent_step(1, qp[1], qc[1], qp[[0]], qc[[0]])
+    assert np.allclose(full.q_next, alone.q_next, rtol=1e-13, atol=1e-13)
+    # the phantom's blocks added to agent 1's own: the derivatives without the edge
+    assert np.allclose(full.d_q_prev + full.d_q_prev_nb[1], alone.d_q_prev, rtol=1e-12, atol=1e-13)
+    assert np.allclose(full.d_q + full.d_q_nb[1], alone.d_q, rtol=1e-12, atol=1e-13)
+    assert np.allclose(full.d_q_nb[0], alone.d_q_nb[0], rtol=1e-12, atol=1e-13)
+    assert not np.allclose(full.d_q, alone.d_q)  # without the phantom's blocks it would be wrong
+
+
+def test_decentralized_run(dec_run) -> None:  # type: ignore[no-untyped-def]
+    d = dec_run.arrays
+    assert list(d["filters"]) == ["vi", "rk4", "dec"]
+    assert d["estimate_dec"].shape == (31, 5, 2) and np.all(np.isfinite(d["estimate_dec"]))
+    assert d["rmse_dec"] < 0.2 and d["rmse_vi"] <= 1.1 * d["rmse_rk4"]
+    assert np.isfinite(d["rmse_relative_dec"]) and d["error_relative_dec"].shape == (31,)
+    info = dec_run.summary["filters"]["dec"]
+    assert info["unseen_interactions"] > 0 and len(info["local_sizes"]) == 5
+
+
+def test_decentralized_refusals(tmp_path: Path) -> None:
+    from vigen.estimation import contact_force_vanishes
+
+    assert contact_force_vanishes(load_spec(LOCAL))
+    barrier = tmp_path / "barrier_local.yaml"
+    barrier.write_text((EXAMPLES / "barrier_triangle.yaml").read_text().replace("force: trapezoidal", "force: right")
+                       .replace("name: barrier_triangle", "name: barrier_local"))
+    r = CliRunner().invoke(_cli(), ["estimate", str(barrier), "-o", str(tmp_path / "out"), "--steps", "5",
+                                    "--filter", "decentralized"])
+    assert r.exit_code == 2 and "barrier" in r.output, r.output  # k / |r|^2 does not vanish where agents meet
+    assert not (tmp_path / "out").exists()

@@ -14,7 +14,15 @@ def register(main: click.Group) -> None:
     if "estimate" in main.commands:
         return
 
-    from .estimation import DEFAULT_NOISE, DEFAULT_PROCESS_NOISE, DEFAULT_Q0_SIGMA, DEFAULT_V0_SIGMA, FILTERS, MEASURES
+    from .estimation import (
+        DEFAULT_NOISE,
+        DEFAULT_PROCESS_NOISE,
+        DEFAULT_Q0_SIGMA,
+        DEFAULT_UNSEEN_NOISE,
+        DEFAULT_V0_SIGMA,
+        FILTERS,
+        MEASURES,
+    )
 
     @main.command()
     @click.argument("spec", type=click.Path(dir_okay=False, path_type=Path))
@@ -42,15 +50,15 @@ def register(main: click.Group) -> None:
     @click.option("--filter", "filter_", type=click.Choice(FILTERS), default="centralized", show_default=True,
                   help="centralized: the VI and RK4 filters; decentralized: also one VI filter per agent "
                   "(explicit-local schemes).")
-    @click.option("--unseen-noise", default=None, type=float,
-                  help="Decentralized filter: acceleration noise per interaction an agent cannot see "
-                  "[default: --process-noise].")
+    @click.option("--unseen-noise", default=DEFAULT_UNSEEN_NOISE, show_default=True, type=float,
+                  help="Decentralized filter: sigma_u, the acceleration noise of one interaction an agent "
+                  "cannot see.")
     @click.option("--no-pictures", is_flag=True, help="Write no errors.png.")
     @click.option("--quiet", is_flag=True, help="No summary line.")
     @guarded
     def estimate(spec: Path, out: str, measure: str, noise: float, seed: int, steps: int | None,
                  anchors: str | None, process_noise: float, q0_sigma: float, v0_sigma: float, backend: str,
-                 filter_: str, unseen_noise: float | None, no_pictures: bool, quiet: bool) -> int:
+                 filter_: str, unseen_noise: float, no_pictures: bool, quiet: bool) -> int:
         """Estimate SPEC's trajectory from noisy measurements: EKF with the VI and with RK4 prediction."""
         from .estimation import estimate as run
 

@@ -66,6 +66,8 @@ DEFAULT_NOISE = 0.1
 DEFAULT_PROCESS_NOISE = 1.0
 DEFAULT_Q0_SIGMA = 0.5
 DEFAULT_V0_SIGMA = 0.5
+DEFAULT_UNSEEN_NOISE = 10.0
+"""sigma_u of the decentralized filter: the acceleration noise of one interaction an agent cannot see."""
 
 
 # ------------------------------------------------------------------ measurements
@@ -244,13 +246,16 @@ class FilterRun:
     """One filter's run: ``estimate`` (K+1, s, n) with ``estimate[0] = q0_hat``; ``spread``
     (K+1,): ``sqrt(trace P_qq / s)``, the filter's own predicted RMS position error; the
     wall time of the loop (predictions and updates) in ``seconds``; ``failed_step``: the
-    step at which the filter stopped (a non-finite state or a step failure), or None."""
+    step at which the filter stopped (a non-finite state or a step failure), or None;
+    ``relative`` (K+1, E, n): the filter's own estimate of ``q_a - q_b`` per edge when it is
+    not the difference of ``estimate``'s rows (the decentralized filter), else None."""
 
     estimate: Array
     spread: Array
     seconds: float
     failed_step: int | None = None
     failure: str | None = None
+    relative: Array | None = None
 
 
 class VIFilter:
@@ -384,6 +389,12 @@ def run_filter(filt: _Filter, q0_hat: Array, v0_hat: Array, P0: Array, ys: Array
     spread = np.full(K + 1, np.nan)
     est[0] = q0_hat
     spread[0] = math.sqrt(float(np.trace(P0[:s * n, :s * n])) / s)
+    rel: Array | None = None
+    own: Any = filt  # the decentralized filter has its own edge estimates
+    if isinstance(filt, DecentralizedVIFilter):
+        edges = np.asarray(own.edges)
+        rel = np.full((K + 1, edges.shape[0], n), np.nan)
+        rel[0] = q0_hat[edges[:, 0]] - q0_hat[edges[:, 1]]
     failed: int | None = None
     failure: str | None = None
     k = 1
@@ -400,11 +411,15 @@ def run_filter(filt: _Filter, q0_hat: Array, v0_hat: Array, P0: Array, ys: Array
                 raise StepFailure("non-finite estimate", step=k)
             est[k] = pos
             spread[k] = math.sqrt(max(0.0, float(np.trace(filt.position_covariance))) / s)
+            if rel is not None:
+                rel[k] = own.relative_estimate
     except (StepFailure, np.linalg.LinAlgError, FloatingPointError) as exc:
         failed, failure = k, f"{type(exc).__name__}: {exc}"
         est[k:] = np.nan
+        if rel is not None:
+            rel[k:] = np.nan
     seconds = time.perf_counter() - t0
-    return FilterRun(est, spread, seconds, failed, failure)
+    return FilterRun(est, spread, seconds, failed, failure, rel)
 
 
 # --------------------------------------------------------- the decentralized filter
@@ -475,6 +490,10 @@ class DecentralizedVIFilter:
         self.neighbours = nbrs
         self.locals = [_LocalFilter(i, tuple(sorted({i, *nbrs[i]})), nbrs, self.n, meas.rows_of(i))
                        for i in range(self.s)]
+        self.edges = meas.edges
+        # edge (a, b) as agent a sees it: the places of a and b in a's local state
+        self._edge_places = [(lf_a.M + lf_a.me * self.n, lf_a.M + lf_a.pos[int(b)] * self.n)
+                             for lf_a, b in ((self.locals[int(a)], b) for a, b in self.edges)]
 
     @property
     def unseen_interactions(self) -> int:
@@ -512,15 +531,16 @@ class DecentralizedVIFilter:
             R = np.zeros((M, 2 * M))  # d q_{k+1} / d (q_{k-1}, q_k) of the local state
             q_next = np.empty((lf.L, n))
             for k, j in enumerate(lf.members):
-                nb, seen = lf.nb[k], lf.seen[k]
-                at = np.where(seen, nb, k)  # an unseen neighbour sits on top of j
+                at = np.where(lf.seen[k], lf.nb[k], k)  # an unseen neighbour sits on top of j
                 r = self.stepper.agent_step(j, qp[k], qc[k], qp[at], qc[at])
                 q_next[k] = r.q_next
                 rs = slice(k * n, (k + 1) * n)
+                # a neighbour's blocks go to its place in L; an unseen one is j itself (it sits on
+                # top of j), so its blocks go to j's: for an edge term of q_j - q_l (and v_j - v_l)
+                # they cancel the edge's own, and the dropped interaction leaves no derivative
                 R[rs, k * n:(k + 1) * n] += r.d_q_prev
                 R[rs, M + k * n:M + (k + 1) * n] += r.d_q
-                for t in np.flatnonzero(seen):
-                    p = int(nb[t])
+                for t, p in enumerate(at):
                     R[rs, p * n:(p + 1) * n] += r.d_q_prev_nb[t]
                     R[rs, M + p * n:M + (p + 1) * n] += r.d_q_nb[t]
             P = lf.P
@@ -560,6 +580,16 @@ class DecentralizedVIFilter:
         for lf in self.locals:
             a = lf.M + lf.me * n
             out[lf.i] = lf.x[a:a + n]
+        return out
+
+    @property
+    def relative_estimate(self) -> Array:
+        """``q_a - q_b`` per edge ``(a, b)`` as agent ``a`` estimates it, shape (E, n)."""
+        n = self.n
+        out = np.empty((self.edges.shape[0], n))
+        for e, (a, (pa, pb)) in enumerate(zip(self.edges[:, 0], self._edge_places)):
+            x = self.locals[int(a)].x
+            out[e] = x[pa:pa + n] - x[pb:pb + n]
         return out
 
     @property
@@ -710,7 +740,8 @@ def settings_for(spec: Spec, *, measure: str = "distances", noise: float = DEFAU
     process_noise = _number(process_noise, "process-noise", 0.0, strict=False)
     q0_sigma = _number(q0_sigma, "q0-sigma", 0.0, strict=False)
     v0_sigma = _number(v0_sigma, "v0-sigma", 0.0, strict=False)
-    unseen = process_noise if unseen_noise is None else _number(unseen_noise, "unseen-noise", 0.0, strict=False)
+    unseen = _number(DEFAULT_UNSEEN_NOISE if unseen_noise is None else unseen_noise, "unseen-noise", 0.0,
+                     strict=False)
     if measure != "positions" and not spec.edges:
         raise UserError(f"--measure {measure}: the spec has no edges to measure; expected --measure positions")
     return EstimateSettings(measure, noise, seed, steps, parse_anchors(anchors, measure, spec.agents, spec.dimension),
@@ -770,6 +801,16 @@ def _draw(spec: Spec, settings: EstimateSettings, meas: MeasurementModel, truth:
     N = q0.size
     P0 = np.diag(np.concatenate([np.full(N, settings.q0_sigma ** 2), np.full(N, settings.v0_sigma ** 2)]))
     return _Drawn(q0_hat, v0_hat, P0, ys)
+
+
+def relative_errors_of(relative: Array, truth: Array, edges: Index) -> tuple[Array, float]:
+    """``(e, rmse)`` of the edge vectors: ``e_k = sqrt(mean_e |r_hat_{k,e} - (q_a - q_b)_k|^2)``
+    (K+1,) and ``rmse = sqrt(mean_{k=1..K} e_k^2)``; ``relative`` (K+1, E, n). The error in
+    the formation's shape and orientation, blind to a common translation."""
+    true = truth[:, edges[:, 0]] - truth[:, edges[:, 1]]
+    e = np.sqrt(np.mean(np.sum((relative - true) ** 2, axis=2), axis=1))
+    rmse = float(np.sqrt(np.mean(e[1:] ** 2))) if e.shape[0] > 1 else float(e[0])
+    return e, rmse
 
 
 def errors_of(estimate: Array, truth: Array) -> tuple[Array, float]:
@@ -904,15 +945,21 @@ def _run(spec: Spec, settings: EstimateSettings, stepper: Any, dyn: Dynamics, me
     runs = {name: run_filter(f, drawn.q0_hat, drawn.v0_hat, drawn.P0, drawn.ys) for name, f in filters.items()}
     arrays: dict[str, Any] = {"t": t, "truth": truth}
     info: dict[str, Any] = {}
+    edges = meas.edges
     for name, r in runs.items():
         e, rmse = errors_of(r.estimate, truth)
+        rel = r.relative if r.relative is not None else r.estimate[:, edges[:, 0]] - r.estimate[:, edges[:, 1]]
+        e_rel, rmse_rel = relative_errors_of(rel, truth, edges) if edges.size else (np.zeros(K + 1), 0.0)
         arrays[f"estimate_{name}"] = r.estimate
         arrays[f"error_{name}"] = e
+        arrays[f"error_relative_{name}"] = e_rel
+        arrays[f"rmse_relative_{name}"] = np.float64(rmse_rel)
         arrays[f"spread_{name}"] = r.spread
         arrays[f"rmse_{name}"] = np.float64(rmse)
         arrays[f"seconds_{name}"] = np.float64(r.seconds)
         arrays[f"us_per_step_{name}"] = np.float64(r.seconds / K * 1e6)
-        info[name] = {"rmse": _json_float(rmse), "seconds": round(r.seconds, 6),
+        info[name] = {"rmse": _json_float(rmse), "rmse_relative": _json_float(rmse_rel),
+                      "seconds": round(r.seconds, 6),
                       "us_per_step": round(r.seconds / K * 1e6, 3), "final_error": _json_float(float(e[-1])),
                       "failed_step": r.failed_step, "failure": r.failure}
         if r.failed_step is not None:
@@ -957,6 +1004,7 @@ def _run(spec: Spec, settings: EstimateSettings, stepper: Any, dyn: Dynamics, me
                              "P0": "diag(q0_sigma^2 I, v0_sigma^2 I)"},
         "truth": "continuous model, DOP853 rtol = atol = 1e-12, from the spec's initial data",
         "rmse": "sqrt(mean over k = 1..K and agents of |q_hat - q|^2)",
+        "rmse_relative": "sqrt(mean over k = 1..K and edges (a, b) of |(q_a - q_b)_hat - (q_a - q_b)|^2)",
         "filters": info,
         "ratios": {"rmse_vi_over_rk4": ratio(runs_rmse(arrays, "vi"), runs_rmse(arrays, "rk4")),
                    "us_per_step_vi_over_rk4": ratio(runs[("vi")].seconds, runs["rk4"].seconds)},
@@ -977,28 +1025,36 @@ LABELS = {"vi": "EKF, VI prediction", "rk4": "EKF, RK4 prediction", "dec": "dece
 
 
 def error_figure(arrays: dict[str, Any], summary: dict[str, Any], source_sha256: str | None = None) -> bytes:
-    """PNG: each filter's RMS position error over agents against time (log scale), with the
-    filter's own predicted spread ``sqrt(trace P_qq / s)`` dashed."""
+    """PNG, two panels over time (log scale): each filter's RMS position error over agents, with
+    the filter's own predicted spread ``sqrt(trace P_qq / s)`` dashed; and its RMS error of the
+    edge vectors ``q_a - q_b`` (shape and orientation, blind to a common translation)."""
     from .plots import _figure, _png
 
-    fig = _figure((7.5, 4.2))
-    ax = fig.add_subplot(1, 1, 1)
+    fig = _figure((7.5, 6.4))
+    top, bottom = fig.add_subplot(2, 1, 1), fig.add_subplot(2, 1, 2, sharex=None)
     t = arrays["t"]
     thin = slice(None, None, max(1, len(t) // 4000))
     for k, name in enumerate(str(x) for x in arrays["filters"]):
-        e = arrays[f"error_{name}"]
         rmse = summary["filters"][name]["rmse"]
         what = f"RMSE {rmse:.3g}" if rmse is not None else "failed"
-        label = f"{LABELS.get(name, name)} ({what})"
-        ax.semilogy(t[thin], e[thin], color=f"C{k}", lw=1.0, label=label)
-        ax.semilogy(t[thin], arrays[f"spread_{name}"][thin], color=f"C{k}", lw=0.8, ls="--")
-    ax.set_xlabel("t")
-    ax.set_ylabel("RMS position error over agents")
+        top.semilogy(t[thin], arrays[f"error_{name}"][thin], color=f"C{k}", lw=1.0,
+                     label=f"{LABELS.get(name, name)} ({what})")
+        top.semilogy(t[thin], arrays[f"spread_{name}"][thin], color=f"C{k}", lw=0.8, ls="--")
+        rel = summary["filters"][name]["rmse_relative"]
+        what = f"RMSE {rel:.3g}" if rel is not None else "failed"
+        bottom.semilogy(t[thin], arrays[f"error_relative_{name}"][thin], color=f"C{k}", lw=1.0,
+                        label=f"{LABELS.get(name, name)} ({what})")
     st = summary["settings"]
-    ax.set_title(f"{summary['name']}: {st['measure']} (noise {st['noise']:g}), h = {summary['step']:g}; "
-                 "dashed: the filter's own sqrt(tr P / s)", fontsize=9)
-    ax.legend(fontsize=8)
-    ax.grid(True, which="both", alpha=0.3)
+    top.set_title(f"{summary['name']}: {st['measure']} (noise {st['noise']:g}, anchors "
+                  f"{st['anchors'] or 'none'}), h = {summary['step']:g}", fontsize=9)
+    top.set_ylabel("position error (RMS over agents)", fontsize=9)
+    bottom.set_ylabel("edge-vector error (RMS over edges)", fontsize=9)
+    bottom.set_xlabel("t")
+    top.text(0.99, 0.97, "dashed: the filter's own sqrt(tr P / s)", transform=top.transAxes, ha="right",
+             va="top", fontsize=7)
+    for ax in (top, bottom):
+        ax.legend(fontsize=7, loc="lower left")
+        ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
     meta = {"vigen estimate.npz sha256": source_sha256} if source_sha256 else None
     return _png(fig, meta)
