@@ -216,15 +216,14 @@ def numerics_source(names: Iterable[str], text: str | None = None) -> str:
 
 def numerics_for(plan: Plan) -> tuple[str, ...]:
     """The sections of ``numerics.c`` the stepper of ``plan`` calls (without what they need):
-    the sparse solve when an explicit step or start is not folded into the unrolled step,
+    the sparse solve (the step's, unless it is unrolled, and the Jacobians' column by column),
     the sparse factor where the numbers are computed in C (at init or in Newton), Newton
     for implicit schemes."""
     names = ["finite", "simulate_batch"]
     if not plan.explicit:
         names += ["newton", "sparse_solve", "sparse_factor"]
     else:
-        if plan.legendre or plan.unrolled is None:
-            names.append("sparse_solve")
+        names.append("sparse_solve")  # the step's (unless unrolled) and the Jacobians' column solves
         if plan.solve.runtime_factor:
             names.append("sparse_factor")
     return tuple(names)
@@ -438,10 +437,13 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
         work_fields.append(f"struct {name}_newton_work newton;  /* Newton's scratch */")
         work_doubles += scratch_bytes // 8
     fields = runtime_fields(plan)
+    control = plan.control
+    agent_step = explicit and plan.scheme_class == "explicit-local" and sv.kind == "diagonal"
     if explicit:
         # Increment form: B (q_{k+1} - q_k) = p^+ - p^-(q_k, q_k); keeps momentum to round-off.
-        # The unrolled step replaces the looped right-hand side.
-        looped = (([] if unrolled else [k["step_rhs"]]) + ([k["start_rhs"]] if legendre else []))
+        # The unrolled step replaces the looped right-hand side (a controlled step adds its
+        # inputs' impulse to the looped one).
+        looped = (([] if unrolled and control is None else [k["step_rhs"]]) + ([k["start_rhs"]] if legendre else []))
     else:
         looped = [k["p_minus"]]
     looped += [k["p_plus"], k["residual"], k["energy"], k["energy_paper"]]
@@ -461,6 +463,24 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
             functions.append(jf.edge)
         elif factor["edge_entries_count"]:
             raise RuntimeError("the jacobian kernel has edge entries but no edge block")
+    # The step's derivatives (docs/math.md section 9): the block kernels and dR/d theta.
+    by_name = {kf.kernel.name: kf for kf in kfs}
+    if factor is not None and factor["assemble"]:
+        by_name["jacobian"] = jf
+    # (kernel, its agent part is called, its edge part is called): dR/d theta of a per-agent
+    # parameter reads only the agent part, of a per-edge one only the edge part (as in Python).
+    kind_of = {str(r["name"]): str(r["kind"]) for r in fields}
+    wanted = [(kn, True, True) for kn in ["jacobian", "dr_dqprev", "dr_dq"]
+              + (["dstart_dq", "dstart_dv0"] if legendre else []) + (["step_rhs"] if agent_step else [])]
+    wanted += [(kn, kind_of[pn] != "edge", kind_of[pn] != "agent") for pn, kn in plan.param_kernels]
+    for kname, use_agent, use_edge in wanted:
+        if kname not in by_name:
+            kf = kernel_functions(plan, k[kname], plan.step)
+            by_name[kname] = kf
+            if use_agent:
+                functions.append(kf.agent)
+            if use_edge and kf.edge is not None:
+                functions.append(kf.edge)
     if unrolled:
         functions.append(sx_step_function(plan, plan.step, "step_full"))
     kernels_text = casadi_c(functions, f"{name}_k_")
@@ -482,7 +502,18 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
     else:
         pub = ""
         call = "" if explicit else "&s, "
+    calls = _Calls(name, by_name, apar, epar)
+    deriv = _derivative_context(plan, by_name, agent_step, factor)
     return {
+        **deriv,
+        "agent_call": calls.agent,
+        "edge_call": calls.edge,
+        "own_call": calls.own,
+        "pair_call": calls.pair,
+        "control": control,
+        "c_minus": _c_double(control.c_minus) if control else "0.0",
+        "c_plus": _c_double(control.c_plus) if control else "0.0",
+        "SP": ("&w->newton" if work else "&s") if not explicit else "",
         "plan": plan,
         "name": name,
         "NAME": name.upper(),
@@ -499,7 +530,6 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
         "energy_kernel": plan.energy_kernel,
         "explicit": explicit,
         "unrolled": unrolled,
-        "needs_solve": "sparse_solve" in sections and explicit,
         "numerics": numerics_source(sections),
         "kernels_c": kernels_text,
         "sweep_lanes": sweep_lanes,
@@ -540,6 +570,131 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
         "WA": "w, " if work else "",
         "CALL": call,
     }
+
+
+class _Calls:
+    """C calls of the kernels' CasADi functions with their arguments by role, for the templates.
+
+    ``roles`` is ``"role=pointer, ..."``: the states the call site has (a kernel takes the roles
+    it reads, in its own order; extra ones are ignored, a missing one is an error here).
+    """
+
+    def __init__(self, name: str, kernels: dict[str, KernelFunctions], apar: str, epar: str) -> None:
+        self.name, self.kernels, self.apar, self.epar = name, kernels, apar, epar
+        self.dim = f"{name.upper()}_DIM"
+
+    @staticmethod
+    def _roles(text: str) -> dict[str, str]:
+        return {k.strip(): v.strip() for k, v in (pair.split("=", 1) for pair in text.split(",") if pair.strip())}
+
+    def _call(self, fn: ca.Function, given: dict[str, str], outs: str) -> str:
+        try:
+            ins = [given[str(fn.name_in(k))] for k in range(fn.n_in())]
+        except KeyError as exc:
+            raise RuntimeError(f"{fn.name()} reads {exc}, which the call site does not give") from None
+        return f"{self.name}_k_{fn.name()}({', '.join([*ins, outs])})"
+
+    def has_edge(self, kernel: str) -> bool:
+        """The kernel has an edge part."""
+        return self.kernels[kernel].edge is not None
+
+    def agent(self, kernel: str, roles: str, outs: str, index: str = "i") -> str:
+        """Agent ``index``'s part, from whole-formation state arrays."""
+        given = {r: f"{v} + {index} * {self.dim}" for r, v in self._roles(roles).items()}
+        return self._call(self.kernels[kernel].agent, given | {"par": f"{self.apar}[{index}]"}, outs)
+
+    def own(self, kernel: str, roles: str, outs: str, index: str = "i") -> str:
+        """Agent ``index``'s part, from that agent's own states."""
+        return self._call(self.kernels[kernel].agent, self._roles(roles) | {"par": f"{self.apar}[{index}]"}, outs)
+
+    def edge(self, kernel: str, roles: str, outs: str, index: str = "i") -> str:
+        """Edge ``index`` = (a, b)'s part, from whole-formation state arrays."""
+        fn = self.kernels[kernel].edge
+        assert fn is not None
+        given = {"par": f"{self.epar}[{index}]"}
+        for r, v in self._roles(roles).items():
+            given |= {f"{r}_i": f"{v} + a * {self.dim}", f"{r}_j": f"{v} + b * {self.dim}"}
+        return self._call(fn, given, outs)
+
+    def pair(self, kernel: str, ends_i: str, ends_j: str, outs: str, index: str = "e") -> str:
+        """Edge ``index``'s part from the states of its two ends."""
+        fn = self.kernels[kernel].edge
+        assert fn is not None
+        given = {"par": f"{self.epar}[{index}]"}
+        given |= {f"{r}_i": v for r, v in self._roles(ends_i).items()}
+        given |= {f"{r}_j": v for r, v in self._roles(ends_j).items()}
+        return self._call(fn, given, outs)
+
+
+def _neighbour_tables(agents: int, edges: Sequence[tuple[int, int]]) -> tuple[list[int], list[int], list[int],
+                                                                             list[int]]:
+    """(ptr, agent, edge, slot): agent i's neighbours are agent[ptr[i]:ptr[i+1]], sorted, joined
+    by the edges edge[...]; slot[ptr[i] + t] is the place in that list of i's t-th edge in edge
+    order (the order the whole step adds the edges' contributions in)."""
+    rows: list[list[tuple[int, int]]] = [[] for _ in range(agents)]
+    for e, (a, b) in enumerate(edges):
+        rows[a].append((b, e))
+        rows[b].append((a, e))
+    ptr, agent, edge, slot = [0], [], [], []
+    for row in rows:
+        ordered = sorted(row)
+        agent += [j for j, _ in ordered]
+        edge += [e for _, e in ordered]
+        by_edge = sorted(range(len(ordered)), key=lambda t: ordered[t][1])
+        slot += by_edge
+        ptr.append(len(agent))
+    return ptr, agent, edge, slot
+
+
+def _derivative_context(plan: Plan, kernels: dict[str, KernelFunctions], agent_step: bool,
+                        factor: dict[str, object] | None) -> dict[str, object]:
+    """What the templates need for the Jacobians, the controlled steps and the agent's own step."""
+    s, n, n_edges = plan.agents, plan.dim, len(plan.edges)
+    kinds = {r["name"]: r["kind"] for r in runtime_fields(plan)}
+    params = []
+    columns = 0
+    for pname, kname in plan.param_kernels:
+        kind = str(kinds[pname])
+        width = 1 if kind == "step" else s if kind == "agent" else n_edges
+        params.append({"name": pname, "kernel": kname, "kind": kind, "width": width, "column": columns,
+                       "has_edge": kernels[kname].edge is not None})
+        columns += width
+    dense = []
+    for kname in ("dr_dqprev", "dr_dq") + (("dstart_dq", "dstart_dv0") if plan.legendre else ()):
+        kp = plan.kernels[kname]
+        dense.append({"kernel": kname, "roles": ", ".join(f"{r}={r}" for r in kp.roles),
+                      "params": ", ".join(f"const double *{r}" for r in kp.roles),
+                      "has_edge": kernels[kname].edge is not None, "doc": kp.doc})
+    blocks = []
+    for kname in ("jacobian", "dr_dqprev", "dr_dq"):
+        kp = plan.kernels[kname]
+        blocks.append({"kernel": kname, "roles": ", ".join(f"{r}={r}" for r in kp.roles),
+                       "params": ", ".join(f"const double *{r}" for r in kp.roles),
+                       "has_edge": kernels[kname].edge is not None, "doc": kp.doc})
+    ptr, nb_agent, nb_edge, nb_slot = _neighbour_tables(s, plan.edges)
+    ctx: dict[str, object] = {
+        "dense_kernels": dense, "block_kernels": blocks, "param_kernels": params, "param_columns": columns,
+        "edge_blocks_mask": sum(1 << t for t, b in enumerate(blocks) if b["has_edge"]),
+        "agent_step": agent_step,
+        "edge_list": _c_array([v for e in plan.edges for v in e] or [0, 0], 12, "int"),
+        "edge_list_size": max(2 * n_edges, 2),
+        "nb_ptr": _c_array(ptr, 12, "int"), "nb_agent": _c_array(nb_agent or [0], 12, "int"),
+        "nb_edge": _c_array(nb_edge or [0], 12, "int"), "nb_slot": _c_array(nb_slot or [0], 12, "int"),
+        "nb_size": max(len(nb_agent), 1),
+        "max_neighbours": max((ptr[i + 1] - ptr[i] for i in range(s)), default=0),
+        "has_edge_rhs": agent_step and kernels["step_rhs"].edge is not None,
+        "has_edge_dprev": kernels["dr_dqprev"].edge is not None,
+        "has_edge_dcur": kernels["dr_dq"].edge is not None,
+    }
+    if agent_step:
+        sv = plan.solve
+        assert sv.pattern is not None and factor is not None
+        where = [0] * sv.pattern.size
+        for k, row in enumerate(sv.pattern.perm):
+            where[row] = k
+        # B's diagonal: row r of the step is scaled by inv_diag[pos[r]] (rows of width values).
+        ctx["agent_pos"] = _c_array([where[r // sv.width] for r in range(s * n)], 12, "int")
+    return ctx
 
 
 def generate_c(plan: Plan, preamble: str, newton_tolerance: float, newton_max_iterations: int) -> dict[str, str]:

@@ -74,6 +74,8 @@ class CStepper:
         self._energy = f("energy", [*w, _DP, _DP, _DP])
         self._energy_discrete = f("energy_discrete", [*w, _DP, _DP, _DP])
         self._energy_paper = f("energy_paper", [*w, _DP, _DP, _DP])
+        self.CONTROL: str | None = facts.get("control") or None
+        self._bind_derivatives(w)
         self._work: Any = None
         self._pre: tuple[Any, ...] = ()
         self._values: dict[str, Any] = {}
@@ -95,6 +97,59 @@ class CStepper:
                 st = self._fn("init_default", [ctypes.c_void_p])(self._pre[0])
             if st != OK:
                 raise self._init_error(st, "")
+
+    def _bind_derivatives(self, w: list[Any]) -> None:
+        """The Jacobians, the controlled entry points and the graph tables (docs/contract.md §4.7),
+        where the library has them (a folder built before them lacks them: the methods say so)."""
+        lib, name = self._lib, self.NAME
+
+        def opt(suffix: str, argtypes: list[Any]) -> Any:
+            return self._fn(suffix, argtypes) if hasattr(lib, f"{name}_{suffix}") else None
+
+        u2 = [_DP, _DP]
+        self._jacobian = opt("jacobian", [*w, _DP, _DP, *u2, _DP, _DP, _DP, _DP])
+        self._start_jacobian = opt("start_jacobian", [*w, _DP, _DP, _DP, _DP, _DP, _DP, _DP])
+        self._jacobian_blocks = opt("jacobian_blocks", [*w, _DP, _DP, *u2, _DP, *([_DP] * 6)])
+        self._jacobian_params = opt("jacobian_params", [*w, _DP, _DP, *u2, _DP, _DP, _DP])
+        self._agent_step = opt("agent_step", [*w, ctypes.c_int, _DP, _DP, _DP, _DP, _DP, _DP, _DP, _DP, _DP, _DP,
+                                              _DP])
+        self._step_u = opt("step_u", [*w, _DP, _DP, _DP, _DP, _DP])
+        self._start_u = opt("start_u", [*w, _DP, _DP, _DP, _DP])
+        self._simulate_u = opt("simulate_u_status", [*w, _DP, _DP, ctypes.c_long, _DP, _DP, _LP])
+        self._momentum_u = opt("momentum_u", [*w, _DP, _DP, _DP, _DP])
+        self.EDGE_LIST: NDArray[np.int64] | None = None
+        self.NEIGHBOURS: tuple[tuple[int, ...], ...] | None = None
+        if hasattr(lib, f"{name}_edge_list"):
+            pairs = (ctypes.c_int * max(2 * self.EDGES, 2)).in_dll(lib, f"{name}_edge_list")
+            self.EDGE_LIST = np.array(pairs[:2 * self.EDGES], dtype=np.int64).reshape(self.EDGES, 2)
+            ptr = (ctypes.c_int * (self.AGENTS + 1)).in_dll(lib, f"{name}_neighbour_ptr")
+            agents = (ctypes.c_int * max(int(ptr[self.AGENTS]), 1)).in_dll(lib, f"{name}_neighbour_agent")
+            self.NEIGHBOURS = tuple(tuple(int(agents[k]) for k in range(ptr[i], ptr[i + 1]))
+                                    for i in range(self.AGENTS))
+
+    def _need(self, fn: Any, what: str) -> Any:
+        if fn is None:
+            raise NotImplementedError(f"{self.NAME}: this C library has no {self.NAME}_{what} (the folder was "
+                                      "built by an older vigen, or the scheme has none); rebuild the folder")
+        return fn
+
+    def _u(self, u: ArrayLike | None, what: str) -> Any:
+        """An input as a C pointer (None: a null pointer, zero input); kept alive by the caller."""
+        if u is None:
+            return None
+        if self.CONTROL is None:
+            raise TypeError(f"{self.NAME}: {what} given but this stepper has no control inputs")
+        return self._state(u, what)
+
+    def _uptr(self, a: Array | None) -> Any:
+        return None if a is None else self._ptr(a)
+
+    def _status(self, st: int, step: int, what: str) -> None:
+        if st == OK:
+            return
+        if st == SINGULAR:
+            raise StepFailure(f"{self.NAME}: B = dp^-/dq_(k+1) cannot be factored at this state ({what})", step=step)
+        raise self._fail(st, step)
 
     @property
     def library(self) -> ctypes.CDLL:
@@ -191,32 +246,55 @@ class CStepper:
             return StepFailure(f"{self.NAME}: unknown status {status} computing {state}", step=step)
         return StepFailure(f"{self.NAME}: non-finite state at {state}", step=step)
 
-    def start(self, q0: ArrayLike, v0: ArrayLike) -> Array:
-        """q_1 from the initial positions q_0 and velocities v_0."""
+    def start(self, q0: ArrayLike, v0: ArrayLike, u: ArrayLike | None = None) -> Array:
+        """q_1 from the initial positions q_0 and velocities v_0 (and the input u on [t_0, t_1])."""
         a, b = self._state(q0, "q0"), self._state(v0, "v0")
         out = np.empty((self.AGENTS, self.DIM))
-        st = self._start(*self._pre, self._ptr(a), self._ptr(b), self._ptr(out))
+        uu = self._u(u, "u")
+        if uu is None:
+            st = self._start(*self._pre, self._ptr(a), self._ptr(b), self._ptr(out))
+        else:
+            st = self._need(self._start_u, "start_u")(*self._pre, self._ptr(a), self._ptr(b), self._ptr(uu),
+                                                      self._ptr(out))
         if st != OK:
             raise self._fail(st, 1)
         return out
 
-    def step(self, q_prev: ArrayLike, q: ArrayLike) -> Array:
-        """q_{k+1} from (q_{k-1}, q_k)."""
+    def step(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
+             u: ArrayLike | None = None) -> Array:
+        """q_{k+1} from (q_{k-1}, q_k) (and the inputs u_prev on [t_{k-1}, t_k], u on [t_k, t_{k+1}])."""
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
         out = np.empty((self.AGENTS, self.DIM))
-        st = self._step(*self._pre, self._ptr(a), self._ptr(b), self._ptr(out))
+        up, uc = self._u(u_prev, "u_prev"), self._u(u, "u")
+        if up is None and uc is None:
+            st = self._step(*self._pre, self._ptr(a), self._ptr(b), self._ptr(out))
+        else:
+            st = self._need(self._step_u, "step_u")(*self._pre, self._ptr(a), self._ptr(b), self._uptr(up),
+                                                    self._uptr(uc), self._ptr(out))
         if st != OK:
             raise self._fail(st, -1)
         return out
 
-    def simulate(self, q0: ArrayLike, v0: ArrayLike, steps: int) -> Array:
-        """Trajectory q_0 .. q_steps, shape (steps + 1, AGENTS, DIM); on failure the
-        StepFailure's ``trajectory`` holds the states before the failing one."""
+    def simulate(self, q0: ArrayLike, v0: ArrayLike, steps: int, u: ArrayLike | None = None) -> Array:
+        """Trajectory q_0 .. q_steps, shape (steps + 1, AGENTS, DIM); ``u`` (controlled steppers)
+        the inputs, shape (steps, AGENTS, DIM). On failure the StepFailure's ``trajectory`` holds
+        the states before the failing one."""
         steps = _count(steps, "steps")
         a, b = self._state(q0, "q0"), self._state(v0, "v0")
         traj = np.empty((steps + 1, self.AGENTS, self.DIM))
         failed = ctypes.c_long(0)
-        st = self._simulate(*self._pre, self._ptr(a), self._ptr(b), steps, self._ptr(traj), ctypes.byref(failed))
+        if u is not None:
+            if self.CONTROL is None:
+                raise TypeError(f"{self.NAME}: u given but this stepper has no control inputs")
+            uu = np.ascontiguousarray(u, dtype=np.float64)
+            if uu.shape != (steps, self.AGENTS, self.DIM):
+                raise ValueError(f"u must have shape ({steps}, {self.AGENTS}, {self.DIM}), got {uu.shape}")
+            st = self._need(self._simulate_u, "simulate_u_status")(*self._pre, self._ptr(a), self._ptr(b), steps,
+                                                                   self._ptr(uu), self._ptr(traj),
+                                                                   ctypes.byref(failed))
+        else:
+            st = self._simulate(*self._pre, self._ptr(a), self._ptr(b), steps, self._ptr(traj),
+                                ctypes.byref(failed))
         if st != OK:
             err = self._fail(st, failed.value)
             err.trajectory = traj[:failed.value].copy()  # type: ignore[attr-defined]
@@ -279,10 +357,115 @@ class CStepper:
             raise StepFailure(f"{self.NAME}: non-finite {what} (C status {st})", step=-1)
         return out
 
-    def momentum(self, q_prev: ArrayLike, q: ArrayLike) -> Array:
-        """p_k^+ per agent, shape (AGENTS, DIM); StepFailure when not finite."""
+    def momentum(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None) -> Array:
+        """p_k^+ per agent, shape (AGENTS, DIM) (plus h c_plus u_prev); StepFailure when not finite."""
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
-        return self._call(self._momentum, "momentum", np.empty((self.AGENTS, self.DIM)), a, b)
+        up = self._u(u_prev, "u_prev")
+        if up is None:
+            return self._call(self._momentum, "momentum", np.empty((self.AGENTS, self.DIM)), a, b)
+        return self._call(self._need(self._momentum_u, "momentum_u"), "momentum", np.empty((self.AGENTS, self.DIM)),
+                          a, b, up)
+
+    # ------------------------------------------------------------ derivatives of the step
+
+    def jacobian(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
+                 u: ArrayLike | None = None) -> tuple[Array, Array, Array, Array]:
+        """(dq_{k+1}/dq_{k-1}, dq_{k+1}/dq_k, B^{-1}, q_{k+1}): <name>_jacobian."""
+        a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        up, uc = self._u(u_prev, "u_prev"), self._u(u, "u")
+        size = self._size
+        q_next = np.empty((self.AGENTS, self.DIM))
+        mats = [np.empty((size, size)) for _ in range(3)]
+        st = self._need(self._jacobian, "jacobian")(*self._pre, self._ptr(a), self._ptr(b), self._uptr(up),
+                                                    self._uptr(uc), self._ptr(q_next), *map(self._ptr, mats))
+        self._status(st, -1, "jacobian")
+        return mats[0], mats[1], mats[2], q_next
+
+    def start_jacobian(self, q0: ArrayLike, v0: ArrayLike,
+                       u: ArrayLike | None = None) -> tuple[Array, Array, Array, Array]:
+        """(dq_1/dq_0, dq_1/dv_0, dq_1/dp_0, q_1): <name>_start_jacobian."""
+        a, b = self._state(q0, "q0"), self._state(v0, "v0")
+        uc = self._u(u, "u")
+        size = self._size
+        q1 = np.empty((self.AGENTS, self.DIM))
+        mats = [np.empty((size, size)) for _ in range(3)]
+        st = self._need(self._start_jacobian, "start_jacobian")(*self._pre, self._ptr(a), self._ptr(b), self._uptr(uc),
+                                                                self._ptr(q1), *map(self._ptr, mats))
+        self._status(st, 1, "start_jacobian")
+        return mats[0], mats[1], mats[2], q1
+
+    def jacobian_params(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
+                        u: ArrayLike | None = None) -> dict[str, Array]:
+        """dq_{k+1}/d theta per run-time parameter: h -> (AGENTS*DIM,), per agent -> (AGENTS*DIM,
+        AGENTS), per edge -> (AGENTS*DIM, EDGES); {} without run-time parameters."""
+        a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        up, uc = self._u(u_prev, "u_prev"), self._u(u, "u")
+        if not self.PARAMS:
+            return {}
+        columns = int(self._facts["jacobian_params_columns"] or 0)
+        out = np.empty((self._size, columns))
+        q_next, scratch = np.empty((self.AGENTS, self.DIM)), np.empty(self._size)
+        st = self._need(self._jacobian_params, "jacobian_params")(*self._pre, self._ptr(a), self._ptr(b),
+                                                                  self._uptr(up), self._uptr(uc), self._ptr(q_next),
+                                                                  self._ptr(out), self._ptr(scratch))
+        self._status(st, -1, "jacobian_params")
+        result: dict[str, Array] = {}
+        at = 0
+        for nm, kind, _ in self._fields:
+            width = self._count_of(kind)
+            result[nm] = out[:, at].copy() if kind == "step" else out[:, at:at + width].copy()
+            at += width
+        return result
+
+    def jacobian_blocks(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
+                        u: ArrayLike | None = None) -> tuple[Any, Any, Any, Array]:
+        """The blocks of B, dR/dq_{k-1}, dR/dq_k, each (agent (AGENTS, DIM, DIM), edge (EDGES, 4, DIM,
+        DIM) or None where the matrix has no edge blocks), and q_{k+1}: <name>_jacobian_blocks."""
+        a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        up, uc = self._u(u_prev, "u_prev"), self._u(u, "u")
+        s, n, m = self.AGENTS, self.DIM, self.EDGES
+        q_next = np.empty((s, n))
+        parts = [(np.empty((s, n, n)), np.empty((max(m, 1), 4, n, n))) for _ in range(3)]
+        ptrs = [self._ptr(x) for pair in parts for x in pair]
+        st = self._need(self._jacobian_blocks, "jacobian_blocks")(*self._pre, self._ptr(a), self._ptr(b),
+                                                                  self._uptr(up), self._uptr(uc), self._ptr(q_next),
+                                                                  *ptrs)
+        self._status(st, -1, "jacobian_blocks")
+        mask = int(self._facts["jacobian_edge_blocks"] or 0)
+        out = tuple((ag, ed[:m] if (mask >> k) & 1 and m else None) for k, (ag, ed) in enumerate(parts))
+        return out[0], out[1], out[2], q_next
+
+    def agent_step(self, i: int, q_prev_i: ArrayLike, q_i: ArrayLike, q_prev_nb: ArrayLike, q_nb: ArrayLike,
+                   u_prev_i: ArrayLike | None = None, u_i: ArrayLike | None = None) -> tuple[Array, ...]:
+        """Agent i's own step (explicit-local schemes): (q_{k+1,i} (DIM,), dq_{k+1,i}/dq_{k-1,i},
+        dq_{k+1,i}/dq_{k,i} (DIM, DIM), and per neighbour (in NEIGHBOURS[i]'s order) the blocks
+        dq_{k+1,i}/dq_{k-1,j}, dq_{k+1,i}/dq_{k,j} (k, DIM, DIM)): <name>_agent_step."""
+        fn = self._need(self._agent_step, "agent_step")
+        assert self.NEIGHBOURS is not None
+        if isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)) or not 0 <= int(i) < self.AGENTS:
+            raise ValueError(f"{self.NAME}: agent_step: i must be an agent index 0..{self.AGENTS - 1}, got {i!r}")
+        i = int(i)
+        k, n = len(self.NEIGHBOURS[i]), self.DIM
+        arrays = []
+        for what, x, shape in (("q_prev_i", q_prev_i, (n,)), ("q_i", q_i, (n,)), ("q_prev_nb", q_prev_nb, (k, n)),
+                               ("q_nb", q_nb, (k, n))):
+            arr = np.ascontiguousarray(x, dtype=np.float64)
+            if arr.shape != shape:
+                raise ValueError(f"{what} must have shape {shape} (agent {i} has {k} neighbours), got {arr.shape}")
+            arrays.append(arr)
+        inputs: list[Array | None] = []
+        for what, given in (("u_prev_i", u_prev_i), ("u_i", u_i)):
+            if given is not None and self.CONTROL is None:
+                raise TypeError(f"{self.NAME}: {what} given but this stepper has no control inputs")
+            one = None if given is None else np.ascontiguousarray(given, dtype=np.float64)
+            if one is not None and one.shape != (n,):
+                raise ValueError(f"{what} must have shape ({n},), got {one.shape}")
+            inputs.append(one)
+        outs = [np.empty(n), np.empty((n, n)), np.empty((n, n)), np.empty((max(k, 1), n, n)),
+                np.empty((max(k, 1), n, n))]
+        st = fn(*self._pre, i, *map(self._ptr, arrays), *map(self._uptr, inputs), *map(self._ptr, outs))
+        self._status(st, -1, "agent_step")
+        return outs[0], outs[1], outs[2], outs[3][:k], outs[4][:k]
 
     def residual(self, q_prev: ArrayLike, q: ArrayLike, q_next: ArrayLike) -> Array:
         """The forced DEL residual per agent, shape (AGENTS, DIM)."""
@@ -335,7 +518,9 @@ def header_facts(header: Path, name: str) -> dict[str, Any]:
     """``AGENTS, DIM, EDGES, STEP, SCHEME, ORDER, START, ENERGY`` and the work-struct facts
     ``HAS_WORK, WORK_BYTES, PARAMS, PARAMS_SIZE`` as ``#define``d in the stepper's header;
     ``params`` is a tuple of (name, kind, bound); ``sweep_lanes`` and ``sweep_scratch`` the
-    sweep kernel's ``SWEEP_LANES`` and ``SWEEP_SCRATCH_DOUBLES`` (None without one)."""
+    sweep kernel's ``SWEEP_LANES`` and ``SWEEP_SCRATCH_DOUBLES`` (None without one); ``control``
+    (``CONTROL``, "" without inputs), ``jacobian_params_columns``, ``jacobian_edge_blocks`` and
+    ``agent_step`` the derivatives' (None in a header from before them)."""
     import re
 
     text = header.read_text(encoding="utf-8")
@@ -363,7 +548,11 @@ def header_facts(header: Path, name: str) -> dict[str, Any]:
             raise VigenError(f"{header}: {up}_PARAMS has a malformed entry {item!r}; rebuild the folder")
         params.append(parts)
     facts["params"] = tuple(params)
-    for key, field in (("SWEEP_LANES", "sweep_lanes"), ("SWEEP_SCRATCH_DOUBLES", "sweep_scratch")):
+    m = re.search(rf'(?m)^#define {up}_CONTROL "([a-z]*)"$', text)
+    facts["control"] = m.group(1) if m else ""
+    for key, field in (("SWEEP_LANES", "sweep_lanes"), ("SWEEP_SCRATCH_DOUBLES", "sweep_scratch"),
+                       ("JACOBIAN_PARAMS_COLUMNS", "jacobian_params_columns"),
+                       ("JACOBIAN_EDGE_BLOCKS", "jacobian_edge_blocks"), ("AGENT_STEP", "agent_step")):
         # The sweep kernel's sizes (contract section 4.6); absent in a header without one.
         m = re.search(rf"(?m)^#define {up}_{key} (\d+)", text)
         facts[field] = int(m.group(1)) if m else None
