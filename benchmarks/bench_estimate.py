@@ -15,7 +15,11 @@ from the spec's initial data), one draw of the initial estimate and the measurem
 - **cost per filter step** in microseconds: the median over ``--repeats`` interleaved runs
   (the order alternates) of a window of ``min(K, --window)`` steps, each step timed as a
   whole (prediction + update) and split into prediction and update (the update code is the
-  same for both filters); the cost ratio VI / RK4 (the goal: below 1).
+  same for both filters); the cost ratio VI / RK4 (the goal: below 1). "Of which the model"
+  is the time inside the model calls, measured in a separate run of the same window: for the
+  VI ``stepper.jacobian`` (one step and its exact Jacobian), for RK4 the four evaluations of
+  the acceleration and its Jacobian. ``--backends python,c`` adds the VI filter on the C
+  stepper (compiled against numpy: shown, not judged).
 
 Both filters run in Python on numpy: the VI prediction is ``stepper.jacobian`` of the
 generated Python stepper (one step and its exact Jacobian, implicit function theorem), the
@@ -53,6 +57,28 @@ GOAL_RMSE = 1.1
 """The VI filter's RMSE over the RK4 filter's: at most this."""
 
 
+class Timed:
+    """A stepper or a model whose ``methods`` are timed (the rest passes through)."""
+
+    def __init__(self, inner: Any, methods: tuple[str, ...]) -> None:
+        self._inner = inner
+        self.seconds = 0.0
+        for name in methods:
+            setattr(self, name, self._timed(getattr(inner, name)))
+
+    def _timed(self, fn: Any) -> Any:
+        def call(*args: Any) -> Any:
+            t = time.perf_counter()
+            out = fn(*args)
+            self.seconds += time.perf_counter() - t
+            return out
+
+        return call
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+
 def timed_window(filt: Any, drawn: Any, steps: int) -> tuple[float, float, float]:
     """(us per step, us per prediction, us per update) over the first ``steps`` filter steps."""
     pred = upd = 0.0
@@ -75,7 +101,7 @@ def timed_window(filt: Any, drawn: Any, steps: int) -> tuple[float, float, float
 
 
 def bench_spec(path: Path, horizon: float, measure: str, noise: float, sigma_a: float, seed: int,
-               repeats: int, window: int, folder: Path) -> dict[str, Any]:
+               repeats: int, window: int, folder: Path, backends: tuple[str, ...]) -> dict[str, Any]:
     spec = load_spec(path)
     h = float(spec.discretization.step)
     K = max(1, int(round(horizon / h)))
@@ -87,48 +113,63 @@ def bench_spec(path: Path, horizon: float, measure: str, noise: float, sigma_a: 
                                 settings.anchors, noise)
     drawn = est._draw(spec, settings, meas, truth)
     write_folder(folder / spec.name, dict(generate(spec).files))
-    stepper = vigen.load(folder / spec.name, backend="python")
+    steppers = {b: vigen.load(folder / spec.name, backend=b) for b in backends}
     masses = np.asarray(spec.masses, dtype=np.float64)
+    names = ["rk4", *(("vi" if b == "python" else f"vi_{b}") for b in backends)]
 
-    def make(name: str) -> Any:
-        if name == "vi":
-            return est.VIFilter(stepper, masses, h, sigma_a, meas)
-        return est.RK4Filter(dynamics_for(spec), h, sigma_a, meas)
+    def make(name: str, timed: bool = False) -> tuple[Any, Timed | None]:
+        if name == "rk4":
+            dyn: Any = dynamics_for(spec)
+            clock = Timed(dyn, ("acceleration", "jacobian")) if timed else None
+            return est.RK4Filter(clock if clock is not None else dyn, h, sigma_a, meas), clock
+        st: Any = steppers["python" if name == "vi" else name[3:]]
+        clock = Timed(st, ("jacobian", "start_jacobian")) if timed else None
+        return est.VIFilter(clock if clock is not None else st, masses, h, sigma_a, meas), clock
 
     rows: dict[str, Any] = {}
-    for name in ("vi", "rk4"):
-        run = est.run_filter(make(name), drawn.q0_hat, drawn.v0_hat, drawn.P0, drawn.ys)
+    for name in names:
+        run = est.run_filter(make(name)[0], drawn.q0_hat, drawn.v0_hat, drawn.P0, drawn.ys)
         _, rmse = est.errors_of(run.estimate, truth)
         rows[name] = {"rmse": rmse, "run_us_per_step": 1e6 * run.seconds / K, "failed_step": run.failed_step,
-                      "window": [], "predict": [], "update": []}
+                      "window": [], "predict": [], "update": [], "model": []}
     W = min(K, window)
     for rep in range(repeats):
-        for name in (("vi", "rk4") if rep % 2 == 0 else ("rk4", "vi")):
-            total, pred, upd = timed_window(make(name), drawn, W)
+        for name in (names if rep % 2 == 0 else names[::-1]):
+            filt, _ = make(name)
+            total, pred, upd = timed_window(filt, drawn, W)
             rows[name]["window"].append(total)
             rows[name]["predict"].append(pred)
             rows[name]["update"].append(upd)
+            filt, clock = make(name, timed=True)  # the model's share, in a run of its own
+            timed_window(filt, drawn, W)
+            assert clock is not None
+            rows[name]["model"].append(1e6 * clock.seconds / W)
     for r in rows.values():
-        for key in ("window", "predict", "update"):
+        for key in ("window", "predict", "update", "model"):
             r[f"{key}_median"] = float(statistics.median(r[key]))
     return {"spec": path.name, "name": spec.name, "h": h, "steps": K, "horizon": K * h, "window": W,
             "truth_seconds": truth_s, "measure": measure, "anchors": list(settings.anchors), "filters": rows,
             "rmse_ratio": rows["vi"]["rmse"] / rows["rk4"]["rmse"],
             "cost_ratio": rows["vi"]["window_median"] / rows["rk4"]["window_median"],
-            "predict_ratio": rows["vi"]["predict_median"] / rows["rk4"]["predict_median"]}
+            "predict_ratio": rows["vi"]["predict_median"] / rows["rk4"]["predict_median"],
+            "order": names}
+
+
+LABELS = {"rk4": "EKF, RK4 prediction (numpy)", "vi": "EKF, VI prediction (python stepper)",
+          "vi_c": "EKF, VI prediction (C stepper)"}
 
 
 def table(results: list[dict[str, Any]]) -> str:
-    lines = ["| h | steps K | filter | us / step | us / prediction | us / update | RMSE | us / step vs RK4 "
-             "| RMSE vs RK4 |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| h | steps K | filter | us / step | us / prediction | of which the model | us / update | RMSE "
+             "| us / step vs RK4 | RMSE vs RK4 |", "|---|---|---|---|---|---|---|---|---|---|"]
     for res in results:
-        for name, label in (("rk4", "EKF, RK4 prediction"), ("vi", "EKF, VI prediction")):
+        base = res["filters"]["rk4"]
+        for name in res["order"]:
             r = res["filters"][name]
-            cost = 1.0 if name == "rk4" else res["cost_ratio"]
-            acc = 1.0 if name == "rk4" else res["rmse_ratio"]
-            lines.append(f"| {res['h']:g} | {res['steps']} | {label} | {r['window_median']:.1f} | "
-                         f"{r['predict_median']:.1f} | {r['update_median']:.1f} | {r['rmse']:.4g} | "
-                         f"{cost:.2f} | {acc:.3f} |")
+            lines.append(f"| {res['h']:g} | {res['steps']} | {LABELS.get(name, name)} | {r['window_median']:.1f} | "
+                         f"{r['predict_median']:.1f} | {r['model_median']:.1f} | {r['update_median']:.1f} | "
+                         f"{r['rmse']:.4g} | {r['window_median'] / base['window_median']:.2f} | "
+                         f"{r['rmse'] / base['rmse']:.3f} |")
     return "\n".join(lines)
 
 
@@ -141,6 +182,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--repeats", type=int, default=5, help="Interleaved timing repetitions (median).")
     p.add_argument("--window", type=int, default=2000, help="Steps per timing repetition.")
+    p.add_argument("--backends", default="python", help="Steppers of the VI filter, comma-separated "
+                   "(python, c); the RMSE goal and the cost ratio are judged on python.")
     p.add_argument("--quick", action="store_true", help="T = 0.2, 2 repetitions of 500 steps (a smoke test).")
     p.add_argument("--json", default=None, help="Write every measurement here (- for stdout).")
     a = p.parse_args(argv)
@@ -150,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="vigen-bench-estimate-") as tmp:
         for path in SPECS:
             res = bench_spec(path, a.horizon, a.measure, a.noise, a.process_noise, a.seed, a.repeats, a.window,
-                             Path(tmp))
+                             Path(tmp), tuple(b.strip() for b in a.backends.split(",") if b.strip()))
             results.append(res)
             print(f"{res['name']}: h = {res['h']:g}, K = {res['steps']}: RMSE VI {res['filters']['vi']['rmse']:.4g}, "
                   f"RK4 {res['filters']['rk4']['rmse']:.4g} (ratio {res['rmse_ratio']:.3f}); us/step VI "

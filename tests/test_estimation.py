@@ -342,6 +342,25 @@ def test_local_prediction_of_an_agent_that_knows_everyone_is_the_centralized_one
     assert dec.locals[1].members == (0, 1, 2) and list(dec.locals[1].unseen) == [2, 0, 1]
 
 
+def test_vi_prediction_is_f_p_ft_plus_g_sigma_gt(local_stepper) -> None:  # type: ignore[no-untyped-def]
+    from vigen.estimation import VIFilter
+
+    spec, st = local_stepper
+    meas = MeasurementModel("positions", 5, 2, np.asarray(spec.edges), (), 0.1)
+    masses = np.asarray(spec.masses)
+    f = VIFilter(st, masses, st.STEP, 0.7, meas)
+    q0 = np.asarray(spec.initial.positions, float)
+    f.initialize(q0, np.asarray(spec.initial.velocities, float), np.eye(20) * 0.3)
+    x, P = f.x.copy(), f.P.copy()
+    f.predict()
+    J = st.jacobian(x[:10].reshape(5, 2), x[10:].reshape(5, 2))
+    F = np.block([[np.zeros((10, 10)), np.eye(10)], [J[0], J[1]]])
+    G = np.vstack([np.zeros((10, 10)), J.impulse])
+    sigma = np.diag(np.repeat(masses ** 2 * 0.7 ** 2 * st.STEP, 2))  # m_i^2 sigma_a^2 h
+    assert np.allclose(f.P, F @ P @ F.T + G @ sigma @ G.T, rtol=1e-12, atol=1e-14)
+    assert np.array_equal(f.x, np.concatenate([x[10:], np.ravel(J.q_next)]))
+
+
 def test_an_unseen_neighbour_drops_the_interaction_value_and_derivative(local_stepper, shared: Path) -> None:  # type: ignore[no-untyped-def]
     # agent 1 with neighbour 2 put on top of it is agent 1 of the formation without edge (1, 2)
     import vigen

@@ -231,7 +231,7 @@ def ekf_update(x: Array, P: Array, lo: int, y: Array, meas: Callable[[Array], Ar
 
 
 class JacobianStepper(Protocol):
-    """What the VI filter needs of a loaded stepper (docs/contract.md section 3; issue 13)."""
+    """What the VI filter needs of a loaded stepper: `jacobian` and `start_jacobian` (docs/math.md section 9)."""
 
     AGENTS: int
     DIM: int

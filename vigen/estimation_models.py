@@ -1,6 +1,6 @@
 """The continuous model with its Jacobians, for the RK4 prediction of :mod:`vigen.estimation`.
 
-The extended Kalman filter with an RK4 prediction model (docs/estimation.md section 3)
+The extended Kalman filter with an RK4 prediction model (docs/estimation.md section 5)
 needs the acceleration of the continuous model (docs/math.md section 1.4),
 
     qddot = a(q, v) = M^{-1} (-grad V(q) + F(q, v)),
