@@ -145,7 +145,7 @@ def problem_from_spec(spec_path: Path = SPEC, steps: int | None = None, horizon:
 def edge_lengths(problem: Problem, q: Any) -> Any:
     """|q_i - q_j| per edge, for q flat (s n) agent-major: numbers or CasADi symbols."""
     s, n = problem.shape
-    out = []
+    out: list[Any] = []
     for i, j in problem.edges:
         r = q[int(i) * n:(int(i) + 1) * n] - q[int(j) * n:(int(j) + 1) * n]
         out.append(ca.sqrt(ca.sumsqr(r)) if isinstance(r, (ca.MX, ca.SX)) else float(np.linalg.norm(r)))
@@ -159,6 +159,7 @@ def _ipopt(opti: ca.Opti, quiet: bool) -> None:
 
 
 def _finish(opti: ca.Opti, name: str, quiet: bool) -> tuple[Any, dict[str, Any], bool]:
+    sol: Any
     try:
         sol = opti.solve()
         ok = True
