@@ -215,3 +215,25 @@ def test_controlled_casadi_forms_take_the_inputs(pairs: dict[str, Pair], name: s
         assert float(np.max(np.abs(np.asarray(r)))) <= 1e-10
         m = np.asarray(cs.momentum_function(a.reshape(-1), b.reshape(-1), up.reshape(-1))).reshape(p.q0.shape)
         assert _rel(m, p.py.momentum(a, b, up)) <= TOL
+
+
+def test_agent_step_equals_python_and_the_whole_step(pairs: dict[str, Pair]) -> None:
+    p = pairs["control_local"]
+    assert p.cs.NEIGHBOURS == p.py.NEIGHBOURS
+    a, b, up, uc = p.at(6)
+    whole = p.cs.step(a, b, up, uc)
+    j = p.cs.jacobian(a, b, up, uc)
+    n = p.cs.DIM
+    for i in range(p.cs.AGENTS):
+        nb = list(p.cs.NEIGHBOURS[i])
+        args = (i, a[i], b[i], a[nb], b[nb], up[i], uc[i])
+        mine, ref = p.cs.agent_step(*args), p.py.agent_step(*args)
+        for x, y in zip(mine, ref, strict=True):
+            assert _rel(x, y) <= TOL
+        assert _rel(mine.q_next, whole[i]) <= TOL
+        rows = slice(i * n, (i + 1) * n)
+        assert _rel(mine.d_q, j[1][rows, rows]) <= TOL
+        for k, jn in enumerate(nb):
+            assert _rel(mine.d_q_nb[k], j[1][rows, jn * n:(jn + 1) * n]) <= TOL
+    with pytest.raises(ValueError, match="explicit-local"):
+        pairs["control_global"].cs.agent_step(0, a[0], b[0], a[:2], b[:2])

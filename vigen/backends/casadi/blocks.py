@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ...plan import BLOCK_KERNELS, KernelPlan, Plan
-from .sx import kernel_functions
+from .sx import KernelFunctions, kernel_functions
 
 Array = NDArray[np.float64]
 
@@ -69,6 +69,15 @@ class BlockKernels:
             self.edge_par = epar
         self._parts: dict[str, Parts] = {}
         self._dense: dict[str, ca.Function] = {}
+        self._functions: dict[str, KernelFunctions] = {}
+
+    def functions(self, name: str) -> KernelFunctions:
+        """The agent and edge functions of kernel ``name`` (built once)."""
+        hit = self._functions.get(name)
+        if hit is None:
+            hit = kernel_functions(self.plan, self.plan.kernels[name], self.step, prefix=self.prefix)
+            self._functions[name] = hit
+        return hit
 
     # ------------------------------------------------------------------ construction
 
@@ -78,7 +87,7 @@ class BlockKernels:
         if hit is not None:
             return hit
         kernel = self.plan.kernels[name]
-        kf = kernel_functions(self.plan, kernel, self.step, prefix=self.prefix)
+        kf = self.functions(name)
         s, n = self.s, self.n
         flat = {r: ca.SX.sym(r, s * n) for r in kernel.roles}
         cols = {r: ca.reshape(x, n, s) for r, x in flat.items()}  # column i: agent i
@@ -190,3 +199,25 @@ class BlockKernels:
             np.add.at(out, (ei, slice(None), cols), edge["i"])  # type: ignore[arg-type]
             np.add.at(out, (ej, slice(None), cols), edge["j"])  # type: ignore[arg-type]
         return out.reshape(s * n, m)
+
+    # ------------------------------------------------------------------ one agent
+
+    def agent_kernel(self, name: str, i: int, states: dict[str, Array]) -> list[Array]:
+        """Agent ``i``'s block of kernel ``name`` at its own states (role -> (n,)): the outputs
+        in tag order."""
+        kf = self.functions(name)
+        args = [ca.DM(np.asarray(states[r], dtype=np.float64)) for r in kf.kernel.agent.inputs]
+        return [np.array(v, dtype=np.float64).reshape(-1) for v in kf.agent.call([*args, self.agent_par[:, i]])]
+
+    def edge_kernel(self, name: str, e: int, ends: dict[str, tuple[Array, Array]]) -> list[Array] | None:
+        """Edge ``e``'s block of kernel ``name`` with ``ends[role]`` = (state of its first agent,
+        of its second) (n,) each: the outputs in tag order, None without an edge part."""
+        kf = self.functions(name)
+        if kf.edge is None:
+            return None
+        args: list[ca.DM] = []
+        for r in kf.kernel.edge_roles:
+            args += [ca.DM(np.asarray(ends[r][0], dtype=np.float64)), ca.DM(np.asarray(ends[r][1], dtype=np.float64))]
+        if self.edge_par is not None:
+            args.append(self.edge_par[:, e])
+        return [np.array(v, dtype=np.float64).reshape(-1) for v in kf.edge.call(args)]

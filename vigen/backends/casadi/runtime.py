@@ -191,6 +191,8 @@ class CasadiStepper:
         self._kfun = kfun
         self._blocks = BlockKernels(plan, self.STEP, prefix=f"{name}_")
         self._jacobian_function: ca.Function | None = None
+        self._neighbours: tuple[tuple[int, ...], ...] | None = None
+        self._neighbour_edges: tuple[tuple[tuple[int, int], ...], ...] = ()
 
         cm = 0.0 if control is None else float(control.c_minus)
         cp = 0.0 if control is None else float(control.c_plus)
@@ -728,6 +730,72 @@ class CasadiStepper:
                     None if e is None else self._checked(np.asarray(e, dtype=np.float64), "jacobian_blocks"))
 
         return pair("jacobian"), pair("dr_dqprev"), pair("dr_dq"), st["q_next"]
+
+    @property
+    def NEIGHBOURS(self) -> tuple[tuple[int, ...], ...]:  # noqa: N802 (the generated modules' name)
+        """Each agent's neighbours, sorted: the order ``agent_step`` takes their states in."""
+        if self._neighbours is None:
+            rows: list[list[tuple[int, int, int]]] = [[] for _ in range(self.AGENTS)]
+            for e, (a, b) in enumerate(self.EDGE_LIST.tolist()):
+                rows[a].append((b, e, 0))
+                rows[b].append((a, e, 1))
+            self._neighbour_edges = tuple(tuple((e, side) for _, e, side in sorted(r)) for r in rows)
+            self._neighbours = tuple(tuple(j for j, _, _ in sorted(r)) for r in rows)
+        return self._neighbours
+
+    def agent_step(self, i: int, q_prev_i: ArrayLike, q_i: ArrayLike, q_prev_nb: ArrayLike, q_nb: ArrayLike,
+                   u_prev_i: ArrayLike | None = None,
+                   u_i: ArrayLike | None = None) -> tuple[Array, Array, Array, Array, Array]:
+        """Agent i's own step (explicit-local schemes): ``q_{k+1,i} = q_{k,i} + B_ii^{-1} (rhs_i
+        [+ h (c_plus u_{k-1,i} + c_minus u_{k,i})])`` from its (q_{k-1,i}, q_{k,i}) (DIM,) and its
+        neighbours' (len(NEIGHBOURS[i]), DIM), in NEIGHBOURS[i]'s order; returns (q_next,
+        dq_{k+1,i}/dq_{k-1,i}, dq_{k+1,i}/dq_{k,i}, per neighbour dq_{k+1,i}/dq_{k-1,j} and
+        dq_{k+1,i}/dq_{k,j} (k, DIM, DIM))."""
+        if self.SCHEME != "explicit-local":
+            raise ValueError(f"{self.NAME}: agent_step() needs an explicit-local scheme (here {self.SCHEME})")
+        if (u_prev_i is not None or u_i is not None) and self.CONTROL is None:
+            raise TypeError(f"{self.NAME}: agent_step() got inputs but this stepper has no control inputs")
+        nbrs = self.NEIGHBOURS[i]
+        n, k_nb = self.DIM, len(nbrs)
+        qp, qc = np.asarray(q_prev_i, dtype=np.float64).reshape(n), np.asarray(q_i, dtype=np.float64).reshape(n)
+        qp_nb = np.asarray(q_prev_nb, dtype=np.float64).reshape(k_nb, n)
+        qc_nb = np.asarray(q_nb, dtype=np.float64).reshape(k_nb, n)
+        blk = self._blocks
+        own_states = {"q_prev": qp, "q": qc, "q_next": qc}
+        rhs = blk.agent_kernel("step_rhs", i, own_states)[0]
+        b = blk.agent_kernel("jacobian", i, own_states)[0].reshape(n, n)
+        d_prev = blk.agent_kernel("dr_dqprev", i, own_states)[0].reshape(n, n)
+        d_cur = blk.agent_kernel("dr_dq", i, own_states)[0].reshape(n, n)
+        d_prev_nb, d_nb = np.zeros((k_nb, n, n)), np.zeros((k_nb, n, n))
+        for k, (e, side) in enumerate(self._neighbour_edges[i]):
+            # the edge's ends in its own order: (this agent, neighbour) or the reverse
+            ends_p = (qp, qp_nb[k]) if side == 0 else (qp_nb[k], qp)
+            ends_c = (qc, qc_nb[k]) if side == 0 else (qc_nb[k], qc)
+            ends = {"q_prev": ends_p, "q": ends_c, "q_next": ends_c}
+            own, other = (0, 1) if side == 0 else (3, 2)  # blocks ii, ij or jj, ji
+            part = blk.edge_kernel("step_rhs", e, ends)
+            if part is not None:
+                rhs = rhs + part[side]
+            part = blk.edge_kernel("jacobian", e, ends)
+            if part is not None:
+                b = b + part[own].reshape(n, n)
+            part = blk.edge_kernel("dr_dqprev", e, ends)
+            if part is not None:
+                d_prev = d_prev + part[own].reshape(n, n)
+                d_prev_nb[k] = part[other].reshape(n, n)
+            part = blk.edge_kernel("dr_dq", e, ends)
+            if part is not None:
+                d_cur = d_cur + part[own].reshape(n, n)
+                d_nb[k] = part[other].reshape(n, n)
+        if u_prev_i is not None or u_i is not None:
+            assert self.C_PLUS is not None and self.C_MINUS is not None
+            zero = np.zeros(n)
+            up = zero if u_prev_i is None else np.asarray(u_prev_i, dtype=np.float64).reshape(n)
+            uc = zero if u_i is None else np.asarray(u_i, dtype=np.float64).reshape(n)
+            rhs = rhs + self.STEP * (self.C_PLUS * up + self.C_MINUS * uc)
+        inv = np.linalg.inv(b)
+        out = (qc + inv @ rhs, inv @ d_prev, inv @ d_cur, inv @ d_prev_nb, inv @ d_nb)
+        return tuple(self._checked(np.asarray(x, dtype=np.float64), "agent_step") for x in out)  # type: ignore[return-value]
 
 
 def load_casadi(folder: str | Path, manifest: dict[str, Any]) -> CasadiStepper:
