@@ -377,21 +377,22 @@ def table(problem: Problem, result: dict[str, Any]) -> str:
         ("solve time (IPOPT wall) [s]", f"{vi.solve_time:.3f}", f"{rk.solve_time:.3f}"),
         ("set-up + solve (wall) [s]", f"{vi.total_time:.2f}", f"{rk.total_time:.2f}"),
         ("max constraint violation", f"{vi.violation:.1e}", f"{rk.violation:.1e}"),
-        ("optimal cost h sum |u_k|^2", f"{vi.cost:.6f}", f"{rk.cost:.6f}"),
+        ("optimal cost h Σ ‖u_k‖²", f"{vi.cost:.6f}", f"{rk.cost:.6f}"),
         ("unknowns", str(vi.u.size + vi.q[1:].size), str(rk.u.size + rk.q[1:].size * 2)),
-        ("own model: at rest (max|p_N^+| / max|v_N|)", f"{result['vi_check']['rest: max|p_N^+|']:.1e}",
+        ("own model: at rest (VI: max abs p_N^+, RK4: max abs v_N)", f"{result['vi_check']['rest: max|p_N^+|']:.1e}",
          f"{result['rk4_check']['rest: max|v_N|']:.1e}"),
-        ("own model: shape error max| |q_ij| - d |", f"{result['vi_check']['shape error']:.1e}",
+        ("own model: shape error, max abs(‖q_i - q_j‖ - d)", f"{result['vi_check']['shape error']:.1e}",
          f"{result['rk4_check']['shape error']:.1e}"),
-        ("own model: rollout defect max|q_sim - q_opt|", f"{result['vi_check']['rollout defect']:.1e}",
+        ("own model: rollout defect, max abs(q_sim - q_opt)", f"{result['vi_check']['rollout defect']:.1e}",
          f"{result['rk4_check']['rollout defect']:.1e}"),
     ]
     if ex:
         rows += [("continuous system: shape error", f"{ex[vi.name]['shape error']:.1e}",
                   f"{ex[rk.name]['shape error']:.1e}"),
-                 ("continuous system: max|v(T)|", f"{ex[vi.name]['max|v(T)|']:.1e}", f"{ex[rk.name]['max|v(T)|']:.1e}")]
+                 ("continuous system: max abs v(T)", f"{ex[vi.name]['max|v(T)|']:.1e}",
+                  f"{ex[rk.name]['max|v(T)|']:.1e}")]
     head = (f"T = {problem.horizon:g} s, h = {problem.h:g}, N = {problem.steps}; "
-            f"relative cost difference |J_VI - J_RK4| / J_RK4 = {result['cost_gap']:.2%}")
+            f"relative cost difference abs(J_VI - J_RK4) / J_RK4 = {result['cost_gap']:.2%}")
     lines = [head, "", f"| | {vi.name} | {rk.name} |", "|---|---|---|"]
     lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
     return "\n".join(lines)
