@@ -102,7 +102,7 @@ class MeasurementModel:
     def __post_init__(self) -> None:
         if self.kind not in MEASURES:
             raise ValueError(f"measure: {self.kind!r}; expected one of {', '.join(MEASURES)}")
-        s, n, N = self.agents, self.dim, self.agents * self.dim
+        n, N = self.dim, self.agents * self.dim
         E = self.edges.shape[0]
         anchor = np.zeros((len(self.anchors) * n, N))
         for k, i in enumerate(self.anchors):
@@ -123,7 +123,6 @@ class MeasurementModel:
         object.__setattr__(self, "_cols_a", (self.edges[:, :1] * n + ar).ravel())
         object.__setattr__(self, "_cols_b", (self.edges[:, 1:] * n + ar).ravel())
         object.__setattr__(self, "_anchor_index", np.array(self.anchors, dtype=np.intp))
-        del s
 
     @property
     def size(self) -> int:
@@ -140,18 +139,23 @@ class MeasurementModel:
         if self.kind != "distances":
             return np.asarray(self._H @ q.ravel())
         r = q[self.edges[:, 0]] - q[self.edges[:, 1]]
-        return np.concatenate([np.sqrt(np.einsum("ea,ea->e", r, r)), q[self._anchor_index].ravel()])
+        return np.concatenate([np.sqrt((r * r).sum(axis=1)), q[self._anchor_index].ravel()])
 
     def jacobian(self, q: Array) -> Array:
         """``dg/dq``, shape ``(size, N)`` (constant unless ``kind`` is ``distances``)."""
+        return self.linearize(q)[1]
+
+    def linearize(self, q: Array) -> tuple[Array, Array]:
+        """``(g(q), dg/dq)`` at once (the edge vectors are computed once)."""
         if self.kind != "distances":
-            return self._H
-        H = self._H.copy()
+            return np.asarray(self._H @ q.ravel()), self._H
         r = q[self.edges[:, 0]] - q[self.edges[:, 1]]
-        u = (r / np.sqrt(np.einsum("ea,ea->e", r, r))[:, None]).ravel()
+        d = np.sqrt((r * r).sum(axis=1))
+        u = (r / d[:, None]).ravel()
+        H = self._H.copy()
         H[self._rows, self._cols_a] = u
         H[self._rows, self._cols_b] = -u
-        return H
+        return np.concatenate([d, q[self._anchor_index].ravel()]), H
 
     def rows_of(self, agent: int) -> Index:
         """The rows of ``g`` agent ``agent`` measures itself: its edges' values (or, for
@@ -206,22 +210,26 @@ def unobservable(kind: str, anchors: Sequence[int], q: Array) -> str | None:
 # ------------------------------------------------------------------- the update
 
 
-def ekf_update(x: Array, P: Array, lo: int, y: Array, meas: Callable[[Array], Array], H: Array,
-               var: float) -> tuple[Array, Array]:
+def ekf_update(x: Array, P: Array, lo: int, y: Array, g: Array, H: Array, var: float) -> tuple[Array, Array]:
     """The EKF update of ``(x, P)`` by ``y = g(q) + eta``, ``eta ~ N(0, var I)``, where the
-    positions ``q`` are ``x[lo:lo + N]`` and ``H = dg/dq`` there (``(m, N)``):
+    positions ``q`` are ``x[lo:lo + N]``, ``g`` is ``g(q)`` and ``H = dg/dq`` there (``(m, N)``):
 
         S = H P_qq H^T + var I,   K = P H_q^T S^{-1},   x += K (y - g(q)),   P -= K S K^T
 
     (``P`` symmetrized). Returns the new ``(x, P)``.
     """
     N = H.shape[1]
-    q = x[lo:lo + N]
     pht = P[:, lo:lo + N] @ H.T  # (D, m)
     S = H @ pht[lo:lo + N]
-    S[np.diag_indices_from(S)] += var
-    K = np.linalg.solve(S, pht.T).T
-    x = x + K @ (y - meas(q))
+    S.flat[::S.shape[0] + 1] += var
+    from scipy.linalg.lapack import dposv  # S is symmetric positive definite: Cholesky (numpy's solve
+    # costs five times as much at these sizes)
+
+    _, kt, info = dposv(S, pht.T)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"the innovation matrix is not positive definite (LAPACK dposv info {info})")
+    K = kt.T
+    x = x + K @ (y - g)
     P = P - K @ pht.T
     P = 0.5 * (P + P.T)
     return x, P
@@ -303,8 +311,8 @@ class VIFilter:
     def update(self, y: Array) -> None:
         N = self.N
         q = self.x[N:].reshape(self.s, self.n)
-        self.x, self.P = ekf_update(self.x, self.P, N, y, lambda v: self.meas(v.reshape(self.s, self.n)),
-                                    self.meas.jacobian(q), self.var)
+        g, H = self.meas.linearize(q)
+        self.x, self.P = ekf_update(self.x, self.P, N, y, g, H, self.var)
 
     @property
     def position(self) -> Array:
@@ -347,8 +355,8 @@ class RK4Filter:
 
     def update(self, y: Array) -> None:
         q = self.x[:self.N].reshape(self.s, self.n)
-        self.x, self.P = ekf_update(self.x, self.P, 0, y, lambda v: self.meas(v.reshape(self.s, self.n)),
-                                    self.meas.jacobian(q), self.var)
+        g, H = self.meas.linearize(q)
+        self.x, self.P = ekf_update(self.x, self.P, 0, y, g, H, self.var)
 
     @property
     def position(self) -> Array:
@@ -560,18 +568,11 @@ class DecentralizedVIFilter:
         for lf in self.locals:
             if lf.rows.size == 0:
                 continue
-            members = list(lf.members)
-            rows = lf.rows
-
-            def g(v: Array, members: list[int] = members, rows: Index = rows) -> Array:
-                qf = np.zeros((s, n))
-                qf[members] = v.reshape(-1, n)
-                return self.meas(qf)[rows]
-
-            qf = np.zeros((s, n))
-            qf[members] = lf.x[lf.M:].reshape(lf.L, n)
-            H = self.meas.jacobian(qf)[np.ix_(rows, lf.cols)]
-            lf.x, lf.P = ekf_update(lf.x, lf.P, lf.M, y[rows], g, H, self.var)
+            qf = np.zeros((s, n))  # the agents i does not know at 0: their values are not used
+            qf[list(lf.members)] = lf.x[lf.M:].reshape(lf.L, n)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                g, H = self.meas.linearize(qf)
+            lf.x, lf.P = ekf_update(lf.x, lf.P, lf.M, y[lf.rows], g[lf.rows], H[np.ix_(lf.rows, lf.cols)], self.var)
 
     @property
     def position(self) -> Array:

@@ -29,14 +29,16 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
-import sympy as sp
 from numpy.typing import NDArray
 
 from .errors import UserError
 from .spec_model import Spec
+
+if TYPE_CHECKING:  # SymPy is imported only for expression models (it takes half a second)
+    import sympy as sp
 
 Array = NDArray[np.float64]
 Index = NDArray[np.intp]
@@ -165,6 +167,8 @@ class BuiltinDynamics:
 
 def _lambdified(exprs: list[sp.Expr], args: list[sp.Symbol]) -> Callable[..., list[Array]]:
     """numpy function of ``args`` (arrays of one length) returning one array per expression."""
+    import sympy as sp
+
     fn = sp.lambdify(args, exprs, modules="numpy")
 
     def call(size: int, *values: Array) -> list[Array]:
@@ -182,6 +186,8 @@ class ExpressionDynamics:
     """
 
     def __init__(self, spec: Spec) -> None:
+        import sympy as sp
+
         from .model import build_model
 
         if spec.lagrangian is not None:
