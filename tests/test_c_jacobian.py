@@ -7,7 +7,8 @@ differences of its own step (~1e-7 relative); zero input must give the uncontrol
 bit for bit; ``<name>_agent_step`` run for every agent must give the C step and its Jacobian
 blocks; the generated files must compile under the strict flags. One build per spec (module
 fixture): explicit-global with the unrolled step, explicit-local with run-time masses and
-gains, implicit with and without a work struct, and an uncontrolled implicit Euler start.
+gains, implicit with and without a work struct, an uncontrolled implicit Euler start, and two
+agents in 3D without edges.
 """
 
 from __future__ import annotations
@@ -39,7 +40,19 @@ potential: {{type: distance, distance: 1.0}}
 force: {{type: consensus, gain: 1.0}}
 discretization: {{lagrangian: midpoint, force: midpoint, step: 0.01, start: euler}}
 """
-NAMES = (*CONTROLLED, PLAIN)
+ALONE = "c_jac_alone"
+ALONE_SPEC = f"""name: {ALONE}
+dimension: 3
+agents: 2
+graph: {{edges: []}}
+potential: {{type: distance, distance: 1.0}}
+force: {{type: consensus, gain: 1.0}}
+discretization: {{lagrangian: trapezoidal, force: right, step: 0.01}}
+control: {{type: force}}
+runtime: [m]
+"""
+INLINE = {PLAIN: PLAIN_SPEC, ALONE: ALONE_SPEC}
+NAMES = (*CONTROLLED, PLAIN, ALONE)
 REL = 1e-12
 GCC = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("gcc") or "gcc"
 STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
@@ -48,10 +61,11 @@ STRICT = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic"]
 @pytest.fixture(scope="module")
 def folders(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     out = tmp_path_factory.mktemp("cjac")
-    (out / f"{PLAIN}.yaml").write_text(PLAIN_SPEC, encoding="utf-8")
+    for name, text in INLINE.items():
+        (out / f"{name}.yaml").write_text(text, encoding="utf-8")
     got = {}
     for name in NAMES:
-        path = out / f"{PLAIN}.yaml" if name == PLAIN else SPECS / f"{name}.yaml"
+        path = out / f"{name}.yaml" if name in INLINE else SPECS / f"{name}.yaml"
         art = generate(load_spec(path))  # the build without its self-check: these tests check more
         write_folder(out / name, art.files)
         got[name] = out / name
@@ -165,7 +179,7 @@ def test_c_jacobians_equal_central_differences(pairs: dict[str, tuple[Any, Any]]
         assert min(errors) <= 1e-7, (key, errors)
 
 
-@pytest.mark.parametrize("name", CONTROLLED)
+@pytest.mark.parametrize("name", [*CONTROLLED, ALONE])
 def test_zero_input_is_the_uncontrolled_c_path(pairs: dict[str, tuple[Any, Any]], name: str) -> None:
     _, c = pairs[name]
     q0, v0, q1, _, _ = _state(c, 4)
@@ -179,8 +193,9 @@ def test_zero_input_is_the_uncontrolled_c_path(pairs: dict[str, tuple[Any, Any]]
     assert all(np.array_equal(a, b) for a, b in zip((*j0, j0.impulse), (*j1, j1.impulse), strict=True))
 
 
-def test_agent_step_reproduces_the_c_step(pairs: dict[str, tuple[Any, Any]]) -> None:
-    py, c = pairs["control_local"]
+@pytest.mark.parametrize("name", ["control_local", ALONE])
+def test_agent_step_reproduces_the_c_step(pairs: dict[str, tuple[Any, Any]], name: str) -> None:
+    py, c = pairs[name]
     assert c.SCHEME == "explicit-local" and c.module.NEIGHBOURS == py.NEIGHBOURS
     s, n = c.AGENTS, c.DIM
     q0, _, q1, up, u = _state(c, 5)
