@@ -2,7 +2,8 @@
 
 Run from the repository top:
 
-    python benchmarks/bench_estimate.py [--horizon 2] [--measure distances] [--repeats 5] [--quick] [--json FILE]
+    python benchmarks/bench_estimate.py [--horizon 2] [--measure distances] [--repeats 9] [--backends python,c]
+                                        [--quick] [--json FILE]
 
 For ``examples/paper_triangle.yaml`` (h = 0.005) and ``examples/paper_triangle_fine.yaml``
 (h = 0.00005), over the same horizon (K = T / h filter steps), everything as
@@ -25,7 +26,8 @@ Both filters run in Python on numpy: the VI prediction is ``stepper.jacobian`` o
 generated Python stepper (one step and its exact Jacobian, implicit function theorem), the
 RK4 prediction four evaluations of the continuous model's acceleration and its Jacobian
 (:class:`vigen.estimation_models.BuiltinDynamics`, vectorized over edges) and the exact
-tangent of the stages. The baseline (RK4) is measured in the same run; compare the ratios,
+tangent of the stages. A second table gives the RMSE ratio at h = 0.005 over the three measurement kinds, two
+noise levels and three sigma_a (one run each). The baseline (RK4) is measured in the same run; compare the ratios,
 not the absolute numbers (the machines here are noisy). ``--json FILE`` writes every
 measurement (``-``: stdout).
 """
@@ -34,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import sys
@@ -159,6 +162,44 @@ LABELS = {"rk4": "EKF, RK4 prediction (numpy)", "vi": "EKF, VI prediction (pytho
           "vi_c": "EKF, VI prediction (C stepper)"}
 
 
+def sensitivity(path: Path, horizon: float, seed: int, folder: Path) -> list[dict[str, Any]]:
+    """RMSE of both filters (python stepper) over measurement kinds, noise and sigma_a, one run each."""
+    spec = load_spec(path)
+    h = float(spec.discretization.step)
+    K = max(1, int(round(horizon / h)))
+    _, truth = est.truth_for(spec, K)
+    write_folder(folder / f"{spec.name}-s", dict(generate(spec).files))
+    stepper = vigen.load(folder / f"{spec.name}-s", backend="python")
+    masses = np.asarray(spec.masses, dtype=np.float64)
+    out = []
+    for measure in est.MEASURES:
+        for noise in (0.1, 1.0):
+            for sigma_a in (0.01, 1.0, 100.0):
+                st = est.settings_for(spec, measure=measure, noise=noise, seed=seed, steps=K, process_noise=sigma_a)
+                meas = est.MeasurementModel(measure, spec.agents, spec.dimension,
+                                            np.asarray(spec.edges).reshape(-1, 2), st.anchors, noise)
+                drawn = est._draw(spec, st, meas, truth)
+                rmse = {}
+                for name, filt in (("vi", est.VIFilter(stepper, masses, h, sigma_a, meas)),
+                                   ("rk4", est.RK4Filter(dynamics_for(spec), h, sigma_a, meas))):
+                    run = est.run_filter(filt, drawn.q0_hat, drawn.v0_hat, drawn.P0, drawn.ys)
+                    rmse[name] = est.errors_of(run.estimate, truth)[1]
+                out.append({"measure": measure, "noise": noise, "sigma_a": sigma_a, **rmse,
+                            "ratio": rmse["vi"] / rmse["rk4"]})
+    return out
+
+
+def sensitivity_table(rows: list[dict[str, Any]], h: float, K: int) -> str:
+    lines = [f"RMSE of the VI filter over the RK4 filter's, h = {h:g}, K = {K} (one run each, same measurements):",
+             "", "| measure | noise | sigma_a = 0.01 | sigma_a = 1 | sigma_a = 100 |", "|---|---|---|---|---|"]
+    for measure in est.MEASURES:
+        for noise in (0.1, 1.0):
+            cells = [r for r in rows if r["measure"] == measure and r["noise"] == noise]
+            lines.append(f"| {measure} | {noise:g} | " + " | ".join(
+                f"{r['ratio']:.3f} ({r['vi']:.3g} / {r['rk4']:.3g})" for r in cells) + " |")
+    return "\n".join(lines)
+
+
 def table(results: list[dict[str, Any]]) -> str:
     lines = ["| h | steps K | filter | us / step | us / prediction | of which the model | us / update | RMSE "
              "| us / step vs RK4 | RMSE vs RK4 |", "|---|---|---|---|---|---|---|---|---|---|"]
@@ -180,10 +221,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--noise", type=float, default=est.DEFAULT_NOISE)
     p.add_argument("--process-noise", type=float, default=est.DEFAULT_PROCESS_NOISE)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--repeats", type=int, default=5, help="Interleaved timing repetitions (median).")
+    p.add_argument("--repeats", type=int, default=9, help="Interleaved timing repetitions (median).")
     p.add_argument("--window", type=int, default=2000, help="Steps per timing repetition.")
     p.add_argument("--backends", default="python", help="Steppers of the VI filter, comma-separated "
                    "(python, c); the RMSE goal and the cost ratio are judged on python.")
+    p.add_argument("--no-sensitivity", action="store_true", help="Skip the RMSE table over measurement kinds, "
+                   "noise and sigma_a (h = 0.005).")
     p.add_argument("--quick", action="store_true", help="T = 0.2, 2 repetitions of 500 steps (a smoke test).")
     p.add_argument("--json", default=None, help="Write every measurement here (- for stdout).")
     a = p.parse_args(argv)
@@ -199,16 +242,27 @@ def main(argv: list[str] | None = None) -> int:
                   f"RK4 {res['filters']['rk4']['rmse']:.4g} (ratio {res['rmse_ratio']:.3f}); us/step VI "
                   f"{res['filters']['vi']['window_median']:.1f}, RK4 {res['filters']['rk4']['window_median']:.1f} "
                   f"(ratio {res['cost_ratio']:.2f})", file=sys.stderr)
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     print(f"measure {a.measure}, noise {a.noise:g}, sigma_a {a.process_noise:g}, seed {a.seed}, T = {a.horizon:g}, "
-          f"median of {a.repeats} interleaved windows; python {platform.python_version()}, numpy {np.__version__}")
+          f"median of {a.repeats} interleaved windows; python {platform.python_version()}, numpy {np.__version__}, "
+          f"{os.cpu_count()} cores, load average {load}")
     print(table(results))
     for res in results:
         ok = "yes" if res["rmse_ratio"] <= GOAL_RMSE else "NO"
         cheaper = "yes" if res["cost_ratio"] < 1.0 else "NO"
         print(f"h = {res['h']:g}: RMSE within 10% of RK4's: {ok} ({res['rmse_ratio']:.3f}); cheaper per step: "
               f"{cheaper} ({res['cost_ratio']:.2f}; prediction alone {res['predict_ratio']:.2f})")
+    sens: list[dict[str, Any]] = []
+    if not a.no_sensitivity:
+        with tempfile.TemporaryDirectory(prefix="vigen-bench-estimate-") as tmp:
+            sens = sensitivity(SPECS[0], a.horizon, a.seed, Path(tmp))
+        h0 = results[0]["h"]
+        print()
+        print(sensitivity_table(sens, h0, results[0]["steps"]))
+        worst = max(r["ratio"] for r in sens)
+        print(f"worst RMSE ratio over these settings: {worst:.3f} (goal <= {GOAL_RMSE})")
     if a.json:
-        text = json.dumps({"settings": vars(a), "results": results}, indent=2)
+        text = json.dumps({"settings": vars(a), "results": results, "sensitivity": sens}, indent=2)
         if a.json == "-":
             print(text)
         else:

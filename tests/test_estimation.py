@@ -97,7 +97,8 @@ def test_anchors_and_what_the_measurements_cannot_see() -> None:
     assert "translation" in str(unobservable("relative", (), q))
     assert unobservable("relative", (3,), q) is None
     assert "rotations" in str(unobservable("distances", (), q))
-    assert "collinear" in str(unobservable("distances", (0, 1, 2), q))
+    assert "span only a line" in str(unobservable("distances", (0, 1, 2), q))
+    assert "line through the anchor" in str(unobservable("distances", (0, 3), q))
     assert unobservable("distances", (0, 1, 3), q) is None
 
 

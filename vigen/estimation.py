@@ -202,9 +202,12 @@ def unobservable(kind: str, anchors: Sequence[int], q: Array) -> str | None:
     rank = int(np.linalg.matrix_rank(spread, tol=1e-9 * max(1.0, float(np.max(np.abs(q))))))
     if rank >= n - 1:
         return None
-    if len(anchors) == 1:
-        return "rotations about the one anchor agent (and reflections through it)"
-    return "rotations about the line through the anchor agents, which are collinear"
+    if rank == 0:
+        return "rotations about the anchor agent (and reflections through it)"
+    span = "line" if rank == 1 else f"{rank}-dimensional plane"
+    why = f", which span only a {span}" if len(anchors) > rank + 1 else ""
+    return (f"rotations about the {span} through the anchor agents{why} (in {n}-D the anchors must span "
+            f"{n - 1} dimensions)")
 
 
 # ------------------------------------------------------------------- the update
