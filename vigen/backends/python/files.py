@@ -139,6 +139,33 @@ def _block_function(name: str, block: Block, doc: str, size_name: str) -> PyFunc
     return PyFunction(name, args, doc, body)
 
 
+def _scalar_function(name: str, block: Block, doc: str, params: tuple[str, ...]) -> PyFunction:
+    """A block on one agent (or edge) in plain floats: each role a sequence of ``n`` floats,
+    the parameters after them by their code names (they shadow the module's tables), the
+    result one tuple of floats per tag, in sorted tag order. One agent's own step calls
+    these: on a single row numpy's per-call cost would be most of the work."""
+    used: set[sp.Basic] = set()
+    for _, expr in block.temps:
+        used |= expr.free_symbols
+    for es in block.outputs.values():
+        for e in es:
+            used |= e.free_symbols
+    body: list[str] = []
+    for role, syms in block.inputs.items():
+        for a, sym in enumerate(syms):
+            if sym in used:
+                body.append(f"{sym} = {role}[{a}]")
+    for sym, expr in block.temps:
+        body += assign(str(sym), py(expr), 4)
+    outs = []
+    for k, tag in enumerate(sorted(block.outputs)):
+        comps = [py(e) for e in block.outputs[tag]]
+        body += assign(f"out{k}", "(" + ", ".join(comps) + ("," if len(comps) == 1 else "") + ")", 4)
+        outs.append(f"out{k}")
+    body.append("return " + ", ".join(outs) + ("," if len(outs) == 1 else ""))
+    return PyFunction(name, [*block.inputs, *params], doc, body)
+
+
 def _floats(values: tuple[float, ...] | list[float]) -> list[str]:
     return [repr(float(v)) for v in values]
 
@@ -170,11 +197,11 @@ def _kernels(plan: Plan) -> Kernels:
         # arguments shadow the module's tables, so the body is the same text).
         for name in AGENT_STEP_KERNELS:
             kp = plan.kernels[name]
-            f = _block_function(f"_one_agent_{name}", kp.agent, kp.doc + ". Agent part, one agent.", "1")
-            functions.append(PyFunction(f.name, f.args + list(plan.agent_params.code), f.doc, f.body))
+            functions.append(_scalar_function(f"_one_agent_{name}", kp.agent, kp.doc + ". Agent part, one agent.",
+                                              plan.agent_params.code))
             if kp.edge is not None:
-                f = _block_function(f"_one_edge_{name}", kp.edge, kp.doc + ". Edge part, one edge.", "1")
-                functions.append(PyFunction(f.name, f.args + list(plan.edge_params.code), f.doc, f.body))
+                functions.append(_scalar_function(f"_one_edge_{name}", kp.edge, kp.doc + ". Edge part, one edge.",
+                                                  plan.edge_params.code))
     return Kernels(functions, edge)
 
 
@@ -395,8 +422,8 @@ def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_itera
         TEMPLATE,
         plan=plan,
         block_kernels=BLOCK_KERNELS,
-        agent_codes=", ".join(f"{c}[i:i + 1]" for c in plan.agent_params.code),
-        edge_codes=", ".join(f"{c}[e:e + 1]" for c in plan.edge_params.code),
+        agent_codes="".join(f"float({c}[i]), " for c in plan.agent_params.code),
+        edge_codes="".join(f"float({c}[e]), " for c in plan.edge_params.code),
         edge_call=edge_call,
         args=args,
         param_kernels=param_kernels,
