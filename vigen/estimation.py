@@ -848,9 +848,9 @@ def estimate(spec: str | Path | Spec, out: str | Path | None = "estimates", *, m
         raise UserError(f"out: expected a folder path (str or Path) or None, got {type(out).__name__}")
     spec_obj = load_spec(spec) if isinstance(spec, (str, Path)) else spec
     if spec_obj.initial is None:
-        from .simulate import _missing_initial
+        from .simulate import missing_initial
 
-        raise _missing_initial(Path(spec_obj.source)) if isinstance(spec, (str, Path)) else UserError(
+        raise missing_initial(Path(spec_obj.source)) if isinstance(spec, (str, Path)) else UserError(
             f"{spec_obj.source}: initial: missing; vigen estimate needs the initial positions and velocities")
     dyn = dynamics_for(spec_obj)  # refuses a custom lagrangian before any work
     settings = settings_for(spec_obj, measure=measure, noise=noise, seed=seed, steps=steps, anchors=anchors,
@@ -881,11 +881,11 @@ def estimate(spec: str | Path | Spec, out: str | Path | None = "estimates", *, m
         return _run_private(spec_obj, settings, dyn, meas, t, truth, drawn, blind, say)
     with ExitStack() as gate:
         from .fsio import interrupts_deferred, staged_folder
-        from .simulate import _load_stepper, _stage_stepper
+        from .simulate import load_stepper, stage_stepper
 
         stage = gate.enter_context(staged_folder(target, replaceable=_replaceable))
-        _stage_stepper(spec_obj, target.parent, stage)
-        stepper = _load_stepper(stage.path / "stepper", settings.backend)
+        stage_stepper(spec_obj, target.parent, stage)
+        stepper = load_stepper(stage.path / "stepper", settings.backend)
         arrays, summary = _run(spec_obj, settings, stepper, dyn, meas, t, truth, drawn, blind, say)
         with stage.open("estimate.npz") as fh:
             np.savez(fh, **arrays)
@@ -905,12 +905,12 @@ def _run_private(spec: Spec, settings: EstimateSettings, dyn: Dynamics, meas: Me
 
     from .build import generate
     from .fsio import private_temp_folder, write_folder
-    from .simulate import _load_stepper
+    from .simulate import load_stepper
 
     art = generate(spec)
     folder = private_temp_folder("estimate") / f"{spec.name}-{secrets.token_hex(4)}"
     write_folder(folder, dict(art.files))
-    stepper = _load_stepper(folder, settings.backend)
+    stepper = load_stepper(folder, settings.backend)
     arrays, summary = _run(spec, settings, stepper, dyn, meas, t, truth, drawn, blind, say)
     return EstimateResult(arrays, summary, None)
 

@@ -276,7 +276,7 @@ def _run_vi(stepper: Any, q0: Array, v0: Array, steps: int, progress: Progress) 
 # --------------------------------------------------------------------- inputs
 
 
-def _missing_initial(spec_path: Path) -> SpecError:
+def missing_initial(spec_path: Path) -> SpecError:
     from .yamlio import line_of, load_yaml
 
     try:
@@ -362,7 +362,7 @@ def _fresh_stepper(files: dict[str, bytes] | None, spec: Spec) -> bool:
         return False
 
 
-def _stage_stepper(spec: Spec, out: Path, stage: Stage) -> DiscreteSystem:
+def stage_stepper(spec: Spec, out: Path, stage: Stage) -> DiscreteSystem:
     """Write the stepper of ``spec`` into ``stage``'s ``stepper/`` and return its discrete system.
 
     The stepper of the previous run (``OUT/<name>/stepper/``, read without following
@@ -383,7 +383,7 @@ def _stage_stepper(spec: Spec, out: Path, stage: Stage) -> DiscreteSystem:
     return system
 
 
-def _load_stepper(folder: Path, backend: str) -> Any:
+def load_stepper(folder: Path, backend: str) -> Any:
     """``vigen.load(folder, backend)`` without writing ``__pycache__`` into ``folder``."""
     import vigen
 
@@ -420,7 +420,7 @@ def run_simulation(spec_path: str | Path, out_dir: str | Path = "simulations",
     spec_path = Path(spec_path)
     spec = load_spec(spec_path)
     if spec.initial is None:
-        raise _missing_initial(spec_path)
+        raise missing_initial(spec_path)
     methods = parse_compare(compare)
     steps, T = steps_for(spec, horizon)
     if backend not in ("python", "c"):
@@ -434,8 +434,8 @@ def run_simulation(spec_path: str | Path, out_dir: str | Path = "simulations",
             print(f"vigen: waiting for another vigen run on {folder}", file=sys.stderr, flush=True)
 
     with ExitStack() as gate, staged_folder(target, replaceable=_replaceable, on_wait=waiting) as stage:
-        system = _stage_stepper(spec, out, stage)
-        stepper = _load_stepper(stage.path / "stepper", backend)
+        system = stage_stepper(spec, out, stage)
+        stepper = load_stepper(stage.path / "stepper", backend)
         data = _simulate(spec, system, stepper, model, methods, steps, backend, quiet)
         with stage.open("simulation.npz") as fh:
             np.savez(fh, **data)
