@@ -424,7 +424,8 @@ static int vg_simulate_batch(long n, vg_start_fn start, vg_step_fn step, const v
 /* The header's status codes are numerics.c's (a negative array size otherwise). */
 typedef char barrier_triangle_status_codes[(BARRIER_TRIANGLE_OK == VG_OK && BARRIER_TRIANGLE_NONFINITE == VG_NONFINITE
                                       && BARRIER_TRIANGLE_NOT_CONVERGED == VG_NOT_CONVERGED
-                                      && BARRIER_TRIANGLE_BAD_ARGUMENT == VG_BAD_ARGUMENT) ? 1 : -1];
+                                      && BARRIER_TRIANGLE_BAD_ARGUMENT == VG_BAD_ARGUMENT
+                                      && BARRIER_TRIANGLE_SINGULAR == VG_SINGULAR) ? 1 : -1];
 
 /* Newton's scratch, on the stack of each call (576 bytes). */
 struct barrier_triangle_newton_work {
@@ -1019,6 +1020,612 @@ static void barrier_triangle_k_jacobian_edge(const double *restrict q_i, const d
     out_jj[3]=a00;
 }
 
+/* dr_dqprev_agent: (q_prev[2], q[2], par[1]) -> (aa[4]) */
+static void barrier_triangle_k_dr_dqprev_agent(const double *restrict q_prev, const double *restrict q, const double *restrict par, double *restrict out_aa) {
+    (void)q_prev;
+    (void)q;
+    double a0, a1;
+    a0=200.;
+    a1=par[0];
+    a0=(a0*a1);
+    a0=(-a0);
+    out_aa[0]=a0;
+    a1=0.;
+    out_aa[1]=a1;
+    out_aa[2]=a1;
+    out_aa[3]=a0;
+}
+
+/* dr_dqprev_edge: (q_prev_i[2], q_prev_j[2], q_i[2], q_j[2], par[3]) -> (ii[4], ij[4], ji[4], jj[4]) */
+static void barrier_triangle_k_dr_dqprev_edge(const double *restrict q_prev_i, const double *restrict q_prev_j, const double *restrict q_i, const double *restrict q_j, const double *restrict par, double *restrict out_ii, double *restrict out_ij, double *restrict out_ji, double *restrict out_jj) {
+    double a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+    double a12;
+    a00=20000.;
+    a01=par[2];
+    a00=(a00*a01);
+    a02=q_i[0];
+    a03=q_prev_i[0];
+    a02=(a02-a03);
+    a03=q_prev_j[0];
+    a04=(a02+a03);
+    a05=q_j[0];
+    a04=(a04-a05);
+    a06=barrier_triangle_k_sq(a04);
+    a07=q_i[1];
+    a08=q_prev_i[1];
+    a07=(a07-a08);
+    a08=q_prev_j[1];
+    a09=(a07+a08);
+    a10=q_j[1];
+    a09=(a09-a10);
+    a11=barrier_triangle_k_sq(a09);
+    a06=(a06+a11);
+    a06=(a00*a06);
+    a11=200.;
+    a02=(a11*a02);
+    a05=(a05-a03);
+    a05=(a11*a05);
+    a02=(a02-a05);
+    a02=barrier_triangle_k_sq(a02);
+    a02=(a01*a02);
+    a05=(a06+a02);
+    out_ii[0]=a05;
+    a03=(a04*a09);
+    a12=40000.;
+    a12=(a12*a01);
+    a03=(a03*a12);
+    out_ii[1]=a03;
+    out_ii[2]=a03;
+    a07=(a11*a07);
+    a10=(a10-a08);
+    a11=(a11*a10);
+    a07=(a07-a11);
+    a07=barrier_triangle_k_sq(a07);
+    a01=(a01*a07);
+    a06=(a06+a01);
+    out_ii[3]=a06;
+    a05=(-a05);
+    out_ij[0]=a05;
+    a03=(-a03);
+    out_ij[1]=a03;
+    out_ij[2]=a03;
+    a06=(-a06);
+    out_ij[3]=a06;
+    a06=barrier_triangle_k_sq(a04);
+    a03=barrier_triangle_k_sq(a09);
+    a06=(a06+a03);
+    a00=(a00*a06);
+    a02=(a00+a02);
+    a06=(-a02);
+    out_ji[0]=a06;
+    a04=(a04*a09);
+    a04=(a04*a12);
+    a12=(-a04);
+    out_ji[1]=a12;
+    out_ji[2]=a12;
+    a00=(a00+a01);
+    a01=(-a00);
+    out_ji[3]=a01;
+    out_jj[0]=a02;
+    out_jj[1]=a04;
+    out_jj[2]=a04;
+    out_jj[3]=a00;
+}
+
+/* dr_dq_agent: (q_prev[2], q[2], q_next[2], par[1]) -> (aa[4]) */
+static void barrier_triangle_k_dr_dq_agent(const double *restrict q_prev, const double *restrict q, const double *restrict q_next, const double *restrict par, double *restrict out_aa) {
+    (void)q_prev;
+    (void)q;
+    (void)q_next;
+    double a0, a1;
+    a0=400.;
+    a1=par[0];
+    a0=(a0*a1);
+    out_aa[0]=a0;
+    a1=0.;
+    out_aa[1]=a1;
+    out_aa[2]=a1;
+    out_aa[3]=a0;
+}
+
+/* dr_dq_edge: (q_prev_i[2], q_prev_j[2], q_i[2], q_j[2], q_next_i[2], q_next_j[2], par[3]) -> (ii[4], ij[4], ji[4], jj[4]) */
+static void barrier_triangle_k_dr_dq_edge(const double *restrict q_prev_i, const double *restrict q_prev_j, const double *restrict q_i, const double *restrict q_j, const double *restrict q_next_i, const double *restrict q_next_j, const double *restrict par, double *restrict out_ii, double *restrict out_ij, double *restrict out_ji, double *restrict out_jj) {
+    double a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+    double a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+    double a24, a25, a26, a27, a28, a29, a30, a31, a32, a33, a34, a35;
+    double a36, a37, a38, a39;
+    a00=par[2];
+    a01=200.;
+    a02=q_i[0];
+    a03=q_next_i[0];
+    a03=(a02-a03);
+    a04=(a01*a03);
+    a05=q_next_j[0];
+    a06=q_j[0];
+    a07=(a05-a06);
+    a07=(a01*a07);
+    a04=(a04+a07);
+    a04=barrier_triangle_k_sq(a04);
+    a04=(a00*a04);
+    a07=q_prev_i[0];
+    a08=(a02-a07);
+    a08=(a01*a08);
+    a09=q_prev_j[0];
+    a10=(a06-a09);
+    a10=(a01*a10);
+    a08=(a08-a10);
+    a08=barrier_triangle_k_sq(a08);
+    a08=(a00*a08);
+    a10=(a04-a08);
+    a11=20000.;
+    a11=(a11*a00);
+    a12=(a02-a06);
+    a07=(a12-a07);
+    a07=(a07+a09);
+    a09=barrier_triangle_k_sq(a07);
+    a13=q_i[1];
+    a14=q_j[1];
+    a15=(a13-a14);
+    a16=q_prev_i[1];
+    a17=(a15-a16);
+    a18=q_prev_j[1];
+    a17=(a17+a18);
+    a19=barrier_triangle_k_sq(a17);
+    a09=(a09+a19);
+    a09=(a11*a09);
+    a03=(a03-a06);
+    a03=(a03+a05);
+    a05=barrier_triangle_k_sq(a03);
+    a19=q_next_i[1];
+    a20=(a15-a19);
+    a21=q_next_j[1];
+    a20=(a20+a21);
+    a22=barrier_triangle_k_sq(a20);
+    a05=(a05+a22);
+    a05=(a11*a05);
+    a22=(a09-a05);
+    a10=(a10-a22);
+    a23=5.0000000000000001e-03;
+    a12=barrier_triangle_k_sq(a12);
+    a15=barrier_triangle_k_sq(a15);
+    a24=(a12+a15);
+    a25=par[0];
+    a25=barrier_triangle_k_sq(a25);
+    a26=(a24-a25);
+    a27=par[1];
+    a28=(2.*a27);
+    a29=barrier_triangle_k_sq(a24);
+    a28=(a28/a29);
+    a26=(a26-a28);
+    a29=-2.;
+    a30=(a29*a06);
+    a31=(2.*a02);
+    a30=(a30+a31);
+    a31=2.5000000000000000e-01;
+    a32=-4.;
+    a06=(a32*a06);
+    a33=4.;
+    a02=(a33*a02);
+    a06=(a06+a02);
+    a02=(a31*a06);
+    a34=(a30*a02);
+    a34=(a26+a34);
+    a35=barrier_triangle_k_sq(a24);
+    a35=(a35*a24);
+    a27=(a27/a35);
+    a35=(a27*a30);
+    a24=(a35*a06);
+    a34=(a34+a24);
+    a34=(a23*a34);
+    a10=(a10-a34);
+    out_ii[0]=a10;
+    a10=(a07*a17);
+    a34=40000.;
+    a34=(a34*a00);
+    a10=(a10*a34);
+    a24=(a34*a03);
+    a24=(a24*a20);
+    a36=(a10-a24);
+    a32=(a32*a14);
+    a33=(a33*a13);
+    a32=(a32+a33);
+    a33=(a35*a32);
+    a29=(a29*a14);
+    a37=(2.*a13);
+    a29=(a29+a37);
+    a37=(a02*a29);
+    a33=(a33+a37);
+    a33=(a23*a33);
+    a33=(a36+a33);
+    a33=(-a33);
+    out_ii[1]=a33;
+    a33=(a31*a32);
+    a37=(a30*a33);
+    a38=(a27*a29);
+    a39=(a06*a38);
+    a37=(a37+a39);
+    a37=(a23*a37);
+    a36=(a36+a37);
+    a36=(-a36);
+    out_ii[2]=a36;
+    a19=(a19-a13);
+    a19=(a01*a19);
+    a21=(a21-a14);
+    a21=(a01*a21);
+    a19=(a19-a21);
+    a19=barrier_triangle_k_sq(a19);
+    a19=(a00*a19);
+    a22=(a19-a22);
+    a13=(a13-a16);
+    a13=(a01*a13);
+    a14=(a14-a18);
+    a01=(a01*a14);
+    a13=(a13-a01);
+    a13=barrier_triangle_k_sq(a13);
+    a00=(a00*a13);
+    a22=(a22-a00);
+    a13=(a29*a33);
+    a13=(a26+a13);
+    a01=(a32*a38);
+    a13=(a13+a01);
+    a13=(a23*a13);
+    a22=(a22-a13);
+    out_ii[3]=a22;
+    a22=(a08-a04);
+    a05=(a05-a09);
+    a22=(a22-a05);
+    a25=(a25+a28);
+    a25=(a25-a12);
+    a25=(a25-a15);
+    a15=(a06*a35);
+    a15=(a25-a15);
+    a12=(a02*a30);
+    a15=(a15-a12);
+    a15=(a23*a15);
+    a22=(a22-a15);
+    out_ij[0]=a22;
+    a35=(a35*a32);
+    a02=(a02*a29);
+    a35=(a35+a02);
+    a35=(a23*a35);
+    a24=(a24-a10);
+    a35=(a35-a24);
+    out_ij[1]=a35;
+    a35=(a06*a38);
+    a10=(a30*a33);
+    a35=(a35+a10);
+    a35=(a23*a35);
+    a35=(a35-a24);
+    out_ij[2]=a35;
+    a35=(a00-a19);
+    a35=(a35-a05);
+    a38=(a32*a38);
+    a38=(a25-a38);
+    a33=(a33*a29);
+    a38=(a38-a33);
+    a38=(a23*a38);
+    a35=(a35-a38);
+    out_ij[3]=a35;
+    a35=(a08-a04);
+    a38=barrier_triangle_k_sq(a03);
+    a33=barrier_triangle_k_sq(a20);
+    a38=(a38+a33);
+    a38=(a11*a38);
+    a33=barrier_triangle_k_sq(a07);
+    a05=barrier_triangle_k_sq(a17);
+    a33=(a33+a05);
+    a11=(a11*a33);
+    a33=(a38-a11);
+    a35=(a35-a33);
+    a05=(a31*a06);
+    a24=(a30*a05);
+    a24=(a25-a24);
+    a10=(a30*a27);
+    a02=(a06*a10);
+    a24=(a24-a02);
+    a24=(a23*a24);
+    a35=(a35-a24);
+    out_ji[0]=a35;
+    a35=(a29*a05);
+    a24=(a32*a10);
+    a35=(a35+a24);
+    a35=(a23*a35);
+    a03=(a34*a03);
+    a03=(a03*a20);
+    a34=(a34*a07);
+    a34=(a34*a17);
+    a17=(a03-a34);
+    a35=(a35-a17);
+    out_ji[1]=a35;
+    a31=(a31*a32);
+    a35=(a30*a31);
+    a27=(a27*a29);
+    a07=(a06*a27);
+    a35=(a35+a07);
+    a35=(a23*a35);
+    a35=(a35-a17);
+    out_ji[2]=a35;
+    a33=(a00-a33);
+    a33=(a33-a19);
+    a35=(a29*a31);
+    a25=(a25-a35);
+    a35=(a32*a27);
+    a25=(a25-a35);
+    a25=(a23*a25);
+    a33=(a33-a25);
+    out_ji[3]=a33;
+    a04=(a04-a08);
+    a11=(a11-a38);
+    a04=(a04-a11);
+    a38=(a06*a10);
+    a38=(a26+a38);
+    a08=(a30*a05);
+    a38=(a38+a08);
+    a38=(a23*a38);
+    a04=(a04-a38);
+    out_jj[0]=a04;
+    a34=(a34-a03);
+    a10=(a32*a10);
+    a05=(a29*a05);
+    a10=(a10+a05);
+    a10=(a23*a10);
+    a10=(a34+a10);
+    a10=(-a10);
+    out_jj[1]=a10;
+    a06=(a06*a27);
+    a30=(a30*a31);
+    a06=(a06+a30);
+    a06=(a23*a06);
+    a34=(a34+a06);
+    a34=(-a34);
+    out_jj[2]=a34;
+    a19=(a19-a00);
+    a19=(a19-a11);
+    a32=(a32*a27);
+    a26=(a26+a32);
+    a29=(a29*a31);
+    a26=(a26+a29);
+    a23=(a23*a26);
+    a19=(a19-a23);
+    out_jj[3]=a19;
+}
+
+/* dstart_dq_agent: (q[2], q_next[2], v0[2], par[1]) -> (aa[4]) */
+static void barrier_triangle_k_dstart_dq_agent(const double *restrict q, const double *restrict q_next, const double *restrict v0, const double *restrict par, double *restrict out_aa) {
+    (void)q;
+    (void)q_next;
+    (void)v0;
+    double a0, a1;
+    a0=200.;
+    a1=par[0];
+    a0=(a0*a1);
+    out_aa[0]=a0;
+    a1=0.;
+    out_aa[1]=a1;
+    out_aa[2]=a1;
+    out_aa[3]=a0;
+}
+
+/* dstart_dq_edge: (q_i[2], q_j[2], q_next_i[2], q_next_j[2], par[3]) -> (ii[4], ij[4], ji[4], jj[4]) */
+static void barrier_triangle_k_dstart_dq_edge(const double *restrict q_i, const double *restrict q_j, const double *restrict q_next_i, const double *restrict q_next_j, const double *restrict par, double *restrict out_ii, double *restrict out_ij, double *restrict out_ji, double *restrict out_jj) {
+    double a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+    double a12, a13, a14, a15, a16, a17, a18, a19, a20, a21, a22, a23;
+    double a24, a25, a26, a27, a28, a29, a30, a31;
+    a00=20000.;
+    a01=par[2];
+    a00=(a00*a01);
+    a02=q_i[0];
+    a03=q_next_i[0];
+    a03=(a02-a03);
+    a04=q_j[0];
+    a05=(a03-a04);
+    a06=q_next_j[0];
+    a05=(a05+a06);
+    a07=barrier_triangle_k_sq(a05);
+    a08=q_i[1];
+    a09=q_j[1];
+    a10=(a08-a09);
+    a11=q_next_i[1];
+    a12=(a10-a11);
+    a13=q_next_j[1];
+    a12=(a12+a13);
+    a14=barrier_triangle_k_sq(a12);
+    a07=(a07+a14);
+    a07=(a00*a07);
+    a14=200.;
+    a03=(a14*a03);
+    a06=(a06-a04);
+    a06=(a14*a06);
+    a03=(a03+a06);
+    a03=barrier_triangle_k_sq(a03);
+    a03=(a01*a03);
+    a06=(a07+a03);
+    a15=2.5000000000000001e-03;
+    a16=(a02-a04);
+    a16=barrier_triangle_k_sq(a16);
+    a10=barrier_triangle_k_sq(a10);
+    a17=(a16+a10);
+    a18=par[0];
+    a18=barrier_triangle_k_sq(a18);
+    a19=(a17-a18);
+    a20=par[1];
+    a21=(2.*a20);
+    a22=barrier_triangle_k_sq(a17);
+    a21=(a21/a22);
+    a19=(a19-a21);
+    a22=-2.;
+    a23=(a22*a04);
+    a24=(2.*a02);
+    a23=(a23+a24);
+    a24=2.5000000000000000e-01;
+    a25=-4.;
+    a04=(a25*a04);
+    a26=4.;
+    a02=(a26*a02);
+    a04=(a04+a02);
+    a02=(a24*a04);
+    a27=(a23*a02);
+    a27=(a19+a27);
+    a28=barrier_triangle_k_sq(a17);
+    a28=(a28*a17);
+    a20=(a20/a28);
+    a28=(a20*a23);
+    a17=(a28*a04);
+    a27=(a27+a17);
+    a27=(a15*a27);
+    a27=(a06-a27);
+    out_ii[0]=a27;
+    a27=(a05*a12);
+    a17=40000.;
+    a17=(a17*a01);
+    a27=(a27*a17);
+    a25=(a25*a09);
+    a26=(a26*a08);
+    a25=(a25+a26);
+    a26=(a28*a25);
+    a22=(a22*a09);
+    a29=(2.*a08);
+    a22=(a22+a29);
+    a29=(a02*a22);
+    a26=(a26+a29);
+    a26=(a15*a26);
+    a26=(a27-a26);
+    out_ii[1]=a26;
+    a26=(a24*a25);
+    a29=(a23*a26);
+    a30=(a20*a22);
+    a31=(a04*a30);
+    a29=(a29+a31);
+    a29=(a15*a29);
+    a29=(a27-a29);
+    out_ii[2]=a29;
+    a11=(a11-a08);
+    a11=(a14*a11);
+    a13=(a13-a09);
+    a14=(a14*a13);
+    a11=(a11-a14);
+    a11=barrier_triangle_k_sq(a11);
+    a01=(a01*a11);
+    a07=(a07+a01);
+    a11=(a22*a26);
+    a11=(a19+a11);
+    a14=(a25*a30);
+    a11=(a11+a14);
+    a11=(a15*a11);
+    a11=(a07-a11);
+    out_ii[3]=a11;
+    a18=(a18+a21);
+    a18=(a18-a16);
+    a18=(a18-a10);
+    a10=(a04*a28);
+    a10=(a18-a10);
+    a16=(a02*a23);
+    a10=(a10-a16);
+    a10=(a15*a10);
+    a06=(a06+a10);
+    a06=(-a06);
+    out_ij[0]=a06;
+    a28=(a28*a25);
+    a02=(a02*a22);
+    a28=(a28+a02);
+    a28=(a15*a28);
+    a28=(a28-a27);
+    out_ij[1]=a28;
+    a28=(a04*a30);
+    a02=(a26*a23);
+    a28=(a28+a02);
+    a28=(a15*a28);
+    a28=(a28-a27);
+    out_ij[2]=a28;
+    a30=(a25*a30);
+    a30=(a18-a30);
+    a26=(a26*a22);
+    a30=(a30-a26);
+    a30=(a15*a30);
+    a07=(a07+a30);
+    a07=(-a07);
+    out_ij[3]=a07;
+    a07=barrier_triangle_k_sq(a05);
+    a30=barrier_triangle_k_sq(a12);
+    a07=(a07+a30);
+    a00=(a00*a07);
+    a03=(a00+a03);
+    a07=(a24*a04);
+    a30=(a23*a07);
+    a30=(a18-a30);
+    a26=(a23*a20);
+    a28=(a04*a26);
+    a30=(a30-a28);
+    a30=(a15*a30);
+    a30=(a03+a30);
+    a30=(-a30);
+    out_ji[0]=a30;
+    a30=(a22*a07);
+    a28=(a25*a26);
+    a30=(a30+a28);
+    a30=(a15*a30);
+    a05=(a05*a12);
+    a05=(a05*a17);
+    a30=(a30-a05);
+    out_ji[1]=a30;
+    a24=(a24*a25);
+    a30=(a23*a24);
+    a20=(a20*a22);
+    a17=(a04*a20);
+    a30=(a30+a17);
+    a30=(a15*a30);
+    a30=(a30-a05);
+    out_ji[2]=a30;
+    a00=(a00+a01);
+    a01=(a22*a24);
+    a18=(a18-a01);
+    a01=(a25*a20);
+    a18=(a18-a01);
+    a18=(a15*a18);
+    a18=(a00+a18);
+    a18=(-a18);
+    out_ji[3]=a18;
+    a18=(a04*a26);
+    a18=(a19+a18);
+    a01=(a07*a23);
+    a18=(a18+a01);
+    a18=(a15*a18);
+    a03=(a03-a18);
+    out_jj[0]=a03;
+    a26=(a25*a26);
+    a07=(a22*a07);
+    a26=(a26+a07);
+    a26=(a15*a26);
+    a26=(a05-a26);
+    out_jj[1]=a26;
+    a04=(a04*a20);
+    a23=(a23*a24);
+    a04=(a04+a23);
+    a04=(a15*a04);
+    a05=(a05-a04);
+    out_jj[2]=a05;
+    a25=(a25*a20);
+    a19=(a19+a25);
+    a22=(a22*a24);
+    a19=(a19+a22);
+    a15=(a15*a19);
+    a00=(a00-a15);
+    out_jj[3]=a00;
+}
+
+/* dstart_dv0_agent: (q[2], v0[2], par[1]) -> (aa[4]) */
+static void barrier_triangle_k_dstart_dv0_agent(const double *restrict q, const double *restrict v0, const double *restrict par, double *restrict out_aa) {
+    (void)q;
+    (void)v0;
+    double a0, a1;
+    a0=par[0];
+    out_aa[0]=a0;
+    a1=0.;
+    out_aa[1]=a1;
+    out_aa[2]=a1;
+    out_aa[3]=a0;
+}
+
 /* ------------------------------------------------- assembly over agents and edges */
 
 /* p^-(q_k, q_{k+1}) = -D1 L_d(q_k, q_{k+1}) - F_d^-(q_k, q_{k+1}); written into out (2 per agent). */
@@ -1593,4 +2200,302 @@ int barrier_triangle_energy_paper(const double *q, const double *q_next, double 
 
 int barrier_triangle_energy(const double *q, const double *q_next, double *e) {
     return barrier_triangle_energy_discrete(q, q_next, e);
+}
+
+/* ------------------------------------- derivatives of the step (docs/math.md section 9) */
+/* R(q_{k-1}, q_k, q_{k+1}) = 0 and B = dp^-/dq_{k+1} give dq_{k+1}/dx = B^{-1} dR/dx (the implicit
+ * function theorem): the right-hand sides are assembled column-major (column c at t + c * N_),
+ * solved column by column with the step's factor (Newton's matrix at (q, q_next), factored once),
+ * then transposed in place into row-major. */
+
+/* Edge e joins edge_list[2 e] and edge_list[2 e + 1] (one unused pair without edges). */
+const int barrier_triangle_edge_list[6] = {
+    0, 1, 1, 2, 0, 2
+};
+
+/* Agent i's neighbours, sorted: neighbour_agent[neighbour_ptr[i] .. neighbour_ptr[i + 1] - 1],
+ * joined to i by the edges neighbour_edge[...]. */
+const int barrier_triangle_neighbour_ptr[BARRIER_TRIANGLE_AGENTS + 1] = {
+    0, 2, 4, 6
+};
+const int barrier_triangle_neighbour_agent[6] = {
+    1, 2, 0, 2, 0, 1
+};
+const int barrier_triangle_neighbour_edge[6] = {
+    0, 2, 0, 1, 2, 1
+};
+
+static void barrier_triangle_zero(double *x, long count) {
+    long k;
+    for (k = 0; k < count; ++k) {
+        x[k] = 0.0;
+    }
+}
+
+/* a <- a^T, a N_ x N_. */
+static void barrier_triangle_transpose(double *a) {
+    long r, c;
+    for (r = 0; r < N_; ++r) {
+        for (c = r + 1; c < N_; ++c) {
+            const double t = a[r * N_ + c];
+            a[r * N_ + c] = a[c * N_ + r];
+            a[c * N_ + r] = t;
+        }
+    }
+}
+
+/* s->lu <- B = dp^-/dq_{k+1} at (q, x), factored (Newton's matrix); SINGULAR if it cannot be. */
+static int barrier_triangle_bfactor(struct barrier_triangle_newton_work *s, const double *q, const double *x) {
+    barrier_triangle_assemble(q, x, s->lu);
+    return barrier_triangle_factor(s->lu, s->inv, s->tmp) == VG_OK ? BARRIER_TRIANGLE_OK : BARRIER_TRIANGLE_SINGULAR;
+}
+
+/* x <- B^{-1} x with the factor of barrier_triangle_bfactor. */
+static void barrier_triangle_bsolve(const struct barrier_triangle_newton_work *s, double *x) {
+    vg_sparse_solve(6, 1, 0, barrier_triangle_lu_ptr, barrier_triangle_lu_cols, s->lu + 6, s->lu + 21,
+                    s->inv, x);
+}
+
+/* The factor of B for the solves at (q, q_next) (Newton's matrix). */
+static int barrier_triangle_bready(struct barrier_triangle_newton_work *s, const double *q, const double *q_next) {
+    return barrier_triangle_bfactor(s, q, q_next);
+}
+
+/* t += the matrix of dr_dqprev (agents, then each edge's ii ij ji jj blocks), column-major:
+ * entry (r, c) at t[c * N_ + r]. */
+static void barrier_triangle_dense_dr_dqprev(const double *q_prev, const double *q, double *t) {
+    long i;
+    int r, c;
+    for (i = 0; i < BARRIER_TRIANGLE_AGENTS; ++i) {
+        double aa[4];
+        barrier_triangle_k_dr_dqprev_agent(q_prev + i * BARRIER_TRIANGLE_DIM, q + i * BARRIER_TRIANGLE_DIM, barrier_triangle_agent_par[i], aa);
+        for (r = 0; r < BARRIER_TRIANGLE_DIM; ++r) {
+            for (c = 0; c < BARRIER_TRIANGLE_DIM; ++c) {
+                t[(i * BARRIER_TRIANGLE_DIM + c) * N_ + i * BARRIER_TRIANGLE_DIM + r] += aa[r * BARRIER_TRIANGLE_DIM + c];
+            }
+        }
+    }
+    for (i = 0; i < BARRIER_TRIANGLE_EDGES; ++i) {
+        const long a = barrier_triangle_edge_i[i], b = barrier_triangle_edge_j[i];
+        const long row[4] = { a, a, b, b }, col[4] = { a, b, a, b };
+        double blk[4][4];
+        int k;
+        barrier_triangle_k_dr_dqprev_edge(q_prev + a * BARRIER_TRIANGLE_DIM, q_prev + b * BARRIER_TRIANGLE_DIM, q + a * BARRIER_TRIANGLE_DIM, q + b * BARRIER_TRIANGLE_DIM, barrier_triangle_edge_par[i], blk[0], blk[1], blk[2], blk[3]);
+        for (k = 0; k < 4; ++k) {
+            for (r = 0; r < BARRIER_TRIANGLE_DIM; ++r) {
+                for (c = 0; c < BARRIER_TRIANGLE_DIM; ++c) {
+                    t[(col[k] * BARRIER_TRIANGLE_DIM + c) * N_ + row[k] * BARRIER_TRIANGLE_DIM + r] += blk[k][r * BARRIER_TRIANGLE_DIM + c];
+                }
+            }
+        }
+    }
+}
+
+/* t += the matrix of dr_dq (agents, then each edge's ii ij ji jj blocks), column-major:
+ * entry (r, c) at t[c * N_ + r]. */
+static void barrier_triangle_dense_dr_dq(const double *q_prev, const double *q, const double *q_next, double *t) {
+    long i;
+    int r, c;
+    for (i = 0; i < BARRIER_TRIANGLE_AGENTS; ++i) {
+        double aa[4];
+        barrier_triangle_k_dr_dq_agent(q_prev + i * BARRIER_TRIANGLE_DIM, q + i * BARRIER_TRIANGLE_DIM, q_next + i * BARRIER_TRIANGLE_DIM, barrier_triangle_agent_par[i], aa);
+        for (r = 0; r < BARRIER_TRIANGLE_DIM; ++r) {
+            for (c = 0; c < BARRIER_TRIANGLE_DIM; ++c) {
+                t[(i * BARRIER_TRIANGLE_DIM + c) * N_ + i * BARRIER_TRIANGLE_DIM + r] += aa[r * BARRIER_TRIANGLE_DIM + c];
+            }
+        }
+    }
+    for (i = 0; i < BARRIER_TRIANGLE_EDGES; ++i) {
+        const long a = barrier_triangle_edge_i[i], b = barrier_triangle_edge_j[i];
+        const long row[4] = { a, a, b, b }, col[4] = { a, b, a, b };
+        double blk[4][4];
+        int k;
+        barrier_triangle_k_dr_dq_edge(q_prev + a * BARRIER_TRIANGLE_DIM, q_prev + b * BARRIER_TRIANGLE_DIM, q + a * BARRIER_TRIANGLE_DIM, q + b * BARRIER_TRIANGLE_DIM, q_next + a * BARRIER_TRIANGLE_DIM, q_next + b * BARRIER_TRIANGLE_DIM, barrier_triangle_edge_par[i], blk[0], blk[1], blk[2], blk[3]);
+        for (k = 0; k < 4; ++k) {
+            for (r = 0; r < BARRIER_TRIANGLE_DIM; ++r) {
+                for (c = 0; c < BARRIER_TRIANGLE_DIM; ++c) {
+                    t[(col[k] * BARRIER_TRIANGLE_DIM + c) * N_ + row[k] * BARRIER_TRIANGLE_DIM + r] += blk[k][r * BARRIER_TRIANGLE_DIM + c];
+                }
+            }
+        }
+    }
+}
+
+/* t += the matrix of dstart_dq (agents, then each edge's ii ij ji jj blocks), column-major:
+ * entry (r, c) at t[c * N_ + r]. */
+static void barrier_triangle_dense_dstart_dq(const double *q, const double *q_next, const double *v0, double *t) {
+    long i;
+    int r, c;
+    for (i = 0; i < BARRIER_TRIANGLE_AGENTS; ++i) {
+        double aa[4];
+        barrier_triangle_k_dstart_dq_agent(q + i * BARRIER_TRIANGLE_DIM, q_next + i * BARRIER_TRIANGLE_DIM, v0 + i * BARRIER_TRIANGLE_DIM, barrier_triangle_agent_par[i], aa);
+        for (r = 0; r < BARRIER_TRIANGLE_DIM; ++r) {
+            for (c = 0; c < BARRIER_TRIANGLE_DIM; ++c) {
+                t[(i * BARRIER_TRIANGLE_DIM + c) * N_ + i * BARRIER_TRIANGLE_DIM + r] += aa[r * BARRIER_TRIANGLE_DIM + c];
+            }
+        }
+    }
+    for (i = 0; i < BARRIER_TRIANGLE_EDGES; ++i) {
+        const long a = barrier_triangle_edge_i[i], b = barrier_triangle_edge_j[i];
+        const long row[4] = { a, a, b, b }, col[4] = { a, b, a, b };
+        double blk[4][4];
+        int k;
+        barrier_triangle_k_dstart_dq_edge(q + a * BARRIER_TRIANGLE_DIM, q + b * BARRIER_TRIANGLE_DIM, q_next + a * BARRIER_TRIANGLE_DIM, q_next + b * BARRIER_TRIANGLE_DIM, barrier_triangle_edge_par[i], blk[0], blk[1], blk[2], blk[3]);
+        for (k = 0; k < 4; ++k) {
+            for (r = 0; r < BARRIER_TRIANGLE_DIM; ++r) {
+                for (c = 0; c < BARRIER_TRIANGLE_DIM; ++c) {
+                    t[(col[k] * BARRIER_TRIANGLE_DIM + c) * N_ + row[k] * BARRIER_TRIANGLE_DIM + r] += blk[k][r * BARRIER_TRIANGLE_DIM + c];
+                }
+            }
+        }
+    }
+}
+
+/* t += the matrix of dstart_dv0 (agents, then each edge's ii ij ji jj blocks), column-major:
+ * entry (r, c) at t[c * N_ + r]. */
+static void barrier_triangle_dense_dstart_dv0(const double *q, const double *v0, double *t) {
+    long i;
+    int r, c;
+    for (i = 0; i < BARRIER_TRIANGLE_AGENTS; ++i) {
+        double aa[4];
+        barrier_triangle_k_dstart_dv0_agent(q + i * BARRIER_TRIANGLE_DIM, v0 + i * BARRIER_TRIANGLE_DIM, barrier_triangle_agent_par[i], aa);
+        for (r = 0; r < BARRIER_TRIANGLE_DIM; ++r) {
+            for (c = 0; c < BARRIER_TRIANGLE_DIM; ++c) {
+                t[(i * BARRIER_TRIANGLE_DIM + c) * N_ + i * BARRIER_TRIANGLE_DIM + r] += aa[r * BARRIER_TRIANGLE_DIM + c];
+            }
+        }
+    }
+}
+
+/* The blocks of jacobian: agent i's at ag + i * 4, edge e's ii ij ji jj at ed + (4 e + k) * 4. */
+static void barrier_triangle_blocks_jacobian(const double *q, const double *q_next, double *ag, double *ed) {
+    long i;
+    for (i = 0; i < BARRIER_TRIANGLE_AGENTS; ++i) {
+        barrier_triangle_k_jacobian_agent(q + i * BARRIER_TRIANGLE_DIM, q_next + i * BARRIER_TRIANGLE_DIM, barrier_triangle_agent_par[i], ag + i * 4);
+    }
+    for (i = 0; i < BARRIER_TRIANGLE_EDGES; ++i) {
+        const long a = barrier_triangle_edge_i[i], b = barrier_triangle_edge_j[i];
+        double *o = ed + 4 * i * 4;
+        barrier_triangle_k_jacobian_edge(q + a * BARRIER_TRIANGLE_DIM, q + b * BARRIER_TRIANGLE_DIM, q_next + a * BARRIER_TRIANGLE_DIM, q_next + b * BARRIER_TRIANGLE_DIM, barrier_triangle_edge_par[i], o, o + 4, o + 8, o + 12);
+    }
+}
+
+/* The blocks of dr_dqprev: agent i's at ag + i * 4, edge e's ii ij ji jj at ed + (4 e + k) * 4. */
+static void barrier_triangle_blocks_dr_dqprev(const double *q_prev, const double *q, double *ag, double *ed) {
+    long i;
+    for (i = 0; i < BARRIER_TRIANGLE_AGENTS; ++i) {
+        barrier_triangle_k_dr_dqprev_agent(q_prev + i * BARRIER_TRIANGLE_DIM, q + i * BARRIER_TRIANGLE_DIM, barrier_triangle_agent_par[i], ag + i * 4);
+    }
+    for (i = 0; i < BARRIER_TRIANGLE_EDGES; ++i) {
+        const long a = barrier_triangle_edge_i[i], b = barrier_triangle_edge_j[i];
+        double *o = ed + 4 * i * 4;
+        barrier_triangle_k_dr_dqprev_edge(q_prev + a * BARRIER_TRIANGLE_DIM, q_prev + b * BARRIER_TRIANGLE_DIM, q + a * BARRIER_TRIANGLE_DIM, q + b * BARRIER_TRIANGLE_DIM, barrier_triangle_edge_par[i], o, o + 4, o + 8, o + 12);
+    }
+}
+
+/* The blocks of dr_dq: agent i's at ag + i * 4, edge e's ii ij ji jj at ed + (4 e + k) * 4. */
+static void barrier_triangle_blocks_dr_dq(const double *q_prev, const double *q, const double *q_next, double *ag, double *ed) {
+    long i;
+    for (i = 0; i < BARRIER_TRIANGLE_AGENTS; ++i) {
+        barrier_triangle_k_dr_dq_agent(q_prev + i * BARRIER_TRIANGLE_DIM, q + i * BARRIER_TRIANGLE_DIM, q_next + i * BARRIER_TRIANGLE_DIM, barrier_triangle_agent_par[i], ag + i * 4);
+    }
+    for (i = 0; i < BARRIER_TRIANGLE_EDGES; ++i) {
+        const long a = barrier_triangle_edge_i[i], b = barrier_triangle_edge_j[i];
+        double *o = ed + 4 * i * 4;
+        barrier_triangle_k_dr_dq_edge(q_prev + a * BARRIER_TRIANGLE_DIM, q_prev + b * BARRIER_TRIANGLE_DIM, q + a * BARRIER_TRIANGLE_DIM, q + b * BARRIER_TRIANGLE_DIM, q_next + a * BARRIER_TRIANGLE_DIM, q_next + b * BARRIER_TRIANGLE_DIM, barrier_triangle_edge_par[i], o, o + 4, o + 8, o + 12);
+    }
+}
+
+int barrier_triangle_jacobian(const double *q_prev, const double *q, const double *u_prev, const double *u,
+                        double *q_next, double *j_prev, double *j_cur, double *j_imp) {
+    struct barrier_triangle_newton_work s;
+    long c;
+    int status;
+    if (u_prev != 0 || u != 0) {
+        return BARRIER_TRIANGLE_BAD_ARGUMENT;  /* no control inputs */
+    }
+    status = barrier_triangle_advance(&s, q_prev, q, q_next);
+    if (status != BARRIER_TRIANGLE_OK) {
+        return status;
+    }
+    status = barrier_triangle_bready(&s, q, q_next);
+    if (status != BARRIER_TRIANGLE_OK) {
+        return status;
+    }
+    barrier_triangle_zero(j_prev, (long)N_ * N_);
+    barrier_triangle_zero(j_cur, (long)N_ * N_);
+    barrier_triangle_zero(j_imp, (long)N_ * N_);
+    barrier_triangle_dense_dr_dqprev(q_prev, q, j_prev);
+    barrier_triangle_dense_dr_dq(q_prev, q, q_next, j_cur);
+    for (c = 0; c < N_; ++c) {
+        j_imp[c * N_ + c] = 1.0;
+    }
+    for (c = 0; c < N_; ++c) {
+        barrier_triangle_bsolve(&s, j_prev + c * N_);
+        barrier_triangle_bsolve(&s, j_cur + c * N_);
+        barrier_triangle_bsolve(&s, j_imp + c * N_);
+    }
+    barrier_triangle_transpose(j_prev);
+    barrier_triangle_transpose(j_cur);
+    barrier_triangle_transpose(j_imp);
+    return vg_finite(j_prev, (long)N_ * N_) && vg_finite(j_cur, (long)N_ * N_) && vg_finite(j_imp, (long)N_ * N_)
+        ? BARRIER_TRIANGLE_OK : BARRIER_TRIANGLE_NONFINITE;
+}
+
+int barrier_triangle_start_jacobian(const double *q0, const double *v0, const double *u, double *q1,
+                              double *d_q0, double *d_v0, double *d_imp) {
+    struct barrier_triangle_newton_work s;
+    long c;
+    int status;
+    if (u != 0) {
+        return BARRIER_TRIANGLE_BAD_ARGUMENT;  /* no control inputs */
+    }
+    status = barrier_triangle_begin(&s, q0, v0, q1);
+    if (status != BARRIER_TRIANGLE_OK) {
+        return status;
+    }
+    barrier_triangle_zero(d_q0, (long)N_ * N_);
+    barrier_triangle_zero(d_v0, (long)N_ * N_);
+    barrier_triangle_zero(d_imp, (long)N_ * N_);
+    status = barrier_triangle_bready(&s, q0, q1);
+    if (status != BARRIER_TRIANGLE_OK) {
+        return status;
+    }
+    barrier_triangle_dense_dstart_dq(q0, q1, v0, d_q0);
+    barrier_triangle_dense_dstart_dv0(q0, v0, d_v0);
+    for (c = 0; c < N_; ++c) {
+        d_imp[c * N_ + c] = 1.0;
+    }
+    for (c = 0; c < N_; ++c) {
+        barrier_triangle_bsolve(&s, d_q0 + c * N_);
+        barrier_triangle_bsolve(&s, d_v0 + c * N_);
+        barrier_triangle_bsolve(&s, d_imp + c * N_);
+    }
+    barrier_triangle_transpose(d_q0);
+    barrier_triangle_transpose(d_v0);
+    barrier_triangle_transpose(d_imp);
+    return vg_finite(d_q0, (long)N_ * N_) && vg_finite(d_v0, (long)N_ * N_) && vg_finite(d_imp, (long)N_ * N_)
+        ? BARRIER_TRIANGLE_OK : BARRIER_TRIANGLE_NONFINITE;
+}
+
+int barrier_triangle_jacobian_blocks(const double *q_prev, const double *q, const double *u_prev, const double *u,
+                               double *q_next, double *b_agent, double *b_edge, double *prev_agent,
+                               double *prev_edge, double *cur_agent, double *cur_edge) {
+    struct barrier_triangle_newton_work s;
+    int status;
+    if (u_prev != 0 || u != 0) {
+        return BARRIER_TRIANGLE_BAD_ARGUMENT;  /* no control inputs */
+    }
+    status = barrier_triangle_advance(&s, q_prev, q, q_next);
+    if (status != BARRIER_TRIANGLE_OK) {
+        return status;
+    }
+    barrier_triangle_blocks_jacobian(q, q_next, b_agent, b_edge);
+    barrier_triangle_blocks_dr_dqprev(q_prev, q, prev_agent, prev_edge);
+    barrier_triangle_blocks_dr_dq(q_prev, q, q_next, cur_agent, cur_edge);
+    status = vg_finite(b_agent, BARRIER_TRIANGLE_AGENTS * 4) && vg_finite(prev_agent, BARRIER_TRIANGLE_AGENTS * 4)
+        && vg_finite(cur_agent, BARRIER_TRIANGLE_AGENTS * 4);
+    status = status && vg_finite(b_edge, 4L * BARRIER_TRIANGLE_EDGES * 4)
+        && vg_finite(prev_edge, 4L * BARRIER_TRIANGLE_EDGES * 4) && vg_finite(cur_edge, 4L * BARRIER_TRIANGLE_EDGES * 4);
+    return status ? BARRIER_TRIANGLE_OK : BARRIER_TRIANGLE_NONFINITE;
 }

@@ -24,6 +24,12 @@
 #define BARRIER_TRIANGLE_NONFINITE 1       /* a computed state is NaN or infinite */
 #define BARRIER_TRIANGLE_NOT_CONVERGED 2   /* Newton hit its iteration cap (implicit schemes) */
 #define BARRIER_TRIANGLE_BAD_ARGUMENT 3    /* steps or count < 0 */
+#define BARRIER_TRIANGLE_SINGULAR 4        /* the Jacobians: B is singular at the state */
+
+/* Control inputs (docs/math.md section 9): BARRIER_TRIANGLE_CONTROL "force" when the stepper takes a
+ * per-agent force u_k held on [t_k, t_{k+1}] (barrier_triangle_step_u, _start_u, _simulate_u, _momentum_u),
+ * "" otherwise. The step then solves p^-(q_k, q_{k+1}) = p^+(q_{k-1}, q_k) + h (c_plus u_{k-1} + c_minus u_k). */
+#define BARRIER_TRIANGLE_CONTROL ""
 
 /* BARRIER_TRIANGLE_HAS_WORK 1: every entry point takes a barrier_triangle_work (filled by barrier_triangle_init)
  * as its first argument. BARRIER_TRIANGLE_PARAMS lists the run-time parameters of
@@ -102,6 +108,65 @@ typedef struct {
 int barrier_triangle_sweep(const barrier_triangle_sweep_options *opt, long count, const double *q0s,
                      const double *v0s, const void *params, const double *targets, long target_stride,
                      double *q_final, double *v_final, long *steps_run, int *outcome, double *scratch);
+
+/* ------------------------------------------- the graph (edges and neighbours) */
+/* Edge e joins agents barrier_triangle_edge_list[2 e] and [2 e + 1] (one unused pair when there are no
+ * edges). Agent i's neighbours, sorted, are barrier_triangle_neighbour_agent[barrier_triangle_neighbour_ptr[i] ..
+ * barrier_triangle_neighbour_ptr[i + 1] - 1], joined to it by the edges barrier_triangle_neighbour_edge[...];
+ * BARRIER_TRIANGLE_MAX_NEIGHBOURS is the largest count. */
+#define BARRIER_TRIANGLE_MAX_NEIGHBOURS 2
+extern const int barrier_triangle_edge_list[];
+extern const int barrier_triangle_neighbour_ptr[];
+extern const int barrier_triangle_neighbour_agent[];
+extern const int barrier_triangle_neighbour_edge[];
+
+/* ---------------------------------- derivatives of the step (docs/math.md section 9)
+ * Exact, by the implicit function theorem: with B = dp^-/dq_{k+1} at (q_k, q_{k+1}),
+ * dq_{k+1}/dx = B^{-1} dR/dx, solved column by column with the step's own sparse LU of Newton's matrix
+ * at (q_k, q_{k+1}), factored once per call. Matrices are dense row-major (AGENTS * DIM)^2 values,
+ * rows and columns agent-major (entry (i * DIM + a, j * DIM + b) at [(i * DIM + a) * AGENTS * DIM + j * DIM + b]).
+ * u_prev, u: the inputs as in barrier_triangle_step_u; this stepper has no control inputs, so they must be 0
+ * (else BARRIER_TRIANGLE_BAD_ARGUMENT). Each computes the step (or start) itself and writes its result to
+ * q_next (q1). Status: that of the step (BARRIER_TRIANGLE_NONFINITE, BARRIER_TRIANGLE_NOT_CONVERGED), BARRIER_TRIANGLE_SINGULAR
+ * when B cannot be factored at the state (implicit schemes), BARRIER_TRIANGLE_NONFINITE for a non-finite entry.
+ * No allocation: the caller owns every output. */
+
+/* j_prev = dq_{k+1}/dq_{k-1}, j_cur = dq_{k+1}/dq_k, j_imp = B^{-1} = dq_{k+1}/dp, the response to an
+ * impulse added to the momentum balance at t_k (dq_{k+1}/du_{k-1} = h c_plus B^{-1}, dq_{k+1}/du_k =
+ * h c_minus B^{-1}). */
+int barrier_triangle_jacobian(const double *q_prev, const double *q, const double *u_prev, const double *u,
+                        double *q_next, double *j_prev, double *j_cur, double *j_imp);
+
+/* The start's: d_q0 = dq_1/dq_0, d_v0 = dq_1/dv_0, d_imp = dq_1/dp_0 (dq_1/du_0 = h c_minus d_imp). */
+int barrier_triangle_start_jacobian(const double *q0, const double *v0, const double *u, double *q1,
+                              double *d_q0, double *d_v0, double *d_imp);
+
+/* The blocks of B, dR/dq_{k-1} and dR/dq_k on the graph, no dense matrix (large formations):
+ * *_agent agent i's DIM x DIM block (row-major) at [i * 4], AGENTS * 4 values;
+ * *_edge edge e's blocks ii, ij, ji, jj at [(4 e + k) * 4], 4 * EDGES * 4 values (unused,
+ * may be 0, without edges). Each matrix is the sum of its blocks: agent i's at (i, i), edge
+ * (i, j)'s at (i, i), (i, j), (j, i), (j, j). Bit k of BARRIER_TRIANGLE_JACOBIAN_EDGE_BLOCKS (B, dR/dq_{k-1},
+ * dR/dq_k) is set when that matrix has edge blocks; the others are written as zeros. */
+#define BARRIER_TRIANGLE_JACOBIAN_EDGE_BLOCKS 7
+int barrier_triangle_jacobian_blocks(const double *q_prev, const double *q, const double *u_prev, const double *u,
+                               double *q_next, double *b_agent, double *b_edge, double *prev_agent,
+                               double *prev_edge, double *cur_agent, double *cur_edge);
+
+/* dq_{k+1}/d theta for the run-time parameters (BARRIER_TRIANGLE_PARAMS order): out is AGENTS * DIM rows
+ * of BARRIER_TRIANGLE_JACOBIAN_PARAMS_COLUMNS values (row-major); a step h takes one column, a per-agent
+ * parameter AGENTS columns (one per agent), a per-edge one EDGES columns. No run-time parameters: no function. */
+#define BARRIER_TRIANGLE_JACOBIAN_PARAMS_COLUMNS 0
+#define BARRIER_TRIANGLE_JACOBIAN_SCRATCH_DOUBLES 0
+
+/* One agent's own step (BARRIER_TRIANGLE_AGENT_STEP 1: explicit-local schemes, B diagonal): agent i's
+ * q_{k+1,i} = q_{k,i} + B_ii^{-1} (p^+_i - p^-_i(q_k, q_k) + h (c_plus u_{k-1,i} + c_minus u_{k,i}))
+ * from its own states q_prev_i, q_i (DIM values) and its neighbours' q_prev_nb, q_nb (DIM values
+ * each, in barrier_triangle_neighbour_agent's order for i), with the blocks d_prev_i = dq_{k+1,i}/dq_{k-1,i},
+ * d_i = dq_{k+1,i}/dq_{k,i} (DIM x DIM, row-major) and d_prev_nb, d_nb: one DIM x DIM block per
+ * neighbour, dq_{k+1,i}/dq_{k-1,j} and dq_{k+1,i}/dq_{k,j}. u_prev_i, u_i: agent i's inputs (0: none;
+ * must be 0 without control). Running it for every agent gives barrier_triangle_step to round-off.
+ * BARRIER_TRIANGLE_BAD_ARGUMENT for i out of range. */
+#define BARRIER_TRIANGLE_AGENT_STEP 0
 
 /* p_k^+ = D2 L_d(q_{k-1}, q_k) + F_d^+(q_{k-1}, q_k), AGENTS * DIM values. */
 int barrier_triangle_momentum(const double *q_prev, const double *q, double *p);

@@ -407,6 +407,7 @@ START = "legendre"
 ENERGY = "discrete"
 NEWTON_TOLERANCE = 1e-12
 NEWTON_MAX_ITERATIONS = 50
+CONTROL = None
 
 # Tables: edges, parameters _A<k>_<name> per agent and _E<k>_<name> per edge (k: position in
 # the table), and the sparse factor's pattern and numbers (vigen.factor.SparseFactor).
@@ -706,6 +707,274 @@ def _agent_p_initial(q, v0):
     return out0
 
 
+def _agent_dr_dqprev(q_prev, q):
+    """blocks of dR/dq_{k-1} = dp^+(q_{k-1}, q_k)/dq_{k-1}, row-major: dq_{k+1}/dq_{k-1} =
+    B^{-1} dR/dq_{k-1}. Agent part."""
+    t0 = -_A0_m/STEP
+    out0 = (
+        np.column_stack((t0, np.full(AGENTS, 0, dtype=np.float64), np.full(AGENTS, 0,
+        dtype=np.float64), t0))
+    )
+    return out0
+
+
+def _edge_dr_dqprev(q_prev_i, q_prev_j, q_i, q_j):
+    """blocks of dR/dq_{k-1} = dp^+(q_{k-1}, q_k)/dq_{k-1}, row-major: dq_{k+1}/dq_{k-1} =
+    B^{-1} dR/dq_{k-1}. Edge part: contributions to agents i, j (tags sorted)."""
+    qpi0 = q_prev_i[:, 0]
+    qpi1 = q_prev_i[:, 1]
+    qpj0 = q_prev_j[:, 0]
+    qpj1 = q_prev_j[:, 1]
+    qci0 = q_i[:, 0]
+    qci1 = q_i[:, 1]
+    qcj0 = q_j[:, 0]
+    qcj1 = q_j[:, 1]
+    t0 = STEP**(-1.0)
+    t1 = qci0 - qpi0
+    t2 = t0*t1 - t0*(qcj0 - qpj0)
+    t3 = -qcj0 + qpj0 + t1
+    t4 = qci1 - qpi1
+    t5 = -qcj1 + qpj1 + t4
+    t6 = _E2_c/STEP**2
+    t7 = (1/2)*t6
+    t8 = t7*(t3**2 + t5**2)
+    t9 = _E2_c*t2**2 + t8
+    t10 = t3*t5*t6
+    t11 = t0*t4 - t0*(qcj1 - qpj1)
+    t12 = _E2_c*t11**2 + t8
+    t13 = -t10
+    t14 = -t3
+    t15 = -t5
+    t16 = t7*(t14**2 + t15**2)
+    t17 = _E2_c*t2**2 + t16
+    t18 = t14*t15*t6
+    t19 = -t18
+    t20 = _E2_c*t11**2 + t16
+    out0 = np.column_stack((t9, t10, t10, t12))
+    out1 = np.column_stack((-t9, t13, t13, -t12))
+    out2 = np.column_stack((-t17, t19, t19, -t20))
+    out3 = np.column_stack((t17, t18, t18, t20))
+    return out0, out1, out2, out3
+
+
+def _agent_dr_dq(q_prev, q, q_next):
+    """blocks of dR/dq_k = d(p^+(q_{k-1}, q_k) - p^-(q_k, q_{k+1}))/dq_k, row-major:
+    dq_{k+1}/dq_k = B^{-1} dR/dq_k. Agent part."""
+    t0 = 2*_A0_m/STEP
+    out0 = (
+        np.column_stack((t0, np.full(AGENTS, 0, dtype=np.float64), np.full(AGENTS, 0,
+        dtype=np.float64), t0))
+    )
+    return out0
+
+
+def _edge_dr_dq(q_prev_i, q_prev_j, q_i, q_j, q_next_i, q_next_j):
+    """blocks of dR/dq_k = d(p^+(q_{k-1}, q_k) - p^-(q_k, q_{k+1}))/dq_k, row-major:
+    dq_{k+1}/dq_k = B^{-1} dR/dq_k. Edge part: contributions to agents i, j (tags
+    sorted)."""
+    qpi0 = q_prev_i[:, 0]
+    qpi1 = q_prev_i[:, 1]
+    qpj0 = q_prev_j[:, 0]
+    qpj1 = q_prev_j[:, 1]
+    qci0 = q_i[:, 0]
+    qci1 = q_i[:, 1]
+    qcj0 = q_j[:, 0]
+    qcj1 = q_j[:, 1]
+    qni0 = q_next_i[:, 0]
+    qni1 = q_next_i[:, 1]
+    qnj0 = q_next_j[:, 0]
+    qnj1 = q_next_j[:, 1]
+    t0 = 2*qci0 - 2*qcj0
+    t1 = 4*qci0 - 4*qcj0
+    t2 = (1/4)*t1
+    t3 = -t1
+    t4 = -t0
+    t5 = -qcj0
+    t6 = qci0 + t5
+    t7 = t6**2
+    t8 = qci1 - qcj1
+    t9 = t8**2
+    t10 = t7 + t9
+    t11 = _E1_k/t10**3
+    t12 = t11*t4
+    t13 = _E0_d**2
+    t14 = 2*_E1_k/t10**2
+    t15 = t10 - t13 - t14
+    t16 = STEP**(-1.0)
+    t17 = -qpi0
+    t18 = t16*(qci0 + t17) - t16*(qcj0 - qpj0)
+    t19 = _E2_c*t18**2
+    t20 = qci0 - qni0
+    t21 = -t16*t20 - t16*(-qcj0 + qnj0)
+    t22 = _E2_c*t21**2
+    t23 = qpj0 + t17 + t6
+    t24 = -qpi1
+    t25 = qpj1 + t24 + t8
+    t26 = _E2_c/STEP**2
+    t27 = (1/2)*t26
+    t28 = t27*(t23**2 + t25**2)
+    t29 = qnj0 + t20 + t5
+    t30 = -t29
+    t31 = -qni1
+    t32 = qnj1 + t31 + t8
+    t33 = -t32
+    t34 = t27*(t30**2 + t33**2)
+    t35 = t28 - t34
+    t36 = 2*qci1 - 2*qcj1
+    t37 = 4*qci1 - 4*qcj1
+    t38 = -t37
+    t39 = t23*t25*t26
+    t40 = t26*t30*t33
+    t41 = t39 - t40
+    t42 = (1/4)*t37
+    t43 = -t36
+    t44 = t11*t43
+    t45 = t16*(qci1 + t24) - t16*(qcj1 - qpj1)
+    t46 = _E2_c*t45**2
+    t47 = t16*(-qci1 - t31) - t16*(-qcj1 + qnj1)
+    t48 = _E2_c*t47**2
+    t49 = t13 + t14 - t7 - t9
+    t50 = -t28 + t34
+    t51 = -t39 + t40
+    t52 = (1/4)*t3
+    t53 = t0*t11
+    t54 = _E2_c*t21**2
+    t55 = _E2_c*t18**2
+    t56 = t27*(t29**2 + t32**2)
+    t57 = -t23
+    t58 = -t25
+    t59 = t27*(t57**2 + t58**2)
+    t60 = t56 - t59
+    t61 = t26*t29*t32
+    t62 = t26*t57*t58
+    t63 = t61 - t62
+    t64 = (1/4)*t38
+    t65 = t11*t36
+    t66 = _E2_c*t47**2
+    t67 = _E2_c*t45**2
+    t68 = -t56 + t59
+    t69 = -t61 + t62
+    out0 = (
+        np.column_stack((-STEP*(t0*t2 + t12*t3 + t15) - t19 + t22 - t35, -STEP*(t12*t38 +
+        t2*t36) - t41, -STEP*(t0*t42 + t3*t44) - t41, -STEP*(t15 + t36*t42 + t38*t44) - t35 -
+        t46 + t48))
+    )
+    out1 = (
+        np.column_stack((-STEP*(t1*t12 + t2*t4 + t49) + t19 - t22 - t50, -STEP*(t12*t37 +
+        t2*t43) - t51, -STEP*(t1*t44 + t4*t42) - t51, -STEP*(t37*t44 + t42*t43 + t49) + t46 -
+        t48 - t50))
+    )
+    out2 = (
+        np.column_stack((-STEP*(t0*t52 + t3*t53 + t49) - t54 + t55 - t60, -STEP*(t36*t52 +
+        t38*t53) - t63, -STEP*(t0*t64 + t3*t65) - t63, -STEP*(t36*t64 + t38*t65 + t49) - t60 -
+        t66 + t67))
+    )
+    out3 = (
+        np.column_stack((-STEP*(t1*t53 + t15 + t4*t52) + t54 - t55 - t68, -STEP*(t37*t53 +
+        t43*t52) - t69, -STEP*(t1*t65 + t4*t64) - t69, -STEP*(t15 + t37*t65 + t43*t64) + t66 -
+        t67 - t68))
+    )
+    return out0, out1, out2, out3
+
+
+def _agent_dstart_dq(q, q_next, v0):
+    """blocks of d(p_0(q_0, v_0) - p^-(q_0, q_1))/dq_0, row-major: dq_1/dq_0 = B^{-1} (this).
+    Agent part."""
+    t0 = _A0_m/STEP
+    out0 = (
+        np.column_stack((t0, np.full(AGENTS, 0, dtype=np.float64), np.full(AGENTS, 0,
+        dtype=np.float64), t0))
+    )
+    return out0
+
+
+def _edge_dstart_dq(q_i, q_j, q_next_i, q_next_j):
+    """blocks of d(p_0(q_0, v_0) - p^-(q_0, q_1))/dq_0, row-major: dq_1/dq_0 = B^{-1} (this).
+    Edge part: contributions to agents i, j (tags sorted)."""
+    qci0 = q_i[:, 0]
+    qci1 = q_i[:, 1]
+    qcj0 = q_j[:, 0]
+    qcj1 = q_j[:, 1]
+    qni0 = q_next_i[:, 0]
+    qni1 = q_next_i[:, 1]
+    qnj0 = q_next_j[:, 0]
+    qnj1 = q_next_j[:, 1]
+    t0 = 2*qci0 - 2*qcj0
+    t1 = 4*qci0 - 4*qcj0
+    t2 = (1/4)*t1
+    t3 = -t1
+    t4 = -t0
+    t5 = -qcj0
+    t6 = (qci0 + t5)**2
+    t7 = qci1 - qcj1
+    t8 = t7**2
+    t9 = t6 + t8
+    t10 = _E1_k/t9**3
+    t11 = t10*t4
+    t12 = _E0_d**2
+    t13 = 2*_E1_k/t9**2
+    t14 = -t12 - t13 + t9
+    t15 = (1/2)*STEP
+    t16 = STEP**(-1.0)
+    t17 = qci0 - qni0
+    t18 = -t16*t17 - t16*(-qcj0 + qnj0)
+    t19 = qnj0 + t17 + t5
+    t20 = -t19
+    t21 = -qni1
+    t22 = qnj1 + t21 + t7
+    t23 = -t22
+    t24 = _E2_c/STEP**2
+    t25 = (1/2)*t24
+    t26 = t25*(t20**2 + t23**2)
+    t27 = _E2_c*t18**2 + t26
+    t28 = t20*t23*t24
+    t29 = -t28
+    t30 = 2*qci1 - 2*qcj1
+    t31 = 4*qci1 - 4*qcj1
+    t32 = -t31
+    t33 = (1/4)*t31
+    t34 = -t30
+    t35 = t10*t34
+    t36 = t16*(-qci1 - t21) - t16*(-qcj1 + qnj1)
+    t37 = _E2_c*t36**2 + t26
+    t38 = t12 + t13 - t6 - t8
+    t39 = (1/4)*t3
+    t40 = t0*t10
+    t41 = t25*(t19**2 + t22**2)
+    t42 = _E2_c*t18**2 + t41
+    t43 = t19*t22*t24
+    t44 = (1/4)*t32
+    t45 = t10*t30
+    t46 = _E2_c*t36**2 + t41
+    t47 = -t43
+    out0 = (
+        np.column_stack((-t15*(t0*t2 + t11*t3 + t14) + t27, -t15*(t11*t32 + t2*t30) - t29,
+        -t15*(t0*t33 + t3*t35) - t29, -t15*(t14 + t30*t33 + t32*t35) + t37))
+    )
+    out1 = (
+        np.column_stack((-t15*(t1*t11 + t2*t4 + t38) - t27, -t15*(t11*t31 + t2*t34) - t28,
+        -t15*(t1*t35 + t33*t4) - t28, -t15*(t31*t35 + t33*t34 + t38) - t37))
+    )
+    out2 = (
+        np.column_stack((-t15*(t0*t39 + t3*t40 + t38) - t42, -t15*(t30*t39 + t32*t40) - t43,
+        -t15*(t0*t44 + t3*t45) - t43, -t15*(t30*t44 + t32*t45 + t38) - t46))
+    )
+    out3 = (
+        np.column_stack((-t15*(t1*t40 + t14 + t39*t4) + t42, -t15*(t31*t40 + t34*t39) - t47,
+        -t15*(t1*t45 + t4*t44) - t47, -t15*(t14 + t31*t45 + t34*t44) + t46))
+    )
+    return out0, out1, out2, out3
+
+
+def _agent_dstart_dv0(q, v0):
+    """blocks of dp_0(q_0, v_0)/dv_0, row-major: dq_1/dv_0 = B^{-1} (this). Agent part."""
+    out0 = (
+        np.column_stack((_A0_m, np.full(AGENTS, 0, dtype=np.float64), np.full(AGENTS, 0,
+        dtype=np.float64), _A0_m))
+    )
+    return out0
+
+
 def _assemble(agent_part, edge_parts):
     """Add the edge contributions (to agents i, then j) into the agent rows: per column,
     one bincount over the edges' i ends and one over their j ends (sums in edge order)."""
@@ -812,6 +1081,108 @@ def _begin(q0, v0):
     return _newton(q0, _p_initial(q0, v0), q0 + STEP * v0, 1)
 
 
+# ---- derivatives of the step (docs/math.md section 9): R(q_{k-1}, q_k, q_{k+1}) = 0 and
+# B = dp^-/dq_{k+1} give dq_{k+1}/dx = B^{-1} dR/dx (the implicit function theorem).
+DENSE_MAX = 4096
+"""Largest AGENTS * DIM of the dense Jacobians (jacobian_blocks serves larger formations)."""
+
+
+def _dense(agent, edge):
+    """The (AGENTS*DIM)^2 matrix of a block kernel: agent i's n x n block at (i, i), edge
+    (i, j)'s blocks ii, ij, ji, jj at (i, i), (i, j), (j, i), (j, j); agents first, then the
+    edges in order."""
+    if AGENTS * DIM > DENSE_MAX:
+        raise ValueError(f"{NAME}: the dense Jacobian of {AGENTS * DIM} unknowns is over DENSE_MAX = "
+                         f"{DENSE_MAX}; use jacobian_blocks() (the blocks on the graph)")
+    out = np.zeros((AGENTS, DIM, AGENTS, DIM))
+    own = np.arange(AGENTS)
+    out[own, :, own, :] = agent.reshape(AGENTS, DIM, DIM)
+    if edge is not None:
+        for (a, b), block in zip(((_I, _I), (_I, _J), (_J, _I), (_J, _J)), edge):
+            np.add.at(out, (a, slice(None), b, slice(None)), block.reshape(EDGES, DIM, DIM))
+    return out.reshape(AGENTS * DIM, AGENTS * DIM)
+
+
+def _solve_columns(x, q, q_next):
+    """B^{-1} x with B = dp^-/dq_{k+1} at (q, q_next): Newton's matrix, factored once."""
+    try:
+        lower, upper, inv = sparse_numbers(_B_SIZE, _LU_PTR_LIST, _LU_COLS_LIST, _b_values(q, q_next))
+    except FactorError as exc:
+        raise StepFailure(f"{NAME}: B = dp^-/dq_(k+1) cannot be factored at this state ({exc})", step=-1) from None
+    return sparse_substitute(x, _LU_PERM, _LU_PTR_LIST, _LU_COLS_LIST, lower, upper, inv)
+
+
+def _jacobian(q_prev, q, q_next):
+    """X = [dq_{k+1}/dq_{k-1} | dq_{k+1}/dq_k | B^{-1}] from B X = [dR/dq_{k-1} | dR/dq_k | I], one factor."""
+    size = AGENTS * DIM
+    a_prev = _dense(_agent_dr_dqprev(q_prev, q), _edge_dr_dqprev(*_edge_args(q_prev, q)))
+    a_cur = _dense(_agent_dr_dq(q_prev, q, q_next), _edge_dr_dq(*_edge_args(q_prev, q, q_next)))
+    return _solve_columns(np.concatenate((a_prev, a_cur, np.eye(size)), axis=1), q, q_next)
+
+
+def jacobian(q_prev, q):
+    """(dq_{k+1}/dq_{k-1}, dq_{k+1}/dq_k, B^{-1}, q_{k+1}), the matrices (AGENTS*DIM)^2,
+    rows and columns agent-major: the step's exact derivatives, B^{-1} = dq_{k+1}/dp the
+    response to an impulse in the momentum balance at t_k."""
+    q_next = step(q_prev, q)
+    q_prev, q = _inputs(q_prev=q_prev, q=q)
+    with np.errstate(over="ignore", invalid="ignore"):
+        x = _checked(_jacobian(q_prev, q, q_next), "jacobian")
+    size = AGENTS * DIM
+    return x[:, :size], x[:, size:2 * size], x[:, 2 * size:], q_next
+
+
+def start_jacobian(q0, v0):
+    """(dq_1/dq_0, dq_1/dv_0, dq_1/dp_0, q_1): the start's derivatives, (AGENTS*DIM)^2 each."""
+    q1 = start(q0, v0)
+    q0, v0 = _inputs(q0=q0, v0=v0)
+    size = AGENTS * DIM
+    with np.errstate(over="ignore", invalid="ignore"):
+        a_q = _dense(_agent_dstart_dq(q0, q1, v0), _edge_dstart_dq(*_edge_args(q0, q1)))
+        a_v = _dense(_agent_dstart_dv0(q0, v0), None)
+        x = _solve_columns(np.concatenate((a_q, a_v, np.eye(size)), axis=1), q0, q1)
+    return (_checked(x[:, :size], "start_jacobian"), _checked(x[:, size:2 * size], "start_jacobian"),
+            _checked(x[:, 2 * size:], "start_jacobian"), q1)
+
+
+def jacobian_params(q_prev, q):
+    """dq_{k+1}/d theta for each run-time parameter: name -> (AGENTS*DIM,) for the step h,
+    (AGENTS*DIM, AGENTS) for a per-agent one, (AGENTS*DIM, EDGES) for a per-edge one."""
+    q_next = step(q_prev, q)
+    q_prev, q = _inputs(q_prev=q_prev, q=q)
+    parts = []
+    with np.errstate(over="ignore", invalid="ignore"):
+        if not parts:
+            return {}
+        x = _solve_columns(np.concatenate(parts, axis=1), q, q_next)
+    out = {}
+    k = 0
+    for name, width in ():
+        out[name] = _checked(x[:, k] if width == 0 else x[:, k:k + width], "jacobian_params")
+        k += max(width, 1)
+    return out
+
+
+def jacobian_blocks(q_prev, q):
+    """The blocks of B = dp^-/dq_{k+1}, dR/dq_{k-1} and dR/dq_k on the graph, and q_{k+1}:
+    each a pair (agent blocks (AGENTS, DIM, DIM), edge blocks (EDGES, 4, DIM, DIM) or None;
+    the edge blocks ii, ij, ji, jj of edge (i, j)), the matrix being their sum as _dense
+    lays them out. No dense matrix: the form for large formations."""
+    q_next = step(q_prev, q)
+    q_prev, q = _inputs(q_prev=q_prev, q=q)
+
+    def pair(agent, edge):
+        a = _checked(agent.reshape(AGENTS, DIM, DIM), "jacobian_blocks")
+        return a, (None if edge is None else _checked(np.stack(edge, axis=1).reshape(EDGES, 4, DIM, DIM),
+                                                      "jacobian_blocks"))
+
+    with np.errstate(over="ignore", invalid="ignore"):
+        b = pair(_agent_jacobian(q, q_next), _edge_jacobian(*_edge_args(q, q_next)))
+        a_prev = pair(_agent_dr_dqprev(q_prev, q), _edge_dr_dqprev(*_edge_args(q_prev, q)))
+        a_cur = pair(_agent_dr_dq(q_prev, q, q_next), _edge_dr_dq(*_edge_args(q_prev, q, q_next)))
+    return b, a_prev, a_cur, q_next
+
+
 def _state(x, what):
     a = np.asarray(x, dtype=np.float64)
     if a.shape != (AGENTS, DIM):
@@ -824,7 +1195,7 @@ def _which(k):
 
 
 def _finite(x, k):
-    if not np.all(np.isfinite(x)):
+    if not np.isfinite(x).all():
         raise StepFailure(f"{NAME}: non-finite state at {_which(k)}", step=k)
     return x
 
@@ -964,7 +1335,7 @@ def simulate_batch(q0s, v0s, steps, params=None):
 
 def _checked(values, what):
     """``values`` if every entry is finite, else StepFailure (as a step would raise)."""
-    if not np.all(np.isfinite(values)):
+    if not np.isfinite(values).all():
         raise StepFailure(f"{NAME}: non-finite {what}", step=-1)
     return values
 
@@ -973,7 +1344,7 @@ def _inputs(**states):
     out = []
     for what, x in states.items():
         a = _state(x, what)
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             raise StepFailure(f"{NAME}: non-finite input {what}", step=-1)
         out.append(a)
     return out

@@ -262,7 +262,8 @@ static int vg_simulate_batch(long n, vg_start_fn start, vg_step_fn step, const v
 /* The header's status codes are numerics.c's (a negative array size otherwise). */
 typedef char paper_triangle_status_codes[(PAPER_TRIANGLE_OK == VG_OK && PAPER_TRIANGLE_NONFINITE == VG_NONFINITE
                                       && PAPER_TRIANGLE_NOT_CONVERGED == VG_NOT_CONVERGED
-                                      && PAPER_TRIANGLE_BAD_ARGUMENT == VG_BAD_ARGUMENT) ? 1 : -1];
+                                      && PAPER_TRIANGLE_BAD_ARGUMENT == VG_BAD_ARGUMENT
+                                      && PAPER_TRIANGLE_SINGULAR == VG_SINGULAR) ? 1 : -1];
 
 /* ------------------------------------------------------------------ parameters */
 
@@ -611,6 +612,317 @@ static void paper_triangle_k_p_initial_agent(const double *restrict q, const dou
     out_i[1]=a0;
 }
 
+/* jacobian_agent: (q[2], q_next[2], par[1]) -> (aa[4]) */
+static void paper_triangle_k_jacobian_agent(const double *restrict q, const double *restrict q_next, const double *restrict par, double *restrict out_aa) {
+    (void)q;
+    (void)q_next;
+    double a0, a1;
+    a0=200.;
+    a1=par[0];
+    a0=(a0*a1);
+    out_aa[0]=a0;
+    a1=0.;
+    out_aa[1]=a1;
+    out_aa[2]=a1;
+    out_aa[3]=a0;
+}
+
+/* jacobian_edge: (q_i[2], q_j[2], q_next_i[2], q_next_j[2], par[2]) -> (ii[4], ij[4], ji[4], jj[4]) */
+static void paper_triangle_k_jacobian_edge(const double *restrict q_i, const double *restrict q_j, const double *restrict q_next_i, const double *restrict q_next_j, const double *restrict par, double *restrict out_ii, double *restrict out_ij, double *restrict out_ji, double *restrict out_jj) {
+    (void)q_i;
+    (void)q_j;
+    (void)q_next_i;
+    (void)q_next_j;
+    double a0, a1, a2;
+    a0=5.0000000000000000e-01;
+    a1=par[1];
+    a0=(a0*a1);
+    out_ii[0]=a0;
+    a1=0.;
+    out_ii[1]=a1;
+    out_ii[2]=a1;
+    out_ii[3]=a0;
+    a2=(-a0);
+    out_ij[0]=a2;
+    out_ij[1]=a1;
+    out_ij[2]=a1;
+    out_ij[3]=a2;
+    out_ji[0]=a2;
+    out_ji[1]=a1;
+    out_ji[2]=a1;
+    out_ji[3]=a2;
+    out_jj[0]=a0;
+    out_jj[1]=a1;
+    out_jj[2]=a1;
+    out_jj[3]=a0;
+}
+
+/* dr_dqprev_agent: (q_prev[2], q[2], par[1]) -> (aa[4]) */
+static void paper_triangle_k_dr_dqprev_agent(const double *restrict q_prev, const double *restrict q, const double *restrict par, double *restrict out_aa) {
+    (void)q_prev;
+    (void)q;
+    double a0, a1;
+    a0=200.;
+    a1=par[0];
+    a0=(a0*a1);
+    a0=(-a0);
+    out_aa[0]=a0;
+    a1=0.;
+    out_aa[1]=a1;
+    out_aa[2]=a1;
+    out_aa[3]=a0;
+}
+
+/* dr_dqprev_edge: (q_prev_i[2], q_prev_j[2], q_i[2], q_j[2], par[2]) -> (ii[4], ij[4], ji[4], jj[4]) */
+static void paper_triangle_k_dr_dqprev_edge(const double *restrict q_prev_i, const double *restrict q_prev_j, const double *restrict q_i, const double *restrict q_j, const double *restrict par, double *restrict out_ii, double *restrict out_ij, double *restrict out_ji, double *restrict out_jj) {
+    (void)q_prev_i;
+    (void)q_prev_j;
+    (void)q_i;
+    (void)q_j;
+    double a0, a1, a2;
+    a0=5.0000000000000000e-01;
+    a1=par[1];
+    a0=(a0*a1);
+    out_ii[0]=a0;
+    a1=0.;
+    out_ii[1]=a1;
+    out_ii[2]=a1;
+    out_ii[3]=a0;
+    a2=(-a0);
+    out_ij[0]=a2;
+    out_ij[1]=a1;
+    out_ij[2]=a1;
+    out_ij[3]=a2;
+    out_ji[0]=a2;
+    out_ji[1]=a1;
+    out_ji[2]=a1;
+    out_ji[3]=a2;
+    out_jj[0]=a0;
+    out_jj[1]=a1;
+    out_jj[2]=a1;
+    out_jj[3]=a0;
+}
+
+/* dr_dq_agent: (q_prev[2], q[2], par[1]) -> (aa[4]) */
+static void paper_triangle_k_dr_dq_agent(const double *restrict q_prev, const double *restrict q, const double *restrict par, double *restrict out_aa) {
+    (void)q_prev;
+    (void)q;
+    double a0, a1;
+    a0=400.;
+    a1=par[0];
+    a0=(a0*a1);
+    out_aa[0]=a0;
+    a1=0.;
+    out_aa[1]=a1;
+    out_aa[2]=a1;
+    out_aa[3]=a0;
+}
+
+/* dr_dq_edge: (q_prev_i[2], q_prev_j[2], q_i[2], q_j[2], par[2]) -> (ii[4], ij[4], ji[4], jj[4]) */
+static void paper_triangle_k_dr_dq_edge(const double *restrict q_prev_i, const double *restrict q_prev_j, const double *restrict q_i, const double *restrict q_j, const double *restrict par, double *restrict out_ii, double *restrict out_ij, double *restrict out_ji, double *restrict out_jj) {
+    (void)q_prev_i;
+    (void)q_prev_j;
+    double a0, a1, a2, a3, a4, a5, a6, a7, a8, a9;
+    a0=5.0000000000000001e-03;
+    a1=q_i[0];
+    a2=q_j[0];
+    a3=(a1-a2);
+    a3=paper_triangle_k_sq(a3);
+    a4=q_i[1];
+    a5=q_j[1];
+    a6=(a4-a5);
+    a6=paper_triangle_k_sq(a6);
+    a3=(a3+a6);
+    a6=par[0];
+    a6=paper_triangle_k_sq(a6);
+    a3=(a3-a6);
+    a0=(a0*a3);
+    a3=-2.;
+    a6=(a3*a2);
+    a7=(2.*a1);
+    a6=(a6+a7);
+    a7=1.2500000000000000e-03;
+    a8=-4.;
+    a2=(a8*a2);
+    a9=4.;
+    a1=(a9*a1);
+    a2=(a2+a1);
+    a2=(a7*a2);
+    a1=(a6*a2);
+    a1=(a0+a1);
+    a1=(-a1);
+    out_ii[0]=a1;
+    a3=(a3*a5);
+    a1=(2.*a4);
+    a3=(a3+a1);
+    a1=(a2*a3);
+    a1=(-a1);
+    out_ii[1]=a1;
+    a8=(a8*a5);
+    a9=(a9*a4);
+    a8=(a8+a9);
+    a7=(a7*a8);
+    a8=(a6*a7);
+    a8=(-a8);
+    out_ii[2]=a8;
+    a8=(a3*a7);
+    a8=(a0+a8);
+    a8=(-a8);
+    out_ii[3]=a8;
+    a8=(a2*a6);
+    a8=(a0+a8);
+    out_ij[0]=a8;
+    a8=(a3*a2);
+    out_ij[1]=a8;
+    a8=(a7*a6);
+    out_ij[2]=a8;
+    a8=(a3*a7);
+    a8=(a0+a8);
+    out_ij[3]=a8;
+    a8=(a6*a2);
+    a8=(a0+a8);
+    out_ji[0]=a8;
+    a8=(a2*a3);
+    out_ji[1]=a8;
+    a8=(a6*a7);
+    out_ji[2]=a8;
+    a8=(a7*a3);
+    a8=(a0+a8);
+    out_ji[3]=a8;
+    a8=(a2*a6);
+    a8=(a0+a8);
+    a8=(-a8);
+    out_jj[0]=a8;
+    a2=(a3*a2);
+    a2=(-a2);
+    out_jj[1]=a2;
+    a6=(a7*a6);
+    a6=(-a6);
+    out_jj[2]=a6;
+    a3=(a3*a7);
+    a0=(a0+a3);
+    a0=(-a0);
+    out_jj[3]=a0;
+}
+
+/* dstart_dq_agent: (q[2], v0[2], par[1]) -> (aa[4]) */
+static void paper_triangle_k_dstart_dq_agent(const double *restrict q, const double *restrict v0, const double *restrict par, double *restrict out_aa) {
+    (void)q;
+    (void)v0;
+    double a0, a1;
+    a0=200.;
+    a1=par[0];
+    a0=(a0*a1);
+    out_aa[0]=a0;
+    a1=0.;
+    out_aa[1]=a1;
+    out_aa[2]=a1;
+    out_aa[3]=a0;
+}
+
+/* dstart_dq_edge: (q_i[2], q_j[2], par[2]) -> (ii[4], ij[4], ji[4], jj[4]) */
+static void paper_triangle_k_dstart_dq_edge(const double *restrict q_i, const double *restrict q_j, const double *restrict par, double *restrict out_ii, double *restrict out_ij, double *restrict out_ji, double *restrict out_jj) {
+    double a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+    a00=2.5000000000000001e-03;
+    a01=q_i[0];
+    a02=q_j[0];
+    a03=(a01-a02);
+    a03=paper_triangle_k_sq(a03);
+    a04=q_i[1];
+    a05=q_j[1];
+    a06=(a04-a05);
+    a06=paper_triangle_k_sq(a06);
+    a03=(a03+a06);
+    a06=par[0];
+    a06=paper_triangle_k_sq(a06);
+    a03=(a03-a06);
+    a00=(a00*a03);
+    a03=5.0000000000000000e-01;
+    a06=par[1];
+    a03=(a03*a06);
+    a06=(a00-a03);
+    a07=-2.;
+    a08=(a07*a02);
+    a09=(2.*a01);
+    a08=(a08+a09);
+    a09=6.2500000000000001e-04;
+    a10=-4.;
+    a02=(a10*a02);
+    a11=4.;
+    a01=(a11*a01);
+    a02=(a02+a01);
+    a02=(a09*a02);
+    a01=(a08*a02);
+    a01=(a06+a01);
+    a01=(-a01);
+    out_ii[0]=a01;
+    a07=(a07*a05);
+    a01=(2.*a04);
+    a07=(a07+a01);
+    a01=(a02*a07);
+    a01=(-a01);
+    out_ii[1]=a01;
+    a10=(a10*a05);
+    a11=(a11*a04);
+    a10=(a10+a11);
+    a09=(a09*a10);
+    a10=(a08*a09);
+    a10=(-a10);
+    out_ii[2]=a10;
+    a10=(a07*a09);
+    a10=(a06+a10);
+    a10=(-a10);
+    out_ii[3]=a10;
+    a10=(a08*a02);
+    a03=(a03-a00);
+    a10=(a10-a03);
+    out_ij[0]=a10;
+    a10=(a07*a02);
+    out_ij[1]=a10;
+    a10=(a08*a09);
+    out_ij[2]=a10;
+    a10=(a07*a09);
+    a10=(a10-a03);
+    out_ij[3]=a10;
+    a10=(a08*a02);
+    a10=(a10-a03);
+    out_ji[0]=a10;
+    a10=(a02*a07);
+    out_ji[1]=a10;
+    a10=(a08*a09);
+    out_ji[2]=a10;
+    a10=(a09*a07);
+    a10=(a10-a03);
+    out_ji[3]=a10;
+    a10=(a08*a02);
+    a10=(a06+a10);
+    a10=(-a10);
+    out_jj[0]=a10;
+    a02=(a07*a02);
+    a02=(-a02);
+    out_jj[1]=a02;
+    a08=(a08*a09);
+    a08=(-a08);
+    out_jj[2]=a08;
+    a07=(a07*a09);
+    a06=(a06+a07);
+    a06=(-a06);
+    out_jj[3]=a06;
+}
+
+/* dstart_dv0_agent: (q[2], v0[2], par[1]) -> (aa[4]) */
+static void paper_triangle_k_dstart_dv0_agent(const double *restrict q, const double *restrict v0, const double *restrict par, double *restrict out_aa) {
+    (void)q;
+    (void)v0;
+    double a0, a1;
+    a0=par[0];
+    out_aa[0]=a0;
+    a1=0.;
+    out_aa[1]=a1;
+    out_aa[2]=a1;
+    out_aa[3]=a0;
+}
+
 /* step_full: (q_prev[6], q[6]) -> (q_next[6]) */
 static VG_INLINE void paper_triangle_k_step_full(const double *restrict q_prev, const double *restrict q, double *restrict out_q_next) {
     double a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
@@ -908,7 +1220,7 @@ static const double paper_triangle_lu_u[3] = {
     -0.5, -0.5, -0.5012437810945274
 };
 
-/* x <- B^{-1} x, in place. */
+/* x <- B^{-1} x, in place (the step's solve, and the Jacobians' column by column). */
 static void paper_triangle_solve(double *x) {
     /* size, width, row offsets, ptr, entry offsets, l, u, inv_diag, x (0: the identity, L = I) */
     vg_sparse_solve(3, 2, 0, paper_triangle_lu_ptr, paper_triangle_lu_off,
@@ -1290,4 +1602,289 @@ int paper_triangle_energy_paper(const double *q, const double *q_next, double *e
 
 int paper_triangle_energy(const double *q, const double *q_next, double *e) {
     return paper_triangle_energy_discrete(q, q_next, e);
+}
+
+/* ------------------------------------- derivatives of the step (docs/math.md section 9) */
+/* R(q_{k-1}, q_k, q_{k+1}) = 0 and B = dp^-/dq_{k+1} give dq_{k+1}/dx = B^{-1} dR/dx (the implicit
+ * function theorem): the right-hand sides are assembled column-major (column c at t + c * N_),
+ * solved column by column with the step's factor,
+ * then transposed in place into row-major. */
+
+/* Edge e joins edge_list[2 e] and edge_list[2 e + 1] (one unused pair without edges). */
+const int paper_triangle_edge_list[6] = {
+    0, 1, 1, 2, 0, 2
+};
+
+/* Agent i's neighbours, sorted: neighbour_agent[neighbour_ptr[i] .. neighbour_ptr[i + 1] - 1],
+ * joined to i by the edges neighbour_edge[...]. */
+const int paper_triangle_neighbour_ptr[PAPER_TRIANGLE_AGENTS + 1] = {
+    0, 2, 4, 6
+};
+const int paper_triangle_neighbour_agent[6] = {
+    1, 2, 0, 2, 0, 1
+};
+const int paper_triangle_neighbour_edge[6] = {
+    0, 2, 0, 1, 2, 1
+};
+
+static void paper_triangle_zero(double *x, long count) {
+    long k;
+    for (k = 0; k < count; ++k) {
+        x[k] = 0.0;
+    }
+}
+
+/* a <- a^T, a N_ x N_. */
+static void paper_triangle_transpose(double *a) {
+    long r, c;
+    for (r = 0; r < N_; ++r) {
+        for (c = r + 1; c < N_; ++c) {
+            const double t = a[r * N_ + c];
+            a[r * N_ + c] = a[c * N_ + r];
+            a[c * N_ + r] = t;
+        }
+    }
+}
+
+/* The factor of B for the solves at (q, q_next) (B is constant: nothing to do). */
+static int paper_triangle_bready(const double *q, const double *q_next) {
+    (void)q;
+    (void)q_next;
+    return PAPER_TRIANGLE_OK;
+}
+
+/* t += the matrix of dr_dqprev (agents, then each edge's ii ij ji jj blocks), column-major:
+ * entry (r, c) at t[c * N_ + r]. */
+static void paper_triangle_dense_dr_dqprev(const double *q_prev, const double *q, double *t) {
+    long i;
+    int r, c;
+    for (i = 0; i < PAPER_TRIANGLE_AGENTS; ++i) {
+        double aa[4];
+        paper_triangle_k_dr_dqprev_agent(q_prev + i * PAPER_TRIANGLE_DIM, q + i * PAPER_TRIANGLE_DIM, paper_triangle_agent_par[i], aa);
+        for (r = 0; r < PAPER_TRIANGLE_DIM; ++r) {
+            for (c = 0; c < PAPER_TRIANGLE_DIM; ++c) {
+                t[(i * PAPER_TRIANGLE_DIM + c) * N_ + i * PAPER_TRIANGLE_DIM + r] += aa[r * PAPER_TRIANGLE_DIM + c];
+            }
+        }
+    }
+    for (i = 0; i < PAPER_TRIANGLE_EDGES; ++i) {
+        const long a = paper_triangle_edge_i[i], b = paper_triangle_edge_j[i];
+        const long row[4] = { a, a, b, b }, col[4] = { a, b, a, b };
+        double blk[4][4];
+        int k;
+        paper_triangle_k_dr_dqprev_edge(q_prev + a * PAPER_TRIANGLE_DIM, q_prev + b * PAPER_TRIANGLE_DIM, q + a * PAPER_TRIANGLE_DIM, q + b * PAPER_TRIANGLE_DIM, paper_triangle_edge_par[i], blk[0], blk[1], blk[2], blk[3]);
+        for (k = 0; k < 4; ++k) {
+            for (r = 0; r < PAPER_TRIANGLE_DIM; ++r) {
+                for (c = 0; c < PAPER_TRIANGLE_DIM; ++c) {
+                    t[(col[k] * PAPER_TRIANGLE_DIM + c) * N_ + row[k] * PAPER_TRIANGLE_DIM + r] += blk[k][r * PAPER_TRIANGLE_DIM + c];
+                }
+            }
+        }
+    }
+}
+
+/* t += the matrix of dr_dq (agents, then each edge's ii ij ji jj blocks), column-major:
+ * entry (r, c) at t[c * N_ + r]. */
+static void paper_triangle_dense_dr_dq(const double *q_prev, const double *q, double *t) {
+    long i;
+    int r, c;
+    for (i = 0; i < PAPER_TRIANGLE_AGENTS; ++i) {
+        double aa[4];
+        paper_triangle_k_dr_dq_agent(q_prev + i * PAPER_TRIANGLE_DIM, q + i * PAPER_TRIANGLE_DIM, paper_triangle_agent_par[i], aa);
+        for (r = 0; r < PAPER_TRIANGLE_DIM; ++r) {
+            for (c = 0; c < PAPER_TRIANGLE_DIM; ++c) {
+                t[(i * PAPER_TRIANGLE_DIM + c) * N_ + i * PAPER_TRIANGLE_DIM + r] += aa[r * PAPER_TRIANGLE_DIM + c];
+            }
+        }
+    }
+    for (i = 0; i < PAPER_TRIANGLE_EDGES; ++i) {
+        const long a = paper_triangle_edge_i[i], b = paper_triangle_edge_j[i];
+        const long row[4] = { a, a, b, b }, col[4] = { a, b, a, b };
+        double blk[4][4];
+        int k;
+        paper_triangle_k_dr_dq_edge(q_prev + a * PAPER_TRIANGLE_DIM, q_prev + b * PAPER_TRIANGLE_DIM, q + a * PAPER_TRIANGLE_DIM, q + b * PAPER_TRIANGLE_DIM, paper_triangle_edge_par[i], blk[0], blk[1], blk[2], blk[3]);
+        for (k = 0; k < 4; ++k) {
+            for (r = 0; r < PAPER_TRIANGLE_DIM; ++r) {
+                for (c = 0; c < PAPER_TRIANGLE_DIM; ++c) {
+                    t[(col[k] * PAPER_TRIANGLE_DIM + c) * N_ + row[k] * PAPER_TRIANGLE_DIM + r] += blk[k][r * PAPER_TRIANGLE_DIM + c];
+                }
+            }
+        }
+    }
+}
+
+/* t += the matrix of dstart_dq (agents, then each edge's ii ij ji jj blocks), column-major:
+ * entry (r, c) at t[c * N_ + r]. */
+static void paper_triangle_dense_dstart_dq(const double *q, const double *v0, double *t) {
+    long i;
+    int r, c;
+    for (i = 0; i < PAPER_TRIANGLE_AGENTS; ++i) {
+        double aa[4];
+        paper_triangle_k_dstart_dq_agent(q + i * PAPER_TRIANGLE_DIM, v0 + i * PAPER_TRIANGLE_DIM, paper_triangle_agent_par[i], aa);
+        for (r = 0; r < PAPER_TRIANGLE_DIM; ++r) {
+            for (c = 0; c < PAPER_TRIANGLE_DIM; ++c) {
+                t[(i * PAPER_TRIANGLE_DIM + c) * N_ + i * PAPER_TRIANGLE_DIM + r] += aa[r * PAPER_TRIANGLE_DIM + c];
+            }
+        }
+    }
+    for (i = 0; i < PAPER_TRIANGLE_EDGES; ++i) {
+        const long a = paper_triangle_edge_i[i], b = paper_triangle_edge_j[i];
+        const long row[4] = { a, a, b, b }, col[4] = { a, b, a, b };
+        double blk[4][4];
+        int k;
+        paper_triangle_k_dstart_dq_edge(q + a * PAPER_TRIANGLE_DIM, q + b * PAPER_TRIANGLE_DIM, paper_triangle_edge_par[i], blk[0], blk[1], blk[2], blk[3]);
+        for (k = 0; k < 4; ++k) {
+            for (r = 0; r < PAPER_TRIANGLE_DIM; ++r) {
+                for (c = 0; c < PAPER_TRIANGLE_DIM; ++c) {
+                    t[(col[k] * PAPER_TRIANGLE_DIM + c) * N_ + row[k] * PAPER_TRIANGLE_DIM + r] += blk[k][r * PAPER_TRIANGLE_DIM + c];
+                }
+            }
+        }
+    }
+}
+
+/* t += the matrix of dstart_dv0 (agents, then each edge's ii ij ji jj blocks), column-major:
+ * entry (r, c) at t[c * N_ + r]. */
+static void paper_triangle_dense_dstart_dv0(const double *q, const double *v0, double *t) {
+    long i;
+    int r, c;
+    for (i = 0; i < PAPER_TRIANGLE_AGENTS; ++i) {
+        double aa[4];
+        paper_triangle_k_dstart_dv0_agent(q + i * PAPER_TRIANGLE_DIM, v0 + i * PAPER_TRIANGLE_DIM, paper_triangle_agent_par[i], aa);
+        for (r = 0; r < PAPER_TRIANGLE_DIM; ++r) {
+            for (c = 0; c < PAPER_TRIANGLE_DIM; ++c) {
+                t[(i * PAPER_TRIANGLE_DIM + c) * N_ + i * PAPER_TRIANGLE_DIM + r] += aa[r * PAPER_TRIANGLE_DIM + c];
+            }
+        }
+    }
+}
+
+/* The blocks of jacobian: agent i's at ag + i * 4, edge e's ii ij ji jj at ed + (4 e + k) * 4. */
+static void paper_triangle_blocks_jacobian(const double *q, const double *q_next, double *ag, double *ed) {
+    long i;
+    for (i = 0; i < PAPER_TRIANGLE_AGENTS; ++i) {
+        paper_triangle_k_jacobian_agent(q + i * PAPER_TRIANGLE_DIM, q_next + i * PAPER_TRIANGLE_DIM, paper_triangle_agent_par[i], ag + i * 4);
+    }
+    for (i = 0; i < PAPER_TRIANGLE_EDGES; ++i) {
+        const long a = paper_triangle_edge_i[i], b = paper_triangle_edge_j[i];
+        double *o = ed + 4 * i * 4;
+        paper_triangle_k_jacobian_edge(q + a * PAPER_TRIANGLE_DIM, q + b * PAPER_TRIANGLE_DIM, q_next + a * PAPER_TRIANGLE_DIM, q_next + b * PAPER_TRIANGLE_DIM, paper_triangle_edge_par[i], o, o + 4, o + 8, o + 12);
+    }
+}
+
+/* The blocks of dr_dqprev: agent i's at ag + i * 4, edge e's ii ij ji jj at ed + (4 e + k) * 4. */
+static void paper_triangle_blocks_dr_dqprev(const double *q_prev, const double *q, double *ag, double *ed) {
+    long i;
+    for (i = 0; i < PAPER_TRIANGLE_AGENTS; ++i) {
+        paper_triangle_k_dr_dqprev_agent(q_prev + i * PAPER_TRIANGLE_DIM, q + i * PAPER_TRIANGLE_DIM, paper_triangle_agent_par[i], ag + i * 4);
+    }
+    for (i = 0; i < PAPER_TRIANGLE_EDGES; ++i) {
+        const long a = paper_triangle_edge_i[i], b = paper_triangle_edge_j[i];
+        double *o = ed + 4 * i * 4;
+        paper_triangle_k_dr_dqprev_edge(q_prev + a * PAPER_TRIANGLE_DIM, q_prev + b * PAPER_TRIANGLE_DIM, q + a * PAPER_TRIANGLE_DIM, q + b * PAPER_TRIANGLE_DIM, paper_triangle_edge_par[i], o, o + 4, o + 8, o + 12);
+    }
+}
+
+/* The blocks of dr_dq: agent i's at ag + i * 4, edge e's ii ij ji jj at ed + (4 e + k) * 4. */
+static void paper_triangle_blocks_dr_dq(const double *q_prev, const double *q, double *ag, double *ed) {
+    long i;
+    for (i = 0; i < PAPER_TRIANGLE_AGENTS; ++i) {
+        paper_triangle_k_dr_dq_agent(q_prev + i * PAPER_TRIANGLE_DIM, q + i * PAPER_TRIANGLE_DIM, paper_triangle_agent_par[i], ag + i * 4);
+    }
+    for (i = 0; i < PAPER_TRIANGLE_EDGES; ++i) {
+        const long a = paper_triangle_edge_i[i], b = paper_triangle_edge_j[i];
+        double *o = ed + 4 * i * 4;
+        paper_triangle_k_dr_dq_edge(q_prev + a * PAPER_TRIANGLE_DIM, q_prev + b * PAPER_TRIANGLE_DIM, q + a * PAPER_TRIANGLE_DIM, q + b * PAPER_TRIANGLE_DIM, paper_triangle_edge_par[i], o, o + 4, o + 8, o + 12);
+    }
+}
+
+int paper_triangle_jacobian(const double *q_prev, const double *q, const double *u_prev, const double *u,
+                        double *q_next, double *j_prev, double *j_cur, double *j_imp) {
+    long c;
+    int status;
+    if (u_prev != 0 || u != 0) {
+        return PAPER_TRIANGLE_BAD_ARGUMENT;  /* no control inputs */
+    }
+    status = paper_triangle_advance(q_prev, q, q_next);
+    if (status != PAPER_TRIANGLE_OK) {
+        return status;
+    }
+    status = paper_triangle_bready(q, q_next);
+    if (status != PAPER_TRIANGLE_OK) {
+        return status;
+    }
+    paper_triangle_zero(j_prev, (long)N_ * N_);
+    paper_triangle_zero(j_cur, (long)N_ * N_);
+    paper_triangle_zero(j_imp, (long)N_ * N_);
+    paper_triangle_dense_dr_dqprev(q_prev, q, j_prev);
+    paper_triangle_dense_dr_dq(q_prev, q, j_cur);
+    for (c = 0; c < N_; ++c) {
+        j_imp[c * N_ + c] = 1.0;
+    }
+    for (c = 0; c < N_; ++c) {
+        paper_triangle_solve(j_prev + c * N_);
+        paper_triangle_solve(j_cur + c * N_);
+        paper_triangle_solve(j_imp + c * N_);
+    }
+    paper_triangle_transpose(j_prev);
+    paper_triangle_transpose(j_cur);
+    paper_triangle_transpose(j_imp);
+    return vg_finite(j_prev, (long)N_ * N_) && vg_finite(j_cur, (long)N_ * N_) && vg_finite(j_imp, (long)N_ * N_)
+        ? PAPER_TRIANGLE_OK : PAPER_TRIANGLE_NONFINITE;
+}
+
+int paper_triangle_start_jacobian(const double *q0, const double *v0, const double *u, double *q1,
+                              double *d_q0, double *d_v0, double *d_imp) {
+    long c;
+    int status;
+    if (u != 0) {
+        return PAPER_TRIANGLE_BAD_ARGUMENT;  /* no control inputs */
+    }
+    status = paper_triangle_begin(q0, v0, q1);
+    if (status != PAPER_TRIANGLE_OK) {
+        return status;
+    }
+    paper_triangle_zero(d_q0, (long)N_ * N_);
+    paper_triangle_zero(d_v0, (long)N_ * N_);
+    paper_triangle_zero(d_imp, (long)N_ * N_);
+    status = paper_triangle_bready(q0, q1);
+    if (status != PAPER_TRIANGLE_OK) {
+        return status;
+    }
+    paper_triangle_dense_dstart_dq(q0, v0, d_q0);
+    paper_triangle_dense_dstart_dv0(q0, v0, d_v0);
+    for (c = 0; c < N_; ++c) {
+        d_imp[c * N_ + c] = 1.0;
+    }
+    for (c = 0; c < N_; ++c) {
+        paper_triangle_solve(d_q0 + c * N_);
+        paper_triangle_solve(d_v0 + c * N_);
+        paper_triangle_solve(d_imp + c * N_);
+    }
+    paper_triangle_transpose(d_q0);
+    paper_triangle_transpose(d_v0);
+    paper_triangle_transpose(d_imp);
+    return vg_finite(d_q0, (long)N_ * N_) && vg_finite(d_v0, (long)N_ * N_) && vg_finite(d_imp, (long)N_ * N_)
+        ? PAPER_TRIANGLE_OK : PAPER_TRIANGLE_NONFINITE;
+}
+
+int paper_triangle_jacobian_blocks(const double *q_prev, const double *q, const double *u_prev, const double *u,
+                               double *q_next, double *b_agent, double *b_edge, double *prev_agent,
+                               double *prev_edge, double *cur_agent, double *cur_edge) {
+    int status;
+    if (u_prev != 0 || u != 0) {
+        return PAPER_TRIANGLE_BAD_ARGUMENT;  /* no control inputs */
+    }
+    status = paper_triangle_advance(q_prev, q, q_next);
+    if (status != PAPER_TRIANGLE_OK) {
+        return status;
+    }
+    paper_triangle_blocks_jacobian(q, q_next, b_agent, b_edge);
+    paper_triangle_blocks_dr_dqprev(q_prev, q, prev_agent, prev_edge);
+    paper_triangle_blocks_dr_dq(q_prev, q, cur_agent, cur_edge);
+    status = vg_finite(b_agent, PAPER_TRIANGLE_AGENTS * 4) && vg_finite(prev_agent, PAPER_TRIANGLE_AGENTS * 4)
+        && vg_finite(cur_agent, PAPER_TRIANGLE_AGENTS * 4);
+    status = status && vg_finite(b_edge, 4L * PAPER_TRIANGLE_EDGES * 4)
+        && vg_finite(prev_edge, 4L * PAPER_TRIANGLE_EDGES * 4) && vg_finite(cur_edge, 4L * PAPER_TRIANGLE_EDGES * 4);
+    return status ? PAPER_TRIANGLE_OK : PAPER_TRIANGLE_NONFINITE;
 }

@@ -408,6 +408,7 @@ START = "legendre"
 ENERGY = "discrete"
 NEWTON_TOLERANCE = 1e-12
 NEWTON_MAX_ITERATIONS = 50
+CONTROL = None
 
 # Tables: edges, parameters _A<k>_<name> per agent and _E<k>_<name> per edge (k: position in
 # the table), and the sparse factor's pattern and numbers (vigen.factor.SparseFactor).
@@ -651,6 +652,129 @@ def _agent_p_initial(q, v0):
     v00 = v0[:, 0]
     v01 = v0[:, 1]
     out0 = np.column_stack((_A0_m*v00, _A0_m*v01))
+    return out0
+
+
+def _agent_dr_dqprev(q_prev, q):
+    """blocks of dR/dq_{k-1} = dp^+(q_{k-1}, q_k)/dq_{k-1}, row-major: dq_{k+1}/dq_{k-1} =
+    B^{-1} dR/dq_{k-1}. Agent part."""
+    t0 = -_A0_m/STEP
+    out0 = (
+        np.column_stack((t0, np.full(AGENTS, 0, dtype=np.float64), np.full(AGENTS, 0,
+        dtype=np.float64), t0))
+    )
+    return out0
+
+
+def _edge_dr_dqprev(q_prev_i, q_prev_j, q_i, q_j):
+    """blocks of dR/dq_{k-1} = dp^+(q_{k-1}, q_k)/dq_{k-1}, row-major: dq_{k+1}/dq_{k-1} =
+    B^{-1} dR/dq_{k-1}. Edge part: contributions to agents i, j (tags sorted)."""
+    t0 = (1/2)*_E1_w
+    t1 = -t0
+    out0 = (
+        np.column_stack((t0, np.full(EDGES, 0, dtype=np.float64), np.full(EDGES, 0,
+        dtype=np.float64), t0))
+    )
+    out1 = (
+        np.column_stack((t1, np.full(EDGES, 0, dtype=np.float64), np.full(EDGES, 0,
+        dtype=np.float64), t1))
+    )
+    out2 = (
+        np.column_stack((t1, np.full(EDGES, 0, dtype=np.float64), np.full(EDGES, 0,
+        dtype=np.float64), t1))
+    )
+    out3 = (
+        np.column_stack((t0, np.full(EDGES, 0, dtype=np.float64), np.full(EDGES, 0,
+        dtype=np.float64), t0))
+    )
+    return out0, out1, out2, out3
+
+
+def _agent_dr_dq(q_prev, q):
+    """blocks of dR/dq_k = d(p^+(q_{k-1}, q_k) - p^-(q_k, q_{k+1}))/dq_k, row-major:
+    dq_{k+1}/dq_k = B^{-1} dR/dq_k. Agent part."""
+    t0 = 2*_A0_m/STEP
+    out0 = (
+        np.column_stack((t0, np.full(AGENTS, 0, dtype=np.float64), np.full(AGENTS, 0,
+        dtype=np.float64), t0))
+    )
+    return out0
+
+
+def _edge_dr_dq(q_prev_i, q_prev_j, q_i, q_j):
+    """blocks of dR/dq_k = d(p^+(q_{k-1}, q_k) - p^-(q_k, q_{k+1}))/dq_k, row-major:
+    dq_{k+1}/dq_k = B^{-1} dR/dq_k. Edge part: contributions to agents i, j (tags
+    sorted)."""
+    qci0 = q_i[:, 0]
+    qci1 = q_i[:, 1]
+    qcj0 = q_j[:, 0]
+    qcj1 = q_j[:, 1]
+    t0 = 2*qci0 - 2*qcj0
+    t1 = 4*qci0 - 4*qcj0
+    t2 = (1/4)*STEP
+    t3 = t1*t2
+    t4 = STEP*(-_E0_d**2 + (qci0 - qcj0)**2 + (qci1 - qcj1)**2)
+    t5 = 2*qci1 - 2*qcj1
+    t6 = 4*qci1 - 4*qcj1
+    t7 = t2*t6
+    t8 = -t0
+    t9 = -t4
+    t10 = -t5
+    t11 = -t1*t2
+    t12 = -t2*t6
+    out0 = np.column_stack((-t0*t3 - t4, -t3*t5, -t0*t7, -t4 - t5*t7))
+    out1 = np.column_stack((-t3*t8 - t9, -t10*t3, -t7*t8, -t10*t7 - t9))
+    out2 = np.column_stack((-t0*t11 - t9, -t11*t5, -t0*t12, -t12*t5 - t9))
+    out3 = np.column_stack((-t11*t8 - t4, -t10*t11, -t12*t8, -t10*t12 - t4))
+    return out0, out1, out2, out3
+
+
+def _agent_dstart_dq(q, v0):
+    """blocks of d(p_0(q_0, v_0) - p^-(q_0, q_1))/dq_0, row-major: dq_1/dq_0 = B^{-1} (this).
+    Agent part."""
+    t0 = _A0_m/STEP
+    out0 = (
+        np.column_stack((t0, np.full(AGENTS, 0, dtype=np.float64), np.full(AGENTS, 0,
+        dtype=np.float64), t0))
+    )
+    return out0
+
+
+def _edge_dstart_dq(q_i, q_j):
+    """blocks of d(p_0(q_0, v_0) - p^-(q_0, q_1))/dq_0, row-major: dq_1/dq_0 = B^{-1} (this).
+    Edge part: contributions to agents i, j (tags sorted)."""
+    qci0 = q_i[:, 0]
+    qci1 = q_i[:, 1]
+    qcj0 = q_j[:, 0]
+    qcj1 = q_j[:, 1]
+    t0 = 2*qci0 - 2*qcj0
+    t1 = 4*qci0 - 4*qcj0
+    t2 = (1/8)*STEP
+    t3 = t1*t2
+    t4 = (1/2)*_E1_w
+    t5 = (1/2)*STEP*(-_E0_d**2 + (qci0 - qcj0)**2 + (qci1 - qcj1)**2)
+    t6 = -t4 + t5
+    t7 = 2*qci1 - 2*qcj1
+    t8 = 4*qci1 - 4*qcj1
+    t9 = t2*t8
+    t10 = -t0
+    t11 = t4 - t5
+    t12 = -t7
+    t13 = -t1*t2
+    t14 = -t2*t8
+    out0 = np.column_stack((-t0*t3 - t6, -t3*t7, -t0*t9, -t6 - t7*t9))
+    out1 = np.column_stack((-t10*t3 - t11, -t12*t3, -t10*t9, -t11 - t12*t9))
+    out2 = np.column_stack((-t0*t13 - t11, -t13*t7, -t0*t14, -t11 - t14*t7))
+    out3 = np.column_stack((-t10*t13 - t6, -t12*t13, -t10*t14, -t12*t14 - t6))
+    return out0, out1, out2, out3
+
+
+def _agent_dstart_dv0(q, v0):
+    """blocks of dp_0(q_0, v_0)/dv_0, row-major: dq_1/dv_0 = B^{-1} (this). Agent part."""
+    out0 = (
+        np.column_stack((_A0_m, np.full(AGENTS, 0, dtype=np.float64), np.full(AGENTS, 0,
+        dtype=np.float64), _A0_m))
+    )
     return out0
 
 
@@ -901,6 +1025,208 @@ def _begin(q0, v0):
     return q0 + _solve(_p_initial(q0, v0) + _start_rhs(q0))
 
 
+# ---- derivatives of the step (docs/math.md section 9): R(q_{k-1}, q_k, q_{k+1}) = 0 and
+# B = dp^-/dq_{k+1} give dq_{k+1}/dx = B^{-1} dR/dx (the implicit function theorem).
+DENSE_MAX = 4096
+"""Largest AGENTS * DIM of the dense Jacobians (jacobian_blocks serves larger formations)."""
+
+
+def _dense(agent, edge):
+    """The (AGENTS*DIM)^2 matrix of a block kernel: agent i's n x n block at (i, i), edge
+    (i, j)'s blocks ii, ij, ji, jj at (i, i), (i, j), (j, i), (j, j); agents first, then the
+    edges in order."""
+    if AGENTS * DIM > DENSE_MAX:
+        raise ValueError(f"{NAME}: the dense Jacobian of {AGENTS * DIM} unknowns is over DENSE_MAX = "
+                         f"{DENSE_MAX}; use jacobian_blocks() (the blocks on the graph)")
+    out = np.zeros((AGENTS, DIM, AGENTS, DIM))
+    own = np.arange(AGENTS)
+    out[own, :, own, :] = agent.reshape(AGENTS, DIM, DIM)
+    if edge is not None:
+        for (a, b), block in zip(((_I, _I), (_I, _J), (_J, _I), (_J, _J)), edge):
+            np.add.at(out, (a, slice(None), b, slice(None)), block.reshape(EDGES, DIM, DIM))
+    return out.reshape(AGENTS * DIM, AGENTS * DIM)
+
+
+def _solve_columns(x, q, q_next):
+    """B^{-1} x for x of shape (AGENTS*DIM, m), by the plan's factor (B is constant here)."""
+    m = x.shape[1]
+    return blocked_solve(x.reshape(AGENTS, DIM * m), _SOLVE_DATA).reshape(AGENTS * DIM, m)
+
+
+# Small formation: the entries of dR/dq_{k-1} and dR/dq_k on plain floats, every agent and
+# edge written out, at these flat positions of [dR/dq_{k-1} | dR/dq_k | I].
+_JAC_SLOTS = (
+    np.array([0, 2, 4, 19, 21, 23, 36, 38, 40, 55, 57, 59, 72, 74, 76, 91, 93, 95, 6, 7, 8, 9,
+    10, 11, 24, 25, 26, 27, 28, 29, 42, 43, 44, 45, 46, 47, 60, 61, 62, 63, 64, 65, 78, 79, 80,
+    81, 82, 83, 96, 97, 98, 99, 100, 101], dtype=np.intp)
+)
+_JAC_BASE = np.concatenate((np.zeros((AGENTS * DIM, 2 * AGENTS * DIM)), np.eye(AGENTS * DIM)), axis=1)
+
+
+def _jacobian_flat(q_prev, q):
+    """The nonzero entries of dR/dq_{k-1} and dR/dq_k (plan.UnrolledJacobian), in _JAC_SLOTS' order."""
+    (qp0_0, qp0_1, qp1_0, qp1_1, qp2_0, qp2_1,) = q_prev
+    (qc0_0, qc0_1, qc1_0, qc1_1, qc2_0, qc2_1,) = q
+    pa0_0 = _U_A0_m[0]
+    pa0_1 = _U_A0_m[1]
+    pa0_2 = _U_A0_m[2]
+    pe0_0 = _U_E0_d[0]
+    pe1_0 = _U_E1_w[0]
+    pe0_1 = _U_E0_d[1]
+    pe1_1 = _U_E1_w[1]
+    pe0_2 = _U_E0_d[2]
+    pe1_2 = _U_E1_w[2]
+    t0 = (1/2)*pe1_0
+    t1 = (1/2)*pe1_2
+    t2 = STEP**(-1.0)
+    t3 = -pa0_0*t2 + t0 + t1
+    t4 = -t0
+    t5 = -t1
+    t6 = (1/2)*pe1_1
+    t7 = -pa0_1*t2 + t0 + t6
+    t8 = -t6
+    t9 = -pa0_2*t2 + t1 + t6
+    t10 = 2*qc0_0
+    t11 = 2*qc1_0
+    t12 = t10 - t11
+    t13 = 4*qc0_0
+    t14 = 4*qc1_0
+    t15 = t13 - t14
+    t16 = (1/4)*STEP
+    t17 = t15*t16
+    t18 = -2*qc2_0
+    t19 = t10 + t18
+    t20 = -4*qc2_0
+    t21 = t13 + t20
+    t22 = t16*t21
+    t23 = STEP*(-pe0_0**2 + (qc0_0 - qc1_0)**2 + (qc0_1 - qc1_1)**2)
+    t24 = -qc2_0
+    t25 = -qc2_1
+    t26 = STEP*(-pe0_2**2 + (qc0_0 + t24)**2 + (qc0_1 + t25)**2)
+    t27 = -2*pa0_0*t2 + t23 + t26
+    t28 = 2*qc0_1
+    t29 = 2*qc1_1
+    t30 = t28 - t29
+    t31 = -2*qc2_1
+    t32 = t28 + t31
+    t33 = -t12
+    t34 = -t23
+    t35 = -t30
+    t36 = -t19
+    t37 = -t26
+    t38 = -t32
+    t39 = 4*qc0_1
+    t40 = 4*qc1_1
+    t41 = t39 - t40
+    t42 = t16*t41
+    t43 = -4*qc2_1
+    t44 = t39 + t43
+    t45 = t16*t44
+    t46 = -t15*t16
+    t47 = t11 + t18
+    t48 = t14 + t20
+    t49 = t16*t48
+    t50 = STEP*(-pe0_1**2 + (qc1_0 + t24)**2 + (qc1_1 + t25)**2)
+    t51 = -2*pa0_1*t2 + t23 + t50
+    t52 = t29 + t31
+    t53 = -t47
+    t54 = -t50
+    t55 = -t52
+    t56 = -t16*t41
+    t57 = t40 + t43
+    t58 = t16*t57
+    t59 = -t16*t21
+    t60 = -t16*t48
+    t61 = -2*pa0_2*t2 + t26 + t50
+    t62 = -t16*t44
+    t63 = -t16*t57
+    values = (
+        (t3, t4, t5, t3, t4, t5, t4, t7, t8, t4, t7, t8, t5, t8, t9, t5, t8, t9, -t12*t17 -
+        t19*t22 - t27, -t17*t30 - t22*t32, -t17*t33 - t34, -t17*t35, -t22*t36 - t37, -t22*t38,
+        -t12*t42 - t19*t45, -t27 - t30*t42 - t32*t45, -t33*t42, -t34 - t35*t42, -t36*t45, -t37 -
+        t38*t45, -t12*t46 - t34, -t30*t46, -t33*t46 - t47*t49 - t51, -t35*t46 - t49*t52,
+        -t49*t53 - t54, -t49*t55, -t12*t56, -t30*t56 - t34, -t33*t56 - t47*t58, -t35*t56 - t51 -
+        t52*t58, -t53*t58, -t54 - t55*t58, -t19*t59 - t37, -t32*t59, -t47*t60 - t54, -t52*t60,
+        -t36*t59 - t53*t60 - t61, -t38*t59 - t55*t60, -t19*t62, -t32*t62 - t37, -t47*t63,
+        -t52*t63 - t54, -t36*t62 - t53*t63, -t38*t62 - t55*t63 - t61,)
+    )
+    return values
+
+
+def _jacobian(q_prev, q, q_next):
+    """X = [dq_{k+1}/dq_{k-1} | dq_{k+1}/dq_k | B^{-1}] from B X = [dR/dq_{k-1} | dR/dq_k | I], one factor."""
+    size = AGENTS * DIM
+    a = _JAC_BASE.copy()
+    try:
+        a.flat[_JAC_SLOTS] = _jacobian_flat(q_prev.ravel().tolist(), q.ravel().tolist())
+    except (OverflowError, ZeroDivisionError, ValueError):
+        a[:, :2 * size] = np.nan
+    return _solve_columns(a, q, q_next)
+
+
+def jacobian(q_prev, q):
+    """(dq_{k+1}/dq_{k-1}, dq_{k+1}/dq_k, B^{-1}, q_{k+1}), the matrices (AGENTS*DIM)^2,
+    rows and columns agent-major: the step's exact derivatives, B^{-1} = dq_{k+1}/dp the
+    response to an impulse in the momentum balance at t_k."""
+    q_next = step(q_prev, q)
+    q_prev, q = _inputs(q_prev=q_prev, q=q)
+    with np.errstate(over="ignore", invalid="ignore"):
+        x = _checked(_jacobian(q_prev, q, q_next), "jacobian")
+    size = AGENTS * DIM
+    return x[:, :size], x[:, size:2 * size], x[:, 2 * size:], q_next
+
+
+def start_jacobian(q0, v0):
+    """(dq_1/dq_0, dq_1/dv_0, dq_1/dp_0, q_1): the start's derivatives, (AGENTS*DIM)^2 each."""
+    q1 = start(q0, v0)
+    q0, v0 = _inputs(q0=q0, v0=v0)
+    size = AGENTS * DIM
+    with np.errstate(over="ignore", invalid="ignore"):
+        a_q = _dense(_agent_dstart_dq(q0, v0), _edge_dstart_dq(*_edge_args(q0)))
+        a_v = _dense(_agent_dstart_dv0(q0, v0), None)
+        x = _solve_columns(np.concatenate((a_q, a_v, np.eye(size)), axis=1), q0, q1)
+    return (_checked(x[:, :size], "start_jacobian"), _checked(x[:, size:2 * size], "start_jacobian"),
+            _checked(x[:, 2 * size:], "start_jacobian"), q1)
+
+
+def jacobian_params(q_prev, q):
+    """dq_{k+1}/d theta for each run-time parameter: name -> (AGENTS*DIM,) for the step h,
+    (AGENTS*DIM, AGENTS) for a per-agent one, (AGENTS*DIM, EDGES) for a per-edge one."""
+    q_next = step(q_prev, q)
+    q_prev, q = _inputs(q_prev=q_prev, q=q)
+    parts = []
+    with np.errstate(over="ignore", invalid="ignore"):
+        if not parts:
+            return {}
+        x = _solve_columns(np.concatenate(parts, axis=1), q, q_next)
+    out = {}
+    k = 0
+    for name, width in ():
+        out[name] = _checked(x[:, k] if width == 0 else x[:, k:k + width], "jacobian_params")
+        k += max(width, 1)
+    return out
+
+
+def jacobian_blocks(q_prev, q):
+    """The blocks of B = dp^-/dq_{k+1}, dR/dq_{k-1} and dR/dq_k on the graph, and q_{k+1}:
+    each a pair (agent blocks (AGENTS, DIM, DIM), edge blocks (EDGES, 4, DIM, DIM) or None;
+    the edge blocks ii, ij, ji, jj of edge (i, j)), the matrix being their sum as _dense
+    lays them out. No dense matrix: the form for large formations."""
+    q_next = step(q_prev, q)
+    q_prev, q = _inputs(q_prev=q_prev, q=q)
+
+    def pair(agent, edge):
+        a = _checked(agent.reshape(AGENTS, DIM, DIM), "jacobian_blocks")
+        return a, (None if edge is None else _checked(np.stack(edge, axis=1).reshape(EDGES, 4, DIM, DIM),
+                                                      "jacobian_blocks"))
+
+    with np.errstate(over="ignore", invalid="ignore"):
+        b = pair(_agent_jacobian(q, q_next), _edge_jacobian(*_edge_args(q, q_next)))
+        a_prev = pair(_agent_dr_dqprev(q_prev, q), _edge_dr_dqprev(*_edge_args(q_prev, q)))
+        a_cur = pair(_agent_dr_dq(q_prev, q), _edge_dr_dq(*_edge_args(q_prev, q)))
+    return b, a_prev, a_cur, q_next
+
+
 def _state(x, what):
     a = np.asarray(x, dtype=np.float64)
     if a.shape != (AGENTS, DIM):
@@ -913,7 +1239,7 @@ def _which(k):
 
 
 def _finite(x, k):
-    if not np.all(np.isfinite(x)):
+    if not np.isfinite(x).all():
         raise StepFailure(f"{NAME}: non-finite state at {_which(k)}", step=k)
     return x
 
@@ -1065,7 +1391,7 @@ def simulate_batch(q0s, v0s, steps, params=None):
 
 def _checked(values, what):
     """``values`` if every entry is finite, else StepFailure (as a step would raise)."""
-    if not np.all(np.isfinite(values)):
+    if not np.isfinite(values).all():
         raise StepFailure(f"{NAME}: non-finite {what}", step=-1)
     return values
 
@@ -1074,7 +1400,7 @@ def _inputs(**states):
     out = []
     for what, x in states.items():
         a = _state(x, what)
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             raise StepFailure(f"{NAME}: non-finite input {what}", step=-1)
         out.append(a)
     return out

@@ -424,7 +424,8 @@ static int vg_simulate_batch(long n, vg_start_fn start, vg_step_fn step, const v
 /* The header's status codes are numerics.c's (a negative array size otherwise). */
 typedef char paper_triangle_midpoint_status_codes[(PAPER_TRIANGLE_MIDPOINT_OK == VG_OK && PAPER_TRIANGLE_MIDPOINT_NONFINITE == VG_NONFINITE
                                       && PAPER_TRIANGLE_MIDPOINT_NOT_CONVERGED == VG_NOT_CONVERGED
-                                      && PAPER_TRIANGLE_MIDPOINT_BAD_ARGUMENT == VG_BAD_ARGUMENT) ? 1 : -1];
+                                      && PAPER_TRIANGLE_MIDPOINT_BAD_ARGUMENT == VG_BAD_ARGUMENT
+                                      && PAPER_TRIANGLE_MIDPOINT_SINGULAR == VG_SINGULAR) ? 1 : -1];
 
 /* Newton's scratch, on the stack of each call (576 bytes). */
 struct paper_triangle_midpoint_newton_work {
@@ -1027,6 +1028,447 @@ static void paper_triangle_midpoint_k_jacobian_edge(const double *restrict q_i, 
     out_jj[3]=a01;
 }
 
+/* dr_dqprev_agent: (q_prev[2], q[2], par[1]) -> (aa[4]) */
+static void paper_triangle_midpoint_k_dr_dqprev_agent(const double *restrict q_prev, const double *restrict q, const double *restrict par, double *restrict out_aa) {
+    (void)q_prev;
+    (void)q;
+    double a0, a1;
+    a0=200.;
+    a1=par[0];
+    a0=(a0*a1);
+    a0=(-a0);
+    out_aa[0]=a0;
+    a1=0.;
+    out_aa[1]=a1;
+    out_aa[2]=a1;
+    out_aa[3]=a0;
+}
+
+/* dr_dqprev_edge: (q_prev_i[2], q_prev_j[2], q_i[2], q_j[2], par[2]) -> (ii[4], ij[4], ji[4], jj[4]) */
+static void paper_triangle_midpoint_k_dr_dqprev_edge(const double *restrict q_prev_i, const double *restrict q_prev_j, const double *restrict q_i, const double *restrict q_j, const double *restrict par, double *restrict out_ii, double *restrict out_ij, double *restrict out_ji, double *restrict out_jj) {
+    double a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+    double a12, a13, a14;
+    a00=1.2500000000000000e-03;
+    a01=5.0000000000000000e-01;
+    a02=q_i[0];
+    a03=(a01*a02);
+    a04=q_prev_i[0];
+    a05=(a01*a04);
+    a03=(a03+a05);
+    a05=-5.0000000000000000e-01;
+    a06=q_j[0];
+    a07=(a05*a06);
+    a03=(a03+a07);
+    a07=q_prev_j[0];
+    a08=(a05*a07);
+    a03=(a03+a08);
+    a08=paper_triangle_midpoint_k_sq(a03);
+    a09=q_i[1];
+    a10=(a01*a09);
+    a11=q_prev_i[1];
+    a12=(a01*a11);
+    a10=(a10+a12);
+    a12=q_j[1];
+    a13=(a05*a12);
+    a10=(a10+a13);
+    a13=q_prev_j[1];
+    a05=(a05*a13);
+    a10=(a10+a05);
+    a05=paper_triangle_midpoint_k_sq(a10);
+    a08=(a08+a05);
+    a05=par[0];
+    a05=paper_triangle_midpoint_k_sq(a05);
+    a08=(a08-a05);
+    a00=(a00*a08);
+    a08=par[1];
+    a01=(a01*a08);
+    a08=(a00-a01);
+    a05=6.2500000000000001e-04;
+    a14=-2.;
+    a06=(a14*a06);
+    a07=(a14*a07);
+    a06=(a06+a07);
+    a02=(2.*a02);
+    a06=(a06+a02);
+    a04=(2.*a04);
+    a06=(a06+a04);
+    a06=(a05*a06);
+    a04=(a03*a06);
+    a04=(a08+a04);
+    a04=(-a04);
+    out_ii[0]=a04;
+    a04=(a06*a10);
+    a04=(-a04);
+    out_ii[1]=a04;
+    a12=(a14*a12);
+    a14=(a14*a13);
+    a12=(a12+a14);
+    a09=(2.*a09);
+    a12=(a12+a09);
+    a11=(2.*a11);
+    a12=(a12+a11);
+    a05=(a05*a12);
+    a12=(a03*a05);
+    a12=(-a12);
+    out_ii[2]=a12;
+    a12=(a10*a05);
+    a12=(a08+a12);
+    a12=(-a12);
+    out_ii[3]=a12;
+    a12=(a03*a06);
+    a01=(a01-a00);
+    a12=(a12-a01);
+    out_ij[0]=a12;
+    a12=(a10*a06);
+    out_ij[1]=a12;
+    a12=(a03*a05);
+    out_ij[2]=a12;
+    a12=(a10*a05);
+    a12=(a12-a01);
+    out_ij[3]=a12;
+    a12=(a03*a06);
+    a12=(a12-a01);
+    out_ji[0]=a12;
+    a12=(a06*a10);
+    out_ji[1]=a12;
+    a12=(a03*a05);
+    out_ji[2]=a12;
+    a12=(a05*a10);
+    a12=(a12-a01);
+    out_ji[3]=a12;
+    a12=(a03*a06);
+    a12=(a08+a12);
+    a12=(-a12);
+    out_jj[0]=a12;
+    a06=(a10*a06);
+    a06=(-a06);
+    out_jj[1]=a06;
+    a03=(a03*a05);
+    a03=(-a03);
+    out_jj[2]=a03;
+    a10=(a10*a05);
+    a08=(a08+a10);
+    a08=(-a08);
+    out_jj[3]=a08;
+}
+
+/* dr_dq_agent: (q_prev[2], q[2], q_next[2], par[1]) -> (aa[4]) */
+static void paper_triangle_midpoint_k_dr_dq_agent(const double *restrict q_prev, const double *restrict q, const double *restrict q_next, const double *restrict par, double *restrict out_aa) {
+    (void)q_prev;
+    (void)q;
+    (void)q_next;
+    double a0, a1;
+    a0=400.;
+    a1=par[0];
+    a0=(a0*a1);
+    out_aa[0]=a0;
+    a1=0.;
+    out_aa[1]=a1;
+    out_aa[2]=a1;
+    out_aa[3]=a0;
+}
+
+/* dr_dq_edge: (q_prev_i[2], q_prev_j[2], q_i[2], q_j[2], q_next_i[2], q_next_j[2], par[2]) -> (ii[4], ij[4], ji[4], jj[4]) */
+static void paper_triangle_midpoint_k_dr_dq_edge(const double *restrict q_prev_i, const double *restrict q_prev_j, const double *restrict q_i, const double *restrict q_j, const double *restrict q_next_i, const double *restrict q_next_j, const double *restrict par, double *restrict out_ii, double *restrict out_ij, double *restrict out_ji, double *restrict out_jj) {
+    double a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+    double a12, a13, a14, a15, a16, a17, a18, a19;
+    a00=1.2500000000000000e-03;
+    a01=5.0000000000000000e-01;
+    a02=q_i[0];
+    a03=(a01*a02);
+    a04=-5.0000000000000000e-01;
+    a05=q_j[0];
+    a06=(a04*a05);
+    a03=(a03+a06);
+    a06=q_next_i[0];
+    a07=(a01*a06);
+    a07=(a03+a07);
+    a08=q_next_j[0];
+    a09=(a04*a08);
+    a07=(a07+a09);
+    a09=paper_triangle_midpoint_k_sq(a07);
+    a10=par[0];
+    a10=paper_triangle_midpoint_k_sq(a10);
+    a09=(a09-a10);
+    a11=q_i[1];
+    a12=(a01*a11);
+    a13=q_j[1];
+    a14=(a04*a13);
+    a12=(a12+a14);
+    a14=q_next_i[1];
+    a15=(a01*a14);
+    a15=(a12+a15);
+    a16=q_next_j[1];
+    a17=(a04*a16);
+    a15=(a15+a17);
+    a17=paper_triangle_midpoint_k_sq(a15);
+    a09=(a09+a17);
+    a09=(a00*a09);
+    a17=q_prev_i[1];
+    a18=(a01*a17);
+    a12=(a12+a18);
+    a18=q_prev_j[1];
+    a19=(a04*a18);
+    a12=(a12+a19);
+    a19=paper_triangle_midpoint_k_sq(a12);
+    a19=(a19-a10);
+    a10=q_prev_i[0];
+    a01=(a01*a10);
+    a03=(a03+a01);
+    a01=q_prev_j[0];
+    a04=(a04*a01);
+    a03=(a03+a04);
+    a04=paper_triangle_midpoint_k_sq(a03);
+    a19=(a19+a04);
+    a00=(a00*a19);
+    a09=(a09+a00);
+    a00=6.2500000000000001e-04;
+    a19=-2.;
+    a05=(a19*a05);
+    a02=(2.*a02);
+    a05=(a05+a02);
+    a08=(a19*a08);
+    a08=(a05+a08);
+    a06=(2.*a06);
+    a08=(a08+a06);
+    a08=(a00*a08);
+    a06=(a07*a08);
+    a06=(a09+a06);
+    a01=(a19*a01);
+    a05=(a05+a01);
+    a10=(2.*a10);
+    a05=(a05+a10);
+    a05=(a00*a05);
+    a10=(a03*a05);
+    a06=(a06+a10);
+    a06=(-a06);
+    out_ii[0]=a06;
+    a06=(a15*a08);
+    a10=(a12*a05);
+    a06=(a06+a10);
+    a06=(-a06);
+    out_ii[1]=a06;
+    a13=(a19*a13);
+    a11=(2.*a11);
+    a13=(a13+a11);
+    a16=(a19*a16);
+    a16=(a13+a16);
+    a14=(2.*a14);
+    a16=(a16+a14);
+    a16=(a00*a16);
+    a14=(a07*a16);
+    a19=(a19*a18);
+    a13=(a13+a19);
+    a17=(2.*a17);
+    a13=(a13+a17);
+    a00=(a00*a13);
+    a13=(a00*a03);
+    a14=(a14+a13);
+    a14=(-a14);
+    out_ii[2]=a14;
+    a14=(a15*a16);
+    a14=(a09+a14);
+    a13=(a12*a00);
+    a14=(a14+a13);
+    a14=(-a14);
+    out_ii[3]=a14;
+    a14=(a07*a08);
+    a14=(a09+a14);
+    a13=(a03*a05);
+    a14=(a14+a13);
+    out_ij[0]=a14;
+    a14=(a15*a08);
+    a13=(a12*a05);
+    a14=(a14+a13);
+    out_ij[1]=a14;
+    a14=(a16*a07);
+    a13=(a00*a03);
+    a14=(a14+a13);
+    out_ij[2]=a14;
+    a14=(a16*a15);
+    a14=(a09+a14);
+    a13=(a00*a12);
+    a14=(a14+a13);
+    out_ij[3]=a14;
+    a14=(a07*a08);
+    a14=(a09+a14);
+    a13=(a05*a03);
+    a14=(a14+a13);
+    out_ji[0]=a14;
+    a14=(a15*a08);
+    a13=(a12*a05);
+    a14=(a14+a13);
+    out_ji[1]=a14;
+    a14=(a07*a16);
+    a13=(a00*a03);
+    a14=(a14+a13);
+    out_ji[2]=a14;
+    a14=(a15*a16);
+    a14=(a09+a14);
+    a13=(a12*a00);
+    a14=(a14+a13);
+    out_ji[3]=a14;
+    a14=(a07*a08);
+    a14=(a09+a14);
+    a13=(a03*a05);
+    a14=(a14+a13);
+    a14=(-a14);
+    out_jj[0]=a14;
+    a08=(a15*a08);
+    a05=(a12*a05);
+    a08=(a08+a05);
+    a08=(-a08);
+    out_jj[1]=a08;
+    a07=(a07*a16);
+    a03=(a03*a00);
+    a07=(a07+a03);
+    a07=(-a07);
+    out_jj[2]=a07;
+    a15=(a15*a16);
+    a09=(a09+a15);
+    a12=(a12*a00);
+    a09=(a09+a12);
+    a09=(-a09);
+    out_jj[3]=a09;
+}
+
+/* dstart_dq_agent: (q[2], q_next[2], v0[2], par[1]) -> (aa[4]) */
+static void paper_triangle_midpoint_k_dstart_dq_agent(const double *restrict q, const double *restrict q_next, const double *restrict v0, const double *restrict par, double *restrict out_aa) {
+    (void)q;
+    (void)q_next;
+    (void)v0;
+    double a0, a1;
+    a0=200.;
+    a1=par[0];
+    a0=(a0*a1);
+    out_aa[0]=a0;
+    a1=0.;
+    out_aa[1]=a1;
+    out_aa[2]=a1;
+    out_aa[3]=a0;
+}
+
+/* dstart_dq_edge: (q_i[2], q_j[2], q_next_i[2], q_next_j[2], par[2]) -> (ii[4], ij[4], ji[4], jj[4]) */
+static void paper_triangle_midpoint_k_dstart_dq_edge(const double *restrict q_i, const double *restrict q_j, const double *restrict q_next_i, const double *restrict q_next_j, const double *restrict par, double *restrict out_ii, double *restrict out_ij, double *restrict out_ji, double *restrict out_jj) {
+    double a00, a01, a02, a03, a04, a05, a06, a07, a08, a09, a10, a11;
+    double a12, a13, a14;
+    a00=1.2500000000000000e-03;
+    a01=5.0000000000000000e-01;
+    a02=q_i[0];
+    a03=(a01*a02);
+    a04=q_next_i[0];
+    a05=(a01*a04);
+    a03=(a03+a05);
+    a05=-5.0000000000000000e-01;
+    a06=q_j[0];
+    a07=(a05*a06);
+    a03=(a03+a07);
+    a07=q_next_j[0];
+    a08=(a05*a07);
+    a03=(a03+a08);
+    a08=paper_triangle_midpoint_k_sq(a03);
+    a09=q_i[1];
+    a10=(a01*a09);
+    a11=q_next_i[1];
+    a12=(a01*a11);
+    a10=(a10+a12);
+    a12=q_j[1];
+    a13=(a05*a12);
+    a10=(a10+a13);
+    a13=q_next_j[1];
+    a05=(a05*a13);
+    a10=(a10+a05);
+    a05=paper_triangle_midpoint_k_sq(a10);
+    a08=(a08+a05);
+    a05=par[0];
+    a05=paper_triangle_midpoint_k_sq(a05);
+    a08=(a08-a05);
+    a00=(a00*a08);
+    a08=par[1];
+    a01=(a01*a08);
+    a08=(a00-a01);
+    a05=6.2500000000000001e-04;
+    a14=-2.;
+    a06=(a14*a06);
+    a07=(a14*a07);
+    a06=(a06+a07);
+    a02=(2.*a02);
+    a06=(a06+a02);
+    a04=(2.*a04);
+    a06=(a06+a04);
+    a06=(a05*a06);
+    a04=(a03*a06);
+    a04=(a08+a04);
+    a04=(-a04);
+    out_ii[0]=a04;
+    a04=(a06*a10);
+    a04=(-a04);
+    out_ii[1]=a04;
+    a12=(a14*a12);
+    a14=(a14*a13);
+    a12=(a12+a14);
+    a09=(2.*a09);
+    a12=(a12+a09);
+    a11=(2.*a11);
+    a12=(a12+a11);
+    a05=(a05*a12);
+    a12=(a03*a05);
+    a12=(-a12);
+    out_ii[2]=a12;
+    a12=(a10*a05);
+    a12=(a08+a12);
+    a12=(-a12);
+    out_ii[3]=a12;
+    a12=(a03*a06);
+    a01=(a01-a00);
+    a12=(a12-a01);
+    out_ij[0]=a12;
+    a12=(a10*a06);
+    out_ij[1]=a12;
+    a12=(a03*a05);
+    out_ij[2]=a12;
+    a12=(a10*a05);
+    a12=(a12-a01);
+    out_ij[3]=a12;
+    a12=(a03*a06);
+    a12=(a12-a01);
+    out_ji[0]=a12;
+    a12=(a06*a10);
+    out_ji[1]=a12;
+    a12=(a03*a05);
+    out_ji[2]=a12;
+    a12=(a05*a10);
+    a12=(a12-a01);
+    out_ji[3]=a12;
+    a12=(a03*a06);
+    a12=(a08+a12);
+    a12=(-a12);
+    out_jj[0]=a12;
+    a06=(a10*a06);
+    a06=(-a06);
+    out_jj[1]=a06;
+    a03=(a03*a05);
+    a03=(-a03);
+    out_jj[2]=a03;
+    a10=(a10*a05);
+    a08=(a08+a10);
+    a08=(-a08);
+    out_jj[3]=a08;
+}
+
+/* dstart_dv0_agent: (q[2], v0[2], par[1]) -> (aa[4]) */
+static void paper_triangle_midpoint_k_dstart_dv0_agent(const double *restrict q, const double *restrict v0, const double *restrict par, double *restrict out_aa) {
+    (void)q;
+    (void)v0;
+    double a0, a1;
+    a0=par[0];
+    out_aa[0]=a0;
+    a1=0.;
+    out_aa[1]=a1;
+    out_aa[2]=a1;
+    out_aa[3]=a0;
+}
+
 /* ------------------------------------------------- assembly over agents and edges */
 
 /* p^-(q_k, q_{k+1}) = -D1 L_d(q_k, q_{k+1}) - F_d^-(q_k, q_{k+1}); written into out (2 per agent). */
@@ -1601,4 +2043,302 @@ int paper_triangle_midpoint_energy_paper(const double *q, const double *q_next, 
 
 int paper_triangle_midpoint_energy(const double *q, const double *q_next, double *e) {
     return paper_triangle_midpoint_energy_discrete(q, q_next, e);
+}
+
+/* ------------------------------------- derivatives of the step (docs/math.md section 9) */
+/* R(q_{k-1}, q_k, q_{k+1}) = 0 and B = dp^-/dq_{k+1} give dq_{k+1}/dx = B^{-1} dR/dx (the implicit
+ * function theorem): the right-hand sides are assembled column-major (column c at t + c * N_),
+ * solved column by column with the step's factor (Newton's matrix at (q, q_next), factored once),
+ * then transposed in place into row-major. */
+
+/* Edge e joins edge_list[2 e] and edge_list[2 e + 1] (one unused pair without edges). */
+const int paper_triangle_midpoint_edge_list[6] = {
+    0, 1, 1, 2, 0, 2
+};
+
+/* Agent i's neighbours, sorted: neighbour_agent[neighbour_ptr[i] .. neighbour_ptr[i + 1] - 1],
+ * joined to i by the edges neighbour_edge[...]. */
+const int paper_triangle_midpoint_neighbour_ptr[PAPER_TRIANGLE_MIDPOINT_AGENTS + 1] = {
+    0, 2, 4, 6
+};
+const int paper_triangle_midpoint_neighbour_agent[6] = {
+    1, 2, 0, 2, 0, 1
+};
+const int paper_triangle_midpoint_neighbour_edge[6] = {
+    0, 2, 0, 1, 2, 1
+};
+
+static void paper_triangle_midpoint_zero(double *x, long count) {
+    long k;
+    for (k = 0; k < count; ++k) {
+        x[k] = 0.0;
+    }
+}
+
+/* a <- a^T, a N_ x N_. */
+static void paper_triangle_midpoint_transpose(double *a) {
+    long r, c;
+    for (r = 0; r < N_; ++r) {
+        for (c = r + 1; c < N_; ++c) {
+            const double t = a[r * N_ + c];
+            a[r * N_ + c] = a[c * N_ + r];
+            a[c * N_ + r] = t;
+        }
+    }
+}
+
+/* s->lu <- B = dp^-/dq_{k+1} at (q, x), factored (Newton's matrix); SINGULAR if it cannot be. */
+static int paper_triangle_midpoint_bfactor(struct paper_triangle_midpoint_newton_work *s, const double *q, const double *x) {
+    paper_triangle_midpoint_assemble(q, x, s->lu);
+    return paper_triangle_midpoint_factor(s->lu, s->inv, s->tmp) == VG_OK ? PAPER_TRIANGLE_MIDPOINT_OK : PAPER_TRIANGLE_MIDPOINT_SINGULAR;
+}
+
+/* x <- B^{-1} x with the factor of paper_triangle_midpoint_bfactor. */
+static void paper_triangle_midpoint_bsolve(const struct paper_triangle_midpoint_newton_work *s, double *x) {
+    vg_sparse_solve(6, 1, 0, paper_triangle_midpoint_lu_ptr, paper_triangle_midpoint_lu_cols, s->lu + 6, s->lu + 21,
+                    s->inv, x);
+}
+
+/* The factor of B for the solves at (q, q_next) (Newton's matrix). */
+static int paper_triangle_midpoint_bready(struct paper_triangle_midpoint_newton_work *s, const double *q, const double *q_next) {
+    return paper_triangle_midpoint_bfactor(s, q, q_next);
+}
+
+/* t += the matrix of dr_dqprev (agents, then each edge's ii ij ji jj blocks), column-major:
+ * entry (r, c) at t[c * N_ + r]. */
+static void paper_triangle_midpoint_dense_dr_dqprev(const double *q_prev, const double *q, double *t) {
+    long i;
+    int r, c;
+    for (i = 0; i < PAPER_TRIANGLE_MIDPOINT_AGENTS; ++i) {
+        double aa[4];
+        paper_triangle_midpoint_k_dr_dqprev_agent(q_prev + i * PAPER_TRIANGLE_MIDPOINT_DIM, q + i * PAPER_TRIANGLE_MIDPOINT_DIM, paper_triangle_midpoint_agent_par[i], aa);
+        for (r = 0; r < PAPER_TRIANGLE_MIDPOINT_DIM; ++r) {
+            for (c = 0; c < PAPER_TRIANGLE_MIDPOINT_DIM; ++c) {
+                t[(i * PAPER_TRIANGLE_MIDPOINT_DIM + c) * N_ + i * PAPER_TRIANGLE_MIDPOINT_DIM + r] += aa[r * PAPER_TRIANGLE_MIDPOINT_DIM + c];
+            }
+        }
+    }
+    for (i = 0; i < PAPER_TRIANGLE_MIDPOINT_EDGES; ++i) {
+        const long a = paper_triangle_midpoint_edge_i[i], b = paper_triangle_midpoint_edge_j[i];
+        const long row[4] = { a, a, b, b }, col[4] = { a, b, a, b };
+        double blk[4][4];
+        int k;
+        paper_triangle_midpoint_k_dr_dqprev_edge(q_prev + a * PAPER_TRIANGLE_MIDPOINT_DIM, q_prev + b * PAPER_TRIANGLE_MIDPOINT_DIM, q + a * PAPER_TRIANGLE_MIDPOINT_DIM, q + b * PAPER_TRIANGLE_MIDPOINT_DIM, paper_triangle_midpoint_edge_par[i], blk[0], blk[1], blk[2], blk[3]);
+        for (k = 0; k < 4; ++k) {
+            for (r = 0; r < PAPER_TRIANGLE_MIDPOINT_DIM; ++r) {
+                for (c = 0; c < PAPER_TRIANGLE_MIDPOINT_DIM; ++c) {
+                    t[(col[k] * PAPER_TRIANGLE_MIDPOINT_DIM + c) * N_ + row[k] * PAPER_TRIANGLE_MIDPOINT_DIM + r] += blk[k][r * PAPER_TRIANGLE_MIDPOINT_DIM + c];
+                }
+            }
+        }
+    }
+}
+
+/* t += the matrix of dr_dq (agents, then each edge's ii ij ji jj blocks), column-major:
+ * entry (r, c) at t[c * N_ + r]. */
+static void paper_triangle_midpoint_dense_dr_dq(const double *q_prev, const double *q, const double *q_next, double *t) {
+    long i;
+    int r, c;
+    for (i = 0; i < PAPER_TRIANGLE_MIDPOINT_AGENTS; ++i) {
+        double aa[4];
+        paper_triangle_midpoint_k_dr_dq_agent(q_prev + i * PAPER_TRIANGLE_MIDPOINT_DIM, q + i * PAPER_TRIANGLE_MIDPOINT_DIM, q_next + i * PAPER_TRIANGLE_MIDPOINT_DIM, paper_triangle_midpoint_agent_par[i], aa);
+        for (r = 0; r < PAPER_TRIANGLE_MIDPOINT_DIM; ++r) {
+            for (c = 0; c < PAPER_TRIANGLE_MIDPOINT_DIM; ++c) {
+                t[(i * PAPER_TRIANGLE_MIDPOINT_DIM + c) * N_ + i * PAPER_TRIANGLE_MIDPOINT_DIM + r] += aa[r * PAPER_TRIANGLE_MIDPOINT_DIM + c];
+            }
+        }
+    }
+    for (i = 0; i < PAPER_TRIANGLE_MIDPOINT_EDGES; ++i) {
+        const long a = paper_triangle_midpoint_edge_i[i], b = paper_triangle_midpoint_edge_j[i];
+        const long row[4] = { a, a, b, b }, col[4] = { a, b, a, b };
+        double blk[4][4];
+        int k;
+        paper_triangle_midpoint_k_dr_dq_edge(q_prev + a * PAPER_TRIANGLE_MIDPOINT_DIM, q_prev + b * PAPER_TRIANGLE_MIDPOINT_DIM, q + a * PAPER_TRIANGLE_MIDPOINT_DIM, q + b * PAPER_TRIANGLE_MIDPOINT_DIM, q_next + a * PAPER_TRIANGLE_MIDPOINT_DIM, q_next + b * PAPER_TRIANGLE_MIDPOINT_DIM, paper_triangle_midpoint_edge_par[i], blk[0], blk[1], blk[2], blk[3]);
+        for (k = 0; k < 4; ++k) {
+            for (r = 0; r < PAPER_TRIANGLE_MIDPOINT_DIM; ++r) {
+                for (c = 0; c < PAPER_TRIANGLE_MIDPOINT_DIM; ++c) {
+                    t[(col[k] * PAPER_TRIANGLE_MIDPOINT_DIM + c) * N_ + row[k] * PAPER_TRIANGLE_MIDPOINT_DIM + r] += blk[k][r * PAPER_TRIANGLE_MIDPOINT_DIM + c];
+                }
+            }
+        }
+    }
+}
+
+/* t += the matrix of dstart_dq (agents, then each edge's ii ij ji jj blocks), column-major:
+ * entry (r, c) at t[c * N_ + r]. */
+static void paper_triangle_midpoint_dense_dstart_dq(const double *q, const double *q_next, const double *v0, double *t) {
+    long i;
+    int r, c;
+    for (i = 0; i < PAPER_TRIANGLE_MIDPOINT_AGENTS; ++i) {
+        double aa[4];
+        paper_triangle_midpoint_k_dstart_dq_agent(q + i * PAPER_TRIANGLE_MIDPOINT_DIM, q_next + i * PAPER_TRIANGLE_MIDPOINT_DIM, v0 + i * PAPER_TRIANGLE_MIDPOINT_DIM, paper_triangle_midpoint_agent_par[i], aa);
+        for (r = 0; r < PAPER_TRIANGLE_MIDPOINT_DIM; ++r) {
+            for (c = 0; c < PAPER_TRIANGLE_MIDPOINT_DIM; ++c) {
+                t[(i * PAPER_TRIANGLE_MIDPOINT_DIM + c) * N_ + i * PAPER_TRIANGLE_MIDPOINT_DIM + r] += aa[r * PAPER_TRIANGLE_MIDPOINT_DIM + c];
+            }
+        }
+    }
+    for (i = 0; i < PAPER_TRIANGLE_MIDPOINT_EDGES; ++i) {
+        const long a = paper_triangle_midpoint_edge_i[i], b = paper_triangle_midpoint_edge_j[i];
+        const long row[4] = { a, a, b, b }, col[4] = { a, b, a, b };
+        double blk[4][4];
+        int k;
+        paper_triangle_midpoint_k_dstart_dq_edge(q + a * PAPER_TRIANGLE_MIDPOINT_DIM, q + b * PAPER_TRIANGLE_MIDPOINT_DIM, q_next + a * PAPER_TRIANGLE_MIDPOINT_DIM, q_next + b * PAPER_TRIANGLE_MIDPOINT_DIM, paper_triangle_midpoint_edge_par[i], blk[0], blk[1], blk[2], blk[3]);
+        for (k = 0; k < 4; ++k) {
+            for (r = 0; r < PAPER_TRIANGLE_MIDPOINT_DIM; ++r) {
+                for (c = 0; c < PAPER_TRIANGLE_MIDPOINT_DIM; ++c) {
+                    t[(col[k] * PAPER_TRIANGLE_MIDPOINT_DIM + c) * N_ + row[k] * PAPER_TRIANGLE_MIDPOINT_DIM + r] += blk[k][r * PAPER_TRIANGLE_MIDPOINT_DIM + c];
+                }
+            }
+        }
+    }
+}
+
+/* t += the matrix of dstart_dv0 (agents, then each edge's ii ij ji jj blocks), column-major:
+ * entry (r, c) at t[c * N_ + r]. */
+static void paper_triangle_midpoint_dense_dstart_dv0(const double *q, const double *v0, double *t) {
+    long i;
+    int r, c;
+    for (i = 0; i < PAPER_TRIANGLE_MIDPOINT_AGENTS; ++i) {
+        double aa[4];
+        paper_triangle_midpoint_k_dstart_dv0_agent(q + i * PAPER_TRIANGLE_MIDPOINT_DIM, v0 + i * PAPER_TRIANGLE_MIDPOINT_DIM, paper_triangle_midpoint_agent_par[i], aa);
+        for (r = 0; r < PAPER_TRIANGLE_MIDPOINT_DIM; ++r) {
+            for (c = 0; c < PAPER_TRIANGLE_MIDPOINT_DIM; ++c) {
+                t[(i * PAPER_TRIANGLE_MIDPOINT_DIM + c) * N_ + i * PAPER_TRIANGLE_MIDPOINT_DIM + r] += aa[r * PAPER_TRIANGLE_MIDPOINT_DIM + c];
+            }
+        }
+    }
+}
+
+/* The blocks of jacobian: agent i's at ag + i * 4, edge e's ii ij ji jj at ed + (4 e + k) * 4. */
+static void paper_triangle_midpoint_blocks_jacobian(const double *q, const double *q_next, double *ag, double *ed) {
+    long i;
+    for (i = 0; i < PAPER_TRIANGLE_MIDPOINT_AGENTS; ++i) {
+        paper_triangle_midpoint_k_jacobian_agent(q + i * PAPER_TRIANGLE_MIDPOINT_DIM, q_next + i * PAPER_TRIANGLE_MIDPOINT_DIM, paper_triangle_midpoint_agent_par[i], ag + i * 4);
+    }
+    for (i = 0; i < PAPER_TRIANGLE_MIDPOINT_EDGES; ++i) {
+        const long a = paper_triangle_midpoint_edge_i[i], b = paper_triangle_midpoint_edge_j[i];
+        double *o = ed + 4 * i * 4;
+        paper_triangle_midpoint_k_jacobian_edge(q + a * PAPER_TRIANGLE_MIDPOINT_DIM, q + b * PAPER_TRIANGLE_MIDPOINT_DIM, q_next + a * PAPER_TRIANGLE_MIDPOINT_DIM, q_next + b * PAPER_TRIANGLE_MIDPOINT_DIM, paper_triangle_midpoint_edge_par[i], o, o + 4, o + 8, o + 12);
+    }
+}
+
+/* The blocks of dr_dqprev: agent i's at ag + i * 4, edge e's ii ij ji jj at ed + (4 e + k) * 4. */
+static void paper_triangle_midpoint_blocks_dr_dqprev(const double *q_prev, const double *q, double *ag, double *ed) {
+    long i;
+    for (i = 0; i < PAPER_TRIANGLE_MIDPOINT_AGENTS; ++i) {
+        paper_triangle_midpoint_k_dr_dqprev_agent(q_prev + i * PAPER_TRIANGLE_MIDPOINT_DIM, q + i * PAPER_TRIANGLE_MIDPOINT_DIM, paper_triangle_midpoint_agent_par[i], ag + i * 4);
+    }
+    for (i = 0; i < PAPER_TRIANGLE_MIDPOINT_EDGES; ++i) {
+        const long a = paper_triangle_midpoint_edge_i[i], b = paper_triangle_midpoint_edge_j[i];
+        double *o = ed + 4 * i * 4;
+        paper_triangle_midpoint_k_dr_dqprev_edge(q_prev + a * PAPER_TRIANGLE_MIDPOINT_DIM, q_prev + b * PAPER_TRIANGLE_MIDPOINT_DIM, q + a * PAPER_TRIANGLE_MIDPOINT_DIM, q + b * PAPER_TRIANGLE_MIDPOINT_DIM, paper_triangle_midpoint_edge_par[i], o, o + 4, o + 8, o + 12);
+    }
+}
+
+/* The blocks of dr_dq: agent i's at ag + i * 4, edge e's ii ij ji jj at ed + (4 e + k) * 4. */
+static void paper_triangle_midpoint_blocks_dr_dq(const double *q_prev, const double *q, const double *q_next, double *ag, double *ed) {
+    long i;
+    for (i = 0; i < PAPER_TRIANGLE_MIDPOINT_AGENTS; ++i) {
+        paper_triangle_midpoint_k_dr_dq_agent(q_prev + i * PAPER_TRIANGLE_MIDPOINT_DIM, q + i * PAPER_TRIANGLE_MIDPOINT_DIM, q_next + i * PAPER_TRIANGLE_MIDPOINT_DIM, paper_triangle_midpoint_agent_par[i], ag + i * 4);
+    }
+    for (i = 0; i < PAPER_TRIANGLE_MIDPOINT_EDGES; ++i) {
+        const long a = paper_triangle_midpoint_edge_i[i], b = paper_triangle_midpoint_edge_j[i];
+        double *o = ed + 4 * i * 4;
+        paper_triangle_midpoint_k_dr_dq_edge(q_prev + a * PAPER_TRIANGLE_MIDPOINT_DIM, q_prev + b * PAPER_TRIANGLE_MIDPOINT_DIM, q + a * PAPER_TRIANGLE_MIDPOINT_DIM, q + b * PAPER_TRIANGLE_MIDPOINT_DIM, q_next + a * PAPER_TRIANGLE_MIDPOINT_DIM, q_next + b * PAPER_TRIANGLE_MIDPOINT_DIM, paper_triangle_midpoint_edge_par[i], o, o + 4, o + 8, o + 12);
+    }
+}
+
+int paper_triangle_midpoint_jacobian(const double *q_prev, const double *q, const double *u_prev, const double *u,
+                        double *q_next, double *j_prev, double *j_cur, double *j_imp) {
+    struct paper_triangle_midpoint_newton_work s;
+    long c;
+    int status;
+    if (u_prev != 0 || u != 0) {
+        return PAPER_TRIANGLE_MIDPOINT_BAD_ARGUMENT;  /* no control inputs */
+    }
+    status = paper_triangle_midpoint_advance(&s, q_prev, q, q_next);
+    if (status != PAPER_TRIANGLE_MIDPOINT_OK) {
+        return status;
+    }
+    status = paper_triangle_midpoint_bready(&s, q, q_next);
+    if (status != PAPER_TRIANGLE_MIDPOINT_OK) {
+        return status;
+    }
+    paper_triangle_midpoint_zero(j_prev, (long)N_ * N_);
+    paper_triangle_midpoint_zero(j_cur, (long)N_ * N_);
+    paper_triangle_midpoint_zero(j_imp, (long)N_ * N_);
+    paper_triangle_midpoint_dense_dr_dqprev(q_prev, q, j_prev);
+    paper_triangle_midpoint_dense_dr_dq(q_prev, q, q_next, j_cur);
+    for (c = 0; c < N_; ++c) {
+        j_imp[c * N_ + c] = 1.0;
+    }
+    for (c = 0; c < N_; ++c) {
+        paper_triangle_midpoint_bsolve(&s, j_prev + c * N_);
+        paper_triangle_midpoint_bsolve(&s, j_cur + c * N_);
+        paper_triangle_midpoint_bsolve(&s, j_imp + c * N_);
+    }
+    paper_triangle_midpoint_transpose(j_prev);
+    paper_triangle_midpoint_transpose(j_cur);
+    paper_triangle_midpoint_transpose(j_imp);
+    return vg_finite(j_prev, (long)N_ * N_) && vg_finite(j_cur, (long)N_ * N_) && vg_finite(j_imp, (long)N_ * N_)
+        ? PAPER_TRIANGLE_MIDPOINT_OK : PAPER_TRIANGLE_MIDPOINT_NONFINITE;
+}
+
+int paper_triangle_midpoint_start_jacobian(const double *q0, const double *v0, const double *u, double *q1,
+                              double *d_q0, double *d_v0, double *d_imp) {
+    struct paper_triangle_midpoint_newton_work s;
+    long c;
+    int status;
+    if (u != 0) {
+        return PAPER_TRIANGLE_MIDPOINT_BAD_ARGUMENT;  /* no control inputs */
+    }
+    status = paper_triangle_midpoint_begin(&s, q0, v0, q1);
+    if (status != PAPER_TRIANGLE_MIDPOINT_OK) {
+        return status;
+    }
+    paper_triangle_midpoint_zero(d_q0, (long)N_ * N_);
+    paper_triangle_midpoint_zero(d_v0, (long)N_ * N_);
+    paper_triangle_midpoint_zero(d_imp, (long)N_ * N_);
+    status = paper_triangle_midpoint_bready(&s, q0, q1);
+    if (status != PAPER_TRIANGLE_MIDPOINT_OK) {
+        return status;
+    }
+    paper_triangle_midpoint_dense_dstart_dq(q0, q1, v0, d_q0);
+    paper_triangle_midpoint_dense_dstart_dv0(q0, v0, d_v0);
+    for (c = 0; c < N_; ++c) {
+        d_imp[c * N_ + c] = 1.0;
+    }
+    for (c = 0; c < N_; ++c) {
+        paper_triangle_midpoint_bsolve(&s, d_q0 + c * N_);
+        paper_triangle_midpoint_bsolve(&s, d_v0 + c * N_);
+        paper_triangle_midpoint_bsolve(&s, d_imp + c * N_);
+    }
+    paper_triangle_midpoint_transpose(d_q0);
+    paper_triangle_midpoint_transpose(d_v0);
+    paper_triangle_midpoint_transpose(d_imp);
+    return vg_finite(d_q0, (long)N_ * N_) && vg_finite(d_v0, (long)N_ * N_) && vg_finite(d_imp, (long)N_ * N_)
+        ? PAPER_TRIANGLE_MIDPOINT_OK : PAPER_TRIANGLE_MIDPOINT_NONFINITE;
+}
+
+int paper_triangle_midpoint_jacobian_blocks(const double *q_prev, const double *q, const double *u_prev, const double *u,
+                               double *q_next, double *b_agent, double *b_edge, double *prev_agent,
+                               double *prev_edge, double *cur_agent, double *cur_edge) {
+    struct paper_triangle_midpoint_newton_work s;
+    int status;
+    if (u_prev != 0 || u != 0) {
+        return PAPER_TRIANGLE_MIDPOINT_BAD_ARGUMENT;  /* no control inputs */
+    }
+    status = paper_triangle_midpoint_advance(&s, q_prev, q, q_next);
+    if (status != PAPER_TRIANGLE_MIDPOINT_OK) {
+        return status;
+    }
+    paper_triangle_midpoint_blocks_jacobian(q, q_next, b_agent, b_edge);
+    paper_triangle_midpoint_blocks_dr_dqprev(q_prev, q, prev_agent, prev_edge);
+    paper_triangle_midpoint_blocks_dr_dq(q_prev, q, q_next, cur_agent, cur_edge);
+    status = vg_finite(b_agent, PAPER_TRIANGLE_MIDPOINT_AGENTS * 4) && vg_finite(prev_agent, PAPER_TRIANGLE_MIDPOINT_AGENTS * 4)
+        && vg_finite(cur_agent, PAPER_TRIANGLE_MIDPOINT_AGENTS * 4);
+    status = status && vg_finite(b_edge, 4L * PAPER_TRIANGLE_MIDPOINT_EDGES * 4)
+        && vg_finite(prev_edge, 4L * PAPER_TRIANGLE_MIDPOINT_EDGES * 4) && vg_finite(cur_edge, 4L * PAPER_TRIANGLE_MIDPOINT_EDGES * 4);
+    return status ? PAPER_TRIANGLE_MIDPOINT_OK : PAPER_TRIANGLE_MIDPOINT_NONFINITE;
 }

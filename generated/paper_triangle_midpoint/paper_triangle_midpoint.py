@@ -408,6 +408,7 @@ START = "legendre"
 ENERGY = "discrete"
 NEWTON_TOLERANCE = 1e-12
 NEWTON_MAX_ITERATIONS = 50
+CONTROL = None
 
 # Tables: edges, parameters _A<k>_<name> per agent and _E<k>_<name> per edge (k: position in
 # the table), and the sparse factor's pattern and numbers (vigen.factor.SparseFactor).
@@ -677,6 +678,177 @@ def _agent_p_initial(q, v0):
     return out0
 
 
+def _agent_dr_dqprev(q_prev, q):
+    """blocks of dR/dq_{k-1} = dp^+(q_{k-1}, q_k)/dq_{k-1}, row-major: dq_{k+1}/dq_{k-1} =
+    B^{-1} dR/dq_{k-1}. Agent part."""
+    t0 = -_A0_m/STEP
+    out0 = (
+        np.column_stack((t0, np.full(AGENTS, 0, dtype=np.float64), np.full(AGENTS, 0,
+        dtype=np.float64), t0))
+    )
+    return out0
+
+
+def _edge_dr_dqprev(q_prev_i, q_prev_j, q_i, q_j):
+    """blocks of dR/dq_{k-1} = dp^+(q_{k-1}, q_k)/dq_{k-1}, row-major: dq_{k+1}/dq_{k-1} =
+    B^{-1} dR/dq_{k-1}. Edge part: contributions to agents i, j (tags sorted)."""
+    qpi0 = q_prev_i[:, 0]
+    qpi1 = q_prev_i[:, 1]
+    qpj0 = q_prev_j[:, 0]
+    qpj1 = q_prev_j[:, 1]
+    qci0 = q_i[:, 0]
+    qci1 = q_i[:, 1]
+    qcj0 = q_j[:, 0]
+    qcj1 = q_j[:, 1]
+    t0 = (1/2)*qci0 - 1/2*qcj0 + (1/2)*qpi0 - 1/2*qpj0
+    t1 = 2*qci0 - 2*qcj0 + 2*qpi0 - 2*qpj0
+    t2 = (1/8)*STEP
+    t3 = t1*t2
+    t4 = (1/2)*_E1_w
+    t5 = (1/2)*qci1 - 1/2*qcj1 + (1/2)*qpi1 - 1/2*qpj1
+    t6 = (1/4)*STEP*(-_E0_d**2 + t0**2 + t5**2)
+    t7 = -t4 + t6
+    t8 = 2*qci1 - 2*qcj1 + 2*qpi1 - 2*qpj1
+    t9 = t2*t8
+    t10 = -t0
+    t11 = t4 - t6
+    t12 = -t5
+    t13 = -t1*t2
+    t14 = -t2*t8
+    out0 = np.column_stack((-t0*t3 - t7, -t3*t5, -t0*t9, -t5*t9 - t7))
+    out1 = np.column_stack((-t10*t3 - t11, -t12*t3, -t10*t9, -t11 - t12*t9))
+    out2 = np.column_stack((-t0*t13 - t11, -t13*t5, -t0*t14, -t11 - t14*t5))
+    out3 = np.column_stack((-t10*t13 - t7, -t12*t13, -t10*t14, -t12*t14 - t7))
+    return out0, out1, out2, out3
+
+
+def _agent_dr_dq(q_prev, q, q_next):
+    """blocks of dR/dq_k = d(p^+(q_{k-1}, q_k) - p^-(q_k, q_{k+1}))/dq_k, row-major:
+    dq_{k+1}/dq_k = B^{-1} dR/dq_k. Agent part."""
+    t0 = 2*_A0_m/STEP
+    out0 = (
+        np.column_stack((t0, np.full(AGENTS, 0, dtype=np.float64), np.full(AGENTS, 0,
+        dtype=np.float64), t0))
+    )
+    return out0
+
+
+def _edge_dr_dq(q_prev_i, q_prev_j, q_i, q_j, q_next_i, q_next_j):
+    """blocks of dR/dq_k = d(p^+(q_{k-1}, q_k) - p^-(q_k, q_{k+1}))/dq_k, row-major:
+    dq_{k+1}/dq_k = B^{-1} dR/dq_k. Edge part: contributions to agents i, j (tags
+    sorted)."""
+    qpi0 = q_prev_i[:, 0]
+    qpi1 = q_prev_i[:, 1]
+    qpj0 = q_prev_j[:, 0]
+    qpj1 = q_prev_j[:, 1]
+    qci0 = q_i[:, 0]
+    qci1 = q_i[:, 1]
+    qcj0 = q_j[:, 0]
+    qcj1 = q_j[:, 1]
+    qni0 = q_next_i[:, 0]
+    qni1 = q_next_i[:, 1]
+    qnj0 = q_next_j[:, 0]
+    qnj1 = q_next_j[:, 1]
+    t0 = (1/2)*qci0 - 1/2*qcj0
+    t1 = (1/2)*qni0 - 1/2*qnj0 + t0
+    t2 = 2*qci0 - 2*qcj0
+    t3 = 2*qni0 - 2*qnj0 + t2
+    t4 = (1/8)*STEP
+    t5 = t3*t4
+    t6 = (1/2)*qpi0 - 1/2*qpj0 + t0
+    t7 = 2*qpi0 - 2*qpj0 + t2
+    t8 = t4*t7
+    t9 = -_E0_d**2
+    t10 = (1/2)*qci1 - 1/2*qcj1
+    t11 = (1/2)*qni1 - 1/2*qnj1 + t10
+    t12 = (1/4)*STEP
+    t13 = (1/2)*qpi1 - 1/2*qpj1 + t10
+    t14 = t12*(t1**2 + t11**2 + t9) + t12*(t13**2 + t6**2 + t9)
+    t15 = 2*qci1 - 2*qcj1
+    t16 = 2*qni1 - 2*qnj1 + t15
+    t17 = t16*t4
+    t18 = 2*qpi1 - 2*qpj1 + t15
+    t19 = t18*t4
+    t20 = -t1
+    t21 = -t6
+    t22 = -t11
+    t23 = -t13
+    t24 = -t3*t4
+    t25 = -t4*t7
+    t26 = -t16*t4
+    t27 = -t18*t4
+    out0 = (
+        np.column_stack((-t1*t5 - t14 - t6*t8, -t11*t5 - t13*t8, -t1*t17 - t19*t6, -t11*t17 -
+        t13*t19 - t14))
+    )
+    out1 = (
+        np.column_stack((t14 - t20*t5 - t21*t8, -t22*t5 - t23*t8, -t17*t20 - t19*t21, t14 -
+        t17*t22 - t19*t23))
+    )
+    out2 = (
+        np.column_stack((-t1*t24 + t14 - t25*t6, -t11*t24 - t13*t25, -t1*t26 - t27*t6, -t11*t26
+        - t13*t27 + t14))
+    )
+    out3 = (
+        np.column_stack((-t14 - t20*t24 - t21*t25, -t22*t24 - t23*t25, -t20*t26 - t21*t27, -t14
+        - t22*t26 - t23*t27))
+    )
+    return out0, out1, out2, out3
+
+
+def _agent_dstart_dq(q, q_next, v0):
+    """blocks of d(p_0(q_0, v_0) - p^-(q_0, q_1))/dq_0, row-major: dq_1/dq_0 = B^{-1} (this).
+    Agent part."""
+    t0 = _A0_m/STEP
+    out0 = (
+        np.column_stack((t0, np.full(AGENTS, 0, dtype=np.float64), np.full(AGENTS, 0,
+        dtype=np.float64), t0))
+    )
+    return out0
+
+
+def _edge_dstart_dq(q_i, q_j, q_next_i, q_next_j):
+    """blocks of d(p_0(q_0, v_0) - p^-(q_0, q_1))/dq_0, row-major: dq_1/dq_0 = B^{-1} (this).
+    Edge part: contributions to agents i, j (tags sorted)."""
+    qci0 = q_i[:, 0]
+    qci1 = q_i[:, 1]
+    qcj0 = q_j[:, 0]
+    qcj1 = q_j[:, 1]
+    qni0 = q_next_i[:, 0]
+    qni1 = q_next_i[:, 1]
+    qnj0 = q_next_j[:, 0]
+    qnj1 = q_next_j[:, 1]
+    t0 = (1/2)*qci0 - 1/2*qcj0 + (1/2)*qni0 - 1/2*qnj0
+    t1 = 2*qci0 - 2*qcj0 + 2*qni0 - 2*qnj0
+    t2 = (1/8)*STEP
+    t3 = t1*t2
+    t4 = (1/2)*_E1_w
+    t5 = (1/2)*qci1 - 1/2*qcj1 + (1/2)*qni1 - 1/2*qnj1
+    t6 = (1/4)*STEP*(-_E0_d**2 + t0**2 + t5**2)
+    t7 = -t4 + t6
+    t8 = 2*qci1 - 2*qcj1 + 2*qni1 - 2*qnj1
+    t9 = t2*t8
+    t10 = -t0
+    t11 = t4 - t6
+    t12 = -t5
+    t13 = -t1*t2
+    t14 = -t2*t8
+    out0 = np.column_stack((-t0*t3 - t7, -t3*t5, -t0*t9, -t5*t9 - t7))
+    out1 = np.column_stack((-t10*t3 - t11, -t12*t3, -t10*t9, -t11 - t12*t9))
+    out2 = np.column_stack((-t0*t13 - t11, -t13*t5, -t0*t14, -t11 - t14*t5))
+    out3 = np.column_stack((-t10*t13 - t7, -t12*t13, -t10*t14, -t12*t14 - t7))
+    return out0, out1, out2, out3
+
+
+def _agent_dstart_dv0(q, v0):
+    """blocks of dp_0(q_0, v_0)/dv_0, row-major: dq_1/dv_0 = B^{-1} (this). Agent part."""
+    out0 = (
+        np.column_stack((_A0_m, np.full(AGENTS, 0, dtype=np.float64), np.full(AGENTS, 0,
+        dtype=np.float64), _A0_m))
+    )
+    return out0
+
+
 def _assemble(agent_part, edge_parts):
     """Add the edge contributions (to agents i, then j) into the agent rows: per column,
     one bincount over the edges' i ends and one over their j ends (sums in edge order)."""
@@ -783,6 +955,108 @@ def _begin(q0, v0):
     return _newton(q0, _p_initial(q0, v0), q0 + STEP * v0, 1)
 
 
+# ---- derivatives of the step (docs/math.md section 9): R(q_{k-1}, q_k, q_{k+1}) = 0 and
+# B = dp^-/dq_{k+1} give dq_{k+1}/dx = B^{-1} dR/dx (the implicit function theorem).
+DENSE_MAX = 4096
+"""Largest AGENTS * DIM of the dense Jacobians (jacobian_blocks serves larger formations)."""
+
+
+def _dense(agent, edge):
+    """The (AGENTS*DIM)^2 matrix of a block kernel: agent i's n x n block at (i, i), edge
+    (i, j)'s blocks ii, ij, ji, jj at (i, i), (i, j), (j, i), (j, j); agents first, then the
+    edges in order."""
+    if AGENTS * DIM > DENSE_MAX:
+        raise ValueError(f"{NAME}: the dense Jacobian of {AGENTS * DIM} unknowns is over DENSE_MAX = "
+                         f"{DENSE_MAX}; use jacobian_blocks() (the blocks on the graph)")
+    out = np.zeros((AGENTS, DIM, AGENTS, DIM))
+    own = np.arange(AGENTS)
+    out[own, :, own, :] = agent.reshape(AGENTS, DIM, DIM)
+    if edge is not None:
+        for (a, b), block in zip(((_I, _I), (_I, _J), (_J, _I), (_J, _J)), edge):
+            np.add.at(out, (a, slice(None), b, slice(None)), block.reshape(EDGES, DIM, DIM))
+    return out.reshape(AGENTS * DIM, AGENTS * DIM)
+
+
+def _solve_columns(x, q, q_next):
+    """B^{-1} x with B = dp^-/dq_{k+1} at (q, q_next): Newton's matrix, factored once."""
+    try:
+        lower, upper, inv = sparse_numbers(_B_SIZE, _LU_PTR_LIST, _LU_COLS_LIST, _b_values(q, q_next))
+    except FactorError as exc:
+        raise StepFailure(f"{NAME}: B = dp^-/dq_(k+1) cannot be factored at this state ({exc})", step=-1) from None
+    return sparse_substitute(x, _LU_PERM, _LU_PTR_LIST, _LU_COLS_LIST, lower, upper, inv)
+
+
+def _jacobian(q_prev, q, q_next):
+    """X = [dq_{k+1}/dq_{k-1} | dq_{k+1}/dq_k | B^{-1}] from B X = [dR/dq_{k-1} | dR/dq_k | I], one factor."""
+    size = AGENTS * DIM
+    a_prev = _dense(_agent_dr_dqprev(q_prev, q), _edge_dr_dqprev(*_edge_args(q_prev, q)))
+    a_cur = _dense(_agent_dr_dq(q_prev, q, q_next), _edge_dr_dq(*_edge_args(q_prev, q, q_next)))
+    return _solve_columns(np.concatenate((a_prev, a_cur, np.eye(size)), axis=1), q, q_next)
+
+
+def jacobian(q_prev, q):
+    """(dq_{k+1}/dq_{k-1}, dq_{k+1}/dq_k, B^{-1}, q_{k+1}), the matrices (AGENTS*DIM)^2,
+    rows and columns agent-major: the step's exact derivatives, B^{-1} = dq_{k+1}/dp the
+    response to an impulse in the momentum balance at t_k."""
+    q_next = step(q_prev, q)
+    q_prev, q = _inputs(q_prev=q_prev, q=q)
+    with np.errstate(over="ignore", invalid="ignore"):
+        x = _checked(_jacobian(q_prev, q, q_next), "jacobian")
+    size = AGENTS * DIM
+    return x[:, :size], x[:, size:2 * size], x[:, 2 * size:], q_next
+
+
+def start_jacobian(q0, v0):
+    """(dq_1/dq_0, dq_1/dv_0, dq_1/dp_0, q_1): the start's derivatives, (AGENTS*DIM)^2 each."""
+    q1 = start(q0, v0)
+    q0, v0 = _inputs(q0=q0, v0=v0)
+    size = AGENTS * DIM
+    with np.errstate(over="ignore", invalid="ignore"):
+        a_q = _dense(_agent_dstart_dq(q0, q1, v0), _edge_dstart_dq(*_edge_args(q0, q1)))
+        a_v = _dense(_agent_dstart_dv0(q0, v0), None)
+        x = _solve_columns(np.concatenate((a_q, a_v, np.eye(size)), axis=1), q0, q1)
+    return (_checked(x[:, :size], "start_jacobian"), _checked(x[:, size:2 * size], "start_jacobian"),
+            _checked(x[:, 2 * size:], "start_jacobian"), q1)
+
+
+def jacobian_params(q_prev, q):
+    """dq_{k+1}/d theta for each run-time parameter: name -> (AGENTS*DIM,) for the step h,
+    (AGENTS*DIM, AGENTS) for a per-agent one, (AGENTS*DIM, EDGES) for a per-edge one."""
+    q_next = step(q_prev, q)
+    q_prev, q = _inputs(q_prev=q_prev, q=q)
+    parts = []
+    with np.errstate(over="ignore", invalid="ignore"):
+        if not parts:
+            return {}
+        x = _solve_columns(np.concatenate(parts, axis=1), q, q_next)
+    out = {}
+    k = 0
+    for name, width in ():
+        out[name] = _checked(x[:, k] if width == 0 else x[:, k:k + width], "jacobian_params")
+        k += max(width, 1)
+    return out
+
+
+def jacobian_blocks(q_prev, q):
+    """The blocks of B = dp^-/dq_{k+1}, dR/dq_{k-1} and dR/dq_k on the graph, and q_{k+1}:
+    each a pair (agent blocks (AGENTS, DIM, DIM), edge blocks (EDGES, 4, DIM, DIM) or None;
+    the edge blocks ii, ij, ji, jj of edge (i, j)), the matrix being their sum as _dense
+    lays them out. No dense matrix: the form for large formations."""
+    q_next = step(q_prev, q)
+    q_prev, q = _inputs(q_prev=q_prev, q=q)
+
+    def pair(agent, edge):
+        a = _checked(agent.reshape(AGENTS, DIM, DIM), "jacobian_blocks")
+        return a, (None if edge is None else _checked(np.stack(edge, axis=1).reshape(EDGES, 4, DIM, DIM),
+                                                      "jacobian_blocks"))
+
+    with np.errstate(over="ignore", invalid="ignore"):
+        b = pair(_agent_jacobian(q, q_next), _edge_jacobian(*_edge_args(q, q_next)))
+        a_prev = pair(_agent_dr_dqprev(q_prev, q), _edge_dr_dqprev(*_edge_args(q_prev, q)))
+        a_cur = pair(_agent_dr_dq(q_prev, q, q_next), _edge_dr_dq(*_edge_args(q_prev, q, q_next)))
+    return b, a_prev, a_cur, q_next
+
+
 def _state(x, what):
     a = np.asarray(x, dtype=np.float64)
     if a.shape != (AGENTS, DIM):
@@ -795,7 +1069,7 @@ def _which(k):
 
 
 def _finite(x, k):
-    if not np.all(np.isfinite(x)):
+    if not np.isfinite(x).all():
         raise StepFailure(f"{NAME}: non-finite state at {_which(k)}", step=k)
     return x
 
@@ -935,7 +1209,7 @@ def simulate_batch(q0s, v0s, steps, params=None):
 
 def _checked(values, what):
     """``values`` if every entry is finite, else StepFailure (as a step would raise)."""
-    if not np.all(np.isfinite(values)):
+    if not np.isfinite(values).all():
         raise StepFailure(f"{NAME}: non-finite {what}", step=-1)
     return values
 
@@ -944,7 +1218,7 @@ def _inputs(**states):
     out = []
     for what, x in states.items():
         a = _state(x, what)
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             raise StepFailure(f"{NAME}: non-finite input {what}", step=-1)
         out.append(a)
     return out
