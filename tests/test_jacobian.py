@@ -260,7 +260,7 @@ def test_the_check_of_vigen_check_catches_a_wrong_derivative(steppers: dict[str,
     st = steppers["control_global"]
     spec = load_spec(SPECS / "control_global.yaml")
     good = derivative_report(st, spec)
-    assert good is not None and good.ok() and good.checks == 2 * 3 * 4
+    assert good.ok() and good.checks == 2 * 3 * 5
 
     class Off:
         """The stepper with dR/dq_k scaled by 1 + 1e-4."""
@@ -276,4 +276,28 @@ def test_the_check_of_vigen_check_catches_a_wrong_derivative(steppers: dict[str,
             return st.jacobian(*args)
 
     bad = derivative_report(Off(), spec)
-    assert bad is not None and not bad.ok() and bad.worst > 1e-5
+    assert not bad.ok() and bad.worst > 1e-5
+
+
+def test_generated_lines_of_the_new_code_stay_under_100_characters(steppers: dict[str, Any]) -> None:
+    """Controlled, local, implicit and run-time modules are read by reviewers too."""
+    long = [f"{st.NAME}.py:{n}" for st in steppers.values()
+            for n, line in enumerate((st.folder / f"{st.NAME}.py").read_text(encoding="utf-8").splitlines(), 1)
+            if len(line) > 100]
+    assert not long, long
+
+
+def test_the_derivative_check_runs_without_initial_data(tmp_path: Path) -> None:
+    """A spec without `initial:` is checked at vigen.verify's fixed configuration (an outside try
+    found the check silently skipped there)."""
+    from vigen.derivative_verify import derivative_report
+
+    text = (SPECS / "control_implicit.yaml").read_text(encoding="utf-8")
+    spec_path = tmp_path / "noinit.yaml"
+    spec_path.write_text("\n".join(line for line in text.splitlines() if not line.startswith("initial:"))
+                         .replace("name: control_implicit", "name: noinit") + "\n", encoding="utf-8")
+    spec = load_spec(spec_path)
+    assert spec.initial is None
+    build(spec_path, tmp_path)
+    report = derivative_report(vigen.load(tmp_path / "noinit"), spec)
+    assert report.ok() and report.checks == 2 * 3 * 5

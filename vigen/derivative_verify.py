@@ -1,12 +1,20 @@
 """``vigen check``'s test of a stepper's derivatives (docs/math.md section 9, contract §3.7).
 
-At the spec's initial data ``(q_0, q_1 = start(q_0, v_0))`` and a state two steps on, in a
-few seeded directions ``d``: the central difference of the step,
-``delta = (step(x + eps d) - step(x - eps d)) / (2 eps)``, must satisfy ``B delta = A d``
-with the sparse ``B``, ``A = dR/dx`` of ``jacobian_terms`` (any size: matrix-vector products
-only), and, where the dense Jacobian is affordable, ``J d = delta``. For a controlled stepper
-the same for the inputs (they enter linearly). The derivatives are thus checked against the
-stepper's own step, on every backend.
+At the spec's initial data (or :func:`vigen.verify.initial_data`'s fixed configuration)
+``(q_0, q_1 = start(q_0, v_0))`` and a state two steps on, in a few seeded directions ``d``:
+
+- the blocks ``B``, ``dR/dq_{k-1}``, ``dR/dq_k`` of ``jacobian_terms`` against central
+  differences of the stepper's own ``residual`` (an explicit function of the three states,
+  so there is no Newton noise in the difference): ``dR/dx d`` and ``-B d`` (any size:
+  matrix-vector products only);
+- where the dense Jacobian is affordable, ``J d = B^{-1} (dR/dx d)`` (the backend's solve)
+  and, for explicit schemes, ``J d`` against central differences of ``step`` itself;
+- for a controlled stepper, the input columns against differences of ``step`` (the inputs
+  enter linearly, so a large difference is exact).
+
+Each comparison takes the best of four difference steps ``eps = 1e-4 h |q|, ..., 1e-7 h |q|``:
+a kinetic term nonlinear in ``v = (q_{k+1} - q_k)/h`` varies on the scale of ``h``, and no
+single step suits every model, while a wrong derivative disagrees at every step.
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ from numpy.typing import NDArray
 
 from .jacobians import Csr
 from .spec_model import Spec
+from .verify import initial_data
 
 Array = NDArray[np.float64]
 
@@ -62,40 +71,58 @@ def _difference(stepper: Any, states: list[list[Array]], inputs: list[Any], eps:
     return (ends[0] - ends[1]) / (2 * eps)
 
 
-def derivative_report(stepper: Any, spec: Spec, directions: int = 3, seed: int = 5) -> DerivativeReport | None:
-    """The report, or None without initial data to take the states from."""
-    if spec.initial is None:
-        return None
-    q0 = np.array(spec.initial.positions, dtype=np.float64)
-    v0 = np.array(spec.initial.velocities, dtype=np.float64)
+def _residual_difference(stepper: Any, states: tuple[Array, Array, Array], which: int, d: Array,
+                         eps: float) -> Array:
+    """Central difference of ``residual`` in state ``which`` (0: q_{k-1}, 1: q_k, 2: q_{k+1})."""
+    plus, minus = list(states), list(states)
+    plus[which] = states[which] + eps * d
+    minus[which] = states[which] - eps * d
+    return (np.asarray(stepper.residual(*plus)).ravel() - np.asarray(stepper.residual(*minus)).ravel()) / (2 * eps)
+
+
+def _best(got: Array, differences: Any) -> float:
+    """The smallest gap of ``got`` to any of the ``differences`` (one per difference step)."""
+    return min(_gap(got, want) for want in differences)
+
+
+def derivative_report(stepper: Any, spec: Spec, directions: int = 3, seed: int = 5) -> DerivativeReport:
+    """The report (module docstring)."""
+    q0, v0 = initial_data(spec)
     rng = np.random.default_rng(seed)
     controlled = stepper.CONTROL is not None
     shape = q0.shape
     size = q0.size
-    scale = max(1.0, float(np.max(np.abs(q0))))
-    eps = 1e-6 * scale
+    explicit = stepper.SCHEME != "implicit"
     q1 = stepper.start(q0, v0)
     q2 = stepper.step(q0, q1)
-    states = [(q0, q1), (q1, q2)]
     worst, checks = 0.0, 0
-    for q_prev, q in states:
+    for q_prev, q in ((q0, q1), (q1, q2)):
         u_prev = rng.normal(size=shape) if controlled else None
         u = rng.normal(size=shape) if controlled else None
         terms = stepper.jacobian_terms(q_prev, q, u_prev, u)
+        q_next = terms.q_next
         dense = stepper.jacobian(q_prev, q, u_prev, u) if size <= DENSE_CHECK_MAX else None
+        b = terms.b.toarray() if dense is not None else None
+        base = float(stepper.STEP) * max(1.0, float(np.max(np.abs(q))))
+        steps = [base * 10.0 ** -k for k in range(4, 8)]
         for _ in range(directions):
             d = rng.normal(size=shape)
-            for k, a in enumerate((terms.a_prev, terms.a_cur)):
-                moved = [[q_prev + t * d, q] if k == 0 else [q_prev, q + t * d] for t in (eps, -eps)]
-                delta = _difference(stepper, moved, [u_prev, u], eps)
-                worst = max(worst, _gap(_matvec(terms.b, delta), _matvec(a, d.ravel())))
-                if dense is not None:
-                    worst = max(worst, _gap(dense[k] @ d.ravel(), delta))
+            flat = d.ravel()
+            for which, matrix, sign in ((0, terms.a_prev, 1.0), (1, terms.a_cur, 1.0), (2, terms.b, -1.0)):
+                got = sign * _matvec(matrix, flat)
+                worst = max(worst, _best(got, (_residual_difference(stepper, (q_prev, q, q_next), which, d, e)
+                                               for e in steps)))
                 checks += 1
+                if dense is not None and b is not None and which < 2:
+                    worst = max(worst, _gap(dense[which] @ flat, np.linalg.solve(b, got)))
+                    if explicit:  # the step is then a closed-form function: difference it too
+                        worst = max(worst, _best(dense[which] @ flat, (_difference(
+                            stepper, [[q_prev + t * d, q] if which == 0 else [q_prev, q + t * d] for t in (e, -e)],
+                            [u_prev, u], e) for e in steps)))
             if u_prev is not None and u is not None and dense is not None:
                 for k, jac in enumerate((dense.u_prev, dense.u)):
                     pushed = [[u_prev + t * d, u] if k == 0 else [u_prev, u + t * d] for t in (1e-2, -1e-2)]
                     delta = _difference(stepper, [[q_prev, q]] * 2, pushed, 1e-2)  # linear in the inputs
-                    worst = max(worst, _gap(jac @ d.ravel(), delta) if np.any(jac) else float(np.max(np.abs(delta))))
+                    worst = max(worst, _gap(jac @ flat, delta) if np.any(jac) else float(np.max(np.abs(delta))))
                     checks += 1
     return DerivativeReport(stepper.NAME, stepper.backend, worst, checks)

@@ -626,7 +626,7 @@ def contact_force_vanishes(spec: Spec, trials: int = 3) -> bool:
             q = rng.standard_normal(n)
             v = rng.standard_normal(n)
             cols = [np.full(E, x) for x in q] * 2 + [np.full(E, x) for x in v] * 2
-            vals = np.stack(dyn._edge_force(E, *cols, *dyn._e_par))
+            vals = np.stack(dyn._edge_force(*cols, *dyn._e_par))
             scale = 1.0 + float(np.max(np.abs(q))) + float(np.max(np.abs(v)))
             if not np.all(np.isfinite(vals)) or float(np.max(np.abs(vals), initial=0.0)) > 1e-12 * scale:
                 return False

@@ -27,7 +27,6 @@ Both classes answer ``acceleration(q, v) -> (s, n)`` and ``jacobian(q, v) -> (A_
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
@@ -35,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import UserError
+from .simulate import lambdified
 from .spec_model import Spec
 
 if TYPE_CHECKING:  # SymPy is imported only for expression models (it takes half a second)
@@ -165,18 +165,6 @@ class BuiltinDynamics:
 # --------------------------------------------------------------- expression models
 
 
-def _lambdified(exprs: list[sp.Expr], args: list[sp.Symbol]) -> Callable[..., list[Array]]:
-    """numpy function of ``args`` (arrays of one length) returning one array per expression."""
-    import sympy as sp
-
-    fn = sp.lambdify(args, exprs, modules="numpy")
-
-    def call(size: int, *values: Array) -> list[Array]:
-        return [np.broadcast_to(np.asarray(r, dtype=np.float64), (size,)) for r in fn(*values)]
-
-    return call
-
-
 class ExpressionDynamics:
     """Any model of the spec but a custom Lagrangian, differentiated by SymPy.
 
@@ -215,11 +203,11 @@ class ExpressionDynamics:
         # dF/dq: ii, ij, ji, jj; dF/dv: ii, ij, ji, jj  (each n*n entries, row-major)
         jac_q = blocks(on_i, ed.qi) + blocks(on_i, ed.qj) + blocks(on_j, ed.qi) + blocks(on_j, ed.qj)
         jac_v = blocks(on_i, ed.vi) + blocks(on_i, ed.vj) + blocks(on_j, ed.vi) + blocks(on_j, ed.vj)
-        self._edge_force = _lambdified(on_i + on_j, e_args)
-        self._edge_jac = _lambdified(jac_q + jac_v, e_args)
+        self._edge_force = lambdified(on_i + on_j, e_args)
+        self._edge_jac = lambdified(jac_q + jac_v, e_args)
         self._agent = any(c != 0 for c in ag.force)
-        self._agent_force = _lambdified(list(ag.force), a_args)
-        self._agent_jac = _lambdified(blocks(list(ag.force), ag.q) + blocks(list(ag.force), ag.v), a_args)
+        self._agent_force = lambdified(list(ag.force), a_args)
+        self._agent_jac = lambdified(blocks(list(ag.force), ag.q) + blocks(list(ag.force), ag.v), a_args)
         self._e_par = [np.asarray(v, dtype=np.float64) for v in ed.values]
         self._a_par = [np.asarray(v, dtype=np.float64) for v in ag.values]
 
@@ -235,10 +223,10 @@ class ExpressionDynamics:
         n, E = self.n, self.edges.shape[0]
         f = np.zeros(self.s * n)
         if E:
-            vals = np.stack(self._edge_force(E, *self._edge_cols(q, v)), axis=-1)  # (E, 2n)
+            vals = np.stack(self._edge_force(*self._edge_cols(q, v)), axis=-1)  # (E, 2n)
             f += self._asm.vector(vals[:, :n], vals[:, n:])
         if self._agent:
-            f += np.stack(self._agent_force(self.s, *self._agent_cols(q, v)), axis=-1).ravel()
+            f += np.stack(self._agent_force(*self._agent_cols(q, v)), axis=-1).ravel()
         out: Array = (f * self._inv_m).reshape(self.s, n)
         return out
 
@@ -246,10 +234,10 @@ class ExpressionDynamics:
         n, s, E = self.n, self.s, self.edges.shape[0]
         N = s * n
         if E:
-            vals = np.stack(self._edge_jac(E, *self._edge_cols(q, v)), axis=0)  # (8 n n, E)
+            vals = np.stack(self._edge_jac(*self._edge_cols(q, v)), axis=0)  # (8 n n, E)
             per = vals.reshape(2, 4, n, n, E).transpose(0, 1, 4, 2, 3)  # (q|v, block, E, n, n)
         if self._agent:
-            av = np.stack(self._agent_jac(s, *self._agent_cols(q, v)), axis=0).reshape(2, n, n, s)
+            av = np.stack(self._agent_jac(*self._agent_cols(q, v)), axis=0).reshape(2, n, n, s)
             agent = av.transpose(0, 3, 1, 2)  # (q|v, s, n, n)
         out = []
         for k in range(2):

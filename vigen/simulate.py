@@ -125,7 +125,9 @@ class Progress:
 # ------------------------------------------------------------- vectorized kernels
 
 
-def _lambdified(exprs: Sequence[sp.Expr], args: Sequence[sp.Symbol]) -> Callable[..., list[Array]]:
+def lambdified(exprs: Sequence[sp.Expr], args: Sequence[sp.Symbol]) -> Callable[..., list[Array]]:
+    """numpy function of ``args`` returning one array per expression, broadcast to the
+    arguments' common shape (SymPy's printing of expressions built by vigen.expr)."""
     fn = sp.lambdify(list(args), list(exprs), modules="numpy")
 
     def call(*values: Any) -> list[Array]:
@@ -156,7 +158,7 @@ class KernelEvaluator:
         agent_exprs = self.kernel.agent_out["i"]
         width = len(agent_exprs)
         a_args = [*sy.agent[ra], *sy.agent[rb], *model.agent.params, H]
-        a_fn = _lambdified(agent_exprs, a_args)
+        a_fn = lambdified(agent_exprs, a_args)
         a_par = [np.asarray(v, dtype=np.float64)[None, :] for v in model.agent.values]
         a_vals = a_fn(*(xa[:, :, k] for k in range(n)), *(xb[:, :, k] for k in range(n)), *a_par, self.step)
         out = np.stack(a_vals, axis=-1).astype(np.float64, copy=True)
@@ -171,7 +173,7 @@ class KernelEvaluator:
             scatter_j = np.zeros((len(J), s))
             scatter_j[np.arange(len(J)), J] = 1.0
             for tag, scatter in (("i", scatter_i), ("j", scatter_j)):
-                vals = _lambdified(self.kernel.edge_out[tag], e_args)(*states, *e_par, self.step)
+                vals = lambdified(self.kernel.edge_out[tag], e_args)(*states, *e_par, self.step)
                 per_edge = np.stack(vals, axis=-1)  # (K, E, c)
                 out += np.einsum("kec,es->ksc", per_edge, scatter)
         assert out.shape[-1] == width

@@ -1092,8 +1092,9 @@ def _dense(agent, edge):
     (i, j)'s blocks ii, ij, ji, jj at (i, i), (i, j), (j, i), (j, j); agents first, then the
     edges in order."""
     if AGENTS * DIM > DENSE_MAX:
-        raise ValueError(f"{NAME}: the dense Jacobian of {AGENTS * DIM} unknowns is over DENSE_MAX = "
-                         f"{DENSE_MAX}; use jacobian_blocks() (the blocks on the graph)")
+        raise ValueError(f"{NAME}: the dense Jacobian of {AGENTS * DIM} unknowns is over "
+                         f"DENSE_MAX = {DENSE_MAX}; use jacobian_blocks() (the blocks on the "
+                         "graph)")
     out = np.zeros((AGENTS, DIM, AGENTS, DIM))
     own = np.arange(AGENTS)
     out[own, :, own, :] = agent.reshape(AGENTS, DIM, DIM)
@@ -1106,24 +1107,29 @@ def _dense(agent, edge):
 def _solve_columns(x, q, q_next):
     """B^{-1} x with B = dp^-/dq_{k+1} at (q, q_next): Newton's matrix, factored once."""
     try:
-        lower, upper, inv = sparse_numbers(_B_SIZE, _LU_PTR_LIST, _LU_COLS_LIST, _b_values(q, q_next))
+        lower, upper, inv = sparse_numbers(_B_SIZE, _LU_PTR_LIST, _LU_COLS_LIST,
+                                           _b_values(q, q_next))
     except FactorError as exc:
-        raise StepFailure(f"{NAME}: B = dp^-/dq_(k+1) cannot be factored at this state ({exc})", step=-1) from None
+        raise StepFailure(f"{NAME}: B = dp^-/dq_(k+1) cannot be factored at this state ({exc})",
+                          step=-1) from None
     return sparse_substitute(x, _LU_PERM, _LU_PTR_LIST, _LU_COLS_LIST, lower, upper, inv)
 
 
 def _jacobian(q_prev, q, q_next):
-    """X = [dq_{k+1}/dq_{k-1} | dq_{k+1}/dq_k | B^{-1}] from B X = [dR/dq_{k-1} | dR/dq_k | I], one factor."""
+    """X = [dq_{k+1}/dq_{k-1} | dq_{k+1}/dq_k | B^{-1}] from B X = [dR/dq_{k-1} | dR/dq_k | I],
+    one factor."""
     size = AGENTS * DIM
     a_prev = _dense(_agent_dr_dqprev(q_prev, q), _edge_dr_dqprev(*_edge_args(q_prev, q)))
-    a_cur = _dense(_agent_dr_dq(q_prev, q, q_next), _edge_dr_dq(*_edge_args(q_prev, q, q_next)))
+    a_cur = _dense(_agent_dr_dq(q_prev, q, q_next),
+                   _edge_dr_dq(*_edge_args(q_prev, q, q_next)))
     return _solve_columns(np.concatenate((a_prev, a_cur, np.eye(size)), axis=1), q, q_next)
 
 
 def jacobian(q_prev, q):
     """(dq_{k+1}/dq_{k-1}, dq_{k+1}/dq_k, B^{-1}, q_{k+1}), the matrices (AGENTS*DIM)^2,
     rows and columns agent-major: the step's exact derivatives, B^{-1} = dq_{k+1}/dp the
-    response to an impulse in the momentum balance at t_k."""
+    response to an impulse in the momentum balance at t_k (with inputs, dq_{k+1}/du_{k-1} =
+    h c_plus B^{-1} and dq_{k+1}/du_k = h c_minus B^{-1})."""
     q_next = step(q_prev, q)
     q_prev, q = _inputs(q_prev=q_prev, q=q)
     with np.errstate(over="ignore", invalid="ignore"):
@@ -1138,11 +1144,12 @@ def start_jacobian(q0, v0):
     q0, v0 = _inputs(q0=q0, v0=v0)
     size = AGENTS * DIM
     with np.errstate(over="ignore", invalid="ignore"):
-        a_q = _dense(_agent_dstart_dq(q0, q1, v0), _edge_dstart_dq(*_edge_args(q0, q1)))
+        a_q = _dense(_agent_dstart_dq(q0, q1, v0),
+                     _edge_dstart_dq(*_edge_args(q0, q1)))
         a_v = _dense(_agent_dstart_dv0(q0, v0), None)
         x = _solve_columns(np.concatenate((a_q, a_v, np.eye(size)), axis=1), q0, q1)
-    return (_checked(x[:, :size], "start_jacobian"), _checked(x[:, size:2 * size], "start_jacobian"),
-            _checked(x[:, 2 * size:], "start_jacobian"), q1)
+    x = _checked(x, "start_jacobian")
+    return x[:, :size], x[:, size:2 * size], x[:, 2 * size:], q1
 
 
 def jacobian_params(q_prev, q):
@@ -1173,13 +1180,16 @@ def jacobian_blocks(q_prev, q):
 
     def pair(agent, edge):
         a = _checked(agent.reshape(AGENTS, DIM, DIM), "jacobian_blocks")
-        return a, (None if edge is None else _checked(np.stack(edge, axis=1).reshape(EDGES, 4, DIM, DIM),
-                                                      "jacobian_blocks"))
+        if edge is None:
+            return a, None
+        return a, _checked(np.stack(edge, axis=1).reshape(EDGES, 4, DIM, DIM), "jacobian_blocks")
 
     with np.errstate(over="ignore", invalid="ignore"):
         b = pair(_agent_jacobian(q, q_next), _edge_jacobian(*_edge_args(q, q_next)))
-        a_prev = pair(_agent_dr_dqprev(q_prev, q), _edge_dr_dqprev(*_edge_args(q_prev, q)))
-        a_cur = pair(_agent_dr_dq(q_prev, q, q_next), _edge_dr_dq(*_edge_args(q_prev, q, q_next)))
+        a_prev = pair(_agent_dr_dqprev(q_prev, q),
+                      _edge_dr_dqprev(*_edge_args(q_prev, q)))
+        a_cur = pair(_agent_dr_dq(q_prev, q, q_next),
+                     _edge_dr_dq(*_edge_args(q_prev, q, q_next)))
     return b, a_prev, a_cur, q_next
 
 

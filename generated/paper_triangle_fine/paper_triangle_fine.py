@@ -1036,8 +1036,9 @@ def _dense(agent, edge):
     (i, j)'s blocks ii, ij, ji, jj at (i, i), (i, j), (j, i), (j, j); agents first, then the
     edges in order."""
     if AGENTS * DIM > DENSE_MAX:
-        raise ValueError(f"{NAME}: the dense Jacobian of {AGENTS * DIM} unknowns is over DENSE_MAX = "
-                         f"{DENSE_MAX}; use jacobian_blocks() (the blocks on the graph)")
+        raise ValueError(f"{NAME}: the dense Jacobian of {AGENTS * DIM} unknowns is over "
+                         f"DENSE_MAX = {DENSE_MAX}; use jacobian_blocks() (the blocks on the "
+                         "graph)")
     out = np.zeros((AGENTS, DIM, AGENTS, DIM))
     own = np.arange(AGENTS)
     out[own, :, own, :] = agent.reshape(AGENTS, DIM, DIM)
@@ -1060,11 +1061,13 @@ _JAC_SLOTS = (
     10, 11, 24, 25, 26, 27, 28, 29, 42, 43, 44, 45, 46, 47, 60, 61, 62, 63, 64, 65, 78, 79, 80,
     81, 82, 83, 96, 97, 98, 99, 100, 101], dtype=np.intp)
 )
-_JAC_BASE = np.concatenate((np.zeros((AGENTS * DIM, 2 * AGENTS * DIM)), np.eye(AGENTS * DIM)), axis=1)
+_JAC_BASE = np.concatenate((np.zeros((AGENTS * DIM, 2 * AGENTS * DIM)), np.eye(AGENTS * DIM)),
+                           axis=1)
 
 
 def _jacobian_flat(q_prev, q):
-    """The nonzero entries of dR/dq_{k-1} and dR/dq_k (plan.UnrolledJacobian), in _JAC_SLOTS' order."""
+    """The nonzero entries of dR/dq_{k-1} and dR/dq_k (plan.UnrolledJacobian), in the order of
+    _JAC_SLOTS."""
     (qp0_0, qp0_1, qp1_0, qp1_1, qp2_0, qp2_1,) = q_prev
     (qc0_0, qc0_1, qc1_0, qc1_1, qc2_0, qc2_1,) = q
     pa0_0 = _U_A0_m[0]
@@ -1154,7 +1157,8 @@ def _jacobian_flat(q_prev, q):
 
 
 def _jacobian(q_prev, q, q_next):
-    """X = [dq_{k+1}/dq_{k-1} | dq_{k+1}/dq_k | B^{-1}] from B X = [dR/dq_{k-1} | dR/dq_k | I], one factor."""
+    """X = [dq_{k+1}/dq_{k-1} | dq_{k+1}/dq_k | B^{-1}] from B X = [dR/dq_{k-1} | dR/dq_k | I],
+    one factor."""
     size = AGENTS * DIM
     a = _JAC_BASE.copy()
     try:
@@ -1167,7 +1171,8 @@ def _jacobian(q_prev, q, q_next):
 def jacobian(q_prev, q):
     """(dq_{k+1}/dq_{k-1}, dq_{k+1}/dq_k, B^{-1}, q_{k+1}), the matrices (AGENTS*DIM)^2,
     rows and columns agent-major: the step's exact derivatives, B^{-1} = dq_{k+1}/dp the
-    response to an impulse in the momentum balance at t_k."""
+    response to an impulse in the momentum balance at t_k (with inputs, dq_{k+1}/du_{k-1} =
+    h c_plus B^{-1} and dq_{k+1}/du_k = h c_minus B^{-1})."""
     q_next = step(q_prev, q)
     q_prev, q = _inputs(q_prev=q_prev, q=q)
     with np.errstate(over="ignore", invalid="ignore"):
@@ -1182,11 +1187,12 @@ def start_jacobian(q0, v0):
     q0, v0 = _inputs(q0=q0, v0=v0)
     size = AGENTS * DIM
     with np.errstate(over="ignore", invalid="ignore"):
-        a_q = _dense(_agent_dstart_dq(q0, v0), _edge_dstart_dq(*_edge_args(q0)))
+        a_q = _dense(_agent_dstart_dq(q0, v0),
+                     _edge_dstart_dq(*_edge_args(q0)))
         a_v = _dense(_agent_dstart_dv0(q0, v0), None)
         x = _solve_columns(np.concatenate((a_q, a_v, np.eye(size)), axis=1), q0, q1)
-    return (_checked(x[:, :size], "start_jacobian"), _checked(x[:, size:2 * size], "start_jacobian"),
-            _checked(x[:, 2 * size:], "start_jacobian"), q1)
+    x = _checked(x, "start_jacobian")
+    return x[:, :size], x[:, size:2 * size], x[:, 2 * size:], q1
 
 
 def jacobian_params(q_prev, q):
@@ -1217,13 +1223,16 @@ def jacobian_blocks(q_prev, q):
 
     def pair(agent, edge):
         a = _checked(agent.reshape(AGENTS, DIM, DIM), "jacobian_blocks")
-        return a, (None if edge is None else _checked(np.stack(edge, axis=1).reshape(EDGES, 4, DIM, DIM),
-                                                      "jacobian_blocks"))
+        if edge is None:
+            return a, None
+        return a, _checked(np.stack(edge, axis=1).reshape(EDGES, 4, DIM, DIM), "jacobian_blocks")
 
     with np.errstate(over="ignore", invalid="ignore"):
         b = pair(_agent_jacobian(q, q_next), _edge_jacobian(*_edge_args(q, q_next)))
-        a_prev = pair(_agent_dr_dqprev(q_prev, q), _edge_dr_dqprev(*_edge_args(q_prev, q)))
-        a_cur = pair(_agent_dr_dq(q_prev, q), _edge_dr_dq(*_edge_args(q_prev, q)))
+        a_prev = pair(_agent_dr_dqprev(q_prev, q),
+                      _edge_dr_dqprev(*_edge_args(q_prev, q)))
+        a_cur = pair(_agent_dr_dq(q_prev, q),
+                     _edge_dr_dq(*_edge_args(q_prev, q)))
     return b, a_prev, a_cur, q_next
 
 
