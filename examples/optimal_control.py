@@ -57,6 +57,8 @@ well each transcription's controls do the job on the real dynamics.
 from __future__ import annotations
 
 import argparse
+import math
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -406,18 +408,33 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--step", type=float, default=None, help="h (default: the spec's; builds a copy of the spec)")
     ap.add_argument("--verbose", action="store_true", help="IPOPT's own output")
     args = ap.parse_args(argv)
+    if args.steps is not None and args.horizon is not None:
+        ap.error("give --steps or --horizon, not both (N = T / h)")
+    if args.steps is not None and args.steps < 2:
+        ap.error(f"--steps must be at least 2 (the start and one step), got {args.steps}")
+    for name, value in (("--horizon", args.horizon), ("--step", args.step)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            ap.error(f"{name} must be a positive finite number, got {value}")
+    from vigen.errors import VigenError
+
     t0 = time.perf_counter()
-    spec = args.spec
-    if args.step is not None:
-        spec = with_step(spec, args.step, Path(tempfile.mkdtemp(prefix="vigen-ocp-spec-")))
-    py, cs = build_stepper(spec)
-    problem = problem_from_spec(spec, args.steps, args.horizon)
-    t1 = time.perf_counter()
-    result = compare(problem, py, cs, quiet=not args.verbose)
+    with tempfile.TemporaryDirectory(prefix="vigen-ocp-") as tmp:
+        spec = args.spec
+        if args.step is not None:
+            spec = with_step(spec, args.step, Path(tmp))
+        try:
+            py, cs = build_stepper(spec, Path(tmp) / "out")
+            problem = problem_from_spec(spec, args.steps, args.horizon)
+            if problem.steps < 2:
+                ap.error(f"the horizon gives N = {problem.steps} steps of h = {problem.h}; expected at least 2")
+            t1 = time.perf_counter()
+            result = compare(problem, py, cs, quiet=not args.verbose)
+        except (VigenError, ValueError) as exc:  # a bad spec, or a rollout that blows up at this step
+            print(f"optimal_control: {exc}", file=sys.stderr)
+            return 1
     print(table(problem, result))
     print(f"\n(build and load {t1 - t0:.1f} s, both solves and the checks {time.perf_counter() - t1:.1f} s)")
     return 0 if result["vi"].success and result["rk4"].success else 1
-
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -237,7 +237,9 @@ def test_refusals(steppers: dict[str, Any], monkeypatch: pytest.MonkeyPatch) -> 
         ctl.step(q, q, u=bad)
     with pytest.raises(StepFailure, match=r"u\[2\]") as failure:
         ctl.simulate(q, q, 4, u=np.stack([np.zeros((3, 2))] * 2 + [bad] * 2))
+    # u[2] is needed for q_3: q_0 .. q_2 were computed, as after a failing step (an outside try)
     assert failure.value.step == 3
+    assert np.array_equal(failure.value.trajectory, ctl.simulate(q, q, 2))  # type: ignore[attr-defined]
     with pytest.raises(ValueError, match="explicit-local"):
         ctl.agent_step(0, q[0], q[0], q[[1, 2]], q[[1, 2]])
     with pytest.raises(ValueError, match="agent index"):
@@ -301,3 +303,20 @@ def test_the_derivative_check_runs_without_initial_data(tmp_path: Path) -> None:
     build(spec_path, tmp_path)
     report = derivative_report(vigen.load(tmp_path / "noinit"), spec)
     assert report.ok() and report.checks == 2 * 3 * 5
+
+
+@pytest.mark.parametrize("name", ["control_global", "control_implicit", "control_local"])
+def test_residual_with_inputs_vanishes_along_a_controlled_trajectory(steppers: dict[str, Any], name: str) -> None:
+    st = steppers[name]
+    q0, v0, _, _ = _state(st, 9)
+    inputs = np.random.default_rng(9).normal(size=(6, st.AGENTS, st.DIM))
+    traj = st.simulate(q0, v0, 6, u=inputs)
+    for k in range(1, 6):
+        r = st.residual(traj[k - 1], traj[k], traj[k + 1], u_prev=inputs[k - 1], u=inputs[k])
+        scale = float(np.max(np.abs(st.momentum(traj[k - 1], traj[k]))))
+        assert float(np.max(np.abs(r))) <= 1e-9 * scale
+    assert np.max(np.abs(st.residual(traj[0], traj[1], traj[2]))) > 1e-6   # without the inputs it is not zero
+    c_minus, c_plus = st.manifest.rules.force.control_factors()
+    assert (st.C_MINUS, st.C_PLUS) == (c_minus, c_plus)
+    assert np.array_equal(st.EDGE_LIST, np.array(load_spec(SPECS / f"{name}.yaml").edges))
+    assert steppers["paper_triangle"].C_MINUS is None and steppers["paper_triangle"].EDGE_LIST.shape == (3, 2)

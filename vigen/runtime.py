@@ -398,13 +398,17 @@ class Stepper:
             inputs = np.array(arr, dtype=np.float64, order="C", copy=True)
         try:
             self._finite_inputs("simulate", 1, q0=a, v0=b)
-            if inputs is not None and not np.isfinite(inputs).all():
-                k = int(np.argmin(np.isfinite(inputs).all(axis=(1, 2))))
-                raise StepFailure(f"{self.NAME}: non-finite input u[{k}] to simulate(), needed for q_{k + 1}",
-                                  step=k + 1)
         except StepFailure as refused:
             refused.trajectory = a[None].copy()  # type: ignore[attr-defined]
             raise
+        if inputs is not None and not np.isfinite(inputs).all():
+            # u[k] is needed for q_{k+1}: the states before it are computed, as for a failing step.
+            k = int(np.argmin(np.isfinite(inputs).all(axis=(1, 2))))
+            before = self.simulate(a, b, k, u=inputs[:k])
+            failure = StepFailure(f"{self.NAME}: non-finite input u[{k}] to simulate(), needed for q_{k + 1}",
+                                  step=k + 1)
+            failure.trajectory = before  # type: ignore[attr-defined]
+            raise failure
         fn = self._call("simulate")
         with _quiet():
             out = fn(a, b, n) if inputs is None else fn(a, b, n, inputs)
@@ -630,9 +634,11 @@ class Stepper:
     def _dense_size(self, method: str) -> None:
         size = self.AGENTS * self.DIM
         if size > DENSE_MAX:
+            step_form = ("use jacobian_terms() (or jacobian_sparse() for an explicit-local scheme), the blocks "
+                         "on the graph" if method == "jacobian" else
+                         "start_jacobian has no sparse form (jacobian_terms() gives the blocks of a step)")
             raise ValueError(f"{self.NAME}: {method}() would return dense {size} x {size} matrices (over "
-                             f"{DENSE_MAX} unknowns); use jacobian_terms() (or jacobian_sparse() for an "
-                             "explicit-local scheme), the blocks on the graph")
+                             f"{DENSE_MAX} unknowns); {step_form}")
 
     def _energy(self, method: str, q: ArrayLike, q_next: ArrayLike) -> Array:
         a, b = self._state(q, "q"), self._state(q_next, "q_next")
@@ -654,14 +660,37 @@ class Stepper:
         """The paper's printed energy h (T_i + sum_j V_ij), per agent, shape (AGENTS,)."""
         return self._energy("energy_paper", q, q_next)
 
-    def residual(self, q_prev: ArrayLike, q: ArrayLike, q_next: ArrayLike) -> Array:
-        """The forced DEL residual per agent, shape (AGENTS, DIM); zero along a computed trajectory."""
+    def residual(self, q_prev: ArrayLike, q: ArrayLike, q_next: ArrayLike, u_prev: ArrayLike | None = None,
+                 u: ArrayLike | None = None) -> Array:
+        """The forced DEL residual per agent, shape (AGENTS, DIM); zero along a computed trajectory
+        (with the inputs of a controlled one: ``+ h (c_plus u_{k-1} + c_minus u_k)``)."""
         a, b, c = self._state(q_prev, "q_prev"), self._state(q, "q"), self._state(q_next, "q_next")
         self._finite_inputs("residual", -1, q_prev=a, q=b, q_next=c)
+        given = self._inputs("residual", -1, u_prev=u_prev, u=u)
         fn = self._call("residual")
         with _quiet():
             out = fn(a, b, c)
+            if given:
+                up, uc = self._control_factors()
+                out = np.asarray(out) + up * given.get("u_prev", 0.0) + uc * given.get("u", 0.0)
         return self._finite_result(out, "residual", (self.AGENTS, self.DIM), -1)
+
+    @property
+    def EDGE_LIST(self) -> NDArray[np.int64]:  # noqa: N802 (the protocol's constant-style name)
+        """The edges as an (EDGES, 2) array of agent indices: the order of the edge blocks and
+        parameters (a copy)."""
+        return self._edge_array().copy()
+
+    @property
+    def C_MINUS(self) -> float | None:  # noqa: N802 (the protocol's constant-style name)
+        """c_minus of the force rule: an input u_k's share in the balance at t_k (times h); None
+        without control (docs/math.md section 9.2)."""
+        return None if self.CONTROL is None else self.manifest.rules.force.control_factors()[0]
+
+    @property
+    def C_PLUS(self) -> float | None:  # noqa: N802 (the protocol's constant-style name)
+        """c_plus of the force rule: u_{k-1}'s share in the balance at t_k (times h); None without control."""
+        return None if self.CONTROL is None else self.manifest.rules.force.control_factors()[1]
 
 
 # -------------------------------------------------------------------- loading
