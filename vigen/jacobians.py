@@ -25,7 +25,17 @@ Blocks = tuple[Array, Array | None]
 """(agent blocks (s, n, n), edge blocks (E, 4, n, n) in the order ii, ij, ji, jj, or None)."""
 
 
-class StepJacobian(tuple):  # type: ignore[type-arg]
+class _Derivatives(tuple):  # type: ignore[type-arg]
+    """A tuple of matrices with named extras (the facade sets them as attributes)."""
+
+    def __new__(cls, *matrices: Array, **extra: Any) -> _Derivatives:
+        obj = super().__new__(cls, matrices)
+        for key, value in extra.items():
+            setattr(obj, key, value)
+        return obj
+
+
+class StepJacobian(_Derivatives):
     """``(dq_{k+1}/dq_{k-1}, dq_{k+1}/dq_k)``, each (s n, s n), with attributes ``q_next``
     (the step's result), ``impulse`` (= B^{-1} = dq_{k+1}/dp: the response to an impulse xi
     added to the momentum balance at t_k) and, for a controlled stepper, ``u_prev`` and ``u``
@@ -36,26 +46,14 @@ class StepJacobian(tuple):  # type: ignore[type-arg]
     u_prev: Array | None
     u: Array | None
 
-    def __new__(cls, q_prev: Array, q: Array, **extra: Any) -> StepJacobian:
-        obj = super().__new__(cls, (q_prev, q))
-        for key, value in extra.items():
-            setattr(obj, key, value)
-        return obj
 
-
-class StartJacobian(tuple):  # type: ignore[type-arg]
+class StartJacobian(_Derivatives):
     """``(dq_1/dq_0, dq_1/dv_0)``, each (s n, s n), with ``q_next`` (q_1), ``impulse``
     (dq_1/dp_0) and, for a controlled stepper, ``u`` (dq_1/du_0; zero for the Euler start)."""
 
     q_next: Array
     impulse: Array
     u: Array | None
-
-    def __new__(cls, q0: Array, v0: Array, **extra: Any) -> StartJacobian:
-        obj = super().__new__(cls, (q0, v0))
-        for key, value in extra.items():
-            setattr(obj, key, value)
-        return obj
 
 
 class AgentStep(NamedTuple):

@@ -363,102 +363,105 @@ def _params(kind: Literal["agent", "edge"], symbols: tuple[sp.Symbol, ...],
                   tuple(not str(p).startswith(USER_PREFIX) for p in symbols))
 
 
-def _unrolled(scheme: Scheme, step_rhs: Kernel, rename: dict[sp.Symbol, sp.Symbol]) -> Unrolled:
-    """The whole-formation right-hand side of the explicit step (see :class:`Unrolled`)."""
-    system = scheme.system
-    model = system.model
-    sy = system.symbols
-    s, n, edges = model.agents, model.dim, model.edges
-    qp = tuple(tuple(sp.Symbol(f"qp{i}_{a}") for a in range(n)) for i in range(s))
-    qc = tuple(tuple(sp.Symbol(f"qc{i}_{a}") for a in range(n)) for i in range(s))
-    params: list[tuple[str, str, int]] = []
+class _Written:
+    """The whole formation written out: state symbols ``qp{i}_{a}``, ``qc{i}_{a}`` and parameter
+    locals ``pa0_1`` (agent parameter 0 of agent 1) / ``pe1_2`` (edge parameter 1 of edge 2),
+    named by position so that no two share a name; shared by :func:`_unrolled` and
+    :func:`_unrolled_jacobian`."""
 
-    def locals_of(symbols: tuple[sp.Symbol, ...], kind: str, index: int) -> dict[sp.Basic, sp.Basic]:
-        """Parameter symbols -> locals ``pa0_1`` (agent parameter 0 of agent 1) / ``pe1_2``
-        (edge parameter 1 of edge 2): positions only, so no two locals share a name."""
+    def __init__(self, scheme: Scheme, rename: dict[sp.Symbol, sp.Symbol]) -> None:
+        model = scheme.system.model
+        self.sy = scheme.system.symbols
+        self.rename = rename
+        self.n = n = model.dim
+        self.qp = tuple(tuple(sp.Symbol(f"qp{i}_{a}") for a in range(n)) for i in range(model.agents))
+        self.qc = tuple(tuple(sp.Symbol(f"qc{i}_{a}") for a in range(n)) for i in range(model.agents))
+        self.params: dict[str, tuple[str, str, int]] = {}
+
+    def _locals(self, symbols: tuple[sp.Symbol, ...], kind: str, index: int) -> dict[sp.Basic, sp.Basic]:
         out: dict[sp.Basic, sp.Basic] = {}
         for k, p in enumerate(symbols):
             local = sp.Symbol(f"p{kind}{k}_{index}")
-            params.append((str(local), code_name(f"_{kind.upper()}", k, p), index))
-            out[rename[p]] = local
+            self.params[str(local)] = (str(local), code_name(f"_{kind.upper()}", k, p), index)
+            out[self.rename[p]] = local
         return out
 
+    def agent(self, i: int) -> dict[sp.Basic, sp.Basic]:
+        """Agent i's kernel symbols (q_prev, q and parameters) -> the formation's."""
+        sy, n = self.sy, self.n
+        sub: dict[sp.Basic, sp.Basic] = {sy.agent["q_prev"][a]: self.qp[i][a] for a in range(n)}
+        sub |= {sy.agent["q"][a]: self.qc[i][a] for a in range(n)}
+        return sub | self._locals(sy.agent_params, "a", i)
+
+    def edge(self, e: int, i: int, j: int) -> dict[sp.Basic, sp.Basic]:
+        """Edge e = (i, j)'s kernel symbols -> the formation's."""
+        sy = self.sy
+        sub: dict[sp.Basic, sp.Basic] = {}
+        for a in range(self.n):
+            sub |= {sy.edge_i["q_prev"][a]: self.qp[i][a], sy.edge_i["q"][a]: self.qc[i][a],
+                    sy.edge_j["q_prev"][a]: self.qp[j][a], sy.edge_j["q"][a]: self.qc[j][a]}
+        return sub | self._locals(sy.edge_params, "e", e)
+
+    def term(self, expr: sp.Expr, sub: dict[sp.Basic, sp.Basic]) -> sp.Expr:
+        return tidy(expr).xreplace(self.rename).xreplace(sub)
+
+    def cse(self, exprs: list[sp.Expr]) -> tuple[tuple[tuple[str, str, int], ...],
+                                                 tuple[tuple[sp.Symbol, sp.Expr], ...], tuple[sp.Expr, ...]]:
+        """One CSE over ``exprs``: (the parameter locals they use, temporaries, reduced)."""
+        temps, reduced = sp.cse(exprs, symbols=sp.numbered_symbols("t"), order="canonical")
+        used: set[sp.Basic] = set()
+        for _, ex in temps:
+            used |= ex.free_symbols
+        for ex in reduced:
+            used |= ex.free_symbols
+        kept = tuple(p for name, p in self.params.items() if sp.Symbol(name) in used)
+        return kept, tuple(temps), tuple(reduced)
+
+
+def _unrolled(scheme: Scheme, step_rhs: Kernel, rename: dict[sp.Symbol, sp.Symbol]) -> Unrolled:
+    """The whole-formation right-hand side of the explicit step (see :class:`Unrolled`)."""
+    model = scheme.system.model
+    s, n = model.agents, model.dim
+    w = _Written(scheme, rename)
     rhs: list[list[sp.Expr]] = [[sp.Integer(0)] * n for _ in range(s)]
     for i in range(s):
-        sub = {sy.agent["q_prev"][a]: qp[i][a] for a in range(n)} | {sy.agent["q"][a]: qc[i][a] for a in range(n)}
-        sub |= locals_of(sy.agent_params, "a", i)
+        sub = w.agent(i)
         for a in range(n):
-            rhs[i][a] += tidy(step_rhs.agent_out["i"][a]).xreplace(rename).xreplace(sub)
-    for e, (i, j) in enumerate(edges):
-        sub = {}
+            rhs[i][a] += w.term(step_rhs.agent_out["i"][a], sub)
+    for e, (i, j) in enumerate(model.edges):
+        sub = w.edge(e, i, j)
         for a in range(n):
-            sub |= {sy.edge_i["q_prev"][a]: qp[i][a], sy.edge_i["q"][a]: qc[i][a],
-                    sy.edge_j["q_prev"][a]: qp[j][a], sy.edge_j["q"][a]: qc[j][a]}
-        sub |= locals_of(sy.edge_params, "e", e)
-        for a in range(n):
-            rhs[i][a] += tidy(step_rhs.edge_out["i"][a]).xreplace(rename).xreplace(sub)
-            rhs[j][a] += tidy(step_rhs.edge_out["j"][a]).xreplace(rename).xreplace(sub)
-    flat = [rhs[i][a] for i in range(s) for a in range(n)]
-    temps, reduced = sp.cse(flat, symbols=sp.numbered_symbols("t"), order="canonical")
-    used: set[sp.Basic] = set()
-    for _, ex in temps:
-        used |= ex.free_symbols
-    for ex in reduced:
-        used |= ex.free_symbols
-    kept = tuple(p for p in params if sp.Symbol(p[0]) in used)
-    return Unrolled(qp, qc, kept, tuple(temps), tuple(reduced))
+            rhs[i][a] += w.term(step_rhs.edge_out["i"][a], sub)
+            rhs[j][a] += w.term(step_rhs.edge_out["j"][a], sub)
+    kept, temps, reduced = w.cse([rhs[i][a] for i in range(s) for a in range(n)])
+    return Unrolled(w.qp, w.qc, kept, temps, reduced)
 
 
 def _unrolled_jacobian(scheme: Scheme, blocks: tuple[Kernel, Kernel],
                        rename: dict[sp.Symbol, sp.Symbol]) -> UnrolledJacobian:
     """dR/dq_{k-1} and dR/dq_k over the whole formation (see :class:`UnrolledJacobian`),
     from the block kernels ``dr_dqprev`` and ``dr_dq`` of an explicit scheme (no q_{k+1})."""
-    system = scheme.system
-    model = system.model
-    sy = system.symbols
-    s, n, edges = model.agents, model.dim, model.edges
-    qp = tuple(tuple(sp.Symbol(f"qp{i}_{a}") for a in range(n)) for i in range(s))
-    qc = tuple(tuple(sp.Symbol(f"qc{i}_{a}") for a in range(n)) for i in range(s))
-    params: dict[str, tuple[str, str, int]] = {}
-
-    def locals_of(symbols: tuple[sp.Symbol, ...], kind: str, index: int) -> dict[sp.Basic, sp.Basic]:
-        out: dict[sp.Basic, sp.Basic] = {}
-        for k, p in enumerate(symbols):
-            local = sp.Symbol(f"p{kind}{k}_{index}")
-            params[str(local)] = (str(local), code_name(f"_{kind.upper()}", k, p), index)
-            out[rename[p]] = local
-        return out
-
+    model = scheme.system.model
+    n = model.dim
+    w = _Written(scheme, rename)
     sums: dict[tuple[int, int, int], sp.Expr] = {}
 
     def add(which: int, bi: int, bj: int, block: tuple[sp.Expr, ...], sub: dict[sp.Basic, sp.Basic]) -> None:
         for k, e in enumerate(block):
             if e != 0:
                 key = (which, bi * n + k // n, bj * n + k % n)
-                sums[key] = sums.get(key, sp.Integer(0)) + tidy(e).xreplace(rename).xreplace(sub)
+                sums[key] = sums.get(key, sp.Integer(0)) + w.term(e, sub)
 
     for which, kernel in enumerate(blocks):
-        for i in range(s):
-            sub = {sy.agent["q_prev"][a]: qp[i][a] for a in range(n)} | {sy.agent["q"][a]: qc[i][a] for a in range(n)}
-            sub |= locals_of(sy.agent_params, "a", i)
-            add(which, i, i, kernel.agent_out["aa"], sub)
-        for e, (i, j) in enumerate(edges):
-            sub = {}
-            for a in range(n):
-                sub |= {sy.edge_i["q_prev"][a]: qp[i][a], sy.edge_i["q"][a]: qc[i][a],
-                        sy.edge_j["q_prev"][a]: qp[j][a], sy.edge_j["q"][a]: qc[j][a]}
-            sub |= locals_of(sy.edge_params, "e", e)
+        for i in range(model.agents):
+            add(which, i, i, kernel.agent_out["aa"], w.agent(i))
+        for e, (i, j) in enumerate(model.edges):
+            sub = w.edge(e, i, j)
             for tag, (bi, bj) in (("ii", (i, i)), ("ij", (i, j)), ("ji", (j, i)), ("jj", (j, j))):
                 add(which, bi, bj, kernel.edge_out[tag], sub)
     keys = tuple(k for k in sorted(sums) if sums[k] != 0)
-    temps, reduced = sp.cse([sums[k] for k in keys], symbols=sp.numbered_symbols("t"), order="canonical")
-    used: set[sp.Basic] = set()
-    for _, ex in temps:
-        used |= ex.free_symbols
-    for ex in reduced:
-        used |= ex.free_symbols
-    kept = tuple(p for name, p in params.items() if sp.Symbol(name) in used)
-    return UnrolledJacobian(qp, qc, kept, tuple(temps), keys, tuple(reduced))
+    kept, temps, reduced = w.cse([sums[k] for k in keys])
+    return UnrolledJacobian(w.qp, w.qc, kept, temps, keys, reduced)
 
 
 def _assembly_pattern(scheme: Scheme, kron: bool) -> tuple[Pattern, Assembly]:

@@ -99,15 +99,21 @@ class PyFunction:
     body: list[str]
 
 
-def _block_function(name: str, block: Block, doc: str, size_name: str) -> PyFunction:
-    args = list(block.inputs)
-    body: list[str] = []
+def _used(block: Block) -> set[sp.Basic]:
+    """Every symbol the block's temporaries and outputs read."""
     used: set[sp.Basic] = set()
     for _, expr in block.temps:
         used |= expr.free_symbols
     for es in block.outputs.values():
         for e in es:
             used |= e.free_symbols
+    return used
+
+
+def _block_function(name: str, block: Block, doc: str, size_name: str) -> PyFunction:
+    args = list(block.inputs)
+    body: list[str] = []
+    used = _used(block)
     for role, syms in block.inputs.items():
         for a, s in enumerate(syms):
             if s in used:  # unpack only the components the block reads
@@ -144,12 +150,7 @@ def _scalar_function(name: str, block: Block, doc: str, params: tuple[str, ...])
     the parameters after them by their code names (they shadow the module's tables), the
     result one tuple of floats per tag, in sorted tag order. One agent's own step calls
     these: on a single row numpy's per-call cost would be most of the work."""
-    used: set[sp.Basic] = set()
-    for _, expr in block.temps:
-        used |= expr.free_symbols
-    for es in block.outputs.values():
-        for e in es:
-            used |= e.free_symbols
+    used = _used(block)
     body: list[str] = []
     for role, syms in block.inputs.items():
         for a, sym in enumerate(syms):
