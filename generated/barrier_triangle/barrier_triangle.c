@@ -1838,11 +1838,16 @@ static const vg_newton_problem barrier_triangle_newton_problem = {
  * Solve p^-(q, x) = p for x (x holds the guess on entry). Converged when
  * max|p^-(q, x) - p| <= tol (1 + max|p|) or max|dx| <= tol (1 + max|x|); any failure
  * (the cap, a non-finite residual, a singular Jacobian) is BARRIER_TRIANGLE_NOT_CONVERGED.
+ * A state, target or guess that is not finite on entry (a NaN input, an overflowing
+ * momentum) is BARRIER_TRIANGLE_NONFINITE, as the explicit steppers report it.
  */
 static int barrier_triangle_newton(struct barrier_triangle_newton_work *s, const double *q, const double *p, double *x) {
     double residual;
     long iterations;
     struct barrier_triangle_newton_data d;
+    if (!vg_finite(q, N_) || !vg_finite(p, N_) || !vg_finite(x, N_)) {
+        return BARRIER_TRIANGLE_NONFINITE;
+    }
     d.s = s;
     d.q = q;
     d.p = p;

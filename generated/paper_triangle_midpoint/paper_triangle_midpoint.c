@@ -1681,11 +1681,16 @@ static const vg_newton_problem paper_triangle_midpoint_newton_problem = {
  * Solve p^-(q, x) = p for x (x holds the guess on entry). Converged when
  * max|p^-(q, x) - p| <= tol (1 + max|p|) or max|dx| <= tol (1 + max|x|); any failure
  * (the cap, a non-finite residual, a singular Jacobian) is PAPER_TRIANGLE_MIDPOINT_NOT_CONVERGED.
+ * A state, target or guess that is not finite on entry (a NaN input, an overflowing
+ * momentum) is PAPER_TRIANGLE_MIDPOINT_NONFINITE, as the explicit steppers report it.
  */
 static int paper_triangle_midpoint_newton(struct paper_triangle_midpoint_newton_work *s, const double *q, const double *p, double *x) {
     double residual;
     long iterations;
     struct paper_triangle_midpoint_newton_data d;
+    if (!vg_finite(q, N_) || !vg_finite(p, N_) || !vg_finite(x, N_)) {
+        return PAPER_TRIANGLE_MIDPOINT_NONFINITE;
+    }
     d.s = s;
     d.q = q;
     d.p = p;
