@@ -177,8 +177,10 @@ class MeasurementModel:
     def observability_rank(self, q: Array) -> int:
         """The rank of ``dg/dq`` at ``q``: ``N`` when one set of measurements fixes every
         position to first order (directions outside its row space are seen only through the
-        dynamics, if at all)."""
-        return int(np.linalg.matrix_rank(self.jacobian(q)))
+        dynamics, if at all); 0 where the Jacobian is not finite (coinciding agents)."""
+        with np.errstate(all="ignore"):
+            jac = self.jacobian(q)
+        return int(np.linalg.matrix_rank(jac)) if np.isfinite(jac).all() else 0
 
 
 def default_anchors(kind: str, dim: int) -> tuple[int, ...]:
@@ -217,7 +219,8 @@ def ekf_update(x: Array, P: Array, lo: int, y: Array, g: Array, H: Array, var: f
     """The EKF update of ``(x, P)`` by ``y = g(q) + eta``, ``eta ~ N(0, var I)``, where the
     positions ``q`` are ``x[lo:lo + N]``, ``g`` is ``g(q)`` and ``H = dg/dq`` there (``(m, N)``):
 
-        S = H P_qq H^T + var I,   K = P H_q^T S^{-1},   x += K (y - g(q)),   P -= K S K^T
+        S = H P_qq H^T + var I,   K = P H_q^T S^{-1},   x += K (y - g(q)),
+        P = (I - K H) P (I - K H)^T + var K K^T   (Joseph form)
 
     (``P`` symmetrized). Returns the new ``(x, P)``.
     """
@@ -233,7 +236,12 @@ def ekf_update(x: Array, P: Array, lo: int, y: Array, g: Array, H: Array, var: f
         raise np.linalg.LinAlgError(f"the innovation matrix is not positive definite (LAPACK dposv info {info})")
     K = kt.T
     x = x + K @ (y - g)
-    P = P - K @ pht.T
+    # Joseph form, P = (I - K H) P (I - K H)^T + var K K^T: symmetric positive semidefinite
+    # whatever the round-off, where P - K S K^T can lose definiteness when S is nearly singular
+    # (distances: more values than directions they see).
+    A = -K @ np.concatenate((np.zeros((H.shape[0], lo)), H, np.zeros((H.shape[0], P.shape[0] - lo - N))), axis=1)
+    A.flat[::A.shape[0] + 1] += 1.0
+    P = A @ P @ A.T + var * (K @ K.T)
     P = 0.5 * (P + P.T)
     return x, P
 
@@ -672,12 +680,22 @@ class EstimateResult:
         return self.arrays[key]
 
 
+NUMBER_MAX = 1e100
+"""Largest noise level or spread accepted: its square (a variance) must stay a double."""
+
+ESTIMATE_MAX_UNKNOWNS = 512
+"""Largest s n: the filters' covariance is dense, (2 s n)^2, and each step costs (2 s n)^3."""
+
+ESTIMATE_MAX_VALUES = 50_000_000
+"""Largest (K + 1) s n: each trajectory array of estimate.npz holds that many doubles."""
+
+
 def _number(value: Any, what: str, low: float, strict: bool) -> float:
     ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
     x = float(value) if ok else math.nan
-    if not ok or not math.isfinite(x) or x < low or (strict and x == low):
+    if not ok or not math.isfinite(x) or x < low or (strict and x == low) or x > NUMBER_MAX:
         bound = f"{'>' if strict else '>='} {low:g}"
-        raise UserError(f"--{what}: got {value!r}; expected a finite number {bound}")
+        raise UserError(f"--{what}: got {value!r}; expected a finite number {bound} and at most {NUMBER_MAX:g}")
     return x
 
 
@@ -697,8 +715,10 @@ def parse_anchors(text: str | Sequence[int] | None, kind: str, agents: int, dim:
         return out
     if isinstance(text, str):
         items = [t.strip() for t in text.split(",")]
-        if text.strip().lower() in ("", "none"):
+        if text.strip().lower() == "none":
             return ()
+        if not text.strip():
+            raise UserError(f"--anchors: empty; expected a comma-separated list of agents 0..{agents - 1}, or none")
         vals: list[int] = []
         for t in items:
             if not t.isdigit():
@@ -850,7 +870,7 @@ def estimate(spec: str | Path | Spec, out: str | Path | None = "estimates", *, m
     if spec_obj.initial is None:
         from .simulate import missing_initial
 
-        raise missing_initial(Path(spec_obj.source)) if isinstance(spec, (str, Path)) else UserError(
+        raise missing_initial(Path(spec_obj.source), "vigen estimate") if isinstance(spec, (str, Path)) else UserError(
             f"{spec_obj.source}: initial: missing; vigen estimate needs the initial positions and velocities")
     dyn = dynamics_for(spec_obj)  # refuses a custom lagrangian before any work
     settings = settings_for(spec_obj, measure=measure, noise=noise, seed=seed, steps=steps, anchors=anchors,
@@ -868,10 +888,33 @@ def estimate(spec: str | Path | Spec, out: str | Path | None = "estimates", *, m
             raise UserError(f"{target}: {problem}")
     say = warn if warn is not None else (lambda text: print(f"warning: {text}", file=sys.stderr))
 
+    size = spec_obj.agents * spec_obj.dimension
+    if size > ESTIMATE_MAX_UNKNOWNS:
+        raise UserError(f"{spec_obj.source}: {spec_obj.agents} agents in {spec_obj.dimension}-D: the filters keep a "
+                        f"dense covariance of 2 s n = {2 * size} states (each step costs its cube); vigen estimate "
+                        f"takes s n <= {ESTIMATE_MAX_UNKNOWNS}")
+    if (settings.steps + 1) * size > ESTIMATE_MAX_VALUES:
+        raise UserError(f"--steps: {settings.steps} steps of {size} positions make arrays of "
+                        f"{(settings.steps + 1) * size} values; expected (K + 1) s n <= {ESTIMATE_MAX_VALUES}")
+    edges = np.asarray(spec_obj.edges, dtype=np.intp).reshape(-1, 2)
+    q_first = np.asarray(spec_obj.initial.positions, dtype=np.float64)
+    if settings.measure == "distances" and edges.size:
+        lengths = np.linalg.norm(q_first[edges[:, 0]] - q_first[edges[:, 1]], axis=1)
+        tiny = 1e-12 * max(1.0, float(np.max(np.abs(q_first))))
+        if np.any(lengths <= tiny):
+            e = int(np.argmax(lengths <= tiny))
+            a, b = (int(x) for x in edges[e])
+            raise UserError(f"{spec_obj.source}: initial.positions: agents {a} and {b} of edge {e} coincide at t_0; "
+                            "a distance has no derivative there (the filters cannot linearize it); expected "
+                            "distinct positions, or --measure relative")
     t, truth = truth_for(spec_obj, settings.steps)
-    meas = MeasurementModel(settings.measure, spec_obj.agents, spec_obj.dimension,
-                            np.asarray(spec_obj.edges, dtype=np.intp).reshape(-1, 2), settings.anchors, settings.noise)
+    meas = MeasurementModel(settings.measure, spec_obj.agents, spec_obj.dimension, edges, settings.anchors,
+                            settings.noise)
     blind = unobservable(settings.measure, settings.anchors, truth[0])
+    rank = meas.observability_rank(truth[0])
+    if blind is None and rank < size:
+        blind = (f"{size - rank} direction(s) at t_0: the measurements' Jacobian has rank {rank} of {size} there "
+                 "(agents in a degenerate placement, e.g. collinear with the anchors)")
     if blind:
         say(f"{spec_obj.name}: --measure {settings.measure} with anchors {list(settings.anchors) or 'none'} cannot "
             f"see {blind}: the filters' error in those directions is not corrected by the measurements")
@@ -946,7 +989,8 @@ def _run(spec: Spec, settings: EstimateSettings, stepper: Any, dyn: Dynamics, me
     if settings.filter == "decentralized":
         filters["dec"] = DecentralizedVIFilter(stepper, masses, h, settings.process_noise, settings.unseen_noise,
                                                meas)
-    runs = {name: run_filter(f, drawn.q0_hat, drawn.v0_hat, drawn.P0, drawn.ys) for name, f in filters.items()}
+    with np.errstate(all="ignore"):  # a filter that blows up is reported (failed_step), not warned about
+        runs = {name: run_filter(f, drawn.q0_hat, drawn.v0_hat, drawn.P0, drawn.ys) for name, f in filters.items()}
     arrays: dict[str, Any] = {"t": t, "truth": truth}
     info: dict[str, Any] = {}
     edges = meas.edges
@@ -996,7 +1040,8 @@ def _run(spec: Spec, settings: EstimateSettings, stepper: Any, dyn: Dynamics, me
         "settings": settings.to_json(),
         "measurement": {
             "kind": settings.measure, "size": meas.size, "anchors": list(settings.anchors),
-            "unobservable": blind, "rank_at_t0": meas.observability_rank(truth[0]), "positions": meas.agents * meas.dim,
+            "unobservable": blind, "rank_at_t0": meas.observability_rank(truth[0]),
+            "positions": meas.agents * meas.dim,
             "noise": "N(0, noise^2 I) on every value, at t_1 .. t_K",
         },
         "process_noise": {

@@ -278,7 +278,7 @@ def _run_vi(stepper: Any, q0: Array, v0: Array, steps: int, progress: Progress) 
 # --------------------------------------------------------------------- inputs
 
 
-def missing_initial(spec_path: Path) -> SpecError:
+def missing_initial(spec_path: Path, command: str = "vigen simulate") -> SpecError:
     from .yamlio import line_of, load_yaml
 
     try:
@@ -286,7 +286,7 @@ def missing_initial(spec_path: Path) -> SpecError:
     except VigenError:
         line = None
     return SpecError(str(spec_path), line, "initial",
-                     "missing; `vigen simulate` needs initial: {positions: [[...], ...], "
+                     f"missing; `{command}` needs initial: {{positions: [[...], ...], "
                      "velocities: [[...], ...]} (one row per agent)")
 
 
