@@ -98,50 +98,56 @@ class StepTerms:
     q_next: Array
 
 
-def _block_arrays(blocks: Blocks, edges: NDArray[np.int64], agents: int) -> tuple[Array, Array, Array]:
-    """(diagonal blocks (s, n, n), blocks (i, j) per edge (E, n, n), blocks (j, i) per edge)."""
-    agent, edge = blocks
-    n = agent.shape[1]
-    diag = np.array(agent, dtype=np.float64, copy=True)
-    m = len(edges)
-    if edge is None:
-        zero = np.zeros((m, n, n))
-        return diag, zero, zero.copy()
-    np.add.at(diag, edges[:, 0], edge[:, 0])
-    np.add.at(diag, edges[:, 1], edge[:, 3])
-    return diag, np.array(edge[:, 1]), np.array(edge[:, 2])
+class BlockPattern:
+    """The graph's block pattern (module docstring) of one formation, ordered once: each matrix
+    on it then costs one concatenation and one gather of its values."""
 
+    def __init__(self, edges: NDArray[np.int64], agents: int, dim: int) -> None:
+        self.edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+        self.agents, self.dim = agents, dim
+        s, n, e = agents, dim, self.edges
+        # Every block (row block, column block): diagonal, then (i, j) and (j, i) of each edge.
+        brow = np.concatenate((np.arange(s), e[:, 0], e[:, 1])).astype(np.int64)
+        bcol = np.concatenate((np.arange(s), e[:, 1], e[:, 0])).astype(np.int64)
+        shape = (len(brow), n, n)
+        ar = np.arange(n)
+        rows = np.broadcast_to(brow[:, None, None] * n + ar[None, :, None], shape).reshape(-1)
+        cols = np.broadcast_to(bcol[:, None, None] * n + ar[None, None, :], shape).reshape(-1)
+        self.order = np.lexsort((cols, rows))
+        self.indices = cols[self.order].astype(np.int64)
+        self.indptr = np.concatenate(([0], np.cumsum(np.bincount(rows, minlength=s * n)))).astype(np.int64)
 
-def _csr(diag: Array, ij: Array, ji: Array, edges: NDArray[np.int64]) -> Csr:
-    """The block matrix with ``diag[i]`` at (i, i), ``ij[e]`` at (i, j), ``ji[e]`` at (j, i)."""
-    s, n, _ = diag.shape
-    m = len(edges)
-    # Every block (row block, column block, values), then sorted by (row block, column block).
-    brow = np.concatenate((np.arange(s), edges[:, 0], edges[:, 1])).astype(np.int64)
-    bcol = np.concatenate((np.arange(s), edges[:, 1], edges[:, 0])).astype(np.int64)
-    vals = np.concatenate((diag, ij, ji)) if m else diag
-    ar = np.arange(n)
-    rows = np.broadcast_to(brow[:, None, None] * n + ar[None, :, None], vals.shape).reshape(-1)
-    cols = np.broadcast_to(bcol[:, None, None] * n + ar[None, None, :], vals.shape).reshape(-1)
-    order = np.lexsort((cols, rows))
-    data = np.ascontiguousarray(vals.reshape(-1)[order], dtype=np.float64)
-    indices = cols[order].astype(np.int64)
-    indptr = np.concatenate(([0], np.cumsum(np.bincount(rows, minlength=s * n)))).astype(np.int64)
-    return Csr(data, indices, indptr, (s * n, s * n))
+    def arrays(self, blocks: Blocks) -> tuple[Array, Array, Array]:
+        """(diagonal blocks (s, n, n), blocks (i, j) per edge (E, n, n), blocks (j, i) per edge)."""
+        agent, edge = blocks
+        n, e = self.dim, self.edges
+        diag = np.array(agent, dtype=np.float64, copy=True)
+        if edge is None:
+            zero = np.zeros((len(e), n, n))
+            return diag, zero, zero.copy()
+        np.add.at(diag, e[:, 0], edge[:, 0])
+        np.add.at(diag, e[:, 1], edge[:, 3])
+        return diag, np.array(edge[:, 1]), np.array(edge[:, 2])
 
+    def csr(self, diag: Array, ij: Array, ji: Array) -> Csr:
+        """The block matrix with ``diag[i]`` at (i, i), ``ij[e]`` at (i, j), ``ji[e]`` at (j, i)."""
+        vals = np.concatenate((diag, ij, ji)) if len(self.edges) else diag
+        data = np.ascontiguousarray(vals.reshape(-1)[self.order], dtype=np.float64)
+        size = self.agents * self.dim
+        return Csr(data, self.indices.copy(), self.indptr.copy(), (size, size))
 
-def block_csr(blocks: Blocks, edges: NDArray[np.int64], agents: int) -> Csr:
-    """The matrix of a block kernel (agent blocks plus every edge's four blocks) as :class:`Csr`."""
-    return _csr(*_block_arrays(blocks, edges, agents), edges)
+    def matrix(self, blocks: Blocks) -> Csr:
+        """The matrix of a block kernel (agent blocks plus every edge's four blocks)."""
+        return self.csr(*self.arrays(blocks))
 
+    def local_jacobian(self, b: Blocks, a: Blocks) -> Csr:
+        """``B^{-1} A`` for a block-diagonal B (explicit-local): block row i of A times the
+        inverse of B's diagonal block i (an n x n solve per agent); the pattern stays the graph's."""
+        b_diag, b_ij, b_ji = self.arrays(b)
+        if np.any(b_ij) or np.any(b_ji):
+            raise ValueError("B has blocks between neighbours: the step is not explicit-local")
+        diag, ij, ji = self.arrays(a)
+        inv = np.linalg.inv(b_diag)
+        e = self.edges
+        return self.csr(inv @ diag, inv[e[:, 0]] @ ij if len(e) else ij, inv[e[:, 1]] @ ji if len(e) else ji)
 
-def local_jacobian(b: Blocks, a: Blocks, edges: NDArray[np.int64], agents: int) -> Csr:
-    """``B^{-1} A`` for a block-diagonal B (explicit-local): block row i of A times the inverse
-    of B's diagonal block i (an n x n solve per agent); the pattern stays the graph's."""
-    b_diag, b_ij, b_ji = _block_arrays(b, edges, agents)
-    if np.any(b_ij) or np.any(b_ji):
-        raise ValueError("B has blocks between neighbours: the step is not explicit-local")
-    diag, ij, ji = _block_arrays(a, edges, agents)
-    inv = np.linalg.inv(b_diag)
-    return _csr(inv @ diag, inv[edges[:, 0]] @ ij if len(edges) else ij,
-                inv[edges[:, 1]] @ ji if len(edges) else ji, edges)

@@ -50,7 +50,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import StepFailure, UserError, VigenError
-from .jacobians import AgentStep, Csr, StartJacobian, StepJacobian, StepTerms, block_csr, local_jacobian
+from .jacobians import AgentStep, BlockPattern, Csr, StartJacobian, StepJacobian, StepTerms
 from .manifest import BACKENDS, Manifest, read_files, read_manifest
 
 if TYPE_CHECKING:  # typing only: the CasADi runtime is imported when a casadi stepper is loaded
@@ -566,9 +566,16 @@ class Stepper:
         pattern (:mod:`vigen.jacobians`), for any scheme and size: ``dq_{k+1}/dq_{k-1} = B^{-1}
         a_prev`` and ``dq_{k+1}/dq_k = B^{-1} a_cur``, solved with one's own sparse solver."""
         b, a_prev, a_cur, q_next = self._blocks("jacobian_terms", q_prev, q, u_prev, u)
-        edges = self._edge_array()
-        return StepTerms(block_csr(b, edges, self.AGENTS), block_csr(a_prev, edges, self.AGENTS),
-                         block_csr(a_cur, edges, self.AGENTS), q_next)
+        pattern = self._pattern()
+        return StepTerms(pattern.matrix(b), pattern.matrix(a_prev), pattern.matrix(a_cur), q_next)
+
+    def _pattern(self) -> BlockPattern:
+        """The graph's block pattern, ordered once per stepper."""
+        cached: BlockPattern | None = self.__dict__.get("_block_pattern")
+        if cached is None:
+            cached = BlockPattern(self._edge_array(), self.AGENTS, self.DIM)
+            self.__dict__["_block_pattern"] = cached
+        return cached
 
     def jacobian_sparse(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
                         u: ArrayLike | None = None) -> tuple[Csr, Csr]:
@@ -580,8 +587,8 @@ class Stepper:
                              "B^{-1} couples agents beyond neighbours, so the Jacobian is dense); "
                              "jacobian_terms() gives B, dR/dq_{k-1} and dR/dq_k on the graph")
         b, a_prev, a_cur, _ = self._blocks("jacobian_sparse", q_prev, q, u_prev, u)
-        edges = self._edge_array()
-        return local_jacobian(b, a_prev, edges, self.AGENTS), local_jacobian(b, a_cur, edges, self.AGENTS)
+        pattern = self._pattern()
+        return pattern.local_jacobian(b, a_prev), pattern.local_jacobian(b, a_cur)
 
     @property
     def NEIGHBOURS(self) -> tuple[tuple[int, ...], ...]:  # noqa: N802 (the protocol's constant-style name)
