@@ -262,7 +262,7 @@ def test_the_check_of_vigen_check_catches_a_wrong_derivative(steppers: dict[str,
     st = steppers["control_global"]
     spec = load_spec(SPECS / "control_global.yaml")
     good = derivative_report(st, spec)
-    assert good.ok() and good.checks == 2 * 3 * 5
+    assert good is not None and good.ok() and good.checks == 2 * 3 * 5
 
     class Off:
         """The stepper with dR/dq_k scaled by 1 + 1e-4."""
@@ -278,7 +278,7 @@ def test_the_check_of_vigen_check_catches_a_wrong_derivative(steppers: dict[str,
             return st.jacobian(*args)
 
     bad = derivative_report(Off(), spec)
-    assert not bad.ok() and bad.worst > 1e-5
+    assert bad is not None and not bad.ok() and bad.worst > 1e-5
 
 
 def test_generated_lines_of_the_new_code_stay_under_100_characters(steppers: dict[str, Any]) -> None:
@@ -302,7 +302,7 @@ def test_the_derivative_check_runs_without_initial_data(tmp_path: Path) -> None:
     assert spec.initial is None
     build(spec_path, tmp_path)
     report = derivative_report(vigen.load(tmp_path / "noinit"), spec)
-    assert report.ok() and report.checks == 2 * 3 * 5
+    assert report is not None and report.ok() and report.checks == 2 * 3 * 5
 
 
 @pytest.mark.parametrize("name", ["control_global", "control_implicit", "control_local"])
@@ -320,3 +320,34 @@ def test_residual_with_inputs_vanishes_along_a_controlled_trajectory(steppers: d
     assert (st.C_MINUS, st.C_PLUS) == (c_minus, c_plus)
     assert np.array_equal(st.EDGE_LIST, np.array(load_spec(SPECS / f"{name}.yaml").edges))
     assert steppers["paper_triangle"].C_MINUS is None and steppers["paper_triangle"].EDGE_LIST.shape == (3, 2)
+
+
+def test_a_stepper_built_without_derivatives_refuses_them_on_every_backend(tmp_path: Path,
+                                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    """Over vigen.discrete.DERIVATIVE_OPS the derivative kernels are zero placeholders (a product of
+    40 sums took a minute of SymPy per build): every backend refuses the calls, saying why, and
+    everything else works."""
+    import ctypes
+
+    import vigen.discrete as discrete
+
+    monkeypatch.setattr(discrete, "DERIVATIVE_OPS", 10)
+    build(SPECS / "control_local.yaml", tmp_path)
+    folder = tmp_path / "control_local"
+    assert "CONTROL_LOCAL_DERIVATIVES 0" in (folder / "control_local.h").read_text(encoding="utf-8")
+    q = np.arange(10.0).reshape(5, 2)
+    for backend in ("python", "c", "casadi"):
+        st = vigen.load(folder, backend)
+        assert st.step(q, q + 0.01).shape == (5, 2)
+        for call in (lambda: st.jacobian(q, q), lambda: st.start_jacobian(q, q), lambda: st.jacobian_params(q, q),
+                     lambda: st.jacobian_terms(q, q), lambda: st.jacobian_sparse(q, q),
+                     lambda: st.agent_step(0, q[0], q[0], q[[1, 2, 3, 4]], q[[1, 2, 3, 4]])):
+            with pytest.raises(ValueError, match="operations|too large"):
+                call()
+        if backend == "c":  # the C function itself says so too
+            lib = st.module._lib  # type: ignore[attr-defined]
+            out = (ctypes.c_double * 100)()
+            work = st.module._work  # type: ignore[attr-defined]
+            arr = (ctypes.c_double * 10)(*q.ravel())
+            status = lib.control_local_jacobian(work, arr, arr, None, None, out, out, out, out)
+            assert status == 3  # CONTROL_LOCAL_BAD_ARGUMENT

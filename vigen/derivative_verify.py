@@ -85,8 +85,10 @@ def _best(got: Array, differences: Any) -> float:
     return min(_gap(got, want) for want in differences)
 
 
-def derivative_report(stepper: Any, spec: Spec, directions: int = 3, seed: int = 5) -> DerivativeReport:
-    """The report (module docstring)."""
+def derivative_report(stepper: Any, spec: Spec, directions: int = 3, seed: int = 5) -> DerivativeReport | None:
+    """The report (module docstring), or None for a stepper built without derivatives."""
+    if getattr(stepper.module, "DERIVATIVES", True) is False:
+        return None
     q0, v0 = initial_data(spec)
     rng = np.random.default_rng(seed)
     controlled = stepper.CONTROL is not None

@@ -214,6 +214,10 @@ class DiscreteSystem:
     dr_dq: Kernel
     dstart_dq: Kernel
     dstart_dv0: Kernel
+    derivatives_skipped: str | None = None
+    """Why the derivative kernels are zero placeholders (over :data:`DERIVATIVE_OPS`), or None."""
+    derivative_ops: int = 0
+    """Their estimated size (operations, all blocks)."""
 
     def kernels(self) -> tuple[Kernel, ...]:
         return (self.p_minus, self.p_plus, self.jacobian, self.residual, self.energy,
@@ -223,8 +227,11 @@ class DiscreteSystem:
     def residual_derivative(self, symbol: sp.Symbol, name: str) -> Kernel:
         """``dR/d theta`` for one model parameter (or the step ``H``): per agent and per edge,
         over (q_prev, q, q_next); with B it gives ``dq_{k+1}/d theta = B^{-1} dR/d theta``
-        (docs/math.md section 9)."""
+        (docs/math.md section 9). Zeros when the derivatives were skipped."""
         r = self.residual
+        if self.derivatives_skipped is not None:
+            return Kernel(name, ROLES, {"i": (sp.Integer(0),) * len(r.agent_out["i"])},
+                          {t: (sp.Integer(0),) * len(r.edge_out[t]) for t in ("i", "j")})
         return Kernel(name, ROLES, {"i": tuple(sp.diff(e, symbol) for e in r.agent_out["i"])},
                       {t: tuple(sp.diff(e, symbol) for e in r.edge_out[t]) for t in ("i", "j")})
 
@@ -347,13 +354,47 @@ def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule,
         return agent, {"ii": _jac(fi, Ei[role]), "ij": _jac(fi, Ej[role]), "ji": _jac(fj, Ei[role]),
                        "jj": _jac(fj, Ej[role])}
 
+    # Their size is estimated first (vigen.expr.derivative_size): a potential that is a product
+    # of 40 sums has a Hessian of about 10^5 operations per block, minutes of SymPy and of CSE
+    # for every build, a derivative nobody asked for. Over DERIVATIVE_OPS they are zero
+    # placeholders and the steppers refuse the derivative calls, saying why.
+    ops = _derivative_ops([(pp_a, A["q_prev"]), (pp_i, Ei["q_prev"]), (pp_i, Ej["q_prev"]), (pp_j, Ei["q_prev"]),
+                           (pp_j, Ej["q_prev"]), (r_a, A["q"]), (r_i, Ei["q"]), (r_i, Ej["q"]), (r_j, Ei["q"]),
+                           (r_j, Ej["q"])])
+    skipped = None
+    if ops > DERIVATIVE_OPS:
+        skipped = (f"the derivative kernels dR/dq_(k-1), dR/dq_k would have about {ops} operations (more than "
+                   f"{DERIVATIVE_OPS}), so this stepper was built without them")
+
+        def blocks(fa: sp.Matrix | None, fi: sp.Matrix, fj: sp.Matrix, role: str) -> tuple[  # noqa: F811
+                dict[str, tuple[sp.Expr, ...]], dict[str, tuple[sp.Expr, ...]]]:
+            zero = (sp.Integer(0),) * (model.dim * model.dim)
+            return ({} if fa is None else {"aa": zero}), {"ii": zero, "ij": zero, "ji": zero, "jj": zero}
+
     dr_dqprev = Kernel("dr_dqprev", ("q_prev", "q"), *blocks(pp_a, pp_i, pp_j, "q_prev"))
     dr_dq = Kernel("dr_dq", ROLES, *blocks(r_a, r_i, r_j, "q"))
     dstart_dq = Kernel("dstart_dq", ("q", "q_next", "v0"),
                        *blocks(p0 - nxt.agent_minus, -nxt.edge_minus_i, -nxt.edge_minus_j, "q"))
-    dstart_dv0 = Kernel("dstart_dv0", ("q", "v0"), {"aa": _jac(p0, A["v0"])}, {})
+    dstart_dv0 = Kernel("dstart_dv0", ("q", "v0"),
+                        {"aa": (sp.Integer(0),) * (model.dim * model.dim) if skipped else _jac(p0, A["v0"])}, {})
     return DiscreteSystem(model, lag, frc, pot, sy, p_minus, p_plus, jacobian, residual, energy,
-                          energy_paper, p_initial, dr_dqprev, dr_dq, dstart_dq, dstart_dv0)
+                          energy_paper, p_initial, dr_dqprev, dr_dq, dstart_dq, dstart_dv0, skipped, ops)
+
+
+DERIVATIVE_OPS = 30_000
+"""Largest estimated size (operations, all blocks) of dR/dq_{k-1} and dR/dq_k that a build derives;
+above it the stepper has no derivatives (a potential of a product of 40 sums needs about 10^6)."""
+
+
+def _derivative_ops(blocks: list[tuple[sp.Matrix, tuple[sp.Symbol, ...]]]) -> int:
+    """The estimated operations of the derivatives of ``blocks`` (capped just above the ceiling)."""
+    cap = 10**7
+    ops = 0
+    for f, xs in blocks:
+        for r in range(f.shape[0]):
+            for x in xs:
+                ops = min(cap, ops + derivative_size(f[r], x, cap=cap))
+    return ops
 
 
 def _energy_kernels(model: Model, sy: Symbols) -> tuple[Kernel, Kernel]:

@@ -52,6 +52,10 @@ UNROLL_MAX_TERMS = 32
 """Explicit formations with agents + edges up to this get the whole step written out."""
 UNROLL_MAX_UNKNOWNS = 64
 """... and s * n up to this."""
+UNROLL_JACOBIAN_MAX_UNKNOWNS = 16
+"""The Jacobian's entries are written out for s * n up to this (its CSE grows with (s n)^2) ..."""
+UNROLL_JACOBIAN_MAX_OPS = 4000
+"""... and derivative kernels of at most this estimated size."""
 
 DOCS = {
     "p_minus": "p^-(q_k, q_{k+1}) = -D1 L_d(q_k, q_{k+1}) - F_d^-(q_k, q_{k+1})",
@@ -243,6 +247,8 @@ class Plan:
     runtime_step: bool = False
     control: Control | None = None
     unrolled_jacobian: UnrolledJacobian | None = None
+    derivatives_skipped: str | None = None
+    """Why the stepper has no derivatives (their kernels are zero placeholders), or None."""
     param_kernels: tuple[tuple[str, str], ...] = ()
     """(run-time name, kernel name) of each ``dR/d theta`` kernel, in ``runtime``'s order."""
 
@@ -594,8 +600,10 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
         if (s + len(model.edges) <= UNROLL_MAX_TERMS and s * n <= UNROLL_MAX_UNKNOWNS and not runtime_step
                 and not solve.factor_params):
             unrolled = _unrolled(scheme, step_rhs, rename)
-            unrolled_jacobian = _unrolled_jacobian(
-                scheme, (system.dr_dqprev, _without_next(system.dr_dq, sy)), rename)
+            if system.derivatives_skipped is None and s * n <= UNROLL_JACOBIAN_MAX_UNKNOWNS and \
+                    system.derivative_ops <= UNROLL_JACOBIAN_MAX_OPS:
+                unrolled_jacobian = _unrolled_jacobian(
+                    scheme, (system.dr_dqprev, _without_next(system.dr_dq, sy)), rename)
     text = {
         "lagrangian": model.agent.lagrangian_text,
         "agent_force": model.agent.force_text or "",
@@ -614,6 +622,7 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
         kernels=kernels, solve=solve, unrolled=unrolled, model_text=text,
         runtime=spec.runtime, runtime_step=runtime_step, control=_control(spec),
         param_kernels=tuple(param_kernels), unrolled_jacobian=unrolled_jacobian,
+        derivatives_skipped=system.derivatives_skipped,
     )
 
 

@@ -467,6 +467,12 @@ class Stepper:
 
     # ---------------------------------------------------------------- derivatives
 
+    def _derivatives(self, method: str) -> None:
+        """Refuse a derivative call on a stepper built without derivative kernels (too large)."""
+        if getattr(self.module, "DERIVATIVES", True) is False:
+            why = getattr(self.module, "DERIVATIVES_SKIPPED", None) or "it was built without them"
+            raise ValueError(f"{self.NAME}: {method}() is not available: {why} (docs/math.md section 9.1)")
+
     def _square(self, out: Any, method: str) -> Array:
         size = self.AGENTS * self.DIM
         return self._finite_result(out, method, (size, size), -1)
@@ -484,6 +490,7 @@ class Stepper:
         (:class:`vigen.jacobians.StepJacobian`)."""
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
         self._finite_inputs("jacobian", -1, q_prev=a, q=b)
+        self._derivatives("jacobian")
         given = self._inputs("jacobian", -1, u_prev=u_prev, u=u)
         self._dense_size("jacobian")
         fn = self._call("jacobian")
@@ -502,6 +509,7 @@ class Stepper:
         ``.impulse`` (dq_1/dp_0) and for a controlled stepper ``.u`` (dq_1/du_0)."""
         a, b = self._state(q0, "q0"), self._state(v0, "v0")
         self._finite_inputs("start_jacobian", 1, q0=a, v0=b)
+        self._derivatives("start_jacobian")
         given = self._inputs("start_jacobian", 1, u=u)
         self._dense_size("start_jacobian")
         fn = self._call("start_jacobian")
@@ -521,6 +529,7 @@ class Stepper:
         -> (AGENTS*DIM, EDGES); ``{}`` without run-time parameters."""
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
         self._finite_inputs("jacobian_params", -1, q_prev=a, q=b)
+        self._derivatives("jacobian_params")
         given = self._inputs("jacobian_params", -1, u_prev=u_prev, u=u)
         fn = self._call("jacobian_params")
         with _quiet():
@@ -538,6 +547,7 @@ class Stepper:
                 u: ArrayLike | None) -> tuple[Any, Any, Any, Array]:
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
         self._finite_inputs(method, -1, q_prev=a, q=b)
+        self._derivatives(method)
         given = self._inputs(method, -1, u_prev=u_prev, u=u)
         fn = self._call("jacobian_blocks")
         with _quiet():
@@ -630,6 +640,7 @@ class Stepper:
         if ("u_prev_i" in own or "u_i" in own) and self.CONTROL is None:
             raise TypeError(f"{self.NAME}: agent_step() got inputs but this stepper has no control inputs")
         self._finite_inputs("agent_step", -1, **own)
+        self._derivatives("agent_step")
         fn = self._call("agent_step")
         args = [own["q_prev_i"], own["q_i"], own["q_prev_nb"], own["q_nb"]]
         with _quiet():

@@ -166,6 +166,9 @@ int paper_triangle_fine_jacobian_blocks(const double *q_prev, const double *q, c
  * must be 0 without control). Running it for every agent gives paper_triangle_fine_step to round-off.
  * PAPER_TRIANGLE_FINE_BAD_ARGUMENT for i out of range. */
 #define PAPER_TRIANGLE_FINE_AGENT_STEP 0
+/* 0: the derivative kernels were too large to derive (vigen.discrete.DERIVATIVE_OPS); then
+ * jacobian, start_jacobian, jacobian_blocks, jacobian_params and agent_step return BAD_ARGUMENT. */
+#define PAPER_TRIANGLE_FINE_DERIVATIVES 1
 
 /* p_k^+ = D2 L_d(q_{k-1}, q_k) + F_d^+(q_{k-1}, q_k), AGENTS * DIM values. */
 int paper_triangle_fine_momentum(const double *q_prev, const double *q, double *p);

@@ -1025,6 +1025,11 @@ def _begin(q0, v0):
     return q0 + _solve(_p_initial(q0, v0) + _start_rhs(q0))
 
 
+DERIVATIVES = True
+"""The derivative kernels were derived (False: over vigen.discrete.DERIVATIVE_OPS; see the reason)."""
+DERIVATIVES_SKIPPED = None
+
+
 # ---- derivatives of the step (docs/math.md section 9): R(q_{k-1}, q_k, q_{k+1}) = 0 and
 # B = dp^-/dq_{k+1} give dq_{k+1}/dx = B^{-1} dR/dx (the implicit function theorem).
 DENSE_MAX = 4096

@@ -58,6 +58,11 @@ class CStepper:
         self.START = str(facts["start"])
         self.ENERGY = str(facts["energy"])
         self.HAS_WORK = bool(facts["has_work"])
+        # False: built without derivative kernels (too large); the facade refuses those calls.
+        self.DERIVATIVES = facts.get("derivatives") != 0
+        self.DERIVATIVES_SKIPPED = None if self.DERIVATIVES else (
+            "the derivative kernels were too large to derive (vigen.discrete.DERIVATIVE_OPS), so this stepper "
+            "was built without them")
         self.WORK_BYTES = int(facts["work_bytes"])
         fields: tuple[tuple[str, str, str], ...] = tuple(facts["params"])
         self._fields = fields
@@ -552,7 +557,8 @@ def header_facts(header: Path, name: str) -> dict[str, Any]:
     facts["control"] = m.group(1) if m else ""
     for key, field in (("SWEEP_LANES", "sweep_lanes"), ("SWEEP_SCRATCH_DOUBLES", "sweep_scratch"),
                        ("JACOBIAN_PARAMS_COLUMNS", "jacobian_params_columns"),
-                       ("JACOBIAN_EDGE_BLOCKS", "jacobian_edge_blocks"), ("AGENT_STEP", "agent_step")):
+                       ("JACOBIAN_EDGE_BLOCKS", "jacobian_edge_blocks"), ("AGENT_STEP", "agent_step"),
+                       ("DERIVATIVES", "derivatives")):
         # The sweep kernel's sizes (contract section 4.6); absent in a header without one.
         m = re.search(rf"(?m)^#define {up}_{key} (\d+)", text)
         facts[field] = int(m.group(1)) if m else None

@@ -181,6 +181,8 @@ class CasadiStepper:
                                 else self.energy_discrete_function)
         control = plan.control
         self.CONTROL: str | None = None if control is None else control.kind
+        self.DERIVATIVES = plan.derivatives_skipped is None
+        self.DERIVATIVES_SKIPPED = plan.derivatives_skipped
         """``"force"`` for a stepper with control inputs (the spec's ``control:``), else None."""
         self.C_MINUS: float | None = None if control is None else float(control.c_minus)
         self.C_PLUS: float | None = None if control is None else float(control.c_plus)
