@@ -339,11 +339,13 @@ def test_a_stepper_built_without_derivatives_refuses_them_on_every_backend(tmp_p
     for backend in ("python", "c", "casadi"):
         st = vigen.load(folder, backend)
         assert st.step(q, q + 0.01).shape == (5, 2)
-        for call in (lambda: st.jacobian(q, q), lambda: st.start_jacobian(q, q), lambda: st.jacobian_params(q, q),
-                     lambda: st.jacobian_terms(q, q), lambda: st.jacobian_sparse(q, q),
-                     lambda: st.agent_step(0, q[0], q[0], q[[1, 2, 3, 4]], q[[1, 2, 3, 4]])):
+        calls: list[tuple[str, tuple[Any, ...]]] = [
+            ("jacobian", (q, q)), ("start_jacobian", (q, q)), ("jacobian_params", (q, q)),
+            ("jacobian_terms", (q, q)), ("jacobian_sparse", (q, q)),
+            ("agent_step", (0, q[0], q[0], q[[1, 2, 3, 4]], q[[1, 2, 3, 4]]))]
+        for method, args in calls:
             with pytest.raises(ValueError, match="operations|too large"):
-                call()
+                getattr(st, method)(*args)
         if backend == "c":  # the C function itself says so too
             lib = st.module._lib  # type: ignore[attr-defined]
             out = (ctypes.c_double * 100)()
