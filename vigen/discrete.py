@@ -348,11 +348,16 @@ def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule,
     pp_a, pp_i, pp_j = prv.agent_plus, prv.edge_plus_i, prv.edge_plus_j
     r_a, r_i, r_j = pp_a - nxt.agent_minus, pp_i - nxt.edge_minus_i, pp_j - nxt.edge_minus_j
 
-    def blocks(fa: sp.Matrix | None, fi: sp.Matrix, fj: sp.Matrix, role: str) -> tuple[dict[str, tuple[sp.Expr, ...]],
-                                                                                   dict[str, tuple[sp.Expr, ...]]]:
-        agent = {} if fa is None else {"aa": _jac(fa, A[role])}
-        return agent, {"ii": _jac(fi, Ei[role]), "ij": _jac(fi, Ej[role]), "ji": _jac(fj, Ei[role]),
-                       "jj": _jac(fj, Ej[role])}
+    Blocks = tuple[dict[str, tuple[sp.Expr, ...]], dict[str, tuple[sp.Expr, ...]]]
+
+    def raw(fa: sp.Matrix, fi: sp.Matrix, fj: sp.Matrix, role: str) -> Blocks:
+        return {"aa": _jac(fa, A[role])}, {"ii": _jac(fi, Ei[role]), "ij": _jac(fi, Ej[role]),
+                                           "ji": _jac(fj, Ei[role]), "jj": _jac(fj, Ej[role])}
+
+    def minus(a: Blocks, b: Blocks) -> Blocks:
+        """Block by block a - b: each derivative is taken once (dp^-/dq_k serves dR/dq_k and dS/dq_0)."""
+        return ({t: tuple(x - y for x, y in zip(a[0][t], b[0][t], strict=True)) for t in a[0]},
+                {t: tuple(x - y for x, y in zip(a[1][t], b[1][t], strict=True)) for t in a[1]})
 
     # Their size is estimated first (vigen.expr.derivative_size): a potential that is a product
     # of 40 sums has a Hessian of about 10^5 operations per block, minutes of SymPy and of CSE
@@ -362,21 +367,23 @@ def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule,
                            (pp_j, Ej["q_prev"]), (r_a, A["q"]), (r_i, Ei["q"]), (r_i, Ej["q"]), (r_j, Ei["q"]),
                            (r_j, Ej["q"])])
     skipped = None
+    zero = (sp.Integer(0),) * (model.dim * model.dim)
     if ops > DERIVATIVE_OPS:
         skipped = (f"the derivative kernels dR/dq_(k-1), dR/dq_k would have about {ops} operations (more than "
                    f"{DERIVATIVE_OPS}), so this stepper was built without them")
-
-        def blocks(fa: sp.Matrix | None, fi: sp.Matrix, fj: sp.Matrix, role: str) -> tuple[  # noqa: F811
-                dict[str, tuple[sp.Expr, ...]], dict[str, tuple[sp.Expr, ...]]]:
-            zero = (sp.Integer(0),) * (model.dim * model.dim)
-            return ({} if fa is None else {"aa": zero}), {"ii": zero, "ij": zero, "ji": zero, "jj": zero}
-
-    dr_dqprev = Kernel("dr_dqprev", ("q_prev", "q"), *blocks(pp_a, pp_i, pp_j, "q_prev"))
-    dr_dq = Kernel("dr_dq", ROLES, *blocks(r_a, r_i, r_j, "q"))
-    dstart_dq = Kernel("dstart_dq", ("q", "q_next", "v0"),
-                       *blocks(p0 - nxt.agent_minus, -nxt.edge_minus_i, -nxt.edge_minus_j, "q"))
-    dstart_dv0 = Kernel("dstart_dv0", ("q", "v0"),
-                        {"aa": (sp.Integer(0),) * (model.dim * model.dim) if skipped else _jac(p0, A["v0"])}, {})
+        nothing: Blocks = ({"aa": zero}, {"ii": zero, "ij": zero, "ji": zero, "jj": zero})
+        d_prev = d_cur = d_start = nothing
+        d_v0 = zero
+    else:
+        d_prev = raw(pp_a, pp_i, pp_j, "q_prev")
+        d_minus = raw(nxt.agent_minus, nxt.edge_minus_i, nxt.edge_minus_j, "q")
+        d_cur = minus(raw(pp_a, pp_i, pp_j, "q"), d_minus)
+        d_start = minus(({"aa": _jac(p0, A["q"])}, {t: zero for t in d_minus[1]}), d_minus)
+        d_v0 = _jac(p0, A["v0"])
+    dr_dqprev = Kernel("dr_dqprev", ("q_prev", "q"), *d_prev)
+    dr_dq = Kernel("dr_dq", ROLES, *d_cur)
+    dstart_dq = Kernel("dstart_dq", ("q", "q_next", "v0"), *d_start)
+    dstart_dv0 = Kernel("dstart_dv0", ("q", "v0"), {"aa": d_v0}, {})
     return DiscreteSystem(model, lag, frc, pot, sy, p_minus, p_plus, jacobian, residual, energy,
                           energy_paper, p_initial, dr_dqprev, dr_dq, dstart_dq, dstart_dv0, skipped, ops)
 

@@ -52,7 +52,7 @@ UNROLL_MAX_TERMS = 32
 """Explicit formations with agents + edges up to this get the whole step written out."""
 UNROLL_MAX_UNKNOWNS = 64
 """... and s * n up to this."""
-UNROLL_JACOBIAN_MAX_UNKNOWNS = 16
+UNROLL_JACOBIAN_MAX_UNKNOWNS = 8
 """The Jacobian's entries are written out for s * n up to this (its CSE grows with (s n)^2) ..."""
 UNROLL_JACOBIAN_MAX_OPS = 4000
 """... and derivative kernels of at most this estimated size."""
