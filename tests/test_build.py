@@ -58,6 +58,7 @@ def test_same_bytes_under_different_hash_seeds(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.derivatives  # generated/ is built with them, as a user's build is
 def test_generated_folder_is_fresh_and_verified() -> None:
     res = run_vigen("check", str(GENERATED), env=_env("7"))
     assert res.returncode == 0, res.stdout + res.stderr

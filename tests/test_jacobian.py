@@ -324,14 +324,12 @@ def test_residual_with_inputs_vanishes_along_a_controlled_trajectory(steppers: d
 
 def test_a_stepper_built_without_derivatives_refuses_them_on_every_backend(tmp_path: Path,
                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
-    """Over vigen.discrete.DERIVATIVE_OPS the derivative kernels are zero placeholders (a product of
+    """Over VIGEN_MAX_DERIVATIVE_OPS the derivative kernels are zero placeholders (a product of
     40 sums took a minute of SymPy per build): every backend refuses the calls, saying why, and
     everything else works."""
     import ctypes
 
-    import vigen.discrete as discrete
-
-    monkeypatch.setattr(discrete, "DERIVATIVE_OPS", 10)
+    monkeypatch.setenv("VIGEN_MAX_DERIVATIVE_OPS", "10")
     build(SPECS / "control_local.yaml", tmp_path)
     folder = tmp_path / "control_local"
     assert "CONTROL_LOCAL_DERIVATIVES 0" in (folder / "control_local.h").read_text(encoding="utf-8")

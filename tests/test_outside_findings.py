@@ -41,6 +41,7 @@ def test_a_manifest_lying_about_sizes_is_refused(triangle: Path, tmp_path: Path,
         vigen.load(folder, backend)
 
 
+@pytest.mark.derivatives  # vigen check verifies them too: a kinetic term nonlinear in v
 @pytest.mark.parametrize("lagrangian", ["exp(v[0]) + v[1]**2", "dot(v, v)/2 + v[0]**4/12"])
 def test_a_kinetic_term_with_constant_hessian_entries_builds_and_checks(tmp_path: Path, lagrangian: str) -> None:
     """A Hessian entry that is the same for every agent (2/h) broke np.column_stack: exit 1."""

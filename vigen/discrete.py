@@ -215,7 +215,7 @@ class DiscreteSystem:
     dstart_dq: Kernel
     dstart_dv0: Kernel
     derivatives_skipped: str | None = None
-    """Why the derivative kernels are zero placeholders (over :data:`DERIVATIVE_OPS`), or None."""
+    """Why the derivative kernels are zero placeholders (over ``VIGEN_MAX_DERIVATIVE_OPS``), or None."""
     derivative_ops: int = 0
     """Their estimated size (operations, all blocks)."""
 
@@ -361,16 +361,17 @@ def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule,
 
     # Their size is estimated first (vigen.expr.derivative_size): a potential that is a product
     # of 40 sums has a Hessian of about 10^5 operations per block, minutes of SymPy and of CSE
-    # for every build, a derivative nobody asked for. Over DERIVATIVE_OPS they are zero
+    # for every build, a derivative nobody asked for. Over VIGEN_MAX_DERIVATIVE_OPS they are zero
     # placeholders and the steppers refuse the derivative calls, saying why.
     ops = _derivative_ops([(pp_a, A["q_prev"]), (pp_i, Ei["q_prev"]), (pp_i, Ej["q_prev"]), (pp_j, Ei["q_prev"]),
                            (pp_j, Ej["q_prev"]), (r_a, A["q"]), (r_i, Ei["q"]), (r_i, Ej["q"]), (r_j, Ei["q"]),
                            (r_j, Ej["q"])])
     skipped = None
     zero = (sp.Integer(0),) * (model.dim * model.dim)
-    if ops > DERIVATIVE_OPS:
+    ceiling = limits_from_env().derivative_ops
+    if ops > ceiling:
         skipped = (f"the derivative kernels dR/dq_(k-1), dR/dq_k would have about {ops} operations (more than "
-                   f"{DERIVATIVE_OPS}), so this stepper was built without them")
+                   f"{ceiling}, VIGEN_MAX_DERIVATIVE_OPS), so this stepper was built without them")
         nothing: Blocks = ({"aa": zero}, {"ii": zero, "ij": zero, "ji": zero, "jj": zero})
         d_prev = d_cur = d_start = nothing
         d_v0 = zero
@@ -386,11 +387,6 @@ def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule,
     dstart_dv0 = Kernel("dstart_dv0", ("q", "v0"), {"aa": d_v0}, {})
     return DiscreteSystem(model, lag, frc, pot, sy, p_minus, p_plus, jacobian, residual, energy,
                           energy_paper, p_initial, dr_dqprev, dr_dq, dstart_dq, dstart_dv0, skipped, ops)
-
-
-DERIVATIVE_OPS = 30_000
-"""Largest estimated size (operations, all blocks) of dR/dq_{k-1} and dR/dq_k that a build derives;
-above it the stepper has no derivatives (a potential of a product of 40 sums needs about 10^6)."""
 
 
 def _derivative_ops(blocks: list[tuple[sp.Matrix, tuple[sp.Symbol, ...]]]) -> int:

@@ -21,6 +21,7 @@ spec_bytes         VIGEN_MAX_SPEC_BYTES    1048576  size of a spec file (1 MiB)
 yaml_nodes         VIGEN_MAX_YAML_NODES    200000   YAML nodes (scalars and collections)
 yaml_depth         VIGEN_MAX_YAML_DEPTH    64       nesting depth of YAML collections
 jacobian_ops       VIGEN_MAX_JACOBIAN_OPS  300000   estimated size of the Newton matrix
+derivative_ops     VIGEN_MAX_DERIVATIVE_OPS 30000   estimated size of the step's derivatives
 data_bytes         VIGEN_MAX_DATA_BYTES    2**28    size of one data file (256 MiB)
 =================  ======================  =======  ====================================
 
@@ -32,6 +33,11 @@ stay small, since big data does not belong in YAML.
 :func:`vigen.expr.derivative_size` before anything is differentiated: under an
 implicit rule a product of 40 sums in the potential would need about 3 million
 (minutes of SymPy and of code generation); a product of 15 needs 160000.
+
+``derivative_ops`` bounds the estimated operations of the derivative kernels dR/dq_{k-1},
+dR/dq_k (docs/math.md section 9); above it a stepper is built without derivatives (every
+backend refuses ``jacobian`` and the others, saying why) instead of refusing the spec: the
+step itself does not need them. The README's expression example needs about 20000.
 
 Each variable must hold a positive decimal integer made of digits only (``100000000``;
 ``1_000`` or ``10**8`` are refused); anything else is a :class:`UserError`.
@@ -62,6 +68,7 @@ class Limits:
     yaml_nodes: int = 200_000
     yaml_depth: int = 64
     jacobian_ops: int = 300_000
+    derivative_ops: int = 30_000
     data_bytes: int = 1 << 28
 
 
@@ -80,6 +87,7 @@ ENV_VARIABLES: dict[str, str] = {
     "yaml_nodes": "VIGEN_MAX_YAML_NODES",
     "yaml_depth": "VIGEN_MAX_YAML_DEPTH",
     "jacobian_ops": "VIGEN_MAX_JACOBIAN_OPS",
+    "derivative_ops": "VIGEN_MAX_DERIVATIVE_OPS",
     "data_bytes": "VIGEN_MAX_DATA_BYTES",
 }
 """Environment variable overriding each field of :class:`Limits`."""

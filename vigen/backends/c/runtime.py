@@ -61,7 +61,7 @@ class CStepper:
         # False: built without derivative kernels (too large); the facade refuses those calls.
         self.DERIVATIVES = facts.get("derivatives") != 0
         self.DERIVATIVES_SKIPPED = None if self.DERIVATIVES else (
-            "the derivative kernels were too large to derive (vigen.discrete.DERIVATIVE_OPS), so this stepper "
+            "the derivative kernels were too large to derive (VIGEN_MAX_DERIVATIVE_OPS), so this stepper "
             "was built without them")
         self.WORK_BYTES = int(facts["work_bytes"])
         fields: tuple[tuple[str, str, str], ...] = tuple(facts["params"])
