@@ -166,7 +166,7 @@ int paper_triangle_jacobian_blocks(const double *q_prev, const double *q, const 
  * must be 0 without control). Running it for every agent gives paper_triangle_step to round-off.
  * PAPER_TRIANGLE_BAD_ARGUMENT for i out of range. */
 #define PAPER_TRIANGLE_AGENT_STEP 0
-/* 0: the derivative kernels were too large to derive (vigen.discrete.DERIVATIVE_OPS); then
+/* 0: the derivative kernels were too large to derive (VIGEN_MAX_DERIVATIVE_OPS); then
  * jacobian, start_jacobian, jacobian_blocks, jacobian_params and agent_step return BAD_ARGUMENT. */
 #define PAPER_TRIANGLE_DERIVATIVES 1
 

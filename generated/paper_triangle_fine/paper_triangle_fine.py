@@ -1026,7 +1026,7 @@ def _begin(q0, v0):
 
 
 DERIVATIVES = True
-"""The derivative kernels were derived (False: over vigen.discrete.DERIVATIVE_OPS; see the reason)."""
+"""The derivative kernels were derived (False: over VIGEN_MAX_DERIVATIVE_OPS; see the reason)."""
 DERIVATIVES_SKIPPED = None
 
 
