@@ -773,12 +773,9 @@ def settings_for(spec: Spec, *, measure: str = "distances", noise: float = DEFAU
 
 
 def _replaceable(names: list[str]) -> str | None:
-    unknown = [n for n in names if n not in OUTPUT_FILES and not n.startswith(".stepper.")]
-    if not unknown:
-        return None
-    more = f" and {len(unknown) - 3} more" if len(unknown) > 3 else ""
-    return (f"holds {', '.join(unknown[:3])}{more}, which vigen estimate does not write; expected a folder "
-            "written by vigen estimate, or nothing (give another -o)")
+    from .simulate import foreign_entries
+
+    return foreign_entries(names, OUTPUT_FILES, "vigen estimate")
 
 
 def truth_for(spec: Spec, steps: int) -> tuple[Array, Array]:

@@ -55,7 +55,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Container, Sequence
 from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
@@ -331,16 +331,21 @@ SIMULATION_ENTRIES = frozenset({"stepper", "simulation.npz", *FIGURES})
 not replaced (it is not a simulation folder: e.g. a stepper folder of ``vigen build``)."""
 
 
-def _replaceable(names: list[str]) -> str | None:
-    """Why an existing ``OUT/<name>/`` holding ``names`` must not be replaced (None: it may).
-
-    Hidden ``.stepper.*`` entries are the lock and leftovers of older vigen versions."""
-    unknown = [n for n in names if n not in SIMULATION_ENTRIES and not n.startswith(".stepper.")]
+def foreign_entries(names: list[str], known: Container[str], command: str) -> str | None:
+    """Why an existing ``OUT/<name>/`` holding ``names`` must not be replaced by ``command``,
+    which writes only ``known`` (None: it may). Hidden ``.stepper.*`` entries are the lock and
+    leftovers of older vigen versions."""
+    unknown = [n for n in names if n not in known and not n.startswith(".stepper.")]
     if not unknown:
         return None
     more = f" and {len(unknown) - 3} more" if len(unknown) > 3 else ""
-    return (f"holds {', '.join(unknown[:3])}{more}, which vigen simulate does not write; expected a folder "
-            "written by vigen simulate, or nothing (give another -o)")
+    return (f"holds {', '.join(unknown[:3])}{more}, which {command} does not write; expected a folder "
+            f"written by {command}, or nothing (give another -o)")
+
+
+def _replaceable(names: list[str]) -> str | None:
+    """Why an existing ``OUT/<name>/`` holding ``names`` must not be replaced (None: it may)."""
+    return foreign_entries(names, SIMULATION_ENTRIES, "vigen simulate")
 
 
 def _fresh_stepper(files: dict[str, bytes] | None, spec: Spec) -> bool:
