@@ -725,7 +725,8 @@ def test_merge_key_is_an_unknown_key_not_a_merge() -> None:
     assert (f"{F}:9: force['<<']: unknown key '<<' for force type consensus (a YAML merge key: merging is not "
             f"supported); expected one of: type, gain") in message.splitlines()
     assert (f"{F}:9: force.gain: missing required key 'gain' for force type consensus; expected gain: w_ij > 0, "
-            f"one number or one per edge") in message.splitlines()
+            f"one number, one per edge, or {{ij: ..., ji: ...}} (one for each edge end: agent i uses w_ij, "
+            f"agent j w_ji)") in message.splitlines()
 
 
 @pytest.mark.parametrize(("old", "new", "prefix"), [

@@ -24,6 +24,7 @@ from .errors import ImplicitNotSupported, UserError
 from .factor import FactorTooLarge, SingularMatrix
 from .fsio import output_folder, write_folder
 from .manifest import Manifest
+from .model import directed_note
 from .plan import Plan, make_plan
 from .scheme import Scheme, scheme_for
 from .selfcheck import self_check
@@ -132,7 +133,10 @@ def generate(spec: Spec) -> Artifacts:
         energy=d.energy.value, c_backend="generated" if c_skipped is None else f"skipped: {c_skipped}",
         spec_sha256=spec_sha, tools=tool_versions(), files=encoded)
     encoded["manifest.json"] = manifest.to_json()
-    notes = () if c_skipped is None else (f"no C stepper: {c_skipped}",)
+    notes: tuple[str, ...] = () if c_skipped is None else (f"no C stepper: {c_skipped}",)
+    split = directed_note(scheme.system.model)
+    if split is not None:
+        notes = (split, *notes)
     return Artifacts(spec.name, encoded, scheme, spec, notes)
 
 

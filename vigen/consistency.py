@@ -106,10 +106,10 @@ import sympy as sp
 from mpmath.ctx_iv import MPIntervalContext
 from mpmath.ctx_mp import MPContext
 
-from .discrete import DiscreteSystem, H, derivative
+from .discrete import TIME_K, DiscreteSystem, H, derivative
 from .errors import UserError
 from .expr import expand_if_small
-from .model import Model
+from .model import TIME, Model
 from .spec_model import Spec
 
 DERIVATIVES = ("x", "xdot", "xddot", "x3dot", "x4dot")
@@ -680,8 +680,12 @@ class _Setting:
     need: int   # coefficients of h^p for p < need are wanted
 
     def residual(self) -> dict[str, tuple[sp.Expr, ...]]:
-        res = self.system.residual
-        return {"a": res.agent_out["i"], "i": res.edge_out["i"], "j": res.edge_out["j"]}
+        # Every agent's own equation (no prescribed row pinned), at the model's time t = t_k.
+        res = self.system.residual if self.system.free_residual is None else self.system.free_residual
+        at = {TIME_K: TIME}
+        return {"a": tuple(e.xreplace(at) for e in res.agent_out["i"]),
+                "i": tuple(e.xreplace(at) for e in res.edge_out["i"]),
+                "j": tuple(e.xreplace(at) for e in res.edge_out["j"])}
 
     def roles(self) -> list[tuple[tuple[sp.Symbol, ...], _Curve, int]]:
         """(state symbols, curve, sign) for every role of the agent and edge kernels."""

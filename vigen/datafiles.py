@@ -65,7 +65,8 @@ as a data file, whatever the source: a normalized spec must load again under the
 ceilings (:attr:`Limits.yaml_nodes`, :attr:`Limits.spec_bytes`)."""
 
 _EDGE_FIELDS = ("graph.edges", "potential.distance", "force.gain")
-_EDGE_PREFIXES = ("potential.parameters.", "force.parameters.")
+_EDGE_PREFIXES = ("potential.parameters.", "force.parameters.", "potential.distance.", "force.gain.",
+                  "potential.mismatch.")
 _AGENT_FIELDS = ("agents.mass", "initial.positions", "initial.velocities")
 _AGENT_PREFIXES = ("agent_force.parameters.", "lagrangian.parameters.")
 

@@ -35,11 +35,15 @@ import sympy as sp
 from .errors import UserError
 from .expr import derivative_size, expand_if_small
 from .limits import limits_from_env
-from .model import Model, vector_symbols
+from .model import TIME, Lead, Model, vector_symbols
 from .quadrature import QuadratureRule
 
 H = sp.Symbol("h", positive=True)
 """The time step; kept symbolic so that the equations can be expanded in h."""
+
+TIME_K = sp.Symbol("t_k", real=True)
+"""The time of the state ``q`` (t_k) in a kernel: an interval (q_k, q_{k+1}) starts at t_k and
+(q_{k-1}, q_k) at t_k - h; a force depending on time is evaluated at each node's time."""
 
 ROLES = ("q_prev", "q", "q_next")
 """Names of the three consecutive states q_{k-1}, q_k, q_{k+1}."""
@@ -128,11 +132,12 @@ class Transforms:
 def legendre_transforms(model: Model, lag: QuadratureRule, frc: QuadratureRule,
                         x0a: sp.Matrix, x1a: sp.Matrix,
                         x0i: sp.Matrix, x1i: sp.Matrix, x0j: sp.Matrix, x1j: sp.Matrix,
-                        pot: QuadratureRule | None = None) -> Transforms:
+                        pot: QuadratureRule | None = None, start: sp.Expr | None = None) -> Transforms:
     """p^-(x0, x1) and p^+(x0, x1) for the interval, per agent and per edge (module docstring).
 
     ``lag`` discretizes the agents' Lagrangians, ``pot`` (default: ``lag``) the edge
-    potentials and ``frc`` every force.
+    potentials and ``frc`` every force. ``start`` is the interval's start time: a force that
+    depends on time is evaluated at ``start + tau_m h`` (default: time left as the model's t).
     """
     pot = lag if pot is None else pot
     ag, ed = model.agent, model.edge
@@ -142,15 +147,18 @@ def legendre_transforms(model: Model, lag: QuadratureRule, frc: QuadratureRule,
     Vqi, Vqj = _grad(ed.potential, ed.qi), _grad(ed.potential, ed.qj)
     fi, fj = ed.force_i, ed.force_j()
 
+    def when(tau: sp.Rational) -> dict[sp.Basic, sp.Basic]:
+        return {} if start is None else {TIME: start + tau * H}
+
     def at_agent(expr: sp.Matrix, tau: sp.Rational) -> sp.Matrix:
         x, v = _interp(x0a, x1a, tau), (x1a - x0a) / H
-        sub = {ag.q[a]: x[a] for a in range(n)} | {ag.v[a]: v[a] for a in range(n)}
+        sub = {ag.q[a]: x[a] for a in range(n)} | {ag.v[a]: v[a] for a in range(n)} | when(tau)
         return expr.xreplace(sub)
 
     def at_edge(expr: sp.Matrix, tau: sp.Rational) -> sp.Matrix:
         xi, xj = _interp(x0i, x1i, tau), _interp(x0j, x1j, tau)
         vi, vj = (x1i - x0i) / H, (x1j - x0j) / H
-        sub: dict[sp.Basic, sp.Basic] = {}
+        sub: dict[sp.Basic, sp.Basic] = when(tau)
         for a in range(n):
             sub |= {ed.qi[a]: xi[a], ed.qj[a]: xj[a], ed.vi[a]: vi[a], ed.vj[a]: vj[a]}
         return expr.xreplace(sub)
@@ -218,11 +226,22 @@ class DiscreteSystem:
     """Why the derivative kernels are zero placeholders (over ``VIGEN_MAX_DERIVATIVE_OPS``), or None."""
     derivative_ops: int = 0
     """Their estimated size (operations, all blocks)."""
+    p_target: Kernel | None = None
+    """With prescribed agents: p^+ with their rows pinned to the prescribed positions, what the
+    solve matches (``p_plus`` stays every agent's physical momentum); None without."""
+    free_residual: Kernel | None = None
+    """The DEL residual of every agent, no row pinned (what the consistency check expands)."""
+
+    @property
+    def solve_plus(self) -> Kernel:
+        """The right-hand side the step solves for: ``p_target`` with prescribed agents, else ``p_plus``."""
+        return self.p_plus if self.p_target is None else self.p_target
 
     def kernels(self) -> tuple[Kernel, ...]:
+        extra = () if self.p_target is None else (self.p_target,)
         return (self.p_minus, self.p_plus, self.jacobian, self.residual, self.energy,
                 self.energy_paper, self.p_initial, self.dr_dqprev, self.dr_dq, self.dstart_dq,
-                self.dstart_dv0)
+                self.dstart_dv0, *extra)
 
     def residual_derivative(self, symbol: sp.Symbol, name: str) -> Kernel:
         """``dR/d theta`` for one model parameter (or the step ``H``): per agent and per edge,
@@ -255,7 +274,7 @@ class DiscreteSystem:
         def z(xs: tuple[sp.Expr, ...]) -> tuple[sp.Expr, ...]:
             return tuple(x.xreplace(here) for x in xs)
 
-        pm, pp = self.p_minus, self.p_plus
+        pm, pp = self.p_minus, self.solve_plus
         step_rhs = Kernel(
             "step_increment_rhs", ("q_prev", "q"),
             {"i": tuple(a - b for a, b in zip(pp.agent_out["i"], z(pm.agent_out["i"])))},
@@ -316,13 +335,27 @@ def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule,
     col = sp.Matrix
     A, Ei, Ej = sy.agent, sy.edge_i, sy.edge_j
     nxt = legendre_transforms(model, lag, frc, col(A["q"]), col(A["q_next"]),
-                              col(Ei["q"]), col(Ei["q_next"]), col(Ej["q"]), col(Ej["q_next"]), pot)
+                              col(Ei["q"]), col(Ei["q_next"]), col(Ej["q"]), col(Ej["q_next"]), pot, TIME_K)
     prv = legendre_transforms(model, lag, frc, col(A["q_prev"]), col(A["q"]),
-                              col(Ei["q_prev"]), col(Ei["q"]), col(Ej["q_prev"]), col(Ej["q"]), pot)
-    p_minus = Kernel("p_minus", ("q", "q_next"), {"i": _tup(nxt.agent_minus)},
-                     {"i": _tup(nxt.edge_minus_i), "j": _tup(nxt.edge_minus_j)})
+                              col(Ei["q_prev"]), col(Ei["q"]), col(Ej["q_prev"]), col(Ej["q"]), pot, TIME_K - H)
+    # The momentum the steppers report is the physical p^+ of every agent; the solve uses the
+    # transforms with the prescribed agents' rows pinned (pinned, docs/math.md section 11).
     p_plus = Kernel("p_plus", ("q_prev", "q"), {"i": _tup(prv.agent_plus)},
                     {"i": _tup(prv.edge_plus_i), "j": _tup(prv.edge_plus_j)})
+    free_residual = Kernel(
+        "residual", ROLES, {"i": _tup(prv.agent_plus - nxt.agent_minus)},
+        {"i": _tup(prv.edge_plus_i - nxt.edge_minus_i), "j": _tup(prv.edge_plus_j - nxt.edge_minus_j)},
+    )
+    lead = model.lead
+    ag = model.agent
+    sub = {ag.q[a]: A["q"][a] for a in range(model.dim)} | {ag.v[a]: A["v0"][a] for a in range(model.dim)}
+    p0 = _grad(ag.lagrangian, ag.v).xreplace(sub)
+    if lead is not None:
+        nxt, prv, p0 = _pinned(lead, nxt, prv, p0, sy)
+    p_minus = Kernel("p_minus", ("q", "q_next"), {"i": _tup(nxt.agent_minus)},
+                     {"i": _tup(nxt.edge_minus_i), "j": _tup(nxt.edge_minus_j)})
+    p_target = None if lead is None else Kernel(
+        "p_target", ("q_prev", "q"), {"i": _tup(prv.agent_plus)}, {"i": _tup(prv.edge_plus_i), "j": _tup(prv.edge_plus_j)})
     _check_jacobian_size([(nxt.agent_minus, A["q_next"]), (nxt.edge_minus_i, Ei["q_next"]),
                           (nxt.edge_minus_i, Ej["q_next"]), (nxt.edge_minus_j, Ei["q_next"]),
                           (nxt.edge_minus_j, Ej["q_next"])])
@@ -337,9 +370,6 @@ def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule,
     )
     energy, energy_paper = _energy_kernels(model, sy)
     # p_0 = dL/dv(q_0, v_0): the momentum the Legendre start matches.
-    ag = model.agent
-    sub = {ag.q[a]: A["q"][a] for a in range(model.dim)} | {ag.v[a]: A["v0"][a] for a in range(model.dim)}
-    p0 = _grad(ag.lagrangian, ag.v).xreplace(sub)
     p_initial = Kernel("p_initial", ("q", "v0"), {"i": _tup(p0)}, {})
     # The step's derivatives by the implicit function theorem (docs/math.md section 9): with
     # R(q_{k-1}, q_k, q_{k+1}) = p^+(q_{k-1}, q_k) - p^-(q_k, q_{k+1}) = 0 and B = dp^-/dq_{k+1},
@@ -386,7 +416,36 @@ def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule,
     dstart_dq = Kernel("dstart_dq", ("q", "q_next", "v0"), *d_start)
     dstart_dv0 = Kernel("dstart_dv0", ("q", "v0"), {"aa": d_v0}, {})
     return DiscreteSystem(model, lag, frc, pot, sy, p_minus, p_plus, jacobian, residual, energy,
-                          energy_paper, p_initial, dr_dqprev, dr_dq, dstart_dq, dstart_dv0, skipped, ops)
+                          energy_paper, p_initial, dr_dqprev, dr_dq, dstart_dq, dstart_dv0, skipped, ops,
+                          p_target, free_residual)
+
+
+def _pinned(lead: Lead, nxt: Transforms, prv: Transforms, p0: sp.Matrix,
+            sy: Symbols) -> tuple[Transforms, Transforms, sp.Matrix]:
+    """The transforms with the prescribed agents' rows pinned (docs/math.md section 11).
+
+    A prescribed agent's row of the solve is ``q_{k+1} = target(q_k, t_{k+1})``: its p^- is
+    ``q_{k+1}`` itself and its p^+ (and the start's p_0) the target
+    ``vel (q_k + h velocity) + sum_L selectors[L] paths[L](t_k + h)``, so ``B``'s row is the
+    identity and the residual's row ``target - q_{k+1}``; the edges' contributions to its rows
+    are dropped. ``pin`` is exactly 0 or 1, so a follower's rows are the unpinned ones, bit for bit.
+    """
+    A = sy.agent
+    n = sy.dim
+    q, q_next = sp.Matrix(A["q"]), sp.Matrix(A["q_next"])
+    target = lead.vel * (q + H * sp.Matrix(lead.velocity))
+    for sel, path in zip(lead.selectors, lead.paths, strict=True):
+        target = target + sel * path.xreplace({TIME: TIME_K + H})
+    keep, keep_i, keep_j = 1 - lead.pin, 1 - lead.pin_i, 1 - lead.pin_j
+
+    def rows(t: Transforms, agent_minus: sp.Matrix, agent_plus: sp.Matrix) -> Transforms:
+        return Transforms(agent_minus, agent_plus, keep_i * t.edge_minus_i, keep_j * t.edge_minus_j,
+                          keep_i * t.edge_plus_i, keep_j * t.edge_plus_j)
+
+    del n
+    nxt_p = rows(nxt, keep * nxt.agent_minus + lead.pin * q_next, keep * nxt.agent_plus)
+    prv_p = rows(prv, keep * prv.agent_minus, keep * prv.agent_plus + lead.pin * target)
+    return nxt_p, prv_p, keep * p0 + lead.pin * target
 
 
 def _derivative_ops(blocks: list[tuple[sp.Matrix, tuple[sp.Symbol, ...]]]) -> int:

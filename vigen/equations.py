@@ -90,6 +90,7 @@ def equations_markdown(plan: Plan) -> str:
         f"- agent force: {t['agent_force'] or 'none'}",
         f"- edge potential: {t['potential'] or 'none'}",
         f"- edge force on i: {t['edge_force'] or 'none'} (on j: i and j swapped)",
+        *([f"- per edge end: {t['split']}"] if t.get("split") else []),
         "",
         "## Discretization",
         "",

@@ -30,7 +30,7 @@ import numpy as np
 import sympy as sp
 
 from .codeform import Block, agent_inputs, code_name, cse_block, edge_inputs, rename_map, tidy
-from .discrete import H, Kernel
+from .discrete import TIME_K, H, Kernel
 from .errors import UserError
 from .factor import (
     Pattern,
@@ -43,6 +43,7 @@ from .factor import (
 )
 from .model import USER_PREFIX, display_name
 from .scheme import Scheme
+from .model import directed_note
 from .spec_model import Spec
 
 STEP_NAME = "STEP"
@@ -65,6 +66,8 @@ DOCS = {
     "energy": "discrete energy per agent (docs/math.md section 5)",
     "energy_paper": "the paper's printed discrete energy per agent, h (T_i + sum_j V_ij)",
     "p_initial": "p_0 = dL/dv(q_0, v_0)",
+    "p_target": "p^+(q_{k-1}, q_k) with each prescribed agent's row its prescribed position at t_{k+1}: "
+                "what p^-(q_k, q_{k+1}) matches (docs/math.md section 11)",
     "step_rhs": "p^+(q_{k-1}, q_k) - p^-(q_k, q_k): the right-hand side of B (q_{k+1} - q_k) = ...",
     "start_rhs": "-p^-(q_0, q_0): with p_0 the right-hand side of B (q_1 - q_0) = ...",
     "dr_dqprev": "blocks of dR/dq_{k-1} = dp^+(q_{k-1}, q_k)/dq_{k-1}, row-major: "
@@ -251,11 +254,22 @@ class Plan:
     """Why the stepper has no derivatives (their kernels are zero placeholders), or None."""
     param_kernels: tuple[tuple[str, str], ...] = ()
     """(run-time name, kernel name) of each ``dR/d theta`` kernel, in ``runtime``'s order."""
+    time: tuple[int, int] | None = None
+    """For a model that depends on time (forces in t, prescribed paths): the columns of the agent
+    and edge tables that hold t_k, the time of q_k (docs/math.md section 11). The steppers write
+    it before they evaluate a kernel; None for an autonomous model."""
+    leaders: tuple[int, ...] = ()
+    """The prescribed agents (their rows of the solve are pinned; docs/math.md section 11)."""
 
     @property
     def has_runtime(self) -> bool:
-        """Some parameter is a run-time input (the C API then takes a work struct)."""
-        return bool(self.runtime)
+        """Some parameter is a run-time input, or the time is (the C API then takes a work struct)."""
+        return bool(self.runtime) or self.time is not None
+
+    @property
+    def solve_plus(self) -> str:
+        """The kernel the solve matches p^- to: ``p_target`` with prescribed agents, else ``p_plus``."""
+        return "p_target" if "p_target" in self.kernels else "p_plus"
 
     @property
     def explicit(self) -> bool:
@@ -349,6 +363,8 @@ def _param_symbol(scheme: Scheme, name: str) -> sp.Symbol:
     raise ValueError(f"run-time parameter {name!r} is in no table")  # the spec stage checked it
 
 
+TIME_PARAM = sp.Symbol("t_k", real=True)
+"""The table column that holds t_k in a time-dependent stepper (display name ``t_k``)."""
 STEP_PARAM = sp.Symbol("h", positive=True)
 """The table column a run-time step becomes (display name ``h``)."""
 
@@ -557,6 +573,16 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
     runtime = set(spec.runtime) - {"h"}
     rename = rename_map(sy, "_A", "_E", STEP_NAME)
     agent_rename, edge_rename = dict(rename), dict(rename)
+    time_columns = None
+    if model.time_dependent:
+        # t_k is one more column of each table (before a run-time h), written by the steppers
+        # before each evaluation: every backend reads it as it reads a parameter.
+        time_columns = (len(agent_syms), len(edge_syms))
+        agent_rename[TIME_K] = sp.Symbol(code_name("_A", len(agent_syms), TIME_PARAM))
+        edge_rename[TIME_K] = sp.Symbol(code_name("_E", len(edge_syms), TIME_PARAM))
+        agent_syms, edge_syms = (*agent_syms, TIME_PARAM), (*edge_syms, TIME_PARAM)
+        agent_values = (*agent_values, (0.0,) * model.agents)
+        edge_values = (*edge_values, (0.0,) * len(model.edges))
     if runtime_step:
         # A run-time h is one more column of each table, so every backend reads it the way
         # it reads a mass or a gain (C kernels take no extra argument).
@@ -598,7 +624,7 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
         # Run-time parameters B does not depend on (a distance, a potential's parameter) stay
         # inputs of the unrolled step (Unrolled.params, read from the tables at run time).
         if (s + len(model.edges) <= UNROLL_MAX_TERMS and s * n <= UNROLL_MAX_UNKNOWNS and not runtime_step
-                and not solve.factor_params):
+                and not solve.factor_params and time_columns is None):
             unrolled = _unrolled(scheme, step_rhs, rename)
             if system.derivatives_skipped is None and s * n <= UNROLL_JACOBIAN_MAX_UNKNOWNS and \
                     system.derivative_ops <= UNROLL_JACOBIAN_MAX_OPS:
@@ -612,6 +638,7 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
         "lagrangian_rule": d.lagrangian.describe(),
         "potential_rule": d.potential_rule.describe(),
         "force_rule": d.force.describe(),
+        "split": directed_note(model) or "",
     }
     return Plan(
         name=spec.name, agents=model.agents, dim=model.dim, edges=tuple(model.edges), step=step,
@@ -622,7 +649,8 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
         kernels=kernels, solve=solve, unrolled=unrolled, model_text=text,
         runtime=spec.runtime, runtime_step=runtime_step, control=_control(spec),
         param_kernels=tuple(param_kernels), unrolled_jacobian=unrolled_jacobian,
-        derivatives_skipped=system.derivatives_skipped,
+        derivatives_skipped=system.derivatives_skipped, time=time_columns,
+        leaders=() if model.lead is None else model.lead.agents,
     )
 
 

@@ -11,16 +11,43 @@ what the generated steppers add, stays independent of SymPy's kernels.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import sympy as sp
 from numpy.typing import NDArray
 
 from .errors import CheckFailure
-from .model import build_model
+from .model import TIME, build_model
 from .spec_model import Spec
 
 Array = NDArray[np.float64]
+
+
+def time_dependent(spec: Spec) -> bool:
+    """Whether the spec's forces depend on time (then ``force`` takes ``t``)."""
+    model = build_model(spec)
+    exprs = [*model.agent.force, *model.edge.force_i, *model.edge.force_j()]
+    return any(TIME in e.free_symbols for e in exprs)
+
+
+def path_functions(spec: Spec) -> dict[int, Callable[[float], Array]]:
+    """Each path leader's position ``t -> (n,)``, from its expressions (whitelist parser, numpy)."""
+    from .expr import parse_expression
+
+    out: dict[int, Callable[[float], Array]] = {}
+    for lead in spec.leaders:
+        if lead.path is None:
+            continue
+        comps = [parse_expression(e, {"t": TIME}, {}, shape="scalar", dim=spec.dimension, file=spec.source)
+                 for e in lead.path]
+        fn = sp.lambdify([TIME], comps, modules="numpy")
+
+        def position(t: float, fn: Callable[..., Any] = fn) -> Array:
+            return np.asarray([float(c) for c in fn(t)], dtype=np.float64)
+
+        out[lead.agent] = position
+    return out
 
 
 def _vectorized(exprs: list[sp.Expr], args: list[sp.Symbol]) -> Callable[..., list[Array]]:
@@ -41,11 +68,17 @@ def expression_callables(spec: Spec) -> tuple[Callable[[Array], Array], Callable
     ag, ed = model.agent, model.edge
     edges = np.array(model.edges, dtype=np.intp).reshape(-1, 2)
     I, J = edges[:, 0], edges[:, 1]
-    eargs = [*ed.qi, *ed.qj, *ed.vi, *ed.vj, *ed.params]
-    aargs = [*ag.q, *ag.v, *ag.params]
-    grad_i = [sp.diff(ed.potential, x) for x in ed.qi]
-    grad_j = [sp.diff(ed.potential, x) for x in ed.qj]
-    fi, fj = list(ed.force_i), list(ed.force_j())
+    eargs = [*ed.qi, *ed.qj, *ed.vi, *ed.vj, *ed.params, TIME]
+    aargs = [*ag.q, *ag.v, *ag.params, TIME]
+    # A directed edge (docs/math.md section 10) is split here by numbers, not by the model's
+    # symbolic split: each end's gradient of the potential as written, with its own parameters.
+    directed = ed.raw_potential is not None and ed.spec_force is not None
+    potential = ed.raw_potential if directed else ed.potential
+    assert potential is not None
+    grad_i = [sp.diff(potential, x) for x in ed.qi]
+    grad_j = [sp.diff(potential, x) for x in ed.qj]
+    fi, fj = (list(ed.force_i), list(ed.force_j())) if ed.spec_force is None else \
+        (list(ed.spec_force[0]), list(ed.spec_force[1]))
     edge_fn = _vectorized(grad_i + grad_j + fi + fj, eargs)
     agent_fn = _vectorized(list(ag.force), aargs)
     # The reference's Lagrangian is sum_i m_i|v_i|^2/2 - V(q): a user agent Lagrangian
@@ -60,11 +93,31 @@ def expression_callables(spec: Spec) -> tuple[Callable[[Array], Array], Callable
     agent_grad_fn = _vectorized(agent_grad, aargs)
     eparams = [np.asarray(v, dtype=np.float64) for v in ed.values]
     aparams = [np.asarray(v, dtype=np.float64) for v in ag.values]
+    # The same tables with every directed parameter's two ends exchanged.
+    position = {p: k for k, p in enumerate(ed.params)}
+    swapped = list(eparams)
+    for a_end, b_end in ed.ends:
+        swapped[position[a_end]], swapped[position[b_end]] = eparams[position[b_end]], eparams[position[a_end]]
 
-    def edge_terms(q: Array, v: Array) -> list[Array]:
+    def edge_terms(q: Array, v: Array, params: list[Array] = eparams, t: float = 0.0) -> list[Array]:
         cols = [q[I, a] for a in range(n)] + [q[J, a] for a in range(n)]
         cols += [v[I, a] for a in range(n)] + [v[J, a] for a in range(n)]
-        return edge_fn(*cols, *eparams)
+        return edge_fn(*cols, *params, np.full(len(I), t))
+
+    def edge_gradients(q: Array) -> tuple[list[Array], list[Array]]:
+        """dV_c/dq_i and dV_c/dq_j per edge: each the mean of the ends' gradients."""
+        r = edge_terms(q, np.zeros_like(q))
+        if not directed:
+            return r[:n], r[n:2 * n]
+        other = edge_terms(q, np.zeros_like(q), swapped)
+        return ([(r[a] + other[a]) / 2 for a in range(n)], [(r[n + a] + other[n + a]) / 2 for a in range(n)])
+
+    def remainder(q: Array) -> Array:
+        """-dV/dq_i with end i's parameters, -dV/dq_j with end j's, less the conservative part."""
+        r = edge_terms(q, np.zeros_like(q))
+        other = edge_terms(q, np.zeros_like(q), swapped)
+        gi, gj = edge_gradients(q)
+        return scatter([-r[a] + gi[a] for a in range(n)], [-other[n + a] + gj[a] for a in range(n)])
 
     def scatter(on_i: list[Array], on_j: list[Array]) -> Array:
         out = np.zeros((s, n))
@@ -73,19 +126,21 @@ def expression_callables(spec: Spec) -> tuple[Callable[[Array], Array], Callable
         return out
 
     def grad_v(q: Array) -> Array:
-        r = edge_terms(q, np.zeros_like(q))
-        out = scatter(r[:n], r[n:2 * n])
+        out = scatter(*edge_gradients(q))
         if has_agent_potential:
             cols = [q[:, a] for a in range(n)] + [np.zeros(s) for _ in range(n)]
-            out += np.column_stack(agent_grad_fn(*cols, *aparams))
+            out += np.column_stack(agent_grad_fn(*cols, *aparams, np.zeros(s)))
         return out
 
-    def force(q: Array, v: Array) -> Array:
-        r = edge_terms(q, v)
+    def force(q: Array, v: Array, t: float = 0.0) -> Array:
+        """Every non-conservative force at time t (a force without t ignores it)."""
+        r = edge_terms(q, v, eparams, t)
         out = scatter(r[2 * n:3 * n], r[3 * n:])
+        if directed:
+            out += remainder(q)
         if model.has_agent_force:
             cols = [q[:, a] for a in range(n)] + [v[:, a] for a in range(n)]
-            out += np.column_stack(agent_fn(*cols, *aparams))
+            out += np.column_stack(agent_fn(*cols, *aparams, np.full(s, t)))
         return out
 
     return grad_v, force

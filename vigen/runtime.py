@@ -355,38 +355,74 @@ class Stepper:
         self._finite_inputs(method, step, **out)
         return out
 
-    def start(self, q0: ArrayLike, v0: ArrayLike, u: ArrayLike | None = None) -> Array:
+    # ---------------------------------------------------------------- time
+
+    @property
+    def TIME_DEPENDENT(self) -> bool:  # noqa: N802 (the protocol's constant-style name)
+        """Whether a force or a prescribed path depends on time: ``step``, ``momentum``, ``residual``
+        and the Jacobians then need ``t``, the time of ``q`` (docs/math.md section 11)."""
+        return bool(getattr(self.module, "TIME_DEPENDENT", False))
+
+    @property
+    def LEADERS(self) -> tuple[int, ...]:  # noqa: N802 (the protocol's constant-style name)
+        """The prescribed agents (formation leaders), whose positions are given, not solved for."""
+        return tuple(int(i) for i in getattr(self.module, "LEADERS", ()))
+
+    def _time(self, method: str, t: object, name: str = "t", required: bool = True) -> dict[str, float]:
+        """The keyword a backend takes for the time (``{name: t}``), only for a time-dependent
+        stepper; ``t`` must be a finite real number (an autonomous stepper ignores it). A
+        time-dependent stepper's ``step``, ``momentum``, ``residual`` and Jacobians have no
+        default time: a missing one is a ValueError."""
+        if t is None:
+            if required and self.TIME_DEPENDENT:
+                raise ValueError(f"{self.NAME}: {method}() depends on time; give {name}=..., the time of q "
+                                 "(t_k; docs/math.md section 11)")
+            return {}
+        if isinstance(t, (bool, np.bool_)) or not isinstance(t, (int, float, np.integer, np.floating)):
+            raise TypeError(f"{self.NAME}: {method}(): {name} must be a real number, got {type(t).__name__}")
+        value = float(t)
+        if not np.isfinite(value):
+            raise ValueError(f"{self.NAME}: {method}(): {name} must be finite, got {value!r}")
+        return {name: value} if self.TIME_DEPENDENT else {}
+
+    def start(self, q0: ArrayLike, v0: ArrayLike, u: ArrayLike | None = None, *, t: float = 0.0) -> Array:
         """q_1 from the initial positions q_0 and velocities v_0, shape (AGENTS, DIM); ``u``
-        (controlled steppers) the input on [t_0, t_1]."""
+        (controlled steppers) the input on [t_0, t_1]; ``t`` the time of q_0."""
         a, b = self._state(q0, "q0"), self._state(v0, "v0")
+        when = self._time("start", t)
         self._finite_inputs("start", 1, q0=a, v0=b)
         given = self._inputs("start", 1, u=u)
         fn = self._call("start")
         with _quiet():
-            out = fn(a, b, given["u"]) if given else fn(a, b)
+            out = fn(a, b, given["u"], **when) if given else fn(a, b, **when)
         return self._finite_result(out, "start", (self.AGENTS, self.DIM), 1)
 
     def step(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
-             u: ArrayLike | None = None) -> Array:
+             u: ArrayLike | None = None, *, t: float | None = None) -> Array:
         """q_{k+1} from (q_{k-1}, q_k): one forced discrete Euler-Lagrange step; ``u_prev`` and
-        ``u`` (controlled steppers) the inputs on [t_{k-1}, t_k] and [t_k, t_{k+1}]."""
+        ``u`` (controlled steppers) the inputs on [t_{k-1}, t_k] and [t_k, t_{k+1}]; ``t`` the
+        time of q (t_k; needed by a time-dependent stepper)."""
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        when = self._time("step", t)
         self._finite_inputs("step", -1, q_prev=a, q=b)
         given = self._inputs("step", -1, u_prev=u_prev, u=u)
         fn = self._call("step")
         with _quiet():
-            out = fn(a, b, given.get("u_prev"), given.get("u")) if given else fn(a, b)
+            out = fn(a, b, given.get("u_prev"), given.get("u"), **when) if given else fn(a, b, **when)
         return self._finite_result(out, "step", (self.AGENTS, self.DIM), -1)
 
-    def simulate(self, q0: ArrayLike, v0: ArrayLike, steps: int, u: ArrayLike | None = None) -> Array:
+    def simulate(self, q0: ArrayLike, v0: ArrayLike, steps: int, u: ArrayLike | None = None, *,
+                 t0: float = 0.0) -> Array:
         """The trajectory q_0 .. q_steps, shape (steps + 1, AGENTS, DIM); ``u`` (controlled
-        steppers) the inputs, shape (steps, AGENTS, DIM), ``u[k]`` held on [t_k, t_{k+1}].
+        steppers) the inputs, shape (steps, AGENTS, DIM), ``u[k]`` held on [t_k, t_{k+1}];
+        ``t0`` the time of q_0 (t_k = t0 + k h).
 
         On failure raises StepFailure naming the step k; its ``trajectory`` attribute
         holds q_0 .. q_{k-1}.
         """
         n = _steps(steps)
         a, b = self._state(q0, "q0"), self._state(v0, "v0")
+        when = self._time("simulate", t0, "t0")
         inputs = None
         if u is not None:
             if self.CONTROL is None:
@@ -404,14 +440,14 @@ class Stepper:
         if inputs is not None and not np.isfinite(inputs).all():
             # u[k] is needed for q_{k+1}: the states before it are computed, as for a failing step.
             k = int(np.argmin(np.isfinite(inputs).all(axis=(1, 2))))
-            before = self.simulate(a, b, k, u=inputs[:k])
+            before = self.simulate(a, b, k, u=inputs[:k], t0=t0)
             failure = StepFailure(f"{self.NAME}: non-finite input u[{k}] to simulate(), needed for q_{k + 1}",
                                   step=k + 1)
             failure.trajectory = before  # type: ignore[attr-defined]
             raise failure
         fn = self._call("simulate")
         with _quiet():
-            out = fn(a, b, n) if inputs is None else fn(a, b, n, inputs)
+            out = fn(a, b, n, **when) if inputs is None else fn(a, b, n, inputs, **when)
         traj = self._result(out, "simulate", (n + 1, self.AGENTS, self.DIM))
         good = np.isfinite(traj).all(axis=(1, 2))
         if not good.all():
@@ -422,14 +458,15 @@ class Stepper:
         return traj
 
     def simulate_batch(self, q0s: ArrayLike, v0s: ArrayLike, steps: int,
-                       params: dict[str, Any] | None = None) -> Array:
-        """q_steps of ``count`` independent runs, shape (count, AGENTS, DIM).
+                       params: dict[str, Any] | None = None, *, t0: float = 0.0) -> Array:
+        """q_steps of ``count`` independent runs, shape (count, AGENTS, DIM), each from time ``t0``.
 
         ``q0s`` and ``v0s`` have shape (count, AGENTS, DIM). A failing run raises
         StepFailure with ``batch_index`` (the run) and ``step``.
         """
         n = _steps(steps)
         a, b = self._states(q0s, "q0s"), self._states(v0s, "v0s")
+        when = self._time("simulate_batch", t0, "t0")
         if a.shape != b.shape:
             raise ValueError(f"q0s and v0s must have the same shape, got {a.shape} and {b.shape}")
         bad = ~(np.isfinite(a).all(axis=(1, 2)) & np.isfinite(b).all(axis=(1, 2)))
@@ -444,7 +481,7 @@ class Stepper:
         if params is not None:
             self._batch_params(params, a.shape[0])
         with _quiet():
-            out = fn(a, b, n) if not params else fn(a, b, n, params=params)
+            out = fn(a, b, n, **when) if not params else fn(a, b, n, params=params, **when)
         final = self._result(out, "simulate_batch", a.shape)
         good = np.isfinite(final).all(axis=(1, 2))
         if not good.all():
@@ -454,15 +491,17 @@ class Stepper:
             raise failure
         return final
 
-    def momentum(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None) -> Array:
+    def momentum(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None, *,
+                 t: float | None = None) -> Array:
         """p_k^+ = D2 L_d(q_{k-1}, q_k) + F_d^+(q_{k-1}, q_k) per agent, shape (AGENTS, DIM)
-        (with ``u_prev``, the input on [t_{k-1}, t_k], adding h c_plus u_{k-1})."""
+        (with ``u_prev``, the input on [t_{k-1}, t_k], adding h c_plus u_{k-1}); ``t`` the time of q."""
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        when = self._time("momentum", t)
         self._finite_inputs("momentum", -1, q_prev=a, q=b)
         given = self._inputs("momentum", -1, u_prev=u_prev)
         fn = self._call("momentum")
         with _quiet():
-            out = fn(a, b, given["u_prev"]) if given else fn(a, b)
+            out = fn(a, b, given["u_prev"], **when) if given else fn(a, b, **when)
         return self._finite_result(out, "momentum", (self.AGENTS, self.DIM), -1)
 
     # ---------------------------------------------------------------- derivatives
@@ -483,19 +522,20 @@ class Stepper:
         return self.STEP * c_plus, self.STEP * c_minus
 
     def jacobian(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
-                 u: ArrayLike | None = None) -> StepJacobian:
+                 u: ArrayLike | None = None, *, t: float | None = None) -> StepJacobian:
         """The step's exact derivatives ``(dq_{k+1}/dq_{k-1}, dq_{k+1}/dq_k)``, each of shape
         (AGENTS*DIM, AGENTS*DIM), rows and columns agent-major (docs/math.md section 9), with
         ``.q_next``, ``.impulse`` (B^{-1}) and, for a controlled stepper, ``.u_prev``, ``.u``
         (:class:`vigen.jacobians.StepJacobian`)."""
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        when = self._time("jacobian", t)
         self._finite_inputs("jacobian", -1, q_prev=a, q=b)
         self._derivatives("jacobian")
         given = self._inputs("jacobian", -1, u_prev=u_prev, u=u)
         self._dense_size("jacobian")
         fn = self._call("jacobian")
         with _quiet():
-            out = fn(a, b, given.get("u_prev"), given.get("u")) if given else fn(a, b)
+            out = fn(a, b, given.get("u_prev"), given.get("u"), **when) if given else fn(a, b, **when)
         j_prev, j_cur, imp = (self._square(x, "jacobian") for x in out[:3])
         q_next = self._finite_result(out[3], "jacobian", (self.AGENTS, self.DIM), -1)
         extra: dict[str, Any] = {"q_next": q_next, "impulse": imp, "u_prev": None, "u": None}
@@ -504,17 +544,19 @@ class Stepper:
             extra |= {"u_prev": up * imp, "u": uc * imp}
         return StepJacobian(j_prev, j_cur, **extra)
 
-    def start_jacobian(self, q0: ArrayLike, v0: ArrayLike, u: ArrayLike | None = None) -> StartJacobian:
+    def start_jacobian(self, q0: ArrayLike, v0: ArrayLike, u: ArrayLike | None = None, *,
+                       t: float = 0.0) -> StartJacobian:
         """The start's exact derivatives ``(dq_1/dq_0, dq_1/dv_0)``, with ``.q_next`` (q_1),
         ``.impulse`` (dq_1/dp_0) and for a controlled stepper ``.u`` (dq_1/du_0)."""
         a, b = self._state(q0, "q0"), self._state(v0, "v0")
+        when = self._time("start_jacobian", t)
         self._finite_inputs("start_jacobian", 1, q0=a, v0=b)
         self._derivatives("start_jacobian")
         given = self._inputs("start_jacobian", 1, u=u)
         self._dense_size("start_jacobian")
         fn = self._call("start_jacobian")
         with _quiet():
-            out = fn(a, b, given["u"]) if given else fn(a, b)
+            out = fn(a, b, given["u"], **when) if given else fn(a, b, **when)
         d_q, d_v, imp = (self._square(x, "start_jacobian") for x in out[:3])
         q1 = self._finite_result(out[3], "start_jacobian", (self.AGENTS, self.DIM), 1)
         extra: dict[str, Any] = {"q_next": q1, "impulse": imp, "u": None}
@@ -523,17 +565,18 @@ class Stepper:
         return StartJacobian(d_q, d_v, **extra)
 
     def jacobian_params(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
-                        u: ArrayLike | None = None) -> dict[str, Array]:
+                        u: ArrayLike | None = None, *, t: float | None = None) -> dict[str, Array]:
         """``dq_{k+1}/d theta`` for each run-time parameter (docs/math.md section 9): the step
         ``h`` -> (AGENTS*DIM,), a per-agent parameter -> (AGENTS*DIM, AGENTS), a per-edge one
         -> (AGENTS*DIM, EDGES); ``{}`` without run-time parameters."""
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        when = self._time("jacobian_params", t)
         self._finite_inputs("jacobian_params", -1, q_prev=a, q=b)
         self._derivatives("jacobian_params")
         given = self._inputs("jacobian_params", -1, u_prev=u_prev, u=u)
         fn = self._call("jacobian_params")
         with _quiet():
-            out = fn(a, b, given.get("u_prev"), given.get("u")) if given else fn(a, b)
+            out = fn(a, b, given.get("u_prev"), given.get("u"), **when) if given else fn(a, b, **when)
         current = self._params()
         result: dict[str, Array] = {}
         size = self.AGENTS * self.DIM
@@ -544,14 +587,15 @@ class Stepper:
         return result
 
     def _blocks(self, method: str, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None,
-                u: ArrayLike | None) -> tuple[Any, Any, Any, Array]:
+                u: ArrayLike | None, t: float | None) -> tuple[Any, Any, Any, Array]:
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
+        when = self._time(method, t)
         self._finite_inputs(method, -1, q_prev=a, q=b)
         self._derivatives(method)
         given = self._inputs(method, -1, u_prev=u_prev, u=u)
         fn = self._call("jacobian_blocks")
         with _quiet():
-            out = fn(a, b, given.get("u_prev"), given.get("u")) if given else fn(a, b)
+            out = fn(a, b, given.get("u_prev"), given.get("u"), **when) if given else fn(a, b, **when)
         s, n, m = self.AGENTS, self.DIM, self.EDGES
         parts = []
         for agent, edge in out[:3]:
@@ -571,11 +615,11 @@ class Stepper:
         return np.asarray(edges, dtype=np.int64).reshape(self.EDGES, 2)
 
     def jacobian_terms(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
-                       u: ArrayLike | None = None) -> StepTerms:
+                       u: ArrayLike | None = None, *, t: float | None = None) -> StepTerms:
         """``B``, ``dR/dq_{k-1}``, ``dR/dq_k`` at the step as sparse matrices on the graph's block
         pattern (:mod:`vigen.jacobians`), for any scheme and size: ``dq_{k+1}/dq_{k-1} = B^{-1}
         a_prev`` and ``dq_{k+1}/dq_k = B^{-1} a_cur``, solved with one's own sparse solver."""
-        b, a_prev, a_cur, q_next = self._blocks("jacobian_terms", q_prev, q, u_prev, u)
+        b, a_prev, a_cur, q_next = self._blocks("jacobian_terms", q_prev, q, u_prev, u, t)
         pattern = self._pattern()
         return StepTerms(pattern.matrix(b), pattern.matrix(a_prev), pattern.matrix(a_cur), q_next)
 
@@ -588,7 +632,7 @@ class Stepper:
         return cached
 
     def jacobian_sparse(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
-                        u: ArrayLike | None = None) -> tuple[Csr, Csr]:
+                        u: ArrayLike | None = None, *, t: float | None = None) -> tuple[Csr, Csr]:
         """``(dq_{k+1}/dq_{k-1}, dq_{k+1}/dq_k)`` as :class:`vigen.jacobians.Csr` on the graph's
         block pattern, for explicit-local schemes (B block diagonal, so the Jacobian has the
         graph's pattern); other schemes couple every agent (use :meth:`jacobian_terms`)."""
@@ -596,7 +640,7 @@ class Stepper:
             raise ValueError(f"{self.NAME}: jacobian_sparse() needs an explicit-local scheme (here {self.SCHEME}: "
                              "B^{-1} couples agents beyond neighbours, so the Jacobian is dense); "
                              "jacobian_terms() gives B, dR/dq_{k-1} and dR/dq_k on the graph")
-        b, a_prev, a_cur, _ = self._blocks("jacobian_sparse", q_prev, q, u_prev, u)
+        b, a_prev, a_cur, _ = self._blocks("jacobian_sparse", q_prev, q, u_prev, u, t)
         pattern = self._pattern()
         return pattern.local_jacobian(b, a_prev), pattern.local_jacobian(b, a_cur)
 
@@ -615,7 +659,8 @@ class Stepper:
         return cached
 
     def agent_step(self, i: int, q_prev_i: ArrayLike, q_i: ArrayLike, q_prev_nb: ArrayLike, q_nb: ArrayLike,
-                   u_prev_i: ArrayLike | None = None, u_i: ArrayLike | None = None) -> AgentStep:
+                   u_prev_i: ArrayLike | None = None, u_i: ArrayLike | None = None, *,
+                   t: float | None = None) -> AgentStep:
         """Agent ``i``'s own step for an explicit-local scheme, from what it can sense or receive:
         its (q_{k-1,i}, q_{k,i}) of shape (DIM,) and its neighbours' of shape (len(NEIGHBOURS[i]),
         DIM), in ``NEIGHBOURS[i]``'s order (and its own inputs, controlled steppers). Returns
@@ -626,6 +671,7 @@ class Stepper:
         if isinstance(i, (bool, np.bool_)) or not isinstance(i, (int, np.integer)) or not 0 <= int(i) < self.AGENTS:
             raise ValueError(f"{self.NAME}: agent_step: i must be an agent index 0..{self.AGENTS - 1}, got {i!r}")
         i = int(i)
+        when = self._time("agent_step", t)
         k = len(self.NEIGHBOURS[i])
         n = self.DIM
         own = {}
@@ -644,7 +690,8 @@ class Stepper:
         fn = self._call("agent_step")
         args = [own["q_prev_i"], own["q_i"], own["q_prev_nb"], own["q_nb"]]
         with _quiet():
-            out = fn(i, *args, own.get("u_prev_i"), own.get("u_i")) if self.CONTROL is not None else fn(i, *args)
+            out = (fn(i, *args, own.get("u_prev_i"), own.get("u_i"), **when) if self.CONTROL is not None
+                   else fn(i, *args, **when))
         shapes = ((n,), (n, n), (n, n), (k, n, n), (k, n, n))
         return AgentStep(*(self._finite_result(x, "agent_step", shape, -1)
                            for x, shape in zip(out, shapes, strict=True)))
@@ -658,36 +705,39 @@ class Stepper:
             raise ValueError(f"{self.NAME}: {method}() would return dense {size} x {size} matrices (over "
                              f"{DENSE_MAX} unknowns); {step_form}")
 
-    def _energy(self, method: str, q: ArrayLike, q_next: ArrayLike) -> Array:
+    def _energy(self, method: str, q: ArrayLike, q_next: ArrayLike, t: float | None) -> Array:
         a, b = self._state(q, "q"), self._state(q_next, "q_next")
+        when = self._time(method, t, required=False)
         self._finite_inputs(method, -1, q=a, q_next=b)
         fn = self._call(method)
         with _quiet():
-            out = fn(a, b)
+            out = fn(a, b, **when)
         return self._finite_result(out, method, (self.AGENTS,), -1)
 
-    def energy(self, q: ArrayLike, q_next: ArrayLike) -> Array:
+    def energy(self, q: ArrayLike, q_next: ArrayLike, *, t: float | None = None) -> Array:
         """The energy ``discretization.energy`` selects, per agent, shape (AGENTS,)."""
-        return self._energy("energy", q, q_next)
+        return self._energy("energy", q, q_next, t)
 
-    def energy_discrete(self, q: ArrayLike, q_next: ArrayLike) -> Array:
+    def energy_discrete(self, q: ArrayLike, q_next: ArrayLike, *, t: float | None = None) -> Array:
         """The discrete energy of docs/math.md section 5, per agent, shape (AGENTS,)."""
-        return self._energy("energy_discrete", q, q_next)
+        return self._energy("energy_discrete", q, q_next, t)
 
-    def energy_paper(self, q: ArrayLike, q_next: ArrayLike) -> Array:
+    def energy_paper(self, q: ArrayLike, q_next: ArrayLike, *, t: float | None = None) -> Array:
         """The paper's printed energy h (T_i + sum_j V_ij), per agent, shape (AGENTS,)."""
-        return self._energy("energy_paper", q, q_next)
+        return self._energy("energy_paper", q, q_next, t)
 
     def residual(self, q_prev: ArrayLike, q: ArrayLike, q_next: ArrayLike, u_prev: ArrayLike | None = None,
-                 u: ArrayLike | None = None) -> Array:
+                 u: ArrayLike | None = None, *, t: float | None = None) -> Array:
         """The forced DEL residual per agent, shape (AGENTS, DIM); zero along a computed trajectory
-        (with the inputs of a controlled one: ``+ h (c_plus u_{k-1} + c_minus u_k)``)."""
+        (with the inputs of a controlled one: ``+ h (c_plus u_{k-1} + c_minus u_k)``); ``t`` the time
+        of q. A prescribed agent's row is its prescribed position at t_{k+1} minus q_{k+1}."""
         a, b, c = self._state(q_prev, "q_prev"), self._state(q, "q"), self._state(q_next, "q_next")
+        when = self._time("residual", t)
         self._finite_inputs("residual", -1, q_prev=a, q=b, q_next=c)
         given = self._inputs("residual", -1, u_prev=u_prev, u=u)
         fn = self._call("residual")
         with _quiet():
-            out = fn(a, b, c)
+            out = fn(a, b, c, **when)
             if given:
                 up, uc = self._control_factors()
                 out = np.asarray(out) + up * given.get("u_prev", 0.0) + uc * given.get("u", 0.0)

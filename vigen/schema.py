@@ -135,6 +135,13 @@ def _tag_one_or_list(value: Any) -> str:
     return "list" if isinstance(value, list) else _tag_file(value) or "one"
 
 
+def _tag_per_end(value: Any) -> str:
+    """``ends`` for ``{ij: ..., ji: ...}`` (a value per edge end), else as :func:`_tag_one_or_list`."""
+    if isinstance(value, dict) and ("ij" in value or "ji" in value):
+        return "ends"
+    return _tag_one_or_list(value)
+
+
 def _tag_list_or_file(value: Any) -> str:
     return _tag_file(value) or "list"
 
@@ -192,6 +199,41 @@ OneOrListFinite = Annotated[
     Discriminator(_tag_one_or_list)]
 """One finite number for every edge (agent), a list with one per edge (agent), or a data file of them."""
 
+
+
+class EndsPositive(_Model):
+    """A per-edge value given per edge end: ``ij`` at the edge's first agent, ``ji`` at its second."""
+
+    what: ClassVar[str] = "{ij: ..., ji: ...} (one value, or one per edge, for each end)"
+    context: ClassVar[str] = " for a value per edge end"
+    ij: Annotated[OneOrListPositive, Say("per_item", "a value > 0", per="edge"), Field(
+        description="the value at the edge's first agent i (agent i steers with it)")]
+    ji: Annotated[OneOrListPositive, Say("per_item", "a value > 0", per="edge"), Field(
+        description="the value at the edge's second agent j (agent j steers with it)")]
+
+
+class EndsFinite(_Model):
+    """A per-edge value given per edge end: ``ij`` at the edge's first agent, ``ji`` at its second."""
+
+    what: ClassVar[str] = "{ij: ..., ji: ...} (one value, or one per edge, for each end)"
+    context: ClassVar[str] = " for a value per edge end"
+    ij: Annotated[OneOrListFinite, Say("per_item", "a value", per="edge"), Field(
+        description="the value at the edge's first agent i (agent i steers with it)")]
+    ji: Annotated[OneOrListFinite, Say("per_item", "a value", per="edge"), Field(
+        description="the value at the edge's second agent j (agent j steers with it)")]
+
+
+PerEndPositive = Annotated[
+    Union[Annotated[Positive, Tag("one")], Annotated[list[Positive], Tag("list")],  # noqa: UP007
+          Annotated[DataName, DataFile], Annotated[DataFileModel, DataRef], Annotated[EndsPositive, Tag("ends")]],
+    Discriminator(_tag_per_end)]
+"""A per-edge value > 0 (:data:`OneOrListPositive`), or ``{ij: ..., ji: ...}``: one for each edge end."""
+PerEndFinite = Annotated[
+    Union[Annotated[Finite, Tag("one")], Annotated[list[Finite], Tag("list")],  # noqa: UP007
+          Annotated[DataName, DataFile], Annotated[DataFileModel, DataRef], Annotated[EndsFinite, Tag("ends")]],
+    Discriminator(_tag_per_end)]
+"""A finite per-edge value (:data:`OneOrListFinite`), or ``{ij: ..., ji: ...}``: one for each edge end."""
+
 Matrix = Annotated[
     Union[Annotated[list[list[Finite]], Tag("list")],  # noqa: UP007
           Annotated[DataName, DataFile], Annotated[DataFileModel, DataRef]],
@@ -205,9 +247,10 @@ Rational = Annotated[
 
 Identifier = Annotated[str, StringConstraints(pattern=IDENT_PATTERN, max_length=NAME_MAX)]
 EdgeParameters = Annotated[
-    dict[Identifier, Annotated[OneOrListFinite, Say("per_item", "a parameter value", per="edge")]],
+    dict[Identifier, Annotated[PerEndFinite, Say("per_item", "a parameter value", per="edge")]],
     Say("param_names"),
-    Field(description="named numeric parameters of the expression: one number, or one per edge")]
+    Field(description="named numeric parameters of the expression: one number, one per edge, or "
+                      "{ij: ..., ji: ...} (one for each edge end)")]
 AgentParameters = Annotated[
     dict[Identifier, Annotated[OneOrListFinite, Say("per_item", "a parameter value", per="agent")]],
     Say("param_names"),
@@ -220,11 +263,25 @@ Expr = Annotated[str, Say("expr"), Field(
 # -- the mappings --------------------------------------------------------------------------
 
 
+class PrescribedModel(_Model):
+    """A prescribed motion (a formation leader): its positions are given, not solved for."""
+
+    what: ClassVar[str] = "prescribed: {velocity: [v_1, ..., v_n]} or {path: [\"expr in t\", ...]}"
+    context: ClassVar[str] = " for a prescribed motion"
+    velocity: Annotated[list[Finite], Say("number", "a velocity component"), Field(
+        description="a constant velocity, n numbers: the agent moves on q_i(t) = q_i(0) + v t from its initial "
+                    "position")] = _unset("a constant velocity, n numbers (or give path)")
+    path: Annotated[list[Annotated[str, Say("expr")]], Say("expr"), Field(
+        description="n expressions in t, one per coordinate (the whitelist parser: numbers, t, pi, + - * / **, "
+                    "sqrt, exp, log, sin, cos, tanh): q_i(t)")] = _unset("n expressions in t (or give velocity)")
+
+
 class AgentModel(_Model):
     """One agent of agents: [{mass: m}, ...]."""
 
     what: ClassVar[str] = "{mass: m} with m > 0"
     mass: Annotated[Positive, Say("number", "a mass"), Field(description="m_i > 0 (default 1)")] = 1.0
+    prescribed: PrescribedModel = _unset("a prescribed motion instead of dynamics (a formation leader)")
 
 
 class AgentsFileModel(_Model):
@@ -268,8 +325,11 @@ class DistancePotential(_Model):
                                                            {"required": ["target"]}]})
     context: ClassVar[str] = " for potential type distance"
     type: Annotated[Literal["distance"], Say("choice", "potential type")]
-    distance: Annotated[OneOrListPositive, Say("per_item", "a distance", per="edge")] = _unset(
-        "d_ij > 0: one number, or one per edge (or give target)")
+    distance: Annotated[PerEndPositive, Say("per_item", "a distance", per="edge")] = _unset(
+        "d_ij > 0: one number, one per edge, or {ij: ..., ji: ...} (one for each edge end; or give target)")
+    mismatch: Annotated[EndsFinite, Say("per_item", "a mismatch", per="edge")] = _unset(
+        "{ij: [...], ji: [...]}: the amount each end adds to d_ij (agent i steers edge (i, j) to d_ij + mu_ij, "
+        "agent j to d_ij + mu_ji)")
     target: Annotated[Matrix, Say("matrix", "a target position")] = _unset(
         "the desired shape, s x n positions: d_ij is taken from it (or give distance)")
 
@@ -295,8 +355,9 @@ class ConsensusForce(_Model):
 
     context: ClassVar[str] = " for force type consensus"
     type: Annotated[Literal["consensus"], Say("choice", "force type")]
-    gain: Annotated[OneOrListPositive, Say("per_item", "a gain", per="edge"),
-                    Field(description="w_ij > 0, one number or one per edge")]
+    gain: Annotated[PerEndPositive, Say("per_item", "a gain", per="edge"),
+                    Field(description="w_ij > 0, one number, one per edge, or {ij: ..., ji: ...} (one for each "
+                                      "edge end: agent i uses w_ij, agent j w_ji)")]
 
 
 class ExpressionForce(_Model):

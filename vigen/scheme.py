@@ -21,6 +21,7 @@ from enum import Enum
 import sympy as sp
 
 from .discrete import (
+    TIME_K,
     DiscreteSystem,
     H,
     JacobianTooLarge,
@@ -65,8 +66,9 @@ class Scheme:
 
 
 def _state_symbols(system: DiscreteSystem) -> set[sp.Symbol]:
+    """The states, and the time t_k: a B that changes with time cannot be factored once."""
     sy = system.symbols
-    out: set[sp.Symbol] = set()
+    out: set[sp.Symbol] = {TIME_K}
     for table in (sy.agent, sy.edge_i, sy.edge_j):
         for syms in table.values():
             out |= set(syms)
@@ -128,7 +130,8 @@ def _term_nonaffine(model: Model, lag: QuadratureRule, frc: QuadratureRule, pot:
         ag = replace(model.agent, lagrangian=model.agent.lagrangian if keep_l else sp.Integer(0),
                      force=model.agent.force if keep_f else sp.zeros(model.dim, 1))
         ed = replace(model.edge, potential=model.edge.potential if keep_v else sp.Integer(0),
-                     force_i=model.edge.force_i if keep_f else sp.zeros(model.dim, 1))
+                     force_i=model.edge.force_i if keep_f else sp.zeros(model.dim, 1),
+                     force_j_given=model.edge.force_j_given if keep_f else None)
         t = legendre_transforms(replace(model, agent=ag, edge=ed), lag, frc,
                                 col(A["q"]), col(A["q_next"]), col(Ei["q"]), col(Ei["q_next"]),
                                 col(Ej["q"]), col(Ej["q_next"]), pot)
@@ -184,7 +187,7 @@ def classify(system: DiscreteSystem, start: Start) -> Scheme:
                    else "through v_k = (q_{k+1} - q_k)/h")
             verb = "depend" if c == "the forces" else "depends"
             where.append(f"{c} under the {rule.name} rule {verb} nonlinearly on q_{{k+1}} ({how})")
-        reason = "implicit: " + ("; ".join(where) if where else "dp^-/dq_{k+1} depends on the state")
+        reason = "implicit: " + ("; ".join(where) if where else "dp^-/dq_{k+1} depends on the state or on time")
         return Scheme(system, SchemeClass.IMPLICIT, reason, kron, order, start)
 
     coupled = any(any(e != 0 for e in jac.edge_out[t]) for t in ("ij", "ji"))

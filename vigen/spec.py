@@ -83,6 +83,7 @@ from .spec_model import (
     Expression,
     Force,
     Initial,
+    Leader,
     Newton,
     Parameter,
     Potential,
@@ -296,6 +297,45 @@ def _masses(agents: int | list[sm.AgentModel] | sm.AgentsFileModel, report: _Rep
     return tuple(data.values.tolist())
 
 
+def _leaders(agents: int | list[sm.AgentModel] | sm.AgentsFileModel, dim: int | None, report: _Report,
+             limits: Limits) -> tuple[Leader, ...] | None:
+    """The agents with a prescribed motion (``agents: [{mass: m, prescribed: {...}}, ...]``)."""
+    if not isinstance(agents, list):
+        return ()
+    out: list[Leader] = []
+    good = True
+    for i, agent in enumerate(agents):
+        pres = agent.prescribed
+        if pres is None:
+            continue
+        path: Path_ = ("agents", i, "prescribed")
+        if (pres.velocity is None) == (pres.path is None):
+            given = "neither" if pres.velocity is None else "both"
+            report.error(path, f"{given} of velocity and path given; expected exactly one (velocity: n numbers; "
+                               f"path: n expressions in t)")
+            good = False
+            continue
+        key = "velocity" if pres.velocity is not None else "path"
+        items = pres.velocity if pres.velocity is not None else pres.path
+        assert items is not None
+        if dim is not None and len(items) != dim:
+            report.error(path + (key,), f"got {len(items)} entries; expected {dim} (one per coordinate)")
+            good = False
+            continue
+        if pres.velocity is not None:
+            out.append(Leader(i, velocity=tuple(float(x) for x in pres.velocity)))
+            continue
+        exprs = [_expression(text, path + ("path", a), report, limits) for a, text in enumerate(items)]
+        if any(e is None for e in exprs):
+            good = False
+            continue
+        out.append(Leader(i, path=tuple(e for e in exprs if e is not None)))
+    if good and out and len(out) == len(agents):
+        report.error(("agents",), "every agent has a prescribed motion; expected at least one agent with dynamics")
+        return None
+    return tuple(out) if good else None
+
+
 def _edges_fine(pairs: np.ndarray, agents: int) -> bool:
     """Whether every edge of the int64 array ``pairs`` (E, 2) joins two existing, distinct agents, once."""
     if not len(pairs):
@@ -383,6 +423,20 @@ def _per_item(value: float | list[float] | str | sm.DataFileModel, path: Path_, 
     return tuple(float(x) for x in value)
 
 
+def _per_end(value: Any, path: Path_, count: int | None, report: _Report, what: str = "a value",
+             positive: bool = False) -> tuple[tuple[float, ...], tuple[float, ...] | None] | None:
+    """A per-edge value (:func:`_per_item`), or ``{ij: ..., ji: ...}``: the values at each edge's
+    first and second agent. The second is None when both ends agree (one value per edge)."""
+    if not isinstance(value, (sm.EndsPositive, sm.EndsFinite)):
+        one = _per_item(value, path, count, "edge", report, what, positive)
+        return None if one is None else (one, None)
+    ij = _per_item(value.ij, path + ("ij",), count, "edge", report, what, positive)
+    ji = _per_item(value.ji, path + ("ji",), count, "edge", report, what, positive)
+    if ij is None or ji is None:
+        return None
+    return ij, (None if ji == ij else ji)
+
+
 def _matrix(value: list[list[float]] | str | sm.DataFileModel, path: Path_, rows: int | None, cols: int | None,
             report: _Report, what: str = "a value", origin: str | None = None) -> tuple[tuple[float, ...], ...] | None:
     """A ``rows x cols`` matrix (one row per agent, one column per dimension), inline or in a data file."""
@@ -430,7 +484,8 @@ def _expression(text: str, path: Path_, report: _Report, limits: Limits) -> Expr
 
 def _parameters(params: dict[str, Any] | None, path: Path_, count: int | None, per: str,
                 report: _Report) -> tuple[Parameter, ...] | None:
-    """Parameters with free names and one value per edge (agent), sorted by name."""
+    """Parameters with free names and one value per edge (agent), sorted by name; a per-edge
+    parameter may be given per edge end (``{ij: ..., ji: ...}``, :func:`_per_end`)."""
     out: list[Parameter] = []
     good = True
     for name, raw in (params or {}).items():
@@ -441,6 +496,13 @@ def _parameters(params: dict[str, Any] | None, path: Path_, count: int | None, p
                                f"{', '.join(sorted(RESERVED_NAMES))}, a Python keyword or a name starting "
                                f"with '__'")
             good = False
+            continue
+        if per == "edge":
+            ends = _per_end(raw, here, count, report, "a parameter value")
+            if ends is None:
+                good = False
+                continue
+            out.append(Parameter(name, ends[0], ends[1]))
             continue
         values = _per_item(raw, here, count, per, report, "a parameter value")
         if values is None:
@@ -473,9 +535,17 @@ def _potential(model: Any, agents: int | None, dim: int | None, edges: tuple[tup
         report.error(path, f"{given} of distance and target given; expected exactly one (distance: a number > 0 "
                            f"or one per edge; target: s x n positions)")
         return None, None
+    mismatch = None
+    if model.mismatch is not None:
+        mu = _per_end(model.mismatch, path + ("mismatch",), count, report, "a mismatch")
+        mismatch = None if mu is None else (mu[0], mu[0] if mu[1] is None else mu[1])
+        if mu is None:
+            return None, None
     if model.distance is not None:
-        d = _per_item(model.distance, path + ("distance",), count, "edge", report, "a distance", positive=True)
-        return (None if d is None else Potential("distance", distances=d)), None
+        d = _per_end(model.distance, path + ("distance",), count, report, "a distance", positive=True)
+        if d is None:
+            return None, None
+        return _distance_potential(d[0], d[1], mismatch, path, edges, report), None
     tpath = path + ("target",)
     target = _matrix(model.target, tpath, agents, dim, report, "a target position", origin="potential.distance")
     if target is None or edges is None:
@@ -497,7 +567,24 @@ def _potential(model: Any, agents: int | None, dim: int | None, edges: tuple[tup
             report.error(tpath + (j,), f"the distance of agents {i} and {j} overflows; expected smaller "
                                        f"coordinates")
         distances.append(d_ij)
-    return Potential("distance", distances=tuple(distances)), target
+    return _distance_potential(tuple(distances), None, mismatch, path, edges, report), target
+
+
+def _distance_potential(distances: tuple[float, ...], distances_ji: tuple[float, ...] | None,
+                        mismatch: tuple[tuple[float, ...], tuple[float, ...]] | None, path: Path_,
+                        edges: tuple[tuple[int, int], ...] | None, report: _Report) -> Potential | None:
+    """The distance potential; each end's target d + mu must be a distance > 0 (finite)."""
+    if mismatch is not None:
+        ends = (("ij", distances, mismatch[0]), ("ji", distances if distances_ji is None else distances_ji,
+                                                  mismatch[1]))
+        for end, ds, mus in ends:
+            for k, (d, mu) in enumerate(zip(ds, mus)):
+                if not (d + mu > 0 and math.isfinite(d + mu)):
+                    pair = "" if edges is None else f" (edge {list(edges[k])})"
+                    report.error(path + ("mismatch", end), f"the target distance d + mu of edge {k}{pair} at "
+                                                           f"end {end} is {d + mu!r}; expected d + mu > 0")
+                    return None
+    return Potential("distance", distances=distances, distances_ji=distances_ji, mismatch=mismatch)
 
 
 def _force(model: Any, count: int | None, report: _Report, limits: Limits) -> Force | None:
@@ -507,8 +594,8 @@ def _force(model: Any, count: int | None, report: _Report, limits: Limits) -> Fo
     if isinstance(model, sm.ExpressionForce):
         term = _term(model, "force", count, "edge", report, limits)
         return None if term is None else Force("expression", expr=term[0], parameters=term[1])
-    gains = _per_item(model.gain, ("force", "gain"), count, "edge", report, "a gain", positive=True)
-    return None if gains is None else Force("consensus", gains=gains)
+    gains = _per_end(model.gain, ("force", "gain"), count, report, "a gain", positive=True)
+    return None if gains is None else Force("consensus", gains=gains[0], gains_ji=gains[1])
 
 
 def _fraction(value: float | str, path: Path_, report: _Report) -> Fraction | None:
@@ -680,6 +767,16 @@ def runtime_places(spec: Spec) -> dict[str, tuple[str, ...]]:
     return {name: tuple(where.values()) for name, where in _runtime_places(spec.potential, spec.force, terms).items()}
 
 
+def _directed_names(potential: Potential, force: Force) -> set[str]:
+    """The ``runtime`` names of parameters given per edge end."""
+    out = {p.name for p in (*potential.parameters, *force.parameters) if p.directed}
+    if potential.kind == "distance" and potential.distances_ji is not None:
+        out.add("d")
+    if force.kind == "consensus" and force.gains_ji is not None:
+        out.add("w")
+    return out
+
+
 def _check_runtime(names: list[str], potential: Potential, force: Force, terms: dict[str, AgentTerm | None],
                    report: _Report) -> tuple[str, ...] | None:
     """The ``runtime`` names: each one names exactly one parameter of this spec, once.
@@ -704,12 +801,27 @@ def _check_runtime(names: list[str], potential: Potential, force: Force, terms: 
         elif len(places[name]) > 1:
             report.error(here, f"{name!r} is ambiguous: it names {' and '.join(places[name].values())}; expected a "
                                f"name of one parameter (rename the other)")
+        elif name in _directed_names(potential, force):
+            report.error(here, f"{name!r} is given per edge end ({{ij: ..., ji: ...}}); expected a run-time "
+                               f"parameter with one value per edge (a directed value is fixed at build time)")
         else:
             first[name] = k
             continue
         first.setdefault(name, k)
         good = False
     return tuple(names) if good else None
+
+
+def _check_leader_velocities(leaders: tuple[Leader, ...], initial: Initial, report: _Report) -> None:
+    """A leader with a prescribed velocity must start with it (``initial.velocities``)."""
+    for lead in leaders:
+        if lead.velocity is None:
+            continue
+        got = initial.velocities[lead.agent]
+        if any(abs(a - b) > 1e-12 * (1.0 + abs(b)) for a, b in zip(got, lead.velocity)):
+            report.error(("initial", "velocities", lead.agent),
+                         f"agent {lead.agent} starts with velocity {list(got)} but its prescribed velocity is "
+                         f"{list(lead.velocity)}; expected the prescribed velocity")
 
 
 def _check_rigid(edges: tuple[tuple[int, int], ...], dim: int, agents: int,
@@ -760,6 +872,16 @@ def _spec_from_doc(doc: CommentedMap, filename: str, limits: Limits, base: str) 
         term = _term(sound[key], key, agents, "agent", report, limits) if sound.get(key) is not None else None
         terms[key] = None if term is None else AgentTerm(*term)
     disc = _discretization(sound["discretization"], report) if "discretization" in sound else None
+    leaders = _leaders(sound["agents"], dim, report, limits) if "agents" in sound else ()
+    if leaders and sound.get("control") is not None:
+        report.error(("control",), "control inputs with prescribed agents are not supported; expected no control "
+                                   "key, or no prescribed agent (a leader's input would move it off its motion)")
+    if leaders and disc is not None and disc.start is not Start.LEGENDRE:
+        dm = sound["discretization"]
+        where: Path_ = (("discretization", "start") if getattr(dm, "start", None) is not None else
+                        ("discretization", "preset") if disc.preset is not None else ("discretization",))
+        report.error(where, f"start {disc.start.value!r} with prescribed agents; expected start: "
+                     "legendre (the Euler start q_1 = q_0 + h v_0 would move a leader off its prescribed motion)")
     initial = (_initial(sound["initial"], agents, dim, report) if sound.get("initial") is not None else None)
     horizon: float | None = sound.get("horizon")
     if horizon is not None and disc is not None:
@@ -774,11 +896,14 @@ def _spec_from_doc(doc: CommentedMap, filename: str, limits: Limits, base: str) 
     _check_connected(agents, edges, report)
     if potential.kind == "distance":
         _check_rigid(edges, dim, agents, target, report)
-    assert runtime is not None
+    assert runtime is not None and leaders is not None
+    if initial is not None:
+        _check_leader_velocities(leaders, initial, report)
+        report.raise_errors()
     return Spec(name=name, dimension=dim, masses=masses, edges=edges, potential=potential, force=force,
                 discretization=disc, agent_force=terms["agent_force"], lagrangian=terms["lagrangian"],
                 initial=initial, horizon=None if horizon is None else float(horizon), runtime=runtime,
-                control=None if sound.get("control") is None else sound["control"].type,
+                control=None if sound.get("control") is None else sound["control"].type, leaders=leaders,
                 source=filename, warnings=tuple(report.warnings), data_fields=tuple(sorted(report.origins)))
 
 
@@ -906,10 +1031,21 @@ def _term_lines(kind: str | None, expr: Expression | None, params: tuple[Paramet
         out.append(f"  expr: {_quoted(expr.text)}")
     if params:
         out.append("  parameters:")
-        out.extend(f"    {yaml_scalar(p.name)}: "
-                   f"{_floats(p.values) if data is None else data.values(f'{key}.parameters.{p.name}', p.values)}"
-                   for p in params)
+        for p in params:
+            field = f"{key}.parameters.{p.name}"
+            if p.values_ji is not None:
+                out.append(f"    {yaml_scalar(p.name)}: {_ends(field, p.values, p.values_ji, data)}")
+            else:
+                out.append(f"    {yaml_scalar(p.name)}: {_floats(p.values) if data is None else data.values(field, p.values)}")
     return out
+
+
+def _ends(field: str, ij: tuple[float, ...], ji: tuple[float, ...], data: _DataWriter | None) -> str:
+    """``{ij: [...], ji: [...]}``: a value per edge end, inline or as data file references."""
+    def one(end: str, values: tuple[float, ...]) -> str:
+        return _floats(values) if data is None else data.values(f"{field}.{end}", values)
+
+    return f"{{ij: {one('ij', ij)}, ji: {one('ji', ji)}}}"
 
 
 def _matrix_lines(key: str, rows: tuple[tuple[float, ...], ...], indent: str, data: _DataWriter | None = None,
@@ -945,7 +1081,21 @@ def normalized_spec(spec: Spec) -> tuple[str, dict[str, bytes]]:
     """
     data = _DataWriter(spec)
     lines = [f"name: {yaml_scalar(spec.name)}", f"dimension: {spec.dimension}"]
-    if all(m == 1.0 for m in spec.masses):
+    if spec.leaders:
+        # A leader is an entry of the agents list: written inline whatever the size.
+        lead = {x.agent: x for x in spec.leaders}
+        lines.append("agents:")
+        for i, m in enumerate(spec.masses):
+            x = lead.get(i)
+            if x is None:
+                lines.append(f"  - {{mass: {_float(m)}}}")
+            elif x.velocity is not None:
+                lines.append(f"  - {{mass: {_float(m)}, prescribed: {{velocity: {_floats(x.velocity)}}}}}")
+            else:
+                assert x.path is not None
+                paths = ", ".join(_quoted(e.text) for e in x.path)
+                lines.append(f"  - {{mass: {_float(m)}, prescribed: {{path: [{paths}]}}}}")
+    elif all(m == 1.0 for m in spec.masses):
         lines.append(f"agents: {spec.agents}")
     elif data.to_file("agents.mass"):
         lines.append(f"agents: {{mass: {data.ref('agents.mass', spec.masses)}}}")
@@ -963,13 +1113,23 @@ def normalized_spec(spec: Spec) -> tuple[str, dict[str, bytes]]:
     pot = spec.potential
     lines.append("potential:")
     if pot.kind == "distance":
-        lines += [f"  type: {pot.kind}", f"  distance: {data.values('potential.distance', pot.distances)}"]
+        lines.append(f"  type: {pot.kind}")
+        if pot.distances_ji is not None:
+            lines.append(f"  distance: {_ends('potential.distance', pot.distances, pot.distances_ji, data)}")
+        else:
+            lines.append(f"  distance: {data.values('potential.distance', pot.distances)}")
+        if pot.mismatch is not None:
+            lines.append(f"  mismatch: {_ends('potential.mismatch', pot.mismatch[0], pot.mismatch[1], data)}")
     else:
         lines += _term_lines(pot.kind, pot.expr, pot.parameters, "potential", data)
     frc = spec.force
     lines.append("force:")
     if frc.kind == "consensus":
-        lines += [f"  type: {frc.kind}", f"  gain: {data.values('force.gain', frc.gains)}"]
+        lines.append(f"  type: {frc.kind}")
+        if frc.gains_ji is not None:
+            lines.append(f"  gain: {_ends('force.gain', frc.gains, frc.gains_ji, data)}")
+        else:
+            lines.append(f"  gain: {data.values('force.gain', frc.gains)}")
     else:
         lines += _term_lines(frc.kind, frc.expr, frc.parameters, "force", data)
     for key, term in (("agent_force", spec.agent_force), ("lagrangian", spec.lagrangian)):

@@ -43,10 +43,21 @@ class Expression:
 
 @dataclass(frozen=True)
 class Parameter:
-    """A named numeric parameter of an expression, one value per edge (or per agent)."""
+    """A named numeric parameter of an expression, one value per edge (or per agent).
+
+    A per-edge parameter given per edge end (``{ij: ..., ji: ...}``) is *directed*:
+    ``values`` are the values at each edge's first agent i, ``values_ji`` those at its
+    second agent j (None: one value per edge, the same at both ends; the spec stage stores
+    None when the two ends agree, so a directed parameter is one whose ends differ).
+    """
 
     name: str
     values: tuple[float, ...]
+    values_ji: tuple[float, ...] | None = None
+
+    @property
+    def directed(self) -> bool:
+        return self.values_ji is not None
 
 
 @dataclass(frozen=True)
@@ -56,12 +67,25 @@ class Potential:
     kind ``distance``: V_ij = 1/4 (|q_i - q_j|^2 - d_ij^2)^2 with ``distances``;
     kind ``expression``: ``expr`` in r = q_i - q_j, q_i, q_j and ``parameters``;
     kind ``none``: V = 0.
+
+    Per edge end (docs/math.md section 10): ``distances_ji`` the distances agent j steers
+    to (None: the same as agent i's), ``mismatch`` (mu_ij, mu_ji) the amounts each end adds
+    to its distance (None: no mismatch).
     """
 
     kind: str
     distances: tuple[float, ...] = ()
     expr: Expression | None = None
     parameters: tuple[Parameter, ...] = ()
+    distances_ji: tuple[float, ...] | None = None
+    mismatch: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+
+    @property
+    def directed(self) -> bool:
+        """Whether an edge's two ends pull to different targets (the edge is then not conservative)."""
+        if self.kind == "distance":
+            return self.distances_ji is not None or (self.mismatch is not None and self.mismatch[0] != self.mismatch[1])
+        return any(p.directed for p in self.parameters)
 
 
 @dataclass(frozen=True)
@@ -77,6 +101,14 @@ class Force:
     gains: tuple[float, ...] = ()
     expr: Expression | None = None
     parameters: tuple[Parameter, ...] = ()
+    gains_ji: tuple[float, ...] | None = None
+    """The gains agent j of each edge uses (None: the same as agent i's ``gains``)."""
+
+    @property
+    def directed(self) -> bool:
+        if self.kind == "consensus":
+            return self.gains_ji is not None
+        return any(p.directed for p in self.parameters)
 
 
 @dataclass(frozen=True)
@@ -138,6 +170,17 @@ class Initial:
 
 
 @dataclass(frozen=True)
+class Leader:
+    """An agent with a prescribed motion (docs/math.md section 11): ``velocity`` (n numbers, from
+    its initial position) or ``path`` (n expressions in t). Its positions are inputs of the
+    followers' equations; its own row is not solved."""
+
+    agent: int
+    velocity: tuple[float, ...] | None = None
+    path: tuple[Expression, ...] | None = None
+
+
+@dataclass(frozen=True)
 class Spec:
     """A validated spec. ``masses`` has one entry per agent, the per-edge tuples one per edge.
 
@@ -164,6 +207,8 @@ class Spec:
     runtime: tuple[str, ...] = ()
     control: str | None = None
     """``"force"``: per-agent force inputs held on each interval (docs/math.md section 9)."""
+    leaders: tuple[Leader, ...] = ()
+    """The agents with a prescribed motion, by agent index."""
     source: str = "<spec>"
     warnings: tuple[str, ...] = field(default=(), compare=False)
     data_fields: tuple[str, ...] = field(default=(), compare=False)

@@ -64,10 +64,14 @@ class Report:
 def formation_of(spec: Spec) -> ref.Formation:
     """The reference's model for a spec with the built-in potential and force."""
     m = len(spec.edges)
-    d = spec.potential.distances if spec.potential.kind == "distance" else (1.0,) * m
-    w = spec.force.gains if spec.force.kind == "consensus" else (1.0,) * m
+    pot, frc = spec.potential, spec.force
+    d = pot.distances if pot.kind == "distance" else (1.0,) * m
+    w = frc.gains if frc.kind == "consensus" else (1.0,) * m
+    mu = pot.mismatch if pot.kind == "distance" else None
     return ref.Formation.build(spec.masses, np.array(spec.edges, dtype=np.int64).reshape(-1, 2), d, w,
-                               spec.dimension)
+                               spec.dimension, distances_ji=pot.distances_ji if pot.kind == "distance" else None,
+                               mismatch_ij=None if mu is None else mu[0], mismatch_ji=None if mu is None else mu[1],
+                               gains_ji=frc.gains_ji if frc.kind == "consensus" else None)
 
 
 def reference_integrator(spec: Spec) -> ref.ResidualVI:
@@ -85,25 +89,48 @@ def reference_integrator(spec: Spec) -> ref.ResidualVI:
         def hess_v(q: Array) -> Array:
             return f.hess_potential(q) if spec.potential.kind == "distance" else np.zeros((q.size, q.size))
 
+        consensus = spec.force.kind == "consensus"
+        # The ends' targets of a distance potential leave a remainder force (Formation.remainder).
+        remainder = spec.potential.kind == "distance" and bool(np.any(f.targets[0] != f.targets[1]))
+
         def force(q: Array, v: Array) -> Array:
-            return f.force(q, v) if spec.force.kind == "consensus" else zero.copy()
+            out = f.consensus_force(v) if consensus else zero.copy()
+            return out + f.remainder(q) if remainder else out
 
         def force_jac(q: Array, v: Array) -> tuple[Array, Array]:
-            if spec.force.kind == "consensus":
-                return f.force_jac(q, v)
-            return np.zeros((q.size, q.size)), np.zeros((q.size, q.size))
+            fq, fv = f.force_jac(q, v)
+            return (fq if remainder else np.zeros_like(fq)), (fv if consensus else np.zeros_like(fv))
 
         def agent_potential(q: Array) -> Array:
             return f.agent_potential(q) if spec.potential.kind == "distance" else np.zeros(spec.agents)
 
         return ref.ResidualVI(np.asarray(spec.masses, dtype=np.float64), grad_v, force, float(d.step),
                               d.lagrangian, d.force, hess_V=hess_v, force_jac=force_jac,
-                              agent_potential=agent_potential)
-    from .reference_expr import expression_callables
+                              agent_potential=agent_potential, **_leaders(spec))
+    from .reference_expr import expression_callables, time_dependent
 
     grad_v2, force2 = expression_callables(spec)
     return ref.ResidualVI(np.asarray(spec.masses, dtype=np.float64), grad_v2, force2, float(d.step),
-                          d.lagrangian, d.force)
+                          d.lagrangian, d.force, time_dependent=time_dependent(spec), **_leaders(spec))
+
+
+def _leaders(spec: Spec) -> dict[str, Any]:
+    """The reference's prescribed agents: a velocity v gives q_i + h v each step, a path its
+    expressions (parsed by the whitelist parser, evaluated by numpy) at t."""
+    if not spec.leaders:
+        return {}
+    from .reference_expr import path_functions
+
+    h = float(spec.discretization.step)
+    velocity = {x.agent: np.asarray(x.velocity, dtype=np.float64) for x in spec.leaders if x.velocity is not None}
+    paths = path_functions(spec)
+
+    def prescribed(i: int, t: float, q_i: Array) -> Array:
+        if i in velocity:
+            return np.asarray(q_i + h * velocity[i], dtype=np.float64)
+        return paths[i](t)
+
+    return {"leaders": tuple(x.agent for x in spec.leaders), "prescribed": prescribed}
 
 
 def initial_data(spec: Spec, seed: int = 7) -> tuple[Array, Array]:
@@ -111,6 +138,27 @@ def initial_data(spec: Spec, seed: int = 7) -> tuple[Array, Array]:
     if spec.initial is not None:
         return (np.array(spec.initial.positions, dtype=np.float64),
                 np.array(spec.initial.velocities, dtype=np.float64))
+    q0, v0 = _random_initial(spec, seed)
+    return _on_prescription(spec, q0, v0)
+
+
+def _on_prescription(spec: Spec, q0: Array, v0: Array) -> tuple[Array, Array]:
+    """(q0, v0) with each prescribed agent on its prescription at t = 0: a path's position, a
+    prescribed velocity."""
+    if not spec.leaders:
+        return q0, v0
+    from .reference_expr import path_functions
+
+    paths = path_functions(spec)
+    for x in spec.leaders:
+        if x.velocity is not None:
+            v0[x.agent] = x.velocity
+        else:
+            q0[x.agent] = paths[x.agent](0.0)
+    return q0, v0
+
+
+def _random_initial(spec: Spec, seed: int) -> tuple[Array, Array]:
     rng = np.random.default_rng(seed)
     scale = max(spec.potential.distances) if spec.potential.distances else 1.0
     q0 = rng.normal(size=(spec.agents, spec.dimension)) * scale
@@ -122,8 +170,11 @@ def against(stepper: Any, traj: Array, q0: Array, v0: Array) -> tuple[float, flo
     """max over k of |step(traj[k-1], traj[k]) - traj[k+1]|, and |start(q0, v0) - traj[1]|:
     one step at a time from the given states, so round-off is not amplified."""
     one = 0.0
+    h = float(stepper.STEP)
+    timed = bool(getattr(stepper, "TIME_DEPENDENT", False))  # a raw backend object takes t only then
     for k in range(1, len(traj) - 1):
-        one = max(one, float(np.max(np.abs(stepper.step(traj[k - 1], traj[k]) - traj[k + 1]))))
+        when = {"t": k * h} if timed else {}
+        one = max(one, float(np.max(np.abs(stepper.step(traj[k - 1], traj[k], **when) - traj[k + 1]))))
     return one, float(np.max(np.abs(stepper.start(q0, v0) - traj[1])))
 
 
@@ -132,8 +183,16 @@ REFERENCE_MAX_UNKNOWNS = 1200
 run; :func:`verify` checks the reference's residual along the stepper instead."""
 
 
+def conserves_momentum(spec: Spec) -> bool:
+    """Whether the spec's total momentum is conserved: no agent force or agent Lagrangian
+    (external forces may act) and every edge the same at both ends (a directed edge's
+    forces on i and j do not cancel, docs/math.md section 10)."""
+    return (spec.agent_force is None and spec.lagrangian is None and not spec.potential.directed
+            and not spec.force.directed)
+
+
 def _drift(stepper: Stepper, traj: Array, steps: int) -> float:
-    moms = [stepper.momentum(traj[k - 1], traj[k]) for k in range(1, steps + 1)]
+    moms = [stepper.momentum(traj[k - 1], traj[k], t=k * stepper.STEP) for k in range(1, steps + 1)]
     totals = np.array([p.sum(axis=0) for p in moms])
     pscale = max(1.0, max(float(np.max(np.abs(p).sum(axis=0))) for p in moms))
     return float(np.max(np.abs(totals - totals[0]))) / pscale
@@ -150,7 +209,7 @@ def relative_residual(integ: ref.ResidualVI, traj: Array) -> float:
     """max over k of the reference's DEL residual along ``traj``, relative (:func:`residual_scale`)."""
     worst = 0.0
     for k in range(1, len(traj) - 1):
-        r = integ.residual(traj[k - 1], traj[k], traj[k + 1])
+        r = integ.residual(traj[k - 1], traj[k], traj[k + 1], k * integ.h)
         worst = max(worst, float(np.max(np.abs(r))) / residual_scale(integ, traj[k - 1], traj[k], traj[k + 1]))
     return worst
 
@@ -174,8 +233,9 @@ def functions_gap(stepper: Stepper, integ: ref.ResidualVI, traj: Array, samples:
         # Off the trajectory too, where the residual is not zero (a residual that is
         # always 0 would match along it).
         c = c + 1e-3 * (1.0 + float(np.max(np.abs(c)))) * np.sin(np.arange(c.size, dtype=np.float64)).reshape(c.shape)
-        worst = max(worst, _rel_gap(stepper.momentum(a, b), integ.momentum_plus(a, b)))
-        gap = float(np.max(np.abs(stepper.residual(a, b, c) - integ.residual(a, b, c))))
+        t = k * integ.h
+        worst = max(worst, _rel_gap(stepper.momentum(a, b, t=t), integ.momentum_plus(a, b, t)))
+        gap = float(np.max(np.abs(stepper.residual(a, b, c, t=t) - integ.residual(a, b, c, t))))
         worst = max(worst, gap / residual_scale(integ, a, b, c))
         if integ.agent_potential is not None:
             worst = max(worst, _rel_gap(stepper.energy_discrete(b, c), integ.energy(b, c)))
@@ -199,7 +259,7 @@ def residual_report(stepper: Stepper, spec: Spec, steps: int) -> Report:
             step = float(spec.discretization.step)
             first = float(np.max(np.abs(traj[1] - q0 - step * v0))) / max(1.0, float(np.max(np.abs(q0))))
     worst = max(worst, functions_gap(stepper, integ, traj))
-    drift = _drift(stepper, traj, steps) if spec.agent_force is None and spec.lagrangian is None else None
+    drift = _drift(stepper, traj, steps) if conserves_momentum(spec) else None
     return Report(spec.name, f"{stepper.backend}: reference residual", steps, worst, first, None, drift)
 
 
@@ -217,7 +277,7 @@ def verify(stepper: Stepper, spec: Spec, steps: int = 200) -> Report:
     whole = float(np.max(np.abs(traj - traj_ref))) / scale
     one = max(one / scale, functions_gap(stepper, integ, traj_ref)) * scale
     drift: float | None = None
-    if spec.agent_force is None and spec.lagrangian is None:  # else external forces act
+    if conserves_momentum(spec):
         drift = _drift(stepper, traj, steps)
     return Report(spec.name, stepper.backend, steps, one / scale, first / scale, whole, drift)
 
@@ -239,8 +299,9 @@ def cross_verify(stepper: Stepper, baseline: Stepper, spec: Spec, steps: int = 2
     whole = float(np.max(np.abs(traj - base))) / scale
     res = 0.0
     for k in range(1, steps):
-        r = stepper.residual(traj[k - 1], traj[k], traj[k + 1])
-        p = stepper.momentum(traj[k - 1], traj[k])
+        t = k * stepper.STEP
+        r = stepper.residual(traj[k - 1], traj[k], traj[k + 1], t=t)
+        p = stepper.momentum(traj[k - 1], traj[k], t=t)
         res = max(res, float(np.max(np.abs(r))) / (1.0 + float(np.max(np.abs(p)))))
     same = stepper.backend == baseline.backend
     label = f"{stepper.backend}: own residual" if same else f"{stepper.backend} vs {baseline.backend}"

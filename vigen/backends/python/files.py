@@ -455,6 +455,9 @@ def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_itera
             *assign("_MUTABLE", repr(tuple(mutable))),
         ],
         refactor=refactor,
+        leaders_literal=repr(tuple(plan.leaders)),
+        time_columns=(None if plan.time is None else
+                      (plan.agent_params.code[plan.time[0]], plan.edge_params.code[plan.time[1]])),
         assembly=assembly,
         agent_entries=repr(tuple(assembly.agent_entries)) if assembly else "()",
         edge_tags=repr(tuple(t for t, _ in assembly.edge_entries)) if assembly else "()",
