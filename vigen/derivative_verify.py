@@ -63,21 +63,22 @@ def _gap(got: Array, want: Array) -> float:
     return float(np.max(np.abs(got - want))) / scale
 
 
-def _difference(stepper: Any, states: list[list[Array]], inputs: list[Any], eps: float) -> Array:
+def _difference(stepper: Any, states: list[list[Array]], inputs: list[Any], eps: float, t: float) -> Array:
     """``(step(states[0], inputs[0]) - step(states[1], inputs[1])) / (2 eps)``, flattened; a
-    single ``inputs`` pair serves both sides."""
+    single ``inputs`` pair serves both sides; ``t`` the time of q."""
     sides = inputs if isinstance(inputs[0], list) else [inputs, inputs]
-    ends = [np.asarray(stepper.step(*x, *v)).ravel() for x, v in zip(states, sides, strict=True)]
+    ends = [np.asarray(stepper.step(*x, *v, t=t)).ravel() for x, v in zip(states, sides, strict=True)]
     return (ends[0] - ends[1]) / (2 * eps)
 
 
 def _residual_difference(stepper: Any, states: tuple[Array, Array, Array], which: int, d: Array,
-                         eps: float) -> Array:
+                         eps: float, t: float) -> Array:
     """Central difference of ``residual`` in state ``which`` (0: q_{k-1}, 1: q_k, 2: q_{k+1})."""
     plus, minus = list(states), list(states)
     plus[which] = states[which] + eps * d
     minus[which] = states[which] - eps * d
-    return (np.asarray(stepper.residual(*plus)).ravel() - np.asarray(stepper.residual(*minus)).ravel()) / (2 * eps)
+    return (np.asarray(stepper.residual(*plus, t=t)).ravel()
+            - np.asarray(stepper.residual(*minus, t=t)).ravel()) / (2 * eps)
 
 
 def _best(got: Array, differences: Any) -> float:
@@ -95,15 +96,16 @@ def derivative_report(stepper: Any, spec: Spec, directions: int = 3, seed: int =
     shape = q0.shape
     size = q0.size
     explicit = stepper.SCHEME != "implicit"
+    h = float(stepper.STEP)
     q1 = stepper.start(q0, v0)
-    q2 = stepper.step(q0, q1)
+    q2 = stepper.step(q0, q1, t=h)
     worst, checks = 0.0, 0
-    for q_prev, q in ((q0, q1), (q1, q2)):
+    for t, (q_prev, q) in ((h, (q0, q1)), (2 * h, (q1, q2))):  # t: the time of q
         u_prev = rng.normal(size=shape) if controlled else None
         u = rng.normal(size=shape) if controlled else None
-        terms = stepper.jacobian_terms(q_prev, q, u_prev, u)
+        terms = stepper.jacobian_terms(q_prev, q, u_prev, u, t=t)
         q_next = terms.q_next
-        dense = stepper.jacobian(q_prev, q, u_prev, u) if size <= DENSE_CHECK_MAX else None
+        dense = stepper.jacobian(q_prev, q, u_prev, u, t=t) if size <= DENSE_CHECK_MAX else None
         b = terms.b.toarray() if dense is not None else None
         base = float(stepper.STEP) * max(1.0, float(np.max(np.abs(q))))
         steps = [base * 10.0 ** -k for k in range(4, 8)]
@@ -112,7 +114,7 @@ def derivative_report(stepper: Any, spec: Spec, directions: int = 3, seed: int =
             flat = d.ravel()
             for which, matrix, sign in ((0, terms.a_prev, 1.0), (1, terms.a_cur, 1.0), (2, terms.b, -1.0)):
                 got = sign * _matvec(matrix, flat)
-                worst = max(worst, _best(got, (_residual_difference(stepper, (q_prev, q, q_next), which, d, e)
+                worst = max(worst, _best(got, (_residual_difference(stepper, (q_prev, q, q_next), which, d, e, t)
                                                for e in steps)))
                 checks += 1
                 if dense is not None and b is not None and which < 2:
@@ -120,11 +122,11 @@ def derivative_report(stepper: Any, spec: Spec, directions: int = 3, seed: int =
                     if explicit:  # the step is then a closed-form function: difference it too
                         worst = max(worst, _best(dense[which] @ flat, (_difference(
                             stepper, [[q_prev + t * d, q] if which == 0 else [q_prev, q + t * d] for t in (e, -e)],
-                            [u_prev, u], e) for e in steps)))
+                            [u_prev, u], e, t) for e in steps)))
             if u_prev is not None and u is not None and dense is not None:
                 for k, jac in enumerate((dense.u_prev, dense.u)):
                     pushed = [[u_prev + t * d, u] if k == 0 else [u_prev, u + t * d] for t in (1e-2, -1e-2)]
-                    delta = _difference(stepper, [[q_prev, q]] * 2, pushed, 1e-2)  # linear in the inputs
+                    delta = _difference(stepper, [[q_prev, q]] * 2, pushed, 1e-2, t)  # linear in the inputs
                     worst = max(worst, _gap(jac @ flat, delta) if np.any(jac) else float(np.max(np.abs(delta))))
                     checks += 1
     return DerivativeReport(stepper.NAME, stepper.backend, worst, checks)

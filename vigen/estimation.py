@@ -842,6 +842,12 @@ def errors_of(estimate: Array, truth: Array) -> tuple[Array, float]:
     return e, rmse
 
 
+def _time_dependent(spec: Spec) -> bool:
+    from .reference_expr import time_dependent
+
+    return time_dependent(spec)
+
+
 def estimate(spec: str | Path | Spec, out: str | Path | None = "estimates", *, measure: str = "distances",
              noise: float = DEFAULT_NOISE, seed: int = 0, steps: int | None = None,
              anchors: str | Sequence[int] | None = None, process_noise: float = DEFAULT_PROCESS_NOISE,
@@ -869,6 +875,10 @@ def estimate(spec: str | Path | Spec, out: str | Path | None = "estimates", *, m
 
         raise missing_initial(Path(spec_obj.source), "vigen estimate") if isinstance(spec, (str, Path)) else UserError(
             f"{spec_obj.source}: initial: missing; vigen estimate needs the initial positions and velocities")
+    if spec_obj.leaders or _time_dependent(spec_obj):
+        what = "prescribed agents (leaders)" if spec_obj.leaders else "forces that depend on time"
+        raise UserError(f"{spec_obj.source}: vigen estimate does not support {what} yet (docs/math.md section 11); "
+                        "expected a spec without them")
     dyn = dynamics_for(spec_obj)  # refuses a custom lagrangian before any work
     settings = settings_for(spec_obj, measure=measure, noise=noise, seed=seed, steps=steps, anchors=anchors,
                             process_noise=process_noise, q0_sigma=q0_sigma, v0_sigma=v0_sigma, backend=backend,

@@ -259,7 +259,8 @@ def dynamics_for(spec: Spec) -> Dynamics:
     :func:`vigen.simulate.continuous_model`. A custom ``lagrangian`` is a :class:`UserError`."""
     if spec.lagrangian is not None:
         return ExpressionDynamics(spec)  # raises the UserError
-    if spec.potential.kind == "distance" and spec.force.kind == "consensus" and spec.agent_force is None:
+    if (spec.potential.kind == "distance" and spec.force.kind == "consensus" and spec.agent_force is None
+            and not spec.potential.directed and not spec.force.directed and spec.potential.mismatch is None):
         return BuiltinDynamics(np.asarray(spec.masses, dtype=np.float64),
                                np.asarray(spec.edges, dtype=np.intp).reshape(-1, 2),
                                np.asarray(spec.potential.distances, dtype=np.float64),
