@@ -292,3 +292,26 @@ def test_build_says_what_the_mismatch_does(tmp_path: Path) -> None:
     assert "per edge end: the two ends of an edge steer to different targets" in equations
     check = run_vigen("check", str(tmp_path / "out"), "--backend", "python")
     assert check.returncode == 0, check.stdout + check.stderr
+
+
+@pytest.mark.parametrize(("name", "words"), [
+    ("lead_velocity", "vigen sweep does not support prescribed agents"),
+    ("mismatch_local", "vigen sweep does not support values per edge end"),
+    ("time_force_implicit", "vigen sweep does not support forces that depend on time"),
+])
+def test_sweep_refuses_what_it_cannot_judge(name: str, words: str) -> None:
+    from vigen.sweeper import settings_for
+
+    with pytest.raises(UserError, match=words):
+        settings_for(load_spec(SPECS / f"{name}.yaml"), samples=10)
+
+
+def test_estimate_refuses_leaders_and_time(tmp_path: Path) -> None:
+    from vigen.estimation import estimate
+
+    text = (SPECS / "lead_velocity.yaml").read_text() + (
+        "initial:\n  positions: [[0, 0], [10, 0], [5, 8]]\n  velocities: [[1, 0.5], [0, 0], [0, 0]]\n")
+    path = tmp_path / "lead.yaml"
+    path.write_text(text)
+    with pytest.raises(UserError, match="vigen estimate does not support prescribed agents"):
+        estimate(path, None, steps=5)

@@ -440,6 +440,21 @@ def _spec_sha(spec: Any) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+def _check_sweepable(spec: Any) -> None:
+    """A sweep's outcome is settling to the spec's distances from drawn initial states: refused
+    for what it cannot judge (docs/math.md sections 10, 11): leaders (a drawn start would be off
+    their prescription), directed edges (the shape settles distorted, never at the distances) and
+    forces in time (runs would need a start time)."""
+    from .reference_expr import time_dependent
+
+    what = ("prescribed agents (leaders)" if spec.leaders else
+            "values per edge end (a mismatch settles off the target distances)"
+            if spec.potential.directed or spec.force.directed else
+            "forces that depend on time" if time_dependent(spec) else None)
+    if what is not None:
+        raise UserError(f"{spec.source}: vigen sweep does not support {what} yet; expected a spec without them")
+
+
 def settings_for(spec: Any, *, samples: int = 100_000, seed: int = 0, steps: int | None = None,
                  check_every: int = 50, early_exit: bool = True, q_spread: float | None = None,
                  v_spread: float | None = None, distribution: str = "uniform", vary: Iterable[Vary | str] = (),
@@ -447,6 +462,7 @@ def settings_for(spec: Any, *, samples: int = 100_000, seed: int = 0, steps: int
                  chunk: int | None = None, slice_agent: int | None = None, grid: int = 200,
                  target: float | Sequence[float] | None = None) -> SweepSettings:
     """Validated settings, defaults filled in from ``spec`` (UserError, exit 2, otherwise)."""
+    _check_sweepable(spec)
     if isinstance(vary, (str, bytes)):
         raise UserError(f"vary: {vary!r} is one string; expected a list of NAME=LO:HI strings, e.g. ['d=8:12']")
     vary_t = tuple(parse_vary(v) if isinstance(v, str) else v for v in vary)
