@@ -202,8 +202,12 @@ def edge_errors(data: Mapping[str, Any], title: str, metadata: Mapping[str, str]
     return _png(fig, metadata)
 
 
-def momentum(data: Mapping[str, Any], title: str, metadata: Mapping[str, str] | None = None) -> bytes:
-    """PNG: |sum_i p_k,i - sum_i p_1,i| (max over components) against time, log scale."""
+def momentum(data: Mapping[str, Any], title: str, metadata: Mapping[str, str] | None = None,
+             not_conserved: str | None = None) -> bytes:
+    """PNG: |sum_i p_k,i - sum_i p_1,i| (max over components) against time, log scale.
+
+    ``not_conserved``: why the model does not conserve the total momentum, or None. Then the
+    curve is its change, not a round-off drift: on a linear scale, the title saying why."""
     methods = list(data["methods"])
     t = data["t"][1:]
     sl = _thin(t.size)
@@ -212,13 +216,20 @@ def momentum(data: Mapping[str, Any], title: str, metadata: Mapping[str, str] | 
     for m in methods:
         p = data[f"momentum_{m}"]
         drift = np.max(np.abs(p - p[0]), axis=1)
-        ax.semilogy(t[sl], np.maximum(drift[sl], 1e-17), STYLES.get(m, "-"), color=COLORS.get(m), lw=1.2,
-                    label=LABELS.get(m, m))
+        if not_conserved is None:
+            ax.semilogy(t[sl], np.maximum(drift[sl], 1e-17), STYLES.get(m, "-"), color=COLORS.get(m), lw=1.2,
+                        label=LABELS.get(m, m))
+        else:
+            ax.plot(t[sl], drift[sl], STYLES.get(m, "-"), color=COLORS.get(m), lw=1.2, label=LABELS.get(m, m))
     ax.set_xlabel("t")
-    ax.set_ylabel("|P_k - P_1|, P = sum_i p_i^+ (floored at 1e-17)")
+    ax.set_ylabel("|P_k - P_1|, P = sum_i p_i^+" + (" (floored at 1e-17)" if not_conserved is None else ""))
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=9)
-    ax.set_title(f"{title}: drift of the total discrete momentum", fontsize=11)
+    if not_conserved is None:
+        ax.set_title(f"{title}: drift of the total discrete momentum", fontsize=11)
+    else:
+        ax.set_title(f"{title}: change of the total discrete momentum\n(not conserved: {not_conserved})",
+                     fontsize=10)
     fig.tight_layout()
     return _png(fig, metadata)
 
@@ -239,5 +250,21 @@ def simulation_figures(data: Mapping[str, Any], spec: Spec, source_sha256: str |
                "energy_paper.png": energy(data, title, paper=True, metadata=meta)}
         if "edge_error_vi" in data:
             out["edge_error.png"] = edge_errors(data, title, metadata=meta)
-        out["momentum.png"] = momentum(data, title, metadata=meta)
+        out["momentum.png"] = momentum(data, title, metadata=meta, not_conserved=momentum_not_conserved(spec))
     return out
+
+
+def momentum_not_conserved(spec: Spec) -> str | None:
+    """Why the spec's model does not conserve the total momentum sum_i p_i (None: it does).
+
+    Prescribed agents are moved by their prescription, not by the edges' forces; an agent
+    force or an agent Lagrangian acts from outside; a directed edge's forces on its two ends
+    do not cancel (docs/math.md sections 10 and 11)."""
+    why = []
+    if spec.leaders:
+        why.append("prescribed agents")
+    if spec.agent_force is not None or spec.lagrangian is not None:
+        why.append("agent forces")
+    if spec.potential.directed or spec.force.directed:
+        why.append("directed edges")
+    return ", ".join(why) or None

@@ -219,9 +219,41 @@ def paper_triangle() -> tuple[Formation, Array, Array]:
     return f, q0, v0
 
 
-def rhs(formation: Formation, t: float, y: Array) -> Array:
-    """Continuous first-order model (see :meth:`Formation.rhs`), for ``solve_ivp``."""
-    return formation.rhs(t, y)
+def rhs(
+    formation: Formation,
+    t: float,
+    y: Array,
+    *,
+    acceleration: Callable[[Array, Array, float], Array] | None = None,
+    leaders: Sequence[int] = (),
+    prescribed: Callable[[float], tuple[Array, Array, Array]] | None = None,
+) -> Array:
+    """Continuous first-order model (see :meth:`Formation.rhs`), for ``solve_ivp``.
+
+    ``acceleration(q, v, t)`` replaces ``formation.acceleration(q, v)`` for a model whose forces
+    depend on time. ``leaders`` are prescribed agents and ``prescribed(t)`` their position,
+    velocity and acceleration ``(P, P', P'')`` at t, each ``(len(leaders), n)`` in the order of
+    ``leaders``: their rows are not integrated (``q_l' = P'(t)``, ``v_l' = P''(t)``) and the
+    others feel them at ``P(t)``, ``P'(t)``. Without these arguments this is ``formation.rhs(t, y)``.
+    """
+    if acceleration is None and not leaders:
+        return formation.rhs(t, y)
+    s, n = formation.s, formation.n
+    q = y[: s * n].reshape(s, n)
+    v = y[s * n :].reshape(s, n)
+    lead = np.asarray(leaders, dtype=np.intp)
+    if lead.size:
+        if prescribed is None:
+            raise ValueError("leaders need prescribed(t)")
+        pos, vel, acc = prescribed(t)
+        q, v = q.copy(), v.copy()
+        q[lead], v[lead] = pos, vel
+    a = formation.acceleration(q, v) if acceleration is None else acceleration(q, v, t)
+    dq = v.copy()
+    if lead.size:
+        a = np.array(a, dtype=np.float64)
+        dq[lead], a[lead] = vel, acc
+    return np.concatenate([dq.ravel(), np.asarray(a, dtype=np.float64).ravel()])
 
 
 def rhs_paper_modified(formation: Formation, t: float, y: Array) -> Array:
@@ -245,24 +277,40 @@ def exact_solution(
     v0: ArrayLike,
     T: float,
     rhs_fn: Callable[[Formation, float, Array], Array] | None = None,
+    *,
+    acceleration: Callable[[Array, Array, float], Array] | None = None,
+    leaders: Sequence[int] = (),
+    prescribed: Callable[[float], tuple[Array, Array, Array]] | None = None,
 ) -> Callable[[ArrayLike], Array]:
     """DOP853 (``rtol = atol = 1e-12``) on ``[0, T]``; returns ``t -> q(t)``, shape ``(len(t), s, n)``.
 
     Integrates ``M qddot = -grad V(q) - Lbar qdot`` (:func:`rhs`), or ``rhs_fn`` if given
     (e.g. :func:`rhs_paper_modified`), and evaluates its dense output.
+
+    ``acceleration(q, v, t)``, ``leaders`` and ``prescribed(t)`` (see :func:`rhs`) give a model
+    whose forces depend on time and prescribed agents; a prescribed agent's positions are
+    ``P(t)`` itself, exactly (not the integrated rows). Not with ``rhs_fn``.
     """
     s, n = formation.s, formation.n
-    fn = rhs if rhs_fn is None else rhs_fn
-    y0 = np.concatenate([_flat(q0), _flat(v0)])
-    sol = solve_ivp(
-        lambda t, y: fn(formation, t, y),
-        (0.0, T),
-        y0,
-        method="DOP853",
-        rtol=1e-12,
-        atol=1e-12,
-        dense_output=True,
-    )
+    driven = acceleration is not None or bool(leaders)
+    if driven and rhs_fn is not None:
+        raise ValueError("rhs_fn cannot be combined with acceleration or leaders")
+    if leaders and prescribed is None:
+        raise ValueError("leaders need prescribed(t)")
+    lead = np.asarray(leaders, dtype=np.intp)
+
+    def fn(t: float, y: Array) -> Array:
+        if driven:
+            return rhs(formation, t, y, acceleration=acceleration, leaders=leaders, prescribed=prescribed)
+        return (rhs if rhs_fn is None else rhs_fn)(formation, t, y)
+
+    qa, va = np.array(q0, dtype=np.float64).reshape(s, n), np.array(v0, dtype=np.float64).reshape(s, n)
+    if lead.size:
+        assert prescribed is not None
+        pos0, vel0, _ = prescribed(0.0)
+        qa[lead], va[lead] = pos0, vel0
+    y0 = np.concatenate([_flat(qa), _flat(va)])
+    sol = solve_ivp(fn, (0.0, T), y0, method="DOP853", rtol=1e-12, atol=1e-12, dense_output=True)
     if not sol.success:
         raise RuntimeError(f"DOP853 failed: {sol.message}")
     dense = sol.sol
@@ -270,7 +318,12 @@ def exact_solution(
     def positions(t: ArrayLike) -> Array:
         ta = np.atleast_1d(np.asarray(t, dtype=np.float64))
         y = np.asarray(dense(ta)).reshape(2 * s * n, ta.size)
-        return np.ascontiguousarray(y[: s * n].T.reshape(ta.size, s, n))
+        out = np.ascontiguousarray(y[: s * n].T.reshape(ta.size, s, n))
+        if lead.size:
+            assert prescribed is not None
+            for k, tk in enumerate(ta):
+                out[k, lead] = prescribed(float(tk))[0]
+        return out
 
     return positions
 
@@ -282,13 +335,20 @@ def exact(
     T: float,
     steps: int,
     rhs_fn: Callable[[Formation, float, Array], Array] | None = None,
+    *,
+    acceleration: Callable[[Array, Array, float], Array] | None = None,
+    leaders: Sequence[int] = (),
+    prescribed: Callable[[float], tuple[Array, Array, Array]] | None = None,
 ) -> Array:
     """Ground truth: DOP853, ``rtol = atol = 1e-12``, dense output sampled at ``t_k = k h``,
     ``h = T/steps``, ``k = 0..steps``. Returns positions, shape ``(steps + 1, s, n)``.
 
-    See :func:`exact_solution` (``rhs_fn`` selects another continuous model).
+    See :func:`exact_solution` (``rhs_fn`` selects another continuous model; ``acceleration``,
+    ``leaders``, ``prescribed`` a time-dependent one and prescribed agents).
     """
-    return exact_solution(formation, q0, v0, T, rhs_fn)((T / steps) * np.arange(steps + 1))
+    sol = exact_solution(formation, q0, v0, T, rhs_fn, acceleration=acceleration, leaders=leaders,
+                         prescribed=prescribed)
+    return sol((T / steps) * np.arange(steps + 1))
 
 
 def _flat(x: ArrayLike) -> Array:
@@ -824,28 +884,68 @@ def euler(
     v0: ArrayLike,
     steps: int,
     return_velocities: bool = False,
+    *,
+    t0: float = 0.0,
+    k0: int = 0,
+    acceleration: Callable[[Array, Array, float], Array] | None = None,
+    leaders: Sequence[int] = (),
+    prescribed: Callable[[float], tuple[Array, Array, Array]] | None = None,
 ) -> Array | tuple[Array, Array]:
-    """Explicit Euler on ``y = [q, v]``: ``q_{k+1} = q_k + h v_k``, ``v_{k+1} = v_k + h a(q_k, v_k)``,
-    ``a = M^{-1}(-grad V(q) - Lbar v)``. Positions ``(steps + 1, s, n)`` (and velocities)."""
+    """Explicit Euler on ``y = [q, v]``: ``q_{k+1} = q_k + h v_k``, ``v_{k+1} = v_k + h a(q_k, v_k, t_k)``,
+    ``a = M^{-1}(-grad V(q) - Lbar v)``. Positions ``(steps + 1, s, n)`` (and velocities).
+
+    Keyword arguments (without them the model is ``formation.acceleration(q, v)``, as before):
+    ``t0``, ``k0``: state k of the run is at ``t_k = t0 + (k0 + k) h`` (``k0`` lets a run continued
+    in chunks compute the same times, never accumulated); ``acceleration(q, v, t)``: a model whose
+    forces depend on time, instead of ``formation.acceleration``; ``leaders``, ``prescribed(t)``:
+    prescribed agents and their ``(P, P', P'')`` at t (see :func:`rhs`). A prescribed agent's rows
+    are not integrated: the run starts it at ``P(t_0)``, ``P'(t_0)`` and every step ends with it
+    at ``P(t_{k+1})``, ``P'(t_{k+1})``.
+    """
     q = np.empty((steps + 1, formation.s, formation.n))
     v = np.empty_like(q)
-    q[0], v[0] = np.asarray(q0, float), np.asarray(v0, float)
+    lead = np.asarray(leaders, dtype=np.intp)
+    if lead.size and prescribed is None:
+        raise ValueError("leaders need prescribed(t)")
+
+    def time(k: int) -> float:
+        return t0 + (k0 + k) * h
+
+    def acc(x: Array, y: Array, t: float) -> Array:
+        return formation.acceleration(x, y) if acceleration is None else acceleration(x, y, t)
+
+    def pin(x: Array, y: Array, t: float) -> tuple[Array, Array]:
+        if not lead.size:
+            return x, y
+        assert prescribed is not None
+        pos, vel, _ = prescribed(t)
+        x, y = np.array(x, dtype=np.float64), np.array(y, dtype=np.float64)
+        x[lead], y[lead] = pos, vel
+        return x, y
+
+    q[0], v[0] = pin(np.asarray(q0, float), np.asarray(v0, float), time(0))
     for k in range(steps):
-        a = formation.acceleration(q[k], v[k])
+        a = acc(q[k], v[k], time(k))
         q[k + 1] = q[k] + h * v[k]
         v[k + 1] = v[k] + h * a
+        if lead.size:
+            q[k + 1], v[k + 1] = pin(q[k + 1], v[k + 1], time(k + 1))
     return (q, v) if return_velocities else q
 
 
 @overload
 def rk4(
     formation: Formation, h: float, q0: ArrayLike, v0: ArrayLike, steps: int,
-    return_velocities: Literal[False] = ...,
+    return_velocities: Literal[False] = ..., *, t0: float = ..., k0: int = ...,
+    acceleration: Callable[[Array, Array, float], Array] | None = ..., leaders: Sequence[int] = ...,
+    prescribed: Callable[[float], tuple[Array, Array, Array]] | None = ...,
 ) -> Array: ...
 @overload
 def rk4(
     formation: Formation, h: float, q0: ArrayLike, v0: ArrayLike, steps: int,
-    return_velocities: Literal[True],
+    return_velocities: Literal[True], *, t0: float = ..., k0: int = ...,
+    acceleration: Callable[[Array, Array, float], Array] | None = ..., leaders: Sequence[int] = ...,
+    prescribed: Callable[[float], tuple[Array, Array, Array]] | None = ...,
 ) -> tuple[Array, Array]: ...
 def rk4(
     formation: Formation,
@@ -854,26 +954,60 @@ def rk4(
     v0: ArrayLike,
     steps: int,
     return_velocities: bool = False,
+    *,
+    t0: float = 0.0,
+    k0: int = 0,
+    acceleration: Callable[[Array, Array, float], Array] | None = None,
+    leaders: Sequence[int] = (),
+    prescribed: Callable[[float], tuple[Array, Array, Array]] | None = None,
 ) -> Array | tuple[Array, Array]:
-    """Classical RK4 on ``ydot = f(y)``, ``f([q, v]) = [v, a(q, v)]``::
+    """Classical RK4 on ``ydot = f(t, y)``, ``f(t, [q, v]) = [v, a(q, v, t)]``::
 
-        k1 = f(y), k2 = f(y + h/2 k1), k3 = f(y + h/2 k2), k4 = f(y + h k3),
-        y_{k+1} = y_k + h/6 (k1 + 2 k2 + 2 k3 + k4).
+        k1 = f(t_k, y), k2 = f(t_k + h/2, y + h/2 k1), k3 = f(t_k + h/2, y + h/2 k2),
+        k4 = f(t_k + h, y + h k3),   y_{k+1} = y_k + h/6 (k1 + 2 k2 + 2 k3 + k4).
 
     Positions ``(steps + 1, s, n)`` (and velocities if asked).
+
+    The keyword arguments are those of :func:`euler`. A prescribed agent's rows are not
+    integrated: every stage sees it at ``P``, ``P'`` of the stage's time (RK4 on the others'
+    equations, non-autonomous through it), and every step ends with it at ``P(t_{k+1})``, ``P'(t_{k+1})``.
     """
     q = np.empty((steps + 1, formation.s, formation.n))
     v = np.empty_like(q)
-    q[0], v[0] = np.asarray(q0, float), np.asarray(v0, float)
-    acc = formation.acceleration
+    lead = np.asarray(leaders, dtype=np.intp)
+    if lead.size and prescribed is None:
+        raise ValueError("leaders need prescribed(t)")
+
+    def time(k: int) -> float:
+        return t0 + (k0 + k) * h
+
+    def acc(x: Array, y: Array, t: float) -> Array:
+        return formation.acceleration(x, y) if acceleration is None else acceleration(x, y, t)
+
+    def pin(x: Array, y: Array, t: float) -> tuple[Array, Array]:
+        if not lead.size:
+            return x, y
+        assert prescribed is not None
+        pos, vel, _ = prescribed(t)
+        x, y = np.array(x, dtype=np.float64), np.array(y, dtype=np.float64)
+        x[lead], y[lead] = pos, vel
+        return x, y
+
+    q[0], v[0] = pin(np.asarray(q0, float), np.asarray(v0, float), time(0))
     for k in range(steps):
         qk, vk = q[k], v[k]
-        k1q, k1v = vk, acc(qk, vk)
-        k2q, k2v = vk + 0.5 * h * k1v, acc(qk + 0.5 * h * k1q, vk + 0.5 * h * k1v)
-        k3q, k3v = vk + 0.5 * h * k2v, acc(qk + 0.5 * h * k2q, vk + 0.5 * h * k2v)
-        k4q, k4v = vk + h * k3v, acc(qk + h * k3q, vk + h * k3v)
+        tk, tm, t1 = time(k), time(k) + 0.5 * h, time(k + 1)
+        k1q, k1v = vk, acc(qk, vk, tk)
+        x, y = pin(qk + 0.5 * h * k1q, vk + 0.5 * h * k1v, tm)
+        k2q, k2v = y, acc(x, y, tm)
+        x, y = pin(qk + 0.5 * h * k2q, vk + 0.5 * h * k2v, tm)
+        k3q, k3v = y, acc(x, y, tm)
+        x, y = pin(qk + h * k3q, vk + h * k3v, t1)
+        k4q, k4v = y, acc(x, y, t1)
         q[k + 1] = qk + h / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q)
         v[k + 1] = vk + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
+        if lead.size:
+            q[k + 1], v[k + 1] = pin(q[k + 1], v[k + 1], t1)
     return (q, v) if return_velocities else q
 
 
