@@ -115,7 +115,8 @@ discretization: {step: 0.01, lagrangian: trapezoidal, force: trapezoidal}
     ('path: ["cos(t)", "sin(t)"]', 'path: ["cos(t)", "sin(t)"], velocity: [1, 0]',
      "agents[0].prescribed: both of velocity and path given"),
     ("trapezoidal}", "trapezoidal, start: euler}", "discretization.start: start 'euler' with prescribed agents"),
-    ("gain: 1}", "gain: 1}\ncontrol: {type: force}", "control: control inputs with prescribed agents are not supported"),
+    ("gain: 1}", "gain: 1}\ncontrol: {type: force}",
+     "control: control inputs with prescribed agents are not supported"),
     ('path: ["cos(t)", "sin(t)"]', 'path: ["cos(q)", "sin(t)"]', "agents[0].prescribed.path[0]"),
     ("{mass: 1.0}, {mass: 1.0}]", "{mass: 1.0, prescribed: {velocity: [0, 0]}}, {mass: 1.0, prescribed: "
                                   "{velocity: [0, 0]}}]", "every agent has a prescribed motion"),

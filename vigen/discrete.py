@@ -354,8 +354,8 @@ def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule,
         nxt, prv, p0 = _pinned(lead, nxt, prv, p0, sy)
     p_minus = Kernel("p_minus", ("q", "q_next"), {"i": _tup(nxt.agent_minus)},
                      {"i": _tup(nxt.edge_minus_i), "j": _tup(nxt.edge_minus_j)})
-    p_target = None if lead is None else Kernel(
-        "p_target", ("q_prev", "q"), {"i": _tup(prv.agent_plus)}, {"i": _tup(prv.edge_plus_i), "j": _tup(prv.edge_plus_j)})
+    p_target = None if lead is None else Kernel("p_target", ("q_prev", "q"), {"i": _tup(prv.agent_plus)},
+                                                {"i": _tup(prv.edge_plus_i), "j": _tup(prv.edge_plus_j)})
     _check_jacobian_size([(nxt.agent_minus, A["q_next"]), (nxt.edge_minus_i, Ei["q_next"]),
                           (nxt.edge_minus_i, Ej["q_next"]), (nxt.edge_minus_j, Ei["q_next"]),
                           (nxt.edge_minus_j, Ej["q_next"])])

@@ -398,7 +398,8 @@ def _lead(spec: Spec, agent_params: list[sp.Symbol], agent_values: list[tuple[fl
                  nonnegative=True)
     velocity = tuple(column(f"lv{a}", [by_agent[i].velocity[a] if i in by_agent and by_agent[i].velocity  # type: ignore[index]
                                        is not None else 0.0 for i in range(s)], real=True) for a in range(n))
-    selectors, paths = [], []
+    selectors: list[sp.Symbol] = []
+    paths: list[Vector] = []
     for x in spec.leaders:
         if x.path is None:
             continue

@@ -41,9 +41,8 @@ from .factor import (
     factor_values,
     pattern_for,
 )
-from .model import USER_PREFIX, display_name
+from .model import USER_PREFIX, directed_note, display_name
 from .scheme import Scheme
-from .model import directed_note
 from .spec_model import Spec
 
 STEP_NAME = "STEP"

@@ -61,6 +61,19 @@ class Formation:
 
     ``V_ij = 1/4 (|q_i - q_j|^2 - d_ij^2)^2`` per edge and the consensus force
     ``F_i = - sum_{j in N_i} w_ij (qdot_i - qdot_j)``.
+
+    Per edge end (docs/math.md section 10): agent i of edge (i, j) steers to
+    ``a_ij = d_ij + mu_ij`` with gain ``w_ij``, agent j to ``a_ji = d_ji + mu_ji`` with gain
+    ``w_ji`` (``distances_ji``, ``mismatch_ij``, ``mismatch_ji``, ``gains_ji``; by default
+    both ends agree). The forces are then, written out directly (:meth:`direct_force`),
+
+        on i: -(|q_ij|^2 - a_ij^2) q_ij - w_ij (v_i - v_j),
+        on j:  (|q_ij|^2 - a_ji^2) q_ij - w_ji (v_j - v_i),
+
+    and for the variational integrator they are split by hand: the potential of the mean
+    squared target ``abar^2 = (a_ij^2 + a_ji^2)/2`` (:meth:`potential_edges`, :meth:`grad_potential`)
+    and the remainder ``(a_ij^2 - a_ji^2)/2 q_ij``, the same vector on i and on j (:meth:`remainder`),
+    a non-conservative force like the consensus one (:meth:`force`).
     """
 
     masses: Array
@@ -68,6 +81,10 @@ class Formation:
     distances: Array
     gains: Array
     dim: int
+    distances_ji: Array | None = None
+    mismatch_ij: Array | None = None
+    mismatch_ji: Array | None = None
+    gains_ji: Array | None = None
 
     @staticmethod
     def build(
@@ -76,17 +93,74 @@ class Formation:
         distances: ArrayLike,
         gains: ArrayLike,
         dim: int,
+        distances_ji: ArrayLike | None = None,
+        mismatch_ij: ArrayLike | None = None,
+        mismatch_ji: ArrayLike | None = None,
+        gains_ji: ArrayLike | None = None,
     ) -> Formation:
         """Validate and convert the inputs; scalars broadcast over agents / edges."""
         e = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
         m = np.asarray(masses, dtype=np.float64).reshape(-1)
-        d = np.broadcast_to(np.asarray(distances, dtype=np.float64), (e.shape[0],)).copy()
-        w = np.broadcast_to(np.asarray(gains, dtype=np.float64), (e.shape[0],)).copy()
+
+        def per_edge(x: ArrayLike | None) -> Array | None:
+            return None if x is None else np.broadcast_to(np.asarray(x, dtype=np.float64), (e.shape[0],)).copy()
+
+        d, w = per_edge(distances), per_edge(gains)
+        assert d is not None and w is not None
         if np.any(e[:, 0] == e[:, 1]):
             raise ValueError("self loops are not allowed")
         if e.size and (e.min() < 0 or e.max() >= m.size):
             raise ValueError("edge index out of range")
-        return Formation(m, e, d, w, int(dim))
+        return Formation(m, e, d, w, int(dim), per_edge(distances_ji), per_edge(mismatch_ij),
+                         per_edge(mismatch_ji), per_edge(gains_ji))
+
+    @cached_property
+    def targets(self) -> tuple[Array, Array]:
+        """``(a_ij, a_ji)``: the distance each end of every edge steers to, ``(E,)`` each."""
+        a_i = self.distances + (0.0 if self.mismatch_ij is None else self.mismatch_ij)
+        d_j = self.distances if self.distances_ji is None else self.distances_ji
+        a_j = d_j + (0.0 if self.mismatch_ji is None else self.mismatch_ji)
+        return a_i, a_j
+
+    @cached_property
+    def _mean_square(self) -> Array:
+        """``abar^2 = (a_ij^2 + a_ji^2)/2`` per edge (``d_ij^2`` when the ends agree)."""
+        a_i, a_j = self.targets
+        return np.asarray(0.5 * (a_i**2 + a_j**2), dtype=np.float64)
+
+    @cached_property
+    def _gains_j(self) -> Array:
+        return self.gains if self.gains_ji is None else self.gains_ji
+
+    @property
+    def directed(self) -> bool:
+        """Whether some edge's two ends differ (targets or gains)."""
+        a_i, a_j = self.targets
+        return bool(np.any(a_i != a_j)) or self.gains_ji is not None
+
+    def remainder(self, q: Array) -> Array:
+        """The non-conservative remainder of the ends' targets, ``(s, n)``: per edge
+        ``c_ij q_ij`` with ``c_ij = (a_ij^2 - a_ji^2)/2``, added to agent i and to agent j."""
+        a_i, a_j = self.targets
+        c = 0.5 * (a_i - a_j) * (a_i + a_j)
+        g = c[:, None] * self._rel(np.asarray(q, dtype=np.float64))
+        out = np.zeros((self.s, g.shape[1]))
+        np.add.at(out, self._tail, g)
+        np.add.at(out, self._head, g)
+        return out
+
+    def direct_force(self, q: Array, v: Array) -> Array:
+        """Every force on every agent, each end with its own target and gain (no split), ``(s, n)``."""
+        r = self._rel(np.asarray(q, dtype=np.float64))
+        dv = self._rel(np.asarray(v, dtype=np.float64))
+        sq = np.einsum("ea,ea->e", r, r)
+        a_i, a_j = self.targets
+        on_i = -(sq - a_i**2)[:, None] * r - self.gains[:, None] * dv
+        on_j = (sq - a_j**2)[:, None] * r + self._gains_j[:, None] * dv
+        out = np.zeros((self.s, r.shape[1]))
+        np.add.at(out, self._tail, on_i)
+        np.add.at(out, self._head, on_j)
+        return out
 
     @property
     def s(self) -> int:
@@ -118,10 +192,11 @@ class Formation:
         return out
 
     def potential_edges(self, q: Array) -> Array:
-        """``V_ij(q) = 1/4 (|q_ij|^2 - d_ij^2)^2`` for every edge, shape ``(E,)``."""
+        """``V_ij(q) = 1/4 (|q_ij|^2 - abar_ij^2)^2`` for every edge (``abar = d`` when the ends
+        agree), shape ``(E,)``."""
         r = self._rel(np.asarray(q, dtype=np.float64))
         sq: Array = np.einsum("ea,ea->e", r, r)
-        return 0.25 * (sq - self.distances**2) ** 2
+        return 0.25 * (sq - self._mean_square) ** 2
 
     def potential(self, q: Array) -> float:
         """Total potential ``V(q) = sum_edges V_ij(q)`` (each edge once)."""
@@ -134,9 +209,9 @@ class Formation:
         return np.asarray(share, dtype=np.float64)
 
     def grad_potential(self, q: Array) -> Array:
-        """``dV/dq_i = sum_{j in N_i} (|q_ij|^2 - d_ij^2) q_ij``, shape ``(s, n)``."""
+        """``dV/dq_i = sum_{j in N_i} (|q_ij|^2 - abar_ij^2) q_ij``, shape ``(s, n)``."""
         r = self._rel(np.asarray(q, dtype=np.float64))
-        g = (np.einsum("ea,ea->e", r, r) - self.distances**2)[:, None] * r
+        g = (np.einsum("ea,ea->e", r, r) - self._mean_square)[:, None] * r
         return self._scatter(g)
 
     def hess_potential(self, q: Array) -> Array:
@@ -147,7 +222,7 @@ class Formation:
         """
         n, s = self.n, self.s
         r = self._rel(np.asarray(q, dtype=np.float64))
-        hr = (np.einsum("ea,ea->e", r, r) - self.distances**2)[:, None, None] * np.eye(n)
+        hr = (np.einsum("ea,ea->e", r, r) - self._mean_square)[:, None, None] * np.eye(n)
         hr = hr + 2.0 * np.einsum("ea,eb->eab", r, r)
         blocks = np.zeros((s, s, n, n))
         a, b = self.edges[:, 0], self.edges[:, 1]
@@ -158,13 +233,14 @@ class Formation:
         return blocks.transpose(0, 2, 1, 3).reshape(s * n, s * n)
 
     def laplacian(self) -> Array:
-        """Weighted Laplacian ``L_w = B W B^T`` (s x s): ``L_ii = sum_j w_ij``, ``L_ij = -w_ij``."""
+        """Weighted Laplacian ``L_w = B W B^T`` (s x s): ``L_ii = sum_j w_ij``, ``L_ij = -w_ij``
+        (with gains per edge end, row i of edge (i, j) takes w_ij and row j takes w_ji)."""
         lap = np.zeros((self.s, self.s))
         a, b, w = self.edges[:, 0], self.edges[:, 1], self.gains
         np.add.at(lap, (a, a), w)
-        np.add.at(lap, (b, b), w)
+        np.add.at(lap, (b, b), self._gains_j)
         np.add.at(lap, (a, b), -w)
-        np.add.at(lap, (b, a), -w)
+        np.add.at(lap, (b, a), -self._gains_j)
         return lap
 
     def laplacian_bar(self) -> Array:
@@ -182,21 +258,40 @@ class Formation:
     def consensus_force(self, v: Array) -> Array:
         """``F_i = - sum_{j in N_i} w_ij (v_i - v_j)``, i.e. ``F = -(L_w (x) I_n) v``, ``(s, n)``."""
         dv = self._rel(np.asarray(v, dtype=np.float64))
-        return -self._scatter(self.gains[:, None] * dv)
+        if self.gains_ji is None:
+            return -self._scatter(self.gains[:, None] * dv)
+        out = np.zeros((self.s, dv.shape[1]))
+        np.add.at(out, self._tail, -self.gains[:, None] * dv)
+        np.add.at(out, self._head, self.gains_ji[:, None] * dv)
+        return out
 
     def force(self, q: Array, v: Array) -> Array:
-        """The model's non-conservative force ``F(q, v) = -Lbar v`` (independent of q)."""
-        del q
-        return self.consensus_force(v)
+        """The model's non-conservative force ``F(q, v) = -Lbar v`` plus the remainder of the
+        ends' targets (zero when they agree)."""
+        f = self.consensus_force(v)
+        return f + self.remainder(q) if self.directed else f
 
     def force_jac(self, q: Array, v: Array) -> tuple[Array, Array]:
-        """``(dF/dq, dF/dv) = (0, -Lbar)`` for the consensus force."""
-        del q, v
-        sn = self.s * self.n
-        return np.zeros((sn, sn)), -self._lbar
+        """``(dF/dq, dF/dv) = (dr/dq, -Lbar)``: the remainder ``c_ij q_ij`` on i and on j gives
+        ``+-c_ij I`` in the blocks (i, i), (j, i) and (i, j), (j, j)."""
+        del v
+        n, s = self.n, self.s
+        a_i, a_j = self.targets
+        c = 0.5 * (a_i - a_j) * (a_i + a_j)
+        blocks = np.zeros((s, s))
+        a, b = self.edges[:, 0], self.edges[:, 1]
+        np.add.at(blocks, (a, a), c)
+        np.add.at(blocks, (a, b), -c)
+        np.add.at(blocks, (b, a), c)
+        np.add.at(blocks, (b, b), -c)
+        del q
+        return np.asarray(np.kron(blocks, np.eye(n)), dtype=np.float64), -self._lbar
 
     def acceleration(self, q: Array, v: Array) -> Array:
-        """``qddot_i = (-dV/dq_i + F_i(q, v)) / m_i`` (docs/math.md section 1, eq. (18) corrected)."""
+        """``qddot_i = F_i / m_i`` with every force written out per edge end (:meth:`direct_force`;
+        docs/math.md section 1, eq. (18) corrected, and section 10)."""
+        if self.directed:
+            return self.direct_force(q, v) / self.masses[:, None]
         return (-self.grad_potential(q) + self.consensus_force(v)) / self.masses[:, None]
 
     def rhs(self, t: float, y: Array) -> Array:
@@ -620,6 +715,13 @@ class ResidualVI:
     newton_tol: float = 1e-10
     """Newton stops at the round-off floor once ``max |p^- - p| <= newton_tol * max(1, max |p|)``."""
     newton_maxiter: int = 50
+    time_dependent: bool = False
+    """``force`` takes the time too, ``force(q, v, t)``, evaluated at each node's time."""
+    leaders: tuple[int, ...] = ()
+    """Agents with a prescribed motion (docs/math.md section 11): their rows are not solved."""
+    prescribed: Callable[[int, float, Array], Array] | None = None
+    """``prescribed(i, t, q_i) -> (n,)``: leader i's position at time t, given its position
+    q_i one step earlier (a constant velocity v gives ``q_i + h v``, a path gives ``P(t)``)."""
 
     @staticmethod
     def from_formation(
@@ -690,41 +792,53 @@ class ResidualVI:
             out += w * (h * tau * -self.grad_V((1 - tau) * q0 + tau * q1) + self._mv(v))
         return out
 
-    def Fd_minus(self, q0: Array, q1: Array) -> Array:
-        """``F_d^-(q0, q1) = h sum_m w'_m (1 - tau'_m) F(q'_m, v)`` (acts on ``delta q0``)."""
+    def _force_at(self, x: Array, v: Array, t: float) -> Array:
+        return self.force(x, v, t) if self.time_dependent else self.force(x, v)  # type: ignore[call-arg]
+
+    def Fd_minus(self, q0: Array, q1: Array, t0: float = 0.0) -> Array:
+        """``F_d^-(q0, q1) = h sum_m w'_m (1 - tau'_m) F(q'_m, v, t0 + tau'_m h)`` (acts on ``delta q0``;
+        ``t0`` the time of q0)."""
         h = self.h
         v = (q1 - q0) / h
         taus, ws = self.force_nodes_weights
         out = np.zeros_like(q0, dtype=np.float64)
         for tau, w in zip(taus, ws, strict=True):
             if (1 - tau) != 0.0:
-                out += h * w * (1 - tau) * self.force((1 - tau) * q0 + tau * q1, v)
+                out += h * w * (1 - tau) * self._force_at((1 - tau) * q0 + tau * q1, v, t0 + tau * h)
         return out
 
-    def Fd_plus(self, q0: Array, q1: Array) -> Array:
-        """``F_d^+(q0, q1) = h sum_m w'_m tau'_m F(q'_m, v)`` (acts on ``delta q1``)."""
+    def Fd_plus(self, q0: Array, q1: Array, t0: float = 0.0) -> Array:
+        """``F_d^+(q0, q1) = h sum_m w'_m tau'_m F(q'_m, v, t0 + tau'_m h)`` (acts on ``delta q1``)."""
         h = self.h
         v = (q1 - q0) / h
         taus, ws = self.force_nodes_weights
         out = np.zeros_like(q0, dtype=np.float64)
         for tau, w in zip(taus, ws, strict=True):
             if tau != 0.0:
-                out += h * w * tau * self.force((1 - tau) * q0 + tau * q1, v)
+                out += h * w * tau * self._force_at((1 - tau) * q0 + tau * q1, v, t0 + tau * h)
         return out
 
-    # -- Legendre transforms and residual
-    def momentum_minus(self, q: Array, q_next: Array) -> Array:
+    # -- Legendre transforms and residual (t: the time of q, t_k)
+    def momentum_minus(self, q: Array, q_next: Array, t: float = 0.0) -> Array:
         """``p_k^- = -D1 L_d(q_k, q_{k+1}) - F_d^-(q_k, q_{k+1})``, per agent ``(s, n)``."""
-        return -self.D1_Ld(q, q_next) - self.Fd_minus(q, q_next)
+        return -self.D1_Ld(q, q_next) - self.Fd_minus(q, q_next, t)
 
-    def momentum_plus(self, q_prev: Array, q: Array) -> Array:
+    def momentum_plus(self, q_prev: Array, q: Array, t: float = 0.0) -> Array:
         """``p_k^+ = D2 L_d(q_{k-1}, q_k) + F_d^+(q_{k-1}, q_k)``, per agent ``(s, n)``."""
-        return self.D2_Ld(q_prev, q) + self.Fd_plus(q_prev, q)
+        return self.D2_Ld(q_prev, q) + self.Fd_plus(q_prev, q, t - self.h)
 
-    def residual(self, q_prev: Array, q: Array, q_next: Array) -> Array:
+    def residual(self, q_prev: Array, q: Array, q_next: Array, t: float = 0.0) -> Array:
         """DEL residual ``p_k^+(q_{k-1}, q_k) - p_k^-(q_k, q_{k+1})``
-        ``= D2 L_d(q_{k-1},q_k) + D1 L_d(q_k,q_{k+1}) + F_d^+(q_{k-1},q_k) + F_d^-(q_k,q_{k+1})``."""
-        return self.momentum_plus(q_prev, q) - self.momentum_minus(q, q_next)
+        ``= D2 L_d(q_{k-1},q_k) + D1 L_d(q_k,q_{k+1}) + F_d^+(q_{k-1},q_k) + F_d^-(q_k,q_{k+1})``;
+        a prescribed agent's row is ``prescribed(i, t + h, q_i) - q_{k+1,i}`` instead."""
+        out = self.momentum_plus(q_prev, q, t) - self.momentum_minus(q, q_next, t)
+        for i in self.leaders:
+            out[i] = self._lead(i, t + self.h, q[i]) - q_next[i]
+        return out
+
+    def _lead(self, i: int, t: float, q_i: Array) -> Array:
+        assert self.prescribed is not None
+        return np.asarray(self.prescribed(i, t, q_i), dtype=np.float64)
 
     def jac_next(self, q: Array, q_next: Array) -> Array:
         """``d p_k^-(q_k, q_{k+1}) / d q_{k+1}``, ``(s*n, s*n)``; ``dR/dq_{k+1}`` is its negative.
@@ -752,10 +866,14 @@ class ResidualVI:
                 jac -= h * w * (1 - tau) * (tau * fq + fv / h)
         return jac
 
-    def solve_next(self, q: Array, p: Array, guess: Array) -> Array:
-        """Solve ``p = p^-(q, q_next)`` for ``q_next`` (Newton, or ``hybr`` as fallback)."""
+    def solve_next(self, q: Array, p: Array, guess: Array, t: float = 0.0) -> Array:
+        """Solve ``p = p^-(q, q_next)`` for ``q_next`` (Newton, or ``hybr`` as fallback); ``t``
+        is the time of q. With prescribed agents only the followers' rows are solved, for the
+        followers' positions, the leaders' positions at t + h given."""
         shape = q.shape
-        if self.hess_V is not None and self.force_jac is not None:
+        if self.leaders:
+            return self._solve_followers(q, p, guess, t)
+        if self.hess_V is not None and self.force_jac is not None and not self.time_dependent:
             x = guess.copy()
             scale = max(1.0, float(np.max(np.abs(p))))
             jac = self.jac_next(q, x)
@@ -779,12 +897,35 @@ class ResidualVI:
             raise RuntimeError(f"Newton did not converge (residual {res:.3e})")
 
         def fun(dx: Array) -> Array:
-            return (self.momentum_minus(q, guess + dx.reshape(shape)) - p).ravel()
+            return (self.momentum_minus(q, guess + dx.reshape(shape), t) - p).ravel()
 
         sol = root(fun, np.zeros(q.size), method="hybr", options={"xtol": 1e-14})
         if not sol.success and float(np.max(np.abs(fun(sol.x)))) > 1e-9 * max(1.0, float(np.max(np.abs(p)))):
             raise RuntimeError(f"hybr failed: {sol.message}")
         return guess + np.asarray(sol.x, dtype=np.float64).reshape(shape)
+
+    def _solve_followers(self, q: Array, p: Array, guess: Array, t: float) -> Array:
+        """``p_f = p^-_f(q, x)`` over the followers' rows f, the leaders' rows of x set to their
+        prescribed positions at t + h: a Newton iteration with a finite-difference Jacobian of
+        the followers' block (``hybr`` from scipy), to the round-off floor."""
+        follow = np.array([i for i in range(q.shape[0]) if i not in self.leaders], dtype=np.intp)
+        base = guess.copy()
+        for i in self.leaders:
+            base[i] = self._lead(i, t + self.h, q[i])
+        n = q.shape[1]
+
+        def fun(dx: Array) -> Array:
+            x = base.copy()
+            x[follow] = base[follow] + dx.reshape(len(follow), n)
+            return (self.momentum_minus(q, x, t) - p)[follow].ravel()
+
+        sol = root(fun, np.zeros(len(follow) * n), method="hybr", options={"xtol": 1e-15})
+        scale = max(1.0, float(np.max(np.abs(p[follow]))))
+        if float(np.max(np.abs(fun(sol.x)))) > 1e-9 * scale:
+            raise RuntimeError(f"hybr failed: {sol.message}")
+        out = base.copy()
+        out[follow] = base[follow] + np.asarray(sol.x, dtype=np.float64).reshape(len(follow), n)
+        return out
 
     def held_force(self, u: Array) -> tuple[Array, Array]:
         """``(F_d^-, F_d^+)`` of a force ``u`` (s, n) held constant on one interval: the force
@@ -798,7 +939,8 @@ class ResidualVI:
             plus += self.h * w * tau * u
         return minus, plus
 
-    def start(self, q0: ArrayLike, v0: ArrayLike, start: Start = "legendre", u: Array | None = None) -> Array:
+    def start(self, q0: ArrayLike, v0: ArrayLike, start: Start = "legendre", u: Array | None = None,
+              t0: float = 0.0) -> Array:
         """``q_1``: ``legendre`` solves ``M v_0 + F_d^-(u_0) = p_0^-(q_0, q_1)``; ``euler`` is ``q_0 + h v_0``."""
         q0a = np.asarray(q0, dtype=np.float64)
         v0a = np.asarray(v0, dtype=np.float64)
@@ -808,29 +950,32 @@ class ResidualVI:
         if start != "legendre":
             raise ValueError(f"unknown start {start!r}")
         p = self._mv(v0a) if u is None else self._mv(v0a) + self.held_force(u)[0]
-        return self.solve_next(q0a, p, guess)
+        return self.solve_next(q0a, p, guess, t0)
 
-    def step(self, q_prev: Array, q: Array, u_prev: Array | None = None, u: Array | None = None) -> Array:
+    def step(self, q_prev: Array, q: Array, u_prev: Array | None = None, u: Array | None = None,
+             t: float = 0.0) -> Array:
         """``q_{k+1}`` from ``R(q_{k-1}, q_k, q_{k+1}) = 0``, initial guess ``2 q_k - q_{k-1}``;
-        with held inputs the balance gains ``F_d^+(u_{k-1}) + F_d^-(u_k)``."""
-        p = self.momentum_plus(q_prev, q)
+        with held inputs the balance gains ``F_d^+(u_{k-1}) + F_d^-(u_k)``; ``t`` is the time of q."""
+        p = self.momentum_plus(q_prev, q, t)
         if u_prev is not None:
             p = p + self.held_force(u_prev)[1]
         if u is not None:
             p = p + self.held_force(u)[0]
-        return self.solve_next(q, p, 2.0 * q - q_prev)
+        return self.solve_next(q, p, 2.0 * q - q_prev, t)
 
     def run(self, q0: ArrayLike, v0: ArrayLike, steps: int, start: Start = "legendre",
-            u: Array | None = None) -> Array:
-        """Positions ``(steps + 1, s, n)``; ``u`` (steps, s, n) the held inputs, ``u[k]`` on [t_k, t_{k+1}]."""
+            u: Array | None = None, t0: float = 0.0) -> Array:
+        """Positions ``(steps + 1, s, n)``; ``u`` (steps, s, n) the held inputs, ``u[k]`` on [t_k, t_{k+1}];
+        ``t0`` the time of q0 (t_k = t0 + k h)."""
         q0a = np.asarray(q0, dtype=np.float64)
         out = np.empty((steps + 1, *q0a.shape))
         out[0] = q0a
         if steps == 0:
             return out
-        out[1] = self.start(q0a, v0, start, None if u is None else u[0])
+        out[1] = self.start(q0a, v0, start, None if u is None else u[0], t0)
         for k in range(1, steps):
-            out[k + 1] = self.step(out[k - 1], out[k], None if u is None else u[k - 1], None if u is None else u[k])
+            out[k + 1] = self.step(out[k - 1], out[k], None if u is None else u[k - 1], None if u is None else u[k],
+                                   t0 + k * self.h)
         return out
 
     # -- energy
@@ -870,12 +1015,16 @@ class ResidualVI:
 @overload
 def euler(
     formation: Formation, h: float, q0: ArrayLike, v0: ArrayLike, steps: int,
-    return_velocities: Literal[False] = ...,
+    return_velocities: Literal[False] = ..., *, t0: float = ..., k0: int = ...,
+    acceleration: Callable[[Array, Array, float], Array] | None = ..., leaders: Sequence[int] = ...,
+    prescribed: Callable[[float], tuple[Array, Array, Array]] | None = ...,
 ) -> Array: ...
 @overload
 def euler(
     formation: Formation, h: float, q0: ArrayLike, v0: ArrayLike, steps: int,
-    return_velocities: Literal[True],
+    return_velocities: Literal[True], *, t0: float = ..., k0: int = ...,
+    acceleration: Callable[[Array, Array, float], Array] | None = ..., leaders: Sequence[int] = ...,
+    prescribed: Callable[[float], tuple[Array, Array, Array]] | None = ...,
 ) -> tuple[Array, Array]: ...
 def euler(
     formation: Formation,

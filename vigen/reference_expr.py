@@ -61,7 +61,7 @@ def _vectorized(exprs: list[sp.Expr], args: list[sp.Symbol]) -> Callable[..., li
     return call
 
 
-def expression_callables(spec: Spec) -> tuple[Callable[[Array], Array], Callable[[Array, Array], Array]]:
+def expression_callables(spec: Spec) -> tuple[Callable[[Array], Array], Callable[..., Array]]:
     """``grad_V(q) -> (s, n)`` and ``force(q, v) -> (s, n)`` of the spec's continuous model."""
     model = build_model(spec)
     n, s = model.dim, model.agents

@@ -1036,7 +1036,8 @@ def _term_lines(kind: str | None, expr: Expression | None, params: tuple[Paramet
             if p.values_ji is not None:
                 out.append(f"    {yaml_scalar(p.name)}: {_ends(field, p.values, p.values_ji, data)}")
             else:
-                out.append(f"    {yaml_scalar(p.name)}: {_floats(p.values) if data is None else data.values(field, p.values)}")
+                shown = _floats(p.values) if data is None else data.values(field, p.values)
+                out.append(f"    {yaml_scalar(p.name)}: {shown}")
     return out
 
 

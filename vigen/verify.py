@@ -185,10 +185,10 @@ run; :func:`verify` checks the reference's residual along the stepper instead.""
 
 def conserves_momentum(spec: Spec) -> bool:
     """Whether the spec's total momentum is conserved: no agent force or agent Lagrangian
-    (external forces may act) and every edge the same at both ends (a directed edge's
-    forces on i and j do not cancel, docs/math.md section 10)."""
+    (external forces may act), every edge the same at both ends (a directed edge's forces on
+    i and j do not cancel, docs/math.md section 10) and no prescribed agent (section 11)."""
     return (spec.agent_force is None and spec.lagrangian is None and not spec.potential.directed
-            and not spec.force.directed)
+            and not spec.force.directed and not spec.leaders)
 
 
 def _drift(stepper: Stepper, traj: Array, steps: int) -> float:
