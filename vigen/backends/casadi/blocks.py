@@ -12,6 +12,11 @@ a vector kernel ``dr_dp<k>`` (tag ``i`` per agent, ``i j`` per edge).
 mapped over the agents, the edge block over the edges) as ``casadi.Function`` objects,
 built on first use, and lays the blocks out as dense matrices, numerically (numpy) or
 symbolically (SX, for :attr:`~vigen.backends.casadi.runtime.CasadiStepper.jacobian_function`).
+
+A time-dependent plan (``plan.time``) reads t_k, the time of the role ``q``, from one column
+of each parameter table: every function over the formation then takes one more scalar input
+``t`` (last), written into that column of every agent and edge row; the numeric methods take
+it as the keyword ``t`` (ignored by an autonomous plan).
 """
 
 from __future__ import annotations
@@ -67,6 +72,8 @@ class BlockKernels:
                 for k, x in enumerate(plan.edge_params.row(e)):
                     epar[k, e] = float(x)
             self.edge_par = epar
+        self.time = plan.time
+        """(agent column, edge column) of t_k, or None (an autonomous plan)."""
         self._parts: dict[str, Parts] = {}
         self._dense: dict[str, ca.Function] = {}
         self._functions: dict[str, KernelFunctions] = {}
@@ -79,6 +86,26 @@ class BlockKernels:
             self._functions[name] = hit
         return hit
 
+    # ------------------------------------------------------------------ time
+
+    def _tables(self, t: ca.SX | float) -> tuple[ca.SX | ca.DM, ca.SX | ca.DM | None]:
+        """The agent and edge tables (one column per agent/edge) with t_k = ``t`` in the time
+        row; the constant tables for an autonomous plan."""
+        if self.time is None:
+            return self.agent_par, self.edge_par
+        a_col, e_col = self.time
+        apar = ca.SX(self.agent_par) if isinstance(t, ca.SX) else ca.DM(self.agent_par)
+        apar[a_col, :] = t
+        epar: ca.SX | ca.DM | None = None
+        if self.edge_par is not None:
+            epar = ca.SX(self.edge_par) if isinstance(t, ca.SX) else ca.DM(self.edge_par)
+            epar[e_col, :] = t
+        return apar, epar
+
+    def _time_in(self, t: float) -> list[ca.DM]:
+        """The trailing ``t`` argument of a formation function (none when autonomous)."""
+        return [] if self.time is None else [ca.DM(float(t))]
+
     # ------------------------------------------------------------------ construction
 
     def parts(self, name: str) -> Parts:
@@ -90,8 +117,10 @@ class BlockKernels:
         kf = self.functions(name)
         s, n = self.s, self.n
         flat = {r: ca.SX.sym(r, s * n) for r in kernel.roles}
+        t_in = [] if self.time is None else [ca.SX.sym("t")]
+        apar, epar = self._tables(t_in[0] if t_in else 0.0)
         cols = {r: ca.reshape(x, n, s) for r, x in flat.items()}  # column i: agent i
-        a_out = kf.agent.map(s).call([*(cols[r] for r in kernel.agent.inputs), self.agent_par])
+        a_out = kf.agent.map(s).call([*(cols[r] for r in kernel.agent.inputs), apar])
         agent_tags = tuple(kf.agent.name_out())
         outputs = list(a_out)
         edge_tags: tuple[str, ...] = ()
@@ -99,13 +128,13 @@ class BlockKernels:
             args: list[ca.SX | ca.DM] = []
             for r in kernel.edge_roles:
                 args += [cols[r][:, self.ei], cols[r][:, self.ej]]
-            if self.edge_par is not None:
-                args.append(self.edge_par)
+            if epar is not None:
+                args.append(epar)
             outputs += list(kf.edge.map(len(self.edges)).call(args))
             edge_tags = tuple(kf.edge.name_out())
         names = [f"agent_{t}" for t in agent_tags] + [f"edge_{t}" for t in edge_tags]
-        fn = ca.Function(f"{self.prefix}{name}_parts", [flat[r] for r in kernel.roles], outputs,
-                         list(kernel.roles), names)
+        fn = ca.Function(f"{self.prefix}{name}_parts", [*(flat[r] for r in kernel.roles), *t_in], outputs,
+                         [*kernel.roles, *(["t"] if t_in else [])], names)
         got = Parts(kernel, fn, agent_tags, edge_tags)
         self._parts[name] = got
         return got
@@ -113,7 +142,7 @@ class BlockKernels:
     def dense_function(self, name: str) -> ca.Function:
         """The (s n) x (s n) matrix of block kernel ``name`` as an SX function of its roles:
         agent i's block at (i, i), edge (i, j)'s blocks ii, ij, ji, jj at (i, i), (i, j),
-        (j, i), (j, j)."""
+        (j, i), (j, j)); a time-dependent plan's takes ``t`` last."""
         hit = self._dense.get(name)
         if hit is not None:
             return hit
@@ -123,7 +152,8 @@ class BlockKernels:
         kernel = parts.kernel
         s, n = self.s, self.n
         flat = [ca.SX.sym(r, s * n) for r in kernel.roles]
-        out = parts.function.call(flat)
+        t_in = [] if self.time is None else [ca.SX.sym("t")]
+        out = parts.function.call([*flat, *t_in])
         agent = dict(zip(parts.agent_tags, out[:len(parts.agent_tags)], strict=True))
         edge = dict(zip(parts.edge_tags, out[len(parts.agent_tags):], strict=True))
         m = ca.SX(s * n, s * n)
@@ -138,34 +168,36 @@ class BlockKernels:
             for e, (i, j) in enumerate(zip(self.ei, self.ej, strict=True)):
                 for tag, (r, c) in zip(EDGE_TAGS, ((i, i), (i, j), (j, i), (j, j)), strict=True):
                     add(r, c, edge[tag][:, e])
-        fn = ca.Function(f"{self.prefix}{name}_dense", flat, [m], list(kernel.roles), ["out"])
+        fn = ca.Function(f"{self.prefix}{name}_dense", [*flat, *t_in], [m],
+                         [*kernel.roles, *(["t"] if t_in else [])], ["out"])
         self._dense[name] = fn
         return fn
 
     # ------------------------------------------------------------------ numbers
 
-    def evaluate(self, name: str, states: dict[str, Array]) -> tuple[dict[str, Array], dict[str, Array]]:
-        """The kernel's outputs at ``states`` (role -> (s, n)): agent tag -> (s, w), edge tag
-        -> (E, w) (no edge tags when the kernel has no edge part)."""
+    def evaluate(self, name: str, states: dict[str, Array],
+                 t: float = 0.0) -> tuple[dict[str, Array], dict[str, Array]]:
+        """The kernel's outputs at ``states`` (role -> (s, n)) and time ``t`` of ``q``: agent
+        tag -> (s, w), edge tag -> (E, w) (no edge tags when the kernel has no edge part)."""
         parts = self.parts(name)
-        out = parts.function.call([ca.DM(np.ascontiguousarray(states[r], dtype=np.float64).reshape(-1))
-                                   for r in parts.kernel.roles])
+        out = parts.function.call([*(ca.DM(np.ascontiguousarray(states[r], dtype=np.float64).reshape(-1))
+                                     for r in parts.kernel.roles), *self._time_in(t)])
         vals = [np.array(v, dtype=np.float64).T for v in out]
         k = len(parts.agent_tags)
         return dict(zip(parts.agent_tags, vals[:k], strict=True)), dict(zip(parts.edge_tags, vals[k:], strict=True))
 
-    def blocks(self, name: str, states: dict[str, Array]) -> tuple[Array, Array | None]:
+    def blocks(self, name: str, states: dict[str, Array], t: float = 0.0) -> tuple[Array, Array | None]:
         """A block kernel as (agent blocks (s, n, n), edge blocks (E, 4, n, n) or None)."""
-        agent, edge = self.evaluate(name, states)
+        agent, edge = self.evaluate(name, states, t)
         s, n, m = self.s, self.n, len(self.edges)
         a = agent["aa"].reshape(s, n, n)
         if not edge:
             return a, None
         return a, np.stack([edge[t].reshape(m, n, n) for t in EDGE_TAGS], axis=1)
 
-    def dense(self, name: str, states: dict[str, Array]) -> Array:
+    def dense(self, name: str, states: dict[str, Array], t: float = 0.0) -> Array:
         """A block kernel's (s n) x (s n) matrix at ``states`` (as :meth:`dense_function`)."""
-        a, e = self.blocks(name, states)
+        a, e = self.blocks(name, states, t)
         s, n = self.s, self.n
         out = np.zeros((s, n, s, n))
         own = np.arange(s)
@@ -176,11 +208,11 @@ class BlockKernels:
                 np.add.at(out, (r, slice(None), c, slice(None)), e[:, k])  # type: ignore[arg-type]
         return out.reshape(s * n, s * n)
 
-    def vector_columns(self, name: str, kind: str, states: dict[str, Array]) -> Array:
+    def vector_columns(self, name: str, kind: str, states: dict[str, Array], t: float = 0.0) -> Array:
         """``dR/d theta`` of run-time parameter kernel ``name``: kind ``step`` -> (s n, 1) (the
         assembled sum), ``agent`` -> (s n, s) (agent i's part in column i), ``edge`` ->
         (s n, E) (edge e's parts on its two agents' rows, column e)."""
-        agent, edge = self.evaluate(name, states)
+        agent, edge = self.evaluate(name, states, t)
         s, n, m = self.s, self.n, len(self.edges)
         ei, ej = np.array(self.ei, dtype=np.int64), np.array(self.ej, dtype=np.int64)
         if kind == "step":
@@ -202,22 +234,25 @@ class BlockKernels:
 
     # ------------------------------------------------------------------ one agent
 
-    def agent_kernel(self, name: str, i: int, states: dict[str, Array]) -> list[Array]:
-        """Agent ``i``'s block of kernel ``name`` at its own states (role -> (n,)): the outputs
-        in tag order."""
+    def agent_kernel(self, name: str, i: int, states: dict[str, Array], t: float = 0.0) -> list[Array]:
+        """Agent ``i``'s block of kernel ``name`` at its own states (role -> (n,)) and time ``t``
+        of ``q``: the outputs in tag order."""
         kf = self.functions(name)
         args = [ca.DM(np.asarray(states[r], dtype=np.float64)) for r in kf.kernel.agent.inputs]
-        return [np.array(v, dtype=np.float64).reshape(-1) for v in kf.agent.call([*args, self.agent_par[:, i]])]
+        apar, _ = self._tables(float(t))
+        return [np.array(v, dtype=np.float64).reshape(-1) for v in kf.agent.call([*args, apar[:, i]])]
 
-    def edge_kernel(self, name: str, e: int, ends: dict[str, tuple[Array, Array]]) -> list[Array] | None:
+    def edge_kernel(self, name: str, e: int, ends: dict[str, tuple[Array, Array]],
+                    t: float = 0.0) -> list[Array] | None:
         """Edge ``e``'s block of kernel ``name`` with ``ends[role]`` = (state of its first agent,
         of its second) (n,) each: the outputs in tag order, None without an edge part."""
         kf = self.functions(name)
         if kf.edge is None:
             return None
-        args: list[ca.DM] = []
+        args: list[ca.DM | ca.SX] = []
         for r in kf.kernel.edge_roles:
             args += [ca.DM(np.asarray(ends[r][0], dtype=np.float64)), ca.DM(np.asarray(ends[r][1], dtype=np.float64))]
-        if self.edge_par is not None:
-            args.append(self.edge_par[:, e])
+        _, epar = self._tables(float(t))
+        if epar is not None:
+            args.append(epar[:, e])
         return [np.array(v, dtype=np.float64).reshape(-1) for v in kf.edge.call(args)]
