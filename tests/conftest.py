@@ -18,7 +18,7 @@ import pytest
 
 WITH_DERIVATIVES = frozenset({
     "test_jacobian.py", "test_c_jacobian.py", "test_casadi_jacobian.py", "test_estimation.py",
-    "test_estimation_outside.py", "test_optimal_control.py",
+    "test_estimation_outside.py", "test_optimal_control.py", "test_casadi_time_leaders.py",
 })
 
 

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from .jacobians import Csr
 from .spec_model import Spec
-from .verify import initial_data
+from .verify import at, initial_data
 
 Array = NDArray[np.float64]
 
@@ -67,7 +67,7 @@ def _difference(stepper: Any, states: list[list[Array]], inputs: list[Any], eps:
     """``(step(states[0], inputs[0]) - step(states[1], inputs[1])) / (2 eps)``, flattened; a
     single ``inputs`` pair serves both sides; ``t`` the time of q."""
     sides = inputs if isinstance(inputs[0], list) else [inputs, inputs]
-    ends = [np.asarray(stepper.step(*x, *v, t=t)).ravel() for x, v in zip(states, sides, strict=True)]
+    ends = [np.asarray(stepper.step(*x, *v, **at(stepper, t))).ravel() for x, v in zip(states, sides, strict=True)]
     return (ends[0] - ends[1]) / (2 * eps)
 
 
@@ -77,8 +77,8 @@ def _residual_difference(stepper: Any, states: tuple[Array, Array, Array], which
     plus, minus = list(states), list(states)
     plus[which] = states[which] + eps * d
     minus[which] = states[which] - eps * d
-    return (np.asarray(stepper.residual(*plus, t=t)).ravel()
-            - np.asarray(stepper.residual(*minus, t=t)).ravel()) / (2 * eps)
+    return (np.asarray(stepper.residual(*plus, **at(stepper, t))).ravel()
+            - np.asarray(stepper.residual(*minus, **at(stepper, t))).ravel()) / (2 * eps)
 
 
 def _best(got: Array, differences: Any) -> float:
@@ -98,14 +98,14 @@ def derivative_report(stepper: Any, spec: Spec, directions: int = 3, seed: int =
     explicit = stepper.SCHEME != "implicit"
     h = float(stepper.STEP)
     q1 = stepper.start(q0, v0)
-    q2 = stepper.step(q0, q1, t=h)
+    q2 = stepper.step(q0, q1, **at(stepper, h))
     worst, checks = 0.0, 0
     for t, (q_prev, q) in ((h, (q0, q1)), (2 * h, (q1, q2))):  # t: the time of q
         u_prev = rng.normal(size=shape) if controlled else None
         u = rng.normal(size=shape) if controlled else None
-        terms = stepper.jacobian_terms(q_prev, q, u_prev, u, t=t)
+        terms = stepper.jacobian_terms(q_prev, q, u_prev, u, **at(stepper, t))
         q_next = terms.q_next
-        dense = stepper.jacobian(q_prev, q, u_prev, u, t=t) if size <= DENSE_CHECK_MAX else None
+        dense = stepper.jacobian(q_prev, q, u_prev, u, **at(stepper, t)) if size <= DENSE_CHECK_MAX else None
         b = terms.b.toarray() if dense is not None else None
         base = float(stepper.STEP) * max(1.0, float(np.max(np.abs(q))))
         steps = [base * 10.0 ** -k for k in range(4, 8)]

@@ -166,15 +166,19 @@ def _random_initial(spec: Spec, seed: int) -> tuple[Array, Array]:
     return q0, v0
 
 
+def at(stepper: Any, t: float) -> dict[str, float]:
+    """``{"t": t}`` for a time-dependent stepper, else nothing: what a call at time t passes
+    (a stepper object of another kind, a test's double, need not take the keyword)."""
+    return {"t": t} if getattr(stepper, "TIME_DEPENDENT", False) else {}
+
+
 def against(stepper: Any, traj: Array, q0: Array, v0: Array) -> tuple[float, float]:
     """max over k of |step(traj[k-1], traj[k]) - traj[k+1]|, and |start(q0, v0) - traj[1]|:
     one step at a time from the given states, so round-off is not amplified."""
     one = 0.0
     h = float(stepper.STEP)
-    timed = bool(getattr(stepper, "TIME_DEPENDENT", False))  # a raw backend object takes t only then
     for k in range(1, len(traj) - 1):
-        when = {"t": k * h} if timed else {}
-        one = max(one, float(np.max(np.abs(stepper.step(traj[k - 1], traj[k], **when) - traj[k + 1]))))
+        one = max(one, float(np.max(np.abs(stepper.step(traj[k - 1], traj[k], **at(stepper, k * h)) - traj[k + 1]))))
     return one, float(np.max(np.abs(stepper.start(q0, v0) - traj[1])))
 
 
@@ -192,7 +196,7 @@ def conserves_momentum(spec: Spec) -> bool:
 
 
 def _drift(stepper: Stepper, traj: Array, steps: int) -> float:
-    moms = [stepper.momentum(traj[k - 1], traj[k], t=k * stepper.STEP) for k in range(1, steps + 1)]
+    moms = [stepper.momentum(traj[k - 1], traj[k], **at(stepper, k * stepper.STEP)) for k in range(1, steps + 1)]
     totals = np.array([p.sum(axis=0) for p in moms])
     pscale = max(1.0, max(float(np.max(np.abs(p).sum(axis=0))) for p in moms))
     return float(np.max(np.abs(totals - totals[0]))) / pscale
@@ -234,8 +238,8 @@ def functions_gap(stepper: Stepper, integ: ref.ResidualVI, traj: Array, samples:
         # always 0 would match along it).
         c = c + 1e-3 * (1.0 + float(np.max(np.abs(c)))) * np.sin(np.arange(c.size, dtype=np.float64)).reshape(c.shape)
         t = k * integ.h
-        worst = max(worst, _rel_gap(stepper.momentum(a, b, t=t), integ.momentum_plus(a, b, t)))
-        gap = float(np.max(np.abs(stepper.residual(a, b, c, t=t) - integ.residual(a, b, c, t))))
+        worst = max(worst, _rel_gap(stepper.momentum(a, b, **at(stepper, t)), integ.momentum_plus(a, b, t)))
+        gap = float(np.max(np.abs(stepper.residual(a, b, c, **at(stepper, t)) - integ.residual(a, b, c, t))))
         worst = max(worst, gap / residual_scale(integ, a, b, c))
         if integ.agent_potential is not None:
             worst = max(worst, _rel_gap(stepper.energy_discrete(b, c), integ.energy(b, c)))
@@ -300,8 +304,8 @@ def cross_verify(stepper: Stepper, baseline: Stepper, spec: Spec, steps: int = 2
     res = 0.0
     for k in range(1, steps):
         t = k * stepper.STEP
-        r = stepper.residual(traj[k - 1], traj[k], traj[k + 1], t=t)
-        p = stepper.momentum(traj[k - 1], traj[k], t=t)
+        r = stepper.residual(traj[k - 1], traj[k], traj[k + 1], **at(stepper, t))
+        p = stepper.momentum(traj[k - 1], traj[k], **at(stepper, t))
         res = max(res, float(np.max(np.abs(r))) / (1.0 + float(np.max(np.abs(p)))))
     same = stepper.backend == baseline.backend
     label = f"{stepper.backend}: own residual" if same else f"{stepper.backend} vs {baseline.backend}"
