@@ -24,6 +24,13 @@ Layout of the generated C (``templates/c/stepper.c.jinja``):
   assembled into the plan's pattern and factored with the same sparse LU each
   iteration, returning a real status when the iteration cap is hit; its scratch is on
   the stack for small steppers and in the work struct above 64 KiB;
+- for a time-dependent plan (``plan.time``, docs/math.md section 11), ``<name>_set_time``
+  writing t_k into the time column of every row of the work's tables; the simulate
+  functions set t0 + k h before each step and restore t0; the sweep runs one at a time,
+  each from t = 0 with a private work. Newton matches p^- to ``plan.solve_plus``
+  (``p_target`` with prescribed agents); the header gets ``<NAME>_TIME_DEPENDENT``,
+  ``<NAME>_LEADERS`` and ``<name>_leaders`` only when the plan has time or leaders, so an
+  autonomous stepper's files are those of before;
 - the numerics themselves (the sparse substitution and factor, Newton, the finiteness
   check, the batch driver) are hand-written C in ``numerics.c``, pasted verbatim by
   sections (:func:`numerics_source`): only the sections a stepper calls, so the file
@@ -416,6 +423,12 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
     scratch_bytes = 8 * sum(c for _, c in newton_doubles)
     work = plan.has_runtime or (not explicit and scratch_bytes > STACK_BUDGET)
     wconst = "const " if explicit else ""
+    # A time-dependent stepper's simulate functions (and the sweep's runs) write t_k into the work.
+    time_dependent = plan.time is not None
+    wsim = "" if time_dependent else wconst
+    if time_dependent and unrolled:
+        # The unrolled step (and the sweep's lanes, which share one table) has no time column.
+        raise RuntimeError(f"{name}: a time-dependent plan has an unrolled step")
     apar = "w->agent_par" if work else f"{name}_agent_par"
     epar = "w->edge_par" if work else f"{name}_edge_par"
     # (member, doubles, comment): every member is doubles, so the struct has no padding.
@@ -449,6 +462,10 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
     looped += [k["p_plus"], k["residual"], k["energy"], k["energy_paper"]]
     if legendre:
         looped.append(k["p_initial"])
+    if not explicit and plan.solve_plus != "p_plus":
+        # Newton's target (p^+ with the prescribed agents' rows pinned); explicit schemes have
+        # it folded into the pinned step_rhs.
+        looped.append(k[plan.solve_plus])
     kfs = [kernel_functions(plan, kp, plan.step) for kp in looped]
     functions: list[ca.Function] = []
     for kf in kfs:
@@ -569,6 +586,15 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
         "WP": "const " + name + "_work *w, " if work else "",
         "WA": "w, " if work else "",
         "CALL": call,
+        "wsim": wsim,
+        "PUBS": f"{wsim}{name}_work *w, " if work else "",
+        # time (plan.time) and prescribed agents (plan.leaders), docs/math.md section 11
+        "time_dependent": time_dependent,
+        "time_agent_col": plan.time[0] if plan.time is not None else -1,
+        "time_edge_col": plan.time[1] if plan.time is not None else -1,
+        "leaders": list(plan.leaders),
+        "leader_list": _c_array(list(plan.leaders), 12, "int") if plan.leaders else [],
+        "solve_plus": plan.solve_plus if not explicit else "p_plus",
     }
 
 

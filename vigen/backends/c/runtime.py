@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import math
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +42,11 @@ class CStepper:
     A stepper whose header says ``HAS_WORK`` gets its own ``<name>_work`` buffer
     (``WORK_BYTES``), initialized with the spec's values, or with ``values`` (the
     run-time parameters, validated) for :meth:`with_params`; every call passes it first.
+
+    A ``TIME_DEPENDENT`` stepper takes the time of the state ``q`` as the keyword ``t`` (``t0``
+    for simulate and simulate_batch, the time of q_0) and writes it into its work with
+    ``<name>_set_time`` before the C call: the calls of one object must not run concurrently.
+    An autonomous stepper accepts and ignores these keywords. ``LEADERS``: the prescribed agents.
     """
 
     def __init__(self, lib: ctypes.CDLL, name: str, facts: dict[str, Any],
@@ -64,6 +70,7 @@ class CStepper:
             "the derivative kernels were too large to derive (VIGEN_MAX_DERIVATIVE_OPS), so this stepper "
             "was built without them")
         self.WORK_BYTES = int(facts["work_bytes"])
+        self.TIME_DEPENDENT = bool(facts.get("time_dependent"))
         fields: tuple[tuple[str, str, str], ...] = tuple(facts["params"])
         self._fields = fields
         self.PARAMS = tuple(f[0] for f in fields)
@@ -81,6 +88,13 @@ class CStepper:
         self._energy_paper = f("energy_paper", [*w, _DP, _DP, _DP])
         self.CONTROL: str | None = facts.get("control") or None
         self._bind_derivatives(w)
+        self._set_time = f("set_time", [ctypes.c_void_p, ctypes.c_double], restype=None) \
+            if self.TIME_DEPENDENT else None
+        count = int(facts.get("leaders") or 0)
+        self.LEADERS: tuple[int, ...] = ()
+        if count:
+            table = (ctypes.c_int * count).in_dll(lib, f"{name}_leaders")
+            self.LEADERS = tuple(int(table[k]) for k in range(count))
         self._work: Any = None
         self._pre: tuple[Any, ...] = ()
         self._values: dict[str, Any] = {}
@@ -131,6 +145,21 @@ class CStepper:
             agents = (ctypes.c_int * max(int(ptr[self.AGENTS]), 1)).in_dll(lib, f"{name}_neighbour_agent")
             self.NEIGHBOURS = tuple(tuple(int(agents[k]) for k in range(ptr[i], ptr[i + 1]))
                                     for i in range(self.AGENTS))
+
+    def _at(self, t: float | None, what: str, required: bool = True) -> None:
+        """Write ``t`` (the time of the state q) into the work of a time-dependent stepper (None:
+        ValueError when ``required``, else 0.0); nothing for an autonomous one."""
+        if not self.TIME_DEPENDENT:
+            return
+        if t is None:
+            if required:
+                raise ValueError(f"{self.NAME}: {what} of a time-dependent stepper needs t, the time of q")
+            t = 0.0
+        value = float(t)
+        if not math.isfinite(value):
+            raise ValueError(f"{self.NAME}: {what}: t must be a finite number, got {t!r}")
+        assert self._set_time is not None
+        self._set_time(self._pre[0], value)
 
     def _need(self, fn: Any, what: str) -> Any:
         if fn is None:
@@ -251,11 +280,13 @@ class CStepper:
             return StepFailure(f"{self.NAME}: unknown status {status} computing {state}", step=step)
         return StepFailure(f"{self.NAME}: non-finite state at {state}", step=step)
 
-    def start(self, q0: ArrayLike, v0: ArrayLike, u: ArrayLike | None = None) -> Array:
-        """q_1 from the initial positions q_0 and velocities v_0 (and the input u on [t_0, t_1])."""
+    def start(self, q0: ArrayLike, v0: ArrayLike, u: ArrayLike | None = None, *, t: float = 0.0) -> Array:
+        """q_1 from the initial positions q_0 and velocities v_0 (and the input u on [t_0, t_1]);
+        ``t`` = t_0, the time of q_0."""
         a, b = self._state(q0, "q0"), self._state(v0, "v0")
         out = np.empty((self.AGENTS, self.DIM))
         uu = self._u(u, "u")
+        self._at(t, "start")
         if uu is None:
             st = self._start(*self._pre, self._ptr(a), self._ptr(b), self._ptr(out))
         else:
@@ -266,11 +297,13 @@ class CStepper:
         return out
 
     def step(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
-             u: ArrayLike | None = None) -> Array:
-        """q_{k+1} from (q_{k-1}, q_k) (and the inputs u_prev on [t_{k-1}, t_k], u on [t_k, t_{k+1}])."""
+             u: ArrayLike | None = None, *, t: float | None = None) -> Array:
+        """q_{k+1} from (q_{k-1}, q_k) (and the inputs u_prev on [t_{k-1}, t_k], u on [t_k, t_{k+1}]);
+        ``t`` = t_k, the time of q_k."""
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
         out = np.empty((self.AGENTS, self.DIM))
         up, uc = self._u(u_prev, "u_prev"), self._u(u, "u")
+        self._at(t, "step")
         if up is None and uc is None:
             st = self._step(*self._pre, self._ptr(a), self._ptr(b), self._ptr(out))
         else:
@@ -280,14 +313,16 @@ class CStepper:
             raise self._fail(st, -1)
         return out
 
-    def simulate(self, q0: ArrayLike, v0: ArrayLike, steps: int, u: ArrayLike | None = None) -> Array:
+    def simulate(self, q0: ArrayLike, v0: ArrayLike, steps: int, u: ArrayLike | None = None, *,
+                 t0: float = 0.0) -> Array:
         """Trajectory q_0 .. q_steps, shape (steps + 1, AGENTS, DIM); ``u`` (controlled steppers)
-        the inputs, shape (steps, AGENTS, DIM). On failure the StepFailure's ``trajectory`` holds
-        the states before the failing one."""
+        the inputs, shape (steps, AGENTS, DIM); ``t0`` the time of q_0 (q_k at t0 + k h). On failure
+        the StepFailure's ``trajectory`` holds the states before the failing one."""
         steps = _count(steps, "steps")
         a, b = self._state(q0, "q0"), self._state(v0, "v0")
         traj = np.empty((steps + 1, self.AGENTS, self.DIM))
         failed = ctypes.c_long(0)
+        self._at(t0, "simulate")
         if u is not None:
             if self.CONTROL is None:
                 raise TypeError(f"{self.NAME}: u given but this stepper has no control inputs")
@@ -307,8 +342,8 @@ class CStepper:
         return traj
 
     def simulate_batch(self, q0s: ArrayLike, v0s: ArrayLike, steps: int,
-                       params: dict[str, Any] | None = None) -> Array:
-        """q_steps of ``count`` independent runs, shape (count, AGENTS, DIM).
+                       params: dict[str, Any] | None = None, *, t0: float = 0.0) -> Array:
+        """q_steps of ``count`` independent runs, shape (count, AGENTS, DIM), each from t0.
 
         ``params`` maps run-time parameter names to per-run values with a leading axis
         of length count: shape (count,) for one number per run, (count, AGENTS) or
@@ -320,11 +355,12 @@ class CStepper:
             raise ValueError(f"q0s and v0s must have the same shape, got {a.shape} and {b.shape}")
         out = np.empty_like(a)
         index, failed = ctypes.c_long(-1), ctypes.c_long(0)
+        self._at(t0, "simulate_batch")
         if params is None:
             st = self._batch(*self._pre, a.shape[0], self._ptr(a), self._ptr(b), steps, self._ptr(out),
                              ctypes.byref(index), ctypes.byref(failed))
         else:
-            st = self._batch_params(a.shape[0], params, a, b, steps, out, index, failed)
+            st = self._batch_params(a.shape[0], params, a, b, steps, out, index, failed, float(t0))
         if st != OK:
             if failed.value == 0 and st in (BAD_ARGUMENT, SINGULAR) and params is not None:
                 raise self._init_error(st, f" of run {index.value} of the batch")
@@ -335,7 +371,7 @@ class CStepper:
         return out
 
     def _batch_params(self, count: int, params: dict[str, Any], a: Array, b: Array, steps: int, out: Array,
-                      index: Any, failed: Any) -> int:
+                      index: Any, failed: Any, t0: float = 0.0) -> int:
         where = f"{self.NAME}.simulate_batch"
         if not self.PARAMS:
             self._check(dict(params), where)  # names no run-time parameter: TypeError
@@ -350,11 +386,34 @@ class CStepper:
         for run in range(count):
             checked = self._check({nm: arr[run] for nm, arr in arrays.items()}, f"{where} (run {run})")
             self._pack(self._values | checked, packed[run])
+        scratch = ctypes.create_string_buffer(self.WORK_BYTES)
+        if self.TIME_DEPENDENT and t0 != 0.0:
+            # <name>_simulate_batch_params starts every run at t = 0: run by run from t0 instead.
+            return self._batch_params_at(packed, a, b, steps, out, index, failed, t0, scratch)
         fn = self._fn("simulate_batch_params", [ctypes.c_long, _DP, _DP, _DP, ctypes.c_long, _DP, ctypes.c_void_p,
                                                 _LP, _LP])
-        scratch = ctypes.create_string_buffer(self.WORK_BYTES)
         return int(fn(count, self._ptr(packed), self._ptr(a), self._ptr(b), steps, self._ptr(out),
                       ctypes.cast(scratch, ctypes.c_void_p), ctypes.byref(index), ctypes.byref(failed)))
+
+    def _batch_params_at(self, packed: Array, a: Array, b: Array, steps: int, out: Array, index: Any, failed: Any,
+                         t0: float, scratch: Any) -> int:
+        """simulate_batch_params' runs from the time t0: init, set_time, one run, for each run."""
+        init = self._fn("init", [_DP, ctypes.c_void_p])
+        work = ctypes.cast(scratch, ctypes.c_void_p)
+        one = ctypes.c_long(-1)
+        assert self._set_time is not None
+        for run in range(packed.shape[0]):
+            st = int(init(self._ptr(packed[run]), work))
+            if st == OK:
+                self._set_time(work, t0)
+                st = int(self._batch(work, 1, self._ptr(a[run]), self._ptr(b[run]), steps, self._ptr(out[run]),
+                                     ctypes.byref(one), ctypes.byref(failed)))
+            else:
+                failed.value = 0
+            if st != OK:
+                index.value = run
+                return st
+        return OK
 
     def _call(self, fn: Any, what: str, out: Array, *inputs: Array) -> Array:
         st = fn(*self._pre, *(self._ptr(a) for a in inputs), self._ptr(out))
@@ -362,10 +421,13 @@ class CStepper:
             raise StepFailure(f"{self.NAME}: non-finite {what} (C status {st})", step=-1)
         return out
 
-    def momentum(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None) -> Array:
-        """p_k^+ per agent, shape (AGENTS, DIM) (plus h c_plus u_prev); StepFailure when not finite."""
+    def momentum(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None, *,
+                 t: float | None = None) -> Array:
+        """p_k^+ per agent, shape (AGENTS, DIM) (plus h c_plus u_prev); StepFailure when not finite.
+        ``t`` = t_k, the time of q_k."""
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
         up = self._u(u_prev, "u_prev")
+        self._at(t, "momentum")
         if up is None:
             return self._call(self._momentum, "momentum", np.empty((self.AGENTS, self.DIM)), a, b)
         return self._call(self._need(self._momentum_u, "momentum_u"), "momentum", np.empty((self.AGENTS, self.DIM)),
@@ -374,10 +436,11 @@ class CStepper:
     # ------------------------------------------------------------ derivatives of the step
 
     def jacobian(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
-                 u: ArrayLike | None = None) -> tuple[Array, Array, Array, Array]:
-        """(dq_{k+1}/dq_{k-1}, dq_{k+1}/dq_k, B^{-1}, q_{k+1}): <name>_jacobian."""
+                 u: ArrayLike | None = None, *, t: float | None = None) -> tuple[Array, Array, Array, Array]:
+        """(dq_{k+1}/dq_{k-1}, dq_{k+1}/dq_k, B^{-1}, q_{k+1}): <name>_jacobian (``t`` of q_k)."""
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
         up, uc = self._u(u_prev, "u_prev"), self._u(u, "u")
+        self._at(t, "jacobian")
         size = self._size
         q_next = np.empty((self.AGENTS, self.DIM))
         mats = [np.empty((size, size)) for _ in range(3)]
@@ -386,11 +449,12 @@ class CStepper:
         self._status(st, -1, "jacobian")
         return mats[0], mats[1], mats[2], q_next
 
-    def start_jacobian(self, q0: ArrayLike, v0: ArrayLike,
-                       u: ArrayLike | None = None) -> tuple[Array, Array, Array, Array]:
-        """(dq_1/dq_0, dq_1/dv_0, dq_1/dp_0, q_1): <name>_start_jacobian."""
+    def start_jacobian(self, q0: ArrayLike, v0: ArrayLike, u: ArrayLike | None = None, *,
+                       t: float = 0.0) -> tuple[Array, Array, Array, Array]:
+        """(dq_1/dq_0, dq_1/dv_0, dq_1/dp_0, q_1): <name>_start_jacobian (``t`` of q_0)."""
         a, b = self._state(q0, "q0"), self._state(v0, "v0")
         uc = self._u(u, "u")
+        self._at(t, "start_jacobian")
         size = self._size
         q1 = np.empty((self.AGENTS, self.DIM))
         mats = [np.empty((size, size)) for _ in range(3)]
@@ -400,11 +464,12 @@ class CStepper:
         return mats[0], mats[1], mats[2], q1
 
     def jacobian_params(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
-                        u: ArrayLike | None = None) -> dict[str, Array]:
+                        u: ArrayLike | None = None, *, t: float | None = None) -> dict[str, Array]:
         """dq_{k+1}/d theta per run-time parameter: h -> (AGENTS*DIM,), per agent -> (AGENTS*DIM,
-        AGENTS), per edge -> (AGENTS*DIM, EDGES); {} without run-time parameters."""
+        AGENTS), per edge -> (AGENTS*DIM, EDGES); {} without run-time parameters (``t`` of q_k)."""
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
         up, uc = self._u(u_prev, "u_prev"), self._u(u, "u")
+        self._at(t, "jacobian_params")
         if not self.PARAMS:
             return {}
         columns = int(self._facts["jacobian_params_columns"] or 0)
@@ -423,11 +488,13 @@ class CStepper:
         return result
 
     def jacobian_blocks(self, q_prev: ArrayLike, q: ArrayLike, u_prev: ArrayLike | None = None,
-                        u: ArrayLike | None = None) -> tuple[Any, Any, Any, Array]:
+                        u: ArrayLike | None = None, *, t: float | None = None) -> tuple[Any, Any, Any, Array]:
         """The blocks of B, dR/dq_{k-1}, dR/dq_k, each (agent (AGENTS, DIM, DIM), edge (EDGES, 4, DIM,
-        DIM) or None where the matrix has no edge blocks), and q_{k+1}: <name>_jacobian_blocks."""
+        DIM) or None where the matrix has no edge blocks), and q_{k+1}: <name>_jacobian_blocks
+        (``t`` of q_k)."""
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
         up, uc = self._u(u_prev, "u_prev"), self._u(u, "u")
+        self._at(t, "jacobian_blocks")
         s, n, m = self.AGENTS, self.DIM, self.EDGES
         q_next = np.empty((s, n))
         parts = [(np.empty((s, n, n)), np.empty((max(m, 1), 4, n, n))) for _ in range(3)]
@@ -441,7 +508,8 @@ class CStepper:
         return out[0], out[1], out[2], q_next
 
     def agent_step(self, i: int, q_prev_i: ArrayLike, q_i: ArrayLike, q_prev_nb: ArrayLike, q_nb: ArrayLike,
-                   u_prev_i: ArrayLike | None = None, u_i: ArrayLike | None = None) -> tuple[Array, ...]:
+                   u_prev_i: ArrayLike | None = None, u_i: ArrayLike | None = None, *,
+                   t: float | None = None) -> tuple[Array, ...]:
         """Agent i's own step (explicit-local schemes): (q_{k+1,i} (DIM,), dq_{k+1,i}/dq_{k-1,i},
         dq_{k+1,i}/dq_{k,i} (DIM, DIM), and per neighbour (in NEIGHBOURS[i]'s order) the blocks
         dq_{k+1,i}/dq_{k-1,j}, dq_{k+1,i}/dq_{k,j} (k, DIM, DIM)): <name>_agent_step."""
@@ -468,28 +536,33 @@ class CStepper:
             inputs.append(one)
         outs = [np.empty(n), np.empty((n, n)), np.empty((n, n)), np.empty((max(k, 1), n, n)),
                 np.empty((max(k, 1), n, n))]
+        self._at(t, "agent_step")
         st = fn(*self._pre, i, *map(self._ptr, arrays), *map(self._uptr, inputs), *map(self._ptr, outs))
         self._status(st, -1, "agent_step")
         return outs[0], outs[1], outs[2], outs[3][:k], outs[4][:k]
 
-    def residual(self, q_prev: ArrayLike, q: ArrayLike, q_next: ArrayLike) -> Array:
-        """The forced DEL residual per agent, shape (AGENTS, DIM)."""
+    def residual(self, q_prev: ArrayLike, q: ArrayLike, q_next: ArrayLike, *, t: float | None = None) -> Array:
+        """The forced DEL residual per agent, shape (AGENTS, DIM) (``t`` of q_k)."""
         a, b, c = self._state(q_prev, "q_prev"), self._state(q, "q"), self._state(q_next, "q_next")
+        self._at(t, "residual")
         return self._call(self._residual, "residual", np.empty((self.AGENTS, self.DIM)), a, b, c)
 
-    def energy(self, q: ArrayLike, q_next: ArrayLike) -> Array:
-        """Discrete energy per agent (the spec's definition), shape (AGENTS,)."""
+    def energy(self, q: ArrayLike, q_next: ArrayLike, *, t: float | None = None) -> Array:
+        """Discrete energy per agent (the spec's definition), shape (AGENTS,) (``t`` of q; None: 0.0)."""
         a, b = self._state(q, "q"), self._state(q_next, "q_next")
+        self._at(t, "energy", required=False)
         return self._call(self._energy, "energy", np.empty(self.AGENTS), a, b)
 
-    def energy_discrete(self, q: ArrayLike, q_next: ArrayLike) -> Array:
-        """Discrete energy per agent (docs/math.md section 5), shape (AGENTS,)."""
+    def energy_discrete(self, q: ArrayLike, q_next: ArrayLike, *, t: float | None = None) -> Array:
+        """Discrete energy per agent (docs/math.md section 5), shape (AGENTS,) (``t`` of q; None: 0.0)."""
         a, b = self._state(q, "q"), self._state(q_next, "q_next")
+        self._at(t, "energy_discrete", required=False)
         return self._call(self._energy_discrete, "energy", np.empty(self.AGENTS), a, b)
 
-    def energy_paper(self, q: ArrayLike, q_next: ArrayLike) -> Array:
-        """The paper's printed discrete energy per agent, shape (AGENTS,)."""
+    def energy_paper(self, q: ArrayLike, q_next: ArrayLike, *, t: float | None = None) -> Array:
+        """The paper's printed discrete energy per agent, shape (AGENTS,) (``t`` of q; None: 0.0)."""
         a, b = self._state(q, "q"), self._state(q_next, "q_next")
+        self._at(t, "energy_paper", required=False)
         return self._call(self._energy_paper, "energy", np.empty(self.AGENTS), a, b)
 
 
@@ -499,6 +572,13 @@ with a work struct also exports :data:`WORK_SYMBOLS`, one with run-time paramete
 :data:`PARAMS_SYMBOLS`."""
 WORK_SYMBOLS = ("init_default",)
 PARAMS_SYMBOLS = ("init", "default_params", "simulate_batch_params")
+TIME_SYMBOLS = ("set_time",)
+
+
+def stepper_symbols(facts: dict[str, Any]) -> tuple[str, ...]:
+    """Every function the wrapper calls in the library of a header with these ``facts``."""
+    return (C_SYMBOLS + (WORK_SYMBOLS if facts["has_work"] else ()) + (PARAMS_SYMBOLS if facts["params"] else ())
+            + (TIME_SYMBOLS if facts.get("time_dependent") else ()))
 
 
 def load_c(folder: str | Path, manifest: dict[str, Any]) -> CStepper:
@@ -511,8 +591,7 @@ def load_c(folder: str | Path, manifest: dict[str, Any]) -> CStepper:
     # The sizes come from the header the library was compiled with, never from what
     # manifest.json says about them: the protocol then refuses a manifest that lies.
     facts = header_facts(Path(folder) / f"{name}.h", name)
-    symbols = C_SYMBOLS + (WORK_SYMBOLS if facts["has_work"] else ()) + (PARAMS_SYMBOLS if facts["params"] else ())
-    return CStepper(load_library(Path(folder), name, symbols), name, facts)
+    return CStepper(load_library(Path(folder), name, stepper_symbols(facts)), name, facts)
 
 
 _KINDS = ("agent", "edge", "step")
@@ -525,7 +604,9 @@ def header_facts(header: Path, name: str) -> dict[str, Any]:
     ``params`` is a tuple of (name, kind, bound); ``sweep_lanes`` and ``sweep_scratch`` the
     sweep kernel's ``SWEEP_LANES`` and ``SWEEP_SCRATCH_DOUBLES`` (None without one); ``control``
     (``CONTROL``, "" without inputs), ``jacobian_params_columns``, ``jacobian_edge_blocks`` and
-    ``agent_step`` the derivatives' (None in a header from before them)."""
+    ``agent_step`` the derivatives' (None in a header from before them); ``time_dependent`` and
+    ``leaders`` (the count) those of docs/math.md section 11 (None: an autonomous stepper without
+    prescribed agents, whose header does not define them)."""
     import re
 
     text = header.read_text(encoding="utf-8")
@@ -558,11 +639,13 @@ def header_facts(header: Path, name: str) -> dict[str, Any]:
     for key, field in (("SWEEP_LANES", "sweep_lanes"), ("SWEEP_SCRATCH_DOUBLES", "sweep_scratch"),
                        ("JACOBIAN_PARAMS_COLUMNS", "jacobian_params_columns"),
                        ("JACOBIAN_EDGE_BLOCKS", "jacobian_edge_blocks"), ("AGENT_STEP", "agent_step"),
-                       ("DERIVATIVES", "derivatives")):
+                       ("DERIVATIVES", "derivatives"), ("TIME_DEPENDENT", "time_dependent"), ("LEADERS", "leaders")):
         # The sweep kernel's sizes (contract section 4.6); absent in a header without one.
         m = re.search(rf"(?m)^#define {up}_{key} (\d+)", text)
         facts[field] = int(m.group(1)) if m else None
     size = sum({"agent": facts["agents"], "edge": facts["edges"], "step": 1}[k] for _, k, _ in params)
+    if facts["time_dependent"] and not facts["has_work"]:
+        raise VigenError(f"{header}: {up}_TIME_DEPENDENT without a work struct; rebuild the folder")
     if size != facts["params_size"] or (params and not facts["has_work"]) or (facts["has_work"]
                                                                            and facts["work_bytes"] <= 0):
         raise VigenError(f"{header}: {up}_PARAMS, {up}_PARAMS_SIZE and {up}_WORK_BYTES disagree; rebuild the folder")

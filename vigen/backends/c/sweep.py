@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from ...errors import VigenError
 from .compile import BAD_ARGUMENT, OK, load_library
-from .runtime import C_SYMBOLS, PARAMS_SYMBOLS, WORK_SYMBOLS, CStepper, header_facts
+from .runtime import CStepper, header_facts, stepper_symbols
 
 _WIDE = ("-mprefer-vector-width=512",) if platform.machine().lower() in ("x86_64", "amd64") else ()
 """On x86-64, 512-bit vectors where the machine has them (gcc prefers 256 even there; 512 was
@@ -59,7 +59,10 @@ class SweepResult:
 
 
 class SweepKernel:
-    """``<name>_sweep`` of one compiled library, with the stepper's default work struct."""
+    """``<name>_sweep`` of one compiled library, with the stepper's default work struct.
+
+    For a time-dependent stepper (``stepper.TIME_DEPENDENT``) every run starts at t = 0 and the
+    kernel runs one at a time (``lanes`` 1), each run with a private copy of the work."""
 
     def __init__(self, lib: ctypes.CDLL, name: str, facts: dict[str, Any], lanes: int, scratch: int,
                  openmp: bool) -> None:
@@ -125,9 +128,7 @@ def sweep_kernel(folder: Path, name: str, flags: tuple[str, ...] = ()) -> SweepK
     facts = header_facts(folder / f"{name}.h", name)
     if facts["sweep_lanes"] is None or facts["sweep_scratch"] is None:
         raise VigenError(f"{folder / (name + '.h')}: no {name.upper()}_SWEEP_LANES; rebuild the stepper")
-    symbols = (C_SYMBOLS + SWEEP_SYMBOLS + (WORK_SYMBOLS if facts["has_work"] else ())
-               + (PARAMS_SYMBOLS if facts["params"] else ()))
-    lib = load_library(folder, name, symbols, extra_flags=flags)
+    lib = load_library(folder, name, stepper_symbols(facts) + SWEEP_SYMBOLS, extra_flags=flags)
     return SweepKernel(lib, name, facts, int(facts["sweep_lanes"]), int(facts["sweep_scratch"]),
                        openmp="-fopenmp" in flags)
 
