@@ -408,6 +408,11 @@ ENERGY = "discrete"
 NEWTON_TOLERANCE = 1e-12
 NEWTON_MAX_ITERATIONS = 50
 CONTROL = None
+TIME_DEPENDENT = False
+"""Forces or prescribed paths depend on time: step, momentum, residual and the Jacobians then
+take ``t``, the time of ``q`` (t_k), and start and simulate the time of q_0 (docs/math.md 11)."""
+LEADERS = ()
+"""The prescribed agents (formation leaders): their positions are given, not solved for."""
 
 # Tables: edges, parameters _A<k>_<name> per agent and _E<k>_<name> per edge (k: position in
 # the table), and the sparse factor's pattern and numbers (vigen.factor.SparseFactor).
