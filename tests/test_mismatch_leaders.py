@@ -316,3 +316,12 @@ def test_estimate_refuses_leaders_and_time(tmp_path: Path) -> None:
     path.write_text(text)
     with pytest.raises(UserError, match="vigen estimate does not support prescribed agents"):
         estimate(path, None, steps=5)
+
+
+def test_consistency_names_the_remainder_force() -> None:
+    from vigen.consistency import consistency_report
+
+    r = consistency_report(parse_spec_text(TRIANGLE, "a.yaml"))
+    assert r.consistent
+    assert "sum_j f_ij [f = -w (v_i - v_j) + r_ij, r_ij = ((mu - mu[ji])*(qi0 - qj0)*(2*d + mu + mu[ji])/2" \
+        in r.model_equation

@@ -1088,7 +1088,10 @@ def _labels(model: Model) -> _Labels:
         grad = "sum_j (|q_ij|^2 - d_ij^2) q_ij"
     else:
         grad = f"sum_j dV_ij/dq_i [V = {ed.potential_text}]"
-    if ed.force_text == "-w (v_i - v_j)":
+    if ed.remainder_text is not None:  # a directed potential's remainder is part of f (docs/math.md 10)
+        own = f"{ed.force_text} + " if ed.force_text else ""
+        force, sign = f"sum_j f_ij [f = {own}r_ij, r_ij = ({ed.remainder_text})]", 1
+    elif ed.force_text == "-w (v_i - v_j)":
         force, sign = "sum_j w_ij (qdot_i - qdot_j)", -1
     else:
         force, sign = f"sum_j f_ij [f = {ed.force_text}]", 1
