@@ -8,16 +8,22 @@ RK4, and the tolerance of DOP853; for each run measures
 - work: CPU seconds (``time.process_time``) per simulated second,
 
 plots error against work (log-log) to ``docs/figures/work_precision.png`` and prints the
-table quoted in ``docs/study.md``. The VI is timed on the generated C stepper when
-``vigen.load(..., backend="c")`` works, else on the generated Python one (the legend
-says which). Euler and RK4 are the numpy loops of :mod:`vigen.reference` (Python);
+table quoted in ``docs/study.md``. ``--spec`` runs the same sweep on another spec with the
+built-in distance potential and consensus force (its initial data, its model through
+:func:`vigen.verify.formation_of`, e.g. ``examples/mismatch_triangle.yaml``, where each edge
+end steers to its own target), ``--out`` names the figure, ``--horizon`` sets T. The VI is
+timed on the generated C stepper when ``vigen.load(..., backend="c")`` works, else on the
+generated Python one (the legend says which). Euler and RK4 are the numpy loops of :mod:`vigen.reference` (Python);
 DOP853 is SciPy's (Python right-hand side).
 
     /tmp/venv/bin/python benchmarks/work_precision.py
+    python benchmarks/work_precision.py --spec examples/mismatch_triangle.yaml \
+        --out docs/figures/work_precision_mismatch.png
 """
 
 from __future__ import annotations
 
+import argparse
 import tempfile
 import time
 from pathlib import Path
@@ -28,10 +34,14 @@ import vigen
 from vigen import reference as ref
 from vigen.build import build
 from vigen.plots import plt
+from vigen.spec import load_spec
+from vigen.verify import formation_of, initial_data
 
 ROOT = Path(__file__).resolve().parent.parent
 T = 10.0
-SPEC = (ROOT / "examples" / "paper_triangle.yaml").read_text()
+SPEC_PATH = ROOT / "examples" / "paper_triangle.yaml"
+SPEC = SPEC_PATH.read_text()
+NAME = "paper_triangle"
 
 
 def _cpu(fn, repeat: int = 1):  # type: ignore[no-untyped-def]
@@ -51,7 +61,9 @@ def vi_runs(exact, q0, v0, work: Path) -> tuple[dict[str, list[tuple[float, floa
         for k in range(0, 8):
             h = 0.005 / 2**k
             text = SPEC.replace("step: 0.005", f"step: {h!r}").replace("start: legendre", f"start: {start}")
-            text = text.replace("name: paper_triangle", f"name: wp_{start}_{k}")
+            text = text.replace(f"name: {NAME}", f"name: wp_{start}_{k}")
+            if f"step: {h!r}" not in text or f"start: {start}" not in text or f"name: wp_{start}_{k}" not in text:
+                raise SystemExit(f"the spec must have 'name: {NAME}', 'step: 0.005' and 'start: legendre' lines")
             spec_path = work / f"wp_{start}_{k}.yaml"
             spec_path.write_text(text)
             art = build(spec_path, work / "gen")
@@ -75,7 +87,25 @@ def vi_runs(exact, q0, v0, work: Path) -> tuple[dict[str, list[tuple[float, floa
 
 
 def main() -> None:
-    f, q0, v0 = ref.paper_triangle()
+    global T, SPEC, NAME
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--spec", type=Path, default=SPEC_PATH,
+                    help="a spec with the built-in distance potential and consensus force, step 0.005, "
+                         "legendre start and initial data (default: examples/paper_triangle.yaml)")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "figures" / "work_precision.png")
+    ap.add_argument("--horizon", type=float, default=T)
+    args = ap.parse_args()
+    T = args.horizon
+    if args.spec.resolve() == SPEC_PATH:
+        f, q0, v0 = ref.paper_triangle()
+    else:
+        spec = load_spec(args.spec)
+        if spec.potential.kind != "distance" or spec.force.kind != "consensus" or spec.leaders:
+            raise SystemExit(f"{args.spec}: needs the built-in distance potential, consensus force and no leaders")
+        SPEC, NAME = args.spec.read_text(), spec.name
+        f = formation_of(spec)
+        q0, v0 = initial_data(spec)
+    s, n = q0.shape
     exact = ref.exact_solution(f, q0, v0, T)
     results: dict[str, list[tuple[float, float, float]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -105,7 +135,7 @@ def main() -> None:
     for tol in (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10):
         cpu, sol = _cpu(lambda tl=tol: solve_ivp(lambda t, y: f.rhs(t, y), (0.0, T), y0, method="DOP853",
                                                   rtol=tl, atol=tl, dense_output=True), repeat=2)
-        q = sol.sol(t_grid)[:6].T.reshape(-1, 3, 2)
+        q = sol.sol(t_grid)[: s * n].T.reshape(-1, s, n)
         rows.append((tol, cpu / T, ref.max_error(q, exact(t_grid))))
     results["DOP853, rtol = atol swept (Python rhs)"] = rows
 
@@ -115,12 +145,12 @@ def main() -> None:
         if rs:
             ax.loglog([r[1] for r in rs], [r[2] for r in rs], mk, label=name, ms=5)
     ax.set_xlabel("CPU seconds per simulated second")
-    ax.set_ylabel("max position error against DOP853 (1e-12), t in [0, 10]")
-    ax.set_title("Work against precision, paper triangle (T = 10)")
+    ax.set_ylabel(f"max position error against DOP853 (1e-12), t in [0, {T:g}]")
+    ax.set_title(f"Work against precision, {NAME.replace('_', ' ')} (T = {T:g})")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    out = ROOT / "docs" / "figures" / "work_precision.png"
+    out = args.out
     fig.savefig(out, dpi=110)
     print(f"wrote {out}")
     print("| method | h or tol | CPU s per simulated s | max position error |")
