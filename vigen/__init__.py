@@ -6,10 +6,22 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ._version import __version__
-from .runtime import load
+
+if TYPE_CHECKING:
+    from .runtime import load
+
+
+def __getattr__(name: str) -> Any:
+    """``vigen.load`` on first use: ``import vigen`` (and so the ``vigen`` program, before it can
+    catch a Ctrl-C) loads no numpy, SymPy or CasADi."""
+    if name == "load":
+        from .runtime import load
+
+        return load
+    raise AttributeError(f"module 'vigen' has no attribute {name!r}")
 
 
 def sweep(spec: Any, out: Any = None, **options: Any) -> Any:

@@ -48,6 +48,14 @@ def _diff(name: str, old: bytes | None, new: bytes | None) -> str:
 
 
 def check_folder(folder: Path, backends: tuple[str, ...] = ("python", "c"), steps: int = 200) -> CheckResult:
+    """Rebuild the folder from its spec.yaml, diff the bytes, verify every backend (numbers)."""
+    from .selfcheck import quiet_numbers
+
+    with quiet_numbers():
+        return _check_folder(folder, backends, steps)
+
+
+def _check_folder(folder: Path, backends: tuple[str, ...], steps: int) -> CheckResult:
     result = CheckResult(folder)
     try:
         read_manifest(folder)  # what the folder says about itself is validated first

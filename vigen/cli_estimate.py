@@ -14,7 +14,7 @@ def register(main: click.Group) -> None:
     if "estimate" in main.commands:
         return
 
-    from .estimation import (
+    from .estimation_options import (
         DEFAULT_NOISE,
         DEFAULT_PROCESS_NOISE,
         DEFAULT_Q0_SIGMA,

@@ -56,19 +56,16 @@ from .spec_model import Spec
 Array = NDArray[np.float64]
 Index = NDArray[np.intp]
 
-MEASURES = ("positions", "relative", "distances")
-"""What ``--measure`` accepts."""
-FILTERS = ("centralized", "decentralized")
-"""What ``--filter`` accepts: the VI and RK4 filters, or those and the decentralized VI filter."""
-OUTPUT_FILES = frozenset({"stepper", "estimate.npz", "estimate.json", "errors.png"})
-"""What ``OUT/<name>/`` holds after ``vigen estimate`` (``stepper/`` is a folder)."""
-DEFAULT_NOISE = 0.1
-DEFAULT_PROCESS_NOISE = 1.0
-DEFAULT_Q0_SIGMA = 0.5
-DEFAULT_V0_SIGMA = 0.5
-DEFAULT_UNSEEN_NOISE = 10.0
-"""sigma_u of the decentralized filter: the acceleration noise of one interaction an agent cannot see."""
-
+from .estimation_options import (  # noqa: E402  (the command line reads them without this module)
+    DEFAULT_NOISE,
+    DEFAULT_PROCESS_NOISE,
+    DEFAULT_Q0_SIGMA,
+    DEFAULT_UNSEEN_NOISE,
+    DEFAULT_V0_SIGMA,
+    FILTERS,
+    MEASURES,
+    OUTPUT_FILES,
+)
 
 # ------------------------------------------------------------------ measurements
 

@@ -13,6 +13,7 @@ distances, gains, ...) are symbols whose numeric values are arrays in the genera
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -407,9 +408,17 @@ def _lead(spec: Spec, agent_params: list[sp.Symbol], agent_values: list[tuple[fl
                                 nonnegative=True))
         comps = [parse_expression(e, {"t": TIME}, {}, shape="scalar", dim=n, file=spec.source) for e in x.path]
         path = sp.Matrix(comps)
-        if spec.initial is not None:
-            for a, (e, c) in enumerate(zip(x.path, comps, strict=True)):
-                at0 = float(c.xreplace({TIME: sp.Integer(0)}).evalf(30))
+        for a, (e, c) in enumerate(zip(x.path, comps, strict=True)):
+            value = c.xreplace({TIME: sp.Integer(0)}).evalf(30)
+            try:
+                at0 = float(value)
+            except TypeError:  # complex, or not a number at all (zoo, nan)
+                at0 = math.nan
+            if not math.isfinite(at0):
+                raise SpecError(spec.source, e.line, e.path,
+                                f"the path is {value} at t = 0, not a finite real number; expected a path "
+                                "defined at t = 0 (the leader's start)")
+            if spec.initial is not None:
                 want = spec.initial.positions[x.agent][a]
                 if not abs(at0 - want) <= 1e-12 * (1.0 + abs(at0)):
                     raise SpecError(spec.source, e.line, e.path,

@@ -700,7 +700,7 @@ def evaluate(expr: sp.Basic, env: dict[sp.Basic, Any]) -> Any:
     got = env.get(expr)
     if got is not None:
         return got
-    if expr.is_Number:
+    if expr.is_Number or isinstance(expr, sp.NumberSymbol):  # NumberSymbol: pi, and E from exp(1)
         return float(expr)  # type: ignore[arg-type]
     if isinstance(expr, sp.Add):
         out = evaluate(expr.args[0], env)

@@ -108,12 +108,14 @@ def trajectories(data: Mapping[str, Any], title: str, limit: float | None = None
                  metadata: Mapping[str, str] | None = None) -> bytes:
     """PNG: one panel per method, agent paths in the plane, crosses at the initial positions.
 
-    3-D specs are shown in their x-y projection (said in the title). Points beyond
-    ``limit`` (default: 5 times the extent of the exact or VI run) are clipped so an
-    unstable run does not flatten the others; the clip is said in the panel.
+    3-D specs are shown in their x-y projection (said in the title), 1-D ones as x against t.
+    Points beyond ``limit`` (default: 5 times the extent of the exact or VI run) are clipped so
+    an unstable run does not flatten the others; the clip is said in the panel.
     """
     methods = list(data["methods"])
     n = data["q_vi"].shape[2]
+    if n == 1:
+        return _trajectories_1d(data, title, methods, metadata)
     ref = data["q_exact"] if "q_exact" in data else data["q_vi"]
     ok = ref[_finite_mask(ref)]
     center = ok.reshape(-1, n)[:, :2].mean(axis=0)
@@ -147,6 +149,38 @@ def trajectories(data: Mapping[str, Any], title: str, limit: float | None = None
     axes[0][0].legend(fontsize=8, loc="best")
     proj = " (x-y projection)" if n == 3 else ""
     fig.suptitle(f"{title}: trajectories{proj}; x = initial, o = final position", fontsize=11)
+    fig.tight_layout()
+    return _png(fig, metadata)
+
+
+def _trajectories_1d(data: Mapping[str, Any], title: str, methods: list[str],
+                     metadata: Mapping[str, str] | None) -> bytes:
+    """1-D trajectories: x against t, a panel per method, diverging runs clipped."""
+    t = np.asarray(data["t"])
+    ref = data["q_exact"] if "q_exact" in data else data["q_vi"]
+    ok = ref[_finite_mask(ref)].reshape(-1)
+    center = float(ok.mean()) if ok.size else 0.0
+    extent = max(float(np.max(np.abs(ok - center))) if ok.size else 1.0, 1e-300) * 1.15
+    fig = _figure(figsize=(4.2 * len(methods), 4.4))
+    axes = fig.subplots(1, len(methods), squeeze=False)
+    for ax, m in zip(axes[0], methods, strict=True):
+        q = data[f"q_{m}"]
+        sl = _thin(q.shape[0])
+        clipped = False
+        for i in range(q.shape[1]):
+            x = np.array(q[sl, i, 0], dtype=np.float64)
+            far = ~np.isfinite(x) | (np.abs(x - center) > 5 * extent)
+            if np.any(far):
+                clipped = True
+                x[far] = np.nan
+            ax.plot(t[sl], x, lw=1.0, color=f"C{i}", label=f"agent {i}")
+        ax.set_title(LABELS.get(m, m) + (" (clipped: diverges)" if clipped else ""), fontsize=10)
+        ax.set_ylim(center - extent, center + extent)
+        ax.grid(alpha=0.3)
+        ax.set_xlabel("t")
+    axes[0][0].set_ylabel("x")
+    axes[0][0].legend(fontsize=8, loc="best")
+    fig.suptitle(f"{title}: trajectories (1-D: position against time)", fontsize=11)
     fig.tight_layout()
     return _png(fig, metadata)
 

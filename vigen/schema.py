@@ -206,9 +206,9 @@ class EndsPositive(_Model):
 
     what: ClassVar[str] = "{ij: ..., ji: ...} (one value, or one per edge, for each end)"
     context: ClassVar[str] = " for a value per edge end"
-    ij: Annotated[OneOrListPositive, Say("per_item", "a value > 0", per="edge"), Field(
+    ij: Annotated[OneOrListPositive, Say("per_item", "a value", per="edge"), Field(
         description="the value at the edge's first agent i (agent i steers with it)")]
-    ji: Annotated[OneOrListPositive, Say("per_item", "a value > 0", per="edge"), Field(
+    ji: Annotated[OneOrListPositive, Say("per_item", "a value", per="edge"), Field(
         description="the value at the edge's second agent j (agent j steers with it)")]
 
 
@@ -327,7 +327,8 @@ class DistancePotential(_Model):
     type: Annotated[Literal["distance"], Say("choice", "potential type")]
     distance: Annotated[PerEndPositive, Say("per_item", "a distance", per="edge")] = _unset(
         "d_ij > 0: one number, one per edge, or {ij: ..., ji: ...} (one for each edge end; or give target)")
-    mismatch: Annotated[EndsFinite, Say("per_item", "a mismatch", per="edge")] = _unset(
+    mismatch: Annotated[EndsFinite, Say("per_item", "a mismatch per edge end, {ij: ..., ji: ...} (each one number, "
+                                                    "a list with one per edge, or a data file)", per="edge")] = _unset(
         "{ij: [...], ji: [...]}: the amount each end adds to d_ij (agent i steers edge (i, j) to d_ij + mu_ij, "
         "agent j to d_ij + mu_ji)")
     target: Annotated[Matrix, Say("matrix", "a target position")] = _unset(
@@ -953,9 +954,32 @@ _WORDING: dict[str, Callable[[_Fault], Wording]] = {
 """How each kind of :class:`~vigen.schema.Say` words a problem."""
 
 
+def _agent_ends(site: _Site, data: Any) -> Wording | None:
+    """A per-agent value written per edge end (``{ij: ..., ji: ...}``): one message at the value,
+    not the data-reference keys pydantic tried it as."""
+    for path, node in site.trail:
+        say = node.say
+        if say is None or say.kind != "per_item" or say.per != "agent":
+            continue
+        value: Any = data
+        for part in path:
+            try:
+                value = value[part]
+            except (KeyError, IndexError, TypeError):
+                value = None
+                break
+        if isinstance(value, dict) and ("ij" in value or "ji" in value):
+            return path, ("got values per edge end ({ij: ..., ji: ...}); expected one number, a list with one per "
+                          f"agent, or a {DATA_FILE_WORDS}: a per-agent parameter has no edge ends"), None
+    return None
+
+
 def _word(err: ErrorDetails, data: Any, sizes: _Sizes, limits: Limits) -> Wording:
     """One pydantic error as (field path, ``what is wrong; expected ...``, path of the line)."""
     site = _resolve(err["loc"], data)
+    ends = _agent_ends(site, data)
+    if ends is not None:
+        return ends
     keyed = _key_problem(err, site) if not site.in_key else None
     if keyed is not None:
         return keyed

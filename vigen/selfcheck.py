@@ -21,12 +21,15 @@ with nothing written.
 from __future__ import annotations
 
 import tempfile
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .errors import CheckFailure, CompilerNotFound, StepFailure, VigenError
+from .errors import CheckFailure, CompilerNotFound, StepFailure, UserError, VigenError
 from .fsio import private_temp_folder
 from .runtime import load_python_module
 from .spec_model import Spec
@@ -43,15 +46,41 @@ model is ill-conditioned (huge terms that cancel, Newton at its tolerance); the 
 writes the stepper and says so."""
 
 
-def _trajectory(module: Any, q0: np.ndarray, v0: np.ndarray) -> np.ndarray | None:
+def _trajectory(module: Any, q0: np.ndarray, v0: np.ndarray) -> np.ndarray | StepFailure:
+    """The first steps from (q0, v0), or what was computed before a failure when that is at
+    least three states (enough to check); else the failure itself."""
     try:
         return np.asarray(module.simulate(q0, v0, STEPS))
     except StepFailure as failure:  # the spec's initial data blow up: check what was computed
         traj = getattr(failure, "trajectory", None)
-        return None if traj is None or len(traj) < 3 else np.asarray(traj)
+        return failure if traj is None or len(traj) < 3 else np.asarray(traj)
+
+
+def _uncheckable(spec: Spec, failure: StepFailure) -> UserError:
+    """A stepper that cannot be checked is not written (``vigen check`` would fail it): the
+    first steps from the initial data are not finite, a problem of the spec's model or data."""
+    where = "the spec's initial data" if spec.initial is not None else \
+        "the check's own initial data (the spec has no initial:)"
+    return UserError(f"{spec.source}: the stepper cannot be checked: from {where} the first steps are not finite "
+                     f"({failure}); nothing was written. Expected initial data at which the model's forces, paths "
+                     "and potentials are finite (give initial: positions and velocities there)")
+
+
+@contextmanager
+def quiet_numbers() -> Iterator[None]:
+    """No floating-point warnings while a check runs: an overflow along the initial data is a
+    result the check reports (a StepFailure, a gap), not noise for the user's terminal."""
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        yield
 
 
 def self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
+    with quiet_numbers():
+        return _self_check(spec, files)
+
+
+def _self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
     """Check the generated ``files`` of ``spec`` numerically (module docstring).
 
     Returns notes (what could not be checked, e.g. no C compiler); raises VigenError on
@@ -70,8 +99,8 @@ def self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
             (folder / fname).write_bytes(data)
         module = load_python_module(folder / f"{name}.py")
         traj = _trajectory(module, q0, v0)
-        if traj is None:
-            return ["self check skipped: the initial data fail within the first steps"]
+        if isinstance(traj, StepFailure):
+            raise _uncheckable(spec, traj)
         d = spec.discretization
         comparable = d.potential_rule == d.lagrangian and d.lagrangian.consistent
         if comparable:
@@ -140,7 +169,7 @@ def _runtime_check(name: str, module: Any, c: Any, folder: Path, q0: np.ndarray,
     except ValueError as exc:  # e.g. B singular at the moved values: nothing to compare there
         return [f"self check of run-time parameters skipped at moved values: {exc}"]
     traj = _trajectory(other, q0, v0)
-    if traj is None:
+    if isinstance(traj, StepFailure):
         return ["self check of run-time parameters skipped: the initial data fail at moved values"]
     try:
         diff = max(against(c_other, traj, q0, v0)) / (1.0 + float(np.max(np.abs(traj))))

@@ -271,6 +271,7 @@ class _LeadModel:
         self.masses = np.asarray(spec.masses, dtype=np.float64)
         self.time_dependent = bool(getattr(base, "time_dependent", False))
         self.leaders = tuple(x.agent for x in spec.leaders)
+        self._source = spec.source
         n = self.n
         self._velocity = np.zeros((len(self.leaders), n))
         self._is_path = np.zeros(len(self.leaders), dtype=bool)
@@ -291,7 +292,16 @@ class _LeadModel:
         L, n = len(self.leaders), self.n
         pos, vel, acc = np.zeros((L, n)), np.zeros((L, n)), np.zeros((L, n))
         for row, fn in self._paths:
-            vals = [float(x) for x in fn(t)]
+            try:
+                with np.errstate(all="ignore"):
+                    vals = [float(x) for x in fn(np.float64(t))]
+            except (ArithmeticError, ValueError, TypeError):  # a pole of P' or P'' (t**0.5 at 0), a complex value
+                vals = [math.nan] * (3 * n)
+            if not all(map(math.isfinite, vals)):
+                raise UserError(f"{self._source}: agents[{self.leaders[row]}].prescribed.path: the path, its velocity "
+                                f"or its acceleration is not finite at t = {t!r}; the comparisons (euler, rk4, exact) "
+                                "move a leader on P, P' and P'', so they need a path twice differentiable there "
+                                "(run with --compare none)")
             pos[row], vel[row], acc[row] = vals[:n], vals[n:2 * n], vals[2 * n:]
         return pos, vel, acc
 

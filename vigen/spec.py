@@ -497,6 +497,11 @@ def _parameters(params: dict[str, Any] | None, path: Path_, count: int | None, p
                                f"with '__'")
             good = False
             continue
+        if name == "t" and path[:1] in (("force",), ("agent_force",)):
+            report.error(here, "parameter name 't' is the time in force expressions (docs/math.md section 11); "
+                               "expected another name")
+            good = False
+            continue
         if per == "edge":
             ends = _per_end(raw, here, count, report, "a parameter value")
             if ends is None:
@@ -804,6 +809,9 @@ def _check_runtime(names: list[str], potential: Potential, force: Force, terms: 
         elif name in _directed_names(potential, force):
             report.error(here, f"{name!r} is given per edge end ({{ij: ..., ji: ...}}); expected a run-time "
                                f"parameter with one value per edge (a directed value is fixed at build time)")
+        elif name == "d" and potential.kind == "distance" and potential.mismatch is not None:
+            report.error(here, "'d' with potential.mismatch: a run-time distance is checked against d > 0, not "
+                               "against each end's d + mu > 0; expected the distances in the spec (no run-time d)")
         else:
             first[name] = k
             continue

@@ -21,7 +21,6 @@ them read the plan (:mod:`vigen.plan`), whose blocks are already tidied and CSE'
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from fractions import Fraction
@@ -80,8 +79,8 @@ def to_sx(expr: sp.Expr, table: dict[sp.Symbol, ca.SX], memo: dict[sp.Expr, ca.S
         out = ca.SX(float(Fraction(int(expr.p), int(expr.q))))
     elif isinstance(expr, sp.Float):
         out = ca.SX(float(expr))
-    elif expr is sp.pi:
-        out = ca.SX(math.pi)
+    elif isinstance(expr, sp.NumberSymbol):  # pi, and E from exp(1)
+        out = ca.SX(float(expr))
     elif isinstance(expr, sp.Add):
         args = [to_sx(a, table, memo) for a in expr.args]
         out = args[0]
