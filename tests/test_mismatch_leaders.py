@@ -140,8 +140,12 @@ def test_a_path_must_start_at_the_initial_position() -> None:
 def test_a_force_parameter_may_not_be_called_t() -> None:
     text = LEADER.replace("force: {type: consensus, gain: 1}",
                           'force: {type: expression, expr: "-t*(v_i - v_j)", parameters: {t: 1.0}}')
-    with pytest.raises(UserError, match="parameter 't' clashes with a model variable"):
-        build_model(parse_spec_text(text, "a.yaml"))
+    with pytest.raises(SpecError, match=r"a.yaml:6: force.parameters.t: parameter name 't' is the time in force"):
+        parse_spec_text(text, "a.yaml")
+    # a potential may have a parameter t (the potential does not depend on time)
+    text = LEADER.replace("potential: {type: distance, distance: 1}",
+                          'potential: {type: expression, expr: "t*dot(r, r)", parameters: {t: 1.0}}')
+    assert build_model(parse_spec_text(text, "a.yaml")).edge.params
 
 
 # ----------------------------------------------------------------------- the split
