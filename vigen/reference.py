@@ -1012,6 +1012,40 @@ class ResidualVI:
 # ------------------------------------------------------------- classical methods
 
 
+@dataclass(frozen=True)
+class _Drive:
+    """What :func:`euler` and :func:`rk4` share: the time of state k, ``t0 + (k0 + k) h`` (never
+    accumulated), the model's acceleration at a time, and the prescribed agents put on their
+    ``P``, ``P'`` at a time (their rows are not integrated)."""
+
+    formation: Formation
+    h: float
+    t0: float
+    k0: int
+    acceleration: Callable[[Array, Array, float], Array] | None
+    lead: NDArray[np.intp]
+    prescribed: Callable[[float], tuple[Array, Array, Array]] | None
+
+    def __post_init__(self) -> None:
+        if self.lead.size and self.prescribed is None:
+            raise ValueError("leaders need prescribed(t)")
+
+    def time(self, k: int) -> float:
+        return self.t0 + (self.k0 + k) * self.h
+
+    def acc(self, x: Array, y: Array, t: float) -> Array:
+        return self.formation.acceleration(x, y) if self.acceleration is None else self.acceleration(x, y, t)
+
+    def pin(self, x: Array, y: Array, t: float) -> tuple[Array, Array]:
+        if not self.lead.size:
+            return x, y
+        assert self.prescribed is not None
+        pos, vel, _ = self.prescribed(t)
+        x, y = np.array(x, dtype=np.float64), np.array(y, dtype=np.float64)
+        x[self.lead], y[self.lead] = pos, vel
+        return x, y
+
+
 @overload
 def euler(
     formation: Formation, h: float, q0: ArrayLike, v0: ArrayLike, steps: int,
@@ -1053,24 +1087,8 @@ def euler(
     """
     q = np.empty((steps + 1, formation.s, formation.n))
     v = np.empty_like(q)
-    lead = np.asarray(leaders, dtype=np.intp)
-    if lead.size and prescribed is None:
-        raise ValueError("leaders need prescribed(t)")
-
-    def time(k: int) -> float:
-        return t0 + (k0 + k) * h
-
-    def acc(x: Array, y: Array, t: float) -> Array:
-        return formation.acceleration(x, y) if acceleration is None else acceleration(x, y, t)
-
-    def pin(x: Array, y: Array, t: float) -> tuple[Array, Array]:
-        if not lead.size:
-            return x, y
-        assert prescribed is not None
-        pos, vel, _ = prescribed(t)
-        x, y = np.array(x, dtype=np.float64), np.array(y, dtype=np.float64)
-        x[lead], y[lead] = pos, vel
-        return x, y
+    drive = _Drive(formation, h, t0, k0, acceleration, np.asarray(leaders, dtype=np.intp), prescribed)
+    time, acc, pin, lead = drive.time, drive.acc, drive.pin, drive.lead
 
     q[0], v[0] = pin(np.asarray(q0, float), np.asarray(v0, float), time(0))
     for k in range(steps):
@@ -1123,24 +1141,8 @@ def rk4(
     """
     q = np.empty((steps + 1, formation.s, formation.n))
     v = np.empty_like(q)
-    lead = np.asarray(leaders, dtype=np.intp)
-    if lead.size and prescribed is None:
-        raise ValueError("leaders need prescribed(t)")
-
-    def time(k: int) -> float:
-        return t0 + (k0 + k) * h
-
-    def acc(x: Array, y: Array, t: float) -> Array:
-        return formation.acceleration(x, y) if acceleration is None else acceleration(x, y, t)
-
-    def pin(x: Array, y: Array, t: float) -> tuple[Array, Array]:
-        if not lead.size:
-            return x, y
-        assert prescribed is not None
-        pos, vel, _ = prescribed(t)
-        x, y = np.array(x, dtype=np.float64), np.array(y, dtype=np.float64)
-        x[lead], y[lead] = pos, vel
-        return x, y
+    drive = _Drive(formation, h, t0, k0, acceleration, np.asarray(leaders, dtype=np.intp), prescribed)
+    time, acc, pin, lead = drive.time, drive.acc, drive.pin, drive.lead
 
     q[0], v[0] = pin(np.asarray(q0, float), np.asarray(v0, float), time(0))
     for k in range(steps):
