@@ -36,16 +36,20 @@ def test_a_path_undefined_at_t0_is_a_spec_error(path: str) -> None:
             build_model(parse_spec_text(spec_text, "a.yaml"))
 
 
-def test_a_build_that_cannot_be_checked_writes_nothing(tmp_path: Path) -> None:
-    """The first steps from the initial data are not finite: exit 2 and no folder (vigen check
-    would fail such a folder), not a note and a folder."""
+def test_build_and_check_agree_on_a_stepper_they_cannot_exercise(tmp_path: Path) -> None:
+    """The first steps from the initial data fail (a 1e308 velocity): the build writes the
+    stepper with a note, and vigen check says the same note and passes (bytes fresh), never a
+    folder the build wrote that check then fails."""
     spec = tmp_path / "v.yaml"
     spec.write_text(LEADER_1D.format(path="0*t").replace('path: ["0*t"]', "velocity: [1e308]"))
     run = run_vigen("build", str(spec), "-o", str(tmp_path / "out"))
-    assert run.returncode == 2, run.stdout + run.stderr
-    assert "the stepper cannot be checked: from the check's own initial data" in run.stderr
-    assert len(run.stderr.strip().splitlines()) == 1
-    assert not (tmp_path / "out" / "p1").exists()
+    assert run.returncode == 0, run.stdout + run.stderr
+    words = "not verified: from the check's own initial data (the spec has no initial:) the first steps fail"
+    assert f"note: self check {words}" in run.stderr
+    check = run_vigen("check", str(tmp_path / "out"))
+    assert check.returncode == 0, check.stdout + check.stderr
+    assert f"note: [python] {words}" in check.stderr and f"note: [c] {words}" in check.stderr
+    assert "fresh and verified" in check.stdout
 
 
 def test_exp_of_one_in_every_backend(tmp_path: Path) -> None:

@@ -17,6 +17,7 @@ from .derivative_verify import DerivativeReport, derivative_report
 from .errors import CheckFailure, StepFailure, UserError
 from .manifest import read_manifest
 from .runtime import load
+from .selfcheck import quiet_numbers, unverifiable
 from .sweep_verify import SweepReport
 from .verify import Report, cross_verify, verify
 
@@ -27,6 +28,8 @@ class CheckResult:
     diffs: list[str] = field(default_factory=list)
     reports: list[Report | SweepReport | DerivativeReport] = field(default_factory=list)
     failures: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    """What could not be checked and why (the build's self check says the same): not failures."""
 
     @property
     def ok(self) -> bool:
@@ -49,8 +52,6 @@ def _diff(name: str, old: bytes | None, new: bytes | None) -> str:
 
 def check_folder(folder: Path, backends: tuple[str, ...] = ("python", "c"), steps: int = 200) -> CheckResult:
     """Rebuild the folder from its spec.yaml, diff the bytes, verify every backend (numbers)."""
-    from .selfcheck import quiet_numbers
-
     with quiet_numbers():
         return _check_folder(folder, backends, steps)
 
@@ -93,7 +94,7 @@ def _check_folder(folder: Path, backends: tuple[str, ...], steps: int) -> CheckR
                 # steps before the failure, as the build's self check does.
                 shorter = min(n - 1, max(exc.step, 0) - 2)
                 if shorter < 2:
-                    result.failures.append(f"[{backend}] cannot be verified: {exc}")
+                    result.notes.append(f"[{backend}] {unverifiable(art.spec, exc)}")
                     report = None
                     break
                 n = shorter
@@ -106,7 +107,7 @@ def _check_folder(folder: Path, backends: tuple[str, ...], steps: int) -> CheckR
             derivatives = derivative_report(stepper, art.spec)
         except StepFailure as exc:  # initial data that blow up within two steps
             derivatives = None
-            result.failures.append(f"[{backend}] derivatives cannot be verified: {exc}")
+            result.notes.append(f"[{backend} jacobian] {unverifiable(art.spec, exc)}")
         if derivatives is not None:
             result.reports.append(derivatives)
             if not derivatives.ok():

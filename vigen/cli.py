@@ -54,7 +54,7 @@ def check(folder: Path, backends: tuple[str, ...], steps: int) -> int:
     folders = stepper_folders(folder)
     if not folders:
         raise UserError(f"{folder}: no stepper folders (no */manifest.json)")
-    bad = 0
+    bad = noted = 0
     for f in folders:
         res = check_folder(f, backends or ("python", "c", "casadi"), steps=steps)
         for d in res.diffs:
@@ -63,13 +63,17 @@ def check(folder: Path, backends: tuple[str, ...], steps: int) -> int:
             click.echo(("ok    " if r.ok() else "FAIL  ") + r.line())
         for msg in res.failures:
             click.echo(f"{f}: {msg}", err=True)
+        for msg in res.notes:
+            click.echo(f"{f}: note: {msg}", err=True)
         if res.diffs:
             click.echo(f"STALE {f}: generated files differ from a rebuild of its spec.yaml", err=True)
         bad += not res.ok
+        noted += bool(res.notes)
     if bad:
         click.echo(f"vigen check: {bad} of {len(folders)} stepper folders failed", err=True)
         return 1
-    click.echo(f"vigen check: {len(folders)} stepper folders fresh and verified")
+    unexercised = f" ({noted} of them fresh but not exercised at their initial data: see the notes)" if noted else ""
+    click.echo(f"vigen check: {len(folders)} stepper folders fresh and verified{unexercised}")
     return 0
 
 

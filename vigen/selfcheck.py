@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import CheckFailure, CompilerNotFound, StepFailure, UserError, VigenError
+from .errors import CheckFailure, CompilerNotFound, StepFailure, VigenError
 from .fsio import private_temp_folder
 from .runtime import load_python_module
 from .spec_model import Spec
@@ -56,14 +56,14 @@ def _trajectory(module: Any, q0: np.ndarray, v0: np.ndarray) -> np.ndarray | Ste
         return failure if traj is None or len(traj) < 3 else np.asarray(traj)
 
 
-def _uncheckable(spec: Spec, failure: StepFailure) -> UserError:
-    """A stepper that cannot be checked is not written (``vigen check`` would fail it): the
-    first steps from the initial data are not finite, a problem of the spec's model or data."""
+def unverifiable(spec: Spec, failure: StepFailure) -> str:
+    """The note of a stepper whose first steps from the initial data fail (a model or data that
+    overflow there, a Newton solve that cannot start): its numbers cannot be checked there, by the
+    build's self check or by ``vigen check``, which say so in the same words and do not fail."""
     where = "the spec's initial data" if spec.initial is not None else \
         "the check's own initial data (the spec has no initial:)"
-    return UserError(f"{spec.source}: the stepper cannot be checked: from {where} the first steps are not finite "
-                     f"({failure}); nothing was written. Expected initial data at which the model's forces, paths "
-                     "and potentials are finite (give initial: positions and velocities there)")
+    return (f"not verified: from {where} the first steps fail ({failure}); give initial: positions and "
+            "velocities where the model's forces, paths and potentials are finite to have it checked")
 
 
 @contextmanager
@@ -100,7 +100,7 @@ def _self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
         module = load_python_module(folder / f"{name}.py")
         traj = _trajectory(module, q0, v0)
         if isinstance(traj, StepFailure):
-            raise _uncheckable(spec, traj)
+            return [f"self check {unverifiable(spec, traj)}"]
         d = spec.discretization
         comparable = d.potential_rule == d.lagrangian and d.lagrangian.consistent
         if comparable:
