@@ -141,3 +141,82 @@ def test_an_interrupt_while_the_program_starts_is_one_line() -> None:
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert run.returncode == 130
     assert run.stderr == "vigen: interrupted; nothing was changed\n"
+
+
+BLOW = """\
+name: {name}
+dimension: 2
+agents: [{{mass: 1.0, prescribed: {{path: ["{path}", "0"]}}}}, {{mass: 1.0}}, {{mass: 1.0}}]
+graph: {{edges: [[0, 1], [1, 2], [0, 2]]}}
+potential: {{type: distance, distance: 3}}
+force: {{type: consensus, gain: 1}}
+discretization: {{step: 0.01, lagrangian: trapezoidal, force: trapezoidal}}
+{extra}"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("path", "extra"), [
+    ("1/(1 - t)", ""),                                              # a pole of the path at t = 1
+    ("0*t", 'agent_force: {type: expression, expr: "-v/(t - 1)"}\n'),  # of a force, under Newton
+])
+def test_a_model_that_blows_up_later_is_checked_before_it(tmp_path: Path, path: str, extra: str) -> None:
+    """The build's 12 steps pass, the check's 200 would cross the pole: both the stepper and the
+    reference stop there, and vigen check verifies the steps before it on every backend."""
+    spec = tmp_path / "b.yaml"
+    spec.write_text(BLOW.format(name="b", path=path, extra=extra))
+    assert run_vigen("build", str(spec), "-o", str(tmp_path / "out")).returncode == 0
+    check = run_vigen("check", str(tmp_path / "out"))
+    assert check.returncode == 0, check.stdout + check.stderr
+    for backend in ("python", "c", "casadi"):
+        line = next(x for x in check.stdout.splitlines() if x.startswith(f"ok    b [{backend}]:"))
+        assert 90 <= int(line.split(": ")[1].split()[0]) < 200, line   # steps verified: before t = 1
+
+
+def test_casadi_refuses_a_nonfinite_momentum_balance(tmp_path: Path) -> None:
+    """-v/(t - 1) is infinite at t = 1: Newton's right-hand side is not finite, a StepFailure on
+    every backend (CasADi's relative stopping test passed on inf <= tol * inf)."""
+    from tests.test_mismatch_leaders import _folder
+    from vigen.errors import StepFailure
+    from vigen.spec import load_spec
+
+    path = tmp_path / "b.yaml"
+    path.write_text(BLOW.format(name="b", path="0*t", extra='agent_force: {type: expression, expr: "-v/(t - 1)"}\n'))
+    folder = _folder(path, tmp_path)
+    from vigen.verify import initial_data
+
+    q0, v0 = initial_data(load_spec(path))
+    for backend in ("python", "c", "casadi"):
+        with pytest.raises(StepFailure, match="q_101"):
+            vigen.load(folder, backend).simulate(q0, v0, 150)
+
+
+def test_one_folder_failing_unexpectedly_does_not_stop_the_check(tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    from vigen import check
+
+    def broken(*args: object, **kwargs: object) -> None:
+        raise ZeroDivisionError("two\nlines")
+
+    monkeypatch.setattr(check, "_check_folder", broken)
+    res = check.check_folder(tmp_path)
+    assert not res.ok and res.failures == ["internal error: ZeroDivisionError: two lines"]
+
+
+def test_a_potential_parameter_t_with_a_force_expression() -> None:
+    """t in a force is the time: a potential's parameter t is not visible there, and builds."""
+    from vigen.model import TIME, build_model
+
+    old = "potential: {type: distance, distance: 10, mismatch: {ij: [0.1, 0.0, 0.0], ji: [0.0, 0.0, -0.05]}}"
+    text = MM.replace(old, 'potential: {type: expression, expr: "(dot(r, r) - t)**2", parameters: {t: 9.0}}')
+    text = text.replace("force: {type: consensus, gain: 1}", 'force: {type: expression, expr: "-(v_i - v_j)*t"}')
+    model = build_model(parse_spec_text(text, "a.yaml"))
+    assert TIME in model.edge.force_i[0].free_symbols
+    assert TIME not in model.edge.potential.free_symbols
+
+
+def test_simulate_refuses_a_path_with_a_kink(tmp_path: Path) -> None:
+    spec = tmp_path / "k.yaml"
+    spec.write_text(BLOW.format(name="k", path="sqrt(t*t)", extra="initial: {positions: [[0, 0], [3, 0], [1.5, 2.6]], "
+                                "velocities: [[0, 0], [0, 0], [0, 0]]}\nhorizon: 0.5\n"))
+    run = run_vigen("simulate", str(spec), "-o", str(tmp_path / "sim"), "--quiet")
+    assert run.returncode == 2 and "is not finite at t = 0.0" in run.stderr, run.stderr

@@ -51,9 +51,15 @@ def _diff(name: str, old: bytes | None, new: bytes | None) -> str:
 
 
 def check_folder(folder: Path, backends: tuple[str, ...] = ("python", "c"), steps: int = 200) -> CheckResult:
-    """Rebuild the folder from its spec.yaml, diff the bytes, verify every backend (numbers)."""
+    """Rebuild the folder from its spec.yaml, diff the bytes, verify every backend (numbers).
+
+    Whatever goes wrong in one folder fails that folder, not the whole run: an unexpected
+    exception is one line of its result (``internal error: ...``)."""
     with quiet_numbers():
-        return _check_folder(folder, backends, steps)
+        try:
+            return _check_folder(folder, backends, steps)
+        except Exception as exc:  # noqa: BLE001  (one folder's failure, reported, not raised)
+            return CheckResult(folder, failures=[f"internal error: {type(exc).__name__}: {' '.join(str(exc).split())}"])
 
 
 def _check_folder(folder: Path, backends: tuple[str, ...], steps: int) -> CheckResult:

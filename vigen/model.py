@@ -194,7 +194,9 @@ def _parse(expr: Expression, spec: Spec, variables: dict[str, object], params: l
 
     # Only user parameters are reachable by name; the built-in m is a variable already,
     # and the built-in d and w are not names an expression can use.
-    named = {display_name(p): p for p in params if str(p).startswith(USER_PREFIX)}
+    # A parameter of another term that a variable's name hides (a potential parameter t, in a
+    # force where t is the time) is not reachable here; this term's own may not take the name.
+    named = {display_name(p): p for p in params if str(p).startswith(USER_PREFIX) and display_name(p) not in variables}
     return parse_expression(expr, variables, named,  # type: ignore[arg-type]
                             shape=shape, dim=spec.dimension, file=spec.source)
 

@@ -43,8 +43,13 @@ def path_functions(spec: Spec) -> dict[int, Callable[[float], Array]]:
                  for e in lead.path]
         fn = sp.lambdify([TIME], comps, modules="numpy")
 
-        def position(t: float, fn: Callable[..., Any] = fn) -> Array:
-            return np.asarray([float(c) for c in fn(t)], dtype=np.float64)
+        def position(t: float, fn: Callable[..., Any] = fn, size: int = len(comps)) -> Array:
+            # numpy scalars: a pole or an overflow gives inf or nan (reported as such), not an exception
+            with np.errstate(all="ignore"):
+                try:
+                    return np.asarray([float(c) for c in fn(np.float64(t))], dtype=np.float64)
+                except (ArithmeticError, ValueError, TypeError):
+                    return np.full(size, np.nan)
 
         out[lead.agent] = position
     return out

@@ -101,6 +101,9 @@ def _self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
         traj = _trajectory(module, q0, v0)
         if isinstance(traj, StepFailure):
             return [f"self check {unverifiable(spec, traj)}"]
+        if len(traj) < STEPS + 1:
+            notes.append(f"self check on the first {len(traj) - 1} steps only: the next one fails from the initial "
+                         "data (the model blows up there)")
         d = spec.discretization
         comparable = d.potential_rule == d.lagrangian and d.lagrangian.consistent
         if comparable:

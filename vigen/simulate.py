@@ -295,7 +295,8 @@ class _LeadModel:
             try:
                 with np.errstate(all="ignore"):
                     vals = [float(x) for x in fn(np.float64(t))]
-            except (ArithmeticError, ValueError, TypeError):  # a pole of P' or P'' (t**0.5 at 0), a complex value
+            except (ArithmeticError, ValueError, TypeError, NameError):
+                # a pole of P' or P'' (t**0.5 at 0), a complex value, a DiracDelta (a kink: sqrt(t*t))
                 vals = [math.nan] * (3 * n)
             if not all(map(math.isfinite, vals)):
                 raise UserError(f"{self._source}: agents[{self.leaders[row]}].prescribed.path: the path, its velocity "

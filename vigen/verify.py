@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import reference as ref
+from .errors import StepFailure
 from .runtime import Stepper
 from .spec_model import Spec
 
@@ -178,7 +179,11 @@ def against(stepper: Any, traj: Array, q0: Array, v0: Array) -> tuple[float, flo
     one = 0.0
     h = float(stepper.STEP)
     for k in range(1, len(traj) - 1):
-        one = max(one, float(np.max(np.abs(stepper.step(traj[k - 1], traj[k], **at(stepper, k * h)) - traj[k + 1]))))
+        try:
+            got = stepper.step(traj[k - 1], traj[k], **at(stepper, k * h))
+        except StepFailure as exc:  # name the state it failed on, so that a check can stop before it
+            raise StepFailure(f"{exc} (computing q_{k + 1})", step=k + 1) from None
+        one = max(one, float(np.max(np.abs(got - traj[k + 1]))))
     return one, float(np.max(np.abs(stepper.start(q0, v0) - traj[1])))
 
 
@@ -274,7 +279,7 @@ def verify(stepper: Stepper, spec: Spec, steps: int = 200) -> Report:
     q0, v0 = initial_data(spec)
     integ = reference_integrator(spec)
     start = spec.discretization.start.value
-    traj_ref = integ.run(q0, v0, steps, start=start)  # type: ignore[arg-type]
+    traj_ref = reference_run(integ, q0, v0, steps, start)
     scale = float(np.max(np.abs(traj_ref)))
     one, first = against(stepper, traj_ref, q0, v0)
     traj = stepper.simulate(q0, v0, steps)
@@ -284,6 +289,30 @@ def verify(stepper: Stepper, spec: Spec, steps: int = 200) -> Report:
     if conserves_momentum(spec):
         drift = _drift(stepper, traj, steps)
     return Report(spec.name, stepper.backend, steps, one / scale, first / scale, whole, drift)
+
+
+REFERENCE_FAILS = (ArithmeticError, RuntimeError, ValueError, np.linalg.LinAlgError)
+"""What the reference raises where the model blows up along the initial data (a Newton or hybr
+solve that fails, a pole): the check then stops there, as where the stepper raises StepFailure."""
+
+
+def reference_run(integ: ref.ResidualVI, q0: Array, v0: Array, steps: int, start: str) -> Array:
+    """The reference's trajectory q_0 .. q_steps; where it cannot go on (a solve that fails, a
+    non-finite state: the model blows up there) StepFailure names the state, as a stepper's would,
+    so that the check verifies the states before it."""
+    out = np.empty((steps + 1, *q0.shape))
+    out[0] = q0
+    with np.errstate(all="ignore"):
+        for k in range(1, steps + 1):
+            try:
+                out[k] = (integ.start(q0, v0, start, t0=0.0) if k == 1  # type: ignore[arg-type]
+                          else integ.step(out[k - 2], out[k - 1], t=(k - 1) * integ.h))
+            except REFERENCE_FAILS as exc:
+                raise StepFailure(f"the reference cannot compute q_{k} ({' '.join(str(exc).split())})",
+                                  step=k) from None
+            if not np.isfinite(out[k]).all():
+                raise StepFailure(f"the reference's q_{k} is not finite", step=k)
+    return out
 
 
 def cross_verify(stepper: Stepper, baseline: Stepper, spec: Spec, steps: int = 200) -> Report:

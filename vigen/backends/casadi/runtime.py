@@ -296,6 +296,9 @@ class CasadiStepper:
                                                  [ca.jacobian(self.p_minus_function(xq, xx, *st), xx)])
             opts = {"abstol": self.NEWTON_TOLERANCE, "abstolStep": self.NEWTON_TOLERANCE,
                     "max_iter": self.NEWTON_MAX_ITERATIONS}
+            # show_eval_warnings off: a NaN at a blow-up is reported as StepFailure, not as timestamped
+            # CasADi warning lines on stderr
+            opts = opts | {"show_eval_warnings": False}
             self._rootfinder = ca.rootfinder("newton", "newton", residual, opts | {"error_on_fail": True})
             # Same solver without the error, only to report the last iterate after a failure.
             self._rootfinder_soft = ca.rootfinder("newton_soft", "newton", residual,
@@ -498,6 +501,9 @@ class CasadiStepper:
         """Newton on ``p^-(q, x) = p`` (implicit schemes), failures as StepFailure."""
         assert self._rootfinder is not None and self._rootfinder_soft is not None and self._unknown is not None
         g0, qf, pf = guess.reshape(-1), q.reshape(-1), p.reshape(-1)
+        if not (np.all(np.isfinite(pf)) and np.all(np.isfinite(qf))):
+            # (a non-finite p would also make the relative stopping test below pass: inf <= tol * inf)
+            raise StepFailure(f"{self.NAME}: non-finite momentum balance computing {_which(k)}", step=k)
         args: tuple[Any, ...] = (np.zeros_like(g0), qf, pf, g0, *t)
         try:
             y = self._rootfinder(*args)
