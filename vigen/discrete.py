@@ -431,7 +431,6 @@ def _pinned(lead: Lead, nxt: Transforms, prv: Transforms, p0: sp.Matrix,
     are dropped. ``pin`` is exactly 0 or 1, so a follower's rows are the unpinned ones, bit for bit.
     """
     A = sy.agent
-    n = sy.dim
     q, q_next = sp.Matrix(A["q"]), sp.Matrix(A["q_next"])
     target = lead.vel * (q + H * sp.Matrix(lead.velocity))
     for sel, path in zip(lead.selectors, lead.paths, strict=True):
@@ -442,7 +441,6 @@ def _pinned(lead: Lead, nxt: Transforms, prv: Transforms, p0: sp.Matrix,
         return Transforms(agent_minus, agent_plus, keep_i * t.edge_minus_i, keep_j * t.edge_minus_j,
                           keep_i * t.edge_plus_i, keep_j * t.edge_plus_j)
 
-    del n
     nxt_p = rows(nxt, keep * nxt.agent_minus + lead.pin * q_next, keep * nxt.agent_plus)
     prv_p = rows(prv, keep * prv.agent_minus, keep * prv.agent_plus + lead.pin * target)
     return nxt_p, prv_p, keep * p0 + lead.pin * target

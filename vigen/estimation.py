@@ -839,12 +839,6 @@ def errors_of(estimate: Array, truth: Array) -> tuple[Array, float]:
     return e, rmse
 
 
-def _time_dependent(spec: Spec) -> bool:
-    from .reference_expr import time_dependent
-
-    return time_dependent(spec)
-
-
 def estimate(spec: str | Path | Spec, out: str | Path | None = "estimates", *, measure: str = "distances",
              noise: float = DEFAULT_NOISE, seed: int = 0, steps: int | None = None,
              anchors: str | Sequence[int] | None = None, process_noise: float = DEFAULT_PROCESS_NOISE,
@@ -872,7 +866,9 @@ def estimate(spec: str | Path | Spec, out: str | Path | None = "estimates", *, m
 
         raise missing_initial(Path(spec_obj.source), "vigen estimate") if isinstance(spec, (str, Path)) else UserError(
             f"{spec_obj.source}: initial: missing; vigen estimate needs the initial positions and velocities")
-    if spec_obj.leaders or _time_dependent(spec_obj):
+    from .reference_expr import time_dependent
+
+    if spec_obj.leaders or time_dependent(spec_obj):
         what = "prescribed agents (leaders)" if spec_obj.leaders else "forces that depend on time"
         raise UserError(f"{spec_obj.source}: vigen estimate does not support {what} yet (docs/math.md section 11); "
                         "expected a spec without them")

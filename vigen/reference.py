@@ -27,7 +27,7 @@ scheme (:func:`paper_eq20`) with the modified ODE it is consistent with
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Literal, Protocol, overload
@@ -970,13 +970,23 @@ class ResidualVI:
         q0a = np.asarray(q0, dtype=np.float64)
         out = np.empty((steps + 1, *q0a.shape))
         out[0] = q0a
-        if steps == 0:
-            return out
-        out[1] = self.start(q0a, v0, start, None if u is None else u[0], t0)
-        for k in range(1, steps):
-            out[k + 1] = self.step(out[k - 1], out[k], None if u is None else u[k - 1], None if u is None else u[k],
-                                   t0 + k * self.h)
+        for k, q in enumerate(self.states(q0a, v0, steps, start, u, t0), start=1):
+            out[k] = q
         return out
+
+    def states(self, q0: ArrayLike, v0: ArrayLike, steps: int, start: Start = "legendre",
+               u: Array | None = None, t0: float = 0.0) -> Iterator[Array]:
+        """q_1 .. q_steps one at a time (what :meth:`run` collects): a caller can stop where a
+        state cannot be computed and keep the ones before it."""
+        q0a = np.asarray(q0, dtype=np.float64)
+        if steps == 0:
+            return
+        prev, cur = q0a, self.start(q0a, v0, start, None if u is None else u[0], t0)
+        yield cur
+        for k in range(1, steps):
+            prev, cur = cur, self.step(prev, cur, None if u is None else u[k - 1], None if u is None else u[k],
+                                       t0 + k * self.h)
+            yield cur
 
     # -- energy
     def energy(self, q: Array, q_next: Array) -> Array:

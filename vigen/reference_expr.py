@@ -25,22 +25,25 @@ Array = NDArray[np.float64]
 
 
 def time_dependent(spec: Spec) -> bool:
-    """Whether the spec's forces depend on time (then ``force`` takes ``t``)."""
-    model = build_model(spec)
-    exprs = [*model.agent.force, *model.edge.force_i, *model.edge.force_j()]
-    return any(TIME in e.free_symbols for e in exprs)
+    """Whether the spec's forces or paths depend on time (then ``force`` takes ``t``):
+    :attr:`vigen.model.Model.time_dependent`."""
+    return build_model(spec).time_dependent
+
+
+def path_expressions(spec: Spec) -> dict[int, list[sp.Expr]]:
+    """Each path leader's coordinates as SymPy expressions in :data:`vigen.model.TIME` (the
+    whitelist parser), by agent: what the reference and the continuous comparisons evaluate."""
+    from .expr import parse_expression
+
+    return {lead.agent: [parse_expression(e, {"t": TIME}, {}, shape="scalar", dim=spec.dimension,
+                                          file=spec.source) for e in lead.path]
+            for lead in spec.leaders if lead.path is not None}
 
 
 def path_functions(spec: Spec) -> dict[int, Callable[[float], Array]]:
-    """Each path leader's position ``t -> (n,)``, from its expressions (whitelist parser, numpy)."""
-    from .expr import parse_expression
-
+    """Each path leader's position ``t -> (n,)``, from its expressions (:func:`path_expressions`, numpy)."""
     out: dict[int, Callable[[float], Array]] = {}
-    for lead in spec.leaders:
-        if lead.path is None:
-            continue
-        comps = [parse_expression(e, {"t": TIME}, {}, shape="scalar", dim=spec.dimension, file=spec.source)
-                 for e in lead.path]
+    for agent, comps in path_expressions(spec).items():
         fn = sp.lambdify([TIME], comps, modules="numpy")
 
         def position(t: float, fn: Callable[..., Any] = fn, size: int = len(comps)) -> Array:
@@ -51,7 +54,7 @@ def path_functions(spec: Spec) -> dict[int, Callable[[float], Array]]:
                 except (ArithmeticError, ValueError, TypeError):
                     return np.full(size, np.nan)
 
-        out[lead.agent] = position
+        out[agent] = position
     return out
 
 

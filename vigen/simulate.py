@@ -259,13 +259,14 @@ class _LeadModel:
     :meth:`motion` ``(q0)`` is the full motion ``P, P', P''`` the integrators pin the leaders to.
 
     Path derivatives are SymPy's of the parsed expressions (the whitelist parser, as
-    :func:`vigen.reference_expr.path_functions`), evaluated with numpy.
+    :func:`vigen.reference_expr.path_expressions`), evaluated with numpy.
     """
 
     def __init__(self, spec: Spec, base: ref.Formation) -> None:
-        from .expr import parse_expression
         from .model import TIME
+        from .reference_expr import path_expressions
 
+        paths = path_expressions(spec)
         self.base = base
         self.s, self.n = spec.agents, spec.dimension
         self.masses = np.asarray(spec.masses, dtype=np.float64)
@@ -281,8 +282,7 @@ class _LeadModel:
                 assert lead.velocity is not None
                 self._velocity[row] = lead.velocity
                 continue
-            comps = [parse_expression(e, {"t": TIME}, {}, shape="scalar", dim=n, file=spec.source)
-                     for e in lead.path]
+            comps = paths[lead.agent]
             exprs = [*comps, *(sp.diff(c, TIME) for c in comps), *(sp.diff(c, TIME, 2) for c in comps)]
             self._is_path[row] = True
             self._paths.append((row, sp.lambdify([TIME], exprs, modules="numpy")))

@@ -543,9 +543,9 @@ def _potential(model: Any, agents: int | None, dim: int | None, edges: tuple[tup
     mismatch = None
     if model.mismatch is not None:
         mu = _per_end(model.mismatch, path + ("mismatch",), count, report, "a mismatch")
-        mismatch = None if mu is None else (mu[0], mu[0] if mu[1] is None else mu[1])
         if mu is None:
             return None, None
+        mismatch = (mu[0], mu[0] if mu[1] is None else mu[1])
     if model.distance is not None:
         d = _per_end(model.distance, path + ("distance",), count, report, "a distance", positive=True)
         if d is None:

@@ -302,11 +302,11 @@ def reference_run(integ: ref.ResidualVI, q0: Array, v0: Array, steps: int, start
     so that the check verifies the states before it."""
     out = np.empty((steps + 1, *q0.shape))
     out[0] = q0
+    states = integ.states(q0, v0, steps, start)  # type: ignore[arg-type]
     with np.errstate(all="ignore"):
         for k in range(1, steps + 1):
             try:
-                out[k] = (integ.start(q0, v0, start, t0=0.0) if k == 1  # type: ignore[arg-type]
-                          else integ.step(out[k - 2], out[k - 1], t=(k - 1) * integ.h))
+                out[k] = next(states)
             except REFERENCE_FAILS as exc:
                 raise StepFailure(f"the reference cannot compute q_{k} ({' '.join(str(exc).split())})",
                                   step=k) from None
