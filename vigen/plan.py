@@ -30,6 +30,7 @@ import numpy as np
 import sympy as sp
 
 from .codeform import Block, agent_inputs, code_name, cse_block, edge_inputs, rename_map, tidy
+from .composition import Composition
 from .discrete import TIME_K, H, Kernel
 from .errors import UserError
 from .factor import (
@@ -259,6 +260,14 @@ class Plan:
     it before they evaluate a kernel; None for an autonomous model."""
     leaders: tuple[int, ...] = ()
     """The prescribed agents (their rows of the solve are pinned; docs/math.md section 11)."""
+    composition: Composition | None = None
+    """A symmetric composition of this (base) scheme, stage i at gamma_i h (docs/math.md section 12):
+    the kernels are the base's, the step is a run-time column, and each backend adds the composed
+    loop; None for a plain scheme."""
+
+    @property
+    def composed(self) -> bool:
+        return self.composition is not None
 
     @property
     def has_runtime(self) -> bool:
@@ -650,6 +659,7 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
         param_kernels=tuple(param_kernels), unrolled_jacobian=unrolled_jacobian,
         derivatives_skipped=system.derivatives_skipped, time=time_columns,
         leaders=() if model.lead is None else model.lead.agents,
+        composition=d.composition,
     )
 
 

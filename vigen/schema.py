@@ -40,6 +40,8 @@ from pydantic import BaseModel, ConfigDict, Discriminator, Field, StringConstrai
 from pydantic.fields import FieldInfo
 from pydantic_core import ErrorDetails
 
+from .composition import MAX_STAGES as COMPOSITION_MAX_STAGES
+from .composition import NAMES as COMPOSITION_NAMES
 from .limits import Limits
 from .quadrature import BUILTIN
 from .yamlio import PathPart
@@ -402,6 +404,25 @@ Rule = Annotated[
           Annotated[RuleModel, Tag("custom")]],
     Discriminator(_tag_rule), Say("rule")]
 
+CompositionName = Literal["yoshida4", "suzuki4", "yoshida6", "suzuki6", "kahan-li8"]
+if set(CompositionName.__args__) != set(COMPOSITION_NAMES):  # type: ignore[attr-defined]
+    raise RuntimeError("schema.CompositionName must list the named compositions of vigen.composition")
+
+
+class CompositionModel(_Model):
+    """User composition coefficients gamma_1 .. gamma_s (palindromic, summing to 1)."""
+
+    context: ClassVar[str] = " for a composition"
+    coefficients: Annotated[list[Finite], Field(min_length=1, max_length=COMPOSITION_MAX_STAGES),
+                            Say("stages"), Field(description="the stage fractions gamma_i of the step, "
+                                                             "palindromic, summing to 1")]
+
+
+Composition = Annotated[
+    Union[Annotated[CompositionName, Tag("builtin"), Say("choice", "composition")],  # noqa: UP007
+          Annotated[CompositionModel, Tag("custom")]],
+    Discriminator(_tag_rule), Say("composition")]
+
 
 class NewtonModel(_Model):
     """How implicit schemes stop."""
@@ -441,6 +462,9 @@ class DiscretizationModel(_Model):
         description="what energy() reports")] = "discrete"
     potential: Annotated[Rule, Field(description="quadrature rule of the potential part")] = _unset(
         "quadrature rule of the potential part of L_d (default: the lagrangian rule)")
+    composition: Annotated[Composition, Field(description="a symmetric composition of the scheme")] = _unset(
+        "a symmetric composition of the (symmetric) scheme: yoshida4, suzuki4, yoshida6, suzuki6, kahan-li8 or "
+        "{coefficients: [...]} (docs/math.md section 12)")
 
 
 class InitialModel(_Model):
@@ -920,6 +944,18 @@ def _rule_value(f: _Fault) -> Wording:
     return f.here, f"got {_describe(f.value)}; expected a rule: {_RULE_CHOICES}", None
 
 
+def _stages(f: _Fault) -> Wording:
+    if f.kind == "too_long":
+        return f.here, f"got {len(f.value)} entries; expected at most {COMPOSITION_MAX_STAGES}", None
+    shown = "an empty list" if isinstance(f.value, list) else _describe(f.value)
+    return f.here, f"got {shown}; expected a non-empty list of finite numbers (the stage fractions)", None
+
+
+def _composition_value(f: _Fault) -> Wording:
+    return f.here, (f"got {_describe(f.value)}; expected a composition: one of {', '.join(COMPOSITION_NAMES)}, "
+                    "or {coefficients: [...]}"), None
+
+
 def _expr(f: _Fault) -> Wording:
     return f.here, f"got {_describe(f.value)}; expected an expression as a string", None
 
@@ -947,7 +983,8 @@ def _bool(f: _Fault) -> Wording:
 _WORDING: dict[str, Callable[[_Fault], Wording]] = {
     "typed": _typed, "choice": _choice, "number": _number, "integer": _integer, "count": _integer,
     "agents": _agents, "per_item": _per_item_value, "matrix": _matrix_value, "edges": _edges, "pair": _pair,
-    "rational": _rational, "nodes": _nodes, "rule": _rule_value, "expr": _expr, "name": _name,
+    "rational": _rational, "nodes": _nodes, "rule": _rule_value, "expr": _expr,
+    "stages": _stages, "composition": _composition_value, "name": _name,
     "param_names": _param_names, "bool": _bool, "data_file": _data_file, "data_ref": _data_ref,
     "sha256": _sha256, "runtime": _runtime, "runtime_name": _runtime,
 }

@@ -15,7 +15,7 @@ s x s factor serves all n coordinates (``kronecker``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import Enum
 
 import sympy as sp
@@ -216,12 +216,21 @@ def scheme_for(spec: Spec) -> Scheme:
     d = spec.discretization
     model = build_model(spec)
     try:
-        return derive_scheme(model, d.lagrangian, d.force, d.start, d.potential_rule)
+        scheme = derive_scheme(model, d.lagrangian, d.force, d.start, d.potential_rule)
     except JacobianTooLarge as exc:
         where = _largest_term(spec, model)
         if where is None:
             raise SpecError(spec.source, None, "discretization", str(exc)) from None
         raise SpecError(spec.source, where.line, where.path, str(exc)) from None
+    comp = d.composition
+    if comp is None:
+        return scheme
+    # The spec stage refused a base that is not symmetric and second order (docs/math.md 12).
+    assert scheme.order == 2, scheme.order
+    return replace(scheme, order=comp.order,
+                   reason=f"{scheme.reason}; composed as {comp.name} ({comp.describe}), each stage this scheme "
+                          f"at gamma_i h: a symmetric composition of a symmetric second-order map, order "
+                          f"{comp.order}")
 
 
 def _largest_term(spec: Spec, model: Model) -> Expression | None:

@@ -62,6 +62,8 @@ from .datafiles import (
     load_data,
     sha256_hex,
 )
+from .composition import SUM_TOLERANCE, SYMMETRY_TOLERANCE, Composition, composition_order
+from .composition import named as named_composition
 from .errors import SpecError, SpecErrors
 from .limits import Limits, limits_from_env
 from .quadrature import BUILTIN, QuadratureRule, custom
@@ -681,9 +683,63 @@ def _discretization(model: sm.DiscretizationModel, report: _Report) -> Discretiz
         return None
     newton = (Newton() if model.newton is None
               else Newton(tolerance=float(model.newton.tolerance), max_iterations=model.newton.max_iterations))
+    composition = None
+    if model.composition is not None:
+        composition = _composition(model.composition, path + ("composition",), report)
+        if composition is None:
+            return None
     return Discretization(step=float(model.step), lagrangian=lag, force=frc, start=start, newton=newton,
                           allow_inconsistent=allow, preset=model.preset, energy=EnergyDefinition(model.energy),
-                          potential=rules["potential"])
+                          potential=rules["potential"], composition=composition)
+
+
+def _composition(value: str | sm.CompositionModel, path: Path_, report: _Report) -> Composition | None:
+    """A named composition, or user coefficients: palindromic, summing to 1, of order >= 2."""
+    if isinstance(value, str):
+        return named_composition(value)
+    gammas = tuple(float(g) for g in value.coefficients)
+    where = path + ("coefficients",)
+    scale = max(abs(g) for g in gammas)
+    if scale == 0.0 or abs(math.fsum(gammas) - 1.0) > SUM_TOLERANCE * max(1.0, scale):
+        report.error(where, f"the coefficients sum to {math.fsum(gammas)!r}; expected a sum of 1 (each is a "
+                            "fraction of the step)")
+        return None
+    for k, (a, b) in enumerate(zip(gammas, reversed(gammas))):
+        if abs(a - b) > SYMMETRY_TOLERANCE * scale:
+            report.error(where + (k,), f"coefficient {k} is {a!r} but coefficient {len(gammas) - 1 - k} is {b!r}; "
+                                       "expected palindromic coefficients (gamma_i = gamma_(s+1-i)): only those "
+                                       "compose a symmetric method")
+            return None
+    order = composition_order(gammas)
+    return Composition("coefficients", gammas, order, f"{len(gammas)} stages of the spec's coefficients")
+
+
+def _check_composition(disc: Discretization, forced: bool, leaders: bool, control: bool, report: _Report) -> None:
+    """A composition needs a symmetric, second-order base (docs/math.md section 12): symmetric rules,
+    the Legendre start; prescribed agents and control inputs are not composed (yet)."""
+    where: Path_ = ("discretization", "composition")
+    rules = [("lagrangian", disc.lagrangian)]
+    if disc.potential is not None:
+        rules.append(("potential", disc.potential))
+    if forced:
+        rules.append(("force", disc.force))
+    for key, rule in rules:
+        if not rule.consistent:
+            report.error(where, f"discretization.{key}: {rule.describe()} is inconsistent; a composition needs "
+                                "a consistent symmetric base")
+        elif not rule.symmetric:
+            report.error(where, f"discretization.{key}: {rule.describe()} is not symmetric under tau -> 1 - tau, "
+                                "so the base scheme is not symmetric and its composition gains no order; expected "
+                                "a symmetric rule (midpoint, trapezoidal, simpson)")
+    if disc.start is not Start.LEGENDRE:
+        report.error(where, f"start {disc.start.value!r} with a composition; expected start: legendre (the "
+                            "composed map starts from p_0 = dL/dv(q_0, v_0))")
+    if leaders:
+        report.error(where, "a composition with prescribed agents is not supported; expected no composition, or "
+                            "no prescribed agent")
+    if control:
+        report.error(where, "a composition with control inputs is not supported; expected no composition, or no "
+                            "control key")
 
 
 def _initial(model: sm.InitialModel, agents: int | None, dim: int | None, report: _Report) -> Initial | None:
@@ -898,6 +954,12 @@ def _spec_from_doc(doc: CommentedMap, filename: str, limits: Limits, base: str) 
     if sound.get("runtime") and potential is not None and force is not None and all(
             sound.get(key) is None or terms[key] is not None for key in terms):
         runtime = _check_runtime(sound["runtime"], potential, force, terms, report)
+    if disc is not None and disc.composition is not None and force is not None:
+        forced = force.kind != "none" or terms.get("agent_force") is not None
+        _check_composition(disc, forced, bool(leaders), sound.get("control") is not None, report)
+        if runtime is not None and "h" not in runtime:
+            # the stages run at gamma_i h: the step is a run-time input of the base (docs/math.md 12)
+            runtime = (*runtime, "h")
     report.raise_errors()
     assert (name is not None and dim is not None and masses is not None and agents is not None
             and edges is not None and potential is not None and force is not None and disc is not None)
@@ -1155,6 +1217,12 @@ def normalized_spec(spec: Spec) -> tuple[str, dict[str, bytes]]:
             lines += _rule_lines("potential", disc.potential)
         lines += _rule_lines("force", disc.force)
         lines.append(f"  start: {disc.start.value}")
+    if disc.composition is not None:
+        comp = disc.composition
+        if comp.name == "coefficients":
+            lines.append(f"  composition: {{coefficients: [{', '.join(_float(g) for g in comp.gammas)}]}}")
+        else:
+            lines.append(f"  composition: {comp.name}")
     lines += ["  newton:",
               f"    tolerance: {_float(disc.newton.tolerance)}",
               f"    max_iterations: {disc.newton.max_iterations}"]

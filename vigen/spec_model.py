@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from enum import Enum
 
+from .composition import Composition
 from .quadrature import QuadratureRule
 
 
@@ -155,6 +156,8 @@ class Discretization:
     preset: str | None = None          # e.g. "paper-eq20"
     energy: EnergyDefinition = EnergyDefinition.DISCRETE
     potential: QuadratureRule | None = None
+    composition: Composition | None = None
+    """A symmetric composition of the scheme (docs/math.md section 12), or None."""
 
     @property
     def potential_rule(self) -> QuadratureRule:

@@ -17,10 +17,13 @@ from numpy.typing import NDArray
 
 from . import reference as ref
 from .errors import StepFailure
+from .reference_compose import ComposedVI
 from .runtime import Stepper
 from .spec_model import Spec
 
 Array = NDArray[np.float64]
+Reference = ref.ResidualVI | ComposedVI
+"""The reference of a spec: the base integrator, or its composition."""
 
 
 @dataclass(frozen=True)
@@ -75,8 +78,15 @@ def formation_of(spec: Spec) -> ref.Formation:
                                gains_ji=frc.gains_ji if frc.kind == "consensus" else None)
 
 
-def reference_integrator(spec: Spec) -> ref.ResidualVI:
-    """The hand-written residual-based integrator with the spec's model and rules."""
+def reference_integrator(spec: Spec) -> Reference:
+    """The hand-written residual-based integrator with the spec's model and rules, composed as the
+    spec composes it (:class:`~vigen.reference_compose.ComposedVI`)."""
+    base = _base_integrator(spec)
+    comp = spec.discretization.composition
+    return base if comp is None else ComposedVI(base, comp)
+
+
+def _base_integrator(spec: Spec) -> ref.ResidualVI:
     d = spec.discretization
     builtin = spec.potential.kind in ("distance", "none") and spec.force.kind in ("consensus", "none")
     # (an agent Lagrangian m|v|^2/2 - U(q) goes through expression_callables as U)
@@ -207,14 +217,14 @@ def _drift(stepper: Stepper, traj: Array, steps: int) -> float:
     return float(np.max(np.abs(totals - totals[0]))) / pscale
 
 
-def residual_scale(integ: ref.ResidualVI, a: Array, b: Array, c: Array) -> float:
+def residual_scale(integ: Reference, a: Array, b: Array, c: Array) -> float:
     """1 + the largest of the terms that cancel in the DEL residual at (a, b, c): the scale
     a residual is relative to (not only p, which can be small where the terms are not)."""
     terms = [integ.D2_Ld(a, b), integ.D1_Ld(b, c), integ.Fd_plus(a, b), integ.Fd_minus(b, c)]
     return 1.0 + max(float(np.max(np.abs(x))) for x in terms)
 
 
-def relative_residual(integ: ref.ResidualVI, traj: Array) -> float:
+def relative_residual(integ: Reference, traj: Array) -> float:
     """max over k of the reference's DEL residual along ``traj``, relative (:func:`residual_scale`)."""
     worst = 0.0
     for k in range(1, len(traj) - 1):
@@ -227,7 +237,7 @@ def _rel_gap(got: Array, want: Array) -> float:
     return float(np.max(np.abs(np.asarray(got) - want))) / (1.0 + float(np.max(np.abs(want))))
 
 
-def functions_gap(stepper: Stepper, integ: ref.ResidualVI, traj: Array, samples: int = 8) -> float:
+def functions_gap(stepper: Stepper, integ: Reference, traj: Array, samples: int = 8) -> float:
     """The largest relative difference between the stepper's own ``momentum``, ``residual``
     and energies and the reference's, at a few points of the trajectory ``traj``: the
     entry points other than the step (a wrong momentum or a residual that is always 0
@@ -296,7 +306,7 @@ REFERENCE_FAILS = (ArithmeticError, RuntimeError, ValueError, np.linalg.LinAlgEr
 solve that fails, a pole): the check then stops there, as where the stepper raises StepFailure."""
 
 
-def reference_run(integ: ref.ResidualVI, q0: Array, v0: Array, steps: int, start: str) -> Array:
+def reference_run(integ: Reference, q0: Array, v0: Array, steps: int, start: str) -> Array:
     """The reference's trajectory q_0 .. q_steps; where it cannot go on (a solve that fails, a
     non-finite state: the model blows up there) StepFailure names the state, as a stepper's would,
     so that the check verifies the states before it."""

@@ -299,6 +299,8 @@ run-time parameters) the scratch lives in the caller's ``<name>_work``."""
 def unsupported(plan: Plan) -> str | None:
     """Why the C backend cannot build ``plan``, or None."""
     s, n = plan.agents, plan.dim
+    if plan.composition is not None:
+        return f"{plan.name}: the composed C stepper is not generated yet; use the python backend"
     if not plan.explicit and s * n > IMPLICIT_MAX_UNKNOWNS:
         return (f"{plan.name}: the implicit C stepper refactors its {s * n} x {s * n} sparse Newton matrix every "
                 f"iteration; it supports s * n <= {IMPLICIT_MAX_UNKNOWNS} (here {s} x {n}); use the python backend")

@@ -36,6 +36,7 @@ from ...plan import BLOCK_KERNELS, Plan, runtime_kinds
 from ...templating import render
 
 TEMPLATE = "python/stepper.py.jinja"
+COMPOSED_TEMPLATE = "python/composed.py.jinja"
 LINE = 96
 """Generated lines are wrapped to stay under about 100 characters."""
 DATA_MIN_NUMBERS = 4096
@@ -379,6 +380,25 @@ def _param_columns(plan: Plan) -> dict[str, tuple[str, ...]]:
     return out
 
 
+def compose_source() -> str:
+    """The hand-written composed map pasted into composed modules (without its not-pasted parts)."""
+    text = (Path(__file__).with_name("compose.py")).read_text(encoding="utf-8")
+    return _NOT_PASTED.sub("\n", text).rstrip("\n")
+
+
+def _composed_section(plan: Plan, refactor: bool, time_columns: tuple[str, str] | None) -> str:
+    """The composed functions appended to the base module (templates/python/composed.py.jinja)."""
+    comp = plan.composition
+    assert comp is not None and plan.runtime_step
+    T0 = ", *, t=0.0" if plan.time else ""
+    TK = ", *, t=None" if plan.time else ""
+    return render(COMPOSED_TEMPLATE, plan=plan, comp=comp, compose=compose_source(), refactor=refactor,
+                  time_columns=time_columns, T0=T0, TK=TK,
+                  gammas=repr(tuple(comp.gammas)), sizes=repr(tuple(comp.sizes)),
+                  stage_index=repr(tuple(comp.stage_size)), offsets=repr(tuple(comp.offsets)), full=comp.full,
+                  step_columns=repr((plan.agent_params.code[-1], plan.edge_params.code[-1])))
+
+
 def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_iterations: int,
             data_sha: str | None) -> str:
     kernels = _kernels(plan)
@@ -419,7 +439,9 @@ def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_itera
     if plan.unrolled_jacobian is not None and plan.unrolled is not None and not plan.has_runtime:
         body, slots = _unrolled_jacobian_body(plan)
         unrolled_jac = {"body": body, "slots": assign("_JAC_SLOTS", f"np.array({slots!r}, dtype=np.intp)")}
-    return render(
+    time_columns = (None if plan.time is None else
+                    (plan.agent_params.code[plan.time[0]], plan.edge_params.code[plan.time[1]]))
+    text = render(
         TEMPLATE,
         plan=plan,
         block_kernels=BLOCK_KERNELS,
@@ -456,13 +478,15 @@ def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_itera
         ],
         refactor=refactor,
         leaders_literal=repr(tuple(plan.leaders)),
-        time_columns=(None if plan.time is None else
-                      (plan.agent_params.code[plan.time[0]], plan.edge_params.code[plan.time[1]])),
+        time_columns=time_columns,
         assembly=assembly,
         agent_entries=repr(tuple(assembly.agent_entries)) if assembly else "()",
         edge_tags=repr(tuple(t for t, _ in assembly.edge_entries)) if assembly else "()",
         edge_positions=repr(tuple(k for _, k in assembly.edge_entries)) if assembly else "()",
     )
+    if plan.composition is None:
+        return text
+    return text.rstrip("\n") + "\n" + _composed_section(plan, refactor, time_columns)
 
 
 def module(plan: Plan, preamble: str, newton_tolerance: float, newton_max_iterations: int) -> str:

@@ -1,0 +1,62 @@
+# --- vigen/backends/python/compose.py (hand-written; pasted verbatim into composed modules) ---
+# numpy only. The composed map of docs/math.md section 12; tested on its own in
+# tests/test_compose_numerics.py. Each generated module passes its own stage functions.
+import numpy as np
+
+# >>> not pasted: in a generated module the pasted numerics define StepFailure
+from vigen.errors import StepFailure  # noqa: E402
+
+# <<< not pasted
+
+
+def compose_advance(x, p, v, t, h, stages, offsets, use, solve_p, p_plus, at, where, step):
+    """One composed step from (x, p) at time t: for each stage i (fraction gamma_i, table
+    index ``stages[i]``), solve p^-(x, x'; gamma_i h) = p with the tables of t + c_i h
+    (``offsets[i]`` = c_i), then p <- p^+(x, x'; gamma_i h) with those of t + c_{i+1} h.
+
+    ``v`` is a velocity estimate that only seeds the solves of implicit stages (guess
+    x + gamma_i h v); returns (x, p, v) after the step, v the last stage's chord velocity.
+    ``use(j)`` installs the tables of fraction j, ``at(t)`` writes the time, ``step`` names
+    the state in failures (``where`` starts their message).
+    """
+    for i, j in enumerate(stages):
+        use(j)
+        at(t + offsets[i] * h)
+        g = offsets[i + 1] - offsets[i]
+        x_next = solve_p(x, p, x + g * h * v, step)
+        at(t + offsets[i + 1] * h)
+        p = p_plus(x, x_next)
+        v = (x_next - x) / (g * h)
+        x = x_next
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(p))):
+            raise StepFailure(f"{where}: non-finite state in stage {i + 1} of {len(stages)}", step=step)
+    return x, p, v
+
+
+def compose_momenta(q_prev, q, h, advance, p_minus_full, tolerance, max_iterations, where, step):
+    """(p^-, p^+) of the composed map between q_prev and q (docs/math.md section 12.3): the
+    momentum p_a at q_prev whose composed step lands on q, and the momentum p_b it arrives
+    with. Iterates p_a <- p_a + p^-_h(q_prev, q) - p^-_h(q_prev, x(p_a)), p^-_h the base's
+    p^- over the whole step (exact for the base, so the error contracts by O(h^2) per
+    iteration), from p_a = p^-_h(q_prev, q). Converged when that update is at most
+    tol (1 + max|p_a|), the test Newton uses; the update is then applied once more, so the
+    result is at round-off; StepFailure after ``max_iterations`` updates.
+    ``advance(x, p, v)`` is the composed step, v = (q - q_prev)/h seeding implicit stages.
+    """
+    target = p_minus_full(q_prev, q)
+    p = target.copy()
+    v = (q - q_prev) / h
+    size = float("inf")
+    for _ in range(max_iterations):
+        x, p_b, _ = advance(q_prev, p, v)
+        dp = target - p_minus_full(q_prev, x)
+        size = float(np.max(np.abs(dp)))
+        if not (np.isfinite(size) and np.all(np.isfinite(p_b))):
+            raise StepFailure(f"{where}: non-finite state in the composed step's momentum solve", step=step)
+        p = p + dp
+        if size <= tolerance * (1.0 + float(np.max(np.abs(p)))):
+            _, p_b, _ = advance(q_prev, p, v)
+            return p, p_b
+    raise StepFailure(f"{where}: the composed step's momentum did not converge in {max_iterations} "
+                      f"iterations (last update {size:.3e})", step=step, iterations=max_iterations,
+                      residual=size)
