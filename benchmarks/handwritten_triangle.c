@@ -93,3 +93,56 @@ int handwritten_triangle_simulate(const double *q0, const double *v0, long steps
     }
     return 0;
 }
+
+/* M qddot = -grad V(q) - Lbar qdot for the triangle (unit masses, w = 1): a = -g - L v. */
+static void accel(const double *q, const double *v, double dist2, double *acc) {
+    static const double L[3][3] = {{2.0, -1.0, -1.0}, {-1.0, 2.0, -1.0}, {-1.0, -1.0, 2.0}};
+    double g[S * D];
+    int i, a;
+    grad_v(q, dist2, g);
+    for (i = 0; i < S; ++i) {
+        for (a = 0; a < D; ++a) {
+            acc[i * D + a] = -g[i * D + a] - (L[i][0] * v[a] + L[i][1] * v[D + a] + L[i][2] * v[2 * D + a]);
+        }
+    }
+}
+
+/*
+ * Classical RK4 on (q, v) for the same model (benchmarks/work_precision_order.py): four
+ * evaluations of the acceleration per step; traj[k] = q_k for k = 0 .. steps, every
+ * stride-th state only (traj holds steps / stride + 1 states), so long runs need little memory.
+ */
+int handwritten_triangle_rk4(const double *q0, const double *v0, long steps, double h, long stride, double *traj) {
+    const double dist2 = 100.0;
+    double q[S * D], v[S * D], kq[4][S * D], kv[4][S * D], qt[S * D], vt[S * D];
+    long k;
+    int a, st;
+    static const double c[4] = {0.0, 0.5, 0.5, 1.0};
+    for (a = 0; a < S * D; ++a) {
+        q[a] = q0[a];
+        v[a] = v0[a];
+        traj[a] = q[a];
+    }
+    for (k = 1; k <= steps; ++k) {
+        for (st = 0; st < 4; ++st) {
+            for (a = 0; a < S * D; ++a) {
+                qt[a] = st ? q[a] + c[st] * h * kq[st - 1][a] : q[a];
+                vt[a] = st ? v[a] + c[st] * h * kv[st - 1][a] : v[a];
+            }
+            for (a = 0; a < S * D; ++a) {
+                kq[st][a] = vt[a];
+            }
+            accel(qt, vt, dist2, kv[st]);
+        }
+        for (a = 0; a < S * D; ++a) {
+            q[a] += h / 6.0 * (kq[0][a] + 2.0 * kq[1][a] + 2.0 * kq[2][a] + kq[3][a]);
+            v[a] += h / 6.0 * (kv[0][a] + 2.0 * kv[1][a] + 2.0 * kv[2][a] + kv[3][a]);
+        }
+        if (k % stride == 0) {
+            for (a = 0; a < S * D; ++a) {
+                traj[(k / stride) * S * D + a] = q[a];
+            }
+        }
+    }
+    return 0;
+}
