@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from helpers import EXAMPLES, SPECS, build_and_load, run_vigen
+
 from vigen import reference as ref
 from vigen.composition import NAMES, composition_order, named
 from vigen.errors import SpecError, SpecErrors

@@ -18,7 +18,7 @@ from pathlib import Path
 from ._version import tool_versions
 from .backends.c import files as c_backend
 from .backends.python import files as python_files
-from .consistency import consistency_of
+from .consistency import ConsistencyReport, consistency_of
 from .equations import equations_markdown
 from .errors import ImplicitNotSupported, UserError
 from .factor import FactorTooLarge, SingularMatrix
@@ -29,7 +29,7 @@ from .plan import Plan, make_plan
 from .scheme import Scheme, scheme_for
 from .selfcheck import self_check
 from .spec import load_spec, normalized_spec
-from .spec_model import Spec
+from .spec_model import Discretization, Spec
 
 
 @dataclass(frozen=True)
@@ -91,13 +91,25 @@ def _with_cause(spec: Spec, exc: UserError) -> UserError:
     return type(exc)(text)
 
 
+def galerkin_consistency(d: Discretization) -> ConsistencyReport:
+    """A Galerkin discrete Lagrangian is not Taylor-expanded (its inner control points are unknowns,
+    docs/math.md section 13): it is consistent with the model by construction when its force rule
+    is (the Gauss and Lobatto quadratures integrate constants exactly), and its order is measured."""
+    assert d.galerkin is not None
+    ok = d.galerkin.force is None or d.galerkin.force.consistent
+    text = ("not expanded for a Galerkin discrete Lagrangian: consistent by construction "
+            f"(docs/math.md section 13), {d.galerkin.describe()}")
+    return ConsistencyReport(ok, text, text, "0" if ok else "the force rule is inconsistent", None, 1, "1")
+
+
 def generate(spec: Spec) -> Artifacts:
     """Every file of the stepper folder for ``spec``, in memory (nothing is written)."""
     spec_text, data_files = normalized_spec(spec)  # data files: the lists spec.yaml keeps in .npy files
     spec_sha = hashlib.sha256(spec_text.encode()).hexdigest()
     scheme = derive(spec)
-    consistency = consistency_of(scheme.system, extra_orders=0)  # leading order: cheap
     d = spec.discretization
+    consistency = galerkin_consistency(d) if d.galerkin is not None else \
+        consistency_of(scheme.system, extra_orders=0)  # leading order: cheap
     if not consistency.consistent and not d.allow_inconsistent:
         raise UserError(
             f"{spec.source}: discretization: the scheme is not consistent with the model; at leading "

@@ -43,6 +43,17 @@ def register(main: click.Group) -> None:
         from .consistency import consistency_report
         from .spec import load_spec
 
-        report = consistency_report(load_spec(spec))
+        loaded = load_spec(spec)
+        if loaded.discretization.galerkin is not None:
+            from .build import galerkin_consistency
+
+            click.echo(galerkin_consistency(loaded.discretization).scheme_equation)
+            return 0
+        report = consistency_report(loaded)
         click.echo(report.text())
+        comp = loaded.discretization.composition
+        if comp is not None:
+            click.echo(f"note: this is the base scheme, each of the {comp.stages} stages of the composition "
+                       f"{comp.name} (order {comp.order}, docs/math.md section 12): its consistency is the "
+                       "composed map's")
         return 1 if strict and not report.consistent else 0

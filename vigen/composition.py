@@ -18,7 +18,7 @@ order of any coefficient list on a test where every order condition is active.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import mpmath
 
@@ -60,7 +60,7 @@ def _nest(outer: tuple[mpmath.mpf, ...], inner: tuple[mpmath.mpf, ...]) -> tuple
     return tuple(o * i for o in outer for i in inner)
 
 
-@lru_cache(maxsize=None)
+@cache
 def _named() -> dict[str, tuple[tuple[mpmath.mpf, ...], int, str]]:
     with mpmath.workdps(40):
         return {

@@ -126,6 +126,16 @@ def equations_markdown(plan: Plan) -> str:
     for name in order:
         if name in plan.kernels:
             lines += _kernel(plan.kernels[name])
+    if plan.composition is not None:
+        comp = plan.composition
+        gammas = ", ".join(repr(g) for g in comp.gammas)
+        lines += ["## Composition", "",
+                  f"{comp.name}: {comp.describe}, order {comp.order} (docs/math.md section 12). One step is "
+                  f"$\\Psi_h = \\Phi_{{\\gamma_s h}} \\circ \\cdots \\circ \\Phi_{{\\gamma_1 h}}$, each "
+                  "$\\Phi_{\\gamma h}$ the scheme above in momentum form at the step $\\gamma h$ (the column "
+                  "`h` of the tables): solve $p^-(x, x') = \\pi$, then $\\pi \\leftarrow p^+(x, x')$. Stage i "
+                  "starts at $t + c_i h$, $c_i = \\gamma_1 + \\dots + \\gamma_{i-1}$.", "",
+                  f"$\\gamma$ = ({gammas})", ""]
     if plan.control is not None:
         c = plan.control
         lines += ["## Control inputs", "",

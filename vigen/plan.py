@@ -44,7 +44,7 @@ from .factor import (
 )
 from .model import USER_PREFIX, directed_note, display_name
 from .scheme import Scheme
-from .spec_model import Spec
+from .spec_model import Galerkin, Spec
 
 STEP_NAME = "STEP"
 """The name of the step h in generated code (a number in C and CasADi)."""
@@ -265,9 +265,31 @@ class Plan:
     the kernels are the base's, the step is a run-time column, and each backend adds the composed
     loop; None for a plain scheme."""
 
+    galerkin: Galerkin | None = None
+    """A Galerkin discrete Lagrangian (docs/math.md section 13): ``dim`` is then the augmented
+    formation's r n coordinates per agent, :attr:`public_dim` the nodes' n."""
+
     @property
     def composed(self) -> bool:
         return self.composition is not None
+
+    @property
+    def layered(self) -> bool:
+        """The public functions are the composed layer's (a composition, or a Galerkin stepper)."""
+        return self.composition is not None or self.galerkin is not None
+
+    @property
+    def stages(self) -> Composition:
+        """The stages the composed layer runs: the composition, or one stage at h."""
+        if self.composition is not None:
+            return self.composition
+        describe = self.galerkin.describe() if self.galerkin is not None else "one step"
+        return Composition("galerkin" if self.galerkin is not None else "none", (1.0,), self.order, describe)
+
+    @property
+    def public_dim(self) -> int:
+        """The dimension of the states the public functions take: ``dim``, or a Galerkin stepper's nodes'."""
+        return self.dim if self.galerkin is None else self.dim // self.galerkin.degree
 
     @property
     def has_runtime(self) -> bool:
@@ -659,7 +681,7 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
         param_kernels=tuple(param_kernels), unrolled_jacobian=unrolled_jacobian,
         derivatives_skipped=system.derivatives_skipped, time=time_columns,
         leaders=() if model.lead is None else model.lead.agents,
-        composition=d.composition,
+        composition=d.composition, galerkin=d.galerkin,
     )
 
 

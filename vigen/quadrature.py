@@ -12,6 +12,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from fractions import Fraction
+from functools import cache
+
+import mpmath
 
 
 @dataclass(frozen=True)
@@ -95,3 +98,44 @@ def builtin(name: str) -> QuadratureRule:
 def custom(nodes: list[Fraction], weights: list[Fraction], name: str = "custom") -> QuadratureRule:
     """A user-given rule; consistency is the caller's to check (see ``consistent``)."""
     return QuadratureRule(name, tuple(nodes), tuple(weights))
+
+
+GALERKIN_DIGITS = 17
+"""Digits of the Galerkin nodes and weights in kernels and in the manifest's record of the rule."""
+
+
+@cache
+def galerkin_nodes(family: str, degree: int) -> tuple[tuple[mpmath.mpf, ...], tuple[mpmath.mpf, ...]]:
+    """Gauss (``degree`` nodes) or Lobatto (``degree + 1`` nodes) on [0, 1], in 40 digits: the roots
+    of the Legendre polynomial P_r, or 0, 1 and the roots of P_r'; weights from the moment equations
+    ``sum_m b_m tau_m^j = 1/(j + 1)``, so both integrate every degree <= 2r - 1 exactly."""
+    with mpmath.workdps(40):
+        if family == "gauss":
+            roots = [mpmath.findroot(lambda x: mpmath.legendre(degree, x),
+                                     mpmath.cos(mpmath.pi * (k + mpmath.mpf(3) / 4) / (degree + mpmath.mpf(1) / 2)))
+                     for k in range(degree)]
+            nodes = sorted((1 + x) / 2 for x in roots)
+        elif family == "lobatto":
+            def slope(x: mpmath.mpf) -> mpmath.mpf:
+                return mpmath.diff(lambda y: mpmath.legendre(degree, y), x)
+
+            quarter = mpmath.mpf(1) / 4
+            inner = [mpmath.findroot(slope, -mpmath.cos(mpmath.pi * (k + quarter) / (degree - quarter)))
+                     for k in range(degree - 1)]
+            nodes = [mpmath.mpf(0), *sorted((1 + x) / 2 for x in inner), mpmath.mpf(1)]
+        else:
+            raise ValueError(f"unknown Galerkin family {family!r}")
+        size = len(nodes)
+        vander = mpmath.matrix([[t ** j for t in nodes] for j in range(size)])
+        moments = mpmath.matrix([mpmath.mpf(1) / (j + 1) for j in range(size)])
+        weights = mpmath.lu_solve(vander, moments)
+        return tuple(nodes), tuple(weights[m] for m in range(size))
+
+
+def galerkin_rule(family: str, degree: int) -> QuadratureRule:
+    """The Galerkin quadrature as a rule of decimal fractions of :data:`GALERKIN_DIGITS` digits
+    (what the manifest and equations.md record; its weights need not sum to exactly 1)."""
+    nodes, weights = galerkin_nodes(family, degree)
+    return custom([Fraction(mpmath.nstr(t, GALERKIN_DIGITS)) for t in nodes],
+                  [Fraction(mpmath.nstr(w, GALERKIN_DIGITS)) for w in weights],
+                  name=f"{family}{len(nodes)}")

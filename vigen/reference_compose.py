@@ -1,9 +1,12 @@
-"""The hand-written reference of a composed scheme (docs/math.md section 12), on numpy and scipy.
+"""The hand-written references of the composed and Galerkin schemes (docs/math.md sections 12-13),
+on numpy and scipy.
 
 :class:`ComposedVI` composes the reference's own base integrator (:class:`~vigen.reference.ResidualVI`,
-one copy per stage fraction) in momentum form, and answers what the checks ask of a reference
-(``states``, ``start``, ``step``, ``momentum_plus``, ``momentum_minus``, ``residual``, the
-energies), so that ``vigen check`` compares a composed stepper with it as with any other.
+one copy per stage fraction) in momentum form; :class:`GalerkinVI` solves the Galerkin stage
+equations written out here from its own nodes and Lagrange basis (numpy's Legendre module). Both
+answer what the checks ask of a reference (``states``, ``start``, ``step``, ``momentum_plus``,
+``momentum_minus``, ``residual``, the energies), so that ``vigen check`` compares those steppers
+with them as with any other.
 
 The momentum between two positions is found here by scipy's ``hybr`` on the shooting equation
 ``x(q_prev, p_a) = q`` with its own finite-difference Jacobian: another algorithm than the
@@ -24,12 +27,13 @@ from .composition import Composition
 from .reference import Array, ResidualVI
 
 
-@dataclass(frozen=True)
-class ComposedVI:
-    """``base`` (at the whole step h) composed by ``composition``: stage i is ``base`` at gamma_i h."""
+class _MomentumForm:
+    """What both references share: the position form from a map ``advance(x, p, t)`` on (q, p)."""
 
     base: ResidualVI
-    composition: Composition
+
+    def advance(self, x: Array, p: Array, t: float) -> tuple[Array, Array]:
+        raise NotImplementedError
 
     @property
     def h(self) -> float:
@@ -38,22 +42,6 @@ class ComposedVI:
     @property
     def agent_potential(self):  # type: ignore[no-untyped-def]  # the base's, for the energies
         return self.base.agent_potential
-
-    @cached_property
-    def _stages(self) -> tuple[ResidualVI, ...]:
-        return tuple(replace(self.base, h=g * self.base.h) for g in self.composition.gammas)
-
-    def advance(self, x: Array, p: Array, t: float) -> tuple[Array, Array]:
-        """(q_{k+1}, p_{k+1}) from (q_k, p_k) at time t: stage i solves p^-(x, x'; gamma_i h) = p at
-        t + c_i h and sets p = p^+(x, x'; gamma_i h) (the time of x' is t + c_{i+1} h)."""
-        c = self.composition.offsets
-        h = self.base.h
-        for i, stage in enumerate(self._stages):
-            guess = x + stage.h * p / stage.masses[:, None]
-            x_next = stage.solve_next(x, p, guess, t + c[i] * h)
-            p = stage.momentum_plus(x, x_next, t + c[i + 1] * h)
-            x = x_next
-        return x, p
 
     def momenta(self, q_prev: Array, q: Array, t_prev: float) -> tuple[Array, Array]:
         """(p_a, p_b): the momentum at q_prev (time t_prev) whose composed step lands on q, and the
@@ -124,3 +112,114 @@ class ComposedVI:
 
     def energy_paper(self, q: Array, q_next: Array) -> Array:
         return self.base.energy_paper(q, q_next)
+
+
+@dataclass(frozen=True)
+class ComposedVI(_MomentumForm):
+    """``base`` (at the whole step h) composed by ``composition``: stage i is ``base`` at gamma_i h."""
+
+    base: ResidualVI
+    composition: Composition
+
+    @cached_property
+    def _stages(self) -> tuple[ResidualVI, ...]:
+        return tuple(replace(self.base, h=g * self.base.h) for g in self.composition.gammas)
+
+    def advance(self, x: Array, p: Array, t: float) -> tuple[Array, Array]:
+        """(q_{k+1}, p_{k+1}) from (q_k, p_k) at time t: stage i solves p^-(x, x'; gamma_i h) = p at
+        t + c_i h and sets p = p^+(x, x'; gamma_i h) (the time of x' is t + c_{i+1} h)."""
+        c = self.composition.offsets
+        h = self.base.h
+        for i, stage in enumerate(self._stages):
+            guess = x + stage.h * p / stage.masses[:, None]
+            x_next = stage.solve_next(x, p, guess, t + c[i] * h)
+            p = stage.momentum_plus(x, x_next, t + c[i + 1] * h)
+            x = x_next
+        return x, p
+
+
+def _nodes(family: str, degree: int) -> tuple[Array, Array]:
+    """Gauss (r) or Lobatto (r + 1) nodes and weights on [0, 1], from numpy's Legendre module."""
+    leg = np.polynomial.legendre
+    if family == "gauss":
+        x, w = leg.leggauss(degree)
+    else:
+        p_r = leg.Legendre.basis(degree)
+        inner = np.sort(p_r.deriv().roots().real) if degree > 1 else np.zeros(0)
+        x = np.concatenate(([-1.0], inner, [1.0]))
+        w = 2.0 / (degree * (degree + 1) * p_r(x) ** 2)
+    return (x + 1.0) / 2.0, w / 2.0
+
+
+def _lagrange(degree: int, tau: Array) -> tuple[Array, Array]:
+    """l_nu(tau_m) and l_nu'(tau_m), shape (len(tau), r + 1), on c_nu = nu / r."""
+    c = np.arange(degree + 1) / degree
+    val = np.ones((len(tau), degree + 1))
+    der = np.zeros((len(tau), degree + 1))
+    for nu in range(degree + 1):
+        others = [c[mu] for mu in range(degree + 1) if mu != nu]
+        denom = np.prod([c[nu] - x for x in others])
+        val[:, nu] = np.prod([tau - x for x in others], axis=0) / denom
+        for skip in range(len(others)):
+            der[:, nu] += np.prod([tau - x for k, x in enumerate(others) if k != skip], axis=0) / denom
+    return val, der
+
+
+@dataclass(frozen=True)
+class GalerkinVI(_MomentumForm):
+    """The Galerkin discrete Lagrangian of degree ``degree`` with ``family`` nodes (docs/math.md
+    section 13) for the model of ``base`` (its masses, potential gradient and force; its own rules
+    are not used), ``force_rule`` the spec's rule for the forces or None (the Galerkin nodes)."""
+
+    base: ResidualVI
+    family: str
+    degree: int
+    force_rule: object = None
+
+    @cached_property
+    def _tables(self) -> tuple[tuple[Array, Array, Array, Array], tuple[Array, Array, Array, Array]]:
+        tau, b = _nodes(self.family, self.degree)
+        if self.force_rule is None:
+            ftau, fb = tau, b
+        else:
+            from .reference import rule_arrays
+
+            ftau, fb = rule_arrays(self.force_rule)  # type: ignore[arg-type]
+        return (tau, b, *_lagrange(self.degree, tau)), (ftau, fb, *_lagrange(self.degree, ftau))
+
+    def stage_forces(self, points: Array, t: float) -> Array:
+        """G_nu = dL_d/dQ_nu + F_nu for nu = 0..r, shape (r + 1, s, n), control points ``points``
+        (r + 1, s, n) on [t, t + h]."""
+        h, m = self.base.h, self.base.masses[:, None]
+        (tau, b, val, der), (ftau, fb, fval, fder) = self._tables
+        out = np.zeros_like(points)
+        for k in range(len(tau)):
+            x = np.einsum("c,csn->sn", val[k], points)
+            v = np.einsum("c,csn->sn", der[k], points) / h
+            out += h * b[k] * val[k][:, None, None] * (-self.base.grad_V(x))[None] + \
+                b[k] * der[k][:, None, None] * (m * v)[None]
+        for k in range(len(ftau)):
+            x = np.einsum("c,csn->sn", fval[k], points)
+            v = np.einsum("c,csn->sn", fder[k], points) / h
+            out += h * fb[k] * fval[k][:, None, None] * self.base._force_at(x, v, t + ftau[k] * h)[None]
+        return out
+
+    def advance(self, x: Array, p: Array, t: float) -> tuple[Array, Array]:
+        """(q_{k+1}, p_{k+1}): solve G_nu = 0 (nu = 1..r-1) and -G_0 = p for Q_1..Q_r (hybr, from
+        the chord of an Euler guess), then p_{k+1} = G_r."""
+        r, h = self.degree, self.base.h
+        v = p / self.base.masses[:, None]
+        c = np.arange(1, r + 1) / r
+        guess = x[None] + c[:, None, None] * (h * v)[None]
+        scale = 1.0 + float(np.max(np.abs(p)))
+
+        def eqs(flat: Array) -> Array:
+            pts = np.concatenate((x[None], flat.reshape(r, *x.shape)))
+            g = self.stage_forces(pts, t)
+            return np.concatenate(((-g[0] - p).ravel(), g[1:r].ravel())) / scale
+
+        sol = root(eqs, guess.ravel(), method="hybr", options={"xtol": 1e-15})
+        if float(np.max(np.abs(eqs(sol.x)))) > 1e-12:
+            raise RuntimeError(f"the Galerkin stage equations did not converge ({sol.message})")
+        pts = np.concatenate((x[None], np.asarray(sol.x).reshape(r, *x.shape)))
+        return pts[-1], self.stage_forces(pts, t)[r]

@@ -44,6 +44,7 @@ from .composition import MAX_STAGES as COMPOSITION_MAX_STAGES
 from .composition import NAMES as COMPOSITION_NAMES
 from .limits import Limits
 from .quadrature import BUILTIN
+from .spec_model import GALERKIN_MAX_DEGREE
 from .yamlio import PathPart
 
 Path_ = tuple[PathPart, ...]
@@ -161,7 +162,9 @@ def _tag_rational(value: Any) -> str:
 
 
 def _tag_rule(value: Any) -> str:
-    return "builtin" if isinstance(value, str) else "custom"
+    if isinstance(value, str):
+        return "builtin"
+    return "galerkin" if isinstance(value, dict) and "galerkin" in value else "custom"
 
 
 def _unset(description: str) -> Any:
@@ -404,6 +407,23 @@ Rule = Annotated[
           Annotated[RuleModel, Tag("custom")]],
     Discriminator(_tag_rule), Say("rule")]
 
+
+class GalerkinModel(_Model):
+    """A Galerkin discrete Lagrangian: a degree-r polynomial and a Gauss or Lobatto quadrature."""
+
+    context: ClassVar[str] = " for a Galerkin discrete Lagrangian"
+    galerkin: Annotated[Literal["gauss", "lobatto"], Say("choice", "Galerkin quadrature"), Field(
+        description="gauss (r nodes) or lobatto (r + 1 nodes)")]
+    degree: Annotated[int, Field(ge=1, le=GALERKIN_MAX_DEGREE), Say("integer", "the polynomial degree"),
+                      Field(description=f"the polynomial degree r, 1 <= r <= {GALERKIN_MAX_DEGREE}: order 2r")]
+
+
+LagrangianRule = Annotated[
+    Union[Annotated[RuleName, Tag("builtin"), Say("choice", "quadrature rule")],  # noqa: UP007
+          Annotated[RuleModel, Tag("custom")],
+          Annotated[GalerkinModel, Tag("galerkin")]],
+    Discriminator(_tag_rule), Say("rule")]
+
 CompositionName = Literal["yoshida4", "suzuki4", "yoshida6", "suzuki6", "kahan-li8"]
 if set(CompositionName.__args__) != set(COMPOSITION_NAMES):  # type: ignore[attr-defined]
     raise RuntimeError("schema.CompositionName must list the named compositions of vigen.composition")
@@ -446,8 +466,9 @@ class DiscretizationModel(_Model):
     })
     what: ClassVar[str] = "discretization: {step, lagrangian, force, ...}"
     step: Annotated[Positive, Say("number", "a time step"), Field(description="the time step h > 0")]
-    lagrangian: Annotated[Rule, Field(description="quadrature rule of the discrete Lagrangian")] = _unset(
-        "quadrature rule of the discrete Lagrangian (a built-in name or {nodes, weights})")
+    lagrangian: Annotated[LagrangianRule, Field(description="quadrature rule of the discrete Lagrangian")] = _unset(
+        "quadrature rule of the discrete Lagrangian (a built-in name, {nodes, weights}, or {galerkin: gauss|lobatto, "
+        "degree: r})")
     force: Annotated[Rule, Field(description="quadrature rule of the discrete forces")] = _unset(
         "quadrature rule of the discrete forces (a built-in name or {nodes, weights})")
     start: Annotated[Literal["legendre", "euler"], Say("choice", "start"), Field(

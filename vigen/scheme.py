@@ -35,7 +35,7 @@ from .errors import SpecError
 from .expr import derivative_size, expand_if_small
 from .model import Model, build_model
 from .quadrature import QuadratureRule
-from .spec_model import Expression, Spec, Start
+from .spec_model import Expression, Galerkin, Spec, Start
 
 
 class SchemeClass(str, Enum):
@@ -215,6 +215,8 @@ def scheme_for(spec: Spec) -> Scheme:
     """
     d = spec.discretization
     model = build_model(spec)
+    if d.galerkin is not None:
+        return galerkin_scheme(model, d.galerkin, d.start)
     try:
         scheme = derive_scheme(model, d.lagrangian, d.force, d.start, d.potential_rule)
     except JacobianTooLarge as exc:
@@ -231,6 +233,31 @@ def scheme_for(spec: Spec) -> Scheme:
                    reason=f"{scheme.reason}; composed as {comp.name} ({comp.describe}), each stage this scheme "
                           f"at gamma_i h: a symmetric composition of a symmetric second-order map, order "
                           f"{comp.order}")
+
+
+def galerkin_scheme(model: Model, g: Galerkin, start: Start) -> Scheme:
+    """The augmented system of a Galerkin discrete Lagrangian (:mod:`vigen.galerkin`), classified
+    from its B: implicit whenever the polynomial's inner nodes see a nonlinear term. The expected
+    order is 2r, or min(2r, d + 1) with the spec's own force rule of exact degree d and forces."""
+    from .galerkin import derive_galerkin
+
+    system = derive_galerkin(model, g, g.force)
+    forced = model.has_edge_force or model.has_agent_force
+    order = g.order if g.force is None or not forced else min(g.order, g.force.degree + 1)
+    state = _state_symbols(system)
+    jac = system.jacobian
+    const = _constant(jac.agent_out["aa"], state) and all(_constant(b, state) for b in jac.edge_out.values())
+    inner = f"{g.degree - 1} inner control point" + ("s" if g.degree > 2 else "")
+    what = (f"a {g.describe()}: one step solves for the {inner} and q_{{k+1}} of every agent together"
+            if g.degree > 1 else f"a {g.describe()}")
+    if not const:
+        reason = (f"implicit: {what}, and the terms at the quadrature nodes depend nonlinearly on them "
+                  f"(Newton on {g.degree} n unknowns per agent); expected order {order}")
+        return Scheme(system, SchemeClass.IMPLICIT, reason, False, order, start)
+    coupled = any(any(e != 0 for e in jac.edge_out[t]) for t in ("ij", "ji"))
+    kind = SchemeClass.EXPLICIT_GLOBAL if coupled else SchemeClass.EXPLICIT_LOCAL
+    reason = f"{kind.value}: {what}, affine in them with a constant matrix; expected order {order}"
+    return Scheme(system, kind, reason, False, order, start)
 
 
 def _largest_term(spec: Spec, model: Model) -> Expression | None:

@@ -49,6 +49,8 @@ import numpy as np
 from ruamel.yaml.comments import CommentedMap
 
 from . import schema as sm
+from .composition import SUM_TOLERANCE, SYMMETRY_TOLERANCE, Composition, composition_order
+from .composition import named as named_composition
 from .datafiles import (
     INLINE_MAX,
     MAX_REPORTED,
@@ -62,11 +64,9 @@ from .datafiles import (
     load_data,
     sha256_hex,
 )
-from .composition import SUM_TOLERANCE, SYMMETRY_TOLERANCE, Composition, composition_order
-from .composition import named as named_composition
 from .errors import SpecError, SpecErrors
 from .limits import Limits, limits_from_env
-from .quadrature import BUILTIN, QuadratureRule, custom
+from .quadrature import BUILTIN, QuadratureRule, custom, galerkin_rule
 from .schema import (
     C_KEYWORDS,
     NAME_EXPECTED,
@@ -84,6 +84,7 @@ from .spec_model import (
     EnergyDefinition,
     Expression,
     Force,
+    Galerkin,
     Initial,
     Leader,
     Newton,
@@ -664,14 +665,25 @@ def _discretization(model: sm.DiscretizationModel, report: _Report) -> Discretiz
                                             "explicit rules, not both")
                 complete = False
     else:
+        galerkin_given = isinstance(model.lagrangian, sm.GalerkinModel)
         for key in ("lagrangian", "force"):
-            if key not in given:
+            if key not in given and not (key == "force" and galerkin_given):
                 report.error(path + (key,), f"missing required key {key!r}; expected {key}: a quadrature rule "
                                             f"(or discretization.preset)")
                 complete = False
     allow = model.allow_inconsistent
-    rules = {key: (_rule(getattr(model, key), path + (key,), allow, report) if key in given else None)
+    galerkin = None
+    if isinstance(model.lagrangian, sm.GalerkinModel):
+        galerkin = _galerkin(model, path, given, allow, report)
+        if galerkin is None:
+            return None
+    rules = {key: (_rule(getattr(model, key), path + (key,), allow, report)
+                   if key in given and not (key == "lagrangian" and galerkin is not None) else None)
              for key in ("lagrangian", "force", "potential")}
+    if galerkin is not None:
+        rules["lagrangian"] = galerkin_rule(galerkin.family, galerkin.degree)
+        if rules["force"] is None:
+            rules["force"] = rules["lagrangian"]
     if "potential" in given and rules["potential"] is None:
         complete = False
     start = Start(model.start)
@@ -690,7 +702,33 @@ def _discretization(model: sm.DiscretizationModel, report: _Report) -> Discretiz
             return None
     return Discretization(step=float(model.step), lagrangian=lag, force=frc, start=start, newton=newton,
                           allow_inconsistent=allow, preset=model.preset, energy=EnergyDefinition(model.energy),
-                          potential=rules["potential"], composition=composition)
+                          potential=rules["potential"], composition=composition, galerkin=galerkin)
+
+
+def _galerkin(model: sm.DiscretizationModel, path: Path_, given: set[str], allow: bool,
+              report: _Report) -> Galerkin | None:
+    """``lagrangian: {galerkin: gauss|lobatto, degree: r}``: no separate potential rule (the Galerkin
+    quadrature integrates the potential too), the Legendre start, no composition; ``force`` optional."""
+    lag = model.lagrangian
+    assert isinstance(lag, sm.GalerkinModel)
+    ok = True
+    if "potential" in given:
+        report.error(path + ("potential",), "a separate potential rule with a Galerkin discrete Lagrangian; "
+                                            "expected no potential key (its quadrature integrates the potential)")
+        ok = False
+    if model.start != "legendre":
+        report.error(path + ("start",), f"start {model.start!r} with a Galerkin discrete Lagrangian; expected "
+                                        "start: legendre (the scheme runs from p_0 = dL/dv(q_0, v_0))")
+        ok = False
+    if model.composition is not None:
+        report.error(path + ("composition",), "a composition of a Galerkin discrete Lagrangian; expected one or "
+                                              "the other (the named compositions raise a second-order base)")
+        ok = False
+    force = None
+    if "force" in given:
+        force = _rule(model.force, path + ("force",), allow, report)
+        ok = ok and force is not None
+    return Galerkin(lag.galerkin, int(lag.degree), force) if ok else None
 
 
 def _composition(value: str | sm.CompositionModel, path: Path_, report: _Report) -> Composition | None:
@@ -960,6 +998,17 @@ def _spec_from_doc(doc: CommentedMap, filename: str, limits: Limits, base: str) 
         if runtime is not None and "h" not in runtime:
             # the stages run at gamma_i h: the step is a run-time input of the base (docs/math.md 12)
             runtime = (*runtime, "h")
+    if disc is not None and disc.galerkin is not None:
+        where_g: Path_ = ("discretization", "lagrangian")
+        if runtime is not None and "h" not in runtime:
+            # one stage at h, with the composed stepper's machinery (docs/math.md 13)
+            runtime = (*runtime, "h")
+        if leaders:
+            report.error(where_g, "a Galerkin discrete Lagrangian with prescribed agents is not supported; expected "
+                                  "a quadrature rule, or no prescribed agent")
+        if sound.get("control") is not None:
+            report.error(where_g, "a Galerkin discrete Lagrangian with control inputs is not supported; expected a "
+                                  "quadrature rule, or no control key")
     report.raise_errors()
     assert (name is not None and dim is not None and masses is not None and agents is not None
             and edges is not None and potential is not None and force is not None and disc is not None)
@@ -1212,10 +1261,15 @@ def normalized_spec(spec: Spec) -> tuple[str, dict[str, bytes]]:
     if disc.preset is not None:  # the preset fixes the rules, the start and allow_inconsistent
         lines.append(f"  preset: {yaml_scalar(disc.preset)}")
     else:
-        lines += _rule_lines("lagrangian", disc.lagrangian)
+        gal = disc.galerkin
+        if gal is not None:
+            lines.append(f"  lagrangian: {{galerkin: {gal.family}, degree: {gal.degree}}}")
+        else:
+            lines += _rule_lines("lagrangian", disc.lagrangian)
         if disc.potential is not None:
             lines += _rule_lines("potential", disc.potential)
-        lines += _rule_lines("force", disc.force)
+        if gal is None or gal.force is not None:
+            lines += _rule_lines("force", disc.force)
         lines.append(f"  start: {disc.start.value}")
     if disc.composition is not None:
         comp = disc.composition

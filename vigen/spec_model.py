@@ -158,10 +158,38 @@ class Discretization:
     potential: QuadratureRule | None = None
     composition: Composition | None = None
     """A symmetric composition of the scheme (docs/math.md section 12), or None."""
+    galerkin: Galerkin | None = None
+    """A Galerkin discrete Lagrangian (docs/math.md section 13), or None: ``lagrangian`` and
+    ``force`` then hold its quadrature (decimal nodes, for the manifest) or the spec's force rule."""
 
     @property
     def potential_rule(self) -> QuadratureRule:
         return self.lagrangian if self.potential is None else self.potential
+
+
+GALERKIN_MAX_DEGREE = 5
+"""Largest polynomial degree r of a Galerkin discrete Lagrangian (its blocks have (r n)^2 entries)."""
+
+
+@dataclass(frozen=True)
+class Galerkin:
+    """A Galerkin discrete Lagrangian (docs/math.md section 13): ``family`` gauss or lobatto,
+    polynomial ``degree`` r; ``force`` the spec's own force rule along the polynomial, or None
+    (the forces at the Galerkin quadrature's nodes)."""
+
+    family: str
+    degree: int
+    force: QuadratureRule | None = None
+
+    @property
+    def order(self) -> int:
+        """2r; with a force rule of exact degree d and forces in the model, min(2r, d + 1)."""
+        return 2 * self.degree
+
+    def describe(self) -> str:
+        nodes = self.degree if self.family == "gauss" else self.degree + 1
+        return (f"galerkin {self.family} degree {self.degree} (a degree-{self.degree} polynomial through "
+                f"{self.degree + 1} control points, {nodes} {self.family.capitalize()} nodes)")
 
 
 @dataclass(frozen=True)

@@ -17,12 +17,12 @@ from numpy.typing import NDArray
 
 from . import reference as ref
 from .errors import StepFailure
-from .reference_compose import ComposedVI
+from .reference_compose import ComposedVI, GalerkinVI
 from .runtime import Stepper
 from .spec_model import Spec
 
 Array = NDArray[np.float64]
-Reference = ref.ResidualVI | ComposedVI
+Reference = ref.ResidualVI | ComposedVI | GalerkinVI
 """The reference of a spec: the base integrator, or its composition."""
 
 
@@ -80,10 +80,13 @@ def formation_of(spec: Spec) -> ref.Formation:
 
 def reference_integrator(spec: Spec) -> Reference:
     """The hand-written residual-based integrator with the spec's model and rules, composed as the
-    spec composes it (:class:`~vigen.reference_compose.ComposedVI`)."""
+    spec composes it (:class:`~vigen.reference_compose.ComposedVI`), or the Galerkin one
+    (:class:`~vigen.reference_compose.GalerkinVI`)."""
     base = _base_integrator(spec)
-    comp = spec.discretization.composition
-    return base if comp is None else ComposedVI(base, comp)
+    d = spec.discretization
+    if d.galerkin is not None:
+        return GalerkinVI(base, d.galerkin.family, d.galerkin.degree, d.galerkin.force)
+    return base if d.composition is None else ComposedVI(base, d.composition)
 
 
 def _base_integrator(spec: Spec) -> ref.ResidualVI:

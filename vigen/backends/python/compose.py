@@ -9,24 +9,26 @@ from vigen.errors import StepFailure  # noqa: E402
 # <<< not pasted
 
 
-def compose_advance(x, p, v, t, h, stages, offsets, use, solve_p, p_plus, at, where, step):
+def compose_advance(x, p, v, t, h, stages, offsets, use, solve_p, p_plus, at, node, guess, where, step):
     """One composed step from (x, p) at time t: for each stage i (fraction gamma_i, table
     index ``stages[i]``), solve p^-(x, x'; gamma_i h) = p with the tables of t + c_i h
     (``offsets[i]`` = c_i), then p <- p^+(x, x'; gamma_i h) with those of t + c_{i+1} h.
 
-    ``v`` is a velocity estimate that only seeds the solves of implicit stages (guess
-    x + gamma_i h v); returns (x, p, v) after the step, v the last stage's chord velocity.
-    ``use(j)`` installs the tables of fraction j, ``at(t)`` writes the time, ``step`` names
-    the state in failures (``where`` starts their message).
+    ``x`` is the stepper's own state (for a Galerkin stepper the augmented one, whose node is
+    ``node(x)``; else ``node`` is the identity). ``v`` is a velocity estimate that only seeds
+    the solves of implicit stages (``guess(x, gamma_i h v)``); returns (x, p, v) after the
+    step, v the last stage's chord velocity. ``use(j)`` installs the tables of fraction j,
+    ``at(t)`` writes the time, ``step`` names the state in failures (``where`` starts their
+    message).
     """
     for i, j in enumerate(stages):
         use(j)
         at(t + offsets[i] * h)
         g = offsets[i + 1] - offsets[i]
-        x_next = solve_p(x, p, x + g * h * v, step)
+        x_next = solve_p(x, p, guess(x, g * h * v), step)
         at(t + offsets[i + 1] * h)
         p = p_plus(x, x_next)
-        v = (x_next - x) / (g * h)
+        v = (node(x_next) - node(x)) / (g * h)
         x = x_next
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(p))):
             raise StepFailure(f"{where}: non-finite state in stage {i + 1} of {len(stages)}", step=step)

@@ -388,15 +388,18 @@ def compose_source() -> str:
 
 def _composed_section(plan: Plan, refactor: bool, time_columns: tuple[str, str] | None) -> str:
     """The composed functions appended to the base module (templates/python/composed.py.jinja)."""
-    comp = plan.composition
-    assert comp is not None and plan.runtime_step
+    comp = plan.stages
+    assert plan.layered and plan.runtime_step
     T0 = ", *, t=0.0" if plan.time else ""
     TK = ", *, t=None" if plan.time else ""
     return render(COMPOSED_TEMPLATE, plan=plan, comp=comp, compose=compose_source(), refactor=refactor,
                   time_columns=time_columns, T0=T0, TK=TK,
                   gammas=repr(tuple(comp.gammas)), sizes=repr(tuple(comp.sizes)),
                   stage_index=repr(tuple(comp.stage_size)), offsets=repr(tuple(comp.offsets)), full=comp.full,
-                  step_columns=repr((plan.agent_params.code[-1], plan.edge_params.code[-1])))
+                  step_columns=repr((plan.agent_params.code[-1], plan.edge_params.code[-1])),
+                  galerkin=plan.galerkin, public_dim=plan.public_dim,
+                  control_points=repr(tuple(nu / plan.galerkin.degree for nu in range(1, plan.galerkin.degree + 1)))
+                  if plan.galerkin is not None else "()")
 
 
 def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_iterations: int,
@@ -484,7 +487,7 @@ def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_itera
         edge_tags=repr(tuple(t for t, _ in assembly.edge_entries)) if assembly else "()",
         edge_positions=repr(tuple(k for _, k in assembly.edge_entries)) if assembly else "()",
     )
-    if plan.composition is None:
+    if not plan.layered:
         return text
     return text.rstrip("\n") + "\n" + _composed_section(plan, refactor, time_columns)
 
