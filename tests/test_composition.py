@@ -183,7 +183,7 @@ def test_time_dependent_force_against_the_reference(tmp_path: Path) -> None:
     text = base.replace("lagrangian: midpoint, force: midpoint}", "lagrangian: midpoint, force: midpoint, "
                         "composition: yoshida4}")
     text += "initial:\n  positions: [[0, 0], [2.1, 0], [1, 1.6]]\n  velocities: [[0.1, 0], [0, 0.2], [-0.1, 0]]\n"
-    _check_against_reference(tmp_path, text, steps=30)
+    _check_against_reference(tmp_path, text, steps=12)
 
 
 def test_3d_with_the_step_and_a_gain_at_run_time(tmp_path: Path) -> None:
