@@ -11,8 +11,8 @@ from pathlib import Path
 import mpmath
 import numpy as np
 import pytest
-
 from helpers import EXAMPLES, SPECS, build_and_load, run_vigen
+
 from vigen import reference as ref
 from vigen.errors import SpecError, SpecErrors, StepFailure
 from vigen.quadrature import galerkin_nodes, galerkin_rule
