@@ -200,7 +200,7 @@ def derive_galerkin(model: Model, g: Galerkin, force: QuadratureRule | None) -> 
                       {"i": _tup(pi - mi), "j": _tup(pj - mj)})
     # The energies and p_0 of the nodes: the linear system's kernels on the nodes' symbols.
     small = make_symbols(model)
-    node = {}
+    node: dict[sp.Symbol, sp.Symbol] = {}
     for role in ("q_prev", "q", "q_next", "v0"):
         for table_small, table_big in ((small.agent, A), (small.edge_i, Ei), (small.edge_j, Ej)):
             if role in table_small:
