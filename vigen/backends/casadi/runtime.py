@@ -64,6 +64,10 @@ plan's kernels; the implicit Newton solve matches ``p^-`` to ``plan.solve_plus``
 (``p_target``: p^+ with a leader's rows its prescribed position at t_{k+1}) instead of p^+,
 while ``momentum_function`` stays p^+ (every agent's physical momentum).
 
+A composed spec (``discretization.composition``, docs/math.md section 12) loads as
+:class:`~vigen.backends.casadi.compose.ComposedCasadiStepper`: the same names, for the
+composed map of the base scheme (:mod:`.compose`).
+
 The numpy-level API is the one of the generated Python module (docs/contract.md): ``AGENTS,
 DIM, STEP, EDGES, EDGE_LIST, CONTROL, start, step, simulate, momentum, energy`` (plus
 ``residual``, ``energy_discrete``, ``energy_paper``), arrays of shape ``(AGENTS, DIM)``, with
@@ -176,6 +180,110 @@ def _factor_apply(plan: Plan) -> Callable[[ca.SX], ca.SX]:
     return apply
 
 
+class NewtonSolve:
+    """``p^-(q, x) = p`` for x by ``casadi.rootfinder('newton')`` (implicit schemes).
+
+    The residual is scaled, ``G(y; q, p, g) = (p^-(q, x) - p) / (1 + max|p|)``, with the
+    unknown ``y = (x - g)/(1 + max|q|)`` relative to the initial guess ``g``, so that the
+    stopping rule is the Python module's (``abstol`` = ``abstolStep`` = the spec's
+    tolerance). :meth:`symbolic` is the solve in an MX graph (its derivatives by the
+    implicit function theorem); :meth:`solve` the numeric solve, polished and checked
+    under the other backends' rule, failures as :class:`StepFailure`.
+    ``p_minus`` is ``(q, q_next[, t]) -> p^-``; ``timed`` says whether it takes ``t``.
+    """
+
+    def __init__(self, name: str, agents: int, dim: int, p_minus: ca.Function, timed: bool,
+                 tolerance: float, max_iterations: int) -> None:
+        self.name, self.agents, self.dim = name, agents, dim
+        self.p_minus = p_minus
+        self.tolerance, self.max_iterations = float(tolerance), int(max_iterations)
+        size = agents * dim
+        st: list[ca.SX] = [ca.SX.sym("t")] if timed else []
+        # Unknown: the scaled correction y = (x - guess)/(1 + max|q|) of the initial
+        # guess, so that abstolStep on y is the relative test |dx| <= tol (1 + max|q|).
+        y, q, p = ca.SX.sym("y", size), ca.SX.sym("q", size), ca.SX.sym("p", size)
+        guess_sx = ca.SX.sym("guess", size)
+        x = guess_sx + (1 + ca.mmax(ca.fabs(q))) * y
+        g = (p_minus(q, x, *st) - p) / (1 + ca.mmax(ca.fabs(p)))
+        residual = ca.Function("newton_residual", [y, q, p, guess_sx, *st], [g],
+                               ["y", "q", "p", "guess", *(["t"] if st else [])], ["g"])
+        self.unknown = ca.Function("newton_unknown", [y, q, guess_sx], [x], ["y", "q", "guess"], ["x"])
+        xq, xx = ca.SX.sym("q", size), ca.SX.sym("x", size)
+        self.p_minus_jacobian = ca.Function("p_minus_jacobian", [xq, xx, *st],
+                                            [ca.jacobian(p_minus(xq, xx, *st), xx)])
+        opts = {"abstol": self.tolerance, "abstolStep": self.tolerance, "max_iter": self.max_iterations}
+        # show_eval_warnings off: a NaN at a blow-up is reported as StepFailure, not as timestamped
+        # CasADi warning lines on stderr
+        opts = opts | {"show_eval_warnings": False}
+        self.rootfinder = ca.rootfinder("newton", "newton", residual, opts | {"error_on_fail": True})
+        # Same solver without the error, only to report the last iterate after a failure.
+        self.rootfinder_soft = ca.rootfinder("newton_soft", "newton", residual, opts | {"error_on_fail": False})
+
+    def symbolic(self, guess: ca.MX, q: ca.MX, p: ca.MX, t: Sequence[ca.MX] = (), polish: bool = False) -> ca.MX:
+        """x with p^-(q, x) = p from ``guess``, in an MX graph (``t`` the time of q, if timed).
+
+        ``polish``: one more Newton step after the rootfinder's (which stops on its step test
+        without taking that step), so that x is at round-off as the numeric :meth:`solve`'s;
+        its derivatives are the rootfinder's where the residual vanishes."""
+        x = self.unknown(self.rootfinder(ca.MX.zeros(self.agents * self.dim), q, p, guess, *t), q, guess)
+        if polish:
+            x = x - ca.solve(self.p_minus_jacobian(q, x, *t), self.p_minus(q, x, *t) - p)
+        return x
+
+    def solve(self, guess: Array, q: Array, p: Array, k: int, t: Sequence[float] = ()) -> Array:
+        """x with p^-(q, x) = p from ``guess`` (arrays (AGENTS, DIM)); ``k`` names the state in
+        failures (:func:`_which`), ``t`` the time of q (``[t]`` or ``[]``)."""
+        g0, qf, pf = guess.reshape(-1), q.reshape(-1), p.reshape(-1)
+        if not (np.all(np.isfinite(pf)) and np.all(np.isfinite(qf))):
+            # (a non-finite p would also make the relative stopping test below pass: inf <= tol * inf)
+            raise StepFailure(f"{self.name}: non-finite momentum balance computing {_which(k)}", step=k)
+        args: tuple[Any, ...] = (np.zeros_like(g0), qf, pf, g0, *t)
+        try:
+            y = self.rootfinder(*args)
+        except RuntimeError as exc:
+            iterations = int(self.rootfinder.stats().get("iter_count", self.max_iterations))
+            residual = float("nan")
+            try:
+                last = self.unknown(self.rootfinder_soft(*args), qf, g0)
+                gap = np.asarray(self.p_minus(qf, last, *t), dtype=np.float64).reshape(-1)
+                residual = float(np.max(np.abs(gap - pf)))
+            except RuntimeError:
+                pass
+            status = self.rootfinder.stats().get("return_status", "failed")
+            raise StepFailure(f"{self.name}: Newton did not converge computing {_which(k)} ({status}, "
+                              f"{iterations} iterations, residual {residual:.3e})",
+                              step=k, iterations=iterations, residual=residual) from exc
+        x = np.asarray(self.unknown(y, qf, g0), dtype=np.float64).reshape(-1)
+        # CasADi's Newton stops on its step test without taking that last step, and it can
+        # stop "converged" on NaN Jacobians (it only warns). Finish with at most three Newton
+        # steps under the other backends' stopping rule, and accept x only if it solves the
+        # equation: max|p^- - p| <= tol (1 + max|p|), or the last update was below tol.
+        tol = self.tolerance
+        scale = 1.0 + float(np.max(np.abs(pf))) if pf.size else 1.0
+        residual = float("nan")
+        small_step = False
+        for _ in range(3):
+            gap = np.asarray(self.p_minus(qf, x, *t), dtype=np.float64).reshape(-1) - pf
+            residual = float(np.max(np.abs(gap))) if gap.size else 0.0
+            if not np.isfinite(residual) or residual <= tol * scale:
+                break
+            try:
+                dx = np.linalg.solve(np.asarray(self.p_minus_jacobian(qf, x, *t), dtype=np.float64), -gap)
+            except np.linalg.LinAlgError:
+                break
+            x = x + dx
+            small_step = float(np.max(np.abs(dx))) <= tol * (1.0 + float(np.max(np.abs(x))))
+            if small_step:
+                gap = np.asarray(self.p_minus(qf, x, *t), dtype=np.float64).reshape(-1) - pf
+                residual = float(np.max(np.abs(gap))) if gap.size else 0.0
+                break
+        converged = residual <= tol * scale or (small_step and residual <= 1e3 * tol * scale)
+        if not (np.all(np.isfinite(x)) and converged):
+            raise StepFailure(f"{self.name}: Newton did not converge computing {_which(k)} "
+                              f"(residual {residual:.3e})", step=k, residual=residual)
+        return x.reshape(self.agents, self.dim)
+
+
 class CasadiStepper:
     """The generated module's API on top of CasADi functions (module docstring)."""
 
@@ -259,6 +367,7 @@ class CasadiStepper:
         self._rootfinder: ca.Function | None = None
         self._rootfinder_soft: ca.Function | None = None
         self._unknown: ca.Function | None = None
+        self._newton: NewtonSolve | None = None
         self._step_u: ca.Function | None = None
         self._start_u: ca.Function | None = None
         if plan.explicit:
@@ -281,32 +390,14 @@ class CasadiStepper:
                 ins, names = with_t([q0, v0, uc], ["q0", "v0", "u"], st)
                 self._start_u = ca.Function("start", ins, [q1_u], names, ["q1"])
         else:
-            # Unknown: the scaled correction y = (x - guess)/(1 + max|q|) of the initial
-            # guess, so that abstolStep on y is the relative test |dx| <= tol (1 + max|q|).
-            y, q, p = ca.SX.sym("y", size), ca.SX.sym("q", size), ca.SX.sym("p", size)
-            guess_sx = ca.SX.sym("guess", size)
-            x = guess_sx + (1 + ca.mmax(ca.fabs(q))) * y
-            g = (self.p_minus_function(q, x, *st) - p) / (1 + ca.mmax(ca.fabs(p)))
-            ins, names = with_t([y, q, p, guess_sx], ["y", "q", "p", "guess"], st)
-            residual = ca.Function("newton_residual", ins, [g], names, ["g"])
-            unknown = ca.Function("newton_unknown", [y, q, guess_sx], [x], ["y", "q", "guess"], ["x"])
-            self._unknown = unknown
-            xq, xx = ca.SX.sym("q", size), ca.SX.sym("x", size)
-            self._p_minus_jacobian = ca.Function("p_minus_jacobian", [xq, xx, *st],
-                                                 [ca.jacobian(self.p_minus_function(xq, xx, *st), xx)])
-            opts = {"abstol": self.NEWTON_TOLERANCE, "abstolStep": self.NEWTON_TOLERANCE,
-                    "max_iter": self.NEWTON_MAX_ITERATIONS}
-            # show_eval_warnings off: a NaN at a blow-up is reported as StepFailure, not as timestamped
-            # CasADi warning lines on stderr
-            opts = opts | {"show_eval_warnings": False}
-            self._rootfinder = ca.rootfinder("newton", "newton", residual, opts | {"error_on_fail": True})
-            # Same solver without the error, only to report the last iterate after a failure.
-            self._rootfinder_soft = ca.rootfinder("newton_soft", "newton", residual,
-                                                  opts | {"error_on_fail": False})
-            rf = self._rootfinder
+            newton = NewtonSolve(name, self.AGENTS, self.DIM, self.p_minus_function, timed,
+                                 self.NEWTON_TOLERANCE, self.NEWTON_MAX_ITERATIONS)
+            self._newton = newton
+            self._rootfinder, self._rootfinder_soft = newton.rootfinder, newton.rootfinder_soft
+            self._unknown = newton.unknown
 
             def solve_mx(guess: ca.MX, q_mx: ca.MX, p_mx: ca.MX, t_mx: list[ca.MX]) -> ca.MX:
-                return unknown(rf(ca.MX.zeros(size), q_mx, p_mx, guess, *t_mx), q_mx, guess)
+                return newton.symbolic(guess, q_mx, p_mx, t_mx)
 
             mqp, mqc = ca.MX.sym("q_prev", size), ca.MX.sym("q", size)
             mt: list[ca.MX] = [ca.MX.sym("t")] if timed else []
@@ -369,7 +460,7 @@ class CasadiStepper:
             raise VigenError("at_step needs a stepper made by load_casadi")
         d = self.spec.discretization
         spec = replace(self.spec, discretization=replace(d, step=float(step), start=Start(start)))
-        other = CasadiStepper(make_plan(spec, self.scheme), self.NEWTON_TOLERANCE, self.NEWTON_MAX_ITERATIONS)
+        other = type(self)(make_plan(spec, self.scheme), self.NEWTON_TOLERANCE, self.NEWTON_MAX_ITERATIONS)
         other.spec, other.scheme = spec, self.scheme
         return other
 
@@ -395,7 +486,7 @@ class CasadiStepper:
             plan = with_values(self.plan, plain)
         except UserError as exc:
             raise ValueError(f"{self.NAME}: B cannot be factored for these values: {exc}") from None
-        other = CasadiStepper(plan, self.NEWTON_TOLERANCE, self.NEWTON_MAX_ITERATIONS)
+        other = type(self)(plan, self.NEWTON_TOLERANCE, self.NEWTON_MAX_ITERATIONS)
         other.spec, other.scheme = self.spec, self.scheme
         return other
 
@@ -499,56 +590,8 @@ class CasadiStepper:
 
     def _solve(self, guess: Array, q: Array, p: Array, k: int, t: Sequence[float] = ()) -> Array:
         """Newton on ``p^-(q, x) = p`` (implicit schemes), failures as StepFailure."""
-        assert self._rootfinder is not None and self._rootfinder_soft is not None and self._unknown is not None
-        g0, qf, pf = guess.reshape(-1), q.reshape(-1), p.reshape(-1)
-        if not (np.all(np.isfinite(pf)) and np.all(np.isfinite(qf))):
-            # (a non-finite p would also make the relative stopping test below pass: inf <= tol * inf)
-            raise StepFailure(f"{self.NAME}: non-finite momentum balance computing {_which(k)}", step=k)
-        args: tuple[Any, ...] = (np.zeros_like(g0), qf, pf, g0, *t)
-        try:
-            y = self._rootfinder(*args)
-        except RuntimeError as exc:
-            iterations = int(self._rootfinder.stats().get("iter_count", self.NEWTON_MAX_ITERATIONS))
-            residual = float("nan")
-            try:
-                last = self._unknown(self._rootfinder_soft(*args), qf, g0)
-                gap = np.asarray(self.p_minus_function(qf, last, *t), dtype=np.float64).reshape(-1)
-                residual = float(np.max(np.abs(gap - pf)))
-            except RuntimeError:
-                pass
-            status = self._rootfinder.stats().get("return_status", "failed")
-            raise StepFailure(f"{self.NAME}: Newton did not converge computing {_which(k)} ({status}, "
-                              f"{iterations} iterations, residual {residual:.3e})",
-                              step=k, iterations=iterations, residual=residual) from exc
-        x = np.asarray(self._unknown(y, qf, g0), dtype=np.float64).reshape(-1)
-        # CasADi's Newton stops on its step test without taking that last step, and it can
-        # stop "converged" on NaN Jacobians (it only warns). Finish with at most three Newton
-        # steps under the other backends' stopping rule, and accept x only if it solves the
-        # equation: max|p^- - p| <= tol (1 + max|p|), or the last update was below tol.
-        tol = self.NEWTON_TOLERANCE
-        scale = 1.0 + float(np.max(np.abs(pf))) if pf.size else 1.0
-        residual = float("nan")
-        small_step = False
-        for _ in range(3):
-            gap = np.asarray(self.p_minus_function(qf, x, *t), dtype=np.float64).reshape(-1) - pf
-            residual = float(np.max(np.abs(gap))) if gap.size else 0.0
-            if not np.isfinite(residual) or residual <= tol * scale:
-                break
-            try:
-                dx = np.linalg.solve(np.asarray(self._p_minus_jacobian(qf, x, *t), dtype=np.float64), -gap)
-            except np.linalg.LinAlgError:
-                break
-            x = x + dx
-            small_step = float(np.max(np.abs(dx))) <= tol * (1.0 + float(np.max(np.abs(x))))
-            if small_step:
-                gap = np.asarray(self.p_minus_function(qf, x, *t), dtype=np.float64).reshape(-1) - pf
-                residual = float(np.max(np.abs(gap))) if gap.size else 0.0
-                break
-        converged = residual <= tol * scale or (small_step and residual <= 1e3 * tol * scale)
-        if not (np.all(np.isfinite(x)) and converged):
-            raise StepFailure(f"{self.NAME}: Newton did not converge computing {_which(k)} "
-                              f"(residual {residual:.3e})", step=k, residual=residual)
-        return x.reshape(self.AGENTS, self.DIM)
+        assert self._newton is not None
+        return self._newton.solve(guess, q, p, k, t)
 
     def _finite(self, x: Array, k: int) -> Array:
         if not np.all(np.isfinite(x)):
@@ -916,7 +959,9 @@ class CasadiStepper:
 
 
 def load_casadi(folder: str | Path, manifest: dict[str, Any]) -> CasadiStepper:
-    """The stepper of ``folder`` on CasADi, planned again from the folder's ``spec.yaml``."""
+    """The stepper of ``folder`` on CasADi, planned again from the folder's ``spec.yaml``; a
+    composed spec (``discretization.composition``) gives the composed map's stepper
+    (:class:`vigen.backends.casadi.compose.ComposedCasadiStepper`)."""
     from ...scheme import scheme_for
     from ...spec import parse_spec_text
 
@@ -931,6 +976,12 @@ def load_casadi(folder: str | Path, manifest: dict[str, Any]) -> CasadiStepper:
         raise VigenError(f"{folder}: manifest says {said!r} but spec.yaml derives "
                          f"{scheme.scheme_class.value!r}; rebuild the folder")
     d = spec.discretization
-    stepper = CasadiStepper(make_plan(spec, scheme), float(d.newton.tolerance), int(d.newton.max_iterations))
+    plan = make_plan(spec, scheme)
+    kind = CasadiStepper
+    if plan.composition is not None:  # docs/math.md section 12: the composed map of the base
+        from .compose import ComposedCasadiStepper
+
+        kind = ComposedCasadiStepper
+    stepper = kind(plan, float(d.newton.tolerance), int(d.newton.max_iterations))
     stepper.spec, stepper.scheme = spec, scheme  # to plan the same scheme at another step
     return stepper
