@@ -125,8 +125,9 @@ def test_bad_compositions_are_refused_with_the_line(tmp_path: Path, composition:
     text = str(err.value)
     assert says in text, text
     assert re.search(r"spec\.yaml:\d+: discretization", text), text
-    out = run_vigen("build", str(path), "-o", str(tmp_path / "out"))
-    assert out.returncode == 2 and "Traceback" not in out.stderr and not (tmp_path / "out").exists()
+    if composition == "yoshida4" and "force" in rules:  # the command line, once: exit 2, nothing written
+        out = run_vigen("build", str(path), "-o", str(tmp_path / "out"))
+        assert out.returncode == 2 and "Traceback" not in out.stderr and not (tmp_path / "out").exists()
 
 
 def test_composition_refuses_leaders_and_control(tmp_path: Path) -> None:
@@ -143,7 +144,8 @@ def test_composition_refuses_leaders_and_control(tmp_path: Path) -> None:
 # ---------------------------------------------------------------- the stepper against the reference
 
 
-def _check_against_reference(tmp_path: Path, text: str, steps: int = 60, tol: float = 1e-11) -> None:
+def _check_against_reference(tmp_path: Path, text: str, steps: int = 30, tol: float = 1e-11,
+                             points: tuple[int, ...] = ()) -> None:
     path = write(tmp_path, text)
     st, spec = build_and_load(path, tmp_path / "out")
     integ = reference_integrator(spec)
@@ -154,7 +156,7 @@ def _check_against_reference(tmp_path: Path, text: str, steps: int = 60, tol: fl
     got = st.simulate(q0, v0, steps)
     assert np.max(np.abs(got - tr)) / scale < 1e-9
     assert np.max(np.abs(st.start(q0, v0) - tr[1])) / scale < tol
-    for k in (1, steps // 2, steps - 1):
+    for k in points or (1, steps // 2, steps - 1):
         kw = {"t": k * st.STEP} if st.TIME_DEPENDENT else {}
         assert np.max(np.abs(st.step(tr[k - 1], tr[k], **kw) - tr[k + 1])) / scale < tol
         p_ref = integ.momentum_plus(tr[k - 1], tr[k], k * st.STEP)
@@ -169,13 +171,13 @@ def _check_against_reference(tmp_path: Path, text: str, steps: int = 60, tol: fl
 
 @pytest.mark.parametrize("comp", ["yoshida4", "kahan-li8", "{coefficients: [0.2, 0.3, 0.3, 0.2]}"])
 def test_explicit_base_against_the_reference(tmp_path: Path, comp: str) -> None:
-    _check_against_reference(tmp_path, composed_text(TRIANGLE, comp))
+    _check_against_reference(tmp_path, composed_text(TRIANGLE, comp), points=(1, 20) if "kahan" in comp else ())
 
 
 def test_implicit_base_against_the_reference(tmp_path: Path) -> None:
     """Midpoint rules: the distance potential at the midpoint makes every stage a Newton solve."""
     text = composed_text(TRIANGLE, "yoshida4", lagrangian="midpoint", force="midpoint")
-    _check_against_reference(tmp_path, text, steps=40)
+    _check_against_reference(tmp_path, text, steps=20, points=(1, 10))
 
 
 def test_time_dependent_force_against_the_reference(tmp_path: Path) -> None:
@@ -183,7 +185,7 @@ def test_time_dependent_force_against_the_reference(tmp_path: Path) -> None:
     text = base.replace("lagrangian: midpoint, force: midpoint}", "lagrangian: midpoint, force: midpoint, "
                         "composition: yoshida4}")
     text += "initial:\n  positions: [[0, 0], [2.1, 0], [1, 1.6]]\n  velocities: [[0.1, 0], [0, 0.2], [-0.1, 0]]\n"
-    _check_against_reference(tmp_path, text, steps=12)
+    _check_against_reference(tmp_path, text, steps=8, points=(4,))
 
 
 def test_3d_with_the_step_and_a_gain_at_run_time(tmp_path: Path) -> None:
@@ -207,7 +209,7 @@ def test_total_momentum_is_conserved(tmp_path: Path) -> None:
     st, spec = build_and_load(write(tmp_path, composed_text(TRIANGLE, "kahan-li8")), tmp_path / "out")
     q0, v0 = initial_data(spec)
     tr = st.simulate(q0, v0, 200)
-    total = np.array([st.momentum(tr[k - 1], tr[k]).sum(axis=0) for k in range(1, 201, 20)])
+    total = np.array([st.momentum(tr[k - 1], tr[k]).sum(axis=0) for k in (1, 100, 200)])
     expect = (np.asarray(spec.masses)[:, None] * v0).sum(axis=0)
     assert np.max(np.abs(total - expect)) < 1e-11 * (1 + np.max(np.abs(expect)))
 

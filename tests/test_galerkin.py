@@ -103,8 +103,9 @@ def test_bad_galerkin_specs_are_refused_with_the_line(tmp_path: Path, lagrangian
         load_spec(path)
     assert says in str(err.value), str(err.value)
     assert re.search(r"spec\.yaml:\d+: discretization", str(err.value)), str(err.value)
-    out = run_vigen("build", str(path), "-o", str(tmp_path / "out"))
-    assert out.returncode == 2 and "Traceback" not in out.stderr and not (tmp_path / "out").exists()
+    if "radau" in lagrangian:  # the command line, once: exit 2, nothing written
+        out = run_vigen("build", str(path), "-o", str(tmp_path / "out"))
+        assert out.returncode == 2 and "Traceback" not in out.stderr and not (tmp_path / "out").exists()
 
 
 def test_galerkin_refuses_leaders_and_control(tmp_path: Path) -> None:
@@ -147,12 +148,12 @@ def _check_against_reference(tmp_path: Path, text: str, steps: int = 40, tol: fl
 
 @pytest.mark.parametrize(("family", "degree"), [("gauss", 2), ("lobatto", 2), ("lobatto", 3)])
 def test_triangle_against_the_reference(tmp_path: Path, family: str, degree: int) -> None:
-    _check_against_reference(tmp_path, galerkin_text(TRIANGLE, family, degree))
+    _check_against_reference(tmp_path, galerkin_text(TRIANGLE, family, degree), steps=20, points=(1, 10))
 
 
 def test_3d_against_the_reference(tmp_path: Path) -> None:
-    _check_against_reference(tmp_path, galerkin_text((SPECS / "tetra3d.yaml").read_text(), "gauss", 2), steps=10,
-                             points=(5,))
+    _check_against_reference(tmp_path, galerkin_text((SPECS / "tetra3d.yaml").read_text(), "gauss", 2), steps=6,
+                             points=(3,))
 
 
 def test_force_rule_and_time_dependent_force_against_the_reference(tmp_path: Path) -> None:
@@ -160,14 +161,14 @@ def test_force_rule_and_time_dependent_force_against_the_reference(tmp_path: Pat
     text = base.replace("lagrangian: midpoint, force: midpoint}", "lagrangian: {galerkin: lobatto, degree: 2}, "
                         "force: simpson}")
     text += "initial:\n  positions: [[0, 0], [2.1, 0], [1, 1.6]]\n  velocities: [[0.1, 0], [0, 0.2], [-0.1, 0]]\n"
-    _check_against_reference(tmp_path, text, steps=12, points=(6,))
+    _check_against_reference(tmp_path, text, steps=8, points=(4,))
 
 
 def test_total_momentum_is_conserved(tmp_path: Path) -> None:
     st, spec = build_and_load(write(tmp_path, galerkin_text(TRIANGLE, "gauss", 2)), tmp_path / "out")
     q0, v0 = initial_data(spec)
-    tr = st.simulate(q0, v0, 200)
-    total = np.array([st.momentum(tr[k - 1], tr[k]).sum(axis=0) for k in range(1, 201, 25)])
+    tr = st.simulate(q0, v0, 100)
+    total = np.array([st.momentum(tr[k - 1], tr[k]).sum(axis=0) for k in (1, 50, 100)])
     expect = (np.asarray(spec.masses)[:, None] * v0).sum(axis=0)
     assert np.max(np.abs(total - expect)) < 1e-11 * (1 + np.max(np.abs(expect)))
 

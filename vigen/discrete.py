@@ -231,6 +231,10 @@ class DiscreteSystem:
     solve matches (``p_plus`` stays every agent's physical momentum); None without."""
     free_residual: Kernel | None = None
     """The DEL residual of every agent, no row pinned (what the consistency check expands)."""
+    p_jump: Kernel | None = None
+    """p^+(q_k, q_{k+1}) - p^-(q_k, q_{k+1}) over one interval (roles q, q_next): the impulse of the
+    interval, ``h sum_m w_m (dL/dq + F)`` at its nodes, with no (q_{k+1} - q_k)/h in it. The composed
+    layer advances the momentum by it (docs/math.md section 12.3)."""
 
     @property
     def solve_plus(self) -> Kernel:
@@ -415,9 +419,12 @@ def derive(model: Model, lag: QuadratureRule, frc: QuadratureRule,
     dr_dq = Kernel("dr_dq", ROLES, *d_cur)
     dstart_dq = Kernel("dstart_dq", ("q", "q_next", "v0"), *d_start)
     dstart_dv0 = Kernel("dstart_dv0", ("q", "v0"), {"aa": d_v0}, {})
+    # The kinetic terms w_m dL/dv of p^+ and p^- are the same expressions: they cancel here, exactly.
+    p_jump = Kernel("p_jump", ("q", "q_next"), {"i": _tup(nxt.agent_plus - nxt.agent_minus)},
+                    {"i": _tup(nxt.edge_plus_i - nxt.edge_minus_i), "j": _tup(nxt.edge_plus_j - nxt.edge_minus_j)})
     return DiscreteSystem(model, lag, frc, pot, sy, p_minus, p_plus, jacobian, residual, energy,
                           energy_paper, p_initial, dr_dqprev, dr_dq, dstart_dq, dstart_dv0, skipped, ops,
-                          p_target, free_residual)
+                          p_target, free_residual, p_jump)
 
 
 def _pinned(lead: Lead, nxt: Transforms, prv: Transforms, p0: sp.Matrix,

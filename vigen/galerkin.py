@@ -99,9 +99,11 @@ def _force_nodes(g: Galerkin, force: QuadratureRule | None) -> _Nodes:
 
 def _stage_terms(model: Model, g: Galerkin, force: QuadratureRule | None,
                  qa: list[sp.Matrix], qi: list[sp.Matrix], qj: list[sp.Matrix],
-                 start: sp.Expr) -> tuple[list[sp.Matrix], list[sp.Matrix], list[sp.Matrix]]:
+                 start: sp.Expr) -> tuple[list[sp.Matrix], list[sp.Matrix], list[sp.Matrix], tuple[sp.Matrix, ...]]:
     """G_nu = dL_d/dQ_nu + F_nu (nu = 0..r) for one interval: the agent part over the agent's
-    control points ``qa`` and the edge's parts on i and on j over ``qi``, ``qj``."""
+    control points ``qa`` and the edge's parts on i and on j over ``qi``, ``qj``; and their sum
+    over nu, the interval's impulse ``h sum_m b_m (dL/dq + F)`` (agent, edge on i, edge on j),
+    written with sum_nu l_nu = 1 and sum_nu l_nu' = 0 so that no (Q_r - Q_0)/h is left in it."""
     r = g.degree
     ag, ed = model.agent, model.edge
     n = model.dim
@@ -112,6 +114,7 @@ def _stage_terms(model: Model, g: Galerkin, force: QuadratureRule | None,
     fi, fj = ed.force_i, ed.force_j()
     z = sp.zeros(n, 1)
     ga, gi, gj = [z] * (r + 1), [z] * (r + 1), [z] * (r + 1)
+    ja, ji, jj = z, z, z
 
     def path(points: list[sp.Matrix], nodes: _Nodes, m: int) -> tuple[sp.Matrix, sp.Matrix]:
         x = sum((nodes.value[m][nu] * points[nu] for nu in range(r + 1)), sp.zeros(n, 1))
@@ -135,6 +138,7 @@ def _stage_terms(model: Model, g: Galerkin, force: QuadratureRule | None,
         b = lag.weight[m]
         lq, lv = at_agent(Lq, lag, m), at_agent(Lv, lag, m)
         vi_, vj_ = at_edge(Vqi, lag, m), at_edge(Vqj, lag, m)
+        ja, ji, jj = ja + H * b * lq, ji - H * b * vi_, jj - H * b * vj_
         for nu in range(r + 1):
             ell, slope = lag.value[m][nu], lag.slope[m][nu]
             if ell != 0 or slope != 0:
@@ -147,6 +151,10 @@ def _stage_terms(model: Model, g: Galerkin, force: QuadratureRule | None,
         b = frc.weight[m]
         fa = at_agent(agent_force, frc, m) if any(c != 0 for c in agent_force) else None
         ffi, ffj = (at_edge(fi, frc, m), at_edge(fj, frc, m)) if any(c != 0 for c in fi) else (None, None)
+        if fa is not None:
+            ja = ja + H * b * fa
+        if ffi is not None and ffj is not None:
+            ji, jj = ji + H * b * ffi, jj + H * b * ffj
         for nu in range(r + 1):
             ell = frc.value[m][nu]
             if ell == 0:
@@ -156,7 +164,7 @@ def _stage_terms(model: Model, g: Galerkin, force: QuadratureRule | None,
             if ffi is not None and ffj is not None:
                 gi[nu] = gi[nu] + H * b * ell * ffi
                 gj[nu] = gj[nu] + H * b * ell * ffj
-    return ga, gi, gj
+    return ga, gi, gj, (ja, ji, jj)
 
 
 def _split(vec: tuple[sp.Symbol, ...], r: int, n: int) -> list[sp.Matrix]:
@@ -189,10 +197,12 @@ def derive_galerkin(model: Model, g: Galerkin, force: QuadratureRule | None) -> 
     def plus(gs: list[sp.Matrix]) -> sp.Matrix:
         return sp.Matrix.vstack(sp.zeros(n * (r - 1), 1), gs[r]) if r > 1 else gs[r]
 
-    ma, mi, mj = minus(nxt[0]), minus(nxt[1]), minus(nxt[2])
+    ma, mi, mj = minus(nxt[0]), minus(nxt[1]), minus(nxt[2])  # type: ignore[arg-type]
     pa, pi, pj = plus(prv[0]), plus(prv[1]), plus(prv[2])
     p_minus = Kernel("p_minus", ("q", "q_next"), {"i": _tup(ma)}, {"i": _tup(mi), "j": _tup(mj)})
     p_plus = Kernel("p_plus", ("q_prev", "q"), {"i": _tup(pa)}, {"i": _tup(pi), "j": _tup(pj)})
+    jump = tuple(_jump_rows(part, r, n) for part in nxt[3])
+    p_jump = Kernel("p_jump", ("q", "q_next"), {"i": _tup(jump[0])}, {"i": _tup(jump[1]), "j": _tup(jump[2])})
     jacobian = Kernel("jacobian", ("q", "q_next"), {"aa": _jac(ma, A["q_next"])},
                       {"ii": _jac(mi, Ei["q_next"]), "ij": _jac(mi, Ej["q_next"]),
                        "ji": _jac(mj, Ei["q_next"]), "jj": _jac(mj, Ej["q_next"])})
@@ -220,7 +230,12 @@ def derive_galerkin(model: Model, g: Galerkin, force: QuadratureRule | None) -> 
                           residual, energy, energy_paper, p_initial, Kernel("dr_dqprev", ("q_prev", "q"), *blocks),
                           Kernel("dr_dq", ("q_prev", "q", "q_next"), *blocks),
                           Kernel("dstart_dq", ("q", "q_next", "v0"), *blocks),
-                          Kernel("dstart_dv0", ("q", "v0"), {"aa": zero}, {}), skipped, 0, None, residual)
+                          Kernel("dstart_dv0", ("q", "v0"), {"aa": zero}, {}), skipped, 0, None, residual, p_jump)
+
+
+def _jump_rows(part: sp.Matrix, r: int, n: int) -> sp.Matrix:
+    """The impulse in the augmented layout: zero inner rows, the node's last."""
+    return sp.Matrix.vstack(sp.zeros(n * (r - 1), 1), part) if r > 1 else part
 
 
 def _on(kernel: Kernel, node: dict[sp.Symbol, sp.Symbol]) -> Kernel:

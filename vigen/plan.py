@@ -69,6 +69,8 @@ DOCS = {
     "p_target": "p^+(q_{k-1}, q_k) with each prescribed agent's row its prescribed position at t_{k+1}: "
                 "what p^-(q_k, q_{k+1}) matches (docs/math.md section 11)",
     "step_rhs": "p^+(q_{k-1}, q_k) - p^-(q_k, q_k): the right-hand side of B (q_{k+1} - q_k) = ...",
+    "p_jump": "p^+(q_k, q_{k+1}) - p^-(q_k, q_{k+1}): the interval's impulse h sum_m w_m (dL/dq + F), which "
+              "advances the momentum of a stage (docs/math.md section 12.3)",
     "start_rhs": "-p^-(q_0, q_0): with p_0 the right-hand side of B (q_1 - q_0) = ...",
     "dr_dqprev": "blocks of dR/dq_{k-1} = dp^+(q_{k-1}, q_k)/dq_{k-1}, row-major: "
                  "dq_{k+1}/dq_{k-1} = B^{-1} dR/dq_{k-1}",
@@ -631,6 +633,8 @@ def make_plan(spec: Spec, scheme: Scheme) -> Plan:
         if scheme.explicit and kernel.name in ("dr_dq", "dstart_dq"):
             kernel = _without_next(kernel, system.symbols)
         kernels[kernel.name] = _kernel_plan(kernel, kernel.name, scheme, renames, with_edges)
+    if (d.composition is not None or d.galerkin is not None) and system.p_jump is not None:
+        kernels["p_jump"] = _kernel_plan(system.p_jump, "p_jump", scheme, renames, with_edges)
     param_kernels: list[tuple[str, str]] = []
     for k, name in enumerate(spec.runtime):
         kname = f"dr_dp{k}"

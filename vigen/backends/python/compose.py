@@ -9,10 +9,11 @@ from vigen.errors import StepFailure  # noqa: E402
 # <<< not pasted
 
 
-def compose_advance(x, p, v, t, h, stages, offsets, use, solve_p, p_plus, at, node, guess, where, step):
+def compose_advance(x, p, v, t, h, stages, offsets, use, solve_p, p_jump, at, node, guess, where, step):
     """One composed step from (x, p) at time t: for each stage i (fraction gamma_i, table
-    index ``stages[i]``), solve p^-(x, x'; gamma_i h) = p with the tables of t + c_i h
-    (``offsets[i]`` = c_i), then p <- p^+(x, x'; gamma_i h) with those of t + c_{i+1} h.
+    index ``stages[i]``), with the tables of t + c_i h (``offsets[i]`` = c_i), solve
+    p^-(x, x'; gamma_i h) = p, then p <- p + (p^+ - p^-)(x, x'; gamma_i h), which is
+    p^+(x, x') without its (x' - x)/h: round-off in x' does not enter p amplified by 1/h.
 
     ``x`` is the stepper's own state (for a Galerkin stepper the augmented one, whose node is
     ``node(x)``; else ``node`` is the identity). ``v`` is a velocity estimate that only seeds
@@ -26,8 +27,7 @@ def compose_advance(x, p, v, t, h, stages, offsets, use, solve_p, p_plus, at, no
         at(t + offsets[i] * h)
         g = offsets[i + 1] - offsets[i]
         x_next = solve_p(x, p, guess(x, g * h * v), step)
-        at(t + offsets[i + 1] * h)
-        p = p_plus(x, x_next)
+        p = p + p_jump(x, x_next)
         v = (node(x_next) - node(x)) / (g * h)
         x = x_next
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(p))):
