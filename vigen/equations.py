@@ -122,7 +122,7 @@ def equations_markdown(plan: Plan) -> str:
         "",
     ]
     order = ["step_rhs", "start_rhs"] if plan.explicit else ["p_minus", "jacobian"]
-    order += ["p_plus", "p_initial", "residual", "energy", "energy_paper"]
+    order += ["p_plus", "p_jump", "p_initial", "residual", "energy", "energy_paper"]
     for name in order:
         if name in plan.kernels:
             lines += _kernel(plan.kernels[name])
@@ -136,6 +136,16 @@ def equations_markdown(plan: Plan) -> str:
                   "`h` of the tables): solve $p^-(x, x') = \\pi$, then $\\pi \\leftarrow p^+(x, x')$. Stage i "
                   "starts at $t + c_i h$, $c_i = \\gamma_1 + \\dots + \\gamma_{i-1}$.", "",
                   f"$\\gamma$ = ({gammas})", ""]
+    if plan.galerkin is not None:
+        g = plan.galerkin
+        r, n = g.degree, plan.public_dim
+        lines += ["## Galerkin discrete Lagrangian", "",
+                  f"{g.describe()}, order {plan.order} (docs/math.md section 13). The kernels above are those of the "
+                  f"augmented formation: agent i's state $z_k$ has {plan.dim} coordinates, the {r - 1} inner control "
+                  f"points $Q_1 .. Q_{{{r - 1}}}$ of the previous interval and the node $q_k$ ({n} each, the node last); "
+                  "$p^-(z_k, z_{k+1}) = (G_1, \\dots, G_{r-1}, -\\sum_{\\nu<r} G_\\nu)$ and "
+                  "$p^+(z_{k-1}, z_k) = (0, \\dots, 0, G_r)$ with $G_\\nu = \\partial L_d/\\partial Q_\\nu + F_\\nu$; "
+                  "one step solves $p^-(z_k, z_{k+1}) = (0, p_k)$ by Newton and advances $p$ by `p_jump`.", ""]
     if plan.control is not None:
         c = plan.control
         lines += ["## Control inputs", "",
