@@ -6,7 +6,8 @@ momentum form s times: stage i, at the fraction ``gamma_i`` of the step, solves
 ``p^-(x, x'; gamma_i h) = p`` with the tables of its fraction at ``t + c_i h`` (explicit: the
 increment ``x' = x + B_g^{-1} (p + start_rhs(x))`` with B's factor at ``gamma_i h``, folded
 in as numbers; implicit: CasADi's Newton from ``x + gamma_i h v``), then
-``p <- p^+(x, x'; gamma_i h)`` at ``t + c_{i+1} h``. This is what the Python module does
+``p <- p + (p^+ - p^-)(x, x'; gamma_i h)`` (the plan's ``p_jump`` kernel, at ``t + c_i h``;
+a plan without it: ``p <- p^+(x, x'; gamma_i h)`` at ``t + c_{i+1} h``). This is what the Python module does
 (``templates/python/composed.py.jinja``, ``vigen/backends/python/compose.py``), in the
 same order.
 
@@ -81,12 +82,22 @@ class _Stage:
         self.kernels = kernels
         self.p_minus = self.asm.function("p_minus", kernels["p_minus"], ("q", "q_next"))
         self.p_plus = self.asm.function("p_plus", kernels["p_plus"], ("q_prev", "q"))
+        self.p_jump: ca.Function | None = (self.asm.function("p_jump", kernels["p_jump"], ("q", "q_next"))
+                                           if "p_jump" in kernels else None)
         self.newton: NewtonSolve | None = None
         if plan.explicit:
             self.apply = _factor_apply(plan)
         else:
             self.newton = NewtonSolve(plan.name, plan.agents, plan.dim, self.p_minus, plan.time is not None,
                                       tolerance, max_iterations)
+
+    def advance(self, x: Any, x_next: Any, p: Any, t_start: Sequence[Any], t_end: Sequence[Any]) -> Any:
+        """The momentum after the stage: ``p + (p^+ - p^-)(x, x')`` with the tables of the stage's
+        start where the plan has the ``p_jump`` kernel (no ``(x' - x)/h`` in it, so round-off in
+        x' is not amplified by 1/h), else ``p^+(x, x')`` with those of its end (symbolic)."""
+        if self.p_jump is not None:
+            return p + self.p_jump(x, x_next, *t_start)
+        return self.p_plus(x, x_next, *t_end)
 
     def increment(self, x: ca.SX, p: ca.SX, t: Sequence[ca.SX]) -> ca.SX:
         """x' with p^-(x, x') = p (explicit schemes): ``x + B^{-1} (p + start_rhs(x))``."""
@@ -144,7 +155,8 @@ class ComposedCasadiStepper(CasadiStepper):
 
         # The kernels read every value (the step included) from the parameter rows, so one
         # translation serves every fraction; each stage assembles them with its own rows.
-        wanted = ["p_minus", "p_plus", "p_initial", "energy", "energy_paper", *(["start_rhs"] if plan.explicit else [])]
+        wanted = ["p_minus", "p_plus", "p_initial", "energy", "energy_paper", *(["start_rhs"] if plan.explicit else []),
+                  *(["p_jump"] if "p_jump" in plan.kernels else [])]
         kernels = {k: kernel_functions(plan, plan.kernels[k], h, prefix=f"{name}_") for k in wanted}
         self._sizes = tuple(float(g) for g in comp.sizes)
         self._stage_index = tuple(int(j) for j in comp.stage_size)
@@ -187,7 +199,7 @@ class ComposedCasadiStepper(CasadiStepper):
                 x_next = stage.increment(x, p, ta)
             else:
                 x_next = stage.newton.symbolic(x + g * h * v, x, p, ta, polish=True)
-            p = stage.p_plus(x, x_next, *tb)
+            p = stage.advance(x, x_next, p, ta, tb)
             v = (x_next - x) / (g * h)
             x = x_next
             xs.append(x)
@@ -360,7 +372,10 @@ class ComposedCasadiStepper(CasadiStepper):
             assert stage.newton is not None
             g = self._offsets[i + 1] - self._offsets[i]
             x_next = stage.newton.solve(x + g * h * v, x, p, k, at(self._offsets[i]))
-            p = self._vec(stage.p_plus, x, x_next, t=at(self._offsets[i + 1]))
+            if stage.p_jump is not None:  # as _Stage.advance
+                p = p + self._vec(stage.p_jump, x, x_next, t=at(self._offsets[i]))
+            else:
+                p = self._vec(stage.p_plus, x, x_next, t=at(self._offsets[i + 1]))
             v = (x_next - x) / (g * h)
             x = x_next
             if not (np.all(np.isfinite(x)) and np.all(np.isfinite(p))):

@@ -977,6 +977,9 @@ def load_casadi(folder: str | Path, manifest: dict[str, Any]) -> CasadiStepper:
                          f"{scheme.scheme_class.value!r}; rebuild the folder")
     d = spec.discretization
     plan = make_plan(spec, scheme)
+    if getattr(plan, "galerkin", None) is not None:
+        raise VigenError(f"{spec.name}: a Galerkin stepper (docs/math.md section 13) does not run on the casadi "
+                         "backend yet; use the python backend")
     kind = CasadiStepper
     if plan.composition is not None:  # docs/math.md section 12: the composed map of the base
         from .compose import ComposedCasadiStepper
