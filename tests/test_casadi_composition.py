@@ -94,6 +94,8 @@ SPECS = {
     "tri_y4_h4": _triangle("tri_y4_h4", step=0.004),                         # tri_y4 built at h = 0.004
     "tri_w2_s4": _triangle("tri_w_s4", composition="suzuki4").replace("gain: 1.0", "gain: 2.0"),
     "tri_cap1": _triangle("tri_cap1", cap=1),                                # the momentum solve cannot converge
+    "tri_list": _triangle("tri_list", composition="{coefficients: [1.3512071919596578, -1.7024143839193155, "
+                                                  "1.3512071919596578]}"),  # a palindromic list, order measured
     "tetra_y6": TETRA,                                                       # 3-D
     "time_force_y4": TIME_IMPLICIT,                                          # time-dependent, implicit
     "time_agent_y4": TIME_LOCAL,                                             # time-dependent, explicit-local
@@ -208,6 +210,16 @@ def test_constants(folders: Folders, key: str) -> None:
     assert m.COMPOSITION_COEFFICIENTS == tuple(_m(py).COMPOSITION_COEFFICIENTS)
     assert m.DERIVATIVES is False and m.DERIVATIVES_SKIPPED == _m(py).DERIVATIVES_SKIPPED == DERIVATIVES_SKIPPED
     assert cs.PARAMS == py.PARAMS == ("h",) and cs.params == py.params
+
+
+def test_a_coefficient_list(folders: Folders) -> None:
+    py, cs = _pair(folders, "tri_list")
+    assert _m(cs).COMPOSITION == _m(py).COMPOSITION and cs.ORDER == py.ORDER == 4
+    assert _m(cs).COMPOSITION_COEFFICIENTS == tuple(_m(py).COMPOSITION_COEFFICIENTS)
+    q0, v0 = _initial(folders["tri_list"])
+    want = py.simulate(q0, v0, 20)
+    assert _gap(cs.simulate(q0, v0, 20), want, float(np.max(np.abs(want)))) <= TOL
+    assert _gap(cs.step(want[9], want[10]), py.step(want[9], want[10]), float(np.max(np.abs(want)))) <= TOL
 
 
 def test_not_the_base_scheme(folders: Folders) -> None:
