@@ -40,25 +40,33 @@ def compose_momenta(q_prev, q, h, advance, p_minus_full, tolerance, max_iteratio
     momentum p_a at q_prev whose composed step lands on q, and the momentum p_b it arrives
     with. Iterates p_a <- p_a + p^-_h(q_prev, q) - p^-_h(q_prev, x(p_a)), p^-_h the base's
     p^- over the whole step (exact for the base, so the error contracts by O(h^2) per
-    iteration), from p_a = p^-_h(q_prev, q). Converged when that update is at most
-    tol (1 + max|p_a|), the test Newton uses; the update is then applied once more, so the
-    result is at round-off; StepFailure after ``max_iterations`` updates.
+    iteration), from p_a = p^-_h(q_prev, q). It stops when the update is at most
+    tol (1 + max|p_a|), the test Newton uses (the update is applied, once more, so the result
+    is at round-off), or when the landing gap max|x(p_a) - q| is at most tol (1 + max|q|)
+    and the update no longer halves: at round-off, where the update's floor m |q| eps / h
+    can be above the first test. StepFailure after ``max_iterations`` updates.
     ``advance(x, p, v)`` is the composed step, v = (q - q_prev)/h seeding implicit stages.
     """
     target = p_minus_full(q_prev, q)
     p = target.copy()
     v = (q - q_prev) / h
-    size = float("inf")
+    scale = 1.0 + float(np.max(np.abs(q)))
+    size = gap = previous = float("inf")
     for _ in range(max_iterations):
         x, p_b, _ = advance(q_prev, p, v)
         dp = target - p_minus_full(q_prev, x)
         size = float(np.max(np.abs(dp)))
-        if not (np.isfinite(size) and np.all(np.isfinite(p_b))):
+        gap = float(np.max(np.abs(x - q)))
+        if not (np.isfinite(size) and np.isfinite(gap) and np.all(np.isfinite(p_b))):
             raise StepFailure(f"{where}: non-finite state in the composed step's momentum solve", step=step)
-        p = p + dp
-        if size <= tolerance * (1.0 + float(np.max(np.abs(p)))):
+        if size <= tolerance * (1.0 + float(np.max(np.abs(p + dp)))):
+            p = p + dp
             _, p_b, _ = advance(q_prev, p, v)
             return p, p_b
+        if gap <= tolerance * scale and size >= 0.5 * previous:
+            return p, p_b
+        p = p + dp
+        previous = size
     raise StepFailure(f"{where}: the composed step's momentum did not converge in {max_iterations} "
-                      f"iterations (last update {size:.3e})", step=step, iterations=max_iterations,
-                      residual=size)
+                      f"iterations (last update {size:.3e}, landing gap {gap:.3e})", step=step,
+                      iterations=max_iterations, residual=size)
