@@ -388,7 +388,8 @@ class Manifest:
         (``{"lagrangian": {"name", "nodes", "weights", "symmetric"}, ...}``,
         ``{"consistent", "equation"}``). ``backends`` defaults to what the files provide:
         python with ``<name>.py``, c with ``<name>.c`` and ``<name>.h`` (and
-        ``c_backend == "generated"``), casadi with ``spec.yaml``.
+        ``c_backend == "generated"``; a composed stepper also ``<name>_base.c`` and ``.h``),
+        casadi with ``spec.yaml``.
         """
         try:
             hashes = {k: hashlib.sha256(v).hexdigest() for k, v in _mapping(files, "files").items()}
@@ -439,12 +440,18 @@ class Manifest:
 
     def backend_files(self, backend: str) -> tuple[str, ...]:
         """The files ``backend`` imports, compiles or derives from."""
-        return _backend_files(self.name, backend)
+        return _backend_files(self.name, backend, self.files)
 
 
-def _backend_files(name: str, backend: str) -> tuple[str, ...]:
-    return {"python": (f"{name}.py",), "c": (f"{name}.c", f"{name}.h"),
-            "casadi": ("spec.yaml",)}[backend]
+def _backend_files(name: str, backend: str, files: Mapping[str, object] | None = None) -> tuple[str, ...]:
+    """The files of ``backend``; a composed C stepper (docs/math.md section 12) also compiles its
+    base, ``<name>_base.c`` and ``<name>_base.h``, which its files include: both are then
+    required when ``files`` lists either."""
+    if backend == "c":
+        base = (f"{name}_base.c", f"{name}_base.h")
+        composed = files is not None and any(f in files for f in base)
+        return (f"{name}.c", f"{name}.h", *(base if composed else ()))
+    return {"python": (f"{name}.py",), "casadi": ("spec.yaml",)}[backend]
 
 
 def _derived_backends(name: str, c_backend: object, files: Mapping[str, object]) -> tuple[str, ...]:
@@ -453,7 +460,7 @@ def _derived_backends(name: str, c_backend: object, files: Mapping[str, object])
     for b in BACKENDS:
         if b == "c" and c_backend != "generated":
             continue
-        if all(f in files for f in _backend_files(name, b)):
+        if all(f in files for f in _backend_files(name, b, files)):
             out.append(b)
     return tuple(out)
 
@@ -518,7 +525,7 @@ def _check_manifest(m: Manifest) -> None:
         _fail("backends", f"{'lists' if 'c' in seen else 'omits'} 'c' while c_backend is {c_backend[:70]!r}",
               "'c' listed exactly when c_backend is 'generated'")
     for b in seen:
-        for f in _backend_files(name, b):
+        for f in _backend_files(name, b, m.files):
             if f not in m.files:
                 _fail("files", f"{f} is not listed, but backends lists {b!r}", f"{f} among the files")
 

@@ -135,8 +135,7 @@ def _self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
             try:
                 diff = max(against(c, traj, q0, v0)) / (1.0 + float(np.max(np.abs(traj))))
             except StepFailure as exc:
-                raise VigenError(f"{name}: internal error: the generated C stepper fails where the Python one "
-                                 f"does not ({exc}); nothing was written") from exc
+                diff = _both_fail(name, module, c, traj, q0, v0, exc, notes)
             if C_TOL < diff <= WRONG:
                 notes.append(f"the C and Python steppers differ by {diff:.1e} per step (relative), above "
                              f"{C_TOL}: an ill-conditioned model")
@@ -174,12 +173,37 @@ def _runtime_check(name: str, module: Any, c: Any, folder: Path, q0: np.ndarray,
     traj = _trajectory(other, q0, v0)
     if isinstance(traj, StepFailure):
         return ["self check of run-time parameters skipped: the initial data fail at moved values"]
+    notes: list[str] = []
     try:
         diff = max(against(c_other, traj, q0, v0)) / (1.0 + float(np.max(np.abs(traj))))
     except StepFailure as exc:
-        raise VigenError(f"{name}: internal error: at run-time values the C stepper fails where the Python one "
-                         f"does not ({exc}); nothing was written") from exc
+        diff = _both_fail(name, other, c_other, traj, q0, v0, exc, notes, " at run-time values")
     if not diff <= WRONG:
         raise VigenError(f"{name}: internal error: at run-time values the generated C and Python steppers differ "
                          f"by {diff:.3e} (relative) in one step; nothing was written")
-    return []
+    return notes
+
+
+def _both_fail(name: str, module: Any, c: Any, traj: np.ndarray, q0: np.ndarray, v0: np.ndarray,
+               failure: StepFailure, notes: list[str], where: str = "") -> float:
+    """The C step failed at a state of the Python trajectory: a vigen bug (VigenError) unless the
+    Python module's own step fails there too, as a composed stepper's position form does when
+    its momentum iteration cannot converge within newton.max_iterations (docs/math.md section
+    12.3; the trajectory, in momentum form, needs no such solve). Then a note, and the
+    disagreement of the states before it and of the start."""
+    from .verify import against, at
+
+    k = failure.step - 1  # step() computed q_{k+1} from (traj[k-1], traj[k])
+    own: StepFailure | None = None
+    if 1 <= k < len(traj):
+        try:
+            module.step(traj[k - 1], traj[k], **at(module, k * float(module.STEP)))
+        except StepFailure as exc:
+            own = exc
+    if own is None:
+        raise VigenError(f"{name}: internal error: the generated C stepper fails{where} where the Python one does "
+                         f"not ({failure}); nothing was written") from failure
+    notes.append(f"self check{where}: the C and Python steppers' step both fail at q_{k + 1} ({own}); compared "
+                 "before it")
+    before = traj[:k + 1] if k >= 2 else traj[:2]
+    return max(against(c, before, q0, v0)) / (1.0 + float(np.max(np.abs(traj))))

@@ -33,10 +33,11 @@ class SweepReport:
 
 
 def sweep_report(folder: Path, spec: Spec, runs: int = 40, steps: int = 1500, seed: int = 3) -> SweepReport | None:
-    """The report, or None when the stepper has no sweep to test (no edges, no initial data)."""
+    """The report, or None when the stepper has no sweep to test (no edges, no initial data, a
+    composed stepper: docs/math.md section 12)."""
     from .backends.c.sweep import sweep_kernel
 
-    if not spec.edges or spec.initial is None:
+    if not spec.edges or spec.initial is None or spec.discretization.composition is not None:
         return None
     name = spec.name
     kernel = sweep_kernel(folder, name)  # the embedded library (contract 4.5 flags, no OpenMP)

@@ -444,9 +444,15 @@ def _check_sweepable(spec: Any) -> None:
     """A sweep's outcome is settling to the spec's distances from drawn initial states: refused
     for what it cannot judge (docs/math.md sections 10, 11): leaders (a drawn start would be off
     their prescription), directed edges (the shape settles distorted, never at the distances) and
-    forces in time (runs would need a start time)."""
+    forces in time (runs would need a start time); and a composition (docs/math.md section 12),
+    whose C stepper has no sweep kernel."""
     from .reference_expr import time_dependent
 
+    comp = spec.discretization.composition
+    if comp is not None:
+        raise UserError(f"{spec.source}: discretization.composition: vigen sweep does not run a composed stepper "
+                        f"({comp.name}): its C stepper has no sweep kernel (docs/math.md section 12); expected a "
+                        "spec without composition (sweep the base scheme, which settles to the same shapes)")
     what = ("prescribed agents (leaders)" if spec.leaders else
             "values per edge end (a mismatch settles off the target distances)"
             if spec.potential.directed or spec.force.directed else
@@ -556,6 +562,8 @@ def prepare(spec_path: str | Path | Any, settings: SweepSettings | None = None, 
     spec = load_spec(spec_path) if isinstance(spec_path, (str, Path)) else spec_path
     if settings is None:
         settings = settings_for(spec, **options)
+    else:
+        _check_sweepable(spec)
     base_q, base_v = _base_states(spec)
     extra = tuple(v.name for v in settings.vary if v.name not in spec.runtime)
     run_spec = replace(spec, runtime=tuple(spec.runtime) + extra) if extra else spec

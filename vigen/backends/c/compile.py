@@ -7,7 +7,8 @@ The runtime should use :func:`load_library`.
 
 **What an entry proves.** An entry lives in the cache folder as ``<name>-<digest>.so`` with
 ``<name>-<digest>.sha256`` beside it. ``<digest>`` abbreviates the *cache key*: the sha256
-of the cache format, the stepper name, the bytes of ``<name>.c`` and ``<name>.h``, the
+of the cache format, the stepper name, the bytes of ``<name>.c`` and ``<name>.h`` (and of
+the folder's files they include: a composed stepper's ``<name>_base.c`` and ``.h``), the
 compiler's identity (resolved path and ``--version`` output), the compiler command and
 the flags. The library is compiled from exactly the bytes that were hashed, together
 with a generated translation unit that exports
@@ -397,7 +398,8 @@ def _entry(folder: Path, name: str, extra_flags: tuple[str, ...]) -> _Entry:
     try:
         if not src.is_file() or not hdr.is_file():
             raise VigenError(f"{folder}: no {name}.c / {name}.h (was the stepper built with the C backend?)")
-        sources = ((src.name, src.read_bytes()), (hdr.name, hdr.read_bytes()))
+        own: tuple[tuple[str, bytes], ...] = ((src.name, src.read_bytes()), (hdr.name, hdr.read_bytes()))
+        sources = own + _included(folder, own)
     except OSError as exc:
         raise VigenError(f"{folder}: cannot read {name}.c / {name}.h ({exc.strerror or exc})") from exc
     cc = compiler()
@@ -407,7 +409,39 @@ def _entry(folder: Path, name: str, extra_flags: tuple[str, ...]) -> _Entry:
                  _compiler_identity(tuple(cc)).encode(), "\0".join(cc).encode(),
                  "\0".join((*FLAGS, *extra_flags)).encode()):
         h.update(hashlib.sha256(part).digest())
+    for fname, data in sources[2:]:  # a composed stepper's base (only then: other keys are unchanged)
+        h.update(hashlib.sha256(fname.encode() + b"\0" + data).digest())
     return _Entry(name, folder, _cache_root(), h.hexdigest(), sources, command)
+
+
+_INCLUDE = re.compile(rb'(?m)^#include "([a-z][a-z0-9_]{0,80}\.[ch])"')
+"""A local include of a generated file: a composed ``<name>.c`` includes ``<name>_base.c``, its
+header ``<name>_base.h`` (docs/math.md section 12); plain names in the stepper's folder only."""
+
+_MAX_INCLUDED = 8
+
+
+def _included(folder: Path, sources: tuple[tuple[str, bytes], ...]) -> tuple[tuple[str, bytes], ...]:
+    """The files of ``folder`` that ``sources`` include (``#include "<file>"``, transitively),
+    besides themselves, in the order they are first included: they are compiled, and hashed
+    into the key, with the stepper. A name that is not a regular file of the folder is left
+    to the compiler (which says it is missing)."""
+    seen = {fname for fname, _ in sources}
+    out: list[tuple[str, bytes]] = []
+    todo = [data for _, data in sources]
+    while todo:
+        for match in _INCLUDE.finditer(todo.pop(0)):
+            fname = match.group(1).decode("ascii")
+            path = folder / fname
+            if fname in seen or path.is_symlink() or not path.is_file():
+                continue
+            if len(out) >= _MAX_INCLUDED:
+                raise VigenError(f"{folder}: the C stepper includes more than {_MAX_INCLUDED} files")
+            seen.add(fname)
+            data = path.read_bytes()
+            out.append((fname, data))
+            todo.append(data)
+    return tuple(out)
 
 
 @contextlib.contextmanager

@@ -2,6 +2,11 @@
 
 ``generate_c(plan, preamble, tolerance, max_iterations)`` returns ``{"<name>.c": ...,
 "<name>.h": ...}``; every number and decision comes from the plan (:mod:`vigen.plan`).
+A composed plan (docs/math.md section 12) gives four files (:func:`generate_composed`):
+``<name>_base.c`` / ``.h``, the base scheme as a stepper of its own with a run-time step
+(this template, plus the stage solve and momenta the composition calls), and ``<name>.c`` /
+``.h`` (``templates/c/composed.*.jinja``), which include them and add the composed loop,
+hand-written in ``compose.c`` and pasted verbatim.
 
 Layout of the generated C (``templates/c/stepper.c.jinja``):
 
@@ -46,7 +51,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import casadi as ca
@@ -299,8 +304,11 @@ run-time parameters) the scratch lives in the caller's ``<name>_work``."""
 def unsupported(plan: Plan) -> str | None:
     """Why the C backend cannot build ``plan``, or None."""
     s, n = plan.agents, plan.dim
-    if plan.composition is not None:
-        return f"{plan.name}: the composed C stepper is not generated yet; use the python backend"
+    if plan.galerkin is not None:  # (main author: the Galerkin C layer follows the composed one)
+        return f"{plan.name}: the Galerkin C stepper is not generated yet; use the python backend"
+    if plan.composition is not None and "p_jump" not in plan.kernels:
+        return (f"{plan.name}: the plan has no p_jump kernel, which the stages of a composed C stepper need; "
+                "use the python backend")
     if not plan.explicit and s * n > IMPLICIT_MAX_UNKNOWNS:
         return (f"{plan.name}: the implicit C stepper refactors its {s * n} x {s * n} sparse Newton matrix every "
                 f"iteration; it supports s * n <= {IMPLICIT_MAX_UNKNOWNS} (here {s} x {n}); use the python backend")
@@ -320,6 +328,9 @@ def _field(name: str, index: int, builtin: bool) -> str:
     """
     return name if builtin else f"p{index}_{name}"
 
+
+_NONZERO = "(isfinite(VALUE) && VALUE != 0.0)"
+"""The step's test in the init of a composition's base (a stage step may be negative)."""
 
 _TESTS = {"positive": "(isfinite(VALUE) && VALUE > 0.0)", "nonnegative": "(isfinite(VALUE) && VALUE >= 0.0)",
           "finite": "isfinite(VALUE)"}
@@ -402,8 +413,15 @@ SWEEP_LANES = 32
 the vector width; 32 measured fastest for the triangle on AVX-512, benchmarks/bench_sweep.py)."""
 
 
-def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -> dict[str, object]:
-    """Everything the C templates need; every decision is the plan's, this only prints."""
+def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int,
+              composed_base: bool = False) -> dict[str, object]:
+    """Everything the C templates need; every decision is the plan's, this only prints.
+
+    ``composed_base``: ``plan`` is the base of a composition (:func:`base_plan`); the base
+    then also exports ``<name>_solve_momentum``, ``<name>_p_minus``, ``<name>_p_initial`` and
+    ``<name>_p_jump``, which the composed layer calls, and its init takes a negative step (a
+    backward stage).
+    Without it the output is that of a plain stepper, byte for byte."""
     name = plan.name
     s, n, n_edges = plan.agents, plan.dim, len(plan.edges)
     reason = unsupported(plan)
@@ -452,6 +470,10 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
         work_fields.append(f"struct {name}_newton_work newton;  /* Newton's scratch */")
         work_doubles += scratch_bytes // 8
     fields = runtime_fields(plan)
+    if composed_base:
+        # A stage of a symmetric composition may run backwards (gamma_i < 0): the base's init
+        # takes any finite nonzero step; the composed init checks the step itself (h > 0).
+        fields = [r | {"test": _NONZERO} if r["kind"] == "step" else r for r in fields]
     control = plan.control
     agent_step = explicit and plan.scheme_class == "explicit-local" and sv.kind == "diagonal"
     if explicit:
@@ -459,9 +481,13 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
         # The unrolled step replaces the looped right-hand side (a controlled step adds its
         # inputs' impulse to the looped one).
         looped = (([] if unrolled and control is None else [k["step_rhs"]]) + ([k["start_rhs"]] if legendre else []))
+        if composed_base:
+            looped.append(k["p_minus"])  # <name>_p_minus, the composed layer's momentum iteration
     else:
         looped = [k["p_minus"]]
     looped += [k["p_plus"], k["residual"], k["energy"], k["energy_paper"]]
+    if composed_base:
+        looped.append(k["p_jump"])  # <name>_p_jump, a stage's momentum update
     if legendre:
         looped.append(k["p_initial"])
     if not explicit and plan.solve_plus != "p_plus":
@@ -525,6 +551,7 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int) -
     deriv = _derivative_context(plan, by_name, agent_step, factor)
     return {
         **deriv,
+        "composed_base": composed_base,
         "agent_call": calls.agent,
         "edge_call": calls.edge,
         "own_call": calls.own,
@@ -726,13 +753,113 @@ def _derivative_context(plan: Plan, kernels: dict[str, KernelFunctions], agent_s
 
 
 def generate_c(plan: Plan, preamble: str, newton_tolerance: float, newton_max_iterations: int) -> dict[str, str]:
-    """The stepper's ``<name>.c`` and ``<name>.h`` (module docstring)."""
+    """The stepper's ``<name>.c`` and ``<name>.h`` (module docstring); for a composed plan also
+    ``<name>_base.c`` and ``<name>_base.h`` (:func:`generate_composed`)."""
+    if plan.composition is not None:
+        return generate_composed(plan, preamble, newton_tolerance, newton_max_iterations)
     ctx = c_context(plan, newton_tolerance, newton_max_iterations)
     header_preamble = preamble.replace("c/stepper.c.jinja", "c/stepper.h.jinja")
     return {
         f"{plan.name}.c": render("c/stepper.c.jinja", preamble=_comment(preamble), **ctx),
         f"{plan.name}.h": render("c/stepper.h.jinja", preamble=_comment(header_preamble), **ctx),
     }
+
+
+# ------------------------------------------------------------------ composition
+
+COMPOSE = Path(__file__).with_name("compose.c")
+"""The hand-written composed map pasted into every composed stepper (docs/math.md section 12)."""
+
+_NOT_PASTED = re.compile(r"/\* >>> not pasted.*?/\* <<< not pasted \*/\n", re.S)
+
+COMPOSE_SCRATCH = 11
+"""Doubles of the composed work's scratch, in units of AGENTS * DIM: step holds three states
+beside the momentum iteration's eight (compose.c)."""
+
+
+def compose_source(text: str | None = None) -> str:
+    """``compose.c`` (or ``text``) without its not-pasted block (the standalone includes and
+    status codes, which the base stepper's numerics define in a generated file)."""
+    if text is None:
+        text = COMPOSE.read_text(encoding="utf-8")
+    out, count = _NOT_PASTED.subn("", text)
+    if count != 1:
+        raise ValueError(f"compose.c: expected one not-pasted block, found {count}")
+    return out.strip("\n")
+
+
+def base_plan(plan: Plan) -> Plan:
+    """The base scheme of a composed ``plan`` as a plan of its own: ``<name>_base``, second
+    order, the base's reason, the step a run-time parameter (a complete stepper)."""
+    assert plan.composition is not None
+    reason = plan.reason.rpartition("; composed as ")[0] or plan.reason
+    return replace(plan, name=f"{plan.name}_base", composition=None, order=2, reason=reason)
+
+
+def generate_composed(plan: Plan, preamble: str, newton_tolerance: float,
+                      newton_max_iterations: int) -> dict[str, str]:
+    """The four files of a composed stepper: the base (``templates/c/stepper.*.jinja`` with
+    ``composed_base``) and the composed layer (``templates/c/composed.*.jinja``), which
+    includes it."""
+    comp = plan.composition
+    assert comp is not None and plan.runtime_step
+    reason = unsupported(plan)
+    if reason is not None:
+        raise ImplicitNotSupported(reason)
+    base = base_plan(plan)
+    ctx = c_context(base, newton_tolerance, newton_max_iterations, composed_base=True)
+    files = {
+        f"{base.name}.c": render("c/stepper.c.jinja", preamble=_comment(preamble), **ctx),
+        f"{base.name}.h": render("c/stepper.h.jinja",
+                                 preamble=_comment(preamble.replace("c/stepper.c.jinja", "c/stepper.h.jinja")),
+                                 **ctx),
+    }
+    s, n = plan.agents, plan.dim
+    time_dependent = plan.time is not None
+    base_bytes = int(str(ctx["work_bytes"]))
+    sizes = len(comp.sizes)
+    work_bytes = sizes * base_bytes + 8 * (1 + (1 if time_dependent else 0) + COMPOSE_SCRATCH * s * n)
+    cctx = {
+        "name": plan.name,
+        "NAME": plan.name.upper(),
+        "base": base.name,
+        "BASE": base.name.upper(),
+        "comp": comp,
+        "coefficients": _c_array(comp.gammas),
+        "sizes": _c_array(comp.sizes),
+        "stage_size": _c_array(comp.stage_size, 12, "int"),
+        "offsets": _c_array(comp.offsets),
+        "size_count": sizes,
+        "order": plan.order,
+        "agents": s,
+        "dim": n,
+        "edge_count": len(plan.edges),
+        "step": ctx["step"],
+        "scheme_class": plan.scheme_class,
+        "base_reason": base.reason,
+        "start": plan.start,
+        "energy_name": plan.energy,
+        "explicit": plan.explicit,
+        "time_dependent": time_dependent,
+        "runtime_fields": ctx["runtime_fields"],
+        "params_text": ctx["params_text"],
+        "params_size": ctx["params_size"],
+        "base_work_bytes": base_bytes,
+        "work_bytes": work_bytes,
+        "scratch": COMPOSE_SCRATCH,
+        "tolerance": _c_double(float(newton_tolerance)),
+        "max_iterations": int(newton_max_iterations),
+        "compose": compose_source(),
+        **{key: ctx[key] for key in ("edge_list", "edge_list_size", "nb_ptr", "nb_agent", "nb_edge", "nb_size",
+                                     "max_neighbours")},
+    }
+    files[f"{plan.name}.c"] = render("c/composed.c.jinja",
+                                     preamble=_comment(preamble.replace("c/stepper.c.jinja", "c/composed.c.jinja")),
+                                     **cctx)
+    files[f"{plan.name}.h"] = render("c/composed.h.jinja",
+                                     preamble=_comment(preamble.replace("c/stepper.c.jinja", "c/composed.h.jinja")),
+                                     **cctx)
+    return files
 
 
 def _comment(text: str) -> str:

@@ -36,6 +36,11 @@ def _count(value: Any, what: str) -> int:
     return v
 
 
+COMPOSED_NO_DERIVATIVES = ("a composed stepper: the derivatives of the composed map are not generated "
+                           "(docs/math.md section 12)")
+"""Why a composed C stepper has no derivatives (the Python module's DERIVATIVES_SKIPPED)."""
+
+
 class CStepper:
     """ctypes wrapper of one compiled stepper with the API of the generated Python module.
 
@@ -64,9 +69,13 @@ class CStepper:
         self.START = str(facts["start"])
         self.ENERGY = str(facts["energy"])
         self.HAS_WORK = bool(facts["has_work"])
-        # False: built without derivative kernels (too large); the facade refuses those calls.
+        # A symmetric composition (docs/math.md section 12): its name, None for a plain stepper.
+        self.COMPOSITION: str | None = facts.get("composition")
+        self.BASE_ORDER: int | None = facts.get("base_order") if self.COMPOSITION else None
+        # False: built without derivative kernels (too large, or a composed stepper); the facade
+        # refuses those calls.
         self.DERIVATIVES = facts.get("derivatives") != 0
-        self.DERIVATIVES_SKIPPED = None if self.DERIVATIVES else (
+        self.DERIVATIVES_SKIPPED = None if self.DERIVATIVES else COMPOSED_NO_DERIVATIVES if self.COMPOSITION else (
             "the derivative kernels were too large to derive (VIGEN_MAX_DERIVATIVE_OPS), so this stepper "
             "was built without them")
         self.WORK_BYTES = int(facts["work_bytes"])
@@ -606,7 +615,8 @@ def header_facts(header: Path, name: str) -> dict[str, Any]:
     (``CONTROL``, "" without inputs), ``jacobian_params_columns``, ``jacobian_edge_blocks`` and
     ``agent_step`` the derivatives' (None in a header from before them); ``time_dependent`` and
     ``leaders`` (the count) those of docs/math.md section 11 (None: an autonomous stepper without
-    prescribed agents, whose header does not define them)."""
+    prescribed agents, whose header does not define them); ``composition``, ``stages`` and
+    ``base_order`` a composed stepper's (docs/math.md section 12; None otherwise)."""
     import re
 
     text = header.read_text(encoding="utf-8")
@@ -636,10 +646,14 @@ def header_facts(header: Path, name: str) -> dict[str, Any]:
     facts["params"] = tuple(params)
     m = re.search(rf'(?m)^#define {up}_CONTROL "([a-z]*)"$', text)
     facts["control"] = m.group(1) if m else ""
+    # A composed stepper's (docs/math.md section 12); None in a plain stepper's header.
+    m = re.search(rf'(?m)^#define {up}_COMPOSITION "([a-z0-9-]+)"$', text)
+    facts["composition"] = m.group(1) if m else None
     for key, field in (("SWEEP_LANES", "sweep_lanes"), ("SWEEP_SCRATCH_DOUBLES", "sweep_scratch"),
                        ("JACOBIAN_PARAMS_COLUMNS", "jacobian_params_columns"),
                        ("JACOBIAN_EDGE_BLOCKS", "jacobian_edge_blocks"), ("AGENT_STEP", "agent_step"),
-                       ("DERIVATIVES", "derivatives"), ("TIME_DEPENDENT", "time_dependent"), ("LEADERS", "leaders")):
+                       ("DERIVATIVES", "derivatives"), ("TIME_DEPENDENT", "time_dependent"), ("LEADERS", "leaders"),
+                       ("STAGES", "stages"), ("BASE_ORDER", "base_order")):
         # The sweep kernel's sizes (contract section 4.6); absent in a header without one.
         m = re.search(rf"(?m)^#define {up}_{key} (\d+)", text)
         facts[field] = int(m.group(1)) if m else None
