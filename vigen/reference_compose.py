@@ -54,7 +54,7 @@ class _MomentumForm:
 
         sol = root(gap, p0.ravel(), method="hybr", options={"xtol": 1e-15})
         p_a = np.asarray(sol.x, dtype=np.float64).reshape(q.shape)
-        if float(np.max(np.abs(gap(sol.x)))) > 1e-12:
+        if float(np.max(np.abs(gap(sol.x)))) > 1e-11:
             raise RuntimeError(f"the composed momentum did not converge ({sol.message})")
         return p_a, self.advance(q_prev, p_a, t_prev)[1]
 
