@@ -685,6 +685,22 @@ def test_compose_c_momenta_join_two_positions(harness: Harness, comp_name: str) 
     assert bad["status"] == 1  # VG_NONFINITE
 
 
+def test_compose_c_momenta_stop_at_round_off(harness: Harness) -> None:
+    """|q| = 1e6 at h = 0.01: the update's floor |q| eps / h (1e-8) is above tol (1 + |p|), so
+    the iteration stops on the landing gap once the update no longer halves (without a last
+    step: as many steps as updates), at the exact momenta to that floor."""
+    h = 0.01
+    q_prev = np.array([1e6, -1e6])
+    q = q_prev * (1 - 0.5e-4) + 1e-3
+    got = harness(1, "yoshida4", h, q_prev=q_prev, q=q, tol=1e-12)
+    assert got["status"] == 0
+    solves, _, minus = got["counts"]
+    assert solves == 3 * (minus - 1)  # one composed step per p^- after the target's
+    a = exact_map("yoshida4", h)
+    pa = (q - float(a[0, 0]) * q_prev) / float(a[0, 1])
+    assert np.max(np.abs(got["x"] - pa)) < 1e-7 * (1 + np.max(np.abs(pa)))
+
+
 def test_compose_c_run_reports_the_failing_state(harness: Harness) -> None:
     h = 0.1
     x, p = np.array([1.0, 0.0]), np.array([0.0, 1.0])

@@ -128,17 +128,21 @@ static int vg_compose_from(const vg_composition *c, void *ctx, double t, double 
  * The momenta (p_a, p_b) of the composed map between q_prev (at time t_prev) and q
  * (docs/math.md section 12.3): the composed step from (q_prev, p_a) lands on q and arrives
  * with p_b. From p_a = p^-_h(q_prev, q), the base's p^- over the whole step, iterate
- * p_a <- p_a + p^-_h(q_prev, q) - p^-_h(q_prev, x(p_a)); converged when that update is at
- * most tolerance (1 + max|p_a|), after which it steps once more from the updated p_a to
- * give p_b. VG_NOT_CONVERGED after max_iterations updates, VG_NONFINITE for an update or
- * a p_b that is not finite, or a callback's status. Each step is seeded with
- * v = (q - q_prev) / h. work: 8 n values.
+ * p_a <- p_a + p^-_h(q_prev, q) - p^-_h(q_prev, x(p_a)). It stops when the update is at most
+ * tolerance (1 + max|p_a|) (the update applied, and one more step from it gives p_b), or when
+ * the landing gap max|x(p_a) - q| is at most tolerance (1 + max|q|) and the update no longer
+ * halves: at round-off, where the update's floor m |q| eps / h can be above the first test.
+ * VG_NOT_CONVERGED after max_iterations updates, VG_NONFINITE for an update, a gap or a p_b
+ * that is not finite, or a callback's status. Each step is seeded with v = (q - q_prev) / h.
+ * work: 8 n values.
  */
 static int vg_compose_momenta(const vg_composition *c, void *ctx, double t_prev, double h, const double *q_prev,
                               const double *q, double *p_a, double *p_b, double *work) {
     const long n = c->n;
     double *target = work, *v0 = work + n, *x = work + 2 * n, *v = work + 3 * n, *dp = work + 4 * n;
     double *step_work = work + 5 * n;
+    const double scale = 1.0 + vg_compose_max_abs(q, n);
+    double previous = HUGE_VAL;
     long it, k;
     int status;
     status = c->p_minus(ctx, c->full, t_prev, q_prev, q, target);
@@ -150,7 +154,7 @@ static int vg_compose_momenta(const vg_composition *c, void *ctx, double t_prev,
         v0[k] = (q[k] - q_prev[k]) / h;
     }
     for (it = 0; it < c->max_iterations; ++it) {
-        double size;
+        double size, gap = 0.0, next = 0.0;
         status = vg_compose_from(c, ctx, t_prev, h, q_prev, p_a, v0, x, p_b, v, step_work);
         if (status != VG_OK) {
             return status;
@@ -160,18 +164,35 @@ static int vg_compose_momenta(const vg_composition *c, void *ctx, double t_prev,
             return status;
         }
         for (k = 0; k < n; ++k) {
+            const double d = fabs(x[k] - q[k]);
             dp[k] = target[k] - dp[k];
+            if (isnan(d) || d > gap) {
+                gap = d;
+            }
         }
         size = vg_compose_max_abs(dp, n);
-        if (!isfinite(size) || !vg_compose_finite(p_b, n)) {
+        if (!isfinite(size) || !isfinite(gap) || !vg_compose_finite(p_b, n)) {
             return VG_NONFINITE;
+        }
+        for (k = 0; k < n; ++k) {  /* max |p_a + dp| */
+            const double a = fabs(p_a[k] + dp[k]);
+            if (isnan(a) || a > next) {
+                next = a;
+            }
+        }
+        if (size <= c->tolerance * (1.0 + next)) {
+            for (k = 0; k < n; ++k) {
+                p_a[k] = p_a[k] + dp[k];
+            }
+            return vg_compose_from(c, ctx, t_prev, h, q_prev, p_a, v0, x, p_b, v, step_work);
+        }
+        if (gap <= c->tolerance * scale && size >= 0.5 * previous) {
+            return VG_OK;  /* at round-off: p_b is the step's from this p_a */
         }
         for (k = 0; k < n; ++k) {
             p_a[k] = p_a[k] + dp[k];
         }
-        if (size <= c->tolerance * (1.0 + vg_compose_max_abs(p_a, n))) {
-            return vg_compose_from(c, ctx, t_prev, h, q_prev, p_a, v0, x, p_b, v, step_work);
-        }
+        previous = size;
     }
     return VG_NOT_CONVERGED;
 }
