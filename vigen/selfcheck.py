@@ -105,7 +105,8 @@ def _self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
             notes.append(f"self check on the first {len(traj) - 1} steps only: the next one fails from the initial "
                          "data (the model blows up there)")
         d = spec.discretization
-        comparable = d.potential_rule == d.lagrangian and d.lagrangian.consistent
+        # (a Galerkin spec's rules are its quadrature in decimals: its reference is its own)
+        comparable = d.galerkin is not None or (d.potential_rule == d.lagrangian and d.lagrangian.consistent)
         if comparable:
             try:
                 ref = reference_integrator(spec)
@@ -113,8 +114,9 @@ def _self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
                 ref = None
                 notes.append(f"no reference residual: {exc}")
             if ref is not None:
-                # Relative to the terms that cancel in the residual, not only to p.
-                worst = relative_residual(ref, traj)
+                # Relative to the terms that cancel in the residual, not only to p (a composed or Galerkin
+                # reference: its own trajectory from the same initial data).
+                worst = relative_residual(ref, traj, v0)
                 if RESIDUAL_TOL < worst <= WRONG:
                     notes.append(f"the reference's DEL residual along the Python stepper is {worst:.1e} (relative), "
                                  f"above {RESIDUAL_TOL}: an ill-conditioned model; results carry that error")
