@@ -12,7 +12,8 @@ The paper's triangle, its initial data, two models:
 
     python benchmarks/composition_energy.py [--horizon 200] [--every 50]
 
-The steppers are the generated Python modules (one build per method, the step at run time).
+The steppers are the generated C (one build per method, the step at run time), or the Python
+modules where there is no compiler.
 """
 
 from __future__ import annotations
@@ -44,6 +45,14 @@ def spec_text(method: str, consensus: bool) -> str:
     return text.replace("  start: legendre", f"  start: legendre\n  composition: {method}")
 
 
+def _load(folder: Path):  # type: ignore[no-untyped-def]
+    """The C stepper where it compiles, else the Python one (the same numbers to round-off)."""
+    try:
+        return vigen.load(folder, backend="c")
+    except Exception:  # noqa: BLE001 - no compiler
+        return vigen.load(folder)
+
+
 def energy(f: ref.Formation, masses: np.ndarray, q: np.ndarray, p: np.ndarray) -> float:
     return float(np.sum(np.einsum("ia,ia->i", p, p) / (2.0 * masses)) + f.potential(q))
 
@@ -67,7 +76,7 @@ def main() -> None:
             path = work / f"{method}_0.yaml"
             path.write_text(spec_text(method, False))
             art = build(path, work / "gen")
-            st = vigen.load(work / "gen" / art.name)
+            st = _load(work / "gen" / art.name)
             for h in (0.005, 0.0025):
                 n = int(round(args.horizon / h))
                 s = st.with_params(h=h)
@@ -96,7 +105,7 @@ def main() -> None:
             path = work / f"{method}_1.yaml"
             path.write_text(spec_text(method, True))
             art = build(path, work / "gen")
-            st = vigen.load(work / "gen" / art.name)
+            st = _load(work / "gen" / art.name)
             traj = st.simulate(q0, v0, 2000)
             cells = []
             for t, e in zip(times, truth, strict=True):

@@ -63,7 +63,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--horizon", type=float, default=0.5)
     parser.add_argument("--steps", default="25,50,100,200")
-    parser.add_argument("--floor", type=float, default=1e-11)
+    parser.add_argument("--floor", type=float, default=1e-12)
     args = parser.parse_args()
     steps = [int(x) for x in args.steps.split(",")]
     with tempfile.TemporaryDirectory() as tmp:

@@ -9,7 +9,9 @@ For each method the step is swept and each run measures
   second.
 
 Methods: the second-order VI (trapezoidal/trapezoidal, Legendre start) built at each step (its
-fastest C: the unrolled step, the factor's numbers written in); the compositions and Galerkin
+fastest C: the unrolled step, the factor's numbers written in, in position form), the same scheme
+in momentum form (``composition: {coefficients: [1.0]}``: one stage, the momentum advanced by the
+interval's impulse, which keeps round-off out of it); the compositions and Galerkin
 steppers built once with the step at run time, on the generated C (``vigen.load(..., "c")``);
 the classical RK4 of ``benchmarks/handwritten_triangle.c``, compiled with the same flags (the
 same model written by hand in C, the fair baseline for a fixed-step explicit method); DOP853 of
@@ -51,6 +53,7 @@ FLAGS = ["-O2", "-fPIC", "-shared", "-std=c99"]
 _DP = ctypes.POINTER(ctypes.c_double)
 
 HIGHER = {
+    "order2-momentum": ("composition: {coefficients: [1.0]}", tuple(2000 * 2 ** k for k in range(15))),
     "yoshida4": ("composition: yoshida4", (2000, 4000, 8000, 16000, 32000, 64000, 128000, 256000)),
     "suzuki4": ("composition: suzuki4", (2000, 4000, 8000, 16000, 32000, 64000, 128000)),
     "yoshida6": ("composition: yoshida6", (2000, 4000, 8000, 16000, 32000, 64000)),
@@ -129,7 +132,7 @@ def run_higher(work: Path, q0, v0, exact, rows: dict, only: set[str] | None) -> 
             stride = max(1, n // SAMPLES)
             out.append((h, seconds / T, error(traj[::stride], h, stride, exact)))
             print(f"  {label} h = {h:.3g}: {out[-1][1]:.3g} s/s, error {out[-1][2]:.3g}", flush=True)
-        rows[f"{label} (order {st.ORDER})"] = out
+        rows["VI order 2, momentum form" if label == "order2-momentum" else f"{label} (order {st.ORDER})"] = out
 
 
 def run_rk4(work: Path, q0, v0, exact, rows: dict) -> None:  # type: ignore[no-untyped-def]
@@ -209,10 +212,12 @@ def main() -> None:
         for h, w, e in pts:
             print(f"| {label} | {h:.3g} | {w:.3g} | {e:.2e} |")
     print(f"\ncost at a max error of {TARGET:g} (CPU s per simulated s, interpolated):")
-    base = cost_at(rows.get("VI order 2 (trapezoidal)", []), TARGET)
+    seconds = [c for c in (cost_at(rows.get(k, []), TARGET) for k in ("VI order 2 (trapezoidal)",
+                                                                       "VI order 2, momentum form")) if c]
+    base = min(seconds) if seconds else None
     for label, pts in rows.items():
         c = cost_at(pts, TARGET)
-        ratio = f" = {c / base:.3g} x the second-order VI" if c is not None and base else ""
+        ratio = f" = {c / base:.3g} x the cheaper second-order VI" if c is not None and base else ""
         print(f"  {label}: {'not reached' if c is None else f'{c:.3g}'}{ratio}")
     from vigen.plots import plt
 

@@ -462,7 +462,10 @@ class DiscretizationModel(_Model):
     model_config = ConfigDict(json_schema_extra={
         "if": {"required": ["preset"]},
         "then": {"not": {"anyOf": [{"required": [key]} for key in PRESET_KEYS]}},
-        "else": {"required": ["lagrangian", "force"]},
+        # without a preset: a lagrangian, and a force rule unless the lagrangian is a Galerkin one
+        "else": {"required": ["lagrangian"],
+                 "if": {"properties": {"lagrangian": {"type": "object", "required": ["galerkin"]}}},
+                 "else": {"required": ["force"]}},
     })
     what: ClassVar[str] = "discretization: {step, lagrangian, force, ...}"
     step: Annotated[Positive, Say("number", "a time step"), Field(description="the time step h > 0")]

@@ -1,0 +1,24 @@
+# The paper's triangle (examples/paper_triangle.yaml) at order 6: the trapezoidal scheme composed
+# with Yoshida's seven-stage coefficients (docs/math.md section 12). The step is a run-time
+# parameter of every composed stepper: one build serves every h (with_params(h=...)).
+name: paper_triangle_yoshida6
+dimension: 2
+agents: 3
+graph:
+  edges: [[0, 1], [1, 2], [0, 2]]
+potential:
+  type: distance
+  distance: 10.0
+force:
+  type: consensus
+  gain: 1.0
+discretization:
+  step: 0.005
+  lagrangian: trapezoidal
+  force: trapezoidal
+  start: legendre
+  composition: yoshida6
+initial:
+  positions:  [[5.03, -6.56], [2.02, 2.22], [-2.33, 12.28]]
+  velocities: [[2.80, -2.90], [0.19, 2.07], [-0.67, 1.67]]
+horizon: 10.0
