@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import EXAMPLES, SPECS, build_and_load, run_vigen
+from helpers import EXAMPLES, SPECS, build_and_load, run_vigen, tight_truth
+from helpers import write_spec as write
 
 from vigen import reference as ref
 from vigen.composition import NAMES, composition_order, named
@@ -31,11 +32,6 @@ def composed_text(base: str, composition: str, name: str | None = None, **rules:
         text = re.sub(r"(?m)^name: .*$", f"name: {name}", text)
     return text
 
-
-def write(tmp_path: Path, text: str, stem: str = "spec") -> Path:
-    path = tmp_path / f"{stem}.yaml"
-    path.write_text(text)
-    return path
 
 
 # ---------------------------------------------------------------- coefficients
@@ -249,20 +245,9 @@ def test_non_finite_stage_names_the_state(tmp_path: Path) -> None:
 # ---------------------------------------------------------------- measured orders
 
 
-def _truth(f: ref.Formation, q0: np.ndarray, v0: np.ndarray, horizon: float):  # type: ignore[no-untyped-def]
-    """DOP853 at rtol 2.3e-14, atol 1e-14 (the tightest scipy takes): the eighth-order errors reach
-    1e-11, below what rtol = atol = 1e-12 resolves."""
-    from scipy.integrate import solve_ivp
-
-    y0 = np.concatenate([q0.ravel(), v0.ravel()])
-    sol = solve_ivp(lambda t, y: ref.rhs(f, t, y), (0.0, horizon), y0, method="DOP853", rtol=2.3e-14, atol=1e-14,
-                    dense_output=True)
-    return lambda ts: sol.sol(ts)[:q0.size].T.reshape(len(ts), *q0.shape)
-
-
 def _errors(st, f: ref.Formation, q0: np.ndarray, v0: np.ndarray, horizon: float,  # type: ignore[no-untyped-def]
             steps: tuple[int, ...]) -> list[float]:
-    exact = _truth(f, q0, v0, horizon)
+    exact = tight_truth(f, q0, v0, horizon)
     out = []
     for n in steps:
         h = horizon / n

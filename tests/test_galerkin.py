@@ -11,7 +11,8 @@ from pathlib import Path
 import mpmath
 import numpy as np
 import pytest
-from helpers import EXAMPLES, SPECS, build_and_load, run_vigen
+from helpers import EXAMPLES, SPECS, build_and_load, run_vigen, tight_truth
+from helpers import write_spec as write
 
 from vigen import reference as ref
 from vigen.errors import SpecError, SpecErrors, StepFailure
@@ -30,11 +31,6 @@ def galerkin_text(base: str, family: str, degree: int, force: str | None = None,
         text = re.sub(r"(?m)^name: .*$", f"name: {name}", text)
     return text
 
-
-def write(tmp_path: Path, text: str, stem: str = "spec") -> Path:
-    path = tmp_path / f"{stem}.yaml"
-    path.write_text(text)
-    return path
 
 
 # ---------------------------------------------------------------- nodes
@@ -196,15 +192,6 @@ def test_derivatives_refused_and_a_failing_solve_reported(tmp_path: Path) -> Non
 # ---------------------------------------------------------------- measured orders
 
 
-def _truth(f: ref.Formation, q0: np.ndarray, v0: np.ndarray, horizon: float):  # type: ignore[no-untyped-def]
-    from scipy.integrate import solve_ivp
-
-    y0 = np.concatenate([q0.ravel(), v0.ravel()])
-    sol = solve_ivp(lambda t, y: ref.rhs(f, t, y), (0.0, horizon), y0, method="DOP853", rtol=2.3e-14, atol=1e-14,
-                    dense_output=True)
-    return lambda ts: sol.sol(ts)[:q0.size].T.reshape(len(ts), *q0.shape)
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize(("family", "degree"), [("gauss", 1), ("gauss", 2), ("gauss", 3), ("lobatto", 2),
                                                 ("lobatto", 3)])
@@ -218,7 +205,7 @@ def test_measured_order_on_the_triangle(tmp_path: Path, family: str, degree: int
     q0, v0 = initial_data(spec)
     f = formation_of(spec) if consensus else ref.Formation.build(spec.masses, np.array(spec.edges), [10.0] * 3,
                                                                  [0.0] * 3, 2)
-    exact = _truth(f, q0, v0, 0.5)
+    exact = tight_truth(f, q0, v0, 0.5)
     errs = []
     for n in (25, 50, 100) if degree == 3 else (50, 100, 200):
         h = 0.5 / n
