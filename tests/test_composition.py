@@ -263,7 +263,7 @@ def _errors(st, f: ref.Formation, q0: np.ndarray, v0: np.ndarray, horizon: float
 @pytest.mark.parametrize("consensus", [True, False])
 def test_measured_order_on_the_triangle(tmp_path: Path, comp: str, order: int, steps: tuple[int, ...],
                                         consensus: bool) -> None:
-    """Against DOP853 (:func:`_truth`) on the triangle over T = 0.5 (inside the transient):
+    """Against DOP853 (:func:`helpers.tight_truth`) on the triangle over T = 0.5 (inside the transient):
     the last halving's slope is the method's order to +-0.35."""
     text = composed_text(TRIANGLE, comp)
     if not consensus:
