@@ -336,6 +336,21 @@ def test_runtime_w_and_batch(folders: Folders) -> None:
     assert _gap(finals[0], finals[1], scale) > 1e-6
 
 
+def test_momentum_solve_stops_at_round_off(folders: Folders) -> None:
+    """The triangle moved by 1e4: the momentum iteration's update cannot go below its floor
+    m |q| eps / h (4e-10 here, above tol (1 + |p|)), so it stops on a landing gap within
+    tol (1 + |q|) and an update that no longer halves, as the Python module does (the rule
+    before it, the update alone, raised StepFailure after NEWTON_MAX_ITERATIONS)."""
+    py, cs = _pair(folders, "tri_y4")
+    q0, v0 = _initial(folders["tri_y4"])
+    traj = py.simulate(q0 + 1e4, v0, 6)
+    scale = float(np.max(np.abs(traj)))
+    floor = scale * np.finfo(np.float64).eps / py.STEP  # unit masses
+    for k in (1, 5):
+        assert _gap(cs.step(traj[k - 1], traj[k]), py.step(traj[k - 1], traj[k]), scale) <= TOL
+        assert _gap(cs.momentum(traj[k - 1], traj[k]), py.momentum(traj[k - 1], traj[k]), 1.0) <= 10 * floor
+
+
 def test_time_dependent_takes_t(folders: Folders) -> None:
     py, cs = _pair(folders, "time_force_y4")
     m: Any = cs.casadi

@@ -66,7 +66,9 @@ while ``momentum_function`` stays p^+ (every agent's physical momentum).
 
 A composed spec (``discretization.composition``, docs/math.md section 12) loads as
 :class:`~vigen.backends.casadi.compose.ComposedCasadiStepper`: the same names, for the
-composed map of the base scheme (:mod:`.compose`).
+composed map of the base scheme (:mod:`.compose`); a Galerkin spec (docs/math.md section 13)
+as :class:`~vigen.backends.casadi.compose.GalerkinCasadiStepper`, the same layer with one stage
+over the augmented formation, whose public states are the nodes.
 
 The numpy-level API is the one of the generated Python module (docs/contract.md): ``AGENTS,
 DIM, STEP, EDGES, EDGE_LIST, CONTROL, start, step, simulate, momentum, energy`` (plus
@@ -961,7 +963,9 @@ class CasadiStepper:
 def load_casadi(folder: str | Path, manifest: dict[str, Any]) -> CasadiStepper:
     """The stepper of ``folder`` on CasADi, planned again from the folder's ``spec.yaml``; a
     composed spec (``discretization.composition``) gives the composed map's stepper
-    (:class:`vigen.backends.casadi.compose.ComposedCasadiStepper`)."""
+    (:class:`vigen.backends.casadi.compose.ComposedCasadiStepper`), a Galerkin spec
+    (``discretization.lagrangian: {galerkin: ...}``) its subclass
+    :class:`~vigen.backends.casadi.compose.GalerkinCasadiStepper`."""
     from ...scheme import scheme_for
     from ...spec import parse_spec_text
 
@@ -977,11 +981,12 @@ def load_casadi(folder: str | Path, manifest: dict[str, Any]) -> CasadiStepper:
                          f"{scheme.scheme_class.value!r}; rebuild the folder")
     d = spec.discretization
     plan = make_plan(spec, scheme)
-    if getattr(plan, "galerkin", None) is not None:
-        raise VigenError(f"{spec.name}: a Galerkin stepper (docs/math.md section 13) does not run on the casadi "
-                         "backend yet; use the python backend")
     kind = CasadiStepper
-    if plan.composition is not None:  # docs/math.md section 12: the composed map of the base
+    if plan.galerkin is not None:  # docs/math.md section 13: one stage of the augmented formation
+        from .compose import GalerkinCasadiStepper
+
+        kind = GalerkinCasadiStepper
+    elif plan.composition is not None:  # docs/math.md section 12: the composed map of the base
         from .compose import ComposedCasadiStepper
 
         kind = ComposedCasadiStepper
