@@ -142,7 +142,8 @@ def equations_markdown(plan: Plan) -> str:
         lines += ["## Galerkin discrete Lagrangian", "",
                   f"{g.describe()}, order {plan.order} (docs/math.md section 13). The kernels above are those of the "
                   f"augmented formation: agent i's state $z_k$ has {plan.dim} coordinates, the {r - 1} inner control "
-                  f"points $Q_1 .. Q_{{{r - 1}}}$ of the previous interval and the node $q_k$ ({n} each, the node last); "
+                  f"points $Q_1 .. Q_{{{r - 1}}}$ of the previous interval and the node $q_k$ ({n} each, the node "
+                  "last); "
                   "$p^-(z_k, z_{k+1}) = (G_1, \\dots, G_{r-1}, -\\sum_{\\nu<r} G_\\nu)$ and "
                   "$p^+(z_{k-1}, z_k) = (0, \\dots, 0, G_r)$ with $G_\\nu = \\partial L_d/\\partial Q_\\nu + F_\\nu$; "
                   "one step solves $p^-(z_k, z_{k+1}) = (0, p_k)$ by Newton and advances $p$ by `p_jump`.", ""]

@@ -636,6 +636,7 @@ class Stepper:
         """``(dq_{k+1}/dq_{k-1}, dq_{k+1}/dq_k)`` as :class:`vigen.jacobians.Csr` on the graph's
         block pattern, for explicit-local schemes (B block diagonal, so the Jacobian has the
         graph's pattern); other schemes couple every agent (use :meth:`jacobian_terms`)."""
+        self._derivatives("jacobian_sparse")  # a composed or Galerkin stepper says why first
         if self.SCHEME != "explicit-local":
             raise ValueError(f"{self.NAME}: jacobian_sparse() needs an explicit-local scheme (here {self.SCHEME}: "
                              "B^{-1} couples agents beyond neighbours, so the Jacobian is dense); "
@@ -665,6 +666,7 @@ class Stepper:
         its (q_{k-1,i}, q_{k,i}) of shape (DIM,) and its neighbours' of shape (len(NEIGHBOURS[i]),
         DIM), in ``NEIGHBOURS[i]``'s order (and its own inputs, controlled steppers). Returns
         :class:`vigen.jacobians.AgentStep`; for every agent together it is :meth:`step`."""
+        self._derivatives("agent_step")  # a composed or Galerkin stepper says why first
         if self.SCHEME != "explicit-local":
             raise ValueError(f"{self.NAME}: agent_step() needs an explicit-local scheme (here {self.SCHEME}: an "
                              "agent's next position depends on agents beyond its neighbours)")
