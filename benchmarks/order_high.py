@@ -1,6 +1,8 @@
-"""Measured orders of the composed schemes (docs/math.md section 12, README "Higher order").
+"""Measured orders of the composed and Galerkin schemes (docs/math.md sections 12-13, README
+"Higher order").
 
-For each method (the second-order base and every named composition) and each model (the
+For each method (the second-order base, every named composition, Gauss-Galerkin of degrees 1-3
+and Lobatto-Galerkin of degrees 2-3) and each model (the
 paper's triangle and a 3-D tetrahedron, with and without the consensus force) the spec's
 initial data are integrated over ``[0, T]`` with ``h = T/N`` for N doubling, and the largest
 Euclidean position error of an agent over the run, against DOP853 at rtol 2.3e-14,
@@ -35,7 +37,8 @@ from vigen.spec import load_spec
 from vigen.verify import formation_of, initial_data
 
 ROOT = Path(__file__).resolve().parent.parent
-METHODS = ("base", "yoshida4", "suzuki4", "yoshida6", "suzuki6", "kahan-li8")
+METHODS = ("base", "yoshida4", "suzuki4", "yoshida6", "suzuki6", "kahan-li8", "gauss1", "gauss2", "gauss3",
+           "lobatto2", "lobatto3")
 MODELS = {"triangle": ROOT / "examples" / "paper_triangle.yaml",
           "tetrahedron": ROOT / "tests" / "specs" / "tetra3d.yaml"}
 
@@ -49,6 +52,11 @@ def spec_text(path: Path, method: str, consensus: bool, name: str) -> str:
     text = re.sub(r"(?m)^name: .*$", f"name: {name}", text)
     if method == "base":
         return text + "runtime: [h]\n"
+    galerkin = re.fullmatch(r"(gauss|lobatto)(\d)", method)
+    if galerkin:
+        rule = f"  lagrangian: {{galerkin: {galerkin[1]}, degree: {galerkin[2]}}}"
+        text = re.sub(r"(?m)^  lagrangian: .*$", rule, text)
+        return re.sub(r"(?m)^  force: .*\n", "", text)
     return re.sub(r"(?m)^(  force: .*)$", rf"\1\n  composition: {method}", text, count=1)
 
 
