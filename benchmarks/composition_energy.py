@@ -1,4 +1,4 @@
-"""Energy behaviour of the composed steppers (docs/math.md section 12.4).
+"""Energy behaviour of the composed and Galerkin steppers (docs/math.md sections 12.4, 13.3).
 
 The paper's triangle, its initial data, two models:
 
@@ -34,7 +34,7 @@ from vigen.verify import formation_of, initial_data
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE = (ROOT / "examples" / "paper_triangle.yaml").read_text()
-METHODS = ("base", "yoshida4", "yoshida6", "kahan-li8")
+METHODS = ("base", "yoshida4", "yoshida6", "kahan-li8", "gauss2", "lobatto3")
 
 
 def spec_text(method: str, consensus: bool) -> str:
@@ -42,6 +42,11 @@ def spec_text(method: str, consensus: bool) -> str:
     text = re.sub(r"(?m)^name: .*$", f"name: energy_{method.replace('-', '_')}_{int(consensus)}", text)
     if method == "base":
         return text + "runtime: [h]\n"
+    galerkin = re.fullmatch(r"(gauss|lobatto)(\d)", method)
+    if galerkin:
+        rule = f"  lagrangian: {{galerkin: {galerkin[1]}, degree: {galerkin[2]}}}"
+        text = text.replace("  lagrangian: trapezoidal", rule)
+        return text.replace("  force: trapezoidal\n", "")
     return text.replace("  start: legendre", f"  start: legendre\n  composition: {method}")
 
 
