@@ -568,6 +568,7 @@ int harness(int what, double H, int stages, const int *stage_size, const double 
     o.minus_times = times + 2000;
     o.n_solve = o.n_jump = o.n_minus = 0;
     c.n = 2;
+    c.m = 2;
     c.stages = stages;
     c.stage_size = stage_size;
     c.offsets = offsets;
@@ -577,6 +578,9 @@ int harness(int what, double H, int stages, const int *stage_size, const double 
     c.solve = osc_solve;
     c.p_jump = osc_p_jump;
     c.p_minus = osc_p_minus;
+    c.node = 0;  /* a composition: the stages' states are the public ones */
+    c.embed = 0;
+    c.guess = 0;
     {
         int status = what == 0 ? vg_compose_advance(&c, &o, t, H, x, p, v, work)
             : what == 1 ? vg_compose_momenta(&c, &o, t, H, q_prev, q, x, p, work)

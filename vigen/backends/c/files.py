@@ -6,7 +6,10 @@ A composed plan (docs/math.md section 12) gives four files (:func:`generate_comp
 ``<name>_base.c`` / ``.h``, the base scheme as a stepper of its own with a run-time step
 (this template, plus the stage solve and momenta the composition calls), and ``<name>.c`` /
 ``.h`` (``templates/c/composed.*.jinja``), which include them and add the composed loop,
-hand-written in ``compose.c`` and pasted verbatim.
+hand-written in ``compose.c`` and pasted verbatim. A Galerkin plan (section 13) gives the
+same four: its base is the augmented formation (r n coordinates per agent), its composed
+layer one stage at h whose functions take and return the nodes (n per agent) through the
+loop's node, embed and guess hooks.
 
 Layout of the generated C (``templates/c/stepper.c.jinja``):
 
@@ -58,6 +61,7 @@ import casadi as ca
 
 from ...errors import ImplicitNotSupported, UserError
 from ...plan import Plan
+from ...spec_model import Galerkin
 from ...templating import render
 from ..casadi.sx import KernelFunctions, kernel_functions, sx_step_function
 
@@ -304,9 +308,7 @@ run-time parameters) the scratch lives in the caller's ``<name>_work``."""
 def unsupported(plan: Plan) -> str | None:
     """Why the C backend cannot build ``plan``, or None."""
     s, n = plan.agents, plan.dim
-    if plan.galerkin is not None:  # (main author: the Galerkin C layer follows the composed one)
-        return f"{plan.name}: the Galerkin C stepper is not generated yet; use the python backend"
-    if plan.composition is not None and "p_jump" not in plan.kernels:
+    if plan.layered and "p_jump" not in plan.kernels:
         return (f"{plan.name}: the plan has no p_jump kernel, which the stages of a composed C stepper need; "
                 "use the python backend")
     if not plan.explicit and s * n > IMPLICIT_MAX_UNKNOWNS:
@@ -414,14 +416,15 @@ the vector width; 32 measured fastest for the triangle on AVX-512, benchmarks/be
 
 
 def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int,
-              composed_base: bool = False) -> dict[str, object]:
+              composed_base: bool = False, galerkin: Galerkin | None = None) -> dict[str, object]:
     """Everything the C templates need; every decision is the plan's, this only prints.
 
     ``composed_base``: ``plan`` is the base of a composition (:func:`base_plan`); the base
     then also exports ``<name>_solve_momentum``, ``<name>_p_minus``, ``<name>_p_initial`` and
     ``<name>_p_jump``, which the composed layer calls, and its init takes a negative step (a
-    backward stage).
-    Without it the output is that of a plain stepper, byte for byte."""
+    backward stage). With ``galerkin`` it is the augmented formation of that Galerkin discrete
+    Lagrangian (docs/math.md section 13), run at the whole step only (its init takes h > 0).
+    Without them the output is that of a plain stepper, byte for byte."""
     name = plan.name
     s, n, n_edges = plan.agents, plan.dim, len(plan.edges)
     reason = unsupported(plan)
@@ -470,7 +473,7 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int,
         work_fields.append(f"struct {name}_newton_work newton;  /* Newton's scratch */")
         work_doubles += scratch_bytes // 8
     fields = runtime_fields(plan)
-    if composed_base:
+    if composed_base and galerkin is None:
         # A stage of a symmetric composition may run backwards (gamma_i < 0): the base's init
         # takes any finite nonzero step; the composed init checks the step itself (h > 0).
         fields = [r | {"test": _NONZERO} if r["kind"] == "step" else r for r in fields]
@@ -552,6 +555,8 @@ def c_context(plan: Plan, newton_tolerance: float, newton_max_iterations: int,
     return {
         **deriv,
         "composed_base": composed_base,
+        "galerkin_base": galerkin,
+        "layout": galerkin_layout(galerkin.degree) if galerkin is not None else "",
         "agent_call": calls.agent,
         "edge_call": calls.edge,
         "own_call": calls.own,
@@ -755,7 +760,7 @@ def _derivative_context(plan: Plan, kernels: dict[str, KernelFunctions], agent_s
 def generate_c(plan: Plan, preamble: str, newton_tolerance: float, newton_max_iterations: int) -> dict[str, str]:
     """The stepper's ``<name>.c`` and ``<name>.h`` (module docstring); for a composed plan also
     ``<name>_base.c`` and ``<name>_base.h`` (:func:`generate_composed`)."""
-    if plan.composition is not None:
+    if plan.layered:
         return generate_composed(plan, preamble, newton_tolerance, newton_max_iterations)
     ctx = c_context(plan, newton_tolerance, newton_max_iterations)
     header_preamble = preamble.replace("c/stepper.c.jinja", "c/stepper.h.jinja")
@@ -772,9 +777,10 @@ COMPOSE = Path(__file__).with_name("compose.c")
 
 _NOT_PASTED = re.compile(r"/\* >>> not pasted.*?/\* <<< not pasted \*/\n", re.S)
 
-COMPOSE_SCRATCH = 11
-"""Doubles of the composed work's scratch, in units of AGENTS * DIM: step holds three states
-beside the momentum iteration's eight (compose.c)."""
+COMPOSE_SCRATCH = (9, 2)
+"""Doubles of the composed work's scratch: 9 base states and 2 public ones (AGENTS * the base's DIM
+and AGENTS * DIM values; 11 states of a composition, whose are the same): residual holds three
+momenta beside the momentum iteration's 6 and 2 (compose.c); step three and a public velocity."""
 
 
 def compose_source(text: str | None = None) -> str:
@@ -788,37 +794,55 @@ def compose_source(text: str | None = None) -> str:
     return out.strip("\n")
 
 
+def galerkin_layout(degree: int) -> str:
+    """An agent's augmented state of a Galerkin stepper of this degree, for the C comments."""
+    if degree == 1:
+        return "q (no inner control point)"
+    inner = "Q_1" if degree == 2 else "Q_1, Q_2" if degree == 3 else f"Q_1, ..., Q_{degree - 1}"
+    return f"({inner}, q)"
+
+
 def base_plan(plan: Plan) -> Plan:
-    """The base scheme of a composed ``plan`` as a plan of its own: ``<name>_base``, second
-    order, the base's reason, the step a run-time parameter (a complete stepper)."""
-    assert plan.composition is not None
+    """The base scheme of a composed or Galerkin ``plan`` as a plan of its own: ``<name>_base``,
+    the step a run-time parameter (a complete stepper). A composition's base is second order with
+    the base's reason; a Galerkin plan's is its augmented formation (``dim`` = r n, the DEL system
+    whose nodes are the Galerkin trajectory: the plan's order and reason)."""
+    assert plan.layered
+    if plan.galerkin is not None:
+        return replace(plan, name=f"{plan.name}_base", galerkin=None)
     reason = plan.reason.rpartition("; composed as ")[0] or plan.reason
     return replace(plan, name=f"{plan.name}_base", composition=None, order=2, reason=reason)
 
 
 def generate_composed(plan: Plan, preamble: str, newton_tolerance: float,
                       newton_max_iterations: int) -> dict[str, str]:
-    """The four files of a composed stepper: the base (``templates/c/stepper.*.jinja`` with
-    ``composed_base``) and the composed layer (``templates/c/composed.*.jinja``), which
-    includes it."""
-    comp = plan.composition
-    assert comp is not None and plan.runtime_step
+    """The four files of a composed or Galerkin stepper: the base (``templates/c/stepper.*.jinja``
+    with ``composed_base``) and the composed layer (``templates/c/composed.*.jinja``), which
+    includes it. A Galerkin plan's layer runs one stage at h on the augmented states of its base
+    and takes and returns the nodes (docs/math.md section 13)."""
+    comp = plan.stages
+    galerkin = plan.galerkin
+    assert plan.layered and plan.runtime_step
     reason = unsupported(plan)
     if reason is not None:
         raise ImplicitNotSupported(reason)
     base = base_plan(plan)
-    ctx = c_context(base, newton_tolerance, newton_max_iterations, composed_base=True)
+    ctx = c_context(base, newton_tolerance, newton_max_iterations, composed_base=True, galerkin=galerkin)
     files = {
         f"{base.name}.c": render("c/stepper.c.jinja", preamble=_comment(preamble), **ctx),
         f"{base.name}.h": render("c/stepper.h.jinja",
                                  preamble=_comment(preamble.replace("c/stepper.c.jinja", "c/stepper.h.jinja")),
                                  **ctx),
     }
-    s, n = plan.agents, plan.dim
+    s, n, m = plan.agents, plan.dim, plan.public_dim  # n: the base's (augmented) dimension, m: the public one
     time_dependent = plan.time is not None
     base_bytes = int(str(ctx["work_bytes"]))
     sizes = len(comp.sizes)
-    work_bytes = sizes * base_bytes + 8 * (1 + (1 if time_dependent else 0) + COMPOSE_SCRATCH * s * n)
+    big, small = COMPOSE_SCRATCH
+    scratch = big * s * n + small * s * m
+    chord = 2 * s * n if galerkin is not None else 0  # the Galerkin preconditioner's two augmented states
+    work_bytes = sizes * base_bytes + 8 * (1 + (1 if time_dependent else 0) + chord + scratch)
+    up, bup = plan.name.upper(), base.name.upper()
     cctx = {
         "name": plan.name,
         "NAME": plan.name.upper(),
@@ -832,7 +856,7 @@ def generate_composed(plan: Plan, preamble: str, newton_tolerance: float,
         "size_count": sizes,
         "order": plan.order,
         "agents": s,
-        "dim": n,
+        "dim": m,
         "edge_count": len(plan.edges),
         "step": ctx["step"],
         "scheme_class": plan.scheme_class,
@@ -846,7 +870,12 @@ def generate_composed(plan: Plan, preamble: str, newton_tolerance: float,
         "params_size": ctx["params_size"],
         "base_work_bytes": base_bytes,
         "work_bytes": work_bytes,
-        "scratch": COMPOSE_SCRATCH,
+        "scratch": (f"{big + small} * {up}_AGENTS * {up}_DIM" if galerkin is None
+                    else f"({big} * {bup}_DIM + {small} * {up}_DIM) * {up}_AGENTS"),
+        "galerkin": galerkin,
+        "layout": ctx["layout"],
+        "control_points": _c_array([nu / galerkin.degree for nu in range(1, galerkin.degree + 1)])
+        if galerkin is not None else [],
         "tolerance": _c_double(float(newton_tolerance)),
         "max_iterations": int(newton_max_iterations),
         "compose": compose_source(),

@@ -39,6 +39,9 @@ def _count(value: Any, what: str) -> int:
 COMPOSED_NO_DERIVATIVES = ("a composed stepper: the derivatives of the composed map are not generated "
                            "(docs/math.md section 12)")
 """Why a composed C stepper has no derivatives (the Python module's DERIVATIVES_SKIPPED)."""
+GALERKIN_NO_DERIVATIVES = ("a Galerkin stepper: the derivatives of its step are not generated "
+                           "(docs/math.md section 13)")
+"""Why a Galerkin C stepper has none (the Python module's DERIVATIVES_SKIPPED)."""
 
 
 class CStepper:
@@ -72,12 +75,17 @@ class CStepper:
         # A symmetric composition (docs/math.md section 12): its name, None for a plain stepper.
         self.COMPOSITION: str | None = facts.get("composition")
         self.BASE_ORDER: int | None = facts.get("base_order") if self.COMPOSITION else None
-        # False: built without derivative kernels (too large, or a composed stepper); the facade
-        # refuses those calls.
+        # A Galerkin discrete Lagrangian (docs/math.md section 13): the family and the degree, None for
+        # another stepper; DIM is then the nodes' dimension (the base's augmented states have DEGREE x DIM).
+        self.GALERKIN: str | None = facts.get("galerkin")
+        self.GALERKIN_DEGREE: int | None = facts.get("galerkin_degree") if self.GALERKIN else None
+        # False: built without derivative kernels (too large, or a composed or Galerkin stepper); the
+        # facade refuses those calls.
         self.DERIVATIVES = facts.get("derivatives") != 0
-        self.DERIVATIVES_SKIPPED = None if self.DERIVATIVES else COMPOSED_NO_DERIVATIVES if self.COMPOSITION else (
+        self.DERIVATIVES_SKIPPED = (None if self.DERIVATIVES else COMPOSED_NO_DERIVATIVES if self.COMPOSITION
+                                    else GALERKIN_NO_DERIVATIVES if self.GALERKIN else (
             "the derivative kernels were too large to derive (VIGEN_MAX_DERIVATIVE_OPS), so this stepper "
-            "was built without them")
+            "was built without them"))
         self.WORK_BYTES = int(facts["work_bytes"])
         self.TIME_DEPENDENT = bool(facts.get("time_dependent"))
         fields: tuple[tuple[str, str, str], ...] = tuple(facts["params"])
@@ -616,7 +624,9 @@ def header_facts(header: Path, name: str) -> dict[str, Any]:
     ``agent_step`` the derivatives' (None in a header from before them); ``time_dependent`` and
     ``leaders`` (the count) those of docs/math.md section 11 (None: an autonomous stepper without
     prescribed agents, whose header does not define them); ``composition``, ``stages`` and
-    ``base_order`` a composed stepper's (docs/math.md section 12; None otherwise)."""
+    ``base_order`` a composed stepper's (docs/math.md section 12; None otherwise, and
+    ``composition`` None for ``COMPOSITION ""``); ``galerkin`` and ``galerkin_degree`` a Galerkin
+    stepper's (docs/math.md section 13; None otherwise), whose ``dimension`` is the nodes'."""
     import re
 
     text = header.read_text(encoding="utf-8")
@@ -649,11 +659,14 @@ def header_facts(header: Path, name: str) -> dict[str, Any]:
     # A composed stepper's (docs/math.md section 12); None in a plain stepper's header.
     m = re.search(rf'(?m)^#define {up}_COMPOSITION "([a-z0-9-]+)"$', text)
     facts["composition"] = m.group(1) if m else None
+    # A Galerkin stepper's (docs/math.md section 13).
+    m = re.search(rf'(?m)^#define {up}_GALERKIN "([a-z]+)"$', text)
+    facts["galerkin"] = m.group(1) if m else None
     for key, field in (("SWEEP_LANES", "sweep_lanes"), ("SWEEP_SCRATCH_DOUBLES", "sweep_scratch"),
                        ("JACOBIAN_PARAMS_COLUMNS", "jacobian_params_columns"),
                        ("JACOBIAN_EDGE_BLOCKS", "jacobian_edge_blocks"), ("AGENT_STEP", "agent_step"),
                        ("DERIVATIVES", "derivatives"), ("TIME_DEPENDENT", "time_dependent"), ("LEADERS", "leaders"),
-                       ("STAGES", "stages"), ("BASE_ORDER", "base_order")):
+                       ("STAGES", "stages"), ("BASE_ORDER", "base_order"), ("GALERKIN_DEGREE", "galerkin_degree")):
         # The sweep kernel's sizes (contract section 4.6); absent in a header without one.
         m = re.search(rf"(?m)^#define {up}_{key} (\d+)", text)
         facts[field] = int(m.group(1)) if m else None

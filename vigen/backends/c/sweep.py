@@ -126,6 +126,9 @@ def sweep_kernel(folder: Path, name: str, flags: tuple[str, ...] = ()) -> SweepK
     """The sweep kernel of the C stepper in ``folder``, compiled with ``flags`` added to the
     embedded library's (none: the embedded library itself, one thread)."""
     facts = header_facts(folder / f"{name}.h", name)
+    if facts.get("galerkin"):
+        raise VigenError(f"{name}: a Galerkin stepper (docs/math.md section 13) has no sweep kernel; sweep a spec "
+                         "whose lagrangian is a quadrature rule")
     if facts["sweep_lanes"] is None or facts["sweep_scratch"] is None:
         raise VigenError(f"{folder / (name + '.h')}: no {name.upper()}_SWEEP_LANES; rebuild the stepper")
     lib = load_library(folder, name, stepper_symbols(facts) + SWEEP_SYMBOLS, extra_flags=flags)
