@@ -16,7 +16,7 @@ import pytest
 
 import vigen
 from tests.helpers import EXAMPLES, SPECS
-from vigen.backends.casadi.runtime import load_casadi
+from vigen.backends.casadi.load import load_casadi
 from vigen.build import build
 from vigen.errors import StepFailure, VigenError
 from vigen.runtime import Stepper

@@ -24,7 +24,8 @@ import numpy as np
 import pytest
 
 from tests.helpers import SPECS
-from vigen.backends.casadi.runtime import CasadiStepper, load_casadi
+from vigen.backends.casadi.load import load_casadi
+from vigen.backends.casadi.runtime import CasadiStepper
 from vigen.reference import ResidualVI
 from vigen.spec import normalized_spec, parse_spec_text
 from vigen.verify import reference_integrator

@@ -814,7 +814,7 @@ def _backend_object(folder: Path, manifest: Manifest,
             from .backends.c.runtime import load_c
 
             return load_c(copy, manifest.to_dict()), None
-        from .backends.casadi.runtime import load_casadi
+        from .backends.casadi.load import load_casadi
 
         return load_casadi(copy, manifest.to_dict()), None
 

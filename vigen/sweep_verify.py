@@ -37,7 +37,8 @@ def sweep_report(folder: Path, spec: Spec, runs: int = 40, steps: int = 1500, se
     composed stepper: docs/math.md section 12)."""
     from .backends.c.sweep import sweep_kernel
 
-    if not spec.edges or spec.initial is None or spec.discretization.composition is not None:
+    if not spec.edges or spec.initial is None or spec.discretization.composition is not None or \
+            spec.discretization.galerkin is not None:
         return None
     name = spec.name
     kernel = sweep_kernel(folder, name)  # the embedded library (contract 4.5 flags, no OpenMP)

@@ -444,8 +444,8 @@ def _check_sweepable(spec: Any) -> None:
     """A sweep's outcome is settling to the spec's distances from drawn initial states: refused
     for what it cannot judge (docs/math.md sections 10, 11): leaders (a drawn start would be off
     their prescription), directed edges (the shape settles distorted, never at the distances) and
-    forces in time (runs would need a start time); and a composition (docs/math.md section 12),
-    whose C stepper has no sweep kernel."""
+    forces in time (runs would need a start time); and a composition or a Galerkin Lagrangian
+    (docs/math.md sections 12-13), whose C steppers have no sweep kernel."""
     from .reference_expr import time_dependent
 
     comp = spec.discretization.composition
@@ -453,6 +453,10 @@ def _check_sweepable(spec: Any) -> None:
         raise UserError(f"{spec.source}: discretization.composition: vigen sweep does not run a composed stepper "
                         f"({comp.name}): its C stepper has no sweep kernel (docs/math.md section 12); expected a "
                         "spec without composition (sweep the base scheme, which settles to the same shapes)")
+    if spec.discretization.galerkin is not None:
+        raise UserError(f"{spec.source}: discretization.lagrangian: vigen sweep does not run a Galerkin stepper "
+                        f"({spec.discretization.galerkin.describe()}): its C stepper has no sweep kernel (docs/math.md "
+                        "section 13); expected a quadrature rule as the lagrangian")
     what = ("prescribed agents (leaders)" if spec.leaders else
             "values per edge end (a mismatch settles off the target distances)"
             if spec.potential.directed or spec.force.directed else

@@ -1,6 +1,6 @@
 """Run a stepper folder on CasADi: the whole formation as ``casadi.Function`` objects.
 
-``load_casadi(folder, manifest)`` reads the folder's ``spec.yaml``, derives the scheme
+``load_casadi(folder, manifest)`` (:mod:`.load`) reads the folder's ``spec.yaml``, derives the scheme
 again (:func:`vigen.build.derive`) and assembles the per-agent and per-edge kernels
 (:func:`vigen.backends.casadi.sx.kernel_functions`) over the graph into functions of
 the whole formation. States are flat ``s*n`` columns, agent-major (``q[i*n + a]``).
@@ -87,7 +87,6 @@ after ``simulate`` it also carries the ``trajectory`` computed before the failur
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 import casadi as ca
@@ -958,38 +957,3 @@ class CasadiStepper:
         inv = np.linalg.inv(b)
         out = (qc + inv @ rhs, inv @ d_prev, inv @ d_cur, inv @ d_prev_nb, inv @ d_nb)
         return tuple(self._checked(np.asarray(x, dtype=np.float64), "agent_step") for x in out)  # type: ignore[return-value]
-
-
-def load_casadi(folder: str | Path, manifest: dict[str, Any]) -> CasadiStepper:
-    """The stepper of ``folder`` on CasADi, planned again from the folder's ``spec.yaml``; a
-    composed spec (``discretization.composition``) gives the composed map's stepper
-    (:class:`vigen.backends.casadi.compose.ComposedCasadiStepper`), a Galerkin spec
-    (``discretization.lagrangian: {galerkin: ...}``) its subclass
-    :class:`~vigen.backends.casadi.compose.GalerkinCasadiStepper`."""
-    from ...scheme import scheme_for
-    from ...spec import parse_spec_text
-
-    folder = Path(folder)
-    path = folder / "spec.yaml"
-    if not path.is_file():
-        raise VigenError(f"{folder}: no spec.yaml to derive the CasADi stepper from")
-    spec = parse_spec_text(path.read_text(encoding="utf-8"), str(path))
-    scheme = scheme_for(spec)
-    said = manifest.get("scheme")
-    if said is not None and scheme.scheme_class.value != said:
-        raise VigenError(f"{folder}: manifest says {said!r} but spec.yaml derives "
-                         f"{scheme.scheme_class.value!r}; rebuild the folder")
-    d = spec.discretization
-    plan = make_plan(spec, scheme)
-    kind = CasadiStepper
-    if plan.galerkin is not None:  # docs/math.md section 13: one stage of the augmented formation
-        from .compose import GalerkinCasadiStepper
-
-        kind = GalerkinCasadiStepper
-    elif plan.composition is not None:  # docs/math.md section 12: the composed map of the base
-        from .compose import ComposedCasadiStepper
-
-        kind = ComposedCasadiStepper
-    stepper = kind(plan, float(d.newton.tolerance), int(d.newton.max_iterations))
-    stepper.spec, stepper.scheme = spec, scheme  # to plan the same scheme at another step
-    return stepper
