@@ -50,7 +50,8 @@ def test_same_bytes_under_different_hash_seeds(tmp_path: Path) -> None:
     trees = []
     for seed in ("0", "12345"):
         out = tmp_path / seed
-        for spec in ("paper_triangle.yaml", "paper_triangle_fine.yaml"):
+        for spec in ("paper_triangle.yaml", "paper_triangle_fine.yaml", "paper_triangle_yoshida6.yaml",
+                     "paper_triangle_gauss2.yaml"):
             res = run_vigen("build", str(EXAMPLES / spec), "-o", str(out), env=_env(seed))
             assert res.returncode == 0, res.stderr
         trees.append({f"{d.name}/{k}": v for d in sorted(out.iterdir()) if d.is_dir() for k, v in _tree(d).items()})
