@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import json
 import math
 import re
 import subprocess
@@ -193,7 +194,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "figures" / "work_precision_order.png")
     parser.add_argument("--only", default="", help="comma-separated labels of the higher-order methods to run")
     parser.add_argument("--skip-second-order", action="store_true")
+    parser.add_argument("--replot", type=Path, help="only redraw --out from the JSON a run wrote")
     args = parser.parse_args()
+    if args.replot is not None:
+        plot({k: [tuple(r) for r in v] for k, v in json.loads(args.replot.read_text()).items()}, args.out)
+        return
     spec = load_spec(SPEC)
     q0, v0 = initial_data(spec)
     f = formation_of(spec)
@@ -219,21 +224,29 @@ def main() -> None:
         c = cost_at(pts, TARGET)
         ratio = f" = {c / base:.3g} x the cheaper second-order VI" if c is not None and base else ""
         print(f"  {label}: {'not reached' if c is None else f'{c:.3g}'}{ratio}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.with_suffix(".json").write_text(json.dumps(rows, indent=1) + "\n")
+    plot(rows, args.out)
+
+
+def plot(rows: dict[str, list[tuple[float, float, float]]], out: Path) -> None:
+    """Error against work, one colour per method (tab20: more methods than the default cycle)."""
     from vigen.plots import plt
 
     fig, ax = plt.subplots(figsize=(7.5, 5.5))
-    for label, pts in rows.items():
-        ax.loglog([w for _, w, _ in pts], [e for _, _, e in pts], "o-" if "DOP" not in label else "s--",
-                  label=label, markersize=3)
+    colours = plt.get_cmap("tab20").colors
+    for k, (label, pts) in enumerate(rows.items()):
+        style = "s--" if "DOP" in label else "^-" if "RK4" in label else "o-"
+        ax.loglog([w for _, w, _ in pts], [e for _, _, e in pts], style, label=label, markersize=3,
+                  color=colours[(2 * k) % 20 if k < 10 else (2 * k + 1) % 20])
     ax.axhline(TARGET, color="grey", lw=0.8, ls=":")
     ax.set_xlabel("CPU seconds per simulated second")
     ax.set_ylabel("max position error over [0, 10]")
     ax.set_title("paper's triangle: work against precision")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=120)
-    print(f"wrote {args.out}")
+    fig.savefig(out, dpi=120)
+    print(f"wrote {out} and {out.with_suffix('.json')}")
 
 
 if __name__ == "__main__":
