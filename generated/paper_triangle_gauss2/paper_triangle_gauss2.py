@@ -1358,8 +1358,16 @@ def _dr_dp0(q_prev, q, q_next):
 _B_SIZE = 12
 _B_NNZ = 66
 _B_AGENT_ENTRIES = np.array((0, 2, 5, 7, 8, 10, 13, 15), dtype=np.intp)
-_B_EDGE_TAGS = np.array((0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 2, 2, 2, 2, 2, 2, 2, 2, 2, 2, 2, 2, 2, 2, 2, 2, 3, 3, 3, 3, 3, 3, 3, 3, 3, 3, 3, 3, 3, 3, 3, 3), dtype=np.intp)
-_B_EDGE_POS = np.array((0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15), dtype=np.intp)
+_B_EDGE_TAGS = (
+    np.array((0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1,
+    1, 1, 1, 1, 1, 2, 2, 2, 2, 2, 2, 2, 2, 2, 2, 2, 2, 2, 2, 2, 2, 3, 3, 3, 3, 3, 3, 3, 3, 3, 3,
+    3, 3, 3, 3, 3, 3), dtype=np.intp)
+)
+_B_EDGE_POS = (
+    np.array((0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7, 8,
+    9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 0, 1, 2, 3,
+    4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15), dtype=np.intp)
+)
 _B_SLOTS = np.concatenate((_B_AGENT_SLOTS, _B_EDGE_SLOTS))
 _LU_PTR_LIST = _LU_PTR.tolist()
 _LU_COLS_LIST = _LU_COLS.tolist()
@@ -1400,7 +1408,8 @@ def _begin(q0, v0):
 
 DERIVATIVES = False
 """The derivative kernels were derived (False: over VIGEN_MAX_DERIVATIVE_OPS; see the reason)."""
-DERIVATIVES_SKIPPED = "a Galerkin stepper: the derivatives of its step are not generated (docs/math.md section 13)"
+DERIVATIVES_SKIPPED = ("a Galerkin stepper: the derivatives of its step are not generated "
+                       "(docs/math.md section 13)")
 
 
 # ---- derivatives of the step (docs/math.md section 9): R(q_{k-1}, q_k, q_{k+1}) = 0 and
@@ -1712,12 +1721,14 @@ energy = energy_discrete
 
 
 # ==== the Galerkin stepper (docs/math.md section 13) =======================================
-# galerkin gauss degree 2 (a degree-2 polynomial through 3 control points, 2 Gauss nodes), order 4. Everything above is the scheme of the
-# augmented formation, each agent's state z = (Q_1, ..., Q_1, q) with
-# 4 coordinates; the functions below replace its public ones and take and return
-# the nodes q, shape (AGENTS, 2). One step solves p^-(z_k, z_{k+1}) = (0, p_k),
-# then p_{k+1} = p^+(z_k, z_{k+1}); simulate carries (z, p); step(q_prev, q) first finds the
-# momentum with which the Galerkin step joins q_prev to q (docs/math.md section 12.3).
+# galerkin gauss degree 2 (a degree-2 polynomial through 3 control points, 2 Gauss nodes),
+# order 4.
+# Everything above is the scheme of the augmented formation, each agent's state
+# z = (Q_1, ..., Q_1, q) with 4 coordinates; the functions below replace
+# its public ones and take and return the nodes q, shape (AGENTS, 2).
+# One step solves p^-(z_k, z_{k+1}) = (0, p_k), then p_{k+1} = p^+(z_k, z_{k+1});
+# simulate carries (z, p); step(q_prev, q) first finds the momentum with which the
+# Galerkin step joins q_prev to q (docs/math.md section 12.3).
 # Not thread-safe: a stage installs its tables in the module's globals.
 
 # --- vigen/backends/python/compose.py (hand-written; pasted verbatim into composed modules) ---
@@ -1727,7 +1738,9 @@ import numpy as np
 
 
 
-def compose_advance(x, p, v, t, h, stages, offsets, use, solve_p, p_jump, at, node, guess, where, step):
+def compose_advance(
+    x, p, v, t, h, stages, offsets, use, solve_p, p_jump, at, node, guess, where, step
+):
     """One composed step from (x, p) at time t: for each stage i (fraction gamma_i, table
     index ``stages[i]``), with the tables of t + c_i h (``offsets[i]`` = c_i), solve
     p^-(x, x'; gamma_i h) = p, then p <- p + (p^+ - p^-)(x, x'; gamma_i h), which is
@@ -1749,11 +1762,15 @@ def compose_advance(x, p, v, t, h, stages, offsets, use, solve_p, p_jump, at, no
         v = (node(x_next) - node(x)) / (g * h)
         x = x_next
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(p))):
-            raise StepFailure(f"{where}: non-finite state in stage {i + 1} of {len(stages)}", step=step)
+            raise StepFailure(
+                f"{where}: non-finite state in stage {i + 1} of {len(stages)}", step=step
+            )
     return x, p, v
 
 
-def compose_momenta(q_prev, q, h, advance, p_minus_full, tolerance, max_iterations, where, step):
+def compose_momenta(
+    q_prev, q, h, advance, p_minus_full, tolerance, max_iterations, where, step
+):
     """(p^-, p^+) of the composed map between q_prev and q (docs/math.md section 12.3): the
     momentum p_a at q_prev whose composed step lands on q, and the momentum p_b it arrives
     with. Iterates p_a <- p_a + p^-_h(q_prev, q) - p^-_h(q_prev, x(p_a)), p^-_h the base's
@@ -1776,7 +1793,9 @@ def compose_momenta(q_prev, q, h, advance, p_minus_full, tolerance, max_iteratio
         size = float(np.max(np.abs(dp)))
         gap = float(np.max(np.abs(x - q)))
         if not (np.isfinite(size) and np.isfinite(gap) and np.all(np.isfinite(p_b))):
-            raise StepFailure(f"{where}: non-finite state in the composed step's momentum solve", step=step)
+            raise StepFailure(
+                f"{where}: non-finite state in the composed step's momentum solve", step=step
+            )
         if size <= tolerance * (1.0 + float(np.max(np.abs(p + dp)))):
             p = p + dp
             _, p_b, _ = advance(q_prev, p, v)
@@ -1785,9 +1804,13 @@ def compose_momenta(q_prev, q, h, advance, p_minus_full, tolerance, max_iteratio
             return p, p_b
         p = p + dp
         previous = size
-    raise StepFailure(f"{where}: the composed step's momentum did not converge in {max_iterations} "
-                      f"iterations (last update {size:.3e}, landing gap {gap:.3e})", step=step,
-                      iterations=max_iterations, residual=size)
+    raise StepFailure(
+        f"{where}: the composed step's momentum did not converge in {max_iterations} "
+        f"iterations (last update {size:.3e}, landing gap {gap:.3e})",
+        step=step,
+        iterations=max_iterations,
+        residual=size,
+    )
 
 
 GALERKIN = "gauss"
@@ -1836,7 +1859,8 @@ _base_install = _install
 
 
 def _stage_tables():
-    """The tables of each fraction g of the step: h = g STEP in the step columns; the whole step's last."""
+    """The tables of each fraction g of the step: h = g STEP in the step columns; the whole step's
+    last."""
     g = globals()
     macro = float(STEP)
     own = {key: g[key] for key in _STAGE_KEYS}
@@ -1883,13 +1907,14 @@ def _solve_p(x, p, guess, k):
 
 def _composed(x, p, v, t, k):
     """(q_{k+1}, p_{k+1}, v) from (q_k, p_k) at time t (compose_advance)."""
-    return compose_advance(x, p, v, t, _STAGES[_FULL]["STEP"], _STAGE_INDEX, _STAGE_OFFSETS, _use, _solve_p,
-                           _p_jump, _at_time, _node, _guess, f"{NAME}: computing {_which(k)}", k)
+    return compose_advance(x, p, v, t, _STAGES[_FULL]["STEP"], _STAGE_INDEX, _STAGE_OFFSETS, _use,
+                           _solve_p, _p_jump, _at_time, _node, _guess,
+                           f"{NAME}: computing {_which(k)}", k)
 
 
 def _p_minus_full(q, q_next):
-    """The base's p^- over the whole step between two nodes (the augmented p^- on the
-    chord, its node rows: the preconditioner of the momentum solve)."""
+    """The base's p^- over the whole step between two nodes (the augmented p^- on
+    the chord, its node rows: the preconditioner of the momentum solve)."""
     _use(_FULL)
     return _embed(_node(_p_minus(_embed(q), _chord(q, q_next))))
 
@@ -1906,8 +1931,8 @@ def _momenta(q_prev, q, t_prev, k):
         _at_time(t_prev)
         return _p_minus_full(x, y)
 
-    return compose_momenta(q_prev, q, h, advance, p_minus_full, NEWTON_TOLERANCE, NEWTON_MAX_ITERATIONS,
-                           f"{NAME}: computing {_which(k)}", k)
+    return compose_momenta(q_prev, q, h, advance, p_minus_full, NEWTON_TOLERANCE,
+                           NEWTON_MAX_ITERATIONS, f"{NAME}: computing {_which(k)}", k)
 
 
 def start(q0, v0):
@@ -1982,7 +2007,8 @@ def momentum(q_prev, q):
     t = 0.0
     try:
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            return _checked(_node(_momenta(q_prev, q, t - _STAGES[_FULL]["STEP"], -1)[1]), "momentum")
+            arrive = _momenta(q_prev, q, t - _STAGES[_FULL]["STEP"], -1)[1]
+            return _checked(_node(arrive), "momentum")
     finally:
         _use(_FULL)
 
@@ -2002,7 +2028,8 @@ def residual(q_prev, q, q_next):
 
 
 def energy_discrete(q, q_next):
-    """The discrete energy of the nodes per agent (docs/math.md section 5, along the chord), shape (AGENTS,)."""
+    """The discrete energy of the nodes per agent (docs/math.md section 5, along the chord),
+    shape (AGENTS,)."""
     q, q_next = _inputs(q=q, q_next=q_next)
     with np.errstate(over="ignore", invalid="ignore"):
         return _checked(_energy(_embed(q), _embed(q_next))[:, 0], "energy")

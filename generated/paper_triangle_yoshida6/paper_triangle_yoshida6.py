@@ -1402,7 +1402,8 @@ energy = energy_discrete
 
 
 # ==== the composed stepper (docs/math.md section 12) =======================================
-# yoshida6: Yoshida's solution A (7 stages), order 6. Everything above is the base
+# yoshida6: Yoshida's solution A (7 stages), order 6.
+# Everything above is the base
 # scheme with a run-time step; the functions below replace its public ones. One step runs
 # the base in momentum form 7 times, stage i at gamma_i h from t + c_i h:
 # solve p^-(x, x'; gamma_i h) = p, then p <- p^+(x, x'; gamma_i h). simulate carries (q, p);
@@ -1416,7 +1417,9 @@ import numpy as np
 
 
 
-def compose_advance(x, p, v, t, h, stages, offsets, use, solve_p, p_jump, at, node, guess, where, step):
+def compose_advance(
+    x, p, v, t, h, stages, offsets, use, solve_p, p_jump, at, node, guess, where, step
+):
     """One composed step from (x, p) at time t: for each stage i (fraction gamma_i, table
     index ``stages[i]``), with the tables of t + c_i h (``offsets[i]`` = c_i), solve
     p^-(x, x'; gamma_i h) = p, then p <- p + (p^+ - p^-)(x, x'; gamma_i h), which is
@@ -1438,11 +1441,15 @@ def compose_advance(x, p, v, t, h, stages, offsets, use, solve_p, p_jump, at, no
         v = (node(x_next) - node(x)) / (g * h)
         x = x_next
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(p))):
-            raise StepFailure(f"{where}: non-finite state in stage {i + 1} of {len(stages)}", step=step)
+            raise StepFailure(
+                f"{where}: non-finite state in stage {i + 1} of {len(stages)}", step=step
+            )
     return x, p, v
 
 
-def compose_momenta(q_prev, q, h, advance, p_minus_full, tolerance, max_iterations, where, step):
+def compose_momenta(
+    q_prev, q, h, advance, p_minus_full, tolerance, max_iterations, where, step
+):
     """(p^-, p^+) of the composed map between q_prev and q (docs/math.md section 12.3): the
     momentum p_a at q_prev whose composed step lands on q, and the momentum p_b it arrives
     with. Iterates p_a <- p_a + p^-_h(q_prev, q) - p^-_h(q_prev, x(p_a)), p^-_h the base's
@@ -1465,7 +1472,9 @@ def compose_momenta(q_prev, q, h, advance, p_minus_full, tolerance, max_iteratio
         size = float(np.max(np.abs(dp)))
         gap = float(np.max(np.abs(x - q)))
         if not (np.isfinite(size) and np.isfinite(gap) and np.all(np.isfinite(p_b))):
-            raise StepFailure(f"{where}: non-finite state in the composed step's momentum solve", step=step)
+            raise StepFailure(
+                f"{where}: non-finite state in the composed step's momentum solve", step=step
+            )
         if size <= tolerance * (1.0 + float(np.max(np.abs(p + dp)))):
             p = p + dp
             _, p_b, _ = advance(q_prev, p, v)
@@ -1474,13 +1483,20 @@ def compose_momenta(q_prev, q, h, advance, p_minus_full, tolerance, max_iteratio
             return p, p_b
         p = p + dp
         previous = size
-    raise StepFailure(f"{where}: the composed step's momentum did not converge in {max_iterations} "
-                      f"iterations (last update {size:.3e}, landing gap {gap:.3e})", step=step,
-                      iterations=max_iterations, residual=size)
+    raise StepFailure(
+        f"{where}: the composed step's momentum did not converge in {max_iterations} "
+        f"iterations (last update {size:.3e}, landing gap {gap:.3e})",
+        step=step,
+        iterations=max_iterations,
+        residual=size,
+    )
 
 
 COMPOSITION = "yoshida6"
-COMPOSITION_COEFFICIENTS = (0.7845136104775573, 0.23557321335935813, -1.177679984178871, 1.3151863206839112, -1.177679984178871, 0.23557321335935813, 0.7845136104775573)
+COMPOSITION_COEFFICIENTS = (
+    (0.7845136104775573, 0.23557321335935813, -1.177679984178871, 1.3151863206839112,
+    -1.177679984178871, 0.23557321335935813, 0.7845136104775573)
+)
 """gamma_1 .. gamma_s: stage i advances gamma_i STEP (palindromic, summing to 1)."""
 BASE_ORDER = 2
 DERIVATIVES = False
@@ -1502,22 +1518,29 @@ def _chord(q, q_next):
 
 def _guess(x, dx):
     return x + dx
-_STAGE_SIZES = (0.7845136104775573, 0.23557321335935813, -1.177679984178871, 1.3151863206839112, 1.0)
+_STAGE_SIZES = (
+    (0.7845136104775573, 0.23557321335935813, -1.177679984178871, 1.3151863206839112, 1.0)
+)
 """The distinct fractions of the step, the whole step (1.0) last."""
 _STAGE_INDEX = (0, 1, 2, 3, 2, 1, 0)
 """Stage i runs with the tables of _STAGE_SIZES[_STAGE_INDEX[i]]."""
-_STAGE_OFFSETS = (0.0, 0.7845136104775573, 1.0200868238369154, -0.15759316034195556, 1.1575931603419556, -0.020086823836915374, 0.21548638952244276, 1.0)
+_STAGE_OFFSETS = (
+    (0.0, 0.7845136104775573, 1.0200868238369154, -0.15759316034195556, 1.1575931603419556,
+    -0.020086823836915374, 0.21548638952244276, 1.0)
+)
 """c_i = gamma_1 + ... + gamma_(i-1): stage i starts at t + c_i STEP; c_s+1 = 1."""
 _FULL = 4
 _STEP_COLUMNS = ('_A1_h', '_E2_h')
-_STAGE_KEYS = ("STEP", *_STEP_COLUMNS, "_LU_L", "_LU_U", "_LU_INV_DIAG", "_SOLVE_DATA")
+_STAGE_KEYS = ("STEP", *_STEP_COLUMNS,
+               "_LU_L", "_LU_U", "_LU_INV_DIAG", "_SOLVE_DATA")
 _MUTABLE = (*_MUTABLE, "_STAGES")
 _base_install = _install
 
 
 def _stage_tables():
-    """The tables of each fraction g of the step: h = g STEP in the step columns, and
-    B's factor at that step (the base's own refactor); the whole step's last."""
+    """The tables of each fraction g of the step: h = g STEP in the step columns,
+    and B's factor at that step (the base's own refactor); the whole step's
+    last."""
     g = globals()
     macro = float(STEP)
     own = {key: g[key] for key in _STAGE_KEYS}
@@ -1565,8 +1588,9 @@ def _solve_p(x, p, guess, k):
 
 def _composed(x, p, v, t, k):
     """(q_{k+1}, p_{k+1}, v) from (q_k, p_k) at time t (compose_advance)."""
-    return compose_advance(x, p, v, t, _STAGES[_FULL]["STEP"], _STAGE_INDEX, _STAGE_OFFSETS, _use, _solve_p,
-                           _p_jump, _at_time, _node, _guess, f"{NAME}: computing {_which(k)}", k)
+    return compose_advance(x, p, v, t, _STAGES[_FULL]["STEP"], _STAGE_INDEX, _STAGE_OFFSETS, _use,
+                           _solve_p, _p_jump, _at_time, _node, _guess,
+                           f"{NAME}: computing {_which(k)}", k)
 
 
 def _p_minus_full(q, q_next):
@@ -1587,8 +1611,8 @@ def _momenta(q_prev, q, t_prev, k):
         _at_time(t_prev)
         return _p_minus_full(x, y)
 
-    return compose_momenta(q_prev, q, h, advance, p_minus_full, NEWTON_TOLERANCE, NEWTON_MAX_ITERATIONS,
-                           f"{NAME}: computing {_which(k)}", k)
+    return compose_momenta(q_prev, q, h, advance, p_minus_full, NEWTON_TOLERANCE,
+                           NEWTON_MAX_ITERATIONS, f"{NAME}: computing {_which(k)}", k)
 
 
 def start(q0, v0):
@@ -1663,7 +1687,8 @@ def momentum(q_prev, q):
     t = 0.0
     try:
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            return _checked(_node(_momenta(q_prev, q, t - _STAGES[_FULL]["STEP"], -1)[1]), "momentum")
+            arrive = _momenta(q_prev, q, t - _STAGES[_FULL]["STEP"], -1)[1]
+            return _checked(_node(arrive), "momentum")
     finally:
         _use(_FULL)
 

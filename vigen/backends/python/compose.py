@@ -9,7 +9,9 @@ from vigen.errors import StepFailure  # noqa: E402
 # <<< not pasted
 
 
-def compose_advance(x, p, v, t, h, stages, offsets, use, solve_p, p_jump, at, node, guess, where, step):
+def compose_advance(
+    x, p, v, t, h, stages, offsets, use, solve_p, p_jump, at, node, guess, where, step
+):
     """One composed step from (x, p) at time t: for each stage i (fraction gamma_i, table
     index ``stages[i]``), with the tables of t + c_i h (``offsets[i]`` = c_i), solve
     p^-(x, x'; gamma_i h) = p, then p <- p + (p^+ - p^-)(x, x'; gamma_i h), which is
@@ -31,11 +33,15 @@ def compose_advance(x, p, v, t, h, stages, offsets, use, solve_p, p_jump, at, no
         v = (node(x_next) - node(x)) / (g * h)
         x = x_next
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(p))):
-            raise StepFailure(f"{where}: non-finite state in stage {i + 1} of {len(stages)}", step=step)
+            raise StepFailure(
+                f"{where}: non-finite state in stage {i + 1} of {len(stages)}", step=step
+            )
     return x, p, v
 
 
-def compose_momenta(q_prev, q, h, advance, p_minus_full, tolerance, max_iterations, where, step):
+def compose_momenta(
+    q_prev, q, h, advance, p_minus_full, tolerance, max_iterations, where, step
+):
     """(p^-, p^+) of the composed map between q_prev and q (docs/math.md section 12.3): the
     momentum p_a at q_prev whose composed step lands on q, and the momentum p_b it arrives
     with. Iterates p_a <- p_a + p^-_h(q_prev, q) - p^-_h(q_prev, x(p_a)), p^-_h the base's
@@ -58,7 +64,9 @@ def compose_momenta(q_prev, q, h, advance, p_minus_full, tolerance, max_iteratio
         size = float(np.max(np.abs(dp)))
         gap = float(np.max(np.abs(x - q)))
         if not (np.isfinite(size) and np.isfinite(gap) and np.all(np.isfinite(p_b))):
-            raise StepFailure(f"{where}: non-finite state in the composed step's momentum solve", step=step)
+            raise StepFailure(
+                f"{where}: non-finite state in the composed step's momentum solve", step=step
+            )
         if size <= tolerance * (1.0 + float(np.max(np.abs(p + dp)))):
             p = p + dp
             _, p_b, _ = advance(q_prev, p, v)
@@ -67,6 +75,10 @@ def compose_momenta(q_prev, q, h, advance, p_minus_full, tolerance, max_iteratio
             return p, p_b
         p = p + dp
         previous = size
-    raise StepFailure(f"{where}: the composed step's momentum did not converge in {max_iterations} "
-                      f"iterations (last update {size:.3e}, landing gap {gap:.3e})", step=step,
-                      iterations=max_iterations, residual=size)
+    raise StepFailure(
+        f"{where}: the composed step's momentum did not converge in {max_iterations} "
+        f"iterations (last update {size:.3e}, landing gap {gap:.3e})",
+        step=step,
+        iterations=max_iterations,
+        residual=size,
+    )

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 import re
 import textwrap
 import zipfile
@@ -76,6 +77,21 @@ def assign(target: str, text: str, indent: int = 0) -> list[str]:
     pad = " " * 4
     body = textwrap.wrap(text, width=LINE - indent - 4, break_long_words=False, break_on_hyphens=False)
     return [head + "(", *[pad + b for b in body], ")"]
+
+
+def string_lines(name: str, text: str | None) -> list[str]:
+    """``name = "text"`` (or None), a long text as adjacent string literals in parentheses, each
+    line at most about :data:`LINE` characters (a string must not be broken at any space)."""
+    if text is None:
+        return [f"{name} = None"]
+    one = f"{name} = {json.dumps(text)}"
+    if len(one) <= LINE:
+        return [one]
+    pieces = textwrap.wrap(text, width=LINE - len(name) - 10, drop_whitespace=False, break_long_words=False,
+                           break_on_hyphens=False)
+    pad = " " * (len(name) + 4)
+    lines = [f"{name} = ({json.dumps(pieces[0])}"] + [pad + json.dumps(p) for p in pieces[1:]]
+    return [*lines[:-1], lines[-1] + ")"]
 
 
 def literal_lines(name: str, values: list[str], kind: str) -> list[str]:
@@ -394,12 +410,15 @@ def _composed_section(plan: Plan, refactor: bool, time_columns: tuple[str, str] 
     TK = ", *, t=None" if plan.time else ""
     return render(COMPOSED_TEMPLATE, plan=plan, comp=comp, compose=compose_source(), refactor=refactor,
                   time_columns=time_columns, T0=T0, TK=TK,
-                  gammas=repr(tuple(comp.gammas)), sizes=repr(tuple(comp.sizes)),
-                  stage_index=repr(tuple(comp.stage_size)), offsets=repr(tuple(comp.offsets)), full=comp.full,
+                  gammas=assign("COMPOSITION_COEFFICIENTS", repr(tuple(comp.gammas))),
+                  sizes=assign("_STAGE_SIZES", repr(tuple(comp.sizes))),
+                  stage_index=assign("_STAGE_INDEX", repr(tuple(comp.stage_size))),
+                  offsets=assign("_STAGE_OFFSETS", repr(tuple(comp.offsets))), full=comp.full,
                   step_columns=repr((plan.agent_params.code[-1], plan.edge_params.code[-1])),
                   galerkin=plan.galerkin, public_dim=plan.public_dim,
-                  control_points=repr(tuple(nu / plan.galerkin.degree for nu in range(1, plan.galerkin.degree + 1)))
-                  if plan.galerkin is not None else "()")
+                  control_points=assign("_CONTROL_POINTS", repr(
+                      tuple(nu / plan.galerkin.degree for nu in range(1, plan.galerkin.degree + 1))
+                      if plan.galerkin is not None else ())))
 
 
 def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_iterations: int,
@@ -483,9 +502,11 @@ def _render(plan: Plan, preamble: str, newton_tolerance: float, newton_max_itera
         leaders_literal=repr(tuple(plan.leaders)),
         time_columns=time_columns,
         assembly=assembly,
-        agent_entries=repr(tuple(assembly.agent_entries)) if assembly else "()",
-        edge_tags=repr(tuple(t for t, _ in assembly.edge_entries)) if assembly else "()",
-        edge_positions=repr(tuple(k for _, k in assembly.edge_entries)) if assembly else "()",
+        assembly_lines=[] if assembly is None else [
+            *assign("_B_AGENT_ENTRIES", f"np.array({tuple(assembly.agent_entries)!r}, dtype=np.intp)"),
+            *assign("_B_EDGE_TAGS", f"np.array({tuple(t for t, _ in assembly.edge_entries)!r}, dtype=np.intp)"),
+            *assign("_B_EDGE_POS", f"np.array({tuple(k for _, k in assembly.edge_entries)!r}, dtype=np.intp)")],
+        skipped_lines=string_lines("DERIVATIVES_SKIPPED", plan.derivatives_skipped),
     )
     if not plan.layered:
         return text
