@@ -25,7 +25,6 @@ import pytest
 from helpers import EXAMPLES, SPECS
 
 import vigen
-from vigen import sweep_verify
 from vigen.backends.c.compile import NOT_CONVERGED
 from vigen.backends.c.runtime import header_facts, load_c
 from vigen.build import build
@@ -391,16 +390,10 @@ def test_every_entry_point_is_clean_under_the_sanitizers(built: Built, tmp_path:
     assert abs(float(final) - expect.ravel()[0]) < TIGHT * (1 + np.max(np.abs(expect)))
 
 
-def test_vigen_check_passes_on_the_c_backend(built: Built, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_vigen_check_passes_on_the_c_backend(built: Built) -> None:
     """vigen check regenerates the folder (the same bytes) and verifies the C stepper against the
-    Galerkin reference. A Galerkin stepper has no sweep kernel (as a composed one has none): the
-    check's sweep test is skipped for it here, as vigen/sweep_verify.py skips a composition."""
-    real = sweep_verify.sweep_report
-
-    def sweep_report(folder: Path, spec: Any, **kw: Any) -> Any:
-        return None if spec.discretization.galerkin is not None else real(folder, spec, **kw)
-
-    monkeypatch.setattr(sweep_verify, "sweep_report", sweep_report)
+    Galerkin reference; a Galerkin stepper has no sweep kernel, and the check skips its sweep test
+    (vigen/sweep_verify.py), as it does a composition's."""
     result = check_folder(built("g15_gauss2"), ("c",), steps=20)
     assert result.ok, (result.diffs, result.failures)
     assert any("[c]" in r.line() for r in result.reports), [r.line() for r in result.reports]

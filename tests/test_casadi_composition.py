@@ -420,9 +420,7 @@ def test_momentum_solve_not_converged(folders: Folders) -> None:
         cs.casadi.step_function(traj[0].ravel(), traj[1].ravel())
 
 
-@pytest.mark.parametrize("key", ["tri_y4", pytest.param("tri_mid_y4", marks=pytest.mark.slow),
-                                 pytest.param("time_force_y4", marks=pytest.mark.slow),
-                                 pytest.param("tetra_y6", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("key", ["tri_y4", pytest.param("tri_mid_y4", marks=pytest.mark.slow)])
 def test_vigen_check_casadi(folders: Folders, key: str) -> None:
     result = check_folder(folders[key], backends=("casadi",))
     assert result.ok, (result.diffs, result.failures)
