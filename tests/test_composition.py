@@ -67,7 +67,8 @@ def test_order_conditions_of_the_named_methods() -> None:
 
 
 @pytest.mark.parametrize(("gammas", "order"), [((1.0,), 2), ((0.5, 0.5), 2), ((0.25, 0.5, 0.25), 2),
-                                               ((0.4, 0.2, 0.4), 2)])
+                                               ((0.4, 0.2, 0.4), 2), ((1000.0, -1999.0, 1000.0), 2),
+                                               ((100.0, -199.0, 100.0), 2), ((1.351, -1.702, 1.351), 2)])
 def test_order_of_user_coefficients(gammas: tuple[float, ...], order: int) -> None:
     assert composition_order(gammas) == order
 
@@ -110,6 +111,7 @@ def test_user_coefficients_round_trip(tmp_path: Path) -> None:
     ("{coefficients: [0.5, 0.6]}", {}, "the coefficients sum to 1.1; expected a sum of 1"),
     ("{coefficients: []}", {}, "expected a non-empty list of finite numbers"),
     ("{coefficients: [.nan]}", {}, "coefficients[0]"),
+    ("{coefficients: [1e12, -2e12, 1e12]}", {}, "expected fractions of the step of size at most 100"),
     ("yoshida5", {}, "unknown composition 'yoshida5' (did you mean 'yoshida6'?)"),
     ("{order: 4}", {}, "discretization.composition"),
 ])

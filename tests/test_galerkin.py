@@ -74,9 +74,9 @@ def test_spec_round_trips_and_makes_the_step_run_time(tmp_path: Path) -> None:
 
 
 def test_a_force_rule_along_the_polynomial_round_trips(tmp_path: Path) -> None:
-    spec = load_spec(write(tmp_path, galerkin_text(TRIANGLE, "gauss", 2, force="trapezoidal")))
+    spec = load_spec(write(tmp_path, galerkin_text(TRIANGLE, "gauss", 2, force="simpson")))
     g = spec.discretization.galerkin
-    assert g is not None and g.force is not None and g.force.name == "trapezoidal"
+    assert g is not None and g.force is not None and g.force.name == "simpson"
     again = parse_spec_text(normalized_yaml(spec), "again.yaml")
     assert again.discretization.galerkin == g
 
@@ -102,6 +102,24 @@ def test_bad_galerkin_specs_are_refused_with_the_line(tmp_path: Path, lagrangian
     if "radau" in lagrangian:  # the command line, once: exit 2, nothing written
         out = run_vigen("build", str(path), "-o", str(tmp_path / "out"))
         assert out.returncode == 2 and "Traceback" not in out.stderr and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(("change", "says"), [
+    (("  force: trapezoidal", "  force: simpson"), "integrates exactly only to degree 3, below the 7"),
+    (("potential:\n  type: distance\n  distance: 10.0", "potential: {type: none}"), "linear in the states"),
+    (("potential:\n  type: distance\n  distance: 10.0",
+      'potential: {type: expression, expr: "(dot(r, r) - h**2)**2/4", parameters: {h: 10.0}}'), "a parameter named h"),
+])
+def test_galerkin_refusals_from_the_outside_review(tmp_path: Path, change: tuple[str, str], says: str) -> None:
+    """A force rule below the quadrature's degree (it measured order 2 at degree 4 with Simpson), a
+    linear model (its explicit path crashed), a parameter named h (the folder did not round-trip)."""
+    text = re.sub(r"(?m)^  lagrangian: .*$", "  lagrangian: {galerkin: lobatto, degree: 4}", TRIANGLE)
+    if "force" not in change[1]:
+        text = re.sub(r"(?m)^  force: .*\n", "", text)
+    text = text.replace(*change)
+    out = run_vigen("build", str(write(tmp_path, text)), "-o", str(tmp_path / "out"))
+    assert out.returncode == 2 and says in out.stderr and "Traceback" not in out.stderr, out.stderr
+    assert not (tmp_path / "out").exists()
 
 
 def test_galerkin_refuses_leaders_and_control(tmp_path: Path) -> None:

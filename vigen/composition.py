@@ -17,6 +17,7 @@ order of any coefficient list on a test where every order condition is active.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import cache
 
@@ -28,6 +29,9 @@ SYMMETRY_TOLERANCE = 1e-14
 """... and be palindromic within this (relative to the largest |gamma|)."""
 MAX_STAGES = 64
 """More stages than this are refused (the named methods use at most 25)."""
+MAX_FRACTION = 100.0
+"""A coefficient larger than this in size is refused: a stage of 100 steps is no composition
+(the named methods stay below 2), and the sum-to-1 test loses its meaning at such sizes."""
 
 _KAHAN_LI_8 = ("0.74167036435061295344822780", "-0.40910082580003159399730010", "0.19075471029623837995387626",
                "-0.57386247111608226665638773", "0.29906418130365592384446354", "0.33462491824529818378495798",
@@ -144,22 +148,28 @@ def _strang_defect(gammas: tuple[mpmath.mpf, ...], h: mpmath.mpf) -> mpmath.mpf:
 
 
 def composition_order(gammas: tuple[float, ...]) -> int:
-    """The order of the composition of a symmetric second-order method with ``gammas``,
-    measured: the local defect on the Strang test (:func:`_strang_defect`, 60 digits) at
-    h = 1/8 and 1/16 falls by 2^(p+1); p is the even order that slope rounds to (at most
-    10). Large steps, because binary64 coefficients meet the order conditions only to
-    round-off: at h = 2^-7 the residual 1e-16 h^3 of the fourth-order condition would hide
+    """The order of the composition of a symmetric second-order method with ``gammas``
+    (palindromic, summing to 1), measured: the local defect on the Strang test
+    (:func:`_strang_defect`, 60 digits) at h = 1/(8 g) and 1/(16 g), g = max(1, max |gamma|) so
+    that every stage step stays small, falls by 2^(p+1); p is the even order that slope rounds to,
+    at least 2 (a consistent symmetric composition) and at most what the necessary conditions
+    allow: sum gamma^3 = 0 for order 4, and sum gamma^5, sum gamma^7 = 0 for 6 and 8 (to 1e-10
+    of sum |gamma|^k). Large steps, because binary64 coefficients meet the conditions only to
+    round-off: at smaller ones the residual 1e-16 h^3 of the fourth-order condition would hide
     an h^9 defect."""
+    cap = 10
+    for power, below in ((3, 2), (5, 4), (7, 6)):
+        if abs(math.fsum(g ** power for g in gammas)) > 1e-10 * math.fsum(abs(g) ** power for g in gammas):
+            cap = below
+            break
     with mpmath.workdps(60):
         g = tuple(mpmath.mpf(x) for x in gammas)
-        if abs(sum(g) - 1) > mpmath.mpf(10) ** -50 * max(1, max(abs(x) for x in g)):
-            # binary64 inputs never sum to 1 exactly: use the sum's own order test instead
-            scale = sum(g)
-            g = tuple(x / scale for x in g)
-        e1 = _strang_defect(g, mpmath.mpf(2) ** -3)
-        e2 = _strang_defect(g, mpmath.mpf(2) ** -4)
+        # binary64 inputs never sum to 1 exactly: test the coefficients' own order conditions
+        g = tuple(x / sum(g) for x in g)
+        size = max(1, max(abs(x) for x in g))
+        e1 = _strang_defect(g, mpmath.mpf(2) ** -3 / size)
+        e2 = _strang_defect(g, mpmath.mpf(2) ** -4 / size)
         if e2 == 0:
-            return 10
+            return cap
         slope = float(mpmath.log(e1 / e2, 2)) - 1
-    p = int(round(slope / 2)) * 2
-    return max(0, min(p, 10))
+    return max(2, min(int(round(slope / 2)) * 2, cap))

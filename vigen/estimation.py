@@ -872,10 +872,11 @@ def estimate(spec: str | Path | Spec, out: str | Path | None = "estimates", *, m
         what = "prescribed agents (leaders)" if spec_obj.leaders else "forces that depend on time"
         raise UserError(f"{spec_obj.source}: vigen estimate does not support {what} yet (docs/math.md section 11); "
                         "expected a spec without them")
-    if spec_obj.discretization.composition is not None:
-        raise UserError(f"{spec_obj.source}: discretization.composition: vigen estimate predicts with the step's "
-                        "Jacobian, which a composed stepper does not have (docs/math.md section 12); expected a spec "
-                        "without a composition")
+    if spec_obj.discretization.composition is not None or spec_obj.discretization.galerkin is not None:
+        key = "composition" if spec_obj.discretization.composition is not None else "lagrangian"
+        raise UserError(f"{spec_obj.source}: discretization.{key}: vigen estimate predicts with the step's "
+                        "Jacobian, which a composed or Galerkin stepper does not have (docs/math.md sections 12-13); "
+                        "expected a spec without them")
     dyn = dynamics_for(spec_obj)  # refuses a custom lagrangian before any work
     settings = settings_for(spec_obj, measure=measure, noise=noise, seed=seed, steps=steps, anchors=anchors,
                             process_noise=process_noise, q0_sigma=q0_sigma, v0_sigma=v0_sigma, backend=backend,

@@ -31,7 +31,7 @@ from .discrete import (
     legendre_transforms,
     make_symbols,
 )
-from .errors import SpecError
+from .errors import SpecError, UserError
 from .expr import derivative_size, expand_if_small
 from .model import Model, build_model
 from .quadrature import QuadratureRule
@@ -216,7 +216,12 @@ def scheme_for(spec: Spec) -> Scheme:
     d = spec.discretization
     model = build_model(spec)
     if d.galerkin is not None:
-        return galerkin_scheme(model, d.galerkin, d.start)
+        try:
+            return galerkin_scheme(model, d.galerkin, d.start)
+        except SpecError:
+            raise
+        except UserError as exc:  # say which spec and field
+            raise UserError(f"{spec.source}: discretization.lagrangian: {exc}") from None
     try:
         scheme = derive_scheme(model, d.lagrangian, d.force, d.start, d.potential_rule)
     except JacobianTooLarge as exc:
@@ -254,6 +259,11 @@ def galerkin_scheme(model: Model, g: Galerkin, start: Start) -> Scheme:
         reason = (f"implicit: {what}, and the terms at the quadrature nodes depend nonlinearly on them "
                   f"(Newton on {g.degree} n unknowns per agent); expected order {order}")
         return Scheme(system, SchemeClass.IMPLICIT, reason, False, order, start)
+    if g.degree > 1:
+        # The explicit path of the steppers solves on the nodes' shape, not the augmented one.
+        raise UserError(f"{g.describe()}: the model is linear in the states (a constant Newton matrix), which the "
+                        "Galerkin steppers do not run yet; expected a model with a nonlinear potential, or a "
+                        "composition of the trapezoidal scheme")
     coupled = any(any(e != 0 for e in jac.edge_out[t]) for t in ("ij", "ji"))
     kind = SchemeClass.EXPLICIT_GLOBAL if coupled else SchemeClass.EXPLICIT_LOCAL
     reason = f"{kind.value}: {what}, affine in them with a constant matrix; expected order {order}"

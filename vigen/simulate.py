@@ -581,6 +581,11 @@ def run_simulation(spec_path: str | Path, out_dir: str | Path = "simulations",
     spec = load_spec(spec_path)
     if spec.initial is None:
         raise missing_initial(spec_path)
+    if spec.discretization.galerkin is not None:
+        # its kernels are the augmented formation's: the vectorized energies and momenta of this
+        # command do not read them yet (the stepper itself does, vigen.load)
+        raise UserError(f"{spec_path}: discretization.lagrangian: vigen simulate does not run a Galerkin stepper yet "
+                        "(docs/math.md section 13); expected a quadrature rule, or vigen.load(folder).simulate(...)")
     methods = parse_compare(compare)
     steps, T = steps_for(spec, horizon)
     if backend not in ("python", "c"):

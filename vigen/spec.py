@@ -49,7 +49,7 @@ import numpy as np
 from ruamel.yaml.comments import CommentedMap
 
 from . import schema as sm
-from .composition import SUM_TOLERANCE, SYMMETRY_TOLERANCE, Composition, composition_order
+from .composition import MAX_FRACTION, SUM_TOLERANCE, SYMMETRY_TOLERANCE, Composition, composition_order
 from .composition import named as named_composition
 from .datafiles import (
     INLINE_MAX,
@@ -738,7 +738,12 @@ def _composition(value: str | sm.CompositionModel, path: Path_, report: _Report)
     gammas = tuple(float(g) for g in value.coefficients)
     where = path + ("coefficients",)
     scale = max(abs(g) for g in gammas)
-    if scale == 0.0 or abs(math.fsum(gammas) - 1.0) > SUM_TOLERANCE * max(1.0, scale):
+    for k, g in enumerate(gammas):
+        if abs(g) > MAX_FRACTION:
+            report.error(where + (k,), f"coefficient {k} is {g!r}; expected fractions of the step of size at most "
+                                       f"{MAX_FRACTION:g} (a stage of that many steps is no composition)")
+            return None
+    if scale == 0.0 or abs(math.fsum(gammas) - 1.0) > SUM_TOLERANCE:
         report.error(where, f"the coefficients sum to {math.fsum(gammas)!r}; expected a sum of 1 (each is a "
                             "fraction of the step)")
         return None
@@ -992,6 +997,11 @@ def _spec_from_doc(doc: CommentedMap, filename: str, limits: Limits, base: str) 
     if sound.get("runtime") and potential is not None and force is not None and all(
             sound.get(key) is None or terms[key] is not None for key in terms):
         runtime = _check_runtime(sound["runtime"], potential, force, terms, report)
+    if disc is not None and (disc.composition is not None or disc.galerkin is not None) and potential is not None \
+            and force is not None and len(_runtime_places(potential, force, terms).get("h", {})) > 1:
+        key = "composition" if disc.composition is not None else "lagrangian"
+        report.error(("discretization", key), "a parameter named h with a composed or Galerkin stepper, whose step h "
+                                              "is a run-time parameter; expected another name for the parameter")
     if disc is not None and disc.composition is not None and force is not None:
         forced = force.kind != "none" or terms.get("agent_force") is not None
         _check_composition(disc, forced, bool(leaders), sound.get("control") is not None, report)
@@ -1000,6 +1010,13 @@ def _spec_from_doc(doc: CommentedMap, filename: str, limits: Limits, base: str) 
             runtime = (*runtime, "h")
     if disc is not None and disc.galerkin is not None:
         where_g: Path_ = ("discretization", "lagrangian")
+        gal = disc.galerkin
+        forced = force is not None and (force.kind != "none" or terms.get("agent_force") is not None)
+        if gal.force is not None and forced and gal.force.degree < 2 * gal.degree - 1:
+            report.error(("discretization", "force"), f"{gal.force.describe()} integrates exactly only to degree "
+                         f"{gal.force.degree}, below the {2 * gal.degree - 1} of the Galerkin quadrature of degree "
+                         f"{gal.degree}: the forces along the polynomial lose the order (measured: down to 1); "
+                         "expected no force key (the Galerkin nodes) or a rule exact to that degree")
         if runtime is not None and "h" not in runtime:
             # one stage at h, with the composed stepper's machinery (docs/math.md 13)
             runtime = (*runtime, "h")
