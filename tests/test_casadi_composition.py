@@ -260,7 +260,7 @@ def test_forms_agree_with_the_numpy_methods(folders: Folders, key: str) -> None:
         assert _gap(np.asarray(m.momentum_function(flat[k - 1], flat[k], *tk)).reshape(p.shape), p, pscale) <= TOL
         res = np.asarray(m.residual_function(flat[k - 1], flat[k], flat[k + 1], *tk))
         assert float(np.max(np.abs(res))) / pscale <= 1e-11  # zero along the trajectory
-        pa, pb = m.momenta_function(flat[k - 1], flat[k], *([t0 + (k - 1) * h] if timed else []))
+        pa, pb = m.momenta_function(flat[k - 1], flat[k], *([t0 + k * h] if timed else []))
         assert _gap(np.asarray(pb).reshape(p.shape), p, pscale) <= TOL
         landed = np.asarray(m.start_function(flat[k - 1], np.zeros_like(flat[k]), *tk))  # a form, callable
         assert landed.shape == (flat[k].size, 1)

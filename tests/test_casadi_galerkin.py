@@ -217,7 +217,7 @@ def test_forms_agree_with_the_numpy_methods(folders: Folders) -> None:
                         pscale) <= TOL, key
             res = np.asarray(m.residual_function(flat[k - 1], flat[k], flat[k + 1], *tk))
             assert float(np.max(np.abs(res))) / pscale <= 1e-11, key  # zero along the trajectory
-            _, pb = m.momenta_function(flat[k - 1], flat[k], *([t0 + (k - 1) * h] if timed else []))
+            _, pb = m.momenta_function(flat[k - 1], flat[k], *([t0 + k * h] if timed else []))
             assert _gap(np.asarray(pb).reshape(p.shape), p, pscale) <= TOL, key
             e = np.asarray(m.energy_function(flat[k], flat[k + 1], *tk)).reshape(-1)
             assert _gap(e, cs.energy(traj[k], traj[k + 1], **_at(cs, t0 + k * h)), 1.0 + np.max(np.abs(e))) <= TOL

@@ -18,7 +18,7 @@ agent-major; a time-dependent model's take ``t`` last, as the base forms do):
   ``p_0 = dL/dv(q_0, v_0)``;
 - ``simulate_function(steps)``: ``(q0, v0[, t0]) -> traj`` ``(s*n, steps + 1)``, the
   composed map on ``(q, p)`` repeated by ``Function.mapaccum`` (step k from ``t0 + (k-1) h``);
-- ``momenta_function``: ``(q_prev, q[, t_prev]) -> (p_a, p_b)``, the composed map's two
+- ``momenta_function``: ``(q_prev, q[, t]) -> (p_a, p_b)``, t the time of q, the composed map's two
   Legendre transforms (section 12.3): ``Psi_h(q_prev, p_a) = (q, p_b)``. ``p_a`` is found by
   ``casadi.rootfinder('newton')`` on the landing gap ``(x(q_prev, p_a) - q) / (1 + max|q|)``
   with ``p_a = target + (1 + max|target|) y`` from ``y = 0``, ``target = p^-(q_prev, q; h)``
@@ -367,8 +367,13 @@ class ComposedCasadiStepper(CasadiStepper):
         t_prev = [t_q[0] - h] if timed else []
         _, p_b = momenta(qp, qc, *t_prev)
         leave, _ = momenta(qc, qn, *t_q)
+        # The public form takes t, the time of q, as every form does (docs/contract.md 3.8).
+        pq, pc = ca.MX.sym("q_prev", nodes), ca.MX.sym("q", nodes)
+        pt = [ca.MX.sym("t")] if timed else []
+        pa_pub, pb_pub = momenta(pq, pc, *([pt[0] - h] if timed else []))
         self._forms = {
-            "momenta": momenta,
+            "momenta": ca.Function("momenta", [pq, pc, *pt], [pa_pub, pb_pub], ["q_prev", "q", *t_names],
+                                   ["p_a", "p_b"]),
             "step": ca.Function("step", [qp, qc, *t_q], [arrive(qc, p_b, (qc - qp) / h, t_q)[0]],
                                 ["q_prev", "q", *t_names], ["q_next"]),
             "momentum": ca.Function("p_plus", [qp, qc, *t_q], [p_b], ["q_prev", "q", *t_names], ["out"]),
@@ -380,8 +385,8 @@ class ComposedCasadiStepper(CasadiStepper):
 
     @property
     def momenta_function(self) -> ca.Function:
-        """``(q_prev, q[, t_prev]) -> (p_a, p_b)``: the composed map's two Legendre transforms,
-        ``Psi_h(q_prev, p_a) = (q, p_b)``, t_prev the time of q_prev (built on first use)."""
+        """``(q_prev, q[, t]) -> (p_a, p_b)``: the composed map's two Legendre transforms,
+        ``Psi_h(q_prev, p_a) = (q, p_b)``, t the time of q as in every form (built on first use)."""
         return self._momentum_forms()["momenta"]
 
     @property
