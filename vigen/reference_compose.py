@@ -32,7 +32,13 @@ class _MomentumForm:
 
     base: ResidualVI
 
-    def advance(self, x: Array, p: Array, t: float) -> tuple[Array, Array]:
+    def advance(self, x: Array, p: Array, t: float, v: Array | None = None) -> tuple[Array, Array]:
+        """(q_{k+1}, p_{k+1}) from (q_k, p_k) at time t; ``v`` a velocity estimate that seeds
+        implicit solves (None: p / m)."""
+        return self.advance_v(x, p, t, v)[:2]
+
+    def advance_v(self, x: Array, p: Array, t: float, v: Array | None = None) -> tuple[Array, Array, Array]:
+        """:meth:`advance` and the velocity estimate it leaves for the next step."""
         raise NotImplementedError
 
     @property
@@ -48,15 +54,16 @@ class _MomentumForm:
         momentum it arrives with (``hybr`` on the shooting equation, to 1e-14)."""
         scale = 1.0 + float(np.max(np.abs(q)))
         p0 = self.base.momentum_minus(q_prev, q, t_prev)
+        v = (q - q_prev) / self.h  # the seed of the stages' solves, as the generated steppers seed them
 
         def gap(p: Array) -> Array:
-            return (self.advance(q_prev, p.reshape(q.shape), t_prev)[0] - q).ravel() / scale
+            return (self.advance(q_prev, p.reshape(q.shape), t_prev, v)[0] - q).ravel() / scale
 
         sol = root(gap, p0.ravel(), method="hybr", options={"xtol": 1e-15})
         p_a = np.asarray(sol.x, dtype=np.float64).reshape(q.shape)
         if float(np.max(np.abs(gap(sol.x)))) > 1e-11:
             raise RuntimeError(f"the composed momentum did not converge ({sol.message})")
-        return p_a, self.advance(q_prev, p_a, t_prev)[1]
+        return p_a, self.advance(q_prev, p_a, t_prev, v)[1]
 
     def momentum_plus(self, q_prev: Array, q: Array, t: float = 0.0) -> Array:
         """p_k^+ of the composed map (t the time of q)."""
@@ -84,19 +91,26 @@ class _MomentumForm:
 
     def start(self, q0: ArrayLike, v0: ArrayLike, start: str = "legendre", t0: float = 0.0) -> Array:
         q0a, v0a = np.asarray(q0, dtype=np.float64), np.asarray(v0, dtype=np.float64)
-        return self.advance(q0a, self.base.masses[:, None] * v0a, t0)[0]
+        return self.advance(q0a, self.base.masses[:, None] * v0a, t0, v0a)[0]
 
     def step(self, q_prev: Array, q: Array, t: float = 0.0) -> Array:
-        return self.advance(q, self.momentum_plus(q_prev, q, t), t)[0]
+        return self.advance(q, self.momentum_plus(q_prev, q, t), t, (q - q_prev) / self.h)[0]
 
     def states(self, q0: ArrayLike, v0: ArrayLike, steps: int, start: str = "legendre",
                u: Array | None = None, t0: float = 0.0) -> Iterator[Array]:
-        """q_1 .. q_steps, carrying (q, p) from p_0 = M v_0."""
-        x = np.asarray(q0, dtype=np.float64)
-        p = self.base.masses[:, None] * np.asarray(v0, dtype=np.float64)
-        for k in range(steps):
-            x, p = self.advance(x, p, t0 + k * self.h)
+        """q_1 .. q_steps, carrying (q, p) from p_0 = M v_0 (and the velocity estimate that seeds
+        the next step's solves, from v_0)."""
+        for x, _ in self.carried(q0, v0, steps, t0):
             yield x
+
+    def carried(self, q0: ArrayLike, v0: ArrayLike, steps: int, t0: float = 0.0) -> Iterator[tuple[Array, Array]]:
+        """(q_k, p_k) for k = 1 .. steps: the states the map carries, p_k = p^+ at q_k."""
+        x = np.asarray(q0, dtype=np.float64)
+        v = np.asarray(v0, dtype=np.float64)
+        p = self.base.masses[:, None] * v
+        for k in range(steps):
+            x, p, v = self.advance_v(x, p, t0 + k * self.h, v)
+            yield x, p
 
     def run(self, q0: ArrayLike, v0: ArrayLike, steps: int, start: str = "legendre", t0: float = 0.0) -> Array:
         q0a = np.asarray(q0, dtype=np.float64)
@@ -125,17 +139,23 @@ class ComposedVI(_MomentumForm):
     def _stages(self) -> tuple[ResidualVI, ...]:
         return tuple(replace(self.base, h=g * self.base.h) for g in self.composition.gammas)
 
-    def advance(self, x: Array, p: Array, t: float) -> tuple[Array, Array]:
+    def advance_v(self, x: Array, p: Array, t: float, v: Array | None = None) -> tuple[Array, Array, Array]:
         """(q_{k+1}, p_{k+1}) from (q_k, p_k) at time t: stage i solves p^-(x, x'; gamma_i h) = p at
-        t + c_i h and sets p = p^+(x, x'; gamma_i h) (the time of x' is t + c_{i+1} h)."""
+        t + c_i h and sets p = p^+(x, x'; gamma_i h) (the time of x' is t + c_{i+1} h).
+
+        Each solve starts from x + gamma_i h v, v the chord velocity of the stage before (``v``
+        for the first), as the generated steppers start it: with a force steep in the velocity a
+        stage of negative step can have a second solution nearby, and the two must find the same
+        one. (p / m is no velocity there: p carries h F / 2.)"""
         c = self.composition.offsets
         h = self.base.h
+        v = p / self.base.masses[:, None] if v is None else v
         for i, stage in enumerate(self._stages):
-            guess = x + stage.h * p / stage.masses[:, None]
-            x_next = stage.solve_next(x, p, guess, t + c[i] * h)
+            x_next = stage.solve_next(x, p, x + stage.h * v, t + c[i] * h)
             p = stage.momentum_plus(x, x_next, t + c[i + 1] * h)
+            v = (x_next - x) / stage.h
             x = x_next
-        return x, p
+        return x, p, v
 
 
 def _nodes(family: str, degree: int) -> tuple[Array, Array]:
@@ -204,11 +224,12 @@ class GalerkinVI(_MomentumForm):
             out += h * fb[k] * fval[k][:, None, None] * self.base._force_at(x, v, t + ftau[k] * h)[None]
         return out
 
-    def advance(self, x: Array, p: Array, t: float) -> tuple[Array, Array]:
+    def advance_v(self, x: Array, p: Array, t: float, v: Array | None = None) -> tuple[Array, Array, Array]:
         """(q_{k+1}, p_{k+1}): solve G_nu = 0 (nu = 1..r-1) and -G_0 = p for Q_1..Q_r (hybr, from
-        the chord of an Euler guess), then p_{k+1} = G_r."""
+        the chord x + c_nu h v, v the chord velocity of the step before, as the generated steppers
+        start it, or p / m), then p_{k+1} = G_r."""
         r, h = self.degree, self.base.h
-        v = p / self.base.masses[:, None]
+        v = p / self.base.masses[:, None] if v is None else v
         c = np.arange(1, r + 1) / r
         guess = x[None] + c[:, None, None] * (h * v)[None]
         scale = 1.0 + float(np.max(np.abs(p)))
@@ -219,7 +240,17 @@ class GalerkinVI(_MomentumForm):
             return np.concatenate(((-g[0] - p).ravel(), g[1:r].ravel())) / scale
 
         sol = root(eqs, guess.ravel(), method="hybr", options={"xtol": 1e-15})
-        if float(np.max(np.abs(eqs(sol.x)))) > 1e-12:
-            raise RuntimeError(f"the Galerkin stage equations did not converge ({sol.message})")
         pts = np.concatenate((x[None], np.asarray(sol.x).reshape(r, *x.shape)))
-        return pts[-1], self.stage_forces(pts, t)[r]
+        # hybr stops when its steps no longer improve, which for a high degree or a long formation
+        # happens at the round-off of the equations' own terms, above 1e-12: accept that floor.
+        floor = 64.0 * np.finfo(np.float64).eps * self._term_size(pts) / scale
+        if float(np.max(np.abs(eqs(sol.x)))) > max(1e-12, floor):
+            raise RuntimeError(f"the Galerkin stage equations did not converge ({sol.message})")
+        return pts[-1], self.stage_forces(pts, t)[r], (pts[-1] - x) / h
+
+    def _term_size(self, points: Array) -> float:
+        """The size of the largest term summed in a stage equation, sum_k b_k |l_nu'(tau_k)| m |v|
+        with |v| <= sum_mu |l_mu'(tau_k)| |Q_mu| / h: what round-off in G_nu is relative to."""
+        (_, b, _, der), _ = self._tables
+        size = float(np.max(np.abs(points))) * float(np.max(self.base.masses)) / self.base.h
+        return size * float(np.max(np.abs(der).sum(axis=1) * (b[:, None] * np.abs(der)).sum(axis=0).max()))

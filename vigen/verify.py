@@ -51,9 +51,13 @@ class Report:
     start: float
     trajectory: float | None
     momentum_drift: float | None
+    slack: float = 0.0
+    """A wider bound for the one-step, start and trajectory figures of a stepper whose iterations
+    stop at a loose newton.tolerance (:func:`~vigen.selfcheck.iteration_slack`); 0 for none."""
 
     def ok(self, one_step_tol: float = 1e-10, trajectory_tol: float = 1e-8,
            momentum_tol: float = 1e-10) -> bool:
+        one_step_tol, trajectory_tol = max(one_step_tol, self.slack), max(trajectory_tol, self.slack)
         good = self.one_step <= one_step_tol and self.start <= one_step_tol and (
             self.trajectory is None or self.trajectory <= trajectory_tol)
         return good and (self.momentum_drift is None or self.momentum_drift <= momentum_tol)
@@ -61,8 +65,9 @@ class Report:
     def line(self) -> str:
         mom = "n/a" if self.momentum_drift is None else f"{self.momentum_drift:.1e}"
         whole = "n/a" if self.trajectory is None else f"{self.trajectory:.1e}"
+        within = f" (within {self.slack:g}: a loose newton.tolerance)" if self.slack > 1e-10 else ""
         return (f"{self.name} [{self.backend}]: {self.steps} steps, one-step {self.one_step:.1e}, "
-                f"start {self.start:.1e}, trajectory {whole}, momentum drift {mom}")
+                f"start {self.start:.1e}, trajectory {whole}, momentum drift {mom}{within}")
 
 
 def formation_of(spec: Spec) -> ref.Formation:
@@ -310,12 +315,21 @@ def _own_residual_report(stepper: Stepper, spec: Spec, traj: Array, steps: int) 
     return Report(spec.name, f"{stepper.backend}: own residual", steps, worst, 0.0, None, drift)
 
 
+SHOOTING_MAX_UNKNOWNS = 24
+"""Above this s*n a composed or Galerkin reference does not shoot (its momentum between two
+given positions: a hybr solve whose finite-difference Jacobian runs the composed map s*n times,
+over a 50-agent chain a check of 15 minutes): :func:`verify` then compares the stepper's
+momentum and residual with the momenta the reference carries along its own trajectory."""
+
+
 def verify(stepper: Stepper, spec: Spec, steps: int = 200) -> Report:
     """Compare ``stepper`` with the reference on the spec's initial data."""
     if spec.agents * spec.dimension > REFERENCE_MAX_UNKNOWNS:
         return residual_report(stepper, spec, steps)
     q0, v0 = initial_data(spec)
     integ = reference_integrator(spec)
+    if isinstance(integ, _MomentumForm) and q0.size > SHOOTING_MAX_UNKNOWNS:
+        return _carried_report(stepper, spec, integ, q0, v0, steps)
     start = spec.discretization.start.value
     traj_ref = reference_run(integ, q0, v0, steps, start)
     scale = float(np.max(np.abs(traj_ref)))
@@ -327,6 +341,42 @@ def verify(stepper: Stepper, spec: Spec, steps: int = 200) -> Report:
     if conserves_momentum(spec):
         drift = _drift(stepper, traj, steps)
     return Report(spec.name, stepper.backend, steps, one / scale, first / scale, whole, drift)
+
+
+def _carried_report(stepper: Stepper, spec: Spec, integ: _MomentumForm, q0: Array, v0: Array,
+                    steps: int) -> Report:
+    """:func:`verify` for a composed or Galerkin reference above :data:`SHOOTING_MAX_UNKNOWNS`:
+    the step from the reference's states, the trajectory, and at a few of its states the
+    stepper's momentum against the momentum p_k the reference carries there and its residual
+    (zero along the reference's trajectory, relative to 1 + max|p_k|)."""
+    traj_ref = np.empty((steps + 1, *q0.shape))
+    p_ref = np.empty_like(traj_ref)
+    traj_ref[0], p_ref[0] = q0, np.asarray(spec.masses)[:, None] * v0
+    states = integ.carried(q0, v0, steps)
+    with np.errstate(all="ignore"):
+        for k in range(1, steps + 1):
+            try:
+                traj_ref[k], p_ref[k] = next(states)
+            except REFERENCE_FAILS as exc:
+                raise StepFailure(f"the reference cannot compute q_{k} ({' '.join(str(exc).split())})",
+                                  step=k) from None
+            if not np.isfinite(traj_ref[k]).all():
+                raise StepFailure(f"the reference's q_{k} is not finite", step=k)
+    scale = float(np.max(np.abs(traj_ref)))
+    one, first = against(stepper, traj_ref, q0, v0)
+    traj = stepper.simulate(q0, v0, steps)
+    whole = float(np.max(np.abs(traj - traj_ref))) / scale
+    gap = 0.0
+    for k in sorted({max(1, min(steps - 1, round(x))) for x in np.linspace(1, steps - 1, 8)}) if steps >= 2 else ():
+        a, b, c = traj_ref[k - 1], traj_ref[k], traj_ref[k + 1]
+        t = k * integ.h
+        gap = max(gap, _rel_gap(stepper.momentum(a, b, **at(stepper, t)), p_ref[k]))
+        r = stepper.residual(a, b, c, **at(stepper, t))
+        gap = max(gap, float(np.max(np.abs(r))) / (1.0 + float(np.max(np.abs(p_ref[k])))))
+        if integ.agent_potential is not None:
+            gap = max(gap, _rel_gap(stepper.energy_discrete(b, c), integ.energy(b, c)))
+    drift = _drift(stepper, traj, steps) if conserves_momentum(spec) else None
+    return Report(spec.name, stepper.backend, steps, max(one / scale, gap), first / scale, whole, drift)
 
 
 REFERENCE_FAILS = (ArithmeticError, RuntimeError, ValueError, np.linalg.LinAlgError)
