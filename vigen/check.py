@@ -9,7 +9,7 @@ hand-written reference (:mod:`vigen.verify`).
 from __future__ import annotations
 
 import difflib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from .build import generate_from_folder
@@ -17,7 +17,7 @@ from .derivative_verify import DerivativeReport, derivative_report
 from .errors import CheckFailure, StepFailure, UserError
 from .manifest import read_manifest
 from .runtime import load
-from .selfcheck import quiet_numbers, unverifiable
+from .selfcheck import iteration_slack, quiet_numbers, unverifiable
 from .sweep_verify import SweepReport
 from .verify import Report, cross_verify, verify
 
@@ -106,6 +106,7 @@ def _check_folder(folder: Path, backends: tuple[str, ...], steps: int) -> CheckR
                 n = shorter
         if report is None:
             continue
+        report = replace(report, slack=iteration_slack(art.spec, stepper))
         result.reports.append(report)
         if not report.ok():
             result.failures.append(f"verification failed: {report.line()}")

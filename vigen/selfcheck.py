@@ -46,14 +46,44 @@ model is ill-conditioned (huge terms that cancel, Newton at its tolerance); the 
 writes the stepper and says so."""
 
 
+ITERATION_SLACK = 10.0
+"""A stepper that iterates (a Newton solve, a composed stepper's momentum iteration) stops at
+newton.tolerance: two correct ones then differ by up to about that, so the bound of a wrong one
+is at least ITERATION_SLACK times the tolerance (docs/math.md section 12.3)."""
+
+
+def iteration_slack(spec: Spec, module: Any) -> float:
+    """How far a correct stepper may be from the exact solution of its equations:
+    :data:`ITERATION_SLACK` times newton.tolerance where the stepper iterates, else 0."""
+    d = spec.discretization
+    iterates = getattr(module, "SCHEME", "") == "implicit" or d.composition is not None or d.galerkin is not None
+    return ITERATION_SLACK * d.newton.tolerance if iterates else 0.0
+
+
+def wrong_bound(spec: Spec, module: Any) -> float:
+    """The disagreement above which a stepper is wrong: :data:`WRONG`, or the
+    :func:`iteration_slack` of a loose Newton tolerance."""
+    return max(WRONG, iteration_slack(spec, module))
+
+
+def _why(wrong: float) -> str:
+    """What a disagreement between the bounds means."""
+    if wrong > WRONG:
+        return f"newton.tolerance {wrong / ITERATION_SLACK:g} stops the iterations there, or an ill-conditioned model"
+    return "an ill-conditioned model"
+
+
 def _trajectory(module: Any, q0: np.ndarray, v0: np.ndarray) -> np.ndarray | StepFailure:
-    """The first steps from (q0, v0), or what was computed before a failure when that is at
-    least three states (enough to check); else the failure itself."""
+    """The first steps from (q0, v0), or what was computed before a failure but its last state
+    when that leaves at least three states (enough to check); else the failure itself. The last
+    state is left out as ``vigen check`` leaves it out: it is where the model starts to blow up,
+    where a stage's equations may have two nearby solutions (a fold: the solve after it fails),
+    and two correct solvers may pick either."""
     try:
         return np.asarray(module.simulate(q0, v0, STEPS))
     except StepFailure as failure:  # the spec's initial data blow up: check what was computed
         traj = getattr(failure, "trajectory", None)
-        return failure if traj is None or len(traj) < 3 else np.asarray(traj)
+        return failure if traj is None or len(traj) < 4 else np.asarray(traj)[:-1]
 
 
 def unverifiable(spec: Spec, failure: StepFailure) -> str:
@@ -102,9 +132,10 @@ def _self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
         if isinstance(traj, StepFailure):
             return [f"self check {unverifiable(spec, traj)}"]
         if len(traj) < STEPS + 1:
-            notes.append(f"self check on the first {len(traj) - 1} steps only: the next one fails from the initial "
-                         "data (the model blows up there)")
+            notes.append(f"self check on the first {len(traj) - 1} steps only: step {len(traj) + 1} fails from the "
+                         "initial data (the model blows up there; the step before it is not compared either)")
         d = spec.discretization
+        wrong = wrong_bound(spec, module)
         # (a Galerkin spec's rules are its quadrature in decimals: its reference is its own)
         comparable = d.galerkin is not None or (d.potential_rule == d.lagrangian and d.lagrangian.consistent)
         if comparable:
@@ -117,13 +148,13 @@ def _self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
                 # Relative to the terms that cancel in the residual, not only to p (a composed or Galerkin
                 # reference: its own trajectory from the same initial data).
                 worst = relative_residual(ref, traj, v0)
-                if RESIDUAL_TOL < worst <= WRONG:
+                if RESIDUAL_TOL < worst <= wrong:
                     notes.append(f"the reference's DEL residual along the Python stepper is {worst:.1e} (relative), "
-                                 f"above {RESIDUAL_TOL}: an ill-conditioned model; results carry that error")
-                elif not worst <= WRONG:
+                                 f"above {RESIDUAL_TOL}: {_why(wrong)}; results carry that error")
+                elif not worst <= wrong:
                     raise VigenError(
                         f"{name}: internal error: the generated Python stepper does not satisfy the reference's "
-                        f"discrete Euler-Lagrange equations (relative residual {worst:.3e} > {WRONG}); "
+                        f"discrete Euler-Lagrange equations (relative residual {worst:.3e} > {wrong:g}); "
                         "nothing was written. Please report this spec.")
         if f"{name}.c" in files:
             from .backends.c.runtime import load_c
@@ -138,13 +169,13 @@ def _self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
                 diff = max(against(c, traj, q0, v0)) / (1.0 + float(np.max(np.abs(traj))))
             except StepFailure as exc:
                 diff = _both_fail(name, module, c, traj, q0, v0, exc, notes)
-            if C_TOL < diff <= WRONG:
+            if C_TOL < diff <= wrong:
                 notes.append(f"the C and Python steppers differ by {diff:.1e} per step (relative), above "
-                             f"{C_TOL}: an ill-conditioned model")
-            elif not diff <= WRONG:
+                             f"{C_TOL}: {_why(wrong)}")
+            elif not diff <= wrong:
                 raise VigenError(f"{name}: internal error: the generated C and Python steppers differ by "
                                  f"{diff:.3e} (relative) in one step; nothing was written")
-            notes += _runtime_check(name, module, c, folder, q0, v0)
+            notes += _runtime_check(name, module, c, folder, q0, v0, wrong)
     return notes
 
 
@@ -156,7 +187,8 @@ def _moved(value: Any) -> Any:
     return np.asarray(value, dtype=np.float64) * 1.1
 
 
-def _runtime_check(name: str, module: Any, c: Any, folder: Path, q0: np.ndarray, v0: np.ndarray) -> list[str]:
+def _runtime_check(name: str, module: Any, c: Any, folder: Path, q0: np.ndarray, v0: np.ndarray,
+                   wrong: float = WRONG) -> list[str]:
     """With run-time parameters: the C init and the Python set_params at moved values
     (:func:`_moved`) must step alike, as at the defaults (the folded tables hide a wrong
     init; this does not)."""
@@ -180,7 +212,7 @@ def _runtime_check(name: str, module: Any, c: Any, folder: Path, q0: np.ndarray,
         diff = max(against(c_other, traj, q0, v0)) / (1.0 + float(np.max(np.abs(traj))))
     except StepFailure as exc:
         diff = _both_fail(name, other, c_other, traj, q0, v0, exc, notes, " at run-time values")
-    if not diff <= WRONG:
+    if not diff <= wrong:
         raise VigenError(f"{name}: internal error: at run-time values the generated C and Python steppers differ "
                          f"by {diff:.3e} (relative) in one step; nothing was written")
     return notes
