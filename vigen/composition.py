@@ -32,6 +32,10 @@ MAX_STAGES = 64
 MAX_FRACTION = 100.0
 """A coefficient larger than this in size is refused: a stage of 100 steps is no composition
 (the named methods stay below 2), and the sum-to-1 test loses its meaning at such sizes."""
+MIN_FRACTION = 1e-6
+"""A coefficient smaller than this in size is refused: a stage of step gamma h divides by gamma h
+(its momentum is M (x' - x) / (gamma h)), so at gamma = 0 it is undefined and below 1e-6 it
+multiplies the positions' round-off by more than 10^6 (the named methods stay above 0.15)."""
 
 _KAHAN_LI_8 = ("0.74167036435061295344822780", "-0.40910082580003159399730010", "0.19075471029623837995387626",
                "-0.57386247111608226665638773", "0.29906418130365592384446354", "0.33462491824529818378495798",

@@ -801,6 +801,11 @@ def _choice_problem(value: Any, choices: Sequence[str], what: str) -> str:
     expected = f"expected {what}: one of {', '.join(choices)}"
     if not isinstance(value, str):
         return f"got {_describe(value)}; {expected}"
+    if what == "quadrature rule" and value.lower() in ("gauss", "lobatto", "galerkin"):
+        # a Galerkin family written as a rule name: say where the family goes
+        family = "gauss" if value.lower() == "galerkin" else value.lower()
+        return (f"unknown {what} {value[:40]!r}; expected {what}: one of {', '.join(choices)}, or under "
+                f"lagrangian a Galerkin Lagrangian {{galerkin: {family}, degree: r}}")
     return f"unknown {what} {value[:40]!r}{_hint(value, choices)}; {expected}"
 
 

@@ -49,7 +49,7 @@ import numpy as np
 from ruamel.yaml.comments import CommentedMap
 
 from . import schema as sm
-from .composition import MAX_FRACTION, SUM_TOLERANCE, SYMMETRY_TOLERANCE, Composition, composition_order
+from .composition import MAX_FRACTION, MIN_FRACTION, SUM_TOLERANCE, SYMMETRY_TOLERANCE, Composition, composition_order
 from .composition import named as named_composition
 from .datafiles import (
     INLINE_MAX,
@@ -742,6 +742,11 @@ def _composition(value: str | sm.CompositionModel, path: Path_, report: _Report)
         if abs(g) > MAX_FRACTION:
             report.error(where + (k,), f"coefficient {k} is {g!r}; expected fractions of the step of size at most "
                                        f"{MAX_FRACTION:g} (a stage of that many steps is no composition)")
+            return None
+        if abs(g) < MIN_FRACTION and abs(math.fsum(gammas) - 1.0) <= SUM_TOLERANCE:
+            report.error(where + (k,), f"coefficient {k} is {g!r}; expected fractions of the step of size at least "
+                                       f"{MIN_FRACTION:g} (a stage of step gamma h divides by gamma h: leave a "
+                                       "zero stage out)")
             return None
     if scale == 0.0 or abs(math.fsum(gammas) - 1.0) > SUM_TOLERANCE:
         report.error(where, f"the coefficients sum to {math.fsum(gammas)!r}; expected a sum of 1 (each is a "
