@@ -1586,11 +1586,12 @@ def _solve_p(x, p, guess, k):
     return x + _solve(p + _start_rhs(x))
 
 
-def _composed(x, p, v, t, k):
-    """(q_{k+1}, p_{k+1}, v) from (q_k, p_k) at time t (compose_advance)."""
+def _composed(x, p, v, t, k, where=None):
+    """(q_{k+1}, p_{k+1}, v) from (q_k, p_k) at time t (compose_advance); ``where`` starts the
+    messages of its failures (default: the state it computes)."""
     return compose_advance(x, p, v, t, _STAGES[_FULL]["STEP"], _STAGE_INDEX, _STAGE_OFFSETS, _use,
                            _solve_p, _p_jump, _at_time, _node, _guess,
-                           f"{NAME}: computing {_which(k)}", k)
+                           where or f"{NAME}: computing {_which(k)}", k)
 
 
 def _p_minus_full(q, q_next):
@@ -1599,12 +1600,14 @@ def _p_minus_full(q, q_next):
     return _p_minus(q, q_next)
 
 
-def _momenta(q_prev, q, t_prev, k):
-    """(p^-, p^+) of the composed map from q_prev (time t_prev) to q (compose_momenta)."""
+def _momenta(q_prev, q, t_prev, k, where=None):
+    """(p^-, p^+) of the composed map from q_prev (time t_prev) to q (compose_momenta);
+    ``where`` starts the messages of its failures (default: the state k)."""
     h = _STAGES[_FULL]["STEP"]
+    where = where or f"{NAME}: computing {_which(k)}"
 
     def advance(x, p, v):
-        z, p_b, v = _composed(_embed(x), p, v, t_prev, k)
+        z, p_b, v = _composed(_embed(x), p, v, t_prev, k, where)
         return _node(z), p_b, v
 
     def p_minus_full(x, y):
@@ -1612,7 +1615,7 @@ def _momenta(q_prev, q, t_prev, k):
         return _p_minus_full(x, y)
 
     return compose_momenta(q_prev, q, h, advance, p_minus_full, NEWTON_TOLERANCE,
-                           NEWTON_MAX_ITERATIONS, f"{NAME}: computing {_which(k)}", k)
+                           NEWTON_MAX_ITERATIONS, where, k)
 
 
 def start(q0, v0):
@@ -1687,7 +1690,7 @@ def momentum(q_prev, q):
     t = 0.0
     try:
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            arrive = _momenta(q_prev, q, t - _STAGES[_FULL]["STEP"], -1)[1]
+            arrive = _momenta(q_prev, q, t - _STAGES[_FULL]["STEP"], -1, f"{NAME}: momentum()")[1]
             return _checked(_node(arrive), "momentum")
     finally:
         _use(_FULL)
@@ -1700,8 +1703,9 @@ def residual(q_prev, q, q_next):
     t = 0.0
     try:
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            arrive = _momenta(q_prev, q, t - _STAGES[_FULL]["STEP"], -1)[1]
-            leave = _momenta(q, q_next, t, -1)[0]
+            h = _STAGES[_FULL]["STEP"]
+            arrive = _momenta(q_prev, q, t - h, -1, f"{NAME}: residual(), p^+ at q")[1]
+            leave = _momenta(q, q_next, t, -1, f"{NAME}: residual(), p^- at q")[0]
             return _checked(_node(arrive - leave), "residual")
     finally:
         _use(_FULL)

@@ -434,6 +434,8 @@ class CStepper:
 
     def _call(self, fn: Any, what: str, out: Array, *inputs: Array) -> Array:
         st = fn(*self._pre, *(self._ptr(a) for a in inputs), self._ptr(out))
+        if st == NOT_CONVERGED:
+            raise StepFailure(f"{self.NAME}: {what}: Newton did not converge (C status {st})", step=-1)
         if st != OK:
             raise StepFailure(f"{self.NAME}: non-finite {what} (C status {st})", step=-1)
         return out

@@ -476,17 +476,17 @@ class ComposedCasadiStepper(CasadiStepper):
                 raise StepFailure(f"{where}: non-finite state in stage {i + 1} of {count}", step=k)
         return x, p, v
 
-    def _momenta(self, q_prev: Array, q: Array, t_prev: float, k: int) -> tuple[Array, Array]:
+    def _momenta(self, q_prev: Array, q: Array, t_prev: float, k: int, where: str = "") -> tuple[Array, Array]:
         """(p^-, p^+) of the composed map from the nodes q_prev (time t_prev) to q, the stepper's
         own momenta (a Galerkin stepper's: augmented, inner rows 0): the module's contracting
         iteration (compose_momenta, docs/math.md section 12.3) with its stopping rule. It stops
         when the update is at most tol (1 + max|p + dp|) (the update applied and the step run
         once more), or when the landing gap max|x(p) - q| is at most tol (1 + max|q|) and the
         update no longer halves (round-off), returning p as it is; StepFailure after
-        ``NEWTON_MAX_ITERATIONS`` updates."""
+        ``NEWTON_MAX_ITERATIONS`` updates; ``where`` starts its messages (default: the state k)."""
         h = self.STEP
         tt = [t_prev] if self.TIME_DEPENDENT else []
-        where = f"{self.NAME}: computing {_which(k)}"
+        where = where or f"{self.NAME}: computing {_which(k)}"
         start = self._embed(q_prev)
 
         def p_minus_full(x: Array) -> Array:  # the module's _p_minus_full(q_prev, x)
@@ -591,7 +591,8 @@ class ComposedCasadiStepper(CasadiStepper):
         a, b = self._state(q_prev, "q_prev"), self._state(q, "q")
         when = self._time(t, "momentum")
         with np.errstate(all="ignore"):
-            return self._checked(self._node(self._momenta(a, b, when - self.STEP, -1)[1]), "momentum")
+            arrive = self._momenta(a, b, when - self.STEP, -1, f"{self.NAME}: momentum()")[1]
+            return self._checked(self._node(arrive), "momentum")
 
     def residual(self, q_prev: ArrayLike, q: ArrayLike, q_next: ArrayLike, *, t: float | None = None) -> Array:
         """p^+(q_{k-1}, q_k) - p^-(q_k, q_{k+1}) of the composed map per agent: zero along a
@@ -599,8 +600,8 @@ class ComposedCasadiStepper(CasadiStepper):
         a, b, c = self._state(q_prev, "q_prev"), self._state(q, "q"), self._state(q_next, "q_next")
         when = self._time(t, "residual")
         with np.errstate(all="ignore"):
-            arrive = self._momenta(a, b, when - self.STEP, -1)[1]
-            leave = self._momenta(b, c, when, -1)[0]
+            arrive = self._momenta(a, b, when - self.STEP, -1, f"{self.NAME}: residual(), p^+ at q")[1]
+            leave = self._momenta(b, c, when, -1, f"{self.NAME}: residual(), p^- at q")[0]
         return self._checked(self._node(arrive - leave), "residual")
 
     # -------------------------------------------------------------- no section-9 derivatives

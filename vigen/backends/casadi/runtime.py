@@ -242,7 +242,13 @@ class NewtonSolve:
         try:
             y = self.rootfinder(*args)
         except RuntimeError as exc:
-            iterations = int(self.rootfinder.stats().get("iter_count", self.max_iterations))
+            stats = self.rootfinder.stats()
+            iterations = int(stats.get("iter_count", self.max_iterations))
+            # CasADi keeps return_status "success" when its linear solve fails (a singular Newton
+            # matrix) or a value is not finite: say that, not "success"
+            status = str(stats.get("return_status", ""))
+            if status in ("", "success"):
+                status = "stopped: a singular Newton matrix or a non-finite value"
             residual = float("nan")
             try:
                 last = self.unknown(self.rootfinder_soft(*args), qf, g0)
@@ -250,7 +256,6 @@ class NewtonSolve:
                 residual = float(np.max(np.abs(gap - pf)))
             except RuntimeError:
                 pass
-            status = self.rootfinder.stats().get("return_status", "failed")
             raise StepFailure(f"{self.name}: Newton did not converge computing {_which(k)} ({status}, "
                               f"{iterations} iterations, residual {residual:.3e})",
                               step=k, iterations=iterations, residual=residual) from exc
@@ -263,13 +268,15 @@ class NewtonSolve:
         scale = 1.0 + float(np.max(np.abs(pf))) if pf.size else 1.0
         residual = float("nan")
         small_step = False
+        jac = np.zeros((0, 0))
         for _ in range(3):
             gap = np.asarray(self.p_minus(qf, x, *t), dtype=np.float64).reshape(-1) - pf
             residual = float(np.max(np.abs(gap))) if gap.size else 0.0
             if not np.isfinite(residual) or residual <= tol * scale:
                 break
             try:
-                dx = np.linalg.solve(np.asarray(self.p_minus_jacobian(qf, x, *t), dtype=np.float64), -gap)
+                jac = np.asarray(self.p_minus_jacobian(qf, x, *t), dtype=np.float64)
+                dx = np.linalg.solve(jac, -gap)
             except np.linalg.LinAlgError:
                 break
             x = x + dx
@@ -278,7 +285,12 @@ class NewtonSolve:
                 gap = np.asarray(self.p_minus(qf, x, *t), dtype=np.float64).reshape(-1) - pf
                 residual = float(np.max(np.abs(gap))) if gap.size else 0.0
                 break
-        converged = residual <= tol * scale or (small_step and residual <= 1e3 * tol * scale)
+        # A last update below tol converges (the other backends' rule) when the residual is also at
+        # most 1e3 tol or at the round-off of p^-'s own terms, |J| |x| eps: far from the origin
+        # (x ~ 1e5) that floor, not the tolerance, bounds the residual of any solver.
+        floor = 64.0 * np.finfo(np.float64).eps * float(np.abs(jac).sum(axis=1).max(initial=0.0)) * \
+            float(np.max(np.abs(x), initial=0.0))
+        converged = residual <= tol * scale or (small_step and residual <= max(1e3 * tol * scale, floor))
         if not (np.all(np.isfinite(x)) and converged):
             raise StepFailure(f"{self.name}: Newton did not converge computing {_which(k)} "
                               f"(residual {residual:.3e})", step=k, residual=residual)
