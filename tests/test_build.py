@@ -58,12 +58,19 @@ def test_same_bytes_under_different_hash_seeds(tmp_path: Path) -> None:
     assert trees[0] == trees[1]
 
 
-@pytest.mark.slow
 @pytest.mark.derivatives  # generated/ is built with them, as a user's build is
-def test_generated_folder_is_fresh_and_verified() -> None:
-    res = run_vigen("check", str(GENERATED), env=_env("7"))
-    assert res.returncode == 0, res.stdout + res.stderr
-    assert "fresh and verified" in res.stdout
+@pytest.mark.parametrize("folder", sorted(p.name for p in GENERATED.iterdir() if (p / "manifest.json").is_file()))
+def test_generated_folder_is_fresh(folder: str) -> None:
+    """Every byte of generated/ is what a rebuild of its spec.yaml writes. (Its numbers are
+    verified on every backend by ``vigen check generated``, which .ci/run runs after the suite:
+    running it here too cost the suite 100 s.)"""
+    from vigen.build import generate_from_folder
+
+    art = generate_from_folder(GENERATED / folder)
+    on_disk = {p.name: p.read_bytes() for p in (GENERATED / folder).iterdir() if p.is_file()}
+    assert on_disk.keys() == art.files.keys()
+    stale = sorted(name for name, data in art.files.items() if on_disk[name] != data)
+    assert not stale, f"generated/{folder}: {stale} differ from a rebuild (vigen build it again)"
 
 
 @pytest.mark.slow

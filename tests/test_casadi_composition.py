@@ -416,6 +416,10 @@ def test_momentum_solve_not_converged(folders: Folders) -> None:
         with pytest.raises(StepFailure, match="did not converge in 1 iterations") as info:
             st.step(traj[0], traj[1])
         assert info.value.iterations == 1 and info.value.step == -1
+        with pytest.raises(StepFailure, match=r": momentum\(\): the composed step's momentum did not converge"):
+            st.momentum(traj[0], traj[1])
+        with pytest.raises(StepFailure, match=r": residual\(\), p\^\+ at q: the composed step's momentum"):
+            st.residual(traj[0], traj[1], traj[2])
     with pytest.raises(RuntimeError):  # the form's Newton, with error_on_fail
         cs.casadi.step_function(traj[0].ravel(), traj[1].ravel())
 

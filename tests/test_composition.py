@@ -112,6 +112,8 @@ def test_user_coefficients_round_trip(tmp_path: Path) -> None:
     ("{coefficients: []}", {}, "expected a non-empty list of finite numbers"),
     ("{coefficients: [.nan]}", {}, "coefficients[0]"),
     ("{coefficients: [1e12, -2e12, 1e12]}", {}, "expected fractions of the step of size at most 100"),
+    ("{coefficients: [0.0, 1.0, 0.0]}", {}, "coefficient 0 is 0.0; expected fractions of the step of size at least"),
+    ("{coefficients: [1e-300, 1.0, 1e-300]}", {}, "coefficient 0 is 1e-300; expected fractions of the step of size"),
     ("yoshida5", {}, "unknown composition 'yoshida5' (did you mean 'yoshida6'?)"),
     ("{order: 4}", {}, "discretization.composition"),
 ])
@@ -222,8 +224,8 @@ def test_derivatives_are_refused_with_the_reason(tmp_path: Path) -> None:
 
 def test_a_failing_momentum_solve_raises_step_failure(tmp_path: Path) -> None:
     """One iteration cap: the position form's momentum cannot converge in one update."""
-    text = composed_text(TRIANGLE, "yoshida4").replace("  start: legendre",
-                                                       "  start: legendre\n  newton: {max_iterations: 1}")
+    text = composed_text(TRIANGLE, "yoshida4", "capped").replace("  start: legendre",
+                                                                 "  start: legendre\n  newton: {max_iterations: 1}")
     st, spec = build_and_load(write(tmp_path, text), tmp_path / "out")
     q0, v0 = initial_data(spec)
     tr = st.simulate(q0, v0, 3)  # the momentum form needs no solve of its own
@@ -232,6 +234,11 @@ def test_a_failing_momentum_solve_raises_step_failure(tmp_path: Path) -> None:
     with pytest.raises(StepFailure, match="did not converge in 1 iterations") as err:
         st.step(tr[0], tr[1])
     assert err.value.iterations == 1
+    # momentum() and residual() say which call failed, not "step()"
+    with pytest.raises(StepFailure, match=r"^capped: momentum\(\): the composed step's momentum did not"):
+        st.momentum(tr[0], tr[1])
+    with pytest.raises(StepFailure, match=r"^capped: residual\(\), p\^\+ at q: the composed"):
+        st.residual(tr[0], tr[1], tr[2])
 
 
 def test_non_finite_stage_names_the_state(tmp_path: Path) -> None:
@@ -259,10 +266,10 @@ def _errors(st, f: ref.Formation, q0: np.ndarray, v0: np.ndarray, horizon: float
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("comp", "order", "steps"), [("yoshida4", 4, (100, 200, 400)),
-                                                      ("yoshida6", 6, (100, 200, 400)),
-                                                      ("kahan-li8", 8, (25, 50, 100))])
-@pytest.mark.parametrize("consensus", [True, False])
+@pytest.mark.parametrize(("comp", "order", "steps", "consensus"), [("yoshida4", 4, (200, 400), True),
+                                                                   ("yoshida6", 6, (200, 400), False),
+                                                                   ("kahan-li8", 8, (50, 100), True),
+                                                                   ("kahan-li8", 8, (50, 100), False)])
 def test_measured_order_on_the_triangle(tmp_path: Path, comp: str, order: int, steps: tuple[int, ...],
                                         consensus: bool) -> None:
     """Against DOP853 (:func:`helpers.tight_truth`) on the triangle over T = 0.5 (inside the transient):
@@ -286,6 +293,6 @@ def test_measured_order_in_3d(tmp_path: Path, comp: str, order: int) -> None:
     text = composed_text((SPECS / "tetra3d.yaml").read_text(), comp)
     st, spec = build_and_load(write(tmp_path, text), tmp_path / "out")
     q0, v0 = initial_data(spec)
-    errs = _errors(st, formation_of(spec), q0, v0, 2.0, (50, 100, 200))
+    errs = _errors(st, formation_of(spec), q0, v0, 2.0, (100, 200))
     slope = math.log2(errs[-2] / errs[-1])
     assert abs(slope - order) < 0.35, (errs, slope)

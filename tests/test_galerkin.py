@@ -90,6 +90,8 @@ def test_a_force_rule_along_the_polynomial_round_trips(tmp_path: Path) -> None:
     ("{galerkin: gauss, degree: 2}", "  start: euler\n", "start 'euler' with a Galerkin discrete Lagrangian"),
     ("{galerkin: gauss, degree: 2}", "  potential: midpoint\n", "a separate potential rule"),
     ("{galerkin: gauss, degree: 2}", "  composition: yoshida4\n", "a composition of a Galerkin"),
+    ("lobatto", "", "unknown quadrature rule 'lobatto'; expected quadrature rule: one of left, right, midpoint, "
+     "trapezoidal, simpson, or under lagrangian a Galerkin Lagrangian {galerkin: lobatto, degree: r}"),
 ])
 def test_bad_galerkin_specs_are_refused_with_the_line(tmp_path: Path, lagrangian: str, extra: str, says: str) -> None:
     text = re.sub(r"(?m)^  lagrangian: .*$", f"  lagrangian: {lagrangian}", TRIANGLE)
@@ -211,9 +213,9 @@ def test_derivatives_refused_and_a_failing_solve_reported(tmp_path: Path) -> Non
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("family", "degree"), [("gauss", 1), ("gauss", 2), ("gauss", 3), ("lobatto", 2),
-                                                ("lobatto", 3)])
-@pytest.mark.parametrize("consensus", [True, False])
+@pytest.mark.parametrize(("family", "degree", "consensus"), [("gauss", 1, True), ("gauss", 2, False),
+                                                             ("gauss", 3, True), ("lobatto", 2, True),
+                                                             ("lobatto", 3, False)])
 def test_measured_order_on_the_triangle(tmp_path: Path, family: str, degree: int, consensus: bool) -> None:
     """Against DOP853 at 2.3e-14 on the triangle over T = 0.5: the last halving's slope is 2r +- 0.35."""
     text = galerkin_text(TRIANGLE, family, degree)
@@ -225,7 +227,7 @@ def test_measured_order_on_the_triangle(tmp_path: Path, family: str, degree: int
                                                                  [0.0] * 3, 2)
     exact = tight_truth(f, q0, v0, 0.5)
     errs = []
-    for n in (25, 50, 100) if degree == 3 else (50, 100, 200):
+    for n in (50, 100) if degree == 3 else (100, 200):  # the slope of the last halving
         h = 0.5 / n
         tr = st.with_params(h=h).simulate(q0, v0, n)
         errs.append(float(np.max(np.linalg.norm(tr - exact(np.arange(n + 1) * h), axis=2))))

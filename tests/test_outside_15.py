@@ -1,0 +1,109 @@
+"""What outside tries of issue 15 (composition and Galerkin) found, each fixed at the root: valid
+specs whose build failed in the self check's reference, loose Newton tolerances read as wrong
+steppers, a stage solve seeded off its branch, CasADi's Newton at the round-off far from the
+origin."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import EXAMPLES, GENERATED, run_vigen
+from helpers import write_spec as write
+
+import vigen
+from vigen.errors import StepFailure
+from vigen.reference_compose import GalerkinVI
+from vigen.spec import parse_spec_text
+from vigen.verify import initial_data, reference_integrator
+
+TRIANGLE = (EXAMPLES / "paper_triangle.yaml").read_text()
+
+
+def _galerkin(text: str, family: str, degree: int) -> str:
+    return text.replace("  lagrangian: trapezoidal\n", f"  lagrangian: {{galerkin: {family}, degree: {degree}}}\n") \
+        .replace("  force: trapezoidal\n", "")
+
+
+def _chain(agents: int, lagrangian: str) -> str:
+    rng = np.random.default_rng(1)
+    pos = [[round(1.1 * i + 0.1 * rng.standard_normal(), 4), round(0.1 * rng.standard_normal(), 4)]
+           for i in range(agents)]
+    vel = [[round(0.1 * rng.standard_normal(), 4) for _ in range(2)] for _ in range(agents)]
+    edges = ", ".join(f"[{i}, {i + 1}]" for i in range(agents - 1))
+    return (f"name: chain\ndimension: 2\nagents: {agents}\ngraph:\n  edges: [{edges}]\n"
+            "potential: {type: distance, distance: 1.0}\nforce: {type: consensus, gain: 0.5}\n"
+            f"discretization:\n  step: 0.02\n  lagrangian: {lagrangian}\n"
+            f"initial:\n  positions: {pos}\n  velocities: {vel}\n")
+
+
+def _reference_run(text: str, steps: int) -> np.ndarray:
+    spec = parse_spec_text(text, "spec.yaml")
+    integ = reference_integrator(spec)
+    assert isinstance(integ, GalerkinVI)
+    q0, v0 = initial_data(spec)
+    return integ.run(q0, v0, steps)
+
+
+@pytest.mark.parametrize("family", ["gauss", "lobatto"])
+def test_the_galerkin_reference_solves_degree_5_to_its_round_off(family: str) -> None:
+    """Degree 5's stage equations sum terms 1e5 times the momentum: hybr stops at their round-off
+    (1.7e-12 here), which the reference now accepts; the build failed with exit 1. Degrees 5 and 4
+    (orders 10 and 8) agree to far below the O(h^8) local error."""
+    five = _reference_run(_galerkin(TRIANGLE, family, 5), 3)
+    four = _reference_run(_galerkin(TRIANGLE, family, 4), 3)
+    assert np.max(np.abs(five - four)) / (1.0 + np.max(np.abs(four))) < 1e-12
+
+
+def test_the_galerkin_reference_solves_a_50_agent_chain() -> None:
+    """The same floor over 200 unknowns (the 50-agent chain's build failed with exit 1)."""
+    two = _reference_run(_chain(50, "{galerkin: gauss, degree: 2}"), 2)
+    three = _reference_run(_chain(50, "{galerkin: gauss, degree: 3}"), 2)
+    assert np.max(np.abs(two - three)) < 1e-9
+
+
+@pytest.mark.slow
+def test_a_loose_newton_tolerance_builds_and_checks(tmp_path: Path) -> None:
+    """newton.tolerance 1e-2: the composed steppers stop their iterations there, so the backends and
+    the reference differ by ~1e-5..1e-3, which the self check read as a wrong stepper (exit 1).
+    Now a bound of ten times the tolerance applies, and the check says so on each line."""
+    text = TRIANGLE.replace("  force: trapezoidal\n", "  force: trapezoidal\n  composition: yoshida4\n"
+                            "  newton: {tolerance: 1e-2}\n")
+    path = write(tmp_path, text.replace("name: paper_triangle", "name: loose"))
+    out = run_vigen("build", str(path), "-o", str(tmp_path / "out"))
+    assert out.returncode == 0, out.stderr
+    assert "newton.tolerance 0.01 stops the iterations there" in out.stderr
+    check = run_vigen("check", str(tmp_path / "out" / "loose"))
+    assert check.returncode == 0, check.stdout + check.stderr
+    assert check.stdout.count("(within 0.1: a loose newton.tolerance)") == 3, check.stdout
+
+
+@pytest.mark.slow
+def test_a_force_steep_in_the_velocity_under_a_composition_builds(tmp_path: Path) -> None:
+    """A cubic velocity force: yoshida4's negative stage has a second solution 0.4 from the first.
+    The reference seeded its stage solves with p / m (p carries h F / 2 there), the generated
+    steppers with the chord velocity, and the two found different ones (exit 1, "please report").
+    Now both seed from the chord; the step before the model's blow-up is not compared."""
+    text = TRIANGLE.replace("  type: consensus\n  gain: 1.0",
+                            '  type: expression\n  expr: "-(v_i - v_j)*(1 + 0.01*dot(v_i - v_j, v_i - v_j))"')
+    text = text.replace("  force: trapezoidal\n", "  force: trapezoidal\n  composition: yoshida4\n")
+    path = write(tmp_path, text.replace("name: paper_triangle", "name: cubic"))
+    out = run_vigen("build", str(path), "-o", str(tmp_path / "out"))
+    assert out.returncode == 0, out.stderr
+    assert "self check on the first" in out.stderr and "the step before it is not compared" in out.stderr
+    q0, v0 = initial_data(parse_spec_text(text, "spec.yaml"))
+    st = vigen.load(tmp_path / "out" / "cubic", backend="casadi")
+    with pytest.raises(StepFailure) as err:  # the model blows up: CasADi's message is no "success"
+        st.simulate(q0, v0, 12)
+    assert "did not converge" in str(err.value) and "success" not in str(err.value)
+
+
+def test_casadi_galerkin_far_from_the_origin() -> None:
+    """At 1e5 the momentum balance's round-off (|M/h| |x| eps ~ 1e-8) is above tol (1 + |p|): CasADi
+    refused a solve whose last update was below the tolerance, where Python and C accept it."""
+    folder = GENERATED / "paper_triangle_gauss2"
+    q0, v0 = initial_data(parse_spec_text((folder / "spec.yaml").read_text(), "spec.yaml"))
+    want = vigen.load(folder, backend="python").simulate(q0 + 1e5, v0, 20)
+    got = vigen.load(folder, backend="casadi").simulate(q0 + 1e5, v0, 20)
+    assert np.max(np.abs(got - want)) / 1e5 < 1e-13
