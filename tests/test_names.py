@@ -43,6 +43,8 @@ initial:
 INTERNAL = ["qi0", "qj1", "vi0", "q0", "v0", "qc0", "qp1", "qci0", "qnj0", "t0", "STEP", "h", "w", "d",
             "y0_0", "z0_1", "out0", "pa0_0", "pe0_1", "_E0_kk", "_LU_L", "np", "EDGES", "casadi_sq", "par",
             "ci", "N_"]
+NEWTON_NAMES = ["_LU_L", "y0_0", "z0_1", "out0", "par", "h", "STEP"]
+"""Names the Newton solve of an implicit stepper also uses."""
 STEPS = 300
 
 
@@ -71,7 +73,10 @@ def test_internal_names_as_parameters(tmp_path: Path, rule: str) -> None:
     want = _trajectories(base)
     assert np.max(np.abs(want["python"] - want["c"])) < 1e-10
     built = 0
-    for k, name in enumerate(INTERNAL):
+    # The implicit scheme's own names (Newton, its LU and Jacobian) with every other one of the
+    # rest: each build costs a second, and the explicit rule takes them all.
+    names = INTERNAL if rule == "trapezoidal" else sorted(set(INTERNAL[::2]) | set(NEWTON_NAMES), key=INTERNAL.index)
+    for k, name in enumerate(names):
         folder = _build(tmp_path, f"n{k}", name, rule)
         if folder is None:
             continue
@@ -80,7 +85,7 @@ def test_internal_names_as_parameters(tmp_path: Path, rule: str) -> None:
         for backend, traj in got.items():
             err = float(np.max(np.abs(traj - want[backend])))
             assert err == 0.0 or err < 1e-12, f"parameter {name!r} on {backend}: off by {err:.3e}"
-    assert built >= len(INTERNAL) // 2  # most of these names are legal parameter names
+    assert built >= len(names) // 2  # most of these names are legal parameter names
 
 
 def test_potential_parameter_named_like_the_consensus_gain(tmp_path: Path) -> None:

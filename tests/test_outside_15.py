@@ -107,3 +107,15 @@ def test_casadi_galerkin_far_from_the_origin() -> None:
     want = vigen.load(folder, backend="python").simulate(q0 + 1e5, v0, 20)
     got = vigen.load(folder, backend="casadi").simulate(q0 + 1e5, v0, 20)
     assert np.max(np.abs(got - want)) / 1e5 < 1e-13
+
+
+@pytest.mark.slow
+def test_a_capped_newton_is_named_as_the_reason_a_build_is_not_verified(tmp_path: Path) -> None:
+    """One Newton iteration cannot solve the Galerkin stage equations: the note said to give
+    initial data where the model is finite, which was no help; it names the cap now."""
+    text = (EXAMPLES / "paper_triangle_gauss2.yaml").read_text().replace(
+        "  start: legendre\n", "  start: legendre\n  newton: {max_iterations: 1}\n")
+    out = run_vigen("build", str(write(tmp_path, text)), "-o", str(tmp_path / "out"))
+    assert out.returncode == 0, out.stderr
+    assert "Newton did not converge (1 iterations" in out.stderr, out.stderr
+    assert "discretization.newton.max_iterations is 1: raise it to have the stepper checked" in out.stderr

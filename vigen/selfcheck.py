@@ -92,8 +92,13 @@ def unverifiable(spec: Spec, failure: StepFailure) -> str:
     build's self check or by ``vigen check``, which say so in the same words and do not fail."""
     where = "the spec's initial data" if spec.initial is not None else \
         "the check's own initial data (the spec has no initial:)"
-    return (f"not verified: from {where} the first steps fail ({failure}); give initial: positions and "
-            "velocities where the model's forces, paths and potentials are finite to have it checked")
+    advice = ("give initial: positions and velocities where the model's forces, paths and potentials are "
+              "finite to have it checked")
+    cap = spec.discretization.newton.max_iterations
+    if failure.iterations is not None and failure.iterations >= cap:
+        # a solve stopped by its cap, not a model that blows up
+        advice = f"discretization.newton.max_iterations is {cap}: raise it to have the stepper checked"
+    return f"not verified: from {where} the first steps fail ({failure}); {advice}"
 
 
 @contextmanager
