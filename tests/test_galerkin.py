@@ -107,7 +107,7 @@ def test_bad_galerkin_specs_are_refused_with_the_line(tmp_path: Path, lagrangian
 
 
 @pytest.mark.parametrize(("change", "says"), [
-    (("  force: trapezoidal", "  force: simpson"), "integrates exactly only to degree 3, below the 7"),
+    (("  force: trapezoidal", "  force: simpson"), "integrates exactly only to degree 3 (to 1e-12), below the 7"),
     (("potential:\n  type: distance\n  distance: 10.0", "potential: {type: none}"), "linear in the states"),
     (("potential:\n  type: distance\n  distance: 10.0",
       'potential: {type: expression, expr: "(dot(r, r) - h**2)**2/4", parameters: {h: 10.0}}'), "a parameter named h"),

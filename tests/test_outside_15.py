@@ -13,7 +13,7 @@ from helpers import EXAMPLES, GENERATED, run_vigen
 from helpers import write_spec as write
 
 import vigen
-from vigen.errors import StepFailure
+from vigen.errors import SpecError, StepFailure
 from vigen.reference_compose import GalerkinVI
 from vigen.spec import parse_spec_text
 from vigen.verify import initial_data, reference_integrator
@@ -119,3 +119,17 @@ def test_a_capped_newton_is_named_as_the_reason_a_build_is_not_verified(tmp_path
     assert out.returncode == 0, out.stderr
     assert "Newton did not converge (1 iterations" in out.stderr, out.stderr
     assert "discretization.newton.max_iterations is 1: raise it to have the stepper checked" in out.stderr
+
+
+def test_a_force_rule_in_decimals_keeps_its_degree() -> None:
+    """Gauss's three nodes to 16 digits integrate to degree 5 to round-off, though only to degree
+    1 in exact rationals: under a degree-3 Galerkin Lagrangian the spec was refused."""
+    text = _galerkin(TRIANGLE, "gauss", 3).replace(
+        "  start: legendre\n", "  start: legendre\n  force: {nodes: [0.1127016653792583, 0.5, 0.8872983346207417], "
+                               "weights: [5/18, 4/9, 5/18]}\n")
+    spec = parse_spec_text(text, "spec.yaml")
+    rule = spec.discretization.galerkin.force
+    assert rule is not None and rule.degree == 1 and rule.numeric_degree == 5
+    coarse = text.replace("0.1127016653792583", "0.11270166").replace("0.8872983346207417", "0.88729834")
+    with pytest.raises(SpecError, match=r"integrates exactly only to degree 1 \(to 1e-12\), below the 5"):
+        parse_spec_text(coarse, "spec.yaml")

@@ -56,11 +56,29 @@ class QuadratureRule:
     def is_builtin(self) -> bool:
         return BUILTIN.get(self.name) == self
 
+    @property
+    def numeric_degree(self) -> int:
+        """The largest d such that the rule integrates every monomial of degree <= d on [0, 1] to
+        within :data:`NUMERIC_EXACTNESS` (relative): the degree a rule given in decimals (Gauss
+        nodes to 16 digits) has in binary64, where its exact ``degree`` may be 1."""
+        degree = -1
+        for k in range(65):
+            moment = sum(w * t**k for t, w in zip(self.nodes, self.weights))
+            if abs(float(moment * (k + 1)) - 1.0) > NUMERIC_EXACTNESS:
+                break
+            degree = k
+        return degree
+
     def describe(self) -> str:
         """Short text such as ``simpson (nodes 0, 1/2, 1; weights 1/6, 2/3, 1/6)``."""
         nodes = ", ".join(str(t) for t in self.nodes)
         weights = ", ".join(str(w) for w in self.weights)
         return f"{self.name} (nodes {nodes}; weights {weights})"
+
+
+NUMERIC_EXACTNESS = 1e-12
+"""Relative error of a monomial's integral below which :attr:`QuadratureRule.numeric_degree`
+counts it as integrated exactly (round-off, not a lower degree)."""
 
 
 def _exact_degree(nodes: tuple[Fraction, ...], weights: tuple[Fraction, ...]) -> int:

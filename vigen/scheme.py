@@ -243,12 +243,13 @@ def scheme_for(spec: Spec) -> Scheme:
 def galerkin_scheme(model: Model, g: Galerkin, start: Start) -> Scheme:
     """The augmented system of a Galerkin discrete Lagrangian (:mod:`vigen.galerkin`), classified
     from its B: implicit whenever the polynomial's inner nodes see a nonlinear term. The expected
-    order is 2r, or min(2r, d + 1) with the spec's own force rule of exact degree d and forces."""
+    order is 2r, or min(2r, d + 1) with the spec's own force rule of degree d (to round-off, its
+    ``numeric_degree``) and forces."""
     from .galerkin import derive_galerkin
 
     system = derive_galerkin(model, g, g.force)
     forced = model.has_edge_force or model.has_agent_force
-    order = g.order if g.force is None or not forced else min(g.order, g.force.degree + 1)
+    order = g.order if g.force is None or not forced else min(g.order, g.force.numeric_degree + 1)
     state = _state_symbols(system)
     jac = system.jacobian
     const = _constant(jac.agent_out["aa"], state) and all(_constant(b, state) for b in jac.edge_out.values())

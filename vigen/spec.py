@@ -1017,9 +1017,11 @@ def _spec_from_doc(doc: CommentedMap, filename: str, limits: Limits, base: str) 
         where_g: Path_ = ("discretization", "lagrangian")
         gal = disc.galerkin
         forced = force is not None and (force.kind != "none" or terms.get("agent_force") is not None)
-        if gal.force is not None and forced and gal.force.degree < 2 * gal.degree - 1:
+        # (to round-off: a rule given in decimals, Gauss nodes to 16 digits, keeps the order)
+        if gal.force is not None and forced and gal.force.numeric_degree < 2 * gal.degree - 1:
             report.error(("discretization", "force"), f"{gal.force.describe()} integrates exactly only to degree "
-                         f"{gal.force.degree}, below the {2 * gal.degree - 1} of the Galerkin quadrature of degree "
+                         f"{gal.force.numeric_degree} (to 1e-12), below the {2 * gal.degree - 1} of the Galerkin "
+                         f"quadrature of degree "
                          f"{gal.degree}: the forces along the polynomial lose the order (measured: down to 1); "
                          "expected no force key (the Galerkin nodes) or a rule exact to that degree")
         if runtime is not None and "h" not in runtime:
