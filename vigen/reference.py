@@ -882,16 +882,18 @@ class ResidualVI:
             for _ in range(self.newton_maxiter):
                 g = (self.momentum_minus(q, x) - p).ravel()
                 res = float(np.max(np.abs(g)))
+                # the round-off of p^-'s own terms, |J| |x| eps (M x / h at a small step or far from
+                # the origin: 3e-10 at h = 1e-5), may lie above the tolerance: stop there too
+                floor = max(self.newton_tol * scale, 64.0 * np.finfo(np.float64).eps * float(
+                    np.abs(jac).sum(axis=1).max()) * max(1.0, float(np.max(np.abs(x)))))
                 # stop at the round-off floor: small and no longer decreasing
-                if res == 0.0 or (res <= self.newton_tol * scale and res >= 0.5 * res_prev):
+                if res == 0.0 or (res <= floor and res >= 0.5 * res_prev):
                     return x
                 if res > 0.125 * res_prev:
                     jac = self.jac_next(q, x)  # refresh the Jacobian when contraction is slow
                 dx = np.linalg.solve(jac, g).reshape(shape)
                 x = x - dx
-                if res <= self.newton_tol * scale and float(np.max(np.abs(dx))) <= 1e-14 * max(
-                    1.0, float(np.max(np.abs(x)))
-                ):
+                if res <= floor and float(np.max(np.abs(dx))) <= 1e-14 * max(1.0, float(np.max(np.abs(x)))):
                     return x  # the last correction was at round-off level
                 res_prev = res
             raise RuntimeError(f"Newton did not converge (residual {res:.3e})")
