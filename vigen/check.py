@@ -11,6 +11,9 @@ from __future__ import annotations
 import difflib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from .build import generate_from_folder
 from .derivative_verify import DerivativeReport, derivative_report
@@ -18,8 +21,9 @@ from .errors import CheckFailure, StepFailure, UserError
 from .manifest import read_manifest
 from .runtime import load
 from .selfcheck import iteration_slack, quiet_numbers, unverifiable
+from .spec_model import Spec
 from .sweep_verify import SweepReport
-from .verify import Report, cross_verify, verify
+from .verify import Report, cross_verify, initial_data, verify
 
 
 @dataclass
@@ -34,6 +38,72 @@ class CheckResult:
     @property
     def ok(self) -> bool:
         return not self.diffs and not self.failures
+
+
+def position_form_floor(spec: Spec, stepper: Any) -> float:
+    """The relative round-off of a composed or Galerkin stepper's position form: its momentum
+    between two positions q_{k-1}, q_k is found from their difference, so it carries
+    eps max|q| / max|q_k - q_{k-1}| (relative), and so do its step, momentum and drift beside
+    another algorithm's (the reference's shooting). 100 times that; 0 for other steppers (their
+    figures are the same formula's in every backend). 1e-11 at the paper's h = 0.005, 1e-7 at
+    h = 1e-6 (docs/math.md section 12.3)."""
+    d = spec.discretization
+    if d.composition is None and d.galerkin is None:
+        return 0.0
+    q0, v0 = initial_data(spec)
+    try:
+        traj = np.asarray(stepper.simulate(q0, v0, 1))
+    except StepFailure:
+        return 0.0
+    moved = float(np.max(np.abs(traj[1] - traj[0])))
+    if moved == 0.0:
+        return 0.0
+    return 100.0 * float(np.finfo(np.float64).eps) * float(np.max(np.abs(traj))) / moved
+
+
+def _foreign_folders(folder: Path) -> list[str]:
+    """The folders inside a stepper folder, which has none of its own: each is a difference,
+    but for a ``__pycache__`` whose every ``.pyc`` is this interpreter's compilation of one of
+    the folder's modules (a direct ``import`` of the module writes one, and imports it before
+    the source when its header says so: a forged one would run instead of the checked code)."""
+    out = []
+    for path in sorted(folder.iterdir()):
+        if path.is_symlink() or not path.is_dir():
+            continue
+        if path.name != "__pycache__":
+            out.append(f"{path.name}/: a folder the stepper does not have\n")
+            continue
+        for pyc in sorted(path.iterdir()):
+            problem = _bytecode_problem(folder, pyc)
+            if problem is not None:
+                out.append(f"__pycache__/{pyc.name}: {problem} (delete __pycache__)\n")
+    return out
+
+
+def _bytecode_problem(folder: Path, pyc: Path) -> str | None:
+    """None when ``pyc`` is the compilation of its module in ``folder`` by this interpreter (its
+    code object, recompiled from the source, marshals to the same bytes), else what it is."""
+    import importlib.util
+    import marshal
+    import sys
+
+    stem, _, rest = pyc.name.partition(".")
+    tag = sys.implementation.cache_tag
+    source = folder / f"{stem}.py"
+    if pyc.is_symlink() or not pyc.is_file() or pyc.suffix != ".pyc" or not source.is_file():
+        return "not the bytecode of a module of the folder"
+    if not rest.startswith(f"{tag}."):
+        return f"bytecode of another interpreter than {tag}, which this check cannot verify"
+    optimize = int(rest[len(tag) + len(".opt-"):-len(".pyc")]) if ".opt-" in rest else 0
+    data = pyc.read_bytes()
+    try:
+        code = marshal.loads(data[16:])
+        want = compile(source.read_bytes(), code.co_filename, "exec", dont_inherit=True, optimize=optimize)
+    except (ValueError, EOFError, TypeError, SyntaxError):
+        return "not readable bytecode"
+    if data[:4] != importlib.util.MAGIC_NUMBER or marshal.dumps(code) != marshal.dumps(want):
+        return f"not the compilation of {source.name}"
+    return None
 
 
 def stepper_folders(root: Path) -> list[Path]:
@@ -75,6 +145,7 @@ def _check_folder(folder: Path, backends: tuple[str, ...], steps: int) -> CheckR
         old, new = on_disk.get(name), art.files.get(name)
         if old != new:
             result.diffs.append(_diff(name, old, new) or f"{name}: differs\n")
+    result.diffs += _foreign_folders(folder)
     if result.diffs:
         return result
     baseline = None
@@ -106,7 +177,7 @@ def _check_folder(folder: Path, backends: tuple[str, ...], steps: int) -> CheckR
                 n = shorter
         if report is None:
             continue
-        report = replace(report, slack=iteration_slack(art.spec, stepper))
+        report = replace(report, slack=max(iteration_slack(art.spec, stepper), position_form_floor(art.spec, stepper)))
         result.reports.append(report)
         if not report.ok():
             result.failures.append(f"verification failed: {report.line()}")

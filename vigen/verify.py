@@ -52,12 +52,14 @@ class Report:
     trajectory: float | None
     momentum_drift: float | None
     slack: float = 0.0
-    """A wider bound for the one-step, start and trajectory figures of a stepper whose iterations
-    stop at a loose newton.tolerance (:func:`~vigen.selfcheck.iteration_slack`); 0 for none."""
+    """A wider bound for every figure of a stepper whose iterations stop at a loose newton.tolerance
+    (:func:`~vigen.selfcheck.iteration_slack`) or whose position form's round-off is larger at a
+    tiny step (:func:`~vigen.check.position_form_floor`); 0 for none."""
 
     def ok(self, one_step_tol: float = 1e-10, trajectory_tol: float = 1e-8,
            momentum_tol: float = 1e-10) -> bool:
         one_step_tol, trajectory_tol = max(one_step_tol, self.slack), max(trajectory_tol, self.slack)
+        momentum_tol = max(momentum_tol, self.slack)
         good = self.one_step <= one_step_tol and self.start <= one_step_tol and (
             self.trajectory is None or self.trajectory <= trajectory_tol)
         return good and (self.momentum_drift is None or self.momentum_drift <= momentum_tol)
@@ -65,7 +67,8 @@ class Report:
     def line(self) -> str:
         mom = "n/a" if self.momentum_drift is None else f"{self.momentum_drift:.1e}"
         whole = "n/a" if self.trajectory is None else f"{self.trajectory:.1e}"
-        within = f" (within {self.slack:g}: a loose newton.tolerance)" if self.slack > 1e-10 else ""
+        within = (f" (checked within {self.slack:.1e}: newton.tolerance or the position form's round-off at this "
+                  "step)") if self.slack > 1e-10 else ""
         return (f"{self.name} [{self.backend}]: {self.steps} steps, one-step {self.one_step:.1e}, "
                 f"start {self.start:.1e}, trajectory {whole}, momentum drift {mom}{within}")
 
