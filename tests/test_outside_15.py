@@ -76,7 +76,7 @@ def test_a_loose_newton_tolerance_builds_and_checks(tmp_path: Path) -> None:
     assert "newton.tolerance 0.01 stops the iterations there" in out.stderr
     check = run_vigen("check", str(tmp_path / "out" / "loose"))
     assert check.returncode == 0, check.stdout + check.stderr
-    assert check.stdout.count("(within 0.1: a loose newton.tolerance)") == 3, check.stdout
+    assert check.stdout.count("(checked within 1.0e-01: newton.tolerance or the position form's") == 3, check.stdout
 
 
 @pytest.mark.slow
@@ -133,3 +133,53 @@ def test_a_force_rule_in_decimals_keeps_its_degree() -> None:
     coarse = text.replace("0.1127016653792583", "0.11270166").replace("0.8872983346207417", "0.88729834")
     with pytest.raises(SpecError, match=r"integrates exactly only to degree 1 \(to 1e-12\), below the 5"):
         parse_spec_text(coarse, "spec.yaml")
+
+
+@pytest.mark.derivatives  # a rebuild of generated/ (built with them) is compared
+def test_a_forged_bytecode_cache_or_a_subfolder_is_a_difference(tmp_path: Path) -> None:
+    """A direct import of the module reads __pycache__ first: vigen check passed a folder whose
+    .pyc said STEP = 123.0, and ignored subfolders; both are differences now."""
+    import importlib.util
+    import py_compile
+    import shutil
+
+    folder = tmp_path / "paper_triangle"
+    shutil.copytree(GENERATED / "paper_triangle", folder)
+    module = folder / "paper_triangle.py"
+    forged = tmp_path / "paper_triangle.py"
+    forged.write_text(module.read_text() + "\nSTEP = 123.0\n")
+    cache = Path(importlib.util.cache_from_source(str(module)))
+    py_compile.compile(str(forged), cfile=str(cache), dfile=str(module),
+                       invalidation_mode=py_compile.PycInvalidationMode.UNCHECKED_HASH)
+    out = run_vigen("check", str(folder))
+    assert out.returncode == 1 and "not the compilation of paper_triangle.py" in out.stderr, out.stderr
+    assert out.stderr.count("(delete __pycache__)") == 1 and "differs" not in out.stderr, out.stderr
+    shutil.rmtree(cache.parent)
+    (folder / "sub").mkdir()
+    out = run_vigen("check", str(folder))
+    assert out.returncode == 1 and "sub/: a folder the stepper does not have" in out.stderr, out.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.derivatives
+def test_a_genuine_bytecode_cache_passes(tmp_path: Path) -> None:
+    import importlib.util
+    import py_compile
+    import shutil
+
+    folder = tmp_path / "paper_triangle"
+    shutil.copytree(GENERATED / "paper_triangle", folder)
+    module = str(folder / "paper_triangle.py")
+    for level in (0, 1):
+        py_compile.compile(module, cfile=importlib.util.cache_from_source(module, optimization=level or ""),
+                           optimize=level)
+    out = run_vigen("check", str(folder))
+    assert out.returncode == 0, out.stderr
+
+
+def test_a_spec_name_ending_in_base_is_refused(tmp_path: Path) -> None:
+    """A composed stepper main ships main_base.c, whose C symbols a stepper named main_base defines too."""
+    path = write(tmp_path, TRIANGLE.replace("name: paper_triangle", "name: main_base"))
+    out = run_vigen("build", str(path), "-o", str(tmp_path / "out"))
+    assert out.returncode == 2 and "ends in _base" in out.stderr and "Traceback" not in out.stderr, out.stderr
+    assert not (tmp_path / "out").exists()

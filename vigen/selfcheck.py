@@ -174,7 +174,11 @@ def _self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
                 diff = max(against(c, traj, q0, v0)) / (1.0 + float(np.max(np.abs(traj))))
             except StepFailure as exc:
                 diff = _both_fail(name, module, c, traj, q0, v0, exc, notes)
-            if C_TOL < diff <= wrong:
+            if C_TOL < diff <= wrong and (d.composition is not None or d.galerkin is not None):
+                # the trajectory is the momentum form's, step() the position form's (docs/math.md 12.3)
+                notes.append(f"the C stepper's step() from the Python trajectory's states differs from it by "
+                             f"{diff:.1e} (relative), above {C_TOL}: {_why(wrong)}")
+            elif C_TOL < diff <= wrong:
                 notes.append(f"the C and Python steppers differ by {diff:.1e} per step (relative), above "
                              f"{C_TOL}: {_why(wrong)}")
             elif not diff <= wrong:

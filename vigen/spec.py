@@ -269,6 +269,13 @@ def _check_name(name: str, report: _Report) -> str | None:
         report.error(("name",), f"{name!r} would shadow the Python module {name!r}; {NAME_EXPECTED}, "
                                 f"not a module name")
         return None
+    if name.endswith("_base"):
+        # a composed or Galerkin stepper NAME ships NAME_base.c/.h, whose C symbols (NAME_base_step,
+        # ...) and include guard a stepper named NAME_base would define again in the same program
+        report.error(("name",), f"{name!r} ends in _base: a composed or Galerkin stepper {name[:-5]!r} ships "
+                                f"{name}.c, and the two would define the same C symbols; {NAME_EXPECTED}, "
+                                "not ending in _base")
+        return None
     return name
 
 
