@@ -148,6 +148,13 @@ ALLOWLIST: dict[tuple[str, str], str] = {
         "the generated module's bytes, after their sha256 matched the manifest (what importing "
         "the file would run, minus the window between check and read)",
     ("vigen/runtime.py", "exec"): "same as compile: the verified bytes of the generated module",
+    ("vigen/check.py", "compile"):
+        "the folder's generated module, after its bytes matched a rebuild of its spec; never run: "
+        "its code object is compared with the one of a .pyc beside it",
+    ("vigen/check.py", "loads"):
+        "marshal.loads of a .pyc in a checked folder, only to compare its code object with the "
+        "source's compilation (marshal runs no code; a malformed file is ValueError/EOFError/"
+        "TypeError, and a check that crashed on a crafted one fails, never passes)",
     ("vigen/yamlio.py", "load"):
         "ruamel's round-trip loader, after the event scan refused tags, anchors and aliases",
 }

@@ -183,3 +183,13 @@ def test_a_spec_name_ending_in_base_is_refused(tmp_path: Path) -> None:
     out = run_vigen("build", str(path), "-o", str(tmp_path / "out"))
     assert out.returncode == 2 and "ends in _base" in out.stderr and "Traceback" not in out.stderr, out.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_coefficients_may_be_exact_rationals() -> None:
+    """Quadrature rules took "1/3"; composition coefficients refused it, once per entry."""
+    text = TRIANGLE.replace("  force: trapezoidal\n",
+                            '  force: trapezoidal\n  composition: {coefficients: ["1/3", "1/3", "1/3"]}\n')
+    comp = parse_spec_text(text, "spec.yaml").discretization.composition
+    assert comp is not None and comp.gammas == (1 / 3,) * 3 and comp.order == 2
+    with pytest.raises(SpecError, match=r"coefficients\[0\]: zero denominator in '1/0'"):
+        parse_spec_text(text.replace('"1/3", "1/3", "1/3"', '"1/0", 1'), "spec.yaml")

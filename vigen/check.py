@@ -9,6 +9,7 @@ hand-written reference (:mod:`vigen.verify`).
 from __future__ import annotations
 
 import difflib
+import types
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -65,7 +66,8 @@ def _foreign_folders(folder: Path) -> list[str]:
     """The folders inside a stepper folder, which has none of its own: each is a difference,
     but for a ``__pycache__`` whose every ``.pyc`` is this interpreter's compilation of one of
     the folder's modules (a direct ``import`` of the module writes one, and imports it before
-    the source when its header says so: a forged one would run instead of the checked code)."""
+    the source when its header says so: a forged one would run instead of the checked code).
+    Called once the files matched a rebuild."""
     out = []
     for path in sorted(folder.iterdir()):
         if path.is_symlink() or not path.is_dir():
@@ -81,8 +83,10 @@ def _foreign_folders(folder: Path) -> list[str]:
 
 
 def _bytecode_problem(folder: Path, pyc: Path) -> str | None:
-    """None when ``pyc`` is the compilation of its module in ``folder`` by this interpreter (its
-    code object, recompiled from the source, marshals to the same bytes), else what it is."""
+    """None when ``pyc`` is the compilation of its module in ``folder`` by this interpreter: its
+    code object and the one compiled from the (checked) source under the same file name marshal
+    to the same bytes. (Comparing the .pyc's bytes with a fresh compilation's is not enough:
+    marshal's output depends on reference counts.)"""
     import importlib.util
     import marshal
     import sys
@@ -94,14 +98,19 @@ def _bytecode_problem(folder: Path, pyc: Path) -> str | None:
         return "not the bytecode of a module of the folder"
     if not rest.startswith(f"{tag}."):
         return f"bytecode of another interpreter than {tag}, which this check cannot verify"
-    optimize = int(rest[len(tag) + len(".opt-"):-len(".pyc")]) if ".opt-" in rest else 0
+    level = rest[len(tag) + 1:-len(".pyc")]
+    optimize = int(level[len("opt-"):]) if level.startswith("opt-") and level[len("opt-"):].isdigit() else 0
     data = pyc.read_bytes()
+    if data[:4] != importlib.util.MAGIC_NUMBER:
+        return "not this interpreter's bytecode"
     try:
         code = marshal.loads(data[16:])
+        if not isinstance(code, types.CodeType):
+            return "not a module's bytecode"
         want = compile(source.read_bytes(), code.co_filename, "exec", dont_inherit=True, optimize=optimize)
     except (ValueError, EOFError, TypeError, SyntaxError):
         return "not readable bytecode"
-    if data[:4] != importlib.util.MAGIC_NUMBER or marshal.dumps(code) != marshal.dumps(want):
+    if marshal.dumps(code) != marshal.dumps(want):
         return f"not the compilation of {source.name}"
     return None
 
@@ -145,7 +154,8 @@ def _check_folder(folder: Path, backends: tuple[str, ...], steps: int) -> CheckR
         old, new = on_disk.get(name), art.files.get(name)
         if old != new:
             result.diffs.append(_diff(name, old, new) or f"{name}: differs\n")
-    result.diffs += _foreign_folders(folder)
+    if not result.diffs:  # (the sources are a rebuild's: compiling them is safe)
+        result.diffs += _foreign_folders(folder)
     if result.diffs:
         return result
     baseline = None

@@ -433,9 +433,10 @@ class CompositionModel(_Model):
     """User composition coefficients gamma_1 .. gamma_s (palindromic, summing to 1)."""
 
     context: ClassVar[str] = " for a composition"
-    coefficients: Annotated[list[Finite], Field(min_length=1, max_length=COMPOSITION_MAX_STAGES),
-                            Say("stages"), Field(description="the stage fractions gamma_i of the step, "
-                                                             "palindromic, summing to 1")]
+    coefficients: Annotated[list[Rational], Field(min_length=1, max_length=COMPOSITION_MAX_STAGES),
+                            Say("stages"), Field(description='the stage fractions gamma_i of the step, '
+                                                             'palindromic, summing to 1: numbers or exact '
+                                                             'rationals such as "1/3"')]
 
 
 Composition = Annotated[

@@ -742,8 +742,11 @@ def _composition(value: str | sm.CompositionModel, path: Path_, report: _Report)
     """A named composition, or user coefficients: palindromic, summing to 1, of order >= 2."""
     if isinstance(value, str):
         return named_composition(value)
-    gammas = tuple(float(g) for g in value.coefficients)
     where = path + ("coefficients",)
+    exact = [_fraction(g, where + (k,), report) for k, g in enumerate(value.coefficients)]
+    if any(g is None for g in exact):
+        return None
+    gammas = tuple(float(g) for g in exact if g is not None)  # a rational string: its nearest binary64
     scale = max(abs(g) for g in gammas)
     for k, g in enumerate(gammas):
         if abs(g) > MAX_FRACTION:
