@@ -61,13 +61,7 @@ class QuadratureRule:
         """The largest d such that the rule integrates every monomial of degree <= d on [0, 1] to
         within :data:`NUMERIC_EXACTNESS` (relative): the degree a rule given in decimals (Gauss
         nodes to 16 digits) has in binary64, where its exact ``degree`` may be 1."""
-        degree = -1
-        for k in range(65):
-            moment = sum(w * t**k for t, w in zip(self.nodes, self.weights))
-            if abs(float(moment * (k + 1)) - 1.0) > NUMERIC_EXACTNESS:
-                break
-            degree = k
-        return degree
+        return _exact_degree(self.nodes, self.weights, NUMERIC_EXACTNESS)
 
     def describe(self) -> str:
         """Short text such as ``simpson (nodes 0, 1/2, 1; weights 1/6, 2/3, 1/6)``."""
@@ -81,11 +75,13 @@ NUMERIC_EXACTNESS = 1e-12
 counts it as integrated exactly (round-off, not a lower degree)."""
 
 
-def _exact_degree(nodes: tuple[Fraction, ...], weights: tuple[Fraction, ...]) -> int:
-    """Largest d with ``sum_m w_m tau_m^k == 1/(k+1)`` for all k <= d (capped at 64)."""
+def _exact_degree(nodes: tuple[Fraction, ...], weights: tuple[Fraction, ...], tolerance: float = 0.0) -> int:
+    """Largest d with ``sum_m w_m tau_m^k == 1/(k+1)`` for all k <= d (capped at 64): exactly, or
+    to ``tolerance`` relative when it is not 0."""
     degree = -1
     for k in range(65):
-        if sum(w * t**k for t, w in zip(nodes, weights)) != Fraction(1, k + 1):
+        moment = sum(w * t**k for t, w in zip(nodes, weights))
+        if (abs(float(moment * (k + 1)) - 1.0) > tolerance) if tolerance else moment != Fraction(1, k + 1):
             break
         degree = k
     return degree

@@ -66,10 +66,11 @@ def wrong_bound(spec: Spec, module: Any) -> float:
     return max(WRONG, iteration_slack(spec, module))
 
 
-def _why(wrong: float) -> str:
-    """What a disagreement between the bounds means."""
+def _why(spec: Spec, wrong: float) -> str:
+    """What a disagreement between the bounds means (``wrong`` from :func:`wrong_bound`)."""
     if wrong > WRONG:
-        return f"newton.tolerance {wrong / ITERATION_SLACK:g} stops the iterations there, or an ill-conditioned model"
+        return (f"newton.tolerance {spec.discretization.newton.tolerance:g} stops the iterations there, or an "
+                "ill-conditioned model")
     return "an ill-conditioned model"
 
 
@@ -155,7 +156,7 @@ def _self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
                 worst = relative_residual(ref, traj, v0)
                 if RESIDUAL_TOL < worst <= wrong:
                     notes.append(f"the reference's DEL residual along the Python stepper is {worst:.1e} (relative), "
-                                 f"above {RESIDUAL_TOL}: {_why(wrong)}; results carry that error")
+                                 f"above {RESIDUAL_TOL}: {_why(spec, wrong)}; results carry that error")
                 elif not worst <= wrong:
                     raise VigenError(
                         f"{name}: internal error: the generated Python stepper does not satisfy the reference's "
@@ -177,10 +178,10 @@ def _self_check(spec: Spec, files: dict[str, bytes]) -> list[str]:
             if C_TOL < diff <= wrong and (d.composition is not None or d.galerkin is not None):
                 # the trajectory is the momentum form's, step() the position form's (docs/math.md 12.3)
                 notes.append(f"the C stepper's step() from the Python trajectory's states differs from it by "
-                             f"{diff:.1e} (relative), above {C_TOL}: {_why(wrong)}")
+                             f"{diff:.1e} (relative), above {C_TOL}: {_why(spec, wrong)}")
             elif C_TOL < diff <= wrong:
                 notes.append(f"the C and Python steppers differ by {diff:.1e} per step (relative), above "
-                             f"{C_TOL}: {_why(wrong)}")
+                             f"{C_TOL}: {_why(spec, wrong)}")
             elif not diff <= wrong:
                 raise VigenError(f"{name}: internal error: the generated C and Python steppers differ by "
                                  f"{diff:.3e} (relative) in one step; nothing was written")

@@ -9,6 +9,7 @@ reference's own), so the derivation of the discrete equations is checked either 
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -352,19 +353,7 @@ def _carried_report(stepper: Stepper, spec: Spec, integ: _MomentumForm, q0: Arra
     the step from the reference's states, the trajectory, and at a few of its states the
     stepper's momentum against the momentum p_k the reference carries there and its residual
     (zero along the reference's trajectory, relative to 1 + max|p_k|)."""
-    traj_ref = np.empty((steps + 1, *q0.shape))
-    p_ref = np.empty_like(traj_ref)
-    traj_ref[0], p_ref[0] = q0, np.asarray(spec.masses)[:, None] * v0
-    states = integ.carried(q0, v0, steps)
-    with np.errstate(all="ignore"):
-        for k in range(1, steps + 1):
-            try:
-                traj_ref[k], p_ref[k] = next(states)
-            except REFERENCE_FAILS as exc:
-                raise StepFailure(f"the reference cannot compute q_{k} ({' '.join(str(exc).split())})",
-                                  step=k) from None
-            if not np.isfinite(traj_ref[k]).all():
-                raise StepFailure(f"the reference's q_{k} is not finite", step=k)
+    traj_ref, p_ref = _drain(integ.carried(q0, v0, steps), (q0, np.asarray(spec.masses)[:, None] * v0), steps)
     scale = float(np.max(np.abs(traj_ref)))
     one, first = against(stepper, traj_ref, q0, v0)
     traj = stepper.simulate(q0, v0, steps)
@@ -391,17 +380,27 @@ def reference_run(integ: Reference, q0: Array, v0: Array, steps: int, start: str
     """The reference's trajectory q_0 .. q_steps; where it cannot go on (a solve that fails, a
     non-finite state: the model blows up there) StepFailure names the state, as a stepper's would,
     so that the check verifies the states before it."""
-    out = np.empty((steps + 1, *q0.shape))
-    out[0] = q0
     states = integ.states(q0, v0, steps, start)  # type: ignore[arg-type]
+    return _drain(((x,) for x in states), (q0,), steps)[0]
+
+
+def _drain(states: Iterator[tuple[Array, ...]], first: tuple[Array, ...], steps: int) -> tuple[Array, ...]:
+    """Arrays (steps + 1, ...) of what ``states`` yields for k = 1 .. steps (its first item q_k),
+    row 0 ``first``; a reference that cannot go on, or a q_k that is not finite, a StepFailure
+    naming the state."""
+    out = tuple(np.empty((steps + 1, *np.shape(a))) for a in first)
+    for column, a in zip(out, first, strict=True):
+        column[0] = a
     with np.errstate(all="ignore"):
         for k in range(1, steps + 1):
             try:
-                out[k] = next(states)
+                row = next(states)
             except REFERENCE_FAILS as exc:
                 raise StepFailure(f"the reference cannot compute q_{k} ({' '.join(str(exc).split())})",
                                   step=k) from None
-            if not np.isfinite(out[k]).all():
+            for column, a in zip(out, row, strict=True):
+                column[k] = a
+            if not np.isfinite(out[0][k]).all():
                 raise StepFailure(f"the reference's q_{k} is not finite", step=k)
     return out
 
