@@ -447,8 +447,6 @@ def _sanitized_run(folder: Path, tmp: Path) -> list[str]:
     proc = subprocess.run([GCC, "-std=c99", "-g", "-O1", "-fsanitize=address,undefined", "-fno-sanitize-recover=all",
                            f"-I{folder}", str(tmp / "main.c"), str(folder / f"{name}.c"), "-o", str(exe), "-lm"],
                           capture_output=True, text=True)
-    if proc.returncode != 0 and "sanitize" in proc.stderr:
-        pytest.skip(f"no sanitizer runtime: {proc.stderr[-200:]}")
     assert proc.returncode == 0, proc.stderr
     run = subprocess.run([str(exe)], capture_output=True, text=True, timeout=120)
     assert run.returncode == 0 and not run.stderr, (run.stdout, run.stderr)
