@@ -371,6 +371,13 @@ class RigidFormation:
     dim: int
     edge_potentials: tuple[EdgePotential, ...] = ()
     torque: Torque | None = None
+    position_gradient: Callable[[Array], Array] | None = None
+    """Optional ``grad V_pos(q) -> (s, n)``: a position potential added to the distance potential
+    (e.g. the spec's expression potential, :func:`vigen.reference_expr.expression_callables`)."""
+    position_force: Callable[[Array, Array, float], Array] | None = None
+    """Optional ``F(q, v, t) -> (s, n)``: a non-conservative position force added to the consensus
+    force; the position step then solves ``m u = p_k + h/2 (f_k + F_total(q_k, u, t_k))`` with
+    scipy's hybr (no Jacobian) instead of the linear solve."""
 
     @staticmethod
     def build(
@@ -386,6 +393,8 @@ class RigidFormation:
         dim: int = 3,
         edge_potentials: Sequence[EdgePotential] = (),
         torque: Torque | None = None,
+        position_gradient: Callable[[Array], Array] | None = None,
+        position_force: Callable[[Array, Array, float], Array] | None = None,
     ) -> RigidFormation:
         """Validate and convert; scalars broadcast over the agents / edges (inertias: a 3-vector
         broadcasts over the agents in 3-D)."""
@@ -413,7 +422,8 @@ class RigidFormation:
         if np.any(c < 0):
             raise ValueError("damping must be >= 0")
         return RigidFormation(m, J, e, per(distances, E), per(distance_gains, E), per(consensus_gains, E),
-                              per(alignment_gains, E), c, int(dim), tuple(edge_potentials), torque)
+                              per(alignment_gains, E), c, int(dim), tuple(edge_potentials), torque,
+                              position_gradient, position_force)
 
     # ---------------------------------------------------------------- sizes and graphs
 
@@ -484,6 +494,8 @@ class RigidFormation:
                 G[j] += dRj
                 f[i] -= dr
                 f[j] += dr
+        if self.position_gradient is not None:
+            f -= np.asarray(self.position_gradient(q), dtype=np.float64).reshape(f.shape)
         return f, G
 
     def moment_from_gradient(self, R: Array, G: Array) -> Array:
@@ -503,6 +515,13 @@ class RigidFormation:
     def consensus_force(self, v: Array) -> Array:
         """``F_i = -sum_{j in N_i} w_ij (v_i - v_j) = -(L_w v)_i``, ``(s, n)``."""
         return np.asarray(-(self.laplacian @ v), dtype=np.float64)
+
+    def velocity_force(self, q: Array, v: Array, t: float) -> Array:
+        """Every non-conservative position force: the consensus force plus :attr:`position_force`."""
+        out = self.consensus_force(v)
+        if self.position_force is not None:
+            out = out + np.asarray(self.position_force(q, v, t), dtype=np.float64).reshape(out.shape)
+        return out
 
     def body_torque(self, R: Array, W: Array, t: float) -> Array:
         """``tau = -c Omega + tau_user(R, Omega, t)`` (body frame; ``R`` angles in 2-D)."""
@@ -580,7 +599,7 @@ class RigidFormation:
         """
         q, v, R, W = self.unpack(np.asarray(y, dtype=np.float64))
         f, M = self.forces_and_moments(q, R)
-        acc = (f + self.consensus_force(v)) / self.masses[:, None]
+        acc = (f + self.velocity_force(q, v, t)) / self.masses[:, None]
         tau = self.body_torque(R, W, t)
         if self.dim == 3:
             dR = R @ hat(W)
@@ -759,6 +778,26 @@ class LGVI:
         bad = int(np.flatnonzero(~done)[0])
         raise RuntimeError(f"implicit end torque for agent {bad} did not converge in {self.max_iter} Newton iterations")
 
+    def _chord_velocity(self, st: RigidState, f0: Array, guess: Array) -> Array:
+        """``u`` with ``m u = p_k + h/2 (f_k + F_total(q_k, u, t_k))`` by scipy's hybr from ``guess``
+        (the consensus-only solution), to a residual at the round-off of its terms."""
+        from scipy.optimize import root
+
+        fm, h = self.formation, self.h
+        m = fm.masses[:, None]
+
+        def G(x: Array) -> Array:
+            u = x.reshape(st.q.shape)
+            return np.asarray(m * u - st.p - 0.5 * h * (f0 + fm.velocity_force(st.q, u, st.t)),
+                              dtype=np.float64).ravel()
+
+        sol = root(G, guess.ravel(), method="hybr", options={"xtol": 1e-15})
+        u = np.asarray(sol.x, dtype=np.float64).reshape(st.q.shape)
+        scale = float(np.max(np.abs(m * u)) + np.max(np.abs(st.p)) + 0.5 * h * np.max(np.abs(f0))) + 1e-300
+        if not float(np.max(np.abs(G(sol.x)))) <= 1e-12 * scale:
+            raise RuntimeError(f"the reference's position step did not converge ({sol.message})")
+        return u
+
     def _advance(self, st: RigidState, f0: Array, M0: Array) -> tuple[RigidState, Array, Array]:
         """One step from ``st`` with its forcing ``(f_k, M_k)`` (:meth:`forcing`); returns the new
         state and its forcing ``(f_{k+1}, M_{k+1})`` (equal to ``forcing(new state)``)."""
@@ -769,13 +808,15 @@ class LGVI:
         R1 = st.R @ inc if three else st.R + inc
         # 3. positions: (diag(m) + h/2 L_w) u = p_k + h/2 f_k; q_{k+1} = q_k + h u.
         u: Array = np.asarray(np.linalg.solve(self._A, st.p + 0.5 * h * f0), dtype=np.float64)
+        t1 = st.t + h
+        if fm.position_force is not None:
+            u = self._chord_velocity(st, f0, u)
         q1 = st.q + h * u
         f1, Mp1 = fm.forces_and_moments(q1, R1)
-        p1 = fm.masses[:, None] * u + 0.5 * h * (f1 + fm.consensus_force(u))
+        p1 = fm.masses[:, None] * u + 0.5 * h * (f1 + fm.velocity_force(q1, u, t1))
         # 4. Pi_{k+1} = F^T (Pi_k + h/2 M_k) + h/2 (M^pot_{k+1} + tau_{k+1}(Pi_{k+1})).
         kicked = st.Pi + 0.5 * h * M0
         rotated = np.einsum("sba,sb->sa", inc, kicked) if three else kicked
-        t1 = st.t + h
         Pi1 = self._end_momentum(rotated + 0.5 * h * Mp1, R1, t1)
         M1 = Mp1 + fm.body_torque(R1, fm.omega(Pi1), t1)
         return RigidState(t1, q1, p1, R1, Pi1), f1, M1

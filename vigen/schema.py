@@ -281,12 +281,28 @@ class PrescribedModel(_Model):
                     "sqrt, exp, log, sin, cos, tanh): q_i(t)")] = _unset("n expressions in t (or give velocity)")
 
 
-class AgentModel(_Model):
-    """One agent of agents: [{mass: m}, ...]."""
+def _tag_number_or_list(value: Any) -> str:
+    return "list" if isinstance(value, list) else "one"
 
-    what: ClassVar[str] = "{mass: m} with m > 0"
+
+Inertia = Annotated[
+    Union[Annotated[Positive, Tag("one"), Say("number", "a moment of inertia")],  # noqa: UP007
+          Annotated[list[Annotated[Positive, Say("number", "a moment of inertia")]], Tag("list"),
+                    Field(min_length=1, max_length=3)]],
+    Discriminator(_tag_number_or_list)]
+"""Principal moments of inertia: 3 numbers > 0 in 3-D, one in 2-D (docs/math.md section 14)."""
+
+
+class AgentModel(_Model):
+    """One agent of agents: [{mass: m}, ...]; with ``inertia`` a rigid body."""
+
+    what: ClassVar[str] = "{mass: m} with m > 0, or {mass: m, inertia: [J1, J2, J3]} (a rigid agent)"
     mass: Annotated[Positive, Say("number", "a mass"), Field(description="m_i > 0 (default 1)")] = 1.0
     prescribed: PrescribedModel = _unset("a prescribed motion instead of dynamics (a formation leader)")
+    inertia: Annotated[Inertia, Field(
+        description="principal moments of inertia of a rigid agent, [J1, J2, J3] > 0 in its body frame in 3-D "
+                    "(J_d = tr(J)/2 - J >= 0), one number in 2-D")] = _unset(
+        "principal moments of inertia: the agent is a rigid body with an attitude (docs/math.md section 14)")
 
 
 class AgentsFileModel(_Model):
@@ -492,12 +508,98 @@ class DiscretizationModel(_Model):
         "{coefficients: [...]} (docs/math.md section 12)")
 
 
+def _tag_rows(value: Any) -> str:
+    return "rows" if isinstance(value, list) and value and all(isinstance(v, list) for v in value) else "flat"
+
+
+AttitudeRows = Annotated[
+    Union[Annotated[list[list[Finite]], Tag("rows")],  # noqa: UP007
+          Annotated[list[Finite], Tag("flat")]],
+    Discriminator(_tag_rows)]
+"""One row per agent (a quaternion, a 3-vector) or, in 2-D, one number per agent."""
+
+
 class InitialModel(_Model):
     """Initial conditions, needed by vigen simulate."""
 
     what: ClassVar[str] = "initial: {positions, velocities}"
     positions: Annotated[Matrix, Say("matrix", "a position"), Field(description="q_0, s x n numbers")]
     velocities: Annotated[Matrix, Say("matrix", "a velocity"), Field(description="v_0, s x n numbers")]
+    attitudes: Annotated[AttitudeRows, Field(
+        description="rigid agents: R_0 as unit quaternions [w, x, y, z] (3-D), angles (2-D)")] = _unset(
+        "rigid agents: the initial attitudes, unit quaternions [w, x, y, z] in 3-D, angles in 2-D (default identity)")
+    angular_velocities: Annotated[AttitudeRows, Field(
+        description="rigid agents: Omega_0 in the body frame, 3 numbers per agent (3-D), one (2-D)")] = _unset(
+        "rigid agents: the initial body angular velocities, 3 numbers per agent in 3-D, one in 2-D (default 0)")
+
+
+class AlignmentPotential(_Model):
+    """Attitude alignment: per edge k tr(I - R_i^T R_j)."""
+
+    context: ClassVar[str] = " for attitude potential type alignment"
+    type: Annotated[Literal["alignment"], Say("choice", "attitude potential type")]
+    gain: Annotated[OneOrListPositive, Say("per_item", "a gain", per="edge"),
+                    Field(description="k_ij > 0, one number or one per edge")]
+
+
+class AttitudeExpressionPotential(_Model):
+    """An attitude edge potential: an expression in R_i, R_j and r = q_i - q_j."""
+
+    context: ClassVar[str] = " for attitude potential type expression"
+    type: Annotated[Literal["expression"], Say("choice", "attitude potential type")]
+    expr: Expr
+    parameters: EdgeParameters = _unset("named parameters: one number, or one per edge")
+
+
+class NoneAttitudePotential(_Model):
+    """No attitude potential."""
+
+    context: ClassVar[str] = " for attitude potential type none"
+    type: Annotated[Literal["none"], Say("choice", "attitude potential type")]
+
+
+class DampingTorque(_Model):
+    """Body torque -c Omega_i."""
+
+    context: ClassVar[str] = " for attitude force type damping"
+    type: Annotated[Literal["damping"], Say("choice", "attitude force type")]
+    gain: Annotated[OneOrListPositive, Say("per_item", "a gain", per="agent"),
+                    Field(description="c_i > 0, one number or one per agent")]
+
+
+class ExpressionTorque(_Model):
+    """A body torque: an expression in R, Omega (3-D) or omega (2-D), t."""
+
+    context: ClassVar[str] = " for attitude force type expression"
+    type: Annotated[Literal["expression"], Say("choice", "attitude force type")]
+    expr: Expr
+    parameters: AgentParameters = _unset("named parameters: one number, or one per agent")
+
+
+class NoneTorque(_Model):
+    """No body torque."""
+
+    context: ClassVar[str] = " for attitude force type none"
+    type: Annotated[Literal["none"], Say("choice", "attitude force type")]
+
+
+AttitudePotential = Annotated[Union[AlignmentPotential, AttitudeExpressionPotential,  # noqa: UP007
+                                    NoneAttitudePotential],
+                              Field(discriminator="type"), Say("typed", "attitude potential")]
+AttitudeForce = Annotated[Union[DampingTorque, ExpressionTorque, NoneTorque],  # noqa: UP007
+                          Field(discriminator="type"), Say("typed", "attitude force")]
+
+
+class AttitudeModel(_Model):
+    """The attitude model of rigid agents (docs/math.md section 14)."""
+
+    what: ClassVar[str] = "attitude: {potential: {type: alignment | expression | none, ...}, force: {...}}"
+    potential: Annotated[AttitudePotential, Field(
+        description="the attitude edge potential, {type: alignment | expression | none, ...}")] = _unset(
+        "the attitude edge potential, {type: alignment | expression | none, ...}")
+    force: Annotated[AttitudeForce, Field(
+        description="the body torque, {type: damping | expression | none, ...}")] = _unset(
+        "the body torque on each agent, {type: damping | expression | none, ...}")
 
 
 Potential = Annotated[Union[DistancePotential, ExpressionPotential, NonePotential],  # noqa: UP007
@@ -533,6 +635,8 @@ class SpecModel(_Model):
     horizon: Annotated[Positive, Say("number", "a horizon (simulated time)"), Field(
         description="simulated time for vigen simulate (> 0)")] = _unset("simulated time for vigen simulate (> 0)")
     control: ControlModel = _unset("control inputs of the steppers, {type: force} (docs/math.md section 9)")
+    attitude: AttitudeModel = _unset(
+        "the attitude model of rigid agents: potential (alignment | expression) and torque (damping | expression)")
     runtime: Annotated[list[Annotated[Identifier, Say("runtime_name")]], Say("runtime"), Field(
         description="model parameters that become run-time inputs of the steppers (the spec's values are the "
                     "defaults): h (the step), m (the masses), d (distances), w (consensus gains) or a parameter "

@@ -41,6 +41,7 @@ import os
 import re
 import sys
 from collections.abc import Iterable
+from dataclasses import replace
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
@@ -80,6 +81,7 @@ from .schema import (
 )
 from .spec_model import (
     AgentTerm,
+    Attitude,
     Discretization,
     EnergyDefinition,
     Expression,
@@ -90,6 +92,7 @@ from .spec_model import (
     Newton,
     Parameter,
     Potential,
+    Rigid,
     Spec,
     Start,
 )
@@ -971,6 +974,182 @@ def _check_rigid(edges: tuple[tuple[int, int], ...], dim: int, agents: int,
                                              f"can flex")
 
 
+# -- rigid agents (docs/math.md section 14) -------------------------------------------------
+
+RIGID_POTENTIAL_NAMES = frozenset("R_i R_j r".split())
+"""The variables of an attitude potential expression; a parameter may not take one."""
+RIGID_TORQUE_NAMES = frozenset("R Omega omega t".split())
+"""The variables of a body torque expression; a parameter may not take one."""
+RIGID_FUNCTIONS = frozenset("dot norm sqrt exp log sin cos tanh pi mv mtv frob tr".split())
+QUATERNION_TOLERANCE = 1e-6
+"""How far from 1 the norm of an initial attitude quaternion may be (the steppers normalize it)."""
+
+
+def _inertias(agents: Any, dim: int | None, report: _Report) -> tuple[tuple[float, ...], ...] | None:
+    """The principal inertias of rigid agents (``agents: [{mass, inertia}, ...]``), or None for point
+    masses. Every agent or none has an inertia; 3-D takes 3 numbers (or one: J I), 2-D one; in 3-D
+    ``2 max(J) <= J1 + J2 + J3`` (``J_d = tr(J)/2 - J >= 0``, a physical body)."""
+    if not isinstance(agents, list) or all(a.inertia is None for a in agents):
+        return None
+    good = True
+    out: list[tuple[float, ...]] = []
+    for k, a in enumerate(agents):
+        here: Path_ = ("agents", k)
+        if a.inertia is None:
+            first = next(i for i, b in enumerate(agents) if b.inertia is not None)
+            report.error(here, f"agent {k} has no inertia while agent {first} has one; expected every agent rigid "
+                               "(an inertia each) or none")
+            good = False
+            continue
+        if a.prescribed is not None:
+            report.error(here + ("prescribed",), "a prescribed rigid agent is not supported; expected no prescribed "
+                                                 "motion with rigid agents")
+            good = False
+        J = [float(a.inertia)] if not isinstance(a.inertia, list) else [float(x) for x in a.inertia]
+        if dim == 3:
+            if len(J) == 1:
+                J = J * 3
+            if len(J) != 3:
+                report.error(here + ("inertia",), f"got {len(J)} moments of inertia; expected 3 (the principal "
+                                                  "moments J1, J2, J3) or one number in 3-D")
+                good = False
+                continue
+            if 2.0 * max(J) > sum(J) * (1.0 + 1e-14):
+                report.error(here + ("inertia",), f"the moments {J} break the triangle inequality: "
+                                                  f"{max(J)!r} > the sum of the other two; expected "
+                                                  "J_a <= J_b + J_c (a physical rigid body, J_d >= 0)")
+                good = False
+                continue
+        elif dim == 2:
+            if len(J) != 1:
+                report.error(here + ("inertia",), f"got {len(J)} moments of inertia; expected one number in 2-D "
+                                                  "(the moment about the plane's normal)")
+                good = False
+                continue
+        elif dim is not None:
+            report.error(("dimension",), f"rigid agents in dimension {dim}; expected dimension 2 or 3")
+            return None
+        out.append(tuple(J))
+    return tuple(out) if good else None
+
+
+def _rigid_params(model: Any, section: str, count: int | None, per: str, reserved: frozenset[str],
+                  report: _Report) -> tuple[Parameter, ...] | None:
+    path: Path_ = ("attitude", section, "parameters")
+    params = _parameters(model.parameters, path, count, per, report)
+    if params is None:
+        return None
+    good = True
+    for prm in params:
+        if prm.name in reserved or prm.name in RIGID_FUNCTIONS:
+            report.error(path + (prm.name,), f"parameter name {prm.name!r} is a variable or function of the "
+                                             f"attitude {section}; expected a name other than "
+                                             f"{', '.join(sorted(reserved | RIGID_FUNCTIONS))}")
+            good = False
+        if prm.directed:
+            report.error(path + (prm.name,), "a value per edge end in an attitude potential; expected one number "
+                                             "or one per edge")
+            good = False
+    return params if good else None
+
+
+def _attitude(model: sm.AttitudeModel, agents: int | None, edges: int | None, report: _Report,
+              limits: Limits) -> Attitude | None:
+    """The attitude potential and torque of rigid agents (``attitude:``)."""
+    out: dict[str, Any] = {}
+    good = True
+    pot = model.potential
+    if isinstance(pot, sm.AlignmentPotential):
+        gains = _per_item(pot.gain, ("attitude", "potential", "gain"), edges, "edge", report, "a gain", True)
+        good &= gains is not None
+        out.update(potential="alignment", alignment_gains=gains or ())
+    elif isinstance(pot, sm.AttitudeExpressionPotential):
+        expr = _expression(pot.expr, ("attitude", "potential", "expr"), report, limits)
+        params = _rigid_params(pot, "potential", edges, "edge", RIGID_POTENTIAL_NAMES, report)
+        good &= expr is not None and params is not None
+        out.update(potential="expression", potential_expr=expr, potential_parameters=params or ())
+    frc = model.force
+    if isinstance(frc, sm.DampingTorque):
+        damping = _per_item(frc.gain, ("attitude", "force", "gain"), agents, "agent", report, "a gain", True)
+        good &= damping is not None
+        out.update(force="damping", damping=damping or ())
+    elif isinstance(frc, sm.ExpressionTorque):
+        expr = _expression(frc.expr, ("attitude", "force", "expr"), report, limits)
+        params = _rigid_params(frc, "force", agents, "agent", RIGID_TORQUE_NAMES, report)
+        good &= expr is not None and params is not None
+        out.update(force="expression", force_expr=expr, force_parameters=params or ())
+    return Attitude(**out) if good else None
+
+
+def _attitude_rows(value: Any, key: str, agents: int, dim: int, report: _Report) -> tuple[tuple[float, ...], ...] | None:
+    """``initial.attitudes`` (unit quaternions in 3-D, angles in 2-D) or ``initial.angular_velocities``
+    (3 numbers in 3-D, one in 2-D), one row per agent; quaternions are kept as written (the steppers
+    normalize them)."""
+    path: Path_ = ("initial", key)
+    width = (4 if key == "attitudes" else 3) if dim == 3 else 1
+    what = ("a unit quaternion [w, x, y, z]" if width == 4 else "3 numbers (the body angular velocity)"
+            if width == 3 else "one number")
+    rows = [list(r) if isinstance(r, list) else [r] for r in value]
+    if len(rows) != agents:
+        report.error(path, f"got {len(rows)} rows; expected {agents} (one per agent)")
+        return None
+    out: list[tuple[float, ...]] = []
+    for k, row in enumerate(rows):
+        if len(row) != width:
+            report.error(path + (k,), f"got {len(row)} numbers; expected {what}")
+            return None
+        if width == 4:
+            norm = math.sqrt(sum(x * x for x in row))
+            if abs(norm - 1.0) > QUATERNION_TOLERANCE:
+                report.error(path + (k,), f"the quaternion {row} has norm {norm!r}; expected a unit quaternion "
+                                          f"(norm 1 within {QUATERNION_TOLERANCE:g})")
+                return None
+        out.append(tuple(float(x) for x in row))
+    return tuple(out)
+
+
+def _has_rigid_keys(sound: dict[str, Any]) -> bool:
+    """Whether the spec gives an attitude model or initial attitudes / angular velocities."""
+    im = sound.get("initial")
+    return sound.get("attitude") is not None or (im is not None and (im.attitudes is not None
+                                                                     or im.angular_velocities is not None))
+
+
+def _any_inertia(agents: Any) -> bool:
+    return isinstance(agents, list) and any(a.inertia is not None for a in agents)
+
+
+def _check_rigid_scheme(sound: dict[str, Any], disc: Discretization | None, report: _Report) -> None:
+    """Rigid agents take the trapezoidal split of Lee, Leok and McClamroch (docs/math.md section 14):
+    every rule trapezoidal, the Legendre start; no composition, Galerkin Lagrangian, leaders, control,
+    run-time parameters or user Lagrangian."""
+    if disc is None:
+        return
+    dm = sound["discretization"]
+    if disc.preset is not None:
+        report.error(("discretization", "preset"), f"preset {disc.preset!r} with rigid agents; expected the "
+                     "trapezoidal split (lagrangian: trapezoidal, force: trapezoidal)")
+        return
+    if disc.galerkin is not None:
+        report.error(("discretization", "lagrangian"), "a Galerkin discrete Lagrangian with rigid agents is not "
+                     "supported; expected lagrangian: trapezoidal (the trapezoidal split)")
+        return
+    for key, rule in (("lagrangian", disc.lagrangian), ("potential", disc.potential), ("force", disc.force)):
+        if rule is not None and rule.name != "trapezoidal":
+            report.error(("discretization", key), f"{rule.describe()} with rigid agents; expected trapezoidal "
+                         "(the trapezoidal split of the Lie group variational integrator, docs/math.md 14)")
+    if disc.composition is not None:
+        report.error(("discretization", "composition"), "a composition with rigid agents is not supported; "
+                                                        "expected no composition key")
+    if disc.start is not Start.LEGENDRE:
+        where: Path_ = ("discretization", "start") if getattr(dm, "start", None) is not None else ("discretization",)
+        report.error(where, f"start {disc.start.value!r} with rigid agents; expected start: legendre")
+    for key, words in (("control", "control inputs"), ("runtime", "run-time parameters"),
+                       ("lagrangian", "a user Lagrangian")):
+        if sound.get(key) is not None:
+            report.error((key,), f"{words} with rigid agents are not supported; expected no {key} key")
+
+
 # -- the whole spec ------------------------------------------------------------------------
 
 
@@ -1005,6 +1184,26 @@ def _spec_from_doc(doc: CommentedMap, filename: str, limits: Limits, base: str) 
         report.error(where, f"start {disc.start.value!r} with prescribed agents; expected start: "
                      "legendre (the Euler start q_1 = q_0 + h v_0 would move a leader off its prescribed motion)")
     initial = (_initial(sound["initial"], agents, dim, report) if sound.get("initial") is not None else None)
+    inertias = _inertias(sound["agents"], dim, report) if "agents" in sound else None
+    rigid: Rigid | None = None
+    if inertias is None and _has_rigid_keys(sound) and not _any_inertia(sound.get("agents")):
+        where_r: Path_ = ("attitude",) if sound.get("attitude") is not None else ("initial",)
+        report.error(where_r, "an attitude model or initial attitudes without rigid agents; expected agents with "
+                              "an inertia each (agents: [{mass: m, inertia: [J1, J2, J3]}, ...])")
+    if inertias is not None and agents is not None and dim is not None:
+        att = (_attitude(sound["attitude"], agents, count, report, limits) if sound.get("attitude") is not None
+               else Attitude())
+        _check_rigid_scheme(sound, disc, report)
+        if leaders:
+            report.error(("agents",), "prescribed agents with rigid agents are not supported")
+        if att is not None:
+            rigid = Rigid(inertias, att)
+        im = sound.get("initial")
+        if im is not None and initial is not None:
+            atts = None if im.attitudes is None else _attitude_rows(im.attitudes, "attitudes", agents, dim, report)
+            omg = (None if im.angular_velocities is None
+                   else _attitude_rows(im.angular_velocities, "angular_velocities", agents, dim, report))
+            initial = replace(initial, attitudes=atts, angular_velocities=omg)
     horizon: float | None = sound.get("horizon")
     if horizon is not None and disc is not None:
         _check_horizon(horizon, disc.step, report, limits)
@@ -1057,7 +1256,7 @@ def _spec_from_doc(doc: CommentedMap, filename: str, limits: Limits, base: str) 
                 discretization=disc, agent_force=terms["agent_force"], lagrangian=terms["lagrangian"],
                 initial=initial, horizon=None if horizon is None else float(horizon), runtime=runtime,
                 control=None if sound.get("control") is None else sound["control"].type, leaders=leaders,
-                source=filename, warnings=tuple(report.warnings), data_fields=tuple(sorted(report.origins)))
+                rigid=rigid, source=filename, warnings=tuple(report.warnings), data_fields=tuple(sorted(report.origins)))
 
 
 def parse_spec_text(text: str, filename: str, limits: Limits | None = None, base: str | Path | None = None) -> Spec:
@@ -1235,7 +1434,12 @@ def normalized_spec(spec: Spec) -> tuple[str, dict[str, bytes]]:
     """
     data = _DataWriter(spec)
     lines = [f"name: {yaml_scalar(spec.name)}", f"dimension: {spec.dimension}"]
-    if spec.leaders:
+    if spec.rigid is not None:
+        # A rigid agent is an entry of the agents list (mass and inertia), written inline.
+        lines.append("agents:")
+        lines.extend(f"  - {{mass: {_float(m)}, inertia: {_floats(J)}}}"
+                     for m, J in zip(spec.masses, spec.rigid.inertias, strict=True))
+    elif spec.leaders:
         # A leader is an entry of the agents list: written inline whatever the size.
         lead = {x.agent: x for x in spec.leaders}
         lines.append("agents:")
@@ -1290,6 +1494,18 @@ def normalized_spec(spec: Spec) -> tuple[str, dict[str, bytes]]:
         if term is not None:
             lines.append(f"{key}:")
             lines += _term_lines("expression", term.expr, term.parameters, key, data)
+    if spec.rigid is not None and (spec.rigid.attitude.potential != "none" or spec.rigid.attitude.force != "none"):
+        att = spec.rigid.attitude
+        lines += ["attitude:", "  potential:"]
+        if att.potential == "alignment":
+            lines += ["    type: alignment", f"    gain: {_floats(att.alignment_gains)}"]
+        else:
+            lines += ["  " + x for x in _term_lines(att.potential, att.potential_expr, att.potential_parameters)]
+        lines.append("  force:")
+        if att.force == "damping":
+            lines += ["    type: damping", f"    gain: {_floats(att.damping)}"]
+        else:
+            lines += ["  " + x for x in _term_lines(att.force, att.force_expr, att.force_parameters)]
     disc = spec.discretization
     lines += ["discretization:", f"  step: {_float(disc.step)}"]
     if disc.preset is not None:  # the preset fixes the rules, the start and allow_inconsistent
@@ -1322,6 +1538,10 @@ def normalized_spec(spec: Spec) -> tuple[str, dict[str, bytes]]:
         lines += _matrix_lines("positions", spec.initial.positions, "  ", data, "initial.positions", spec.dimension)
         lines += _matrix_lines("velocities", spec.initial.velocities, "  ", data, "initial.velocities",
                                spec.dimension)
+        for key, rows in (("attitudes", spec.initial.attitudes),
+                          ("angular_velocities", spec.initial.angular_velocities)):
+            if rows is not None:
+                lines += _matrix_lines(key, rows, "  ")
     if spec.horizon is not None:
         lines.append(f"horizon: {_float(spec.horizon)}")
     if spec.runtime:

@@ -194,10 +194,44 @@ class Galerkin:
 
 @dataclass(frozen=True)
 class Initial:
-    """Initial positions q_0 and velocities v_0, shape (s, n) each."""
+    """Initial positions q_0 and velocities v_0, shape (s, n) each; for rigid agents also the
+    attitudes (unit quaternions ``[w, x, y, z]`` in 3-D, one angle in 2-D) and the body angular
+    velocities (3 numbers in 3-D, one in 2-D), one row per agent (None: identity and zero)."""
 
     positions: tuple[tuple[float, ...], ...]   # shape (s, n)
     velocities: tuple[tuple[float, ...], ...]  # shape (s, n)
+    attitudes: tuple[tuple[float, ...], ...] | None = None           # (s, 4) or (s, 1)
+    angular_velocities: tuple[tuple[float, ...], ...] | None = None  # (s, 3) or (s, 1)
+
+
+@dataclass(frozen=True)
+class Attitude:
+    """The attitude model of rigid agents (docs/math.md section 14), top-level key ``attitude``.
+
+    ``potential``: ``alignment`` (per edge ``k tr(I - R_i^T R_j)`` with ``alignment_gains``),
+    ``expression`` (``expr`` in ``R_i``, ``R_j`` and ``r = q_i - q_j`` with per-edge
+    ``potential_parameters``) or ``none``. ``force``: ``damping`` (body torque ``-c Omega_i``
+    with ``damping``, one per agent), ``expression`` (a body torque in ``R``, ``Omega`` (3-D) or
+    ``omega`` (2-D), ``t`` with per-agent ``force_parameters``) or ``none``.
+    """
+
+    potential: str = "none"
+    alignment_gains: tuple[float, ...] = ()
+    potential_expr: Expression | None = None
+    potential_parameters: tuple[Parameter, ...] = ()
+    force: str = "none"
+    damping: tuple[float, ...] = ()
+    force_expr: Expression | None = None
+    force_parameters: tuple[Parameter, ...] = ()
+
+
+@dataclass(frozen=True)
+class Rigid:
+    """Rigid agents (docs/math.md section 14): principal moments of inertia per agent (3 in 3-D,
+    1 in 2-D) and the attitude model."""
+
+    inertias: tuple[tuple[float, ...], ...]
+    attitude: Attitude = Attitude()
 
 
 @dataclass(frozen=True)
@@ -240,6 +274,8 @@ class Spec:
     """``"force"``: per-agent force inputs held on each interval (docs/math.md section 9)."""
     leaders: tuple[Leader, ...] = ()
     """The agents with a prescribed motion, by agent index."""
+    rigid: Rigid | None = None
+    """Rigid agents with attitudes (docs/math.md section 14), or None: point masses."""
     source: str = "<spec>"
     warnings: tuple[str, ...] = field(default=(), compare=False)
     data_fields: tuple[str, ...] = field(default=(), compare=False)
