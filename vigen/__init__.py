@@ -1,6 +1,7 @@
 """vigen: a symbolic generator of forced variational integrators for multi-agent systems.
 
-``vigen.load(folder, backend="python" | "c")`` returns a generated stepper;
+``vigen.load(folder, backend="python" | "c")`` returns a generated stepper (``vigen.load_rigid``
+one of rigid agents);
 ``vigen.sweep(spec, out, ...)`` runs a region-of-attraction sweep (:mod:`vigen.sweeper`).
 """
 
@@ -11,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 from ._version import __version__
 
 if TYPE_CHECKING:
-    from .runtime import load
+    from .runtime import load, load_rigid
 
 
 def __getattr__(name: str) -> Any:
@@ -21,6 +22,10 @@ def __getattr__(name: str) -> Any:
         from .runtime import load
 
         return load
+    if name == "load_rigid":
+        from .runtime import load_rigid
+
+        return load_rigid
     raise AttributeError(f"module 'vigen' has no attribute {name!r}")
 
 
@@ -34,4 +39,4 @@ def sweep(spec: Any, out: Any = None, **options: Any) -> Any:
     return run(spec, out, **options)
 
 
-__all__ = ["__version__", "load", "sweep"]
+__all__ = ["__version__", "load", "load_rigid", "sweep"]

@@ -104,6 +104,11 @@ def galerkin_consistency(d: Discretization) -> ConsistencyReport:
 
 def generate(spec: Spec) -> Artifacts:
     """Every file of the stepper folder for ``spec``, in memory (nothing is written)."""
+    if spec.rigid is not None:  # rigid agents: the Lie group variational integrator (docs/math.md 14)
+        from .rigid_build import generate_rigid
+
+        files, rigid_scheme, rigid_notes = generate_rigid(spec)
+        return Artifacts(spec.name, files, rigid_scheme, spec, rigid_notes)  # type: ignore[arg-type]
     spec_text, data_files = normalized_spec(spec)  # data files: the lists spec.yaml keeps in .npy files
     spec_sha = hashlib.sha256(spec_text.encode()).hexdigest()
     scheme = derive(spec)
@@ -176,7 +181,12 @@ def build(spec_path: str | Path, out: str | Path = "generated",
     _refuse_foreign(target)
     art = generate(spec)
     # Never write a stepper that its own check would fail (vigen.selfcheck).
-    notes = self_check(spec, art.files)
+    if spec.rigid is not None:
+        from .rigid_build import self_check_rigid
+
+        notes = self_check_rigid(spec, art.files)
+    else:
+        notes = self_check(spec, art.files)
     write_folder(target, art.files)
     return replace(art, notes=art.notes + tuple(notes))
 

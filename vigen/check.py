@@ -22,6 +22,7 @@ from .errors import CheckFailure, StepFailure, UserError
 from .manifest import read_manifest
 from .runtime import load
 from .selfcheck import iteration_slack, quiet_numbers, unverifiable
+from .rigid_verify import RigidReport
 from .spec_model import Spec
 from .sweep_verify import SweepReport
 from .verify import Report, cross_verify, initial_data, verify
@@ -31,7 +32,7 @@ from .verify import Report, cross_verify, initial_data, verify
 class CheckResult:
     folder: Path
     diffs: list[str] = field(default_factory=list)
-    reports: list[Report | SweepReport | DerivativeReport] = field(default_factory=list)
+    reports: list[Report | SweepReport | DerivativeReport | RigidReport] = field(default_factory=list)
     failures: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     """What could not be checked and why (the build's self check says the same): not failures."""
@@ -158,6 +159,8 @@ def _check_folder(folder: Path, backends: tuple[str, ...], steps: int) -> CheckR
         result.diffs += _foreign_folders(folder)
     if result.diffs:
         return result
+    if art.spec.rigid is not None:
+        return _check_rigid(folder, art.spec, backends, steps, result)
     baseline = None
     for backend in backends:
         if backend == "c" and f"{art.name}.c" not in art.files:
@@ -208,4 +211,25 @@ def _check_folder(folder: Path, backends: tuple[str, ...], steps: int) -> CheckR
                 result.reports.append(sweep)
                 if not sweep.ok():
                     result.failures.append(f"sweep kernel: {sweep.line()}: " + "; ".join(sweep.problems[:5]))
+    return result
+
+
+def _check_rigid(folder: Path, spec: Spec, backends: tuple[str, ...], steps: int, result: CheckResult) -> CheckResult:
+    """A rigid folder's backends against the reference LGVI (:mod:`vigen.rigid_verify`)."""
+    from .rigid_verify import compare
+    from .runtime import load_rigid
+
+    manifest = read_manifest(folder)
+    for backend in backends:
+        if not manifest.supports(backend):
+            continue
+        stepper = load_rigid(folder, backend)
+        try:
+            report = replace(compare(stepper, spec, steps), label=f"[{backend}] {spec.name}")
+        except StepFailure as exc:
+            result.notes.append(f"[{backend}] not verified: from the initial data the first steps fail ({exc})")
+            continue
+        result.reports.append(report)
+        if not report.ok():
+            result.failures.append(f"verification failed: {report.line()}")
     return result

@@ -95,6 +95,8 @@ _FIELDS_V1 = ("agents", "c_backend", "consistency", "dimension", "edges", "energ
               "kronecker", "name", "order", "preset", "reason", "rules", "scheme", "spec_sha256",
               "start", "step", "tools")
 _FIELDS_V2 = (*_FIELDS_V1, "backends", "format_version")
+_OPTIONAL_V2 = ("rigid",)
+"""Format-2 fields written only when set: ``rigid`` (true: agents with attitudes, docs/math.md 14)."""
 
 
 class ManifestError(UserError):
@@ -360,6 +362,8 @@ class Manifest:
     files: Mapping[str, str]
     backends: tuple[str, ...]
     format_version: int = FORMAT_VERSION
+    rigid: bool = False
+    """Rigid agents with attitudes (docs/math.md section 14): the steppers' API is the rigid one."""
 
     def __post_init__(self) -> None:
         for part in ("tools", "files"):
@@ -380,7 +384,7 @@ class Manifest:
                rules: Rules | Mapping[str, Mapping[str, Any]], preset: str | None,
                consistency: Consistency | Mapping[str, Any], energy: str, c_backend: str,
                spec_sha256: str, tools: Mapping[str, str], files: Mapping[str, bytes],
-               backends: Sequence[str] | None = None) -> Manifest:
+               backends: Sequence[str] | None = None, rigid: bool = False) -> Manifest:
         """The manifest ``vigen build`` writes (format :data:`FORMAT_VERSION`).
 
         ``files`` holds the bytes of every other file of the folder; their sha256 are
@@ -407,7 +411,7 @@ class Manifest:
                        start=start, step=step, agents=agents, dimension=dimension, edges=edges,
                        rules=rules, preset=preset, consistency=consistency, energy=energy,
                        c_backend=c_backend, spec_sha256=spec_sha256, tools=tools, files=hashes,
-                       backends=chosen, format_version=FORMAT_VERSION)
+                       backends=chosen, format_version=FORMAT_VERSION, rigid=rigid)
         except (TypeError, ValueError) as exc:  # bytes that are not bytes: a caller's bug
             raise ManifestError("manifest", "files", f"cannot hash ({exc})", "bytes per file") from None
 
@@ -424,6 +428,8 @@ class Manifest:
         if self.format_version >= 2:
             out["format_version"] = self.format_version
             out["backends"] = list(self.backends)
+            if self.rigid:
+                out["rigid"] = True
         return out
 
     def to_json(self) -> bytes:
@@ -496,6 +502,9 @@ def _check_manifest(m: Manifest) -> None:
     _bool(m.consistency.consistent, "consistency.consistent")
     _str(m.consistency.equation, "consistency.equation")
     _choice(m.energy, "energy", ENERGIES)
+    _bool(m.rigid, "rigid")
+    if m.rigid and version < 2:
+        _fail("rigid", "set in a format-1 manifest", "format_version 2")
     c_backend = _str(m.c_backend, "c_backend", "'generated' or 'skipped: <why>'")
     if c_backend != "generated" and not c_backend.startswith("skipped: "):
         _fail("c_backend", f"got {_describe(c_backend)}", "'generated' or 'skipped: <why>'")
@@ -564,7 +573,11 @@ def manifest_from_json(data: bytes) -> Manifest:
         _fail("format_version", f"got {_describe(version)} (this vigen reads formats "
                                 f"{', '.join(map(str, SUPPORTED_VERSIONS))})",
               f"one of {', '.join(map(str, SUPPORTED_VERSIONS))}; a newer vigen wrote this folder")
-    _keys(top, "", _FIELDS_V1 if version == 1 else _FIELDS_V2)
+    optional = {k: top[k] for k in _OPTIONAL_V2 if k in top} if version >= 2 else {}
+    _keys({k: v for k, v in top.items() if k not in optional}, "", _FIELDS_V1 if version == 1 else _FIELDS_V2)
+    rigid = _bool(optional.get("rigid", False), "rigid")
+    if "rigid" in optional and not rigid:
+        _fail("rigid", "false", "the field only when true (a point-mass stepper omits it)")
     rules_obj = _mapping(top["rules"], "rules", "an object {lagrangian, potential, force}")
     _keys(rules_obj, "rules", RULE_KINDS)
     rules = Rules(*(_rule_from_json(rules_obj[k], f"rules.{k}") for k in RULE_KINDS))
@@ -585,7 +598,7 @@ def manifest_from_json(data: bytes) -> Manifest:
                     dimension=top["dimension"], edges=top["edges"], rules=rules, preset=top["preset"],
                     consistency=consistency, energy=top["energy"], c_backend=top["c_backend"],
                     spec_sha256=top["spec_sha256"], tools=tools, files=files, backends=backends,
-                    format_version=version)
+                    format_version=version, rigid=rigid)
 
 
 def parse_manifest(data: bytes, where: str = "manifest.json") -> Manifest:

@@ -26,6 +26,13 @@ from .spec_model import Spec
 Array = NDArray[np.float64]
 STEPS = 12
 """Steps of the build's self check."""
+TRAJECTORY_TOL = 1e-8
+"""Largest relative gap to the reference of a correct stepper (both solve the same equations; the
+Newton solves stop within newton.tolerance)."""
+ORTHOGONALITY_TOL = 1e-11
+"""Largest ``|R^T R - I|`` of a correct 3-D stepper over a check (a product of rotations: round-off)."""
+DRIFT_TOL = 1e-10
+"""Largest relative drift of the total linear and angular momentum where the forces keep them."""
 
 
 def _builtin_positions(spec: Spec) -> bool:
@@ -185,14 +192,23 @@ class RigidReport:
     orthogonality: float
     momentum_drift: float | None
     steps: int
+    label: str = ""
+    """``[backend] name``, for ``vigen check``'s lines."""
 
     @property
     def worst(self) -> float:
         return max(self.positions, self.momenta, self.attitudes, self.angular_momenta)
 
+    def ok(self) -> bool:
+        """Within :data:`TRAJECTORY_TOL` of the reference, on the rotation group to
+        :data:`ORTHOGONALITY_TOL`, momenta kept to :data:`DRIFT_TOL` where the forces keep them."""
+        return (self.worst <= TRAJECTORY_TOL and self.orthogonality <= ORTHOGONALITY_TOL
+                and (self.momentum_drift is None or self.momentum_drift <= DRIFT_TOL))
+
     def line(self) -> str:
         drift = "" if self.momentum_drift is None else f", momentum drift {self.momentum_drift:.1e}"
-        return (f"{self.steps} steps against the reference LGVI: positions {self.positions:.1e}, momenta "
+        head = f"{self.label} " if self.label else ""
+        return (f"{head}{self.steps} steps against the reference LGVI: positions {self.positions:.1e}, momenta "
                 f"{self.momenta:.1e}, attitudes {self.attitudes:.1e}, angular momenta {self.angular_momenta:.1e}"
                 f" (relative), orthogonality {self.orthogonality:.1e}{drift}")
 

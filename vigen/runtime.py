@@ -834,6 +834,10 @@ def load(folder: str | Path, backend: str = "python", params: dict[str, Any] | N
         why = f" (c_backend: {manifest.c_backend})" if backend == "c" else ""
         raise UserError(f"{folder}: the stepper has no {backend} backend{why}; it supports "
                         f"{', '.join(manifest.backends)}")
+    if manifest.rigid:  # the rigid API (docs/contract.md section 3.10), not the point-mass protocol
+        if params:
+            raise TypeError(f"{folder}: a rigid stepper has no run-time parameters")
+        return cast(Stepper, _rigid_object(folder, manifest, backend))
     obj, source = _backend_object(folder, manifest, backend)
     stepper = Stepper(cast(Backend, obj), backend, folder, manifest, source)
     if params:
@@ -841,3 +845,37 @@ def load(folder: str | Path, backend: str = "python", params: dict[str, Any] | N
             raise TypeError(f"params must be a dict of run-time parameter values, got {type(params).__name__}")
         stepper = stepper.with_params(**params)
     return stepper
+
+
+def _rigid_object(folder: Path, manifest: Manifest, backend: str) -> Any:
+    """A rigid folder's stepper on ``backend``: the generated module itself (python), the compiled
+    library behind the same API (c), or the CasADi stepper of its spec (casadi)."""
+    if backend == "python":
+        files = read_files(folder, manifest)
+        return load_python_module(folder / f"{manifest.name}.py", files[f"{manifest.name}.py"])
+    with _verified_copy(folder, manifest) as copy:
+        if backend == "c":
+            from .backends.c.rigid_runtime import CRigidStepper
+
+            return CRigidStepper.from_files(copy, manifest.name)
+        from .backends.casadi.rigid import CasadiRigidStepper
+        from .spec import load_spec
+
+        return CasadiRigidStepper.from_spec(load_spec(copy / "spec.yaml"))
+
+
+def load_rigid(folder: str | Path, backend: str = "python") -> Any:
+    """The rigid stepper in ``folder`` on ``backend`` (docs/contract.md section 3.10): an object with
+    ``start``, ``step``, ``trajectory``, ``simulate``, ``momentum``, ``angular_momentum``, ``energy``.
+    A folder of point masses is a UserError (use :func:`load`)."""
+    if not isinstance(backend, str) or backend not in BACKENDS:
+        raise UserError(f"unknown backend {backend!r}; expected one of {', '.join(BACKENDS)}")
+    folder = Path(folder)
+    manifest = read_manifest(folder)
+    if not manifest.rigid:
+        raise UserError(f"{folder}: the stepper is not one of rigid agents; use vigen.load")
+    if not manifest.supports(backend):
+        why = f" (c_backend: {manifest.c_backend})" if backend == "c" else ""
+        raise UserError(f"{folder}: the stepper has no {backend} backend{why}; it supports "
+                        f"{', '.join(manifest.backends)}")
+    return _rigid_object(folder, manifest, backend)
