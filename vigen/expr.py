@@ -13,9 +13,19 @@ knows only this grammar::
     atom    := NUMBER | NAME | NAME '(' expr (',' expr)* ')' | '(' expr ')'
 
 Names are the variables and parameters handed in by the caller, the constant ``pi``
-and the functions ``dot``, ``norm``, ``sqrt``, ``exp``, ``log``, ``sin``, ``cos`` and
-``tanh``; nothing else is recognised. The parser builds a small tree of its own, checks
-every limit of :class:`ExprLimits` and the vector/scalar algebra on it, and only then
+and the functions ``dot``, ``norm``, ``sqrt``, ``exp``, ``log``, ``sin``, ``cos``,
+``tanh``, ``mv``, ``mtv``, ``frob`` and ``tr``; nothing else is recognised.
+
+A value is a scalar, a vector of ``dim`` components or a square ``dim`` x ``dim``
+matrix (a variable such as a rotation matrix ``R_i``). ``r[a]`` is a component of a
+vector, ``R[a]`` a row of a matrix (a vector) and ``R[a][b]`` an entry. A matrix is
+only usable through indexing and the matrix functions ``mv(A, x)`` = A x and
+``mtv(A, x)`` = A^T x (vectors), ``frob(A, B)`` = sum_ab A_ab B_ab = tr(A^T B) and
+``tr(A)`` (scalars); it cannot be added, multiplied, negated, raised to a power, passed
+to another function or be the value of the whole expression.
+
+The parser builds a small tree of its own, checks every limit of :class:`ExprLimits`
+and the scalar/vector/matrix algebra on it, and only then
 constructs SymPy objects, so SymPy never sees an exponent it could blow up on
 (``9**9**9**9`` is rejected before anything is computed). Numbers become exact
 rationals (via :class:`fractions.Fraction` of the literal text), which makes the
@@ -32,7 +42,7 @@ import re
 from collections.abc import Collection, Iterable, Mapping
 from dataclasses import dataclass
 from fractions import Fraction
-from typing import Literal, NoReturn, TypeAlias
+from typing import Literal, NoReturn, TypeAlias, cast
 
 import sympy
 
@@ -95,17 +105,31 @@ FUNCTIONS: Mapping[str, int] = {
     "cos": 1,
     "dot": 2,
     "exp": 1,
+    "frob": 2,
     "log": 1,
+    "mtv": 2,
+    "mv": 2,
     "norm": 1,
     "sin": 1,
     "sqrt": 1,
     "tanh": 1,
+    "tr": 1,
 }
 _SCALAR_FUNCTIONS = ("cos", "exp", "log", "sin", "sqrt", "tanh")
 _CONSTANTS = ("pi",)
 
-Kind = Literal["scalar", "vector", "unknown"]
-Value: TypeAlias = "sympy.Expr | tuple[sympy.Expr, ...]"   # a vector is a tuple of components
+Kind = Literal["scalar", "vector", "matrix", "unknown"]
+VectorValue: TypeAlias = "tuple[sympy.Expr, ...]"            # a vector: its components
+MatrixValue: TypeAlias = "tuple[tuple[sympy.Expr, ...], ...]"  # a square matrix: its rows
+Value: TypeAlias = "sympy.Expr | VectorValue | MatrixValue"
+
+#: The matrix functions and the kind each of their arguments must have.
+_MATRIX_FUNCTIONS: Mapping[str, tuple[Kind, ...]] = {
+    "frob": ("matrix", "matrix"),
+    "mtv": ("matrix", "vector"),
+    "mv": ("matrix", "vector"),
+    "tr": ("matrix",),
+}
 
 
 # --------------------------------------------------------------------------- errors
@@ -126,8 +150,8 @@ class _Where:
 
 
 _SAYS_EXPECTED = re.compile(r"(?<!un)expected\b")
-_GRAMMAR_HINT = ("an expression of numbers, names, + - * / **, parentheses, [k] components and "
-                 "the functions cos, dot, exp, log, norm, sin, sqrt, tanh")
+_GRAMMAR_HINT = ("an expression of numbers, names, + - * / **, parentheses, [k] components (and "
+                 "[a][b] matrix entries) and the functions " + ", ".join(sorted(FUNCTIONS)))
 
 
 def _show(text: str, limit: int = 24) -> str:
@@ -520,6 +544,7 @@ class _Info:
     kind: Kind
     total: int   # bound on the digits of any number folded from this subtree
     coeff: int   # bound on the digits of its numeric coefficient c in c*rest
+    row: bool = False   # a row R[a] of a matrix (of kind unknown: R[a] of an unknown R)
 
 
 def _combine(parts: Iterable[int]) -> int:
@@ -541,10 +566,11 @@ def _contains_log(node: _Node) -> bool:
 
 
 class _Checker:
-    """Checks names, the scalar/vector algebra, indices and sizes on the tree.
+    """Checks names, the scalar/vector/matrix algebra, indices and sizes on the tree.
 
     ``kinds`` is None when only names are known (early validation); shape checks
-    that need the kind of a name are then skipped.
+    that need the kind of a name are then skipped. A matrix is only ever a name
+    (possibly in parentheses): every other use of one is refused where it is seen.
     """
 
     def __init__(self, where: _Where, names: Collection[str],
@@ -575,6 +601,23 @@ class _Checker:
             self.fail(f"the root at column {col} brings the numbers under roots to about "
                       f"{self.root_digits} digits (at most {self.limits.max_root_digits})")
 
+    def refuse_matrix(self, node: _Node, context: str) -> NoReturn:
+        """Fail on a matrix used where only scalars and vectors are allowed."""
+        size = "a matrix" if self.dim is None else f"a {self.dim} x {self.dim} matrix"
+        if isinstance(node, _Name):
+            name = node.name
+            self.fail(f"{context}: {name} at column {node.col} is {size}; take an entry "
+                      f"{name}[a][b], a row {name}[a], or use mv, mtv, frob, tr")
+        self.fail(f"{context}: the value at column {_first_col(node)} is {size}; take an "
+                  "entry A[a][b], a row A[a], or use mv, mtv, frob, tr")
+
+    def result(self, node: _Node) -> _Info:
+        """:meth:`check` of the whole expression, which may not be a matrix."""
+        info = self.check(node)
+        if info.kind == "matrix":
+            self.refuse_matrix(node, "the expression is a matrix, not a scalar or a vector")
+        return info
+
     def check(self, node: _Node) -> _Info:
         if isinstance(node, _Num):
             d = _digits(node.value.numerator) + _digits(node.value.denominator)
@@ -582,7 +625,11 @@ class _Checker:
         if isinstance(node, _Name):
             return self.name(node)
         if isinstance(node, _Unary):
-            return self.check(node.operand)
+            info = self.check(node.operand)
+            if info.kind == "matrix":
+                what = "negate a matrix" if node.op == "-" else "apply a unary '+' to a matrix"
+                self.refuse_matrix(node.operand, f"cannot {what} ({node.op!r} at column {node.col})")
+            return info
         if isinstance(node, _Chain):
             return self.chain(node)
         if isinstance(node, _Pow):
@@ -606,6 +653,14 @@ class _Checker:
 
     def chain(self, node: _Chain) -> _Info:
         infos = [self.check(item) for _, _, item in node.items]
+        for k, ((op, col, item), info) in enumerate(zip(node.items, infos, strict=True)):
+            if info.kind == "matrix":
+                if k == 0:   # the first operand: name the operator after it
+                    op, col = node.items[1][0], node.items[1][1]
+                    verb = {"+": "add", "-": "subtract from", "*": "multiply", "/": "divide"}[op]
+                else:
+                    verb = {"+": "add", "-": "subtract", "*": "multiply by", "/": "divide by"}[op]
+                self.refuse_matrix(item, f"cannot {verb} a matrix ({op!r} at column {col})")
         total = _combine(i.total for i in infos)
         coeff = _combine(i.coeff for i in infos)
         if node.kind == "sum":
@@ -651,6 +706,9 @@ class _Checker:
 
     def power(self, node: _Pow) -> _Info:
         base = self.check(node.base)
+        if base.kind == "matrix":
+            self.refuse_matrix(node.base, f"cannot raise a matrix to a power ('**' at column "
+                                          f"{node.col})")
         if base.kind == "vector":
             self.fail(f"cannot raise a vector to a power ('**' at column {node.col}); "
                       "use dot(a, b)")
@@ -674,6 +732,12 @@ class _Checker:
                       f"got {len(node.args)}")
         infos = [self.check(arg) for arg in node.args]
         dim = self.dim or 1
+        if node.func in _MATRIX_FUNCTIONS:
+            return self.matrix_call(node, infos, dim)
+        for arg, info in zip(node.args, infos, strict=True):
+            if info.kind == "matrix":
+                self.refuse_matrix(arg, f"cannot pass a matrix to {node.func}() at column "
+                                        f"{node.col}")
         if node.func in ("dot", "norm"):
             for k, (arg, info) in enumerate(zip(node.args, infos, strict=True), start=1):
                 if info.kind == "scalar":
@@ -703,20 +767,65 @@ class _Checker:
         # sin, cos, tanh (and exp without log) give at most small numbers like sqrt(3)/2
         return _Info("scalar", arg_info.total, 1)
 
+    def matrix_call(self, node: _Call, infos: list[_Info], dim: int) -> _Info:
+        """mv, mtv, frob and tr: the kinds of their arguments and their digit bounds."""
+        wants = _MATRIX_FUNCTIONS[node.func]
+        for k, (arg, info, want) in enumerate(zip(node.args, infos, wants, strict=True), start=1):
+            if info.kind not in (want, "unknown"):
+                which = f"argument {k}" if len(wants) > 1 else "its argument"
+                got = ("a matrix" if self.dim is None else f"a {self.dim} x {self.dim} matrix"
+                       ) if info.kind == "matrix" else f"a {info.kind}"
+                self.fail(f"{node.func}() at column {node.col} expects a {want} as {which}, "
+                          f"but {which} (column {_first_col(arg)}) is {got}")
+        a, b = infos[0], infos[-1]
+        if node.func == "tr":          # a sum of dim entries
+            total = _combine([a.total] * dim)
+            kind: Kind = "scalar"
+        elif node.func == "frob":      # a sum of dim * dim products of entries
+            total = _combine([a.total + b.total] * (dim * dim))
+            kind = "scalar"
+        else:                          # mv, mtv: each component like dot
+            total = _combine([a.total + b.total] * dim)
+            kind = "vector"
+        return self.check_digits(_Info(kind, total, total), node.col)
+
     def index(self, node: _Index) -> _Info:
         base = self.check(node.base)
         if base.kind == "scalar":
             self.fail(f"cannot take a component of a scalar ('[' at column {node.col})")
         if self.dim is not None and node.index >= self.dim:
+            what = "matrix" if base.kind == "matrix" or base.row else "vector"
             self.fail(f"index {node.index} at column {node.col} is out of range for a "
-                      f"vector of dimension {self.dim} (valid: 0 to {self.dim - 1})")
-        return _Info("scalar", base.total, base.coeff)
+                      f"{what} of dimension {self.dim} (valid: 0 to {self.dim - 1})")
+        if base.kind == "matrix":      # a row
+            return _Info("vector", base.total, base.coeff, row=True)
+        if base.kind == "unknown" and not base.row:   # x[a] of an unknown x: a component or a row
+            return _Info("unknown", base.total, base.coeff, row=True)
+        return _Info("scalar", base.total, base.coeff)   # a component, or an entry x[a][b]
 
 
 # ------------------------------------------------------------------------- building
 
 
+def _scalar(value: Value) -> sympy.Expr:
+    assert not isinstance(value, tuple)
+    return value
+
+
+def _vector(value: Value) -> VectorValue:
+    assert isinstance(value, tuple) and not any(isinstance(c, tuple) for c in value)
+    return cast("VectorValue", value)
+
+
+def _matrix(value: Value) -> MatrixValue:
+    assert isinstance(value, tuple) and all(isinstance(row, tuple) for row in value)
+    return cast("MatrixValue", value)
+
+
 class _Builder:
+    """Builds the SymPy value of a checked tree (matrices only reach indexing and the
+    matrix functions: :class:`_Checker` refuses them everywhere else)."""
+
     def __init__(self, where: _Where, env: Mapping[str, Value], limits: ExprLimits) -> None:
         self.where = where
         self.env = env
@@ -734,13 +843,12 @@ class _Builder:
             if node.op == "+":
                 return value
             if isinstance(value, tuple):
-                return tuple(-c for c in value)
+                return tuple(-c for c in _vector(value))
             return -value
         if isinstance(node, _Chain):
             return self.chain(node)
         if isinstance(node, _Pow):
-            base = self.build(node.base)
-            assert not isinstance(base, tuple)
+            base = _scalar(self.build(node.base))
             if base.is_zero is True and node.exponent < 0:
                 self.where.fail(f"zero raised to a negative power ('**' at column "
                                 f"{node.col})")
@@ -750,7 +858,7 @@ class _Builder:
             return self.call(node)
         base = self.build(node.base)
         assert isinstance(base, tuple)
-        return base[node.index]
+        return base[node.index]   # a component of a vector or a row of a matrix
 
     def chain(self, node: _Chain) -> Value:
         values = [self.build(item) for _, _, item in node.items]
@@ -758,24 +866,24 @@ class _Builder:
             signed: list[Value] = []
             for (op, _, _), value in zip(node.items, values, strict=True):
                 if op == "-":
-                    value = tuple(-c for c in value) if isinstance(value, tuple) else -value
+                    value = tuple(-c for c in _vector(value)) if isinstance(value, tuple) else -value
                 signed.append(value)
             if isinstance(signed[0], tuple):
-                vectors = [v for v in signed if isinstance(v, tuple)]
+                vectors = [_vector(v) for v in signed]
                 return tuple(sympy.Add(*parts) for parts in zip(*vectors, strict=True))
-            return sympy.Add(*[v for v in signed if not isinstance(v, tuple)])
+            return sympy.Add(*[_scalar(v) for v in signed])
         acc = values[0]
         for (op, col, _), value in zip(node.items[1:], values[1:], strict=True):
             if op == "/":
-                assert not isinstance(value, tuple)
-                if value.is_zero is True:
+                divisor = _scalar(value)
+                if divisor.is_zero is True:
                     self.where.fail(f"division by zero ('/' at column {col})")
-                acc = tuple(c / value for c in acc) if isinstance(acc, tuple) else acc / value
+                acc = tuple(c / divisor for c in _vector(acc)) if isinstance(acc, tuple) else acc / divisor
             elif isinstance(acc, tuple):
-                assert not isinstance(value, tuple)
-                acc = tuple(c * value for c in acc)
+                factor = _scalar(value)
+                acc = tuple(c * factor for c in _vector(acc))
             elif isinstance(value, tuple):
-                acc = tuple(acc * c for c in value)
+                acc = tuple(acc * c for c in _vector(value))
             else:
                 acc = acc * value
         return acc
@@ -802,15 +910,26 @@ class _Builder:
                                 f"could reach about {digits * p} digits "
                                 f"(at most {lim.max_digits})")
 
-    def call(self, node: _Call) -> sympy.Expr:
+    def call(self, node: _Call) -> sympy.Expr | VectorValue:
         args = [self.build(arg) for arg in node.args]
         if node.func in ("dot", "norm"):
-            a, b = args[0], args[-1]
-            assert isinstance(a, tuple) and isinstance(b, tuple)
+            a, b = _vector(args[0]), _vector(args[-1])
             dot = sympy.Add(*[x * y for x, y in zip(a, b, strict=True)])
             return sympy.sqrt(dot) if node.func == "norm" else dot
-        (arg,) = args
-        assert not isinstance(arg, tuple)
+        if node.func in ("mv", "mtv"):
+            m, x = _matrix(args[0]), _vector(args[1])
+            n = len(x)
+            if node.func == "mv":    # (A x)_a = sum_b A_ab x_b
+                return tuple(sympy.Add(*[m[a][b] * x[b] for b in range(n)]) for a in range(n))
+            return tuple(sympy.Add(*[m[b][a] * x[b] for b in range(n)]) for a in range(n))
+        if node.func == "frob":      # sum_ab A_ab B_ab
+            m, m2 = _matrix(args[0]), _matrix(args[1])
+            return sympy.Add(*[x * y for r1, r2 in zip(m, m2, strict=True)
+                               for x, y in zip(r1, r2, strict=True)])
+        if node.func == "tr":
+            m = _matrix(args[0])
+            return sympy.Add(*[m[a][a] for a in range(len(m))])
+        arg = _scalar(args[0])
         if node.func == "log" and arg.is_zero is True:
             self.where.fail(f"log(0) at column {node.col}")
         if node.func == "exp":
@@ -866,14 +985,20 @@ def _bad_constant(value: sympy.Expr) -> tuple[sympy.Expr, str] | None:
 def validate_expression_text(expr: Expression, allowed_names: Collection[str], *,
                              file: str = "<spec>", limits: ExprLimits | None = None,
                              vector_names: Collection[str] | None = None,
+                             matrix_names: Collection[str] | None = None,
                              dim: int | None = None) -> None:
     """Tokenize, parse and check ``expr`` without building any SymPy object.
 
     ``allowed_names`` are the variables and parameters the expression may use.
-    When ``vector_names`` (the subset of them that are vectors) is given, the
-    scalar/vector algebra is checked too, and with ``dim`` also component indices.
+    When ``vector_names`` or ``matrix_names`` (the subsets of them that are vectors
+    and square matrices; the rest are scalars, and a missing one of the two is empty)
+    is given, the scalar/vector/matrix algebra is checked too, and with ``dim`` also
+    indices; a matrix-valued expression is refused as by :func:`parse_expression`.
+    Without either, names are of unknown kind and the checks that need a kind are
+    skipped (``x[a]`` of such a name may be a component or a row, ``x[a][b]`` is an
+    entry).
     Raises :class:`SpecError` on the first problem. ``limits`` defaults to
-    :meth:`ExprLimits.from_env`.
+    :meth:`ExprLimits.from_env`. A name in both subsets raises ValueError.
     """
     if limits is None:
         limits = ExprLimits.from_env()
@@ -881,10 +1006,15 @@ def validate_expression_text(expr: Expression, allowed_names: Collection[str], *
     tree = _parse_tree(expr, where, limits)
     names = frozenset(allowed_names)
     kinds: dict[str, Kind] | None = None
-    if vector_names is not None:
-        vectors = frozenset(vector_names)
-        kinds = {name: ("vector" if name in vectors else "scalar") for name in names}
-    _Checker(where, names, kinds, dim, limits).check(tree)
+    if vector_names is not None or matrix_names is not None:
+        vectors = frozenset(vector_names or ())
+        matrices = frozenset(matrix_names or ())
+        both = vectors & matrices
+        if both:
+            raise ValueError(f"names {sorted(both)} are given as both vectors and matrices")
+        kinds = {name: ("vector" if name in vectors else "matrix" if name in matrices
+                        else "scalar") for name in names}
+    _Checker(where, names, kinds, dim, limits).result(tree)
 
 
 def parse_expression(expr: Expression,
@@ -895,8 +1025,10 @@ def parse_expression(expr: Expression,
                      file: str = "<spec>") -> sympy.Expr | sympy.Matrix:
     """Parse the user's expression into SymPy, over ``variables`` and ``parameters``.
 
-    ``variables`` map names to column vectors of shape ``(dim, 1)`` or to scalar
-    expressions; ``parameters`` map names to scalar symbols. The result is a scalar
+    ``variables`` map names to column vectors of shape ``(dim, 1)``, to square
+    matrices of shape ``(dim, dim)`` (for ``dim`` >= 2; see the module docstring for
+    what an expression can do with one) or to scalar expressions; ``parameters`` map
+    names to scalar symbols. The result, never a matrix, is a scalar
     ``sympy.Expr`` for ``shape="scalar"`` and a ``(dim, 1)`` ``sympy.Matrix`` for
     ``shape="vector"``. Any problem in the text raises :class:`SpecError` located by
     ``file``, ``expr.line`` and ``expr.path``; the problem names the token and its
@@ -915,11 +1047,15 @@ def parse_expression(expr: Expression,
     kinds: dict[str, Kind] = {}
     for name, value in variables.items():
         if isinstance(value, sympy.MatrixBase):
-            if value.shape != (dim, 1):
+            if value.shape == (dim, 1):
+                env[name] = tuple(value[k, 0] for k in range(dim))
+                kinds[name] = "vector"
+            elif value.shape == (dim, dim):
+                env[name] = tuple(tuple(value[a, b] for b in range(dim)) for a in range(dim))
+                kinds[name] = "matrix"
+            else:
                 raise ValueError(f"variable {name!r} has shape {value.shape}, "
-                                 f"expected ({dim}, 1)")
-            env[name] = tuple(value[k, 0] for k in range(dim))
-            kinds[name] = "vector"
+                                 f"expected ({dim}, 1) or ({dim}, {dim})")
         elif isinstance(value, sympy.Expr):
             env[name] = value
             kinds[name] = "scalar"
@@ -935,7 +1071,7 @@ def parse_expression(expr: Expression,
         kinds[name] = "scalar"
 
     tree = _parse_tree(expr, where, limits)
-    info = _Checker(where, env.keys(), kinds, dim, limits).check(tree)
+    info = _Checker(where, env.keys(), kinds, dim, limits).result(tree)
     if info.kind != shape:
         article = "a vector" if info.kind == "vector" else "a scalar"
         want = f"a vector ({dim} components)" if shape == "vector" else "a scalar"
@@ -944,7 +1080,7 @@ def parse_expression(expr: Expression,
         value = _Builder(where, env, limits).build(tree)
     except (ZeroDivisionError, RecursionError) as exc:
         where.fail(f"cannot evaluate the expression ({type(exc).__name__})")
-    parts = value if isinstance(value, tuple) else (value,)
+    parts = _vector(value) if isinstance(value, tuple) else (value,)
     for part in parts:
         if any(part.has(u) for u in _UNDEFINED):
             where.fail("the expression is undefined (it divides by zero or similar)")
@@ -953,7 +1089,7 @@ def parse_expression(expr: Expression,
             where.fail(f"the constant {_show(str(bad[0]), 40)} is {bad[1]}; expected real "
                        f"constants of magnitude at most {CONSTANT_MAX:.0e}")
     if isinstance(value, tuple):
-        return sympy.Matrix(dim, 1, list(value))
+        return sympy.Matrix(dim, 1, list(parts))
     return value
 
 
