@@ -111,6 +111,15 @@ def moments(dim: int, U: sp.Expr, state: tuple[sp.Symbol, ...]) -> tuple[sp.Expr
     return (A[2, 1] - A[1, 2], A[0, 2] - A[2, 0], A[1, 0] - A[0, 1])
 
 
+def _expr(x: object) -> sp.Expr:
+    """A model term as a SymPy expression (the model's zeros may be plain ints)."""
+    if isinstance(x, sp.Expr):
+        return x
+    if isinstance(x, int):
+        return sp.Integer(x)
+    raise TypeError(f"not a SymPy expression: {type(x).__name__}")
+
+
 def _jac(f: tuple[sp.Expr, ...], xs: tuple[sp.Symbol, ...]) -> tuple[sp.Expr, ...]:
     """Row-major Jacobian ``df_a/dx_b``."""
     return tuple(sp.diff(fa, x) for fa in f for x in xs)
@@ -133,9 +142,8 @@ def derive_rigid(spec: Spec) -> RigidKernels:
 
     # -- positions: the spec's model, at the chord velocity u
     q, u = tuple(am.q), tuple(am.v)
-    f_agent = tuple(sp.sympify(c) for c in am.force)
     apar = _par("pa", len(am.params))
-    f_agent = tuple(sp.sympify(c).xreplace(dict(zip(am.params, apar, strict=True))) for c in f_agent)
+    f_agent = tuple(_expr(c).xreplace(dict(zip(am.params, apar, strict=True))) for c in am.force)
     pos_agent = RigidKernel(
         "pos_agent", "agent",
         (("q", q), ("u", u), ("t", (t,)), ("par", apar)),
@@ -147,8 +155,8 @@ def derive_rigid(spec: Spec) -> RigidKernels:
     fj = tuple(-sp.diff(V, x) + c for x, c in zip(qj, em.force_j(), strict=True))
     epar = _par("pe", len(em.params))
     sub = dict(zip(em.params, epar, strict=True))
-    fi = tuple(sp.sympify(e).xreplace(sub) for e in fi)
-    fj = tuple(sp.sympify(e).xreplace(sub) for e in fj)
+    fi = tuple(_expr(e).xreplace(sub) for e in fi)
+    fj = tuple(_expr(e).xreplace(sub) for e in fj)
     pos_edge = RigidKernel(
         "pos_edge", "edge",
         (("qi", qi), ("qj", qj), ("ui", vi), ("uj", vj), ("t", (t,)), ("par", epar)),
@@ -215,7 +223,7 @@ def derive_rigid(spec: Spec) -> RigidKernels:
 
     # -- energy: V_ij(q_i, q_j) + U_ij(R_i, R_j, r) per edge
     eqsub = {**sub, **dict(zip(aqi, qi, strict=True)), **dict(zip(aqj, qj, strict=True))}
-    Ve = sp.sympify(V).xreplace(eqsub) + U.xreplace(eqsub)
+    Ve = _expr(V).xreplace(eqsub) + U.xreplace(eqsub)
     energy_edge = RigidKernel(
         "energy_edge", "edge",
         (("qi", qi), ("qj", qj), ("Ri", Ri_s), ("Rj", Rj_s), ("par", epar + upar)),

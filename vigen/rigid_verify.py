@@ -183,7 +183,8 @@ class RigidReport:
     """Gaps of a stepper's trajectory against the reference's: positions and momenta relative to
     their largest entries, attitudes and body angular momenta likewise; ``orthogonality`` is the
     stepper's ``max |R^T R - I|`` (3-D), ``momentum_drift`` the change of its total linear and
-    angular momentum relative to their size (None when forces do not conserve them)."""
+    angular momentum relative to their size, each where the forces keep it (None: neither is kept,
+    :func:`conserves_momentum`)."""
 
     positions: float
     momenta: float
@@ -219,12 +220,17 @@ def _gap(a: Array, b: Array) -> float:
     return float(np.max(np.abs(a - b))) / max(scale, 1.0) if b.size else 0.0
 
 
-def conserves_momentum(spec: Spec) -> bool:
-    """Whether the forces keep the total linear and angular momentum (no agent force, no torque, no
-    directed edge, no time dependence: the reference checks the rest)."""
+def conserves_momentum(spec: Spec) -> tuple[bool, bool]:
+    """Whether the forces keep the total linear momentum, and the total spatial angular momentum.
+
+    Linear: no agent force and no directed edge (the edge forces are then pairwise opposite; body
+    torques do not act on it). Angular: besides, no edge force at all (a consensus force is
+    parallel to ``v_i - v_j``, not to ``q_i - q_j``) and no body torque."""
     att = spec.rigid.attitude if spec.rigid is not None else None
-    return (spec.agent_force is None and not spec.potential.directed and not spec.force.directed
-            and (att is None or att.force == "none") and spec.force.kind in ("none", "consensus"))
+    linear = (spec.agent_force is None and not spec.potential.directed and not spec.force.directed
+              and spec.force.kind in ("none", "consensus"))
+    angular = linear and spec.force.kind == "none" and (att is None or att.force == "none")
+    return linear, angular
 
 
 def compare(stepper: Any, spec: Spec, steps: int = STEPS,
@@ -236,11 +242,12 @@ def compare(stepper: Any, spec: Spec, steps: int = STEPS,
     R = np.asarray(tr.R, dtype=np.float64)
     ortho = (float(np.max(np.abs(np.einsum("ksba,ksbc->ksac", R, R) - np.eye(3)))) if spec.dimension == 3 else 0.0)
     drift = None
-    if conserves_momentum(spec):
-        lin = np.asarray(stepper.momentum(tr), dtype=np.float64)
-        ang = np.asarray(stepper.angular_momentum(tr), dtype=np.float64)
-        size = max(float(np.max(np.abs(lin))), float(np.max(np.abs(ang))), 1.0)
-        drift = float(max(np.max(np.abs(lin - lin[0])), np.max(np.abs(ang - ang[0])))) / size
+    linear, angular = conserves_momentum(spec)
+    kept = ([np.asarray(stepper.momentum(tr), dtype=np.float64)] if linear else []) + (
+        [np.asarray(stepper.angular_momentum(tr), dtype=np.float64)] if angular else [])
+    if kept:
+        size = max(max(float(np.max(np.abs(x))) for x in kept), 1.0)
+        drift = max(float(np.max(np.abs(x - x[0]))) for x in kept) / size
     return RigidReport(_gap(tr.q, ref.q), _gap(tr.p, ref.p), _gap(tr.R, ref.R), _gap(tr.Pi, ref.Pi), ortho, drift,
                        steps)
 

@@ -321,7 +321,8 @@ def _public(st):
     """The state as the API shows it (2-D: angles and angular momenta as (AGENTS,))."""
     if DIM == 3:
         return st
-    return State(st.t, st.q, st.p, st.R.reshape(AGENTS), st.Pi.reshape(AGENTS))
+    lead = np.shape(st.q)[:-2]
+    return State(st.t, st.q, st.p, st.R.reshape(lead + (AGENTS,)), st.Pi.reshape(lead + (AGENTS,)))
 
 
 def _inner(st):
