@@ -861,6 +861,9 @@ def estimate(spec: str | Path | Spec, out: str | Path | None = "estimates", *, m
     if out is not None and not isinstance(out, (str, Path)):
         raise UserError(f"out: expected a folder path (str or Path) or None, got {type(out).__name__}")
     spec_obj = load_spec(spec) if isinstance(spec, (str, Path)) else spec
+    if spec_obj.rigid is not None:
+        raise UserError(f"{spec_obj.source}: agents: vigen estimate does not run rigid agents (docs/math.md "
+                        "section 14); expected agents without inertia")
     if spec_obj.initial is None:
         from .simulate import missing_initial
 

@@ -448,6 +448,9 @@ def _check_sweepable(spec: Any) -> None:
     (docs/math.md sections 12-13), whose C steppers have no sweep kernel."""
     from .reference_expr import time_dependent
 
+    if spec.rigid is not None:
+        raise UserError(f"{spec.source}: agents: vigen sweep does not run rigid agents (docs/math.md section 14): "
+                        "the sweep kernel is the point-mass stepper's; expected agents without inertia")
     comp = spec.discretization.composition
     if comp is not None:
         raise UserError(f"{spec.source}: discretization.composition: vigen sweep does not run a composed stepper "
