@@ -1,4 +1,4 @@
-# --- vigen/backends/python/rigid.py (hand-written; pasted verbatim into generated rigid modules) ---
+# --- vigen/backends/python/rigid.py (hand-written; pasted verbatim into rigid modules) ---
 # The trapezoidal-split Lie group variational integrator (docs/math.md section 14), numpy only.
 # It reads the module's constants (AGENTS, DIM, STEP, MASSES, INERTIA, EDGE_I, EDGE_J, the _P_*
 # tables, the flags) and its kernels (_k_pos_agent, _k_pos_edge, _k_att_edge, _k_torque,
@@ -53,7 +53,8 @@ def hat(x):
 
 def quat_to_matrix(quat):
     """Rotation matrices of quaternions ``[w, x, y, z]`` (normalized first; a norm off 1 by more
-    than 1e-6 is a ValueError): ``R = (w^2 - |u|^2) I + 2 u u^T + 2 w hat(u)``, ``(..., 4) -> (..., 3, 3)``."""
+    than 1e-6 is a ValueError): ``R = (w^2 - |u|^2) I + 2 u u^T + 2 w hat(u)``,
+    ``(..., 4) -> (..., 3, 3)``."""
     qa = np.asarray(quat, dtype=np.float64)
     if qa.shape[-1:] != (4,):
         raise ValueError(f"{NAME}: quaternions have 4 components, got shape {qa.shape}")
@@ -75,7 +76,8 @@ def matrix_to_quat(R):
     out = np.empty((flat.shape[0], 4))
     for k, m in enumerate(flat):
         tr = m[0, 0] + m[1, 1] + m[2, 2]
-        cand = [1.0 + tr, 1.0 + 2.0 * m[0, 0] - tr, 1.0 + 2.0 * m[1, 1] - tr, 1.0 + 2.0 * m[2, 2] - tr]
+        cand = [1.0 + tr, 1.0 + 2.0 * m[0, 0] - tr, 1.0 + 2.0 * m[1, 1] - tr,
+                1.0 + 2.0 * m[2, 2] - tr]
         piv = int(np.argmax(cand))
         big = 0.5 * np.sqrt(cand[piv])
         wx, wy, wz = m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]
@@ -88,7 +90,7 @@ def matrix_to_quat(R):
 
 
 def _flat(R):
-    """Attitudes as the kernels read them: (AGENTS, 9) row-major in 3-D, (AGENTS, 1) angles in 2-D."""
+    """Attitudes as the kernels read them: (AGENTS, 9) row-major, or (AGENTS, 1) angles in 2-D."""
     return R.reshape(AGENTS, ROT)
 
 
@@ -98,8 +100,8 @@ def _mom(x):
 
 
 def _moments_and_forces(q, R):
-    """``(f, M)``: the attitude potential's forces on the positions ``-dU/dq`` (AGENTS, DIM) and its
-    body moments (AGENTS, MOM), summed over the edges."""
+    """``(f, M)``: the attitude potential's forces on the positions ``-dU/dq`` (AGENTS, DIM) and
+    its body moments (AGENTS, MOM), summed over the edges."""
     f = np.zeros((AGENTS, DIM))
     M = np.zeros((AGENTS, MOM))
     if _k_att_edge is not None and EDGE_I.size:
@@ -133,13 +135,14 @@ def _position_jacobian(q, u, t):
         J[idx, :, idx, :] += _k_pos_agent(q, u, t, _P_POS_AGENT)[1].reshape(AGENTS, n, n)
     if _k_pos_edge is not None and EDGE_I.size:
         blocks = _k_pos_edge(q[EDGE_I], q[EDGE_J], u[EDGE_I], u[EDGE_J], t, _P_POS_EDGE)[2:]
-        for (a, b), blk in zip(((EDGE_I, EDGE_I), (EDGE_I, EDGE_J), (EDGE_J, EDGE_I), (EDGE_J, EDGE_J)), blocks):
+        pairs = ((EDGE_I, EDGE_I), (EDGE_I, EDGE_J), (EDGE_J, EDGE_I), (EDGE_J, EDGE_J))
+        for (a, b), blk in zip(pairs, blocks):
             np.add.at(J, (a, slice(None), b), blk.reshape(-1, n, n))
     return J.reshape(AGENTS * n, AGENTS * n)
 
 
 def _torque(R, W, t):
-    """``(tau, dtau/dOmega)``: the body torque (AGENTS, MOM) and its Jacobian (AGENTS, MOM, MOM)."""
+    """``(tau, dtau/dOmega)``: the body torque (AGENTS, MOM), its Jacobian (AGENTS, MOM, MOM)."""
     if _k_torque is None:
         return np.zeros((AGENTS, MOM)), np.zeros((AGENTS, MOM, MOM))
     tau, dtau = _k_torque(_flat(R), W, t, _P_TORQUE)
@@ -176,15 +179,16 @@ def _solve_positions(k, t, q, p, fatt):
         jac = np.diag(np.repeat(MASSES, DIM)) - 0.5 * h * _position_jacobian(q, u, t)
         u = u - np.linalg.solve(jac, G.reshape(-1)).reshape(AGENTS, DIM)
     raise StepFailure(f"{NAME}: the position step's Newton solve did not converge in "
-                      f"{NEWTON_MAX_ITERATIONS} iterations at step {k} (residual {res:.3e}); raise "
-                      "discretization.newton.max_iterations or take a smaller step", step=k,
+                      f"{NEWTON_MAX_ITERATIONS} iterations at step {k} (residual {res:.3e}); "
+                      "raise discretization.newton.max_iterations or take a smaller step", step=k,
                       iterations=NEWTON_MAX_ITERATIONS, residual=res)
 
 
 def _cayley(k, g):
     """``f`` with ``phi(f) = g + g x f + f (g . f) - 2 J f = 0`` per agent, by Newton from
     ``J^-1 g / 2`` (Lee, Leok and McClamroch's equation in Cayley coordinates, docs/math.md 14),
-    until ``|phi| <= 16 eps (|g| (1 + |f| + |f|^2) + 2 |J f|)`` or the update is below ``2 eps |f|``."""
+    until ``|phi| <= 16 eps (|g| (1 + |f| + |f|^2) + 2 |J f|)`` or the update is below
+    ``2 eps |f|``."""
     twoJ = 2.0 * INERTIA
     base = hat(g)
     idx = np.arange(3)
@@ -211,8 +215,9 @@ def _cayley(k, g):
         f = np.where(done[:, None], f, f - step)
         done |= small
     bad = int(np.flatnonzero(~done)[0])
-    raise StepFailure(f"{NAME}: the attitude step (Cayley Newton) of agent {bad} did not converge in "
-                      f"{NEWTON_MAX_ITERATIONS} iterations at step {k} (|h Pi + h^2/2 M| = "
+    raise StepFailure(f"{NAME}: the attitude step (Cayley Newton) of agent {bad} did not "
+                      f"converge in {NEWTON_MAX_ITERATIONS} iterations at step {k} "
+                      "(|h Pi + h^2/2 M| = "
                       f"{float(gmax[bad]):.3e}); take a smaller step", step=k,
                       iterations=NEWTON_MAX_ITERATIONS)
 
@@ -225,8 +230,9 @@ def _cayley_matrix(f):
 
 
 def _end_momentum(k, b, R1, t1):
-    """``Pi_{k+1} = b + h/2 tau(R_{k+1}, J^-1 Pi_{k+1}, t_{k+1})``: explicit when the torque does not
-    depend on Omega, else Newton with the exact Jacobian ``I - h/2 dtau/dOmega J^-1`` per agent."""
+    """``Pi_{k+1} = b + h/2 tau(R_{k+1}, J^-1 Pi_{k+1}, t_{k+1})``: explicit when the torque
+    does not depend on Omega, else Newton with the exact Jacobian ``I - h/2 dtau/dOmega J^-1``
+    per agent."""
     h = STEP
     if not IMPLICIT_TORQUE:
         return b + 0.5 * h * _torque(R1, b / INERTIA, t1)[0]
@@ -246,15 +252,17 @@ def _end_momentum(k, b, R1, t1):
             break
         jac = eye - 0.5 * h * dtau / INERTIA[:, None, :]
         Pi = Pi - np.linalg.solve(jac, r[..., None])[..., 0]
-    raise StepFailure(f"{NAME}: the end torque's Newton solve did not converge in {NEWTON_MAX_ITERATIONS} "
-                      f"iterations at step {k} (residual {res:.3e})", step=k,
+    raise StepFailure(f"{NAME}: the end torque's Newton solve did not converge in "
+                      f"{NEWTON_MAX_ITERATIONS} iterations at step {k} (residual {res:.3e})",
+                      step=k,
                       iterations=NEWTON_MAX_ITERATIONS, residual=res)
 
 
 def _advance(k, st, f0, M0):
     """One step from ``st`` with its forcing ``(f_k, M_k)``; returns the new state and its forcing.
 
-    1. ``g = h Pi_k + h^2/2 M_k``; 3-D: ``F_k`` from the Cayley Newton, 2-D: ``dtheta = arcsin(g/J)``;
+    1. ``g = h Pi_k + h^2/2 M_k``; 3-D: ``F_k`` from the Cayley Newton, 2-D:
+       ``dtheta = arcsin(g/J)``;
     2. ``R_{k+1} = R_k F_k`` (never re-projected);
     3. ``m u = p_k + h/2 (f_k + F(q_k, u))``, ``q_{k+1} = q_k + h u``,
        ``p_{k+1} = m u + h/2 (f_{k+1} + F(q_{k+1}, u))``;
@@ -272,9 +280,9 @@ def _advance(k, st, f0, M0):
         x = g[:, 0] / INERTIA[:, 0]
         if not np.all(np.abs(x) < 1.0):
             bad = int(np.flatnonzero(~(np.abs(x) < 1.0))[0])
-            raise StepFailure(f"{NAME}: the attitude step of agent {bad} has no solution at step {k}: "
-                              f"|h pi + h^2/2 M| / J = {abs(float(x[bad])):.3e} >= 1; take a smaller step",
-                              step=k)
+            raise StepFailure(f"{NAME}: the attitude step of agent {bad} has no solution at step "
+                              f"{k}: |h pi + h^2/2 M| / J = {abs(float(x[bad])):.3e} >= 1; take a "
+                              "smaller step", step=k)
         R1 = R + np.arcsin(x).reshape(R.shape)
         rotated = Pi + 0.5 * h * M0
     u = _solve_positions(k, t, q, p, f0)
@@ -312,8 +320,9 @@ def _attitudes(attitudes):
     R = _array(a, (AGENTS, 3, 3), "attitudes (rotation matrices or quaternions)")
     err = np.max(np.abs(np.einsum("sba,sbc->sac", R, R) - np.eye(3)))
     if not err <= 1e-10 or not np.all(np.linalg.det(R) > 0):
-        raise ValueError(f"{NAME}: attitudes are not rotation matrices (|R^T R - I| = {err:.1e}); expected "
-                         "orthogonal matrices with determinant 1, or unit quaternions [w, x, y, z]")
+        raise ValueError(f"{NAME}: attitudes are not rotation matrices (|R^T R - I| = {err:.1e}); "
+                         "expected orthogonal matrices with determinant 1, or unit quaternions "
+                         "[w, x, y, z]")
     return R
 
 
@@ -355,7 +364,7 @@ def step(state):
 
 
 def trajectory(q0, v0, steps, attitudes=None, angular_velocities=None, t0=0.0):
-    """Every state ``k = 0..steps``, stacked: a ``State`` of arrays with a leading axis ``steps + 1``."""
+    """Every state ``k = 0..steps``, stacked: a ``State`` of arrays, leading axis ``steps + 1``."""
     steps = int(steps)
     if steps < 0:
         raise ValueError(f"{NAME}: steps must be >= 0, got {steps}")
@@ -365,12 +374,13 @@ def trajectory(q0, v0, steps, attitudes=None, angular_velocities=None, t0=0.0):
     for k in range(steps):
         st, f, M = _advance(k, st, f, M)
         out.append(st)
-    return _public(State(np.array([s.t for s in out]), *(np.stack([s[m] for s in out]) for m in range(1, 5))))
+    stacked = (np.stack([s[m] for s in out]) for m in range(1, 5))
+    return _public(State(np.array([s.t for s in out]), *stacked))
 
 
 def simulate(q0, v0, steps, attitudes=None, angular_velocities=None, t0=0.0):
-    """``(positions, attitudes)``: positions (steps + 1, AGENTS, DIM); attitudes (steps + 1, AGENTS, 3, 3)
-    rotation matrices in 3-D, angles (steps + 1, AGENTS) in 2-D."""
+    """``(positions, attitudes)``: positions (steps + 1, AGENTS, DIM); attitudes
+    (steps + 1, AGENTS, 3, 3) rotation matrices in 3-D, angles (steps + 1, AGENTS) in 2-D."""
     tr = trajectory(q0, v0, steps, attitudes, angular_velocities, t0)
     return tr.q, tr.R
 
@@ -415,13 +425,13 @@ def energy(state):
     if _k_energy_edge is not None and EDGE_I.size:
         for b in range(q.shape[0]):
             Rf = R[b].reshape(AGENTS, ROT)
-            pot[b] = float(np.sum(_k_energy_edge(q[b][EDGE_I], q[b][EDGE_J], Rf[EDGE_I], Rf[EDGE_J],
-                                                 _P_ENERGY_EDGE)[0]))
+            V = _k_energy_edge(q[b][EDGE_I], q[b][EDGE_J], Rf[EDGE_I], Rf[EDGE_J], _P_ENERGY_EDGE)
+            pot[b] = float(np.sum(V[0]))
     out = kin + pot
     return float(out[0]) if single else out
 
 
 def orthogonality_error(R):
-    """``max |R^T R - I|`` over the agents (and states): how far attitudes are off the rotation group."""
+    """``max |R^T R - I|`` over the agents (and states): how far attitudes are off SO(3)."""
     Ra = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
     return float(np.max(np.abs(np.einsum("sba,sbc->sac", Ra, Ra) - np.eye(3))))

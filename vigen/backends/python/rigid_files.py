@@ -90,8 +90,17 @@ def _table(name: str, kern: RigidKernel, count: int) -> list[str]:
     if cols == 0:
         return [f"{name} = np.zeros(({count}, 0))"]
     flat = [repr(float(kern.values[c][r])) for r in range(count) for c in range(cols)]
-    return literal_lines(name, flat, "np.float64")[:-1] + [
-        literal_lines(name, flat, "np.float64")[-1] + f".reshape({count}, {cols})"]
+    return _reshaped(name, flat, count, cols)
+
+
+def _reshaped(name: str, flat: list[str], rows: int, cols: int) -> list[str]:
+    """``name = np.array([...]).reshape(rows, cols)``, under about 100 characters a line."""
+    lines = literal_lines(name, flat, "np.float64")
+    if len(lines[-1]) + 20 > 100:
+        lines = literal_lines(name, flat, "np.float64")
+        if len(lines) == 1:  # one line, too long once reshaped: break it
+            lines = [f"{name} = np.array([", *("    " + x + "," for x in flat), "], dtype=np.float64)"]
+    return lines[:-1] + [lines[-1] + f".reshape({rows}, {cols})"]
 
 
 def generate_python(kernels: RigidKernels, *, name: str, preamble: str, step: float, masses: tuple[float, ...],
@@ -117,9 +126,7 @@ def generate_python(kernels: RigidKernels, *, name: str, preamble: str, step: fl
         TEMPLATE, preamble=preamble, name=name, name_literal=repr(name), agents=s, dim=kernels.dim,
         rot=kernels.rot, mom=kernels.mom, step=repr(float(step)), edges=len(edges),
         masses="\n".join(literal_lines("MASSES", [repr(float(m)) for m in masses], "np.float64")),
-        inertia="\n".join(literal_lines("INERTIA", inertia, "np.float64")[:-1]
-                          + [literal_lines("INERTIA", inertia, "np.float64")[-1]
-                             + f".reshape({s}, {kernels.mom})"]),
+        inertia="\n".join(_reshaped("INERTIA", inertia, s, kernels.mom)),
         edge_i="\n".join(literal_lines("EDGE_I", ei, "np.int64")),
         edge_j="\n".join(literal_lines("EDGE_J", ej, "np.int64")),
         tables="\n".join(tables), functions="\n\n\n".join(functions), runtime=runtime_source(),
