@@ -89,6 +89,11 @@ def matrix_to_quat(R):
     return out.reshape(Ra.shape[:-2] + (4,))
 
 
+def _at(k):
+    """Where a failure happened: ``at step k`` of a trajectory, or ``in step()`` (k = -1)."""
+    return f"at step {k}" if k >= 0 else "in step()"
+
+
 def _flat(R):
     """Attitudes as the kernels read them: (AGENTS, 9) row-major, or (AGENTS, 1) angles in 2-D."""
     return R.reshape(AGENTS, ROT)
@@ -141,6 +146,83 @@ def _position_jacobian(q, u, t):
     return J.reshape(AGENTS * n, AGENTS * n)
 
 
+DENSE_MAX = 600
+"""Largest AGENTS * DIM whose position Newton matrix is formed dense and factored; above it the
+matrix is applied block by block and solved by BiCGSTAB (the dense matrix of 10^4 agents in 3-D
+would take 7 GB)."""
+
+
+def _position_blocks(q, u, t):
+    """The blocks of ``dF/du``: per agent (AGENTS, DIM, DIM), per edge the four (E, DIM, DIM)."""
+    n = DIM
+    agent = np.zeros((AGENTS, n, n))
+    if _k_pos_agent is not None:
+        agent += _k_pos_agent(q, u, t, _P_POS_AGENT)[1].reshape(AGENTS, n, n)
+    edge = ()
+    if _k_pos_edge is not None and EDGE_I.size:
+        blocks = _k_pos_edge(q[EDGE_I], q[EDGE_J], u[EDGE_I], u[EDGE_J], t, _P_POS_EDGE)[2:]
+        edge = tuple(b.reshape(-1, n, n) for b in blocks)
+    return agent, edge
+
+
+def _newton_solve(q, u, t, G):
+    """``x`` with ``(diag(m) - h/2 dF/du) x = G``: dense LU up to :data:`DENSE_MAX` unknowns, else
+    BiCGSTAB on the blocks with the block-diagonal part as preconditioner (to 1e-14 relative; the
+    outer Newton checks the true residual, so an inexact solve costs iterations, not accuracy)."""
+    h = STEP
+    if AGENTS * DIM <= DENSE_MAX:
+        jac = np.diag(np.repeat(MASSES, DIM)) - 0.5 * h * _position_jacobian(q, u, t)
+        return np.linalg.solve(jac, G.reshape(-1)).reshape(AGENTS, DIM)
+    agent, edge = _position_blocks(q, u, t)
+    diag = np.eye(DIM) * MASSES[:, None, None] - 0.5 * h * agent
+    if edge:
+        np.add.at(diag, EDGE_I, -0.5 * h * edge[0])
+        np.add.at(diag, EDGE_J, -0.5 * h * edge[3])
+    inv = np.linalg.inv(diag)
+
+    def apply(x):
+        y = MASSES[:, None] * x - 0.5 * h * np.einsum("sab,sb->sa", agent, x)
+        if edge:
+            xi, xj = x[EDGE_I], x[EDGE_J]
+            np.add.at(y, EDGE_I, -0.5 * h * (np.einsum("eab,eb->ea", edge[0], xi)
+                                             + np.einsum("eab,eb->ea", edge[1], xj)))
+            np.add.at(y, EDGE_J, -0.5 * h * (np.einsum("eab,eb->ea", edge[2], xi)
+                                             + np.einsum("eab,eb->ea", edge[3], xj)))
+        return y
+
+    def precondition(x):
+        return np.einsum("sab,sb->sa", inv, x)
+
+    x = precondition(G)
+    r = G - apply(x)
+    r0 = r.copy()
+    rho = alpha = omega = 1.0
+    v = pv = np.zeros_like(G)
+    target = 1e-14 * float(np.max(np.abs(G)))
+    for _ in range(200):
+        if float(np.max(np.abs(r))) <= target:
+            break
+        rho_new = float(np.sum(r0 * r))
+        if rho_new == 0.0:
+            break
+        beta = (rho_new / rho) * (alpha / omega)
+        pv = r + beta * (pv - omega * v)
+        y = precondition(pv)
+        v = apply(y)
+        alpha = rho_new / float(np.sum(r0 * v))
+        s = r - alpha * v
+        z = precondition(s)
+        w = apply(z)
+        ww = float(np.sum(w * w))
+        omega = float(np.sum(w * s)) / ww if ww > 0.0 else 0.0
+        x = x + alpha * y + omega * z
+        r = s - omega * w
+        rho = rho_new
+        if omega == 0.0:
+            break
+    return x
+
+
 def _torque(R, W, t):
     """``(tau, dtau/dOmega)``: the body torque (AGENTS, MOM), its Jacobian (AGENTS, MOM, MOM)."""
     if _k_torque is None:
@@ -176,10 +258,9 @@ def _solve_positions(k, t, q, p, fatt):
             return u
         if it == NEWTON_MAX_ITERATIONS:
             break
-        jac = np.diag(np.repeat(MASSES, DIM)) - 0.5 * h * _position_jacobian(q, u, t)
-        u = u - np.linalg.solve(jac, G.reshape(-1)).reshape(AGENTS, DIM)
+        u = u - _newton_solve(q, u, t, G)
     raise StepFailure(f"{NAME}: the position step's Newton solve did not converge in "
-                      f"{NEWTON_MAX_ITERATIONS} iterations at step {k} (residual {res:.3e}); "
+                      f"{NEWTON_MAX_ITERATIONS} iterations {_at(k)} (residual {res:.3e}); "
                       "raise discretization.newton.max_iterations or take a smaller step", step=k,
                       iterations=NEWTON_MAX_ITERATIONS, residual=res)
 
@@ -216,7 +297,7 @@ def _cayley(k, g):
         done |= small
     bad = int(np.flatnonzero(~done)[0])
     raise StepFailure(f"{NAME}: the attitude step (Cayley Newton) of agent {bad} did not "
-                      f"converge in {NEWTON_MAX_ITERATIONS} iterations at step {k} "
+                      f"converge in {NEWTON_MAX_ITERATIONS} iterations {_at(k)} "
                       "(|h Pi + h^2/2 M| = "
                       f"{float(gmax[bad]):.3e}); take a smaller step", step=k,
                       iterations=NEWTON_MAX_ITERATIONS)
@@ -253,7 +334,7 @@ def _end_momentum(k, b, R1, t1):
         jac = eye - 0.5 * h * dtau / INERTIA[:, None, :]
         Pi = Pi - np.linalg.solve(jac, r[..., None])[..., 0]
     raise StepFailure(f"{NAME}: the end torque's Newton solve did not converge in "
-                      f"{NEWTON_MAX_ITERATIONS} iterations at step {k} (residual {res:.3e})",
+                      f"{NEWTON_MAX_ITERATIONS} iterations {_at(k)} (residual {res:.3e})",
                       step=k,
                       iterations=NEWTON_MAX_ITERATIONS, residual=res)
 
@@ -280,9 +361,9 @@ def _advance(k, st, f0, M0):
         x = g[:, 0] / INERTIA[:, 0]
         if not np.all(np.abs(x) < 1.0):
             bad = int(np.flatnonzero(~(np.abs(x) < 1.0))[0])
-            raise StepFailure(f"{NAME}: the attitude step of agent {bad} has no solution at step "
-                              f"{k}: |h pi + h^2/2 M| / J = {abs(float(x[bad])):.3e} >= 1; take a "
-                              "smaller step", step=k)
+            raise StepFailure(f"{NAME}: the attitude step of agent {bad} has no solution "
+                              f"{_at(k)}: |h pi + h^2/2 M| / J = {abs(float(x[bad])):.3e} >= 1; "
+                              "take a smaller step", step=k)
         R1 = R + np.arcsin(x).reshape(R.shape)
         rotated = Pi + 0.5 * h * M0
     u = _solve_positions(k, t, q, p, f0)
@@ -293,7 +374,8 @@ def _advance(k, st, f0, M0):
     M1 = Mp1 + _torque(R1, Pi1 / INERTIA, t1)[0]
     new = State(t1, q1, p1, R1, Pi1)
     if not all(np.all(np.isfinite(x)) for x in (q1, p1, R1, Pi1)):
-        raise StepFailure(f"{NAME}: non-finite state at step {k + 1}", step=k + 1)
+        where = f"at step {k + 1}" if k >= 0 else "in step()"
+        raise StepFailure(f"{NAME}: non-finite state {where}", step=k + 1 if k >= 0 else -1)
     return new, f1, M1
 
 
@@ -432,6 +514,9 @@ def energy(state):
 
 
 def orthogonality_error(R):
-    """``max |R^T R - I|`` over the agents (and states): how far attitudes are off SO(3)."""
+    """``max |R^T R - I|`` over the agents (and states): how far attitudes are off SO(3); 0 in
+    2-D, where attitudes are angles."""
+    if DIM == 2:
+        return 0.0
     Ra = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
     return float(np.max(np.abs(np.einsum("sba,sbc->sac", Ra, Ra) - np.eye(3))))
