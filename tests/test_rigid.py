@@ -368,3 +368,36 @@ def test_a_matrix_in_arithmetic_is_a_spec_error_with_its_line(tmp_path: Path) ->
     spec = parse_spec_text(text, "s.yaml")
     with pytest.raises(SpecError, match="s.yaml:8: attitude.potential.expr: .*3 x 3 matrix"):
         derive_rigid(spec)
+
+
+@pytest.mark.slow
+def test_large_formations_solve_the_position_step_matrix_free(tmp_path: Path) -> None:
+    """Above DENSE_MAX unknowns the Newton matrix is applied by blocks (BiCGSTAB): same numbers."""
+    s = 205
+    agents = ", ".join("{mass: 1.0, inertia: [1, 2, 2.5]}" for _ in range(s))
+    edges = [[i, (i + 1) % s] for i in range(s)] + [[i, (i + 7) % s] for i in range(0, s, 5)]
+    text = textwrap.dedent(f"""\
+        name: ring
+        dimension: 3
+        agents: [{agents}]
+        graph: {{edges: {edges}}}
+        potential: {{type: distance, distance: 1.0}}
+        force: {{type: expression, expr: '-w*(v_i - v_j)*(1 + dot(v_i - v_j, v_i - v_j))', parameters: {{w: 3.0}}}}
+        attitude: {{potential: {{type: alignment, gain: 0.5}}, force: {{type: damping, gain: 0.1}}}}
+        discretization: {{step: 0.02, lagrangian: trapezoidal, force: trapezoidal}}
+        """)
+    module, spec = module_of(text, tmp_path)
+    assert s * 3 > module.DENSE_MAX
+    rng = np.random.default_rng(3)
+    ang = np.linspace(0, 2 * np.pi, s, endpoint=False)
+    q0 = np.stack([s / (2 * np.pi) * np.cos(ang), s / (2 * np.pi) * np.sin(ang), np.zeros(s)], 1)
+    q0 += rng.normal(0, 0.1, (s, 3))
+    quats = rng.normal(size=(s, 4))
+    data = (q0, rng.normal(0, 0.5, (s, 3)), quat_to_matrix(quats / np.linalg.norm(quats, axis=1, keepdims=True)),
+            rng.normal(0, 0.3, (s, 3)))
+    free = module.trajectory(data[0], data[1], 6, data[2], data[3])
+    module.DENSE_MAX = 10**9
+    dense = module.trajectory(data[0], data[1], 6, data[2], data[3])
+    assert np.abs(free.q - dense.q).max() <= 1e-13 and np.abs(free.p - dense.p).max() <= 1e-12
+    rep = compare(module, spec, steps=6, data=data)
+    assert rep.worst <= 1e-11, rep.line()
