@@ -401,3 +401,11 @@ def test_large_formations_solve_the_position_step_matrix_free(tmp_path: Path) ->
     assert np.abs(free.q - dense.q).max() <= 1e-13 and np.abs(free.p - dense.p).max() <= 1e-12
     rep = compare(module, spec, steps=6, data=data)
     assert rep.worst <= 1e-11, rep.line()
+
+
+def test_a_blow_up_expression_is_refused_before_it_is_differentiated() -> None:
+    e = "*".join(f"(frob(R_i, R_j) + {k})" for k in range(40))
+    spec = parse_spec_text(spec_text(attitude=f"attitude: {{potential: {{type: expression, expr: '{e}'}}}}"),
+                           "s.yaml")
+    with pytest.raises(SpecError, match="s.yaml:8: attitude.potential.expr: the derivatives .* VIGEN_MAX_JACOBIAN_OPS"):
+        derive_rigid(spec)

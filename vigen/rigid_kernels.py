@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import sympy as sp
 
-from .errors import UserError
+from .errors import SpecError, UserError
 from .expr import parse_expression
 from .model import TIME, build_model
 from .spec_model import Parameter, Spec
@@ -125,8 +125,40 @@ def _jac(f: tuple[sp.Expr, ...], xs: tuple[sp.Symbol, ...]) -> tuple[sp.Expr, ..
     return tuple(sp.diff(fa, x) for fa in f for x in xs)
 
 
+def _where(expr: object, path: str) -> tuple[object, str]:
+    """An expression of the spec (or None) and its field path, for :func:`_check_size`."""
+    return expr, path
+
+
+def _sized_jac(where: tuple[object, str], f: tuple[sp.Expr, ...], xs: tuple[sp.Symbol, ...], source: str) -> tuple[sp.Expr, ...]:
+    """:func:`_jac` after :func:`_check_size`."""
+    _check_size(where, f, xs, source)
+    return _jac(f, xs)
+
+
 def _values(params: tuple[Parameter, ...]) -> tuple[tuple[float, ...], ...]:
     return tuple(p.values for p in params)
+
+
+def _check_size(where: tuple[object, str], exprs: tuple[sp.Expr, ...], xs: tuple[sp.Symbol, ...],
+                source: str) -> None:
+    """Refuse derivatives whose estimated size exceeds the ``jacobian_ops`` ceiling before SymPy builds
+    them (as :func:`vigen.discrete._check_jacobian_size` does for point masses): the product rule
+    squares the size of a product of sums. ``where`` is the spec's expression (or None) and its path."""
+    from .expr import derivative_size
+    from .limits import limits_from_env
+
+    limit = limits_from_env().jacobian_ops
+    cap = 100 * limit
+    ops = 0
+    for e in exprs:
+        for x in xs:
+            ops = min(cap, ops + derivative_size(e, x, cap=cap))
+    if ops > limit:
+        expr, path = where
+        raise SpecError(source, getattr(expr, "line", None), path,
+                        f"the derivatives of the expression would have about {ops} operations; expected at most "
+                        f"{limit} (limit VIGEN_MAX_JACOBIAN_OPS): a smaller expression")
 
 
 def derive_rigid(spec: Spec) -> RigidKernels:
@@ -147,7 +179,8 @@ def derive_rigid(spec: Spec) -> RigidKernels:
     pos_agent = RigidKernel(
         "pos_agent", "agent",
         (("q", q), ("u", u), ("t", (t,)), ("par", apar)),
-        (("f", f_agent), ("dfdu", _jac(f_agent, u))),
+        (("f", f_agent), ("dfdu", _sized_jac(_where(spec.agent_force.expr if spec.agent_force else None,
+                                                       "agent_force.expr"), f_agent, u, spec.source))),
         apar, am.values)
     qi, qj, vi, vj = tuple(em.qi), tuple(em.qj), tuple(em.vi), tuple(em.vj)
     V = em.potential
@@ -160,8 +193,8 @@ def derive_rigid(spec: Spec) -> RigidKernels:
     pos_edge = RigidKernel(
         "pos_edge", "edge",
         (("qi", qi), ("qj", qj), ("ui", vi), ("uj", vj), ("t", (t,)), ("par", epar)),
-        (("fi", fi), ("fj", fj), ("dii", _jac(fi, vi)), ("dij", _jac(fi, vj)),
-         ("dji", _jac(fj, vi)), ("djj", _jac(fj, vj))),
+        (("fi", fi), ("fj", fj), ("dii", _sized_jac(_where(spec.force.expr, "force.expr"), fi, vi, spec.source)),
+         ("dij", _jac(fi, vj)), ("dji", _jac(fj, vi)), ("djj", _jac(fj, vj))),
         epar, em.values)
 
     # -- attitudes: the edge potential U(R_i, R_j, r) and the body torque
@@ -185,6 +218,7 @@ def derive_rigid(spec: Spec) -> RigidKernels:
         notes.append(f"attitude potential: {att.potential_expr.text}")
     else:
         U, upar, uvals = sp.Integer(0), (), ()
+    _check_size(_where(att.potential_expr, "attitude.potential.expr"), (U,), Ri_s + Rj_s + aqi + aqj, spec.source)
     Mi, Mj = moments(n, U, Ri_s), moments(n, U, Rj_s)
     att_edge = RigidKernel(
         "att_edge", "edge",
@@ -215,6 +249,7 @@ def derive_rigid(spec: Spec) -> RigidKernels:
         notes.append(f"body torque: {att.force_expr.text}")
     else:
         tau, tpar, tvals = tuple(sp.Integer(0) for _ in W_s), (), ()
+    _check_size(_where(att.force_expr, "attitude.force.expr"), tau, W_s, spec.source)
     torque = RigidKernel(
         "torque", "agent",
         (("R", R_s), ("W", W_s), ("t", (t,)), ("par", tpar)),
