@@ -581,6 +581,10 @@ def run_simulation(spec_path: str | Path, out_dir: str | Path = "simulations",
     spec = load_spec(spec_path)
     if spec.initial is None:
         raise missing_initial(spec_path)
+    if spec.rigid is not None:  # rigid agents: the LGVI and its comparisons (vigen.simulate_rigid)
+        from .simulate_rigid import run_rigid_simulation
+
+        return run_rigid_simulation(spec, out_dir, compare, horizon, backend, quiet)
     if spec.discretization.galerkin is not None:
         # its kernels are the augmented formation's: the vectorized energies and momenta of this
         # command do not read them yet (the stepper itself does, vigen.load)

@@ -1,0 +1,41 @@
+# Four rigid drones in 3-D (docs/math.md section 14): a square of side 2 with one diagonal by the
+# distance potential, velocity consensus, and, on the attitudes, the alignment potential
+# k tr(I - R_i^T R_j) per edge with a body damping torque -c Omega. The drones differ in mass and
+# in their principal inertias (a flat body: J_3 about 1.8 times J_1, J_2). They start at a common
+# altitude with a common climb rate: a square with one diagonal is rigid in its plane (and the
+# positions stay in it), while out of the plane it could fold about the diagonal. From scattered
+# attitudes and spins the formation reaches the square and aligns: `vigen simulate` on this spec
+# shows the edge-length errors and the largest angle between neighbours going to 0 over t = 20.
+name: rigid_formation
+dimension: 3
+agents:
+  - {mass: 1.0, inertia: [1.0, 1.0, 1.8]}
+  - {mass: 1.2, inertia: [1.2, 1.1, 2.0]}
+  - {mass: 0.9, inertia: [0.9, 1.0, 1.7]}
+  - {mass: 1.1, inertia: [1.1, 1.3, 2.2]}
+graph:
+  edges: [[0, 1], [1, 2], [2, 3], [3, 0], [0, 2]]
+potential:
+  type: distance
+  distance: [2.0, 2.0, 2.0, 2.0, 2.8284271247461903]  # the diagonal: 2 sqrt(2)
+force:
+  type: consensus
+  gain: 0.8
+attitude:
+  potential: {type: alignment, gain: 1.0}
+  force: {type: damping, gain: 2.0}
+discretization:
+  step: 0.01
+  lagrangian: trapezoidal
+  force: trapezoidal
+initial:
+  positions: [[0.0, 0.0, 1.0], [2.4, 0.3, 1.0], [2.2, 1.7, 1.0], [-0.3, 2.3, 1.0]]
+  velocities: [[0.3, -0.2, 0.1], [-0.1, 0.4, 0.1], [0.2, 0.1, 0.1], [-0.4, -0.3, 0.1]]
+  # unit quaternions [w, x, y, z]: rotations by 1.18, 0.76, 1.12 and 1.56 rad about scattered axes
+  attitudes:
+    - [0.830338757400545, 0.344934390360551, -0.431931256023430, 0.070662609456040]
+    - [0.928713048616190, -0.080643731351281, -0.038410663627122, -0.359879539351002]
+    - [0.848119770220008, -0.133207315592468, 0.511605588802579, 0.034761874813885]
+    - [0.712224880496921, -0.154241349497134, -0.366317024158655, -0.578582028339974]
+  angular_velocities: [[0.4, -0.3, 0.8], [-0.2, 0.5, -0.6], [0.3, 0.2, 0.5], [-0.5, -0.4, 0.3]]
+horizon: 20.0
