@@ -1,0 +1,383 @@
+"""Run a compiled rigid C stepper (``templates/c/rigid.c.jinja``) from Python through ctypes.
+
+:class:`CRigidStepper` has the API of the generated Python module of a rigid formation
+(``templates/python/rigid.py.jinja``): the constants, ``State``, ``start``, ``step``, ``trajectory``,
+``simulate``, ``momentum``, ``angular_momentum``, ``energy``, ``orthogonality_error`` and the
+quaternion conversions, with the same input checks and the same messages. The numbers are the C
+library's; inputs are checked and converted here (quaternions to matrices, the module's formulas).
+Calls into one process's rigid libraries are serialized by a lock: a large stepper keeps its work
+arrays in static storage, and every one keeps its failure record there.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import re
+import threading
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ...errors import StepFailure, VigenError
+from .compile import BAD_ARGUMENT, NONFINITE, NOT_CONVERGED, OK, load_library
+
+Array = NDArray[np.float64]
+_DP = ctypes.POINTER(ctypes.c_double)
+_IP = ctypes.POINTER(ctypes.c_int)
+_LP = ctypes.POINTER(ctypes.c_long)
+_LONG_MAX = 2 ** (8 * ctypes.sizeof(ctypes.c_long) - 1) - 1
+
+SYMBOLS = ("start", "step", "simulate", "energy", "momentum", "last_failure", "masses", "inertia", "edge_list")
+"""What a rigid C library exports (suffixes of ``<name>_``), checked when it is loaded."""
+
+FAILED_NONE, FAILED_CAYLEY, FAILED_ANGLE, FAILED_POSITIONS, FAILED_TORQUE, FAILED_STATE, FAILED_INPUT = range(7)
+"""``<NAME>_FAILED_*`` of the header: what ``<name>_last_failure`` says failed."""
+
+_LOCK = threading.RLock()
+
+
+class State(NamedTuple):
+    """One state of the integrator at time ``t``: positions ``q`` and momenta ``p``
+    (AGENTS, DIM); attitudes ``R`` (AGENTS, 3, 3) in 3-D, angles (AGENTS,) in 2-D; body angular
+    momenta ``Pi = J Omega`` (AGENTS, 3) in 3-D, (AGENTS,) in 2-D (the generated module's fields;
+    a trajectory stacks them with a leading axis)."""
+
+    t: Any
+    q: Any
+    p: Any
+    R: Any
+    Pi: Any
+
+
+RigidState = State
+
+
+def header_facts(header: Path, name: str) -> dict[str, Any]:
+    """The ``#define``\\ s of a rigid stepper's header: sizes, step, Newton settings and flags."""
+    try:
+        text = header.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise VigenError(f"{header}: cannot read the header of the rigid C stepper ({exc}); was the folder built "
+                         "with the C backend?") from None
+    up = re.escape(name.upper())
+    facts: dict[str, Any] = {}
+    for key, cast in (("AGENTS", int), ("DIM", int), ("ROT", int), ("MOM", int), ("STEP", float), ("EDGES", int),
+                      ("RIGID", int), ("ORDER", int), ("NEWTON_TOLERANCE", float), ("NEWTON_MAX_ITERATIONS", int),
+                      ("VELOCITY_FORCES", int), ("IMPLICIT_TORQUE", int), ("TIME_DEPENDENT", int),
+                      ("STATIC_WORK", int)):
+        m = re.search(rf"(?m)^#define {up}_{key} (\S+)", text)
+        if m is None:
+            raise VigenError(f"{header}: no {up}_{key}; is this a rigid C stepper? rebuild the folder")
+        try:
+            facts[key] = cast(m.group(1))
+        except ValueError:
+            raise VigenError(f"{header}: {up}_{key} is {m.group(1)!r}; rebuild the folder") from None
+    if facts["RIGID"] != 1 or facts["DIM"] not in (2, 3) or facts["AGENTS"] < 1 or facts["EDGES"] < 0 or (
+            (facts["ROT"], facts["MOM"]) != ((9, 3) if facts["DIM"] == 3 else (1, 1))):
+        raise VigenError(f"{header}: not the header of a rigid C stepper (RIGID, DIM, ROT, MOM); rebuild the folder")
+    return facts
+
+
+def _hat(x: ArrayLike) -> Array:
+    """``hat(x) y = x cross y``: ``(..., 3) -> (..., 3, 3)`` (the module's)."""
+    x = np.asarray(x, dtype=np.float64)
+    out = np.zeros(x.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -x[..., 2], x[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = x[..., 2], -x[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -x[..., 1], x[..., 0]
+    return out
+
+
+class CRigidStepper:
+    """ctypes wrapper of one compiled rigid stepper with the API of the generated Python module."""
+
+    SCHEME = "implicit"
+    ORDER = 2
+    RIGID = True
+    State = RigidState
+
+    def __init__(self, lib: ctypes.CDLL, name: str, facts: dict[str, Any]) -> None:
+        """``facts`` are the header's (:func:`header_facts`), ``lib`` the library compiled with it."""
+        self._lib = lib
+        self.NAME = name
+        self.AGENTS = s = int(facts["AGENTS"])
+        self.DIM = int(facts["DIM"])
+        self.ROT = int(facts["ROT"])
+        self.MOM = int(facts["MOM"])
+        self.STEP = float(facts["STEP"])
+        self.EDGES = int(facts["EDGES"])
+        self.ORDER = int(facts["ORDER"])
+        self.NEWTON_TOLERANCE = float(facts["NEWTON_TOLERANCE"])
+        self.NEWTON_MAX_ITERATIONS = int(facts["NEWTON_MAX_ITERATIONS"])
+        self.VELOCITY_FORCES = bool(facts["VELOCITY_FORCES"])
+        self.IMPLICIT_TORQUE = bool(facts["IMPLICIT_TORQUE"])
+        self.TIME_DEPENDENT = bool(facts["TIME_DEPENDENT"])
+        self.MASSES = np.array((ctypes.c_double * s).in_dll(lib, f"{name}_masses")[:], dtype=np.float64)
+        self.INERTIA = np.array((ctypes.c_double * (s * self.MOM)).in_dll(lib, f"{name}_inertia")[:],
+                                dtype=np.float64).reshape(s, self.MOM)
+        pairs = (ctypes.c_int * max(2 * self.EDGES, 2)).in_dll(lib, f"{name}_edge_list")[:2 * self.EDGES]
+        edges = np.array(pairs, dtype=np.int64).reshape(self.EDGES, 2)
+        self.EDGE_I, self.EDGE_J = edges[:, 0].copy(), edges[:, 1].copy()
+        f = self._fn
+        self._start = f("start", [_DP] * 8)
+        self._step = f("step", [ctypes.c_double] + [_DP] * 8)
+        self._simulate = f("simulate", [ctypes.c_long, ctypes.c_double] + [_DP] * 8)
+        self._energy = f("energy", [_DP] * 4, ctypes.c_double)
+        self._momentum = f("momentum", [_DP] * 6, None)
+        self._last_failure = f("last_failure", [_LP, _IP, _DP])
+
+    @classmethod
+    def from_files(cls, folder: str | Path, name: str, extra_flags: tuple[str, ...] = ()) -> CRigidStepper:
+        """Compile (or reuse from the cache) ``<name>.c`` of ``folder`` and wrap it; the sizes come
+        from ``<name>.h``, the header the library is compiled with."""
+        folder = Path(folder)
+        facts = header_facts(folder / f"{name}.h", name)
+        lib = load_library(folder, name, SYMBOLS, tuple(extra_flags))
+        return cls(lib, name, facts)
+
+    @property
+    def library(self) -> ctypes.CDLL:
+        return self._lib
+
+    def _fn(self, suffix: str, argtypes: list[Any], restype: Any = ctypes.c_int) -> Any:
+        fn = getattr(self._lib, f"{self.NAME}_{suffix}")
+        fn.argtypes = argtypes
+        fn.restype = restype
+        return fn
+
+    @staticmethod
+    def _ptr(a: Array | None) -> Any:
+        return None if a is None else a.ctypes.data_as(_DP)
+
+    # ------------------------------------------------------------------ inputs, as the module checks them
+
+    def _array(self, x: ArrayLike, shape: tuple[int, ...], what: str) -> Array:
+        a = np.array(x, dtype=np.float64)
+        if a.size != int(np.prod(shape)):
+            raise ValueError(f"{self.NAME}: {what} has shape {a.shape}; expected {shape}")
+        a = np.ascontiguousarray(a.reshape(shape))
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{self.NAME}: {what} is not finite")
+        return a
+
+    def hat(self, x: ArrayLike) -> Array:
+        """``hat(x) y = x cross y``: ``(..., 3) -> (..., 3, 3)``."""
+        return _hat(x)
+
+    def quat_to_matrix(self, quat: ArrayLike) -> Array:
+        """Rotation matrices of quaternions ``[w, x, y, z]`` (normalized first; a norm off 1 by more
+        than 1e-6 is a ValueError): ``R = (w^2 - |u|^2) I + 2 u u^T + 2 w hat(u)``."""
+        qa = np.asarray(quat, dtype=np.float64)
+        if qa.shape[-1:] != (4,):
+            raise ValueError(f"{self.NAME}: quaternions have 4 components, got shape {qa.shape}")
+        norm = np.linalg.norm(qa, axis=-1, keepdims=True)
+        if not np.all(np.abs(norm - 1.0) <= 1e-6):
+            raise ValueError(f"{self.NAME}: quaternions must have unit norm (within 1e-6)")
+        qa = qa / norm
+        w, u = qa[..., 0], qa[..., 1:]
+        uu = u[..., :, None] * u[..., None, :]
+        out = ((w * w - np.sum(u * u, axis=-1))[..., None, None] * np.eye(3) + 2.0 * uu
+               + 2.0 * w[..., None, None] * _hat(u))
+        return np.asarray(out, dtype=np.float64)
+
+    def matrix_to_quat(self, R: ArrayLike) -> Array:
+        """Unit quaternion ``[w, x, y, z]`` with ``w >= 0`` of rotation matrices (Shepperd's pivot):
+        ``(..., 3, 3) -> (..., 4)``."""
+        Ra = np.asarray(R, dtype=np.float64)
+        flat = Ra.reshape(-1, 3, 3)
+        out = np.empty((flat.shape[0], 4))
+        for k, m in enumerate(flat):
+            tr = m[0, 0] + m[1, 1] + m[2, 2]
+            cand = [1.0 + tr, 1.0 + 2.0 * m[0, 0] - tr, 1.0 + 2.0 * m[1, 1] - tr, 1.0 + 2.0 * m[2, 2] - tr]
+            piv = int(np.argmax(cand))
+            big = 0.5 * np.sqrt(cand[piv])
+            wx, wy, wz = m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]
+            xy, xz, yz = m[0, 1] + m[1, 0], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1]
+            rows = [[4 * big * big, wx, wy, wz], [wx, 4 * big * big, xy, xz],
+                    [wy, xy, 4 * big * big, yz], [wz, xz, yz, 4 * big * big]]
+            qq = np.asarray(rows[piv]) / (4 * big)
+            out[k] = (qq if qq[0] >= 0 else -qq) / np.linalg.norm(qq)
+        return out.reshape(Ra.shape[:-2] + (4,))
+
+    def _attitudes(self, attitudes: ArrayLike | None) -> Array | None:
+        """Attitudes as C takes them: 3-D matrices (AGENTS, 3, 3) from matrices or quaternions
+        (AGENTS, 4); 2-D angles (AGENTS, 1). None: the C default (identity, 0)."""
+        s = self.AGENTS
+        if attitudes is None:
+            return None
+        a = np.asarray(attitudes, dtype=np.float64)
+        if self.DIM == 2:
+            return self._array(a, (s, 1), "attitudes (one angle per agent)")
+        if a.shape == (s, 4):
+            return np.ascontiguousarray(self.quat_to_matrix(self._array(a, (s, 4), "attitudes (quaternions)")))
+        R = self._array(a, (s, 3, 3), "attitudes (rotation matrices or quaternions)")
+        err = np.max(np.abs(np.einsum("sba,sbc->sac", R, R) - np.eye(3)))
+        if not err <= 1e-10 or not np.all(np.linalg.det(R) > 0):
+            raise ValueError(f"{self.NAME}: attitudes are not rotation matrices (|R^T R - I| = {err:.1e}); expected "
+                             "orthogonal matrices with determinant 1, or unit quaternions [w, x, y, z]")
+        return R
+
+    def _initial(self, q0: ArrayLike, v0: ArrayLike, attitudes: ArrayLike | None,
+                 angular_velocities: ArrayLike | None) -> tuple[Array, Array, Array | None, Array | None]:
+        s, n = self.AGENTS, self.DIM
+        q = self._array(q0, (s, n), "q0")
+        v = self._array(v0, (s, n), "v0")
+        W = (None if angular_velocities is None
+             else self._array(angular_velocities, (s, self.MOM), "angular_velocities"))
+        return q, v, self._attitudes(attitudes), W
+
+    def _shapes(self, count: int | None = None) -> tuple[tuple[int, ...], ...]:
+        """Shapes of q, p, R, Pi as the library writes them (with a leading ``count``)."""
+        s, n = self.AGENTS, self.DIM
+        lead = () if count is None else (count,)
+        R = (s, 3, 3) if n == 3 else (s,)
+        Pi = (s, 3) if n == 3 else (s,)
+        return (lead + (s, n), lead + (s, n), lead + R, lead + Pi)
+
+    # ------------------------------------------------------------------ failures
+
+    def _failure(self, status: int, what: str) -> Exception:
+        """The error of a nonzero status, from the library's failure record (call under the lock)."""
+        step, agent, value = ctypes.c_long(0), ctypes.c_int(0), ctypes.c_double(0.0)
+        kind = int(self._last_failure(ctypes.byref(step), ctypes.byref(agent), ctypes.byref(value)))
+        k, i, x, it = int(step.value), int(agent.value), float(value.value), self.NEWTON_MAX_ITERATIONS
+        nm = self.NAME
+        at = f"at step {k}" if k >= 0 else "in step()"
+        if status == BAD_ARGUMENT or kind == FAILED_INPUT:
+            return ValueError(f"{nm}: {nm}_{what} refused its input (a non-finite number, steps < 0 or attitudes "
+                              "that are not rotations)")
+        if status == NOT_CONVERGED and kind == FAILED_CAYLEY:
+            return StepFailure(f"{nm}: the attitude step (Cayley Newton) of agent {i} did not converge in {it} "
+                               f"iterations {at} (|h Pi + h^2/2 M| = {x:.3e}); take a smaller step", step=k,
+                               iterations=it)
+        if status == NOT_CONVERGED and kind == FAILED_ANGLE:
+            return StepFailure(f"{nm}: the attitude step of agent {i} has no solution {at}: "
+                               f"|h pi + h^2/2 M| / J = {x:.3e} >= 1; take a smaller step", step=k)
+        if status == NOT_CONVERGED and kind == FAILED_POSITIONS:
+            return StepFailure(f"{nm}: the position step's Newton solve did not converge in {it} iterations "
+                               f"{at} (residual {x:.3e}); raise discretization.newton.max_iterations or take a "
+                               "smaller step", step=k, iterations=it, residual=x)
+        if status == NOT_CONVERGED and kind == FAILED_TORQUE:
+            return StepFailure(f"{nm}: the end torque's Newton solve did not converge in {it} iterations {at} "
+                               f"(residual {x:.3e})", step=k, iterations=it, residual=x)
+        if status == NONFINITE:
+            return StepFailure(f"{nm}: non-finite state {at}", step=k)
+        return StepFailure(f"{nm}: {nm}_{what} returned status {status} (failure record {kind})", step=k)
+
+    # ------------------------------------------------------------------ the module's API
+
+    def start(self, q0: ArrayLike, v0: ArrayLike, attitudes: ArrayLike | None = None,
+              angular_velocities: ArrayLike | None = None, t0: float = 0.0) -> RigidState:
+        """The initial state: ``p_0 = m v_0``, ``Pi_0 = J Omega_0`` (body frame), ``R_0`` from matrices
+        or unit quaternions ``[w, x, y, z]`` (angles in 2-D); None: the identity and zero."""
+        q, v, R, W = self._initial(q0, v0, attitudes, angular_velocities)
+        out = [np.empty(shape) for shape in self._shapes()]
+        with _LOCK:
+            st = self._start(self._ptr(q), self._ptr(v), self._ptr(R), self._ptr(W), *map(self._ptr, out))
+            if st != OK:
+                raise self._failure(st, "start")
+        return RigidState(float(t0), *out)
+
+    def step(self, state: Any) -> RigidState:
+        """The state one step ``STEP`` later: a ``State(t, q, p, R, Pi)``."""
+        if not isinstance(state, tuple) or len(state) != 5:
+            state = RigidState(*state)
+        s, n, mom = self.AGENTS, self.DIM, self.MOM
+        t = float(state[0])
+        q = self._array(state[1], (s, n), "q")
+        p = self._array(state[2], (s, n), "p")
+        R = self._array(state[3], (s, 3, 3) if n == 3 else (s, 1), "R")
+        Pi = self._array(state[4], (s, mom), "Pi")
+        if not math.isfinite(t):
+            raise ValueError(f"{self.NAME}: t is not finite")
+        out = [np.empty(shape) for shape in self._shapes()]
+        with _LOCK:
+            st = self._step(t, self._ptr(q), self._ptr(p), self._ptr(R), self._ptr(Pi), *map(self._ptr, out))
+            if st != OK:
+                raise self._failure(st, "step")
+        return RigidState(t + self.STEP, *out)
+
+    def trajectory(self, q0: ArrayLike, v0: ArrayLike, steps: int, attitudes: ArrayLike | None = None,
+                   angular_velocities: ArrayLike | None = None, t0: float = 0.0) -> RigidState:
+        """Every state ``k = 0..steps``, stacked: a ``State`` of arrays with a leading axis ``steps + 1``."""
+        steps = int(steps)
+        if steps < 0:
+            raise ValueError(f"{self.NAME}: steps must be >= 0, got {steps}")
+        if steps >= _LONG_MAX:
+            raise ValueError(f"{self.NAME}: steps must be below {_LONG_MAX}, got {steps}")
+        t0 = float(t0)
+        if not math.isfinite(t0):
+            raise ValueError(f"{self.NAME}: t0 is not finite")
+        q, v, R, W = self._initial(q0, v0, attitudes, angular_velocities)
+        out = [np.empty(shape) for shape in self._shapes(steps + 1)]
+        with _LOCK:
+            st = self._simulate(steps, t0, self._ptr(q), self._ptr(v), self._ptr(R), self._ptr(W),
+                                *map(self._ptr, out))
+            if st != OK:
+                raise self._failure(st, "simulate")
+        times = np.empty(steps + 1)
+        t = t0
+        for k in range(steps + 1):  # t_{k+1} = t_k + h, as the module and the library accumulate it
+            times[k] = t
+            t = t + self.STEP
+        return RigidState(times, *out)
+
+    def simulate(self, q0: ArrayLike, v0: ArrayLike, steps: int, attitudes: ArrayLike | None = None,
+                 angular_velocities: ArrayLike | None = None, t0: float = 0.0) -> tuple[Array, Array]:
+        """``(positions, attitudes)``: positions (steps + 1, AGENTS, DIM); attitudes (steps + 1, AGENTS, 3, 3)
+        rotation matrices in 3-D, angles (steps + 1, AGENTS) in 2-D."""
+        tr = self.trajectory(q0, v0, steps, attitudes, angular_velocities, t0)
+        return tr.q, tr.R
+
+    def _rows(self, state: Any) -> tuple[bool, list[Array]]:
+        """``(q, p, R, Pi)`` contiguous with a leading batch axis, as (B, AGENTS, ...)."""
+        s, n = self.AGENTS, self.DIM
+        q = np.asarray(state[1], dtype=np.float64)
+        single = q.ndim == 2
+        shape_R = (s, 3, 3) if n == 3 else (s,)
+        shape_Pi = (s, 3) if n == 3 else (s,)
+        parts = [np.ascontiguousarray(np.asarray(x, dtype=np.float64).reshape((-1,) + sh))
+                 for x, sh in ((state[1], (s, n)), (state[2], (s, n)), (state[3], shape_R), (state[4], shape_Pi))]
+        if len({a.shape[0] for a in parts}) != 1:
+            raise ValueError(f"{self.NAME}: q, p, R and Pi hold different numbers of states")
+        return single, parts
+
+    def _momenta(self, state: Any) -> tuple[bool, Array, Array]:
+        single, (q, p, R, Pi) = self._rows(state)
+        count = q.shape[0]
+        lin = np.empty((count, self.DIM))
+        ang = np.empty((count, 3 if self.DIM == 3 else 1))
+        for b in range(count):
+            self._momentum(self._ptr(q[b]), self._ptr(p[b]), self._ptr(R[b]), self._ptr(Pi[b]),
+                           self._ptr(lin[b]), self._ptr(ang[b]))
+        return single, lin, ang
+
+    def momentum(self, state: Any) -> Array:
+        """Total linear momentum ``sum_i p_i`` (DIM,); with a leading time axis, one row per state."""
+        single, lin, _ = self._momenta(state)
+        return lin[0] if single else lin
+
+    def angular_momentum(self, state: Any) -> Array:
+        """Total spatial angular momentum: 3-D ``sum_i (q_i x p_i + R_i Pi_i)`` (3,); 2-D the scalar
+        ``sum_i (q_i x p_i) + pi_i`` as (1,); with a leading time axis, one row per state."""
+        single, _, ang = self._momenta(state)
+        return ang[0] if single else ang
+
+    def energy(self, state: Any) -> Any:
+        """``sum |p_i|^2/(2 m_i) + sum 1/2 Omega_i . J_i Omega_i + sum_e (V_e + U_e)``; a float, or one
+        per state with a leading time axis."""
+        single, (q, p, R, Pi) = self._rows(state)
+        out = np.array([float(self._energy(self._ptr(q[b]), self._ptr(p[b]), self._ptr(R[b]), self._ptr(Pi[b])))
+                        for b in range(q.shape[0])])
+        return float(out[0]) if single else out
+
+    def orthogonality_error(self, R: ArrayLike) -> float:
+        """``max |R^T R - I|`` over the agents (and states): how far attitudes are off SO(3); 0 in
+        2-D, where attitudes are angles."""
+        if self.DIM == 2:
+            return 0.0
+        Ra = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+        return float(np.max(np.abs(np.einsum("sba,sbc->sac", Ra, Ra) - np.eye(3))))
