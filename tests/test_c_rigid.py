@@ -390,11 +390,13 @@ def test_cayley_failure_is_a_step_failure_and_keeps_the_states_before(built: Bui
     status, (qs, ps, Rs, Pis) = _raw_simulate(c, 60, q0, v0, R0, W0)
     assert status == 2
     kind, step, agent, gmax = _failure(c)
-    assert (kind, step) == (FAILED_CAYLEY, k) and f"agent {agent} " in str(pe.value) and f"{gmax:.3e}" in str(pe.value)
-    want = py.trajectory(q0, v0, k, R0, W0)
-    assert _rel(qs[:k + 1].reshape(want.q.shape), want.q) <= TIGHT
-    assert _rel(Pis[:k + 1].reshape(want.Pi.shape), want.Pi) <= TIGHT
-    assert np.all(np.isnan(qs[k + 1:])), "nothing is written past the failure"
+    # StepFailure.step is the state that could not be computed; the record names the step from k - 1
+    assert (kind, step) == (FAILED_CAYLEY, k - 1) and f"agent {agent} " in str(pe.value)
+    assert f"{gmax:.3e}" in str(pe.value)
+    want = py.trajectory(q0, v0, k - 1, R0, W0)
+    assert _rel(qs[:k].reshape(want.q.shape), want.q) <= TIGHT
+    assert _rel(Pis[:k].reshape(want.Pi.shape), want.Pi) <= TIGHT
+    assert np.all(np.isnan(qs[k:])), "nothing is written past the failure"
     # a huge step fails at once, in step() too
     huge = SPECS["cr_triangle"].replace("step: 0.01", "step: 3.0")
     pyh, ch = _both(built("cr_triangle", huge, tag="_huge"), "cr_triangle")

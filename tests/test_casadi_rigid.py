@@ -232,7 +232,7 @@ def test_a_failing_cayley_solve_raises_step_failure(tmp_path: Path) -> None:
         module.trajectory(q0, v0, 5, R0, W0)
     with pytest.raises(StepFailure, match=r"Cayley Newton\) of agent 1 did not converge") as info:
         cas.trajectory(q0, v0, 5, R0, W0)
-    assert info.value.step == py_info.value.step == 0
+    assert info.value.step == py_info.value.step == 1  # state 1 could not be computed
     assert "at step 0" in str(info.value)
     with pytest.raises(StepFailure, match=r"in step\(\).*Cayley"):
         cas.step(cas.start(q0, v0, R0, W0))
@@ -253,12 +253,12 @@ def test_a_cayley_failure_names_the_step_and_agent_it_happens_at(tmp_path: Path)
     with pytest.raises(StepFailure, match="Cayley Newton") as info:
         cas.trajectory(q0, v0, 200, R0, W0)
     k = py_info.value.step
-    assert info.value.step == k and k > 5
-    assert f"at step {k}" in str(info.value)
+    assert info.value.step == k and k > 5  # the state that could not be computed
+    assert f"at step {k - 1}" in str(info.value)
     agent = str(py_info.value).split("of agent ")[1].split()[0]
     assert f"of agent {agent} did not converge" in str(info.value)
     # the steps before are the module's
-    a, b = cas.trajectory(q0, v0, k, R0, W0), module.trajectory(q0, v0, k, R0, W0)
+    a, b = cas.trajectory(q0, v0, k - 1, R0, W0), module.trajectory(q0, v0, k - 1, R0, W0)
     assert relative(a.Pi, b.Pi) <= 1e-11
 
 
@@ -269,7 +269,7 @@ def test_a_two_d_step_without_solution_raises_step_failure(tmp_path: Path) -> No
         module.trajectory(q0, v0, 5, R0, W0)
     with pytest.raises(StepFailure, match="attitude step of agent 1 has no solution") as info:
         cas.trajectory(q0, v0, 5, R0, W0)
-    assert info.value.step == 0
+    assert info.value.step == 1
 
 
 def test_a_failing_position_solve_raises_step_failure(tmp_path: Path) -> None:
@@ -284,7 +284,7 @@ def test_a_failing_position_solve_raises_step_failure(tmp_path: Path) -> None:
         module.trajectory(q0, v0, 3, R0, W0)
     with pytest.raises(StepFailure, match="position step's Newton solve did not converge") as info:
         cas.trajectory(q0, v0, 3, R0, W0)
-    assert info.value.step == 0 and info.value.iterations == 1
+    assert info.value.step == 1 and info.value.iterations == 1
 
 
 def test_start_reads_quaternions_and_matrices_and_refuses_others(tmp_path: Path) -> None:

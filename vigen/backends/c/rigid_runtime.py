@@ -246,23 +246,24 @@ class CRigidStepper:
         k, i, x, it = int(step.value), int(agent.value), float(value.value), self.NEWTON_MAX_ITERATIONS
         nm = self.NAME
         at = f"at step {k}" if k >= 0 else "in step()"
+        nxt = k + 1 if k >= 0 else -1  # StepFailure.step: the state that could not be computed
         if status == BAD_ARGUMENT or kind == FAILED_INPUT:
             return ValueError(f"{nm}: {nm}_{what} refused its input (a non-finite number, steps < 0 or attitudes "
                               "that are not rotations)")
         if status == NOT_CONVERGED and kind == FAILED_CAYLEY:
             return StepFailure(f"{nm}: the attitude step (Cayley Newton) of agent {i} did not converge in {it} "
-                               f"iterations {at} (|h Pi + h^2/2 M| = {x:.3e}); take a smaller step", step=k,
+                               f"iterations {at} (|h Pi + h^2/2 M| = {x:.3e}); take a smaller step", step=nxt,
                                iterations=it)
         if status == NOT_CONVERGED and kind == FAILED_ANGLE:
             return StepFailure(f"{nm}: the attitude step of agent {i} has no solution {at}: "
-                               f"|h pi + h^2/2 M| / J = {x:.3e} >= 1; take a smaller step", step=k)
+                               f"|h pi + h^2/2 M| / J = {x:.3e} >= 1; take a smaller step", step=nxt)
         if status == NOT_CONVERGED and kind == FAILED_POSITIONS:
             return StepFailure(f"{nm}: the position step's Newton solve did not converge in {it} iterations "
                                f"{at} (residual {x:.3e}); raise discretization.newton.max_iterations or take a "
-                               "smaller step", step=k, iterations=it, residual=x)
+                               "smaller step", step=nxt, iterations=it, residual=x)
         if status == NOT_CONVERGED and kind == FAILED_TORQUE:
             return StepFailure(f"{nm}: the end torque's Newton solve did not converge in {it} iterations {at} "
-                               f"(residual {x:.3e})", step=k, iterations=it, residual=x)
+                               f"(residual {x:.3e})", step=nxt, iterations=it, residual=x)
         if status == NONFINITE:
             return StepFailure(f"{nm}: non-finite state {at}", step=k)
         return StepFailure(f"{nm}: {nm}_{what} returned status {status} (failure record {kind})", step=k)

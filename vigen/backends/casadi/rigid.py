@@ -153,7 +153,8 @@ class _Solve:
             status = "stopped on a singular Newton matrix or a non-finite value"
         what = self.what if agent is None else f"{self.what} of agent {agent}"
         raise StepFailure(f"{where}: {what} did not converge ({status}, {iterations} iterations, scaled "
-                          f"residual {worst:.3e}); take a smaller step", step=k, iterations=iterations,
+                          f"residual {worst:.3e}); take a smaller step", step=k + 1 if k >= 0 else -1,
+                          iterations=iterations,
                           residual=worst)
 
 
@@ -379,7 +380,8 @@ class CasadiRigidStepper:
             if not np.all(np.abs(x) < 1.0):
                 bad = int(np.flatnonzero(~(np.abs(x) < 1.0))[0])
                 raise StepFailure(f"{where}: the attitude step of agent {bad} has no solution: "
-                                  f"|h pi + h^2/2 M| / J = {abs(float(x[bad])):.3e} >= 1; take a smaller step", step=k)
+                                  f"|h pi + h^2/2 M| / J = {abs(float(x[bad])):.3e} >= 1; take a smaller step",
+                                  step=k + 1 if k >= 0 else -1)
             R1, rotated = self._rotate_fn(R, Pi, M0)
         u = (self._positions.numeric(where, k, q, p, f0, t) if self._positions is not None
              else self._chord_fn(q, p, f0, t))
@@ -388,7 +390,7 @@ class CasadiRigidStepper:
         Pi1 = self._end.numeric(where, k, b, R1, t) if self._end is not None else self._end_fn(b, R1, t)
         arr = [np.asarray(x, dtype=np.float64).reshape(-1) for x in (q1, p1, R1, Pi1)]
         if not all(np.all(np.isfinite(x)) for x in arr):
-            raise StepFailure(f"{self.NAME}: non-finite state at step {k + 1}", step=k + 1)
+            raise StepFailure(f"{self.NAME}: non-finite state at step {k + 1}", step=k + 1 if k >= 0 else -1)
         return State(t + h, arr[0].reshape(s, n), arr[1].reshape(s, n), arr[2].reshape(s, rot),
                      arr[3].reshape(s, mom))
 

@@ -94,6 +94,11 @@ def _at(k):
     return f"at step {k}" if k >= 0 else "in step()"
 
 
+def _next(k):
+    """``StepFailure.step``: the index of the state that could not be computed (-1 in step())."""
+    return k + 1 if k >= 0 else -1
+
+
 def _flat(R):
     """Attitudes as the kernels read them: (AGENTS, 9) row-major, or (AGENTS, 1) angles in 2-D."""
     return R.reshape(AGENTS, ROT)
@@ -258,10 +263,13 @@ def _solve_positions(k, t, q, p, fatt):
             return u
         if it == NEWTON_MAX_ITERATIONS:
             break
-        u = u - _newton_solve(q, u, t, G)
+        try:
+            u = u - _newton_solve(q, u, t, G)
+        except np.linalg.LinAlgError:  # a singular Newton matrix: reported as not converged
+            break
     raise StepFailure(f"{NAME}: the position step's Newton solve did not converge in "
                       f"{NEWTON_MAX_ITERATIONS} iterations {_at(k)} (residual {res:.3e}); "
-                      "raise discretization.newton.max_iterations or take a smaller step", step=k,
+                      "raise discretization.newton.max_iterations or take a smaller step", step=_next(k),
                       iterations=NEWTON_MAX_ITERATIONS, residual=res)
 
 
@@ -299,7 +307,7 @@ def _cayley(k, g):
     raise StepFailure(f"{NAME}: the attitude step (Cayley Newton) of agent {bad} did not "
                       f"converge in {NEWTON_MAX_ITERATIONS} iterations {_at(k)} "
                       "(|h Pi + h^2/2 M| = "
-                      f"{float(gmax[bad]):.3e}); take a smaller step", step=k,
+                      f"{float(gmax[bad]):.3e}); take a smaller step", step=_next(k),
                       iterations=NEWTON_MAX_ITERATIONS)
 
 
@@ -332,10 +340,13 @@ def _end_momentum(k, b, R1, t1):
         if it == NEWTON_MAX_ITERATIONS:
             break
         jac = eye - 0.5 * h * dtau / INERTIA[:, None, :]
-        Pi = Pi - np.linalg.solve(jac, r[..., None])[..., 0]
+        try:
+            Pi = Pi - np.linalg.solve(jac, r[..., None])[..., 0]
+        except np.linalg.LinAlgError:  # a singular Newton matrix: reported as not converged
+            break
     raise StepFailure(f"{NAME}: the end torque's Newton solve did not converge in "
                       f"{NEWTON_MAX_ITERATIONS} iterations {_at(k)} (residual {res:.3e})",
-                      step=k,
+                      step=_next(k),
                       iterations=NEWTON_MAX_ITERATIONS, residual=res)
 
 
@@ -363,7 +374,7 @@ def _advance(k, st, f0, M0):
             bad = int(np.flatnonzero(~(np.abs(x) < 1.0))[0])
             raise StepFailure(f"{NAME}: the attitude step of agent {bad} has no solution "
                               f"{_at(k)}: |h pi + h^2/2 M| / J = {abs(float(x[bad])):.3e} >= 1; "
-                              "take a smaller step", step=k)
+                              "take a smaller step", step=_next(k))
         R1 = R + np.arcsin(x).reshape(R.shape)
         rotated = Pi + 0.5 * h * M0
     u = _solve_positions(k, t, q, p, f0)
@@ -375,7 +386,7 @@ def _advance(k, st, f0, M0):
     new = State(t1, q1, p1, R1, Pi1)
     if not all(np.all(np.isfinite(x)) for x in (q1, p1, R1, Pi1)):
         where = f"at step {k + 1}" if k >= 0 else "in step()"
-        raise StepFailure(f"{NAME}: non-finite state {where}", step=k + 1 if k >= 0 else -1)
+        raise StepFailure(f"{NAME}: non-finite state {where}", step=_next(k))
     return new, f1, M1
 
 
@@ -434,7 +445,10 @@ def start(q0, v0, attitudes=None, angular_velocities=None, t0=0.0):
     v = _array(v0, (AGENTS, DIM), "v0")
     W = (np.zeros((AGENTS, MOM)) if angular_velocities is None
          else _array(angular_velocities, (AGENTS, MOM), "angular_velocities"))
-    st = State(float(t0), q, MASSES[:, None] * v, _attitudes(attitudes), INERTIA * W)
+    t0 = float(t0)
+    if not np.isfinite(t0):
+        raise ValueError(f"{NAME}: t0 = {t0!r} is not finite")
+    st = State(t0, q, MASSES[:, None] * v, _attitudes(attitudes), INERTIA * W)
     return _public(st)
 
 
