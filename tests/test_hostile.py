@@ -142,6 +142,7 @@ ALLOWLIST: dict[tuple[str, str], str] = {
         "lambdify prints and runs contains only SymPy's printing of them, whose symbols are "
         "validated identifiers (spec.IDENT_RE, no keywords, no '__' names) or vigen's own",
     ("vigen/simulate.py", "lambdify"): "same as vigen/reference_expr.py",
+    ("vigen/simulate_common.py", "lambdify"): "same as vigen/reference_expr.py (vigen simulate's kernels)",
     ("vigen/rigid_verify.py", "lambdify"): "same as vigen/reference_expr.py (the attitude expressions)",
     ("vigen/factor.py", "sympify"):
         "applied to SymPy expressions (and ints) built by vigen, never to text",

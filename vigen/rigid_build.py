@@ -79,10 +79,10 @@ def equations_markdown(spec: Spec, kernels: RigidKernels) -> str:
 
 def generate_rigid(spec: Spec) -> tuple[dict[str, bytes], RigidScheme, tuple[str, ...]]:
     """Every file of the folder (in memory), the scheme report and the notes."""
+    from ._version import tool_versions
     from .backends.c.rigid_files import generate_rigid_c, rigid_unsupported
     from .backends.python.rigid_files import generate_python
-    from ._version import tool_versions
-    from .build import preamble
+    from .provenance import preamble
     from .spec import normalized_spec
 
     spec_text, data_files = normalized_spec(spec)
@@ -119,9 +119,9 @@ def generate_rigid(spec: Spec) -> tuple[dict[str, bytes], RigidScheme, tuple[str
 
 
 def _rule_json(rule: object) -> dict[str, object]:
-    from .build import _rule_json as point_mass_rule
+    from .provenance import rule_json
 
-    return point_mass_rule(rule)
+    return rule_json(rule)
 
 
 def self_check_rigid(spec: Spec, files: dict[str, bytes]) -> list[str]:
@@ -139,8 +139,8 @@ def self_check_rigid(spec: Spec, files: dict[str, bytes]) -> list[str]:
     name = spec.name
     with quiet_numbers(), tempfile.TemporaryDirectory(prefix="check-", dir=private_temp_folder("selfcheck")) as tmp:
         folder = Path(tmp)
-        for fname, data in files.items():
-            (folder / fname).write_bytes(data)
+        for fname, blob in files.items():
+            (folder / fname).write_bytes(blob)
         module = load_python_module(folder / f"{name}.py", files[f"{name}.py"])
         data = initial_data(spec)
         try:
@@ -158,8 +158,9 @@ def self_check_rigid(spec: Spec, files: dict[str, bytes]) -> list[str]:
             except CompilerNotFound as exc:
                 notes.append(f"the C stepper was not compiled ({exc})")
                 return notes
-            got = c.trajectory(*data[:2], 12, *data[2:])
-            want = module.trajectory(*data[:2], 12, *data[2:])
+            q0, v0, R0, W0 = data
+            got = c.trajectory(q0, v0, 12, R0, W0)
+            want = module.trajectory(q0, v0, 12, R0, W0)
             gap = max(_rel(getattr(got, k), getattr(want, k)) for k in ("q", "p", "R", "Pi"))
             if not gap <= C_TOLERANCE:
                 raise VigenError(f"{spec.source}: internal error: the C rigid stepper disagrees with the Python "

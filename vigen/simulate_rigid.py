@@ -69,7 +69,7 @@ from .errors import UserError, VigenError
 from .fsio import Stage, interrupts_deferred, output_folder, read_folder, staged_folder
 from .plots import FIGURES
 from .plots_rigid import RIGID_FIGURES, rigid_figures
-from .simulate import (
+from .simulate_common import (
     CHUNK,
     Progress,
     _fresh_stepper,

@@ -73,6 +73,15 @@ State.__doc__ = """One state at time ``t``: positions ``q`` and momenta ``p`` (A
 (AGENTS, 3) in 3-D, (AGENTS,) in 2-D (the generated module's ``State``)."""
 
 
+def _expr(e: object) -> sp.Expr:
+    """A kernel output as a SymPy expression (the kernels' zeros may be plain ints)."""
+    if isinstance(e, sp.Expr):
+        return e
+    if isinstance(e, int):
+        return sp.Integer(e)
+    raise TypeError(f"not a SymPy expression: {type(e).__name__}")
+
+
 def _kernel_function(kern: RigidKernel) -> ca.Function:
     """The kernel as an SX function of one agent or edge: one input per kernel input, one output
     per kernel output, in the kernel's order."""
@@ -84,7 +93,7 @@ def _kernel_function(kern: RigidKernel) -> ca.Function:
         for a, s in enumerate(syms):
             table[s] = x[a]
     memo: dict[sp.Expr, ca.SX] = {}
-    outs = [ca.vertcat(*[to_sx(sp.sympify(e), table, memo) for e in out]) if out else ca.SX(0, 1)
+    outs = [ca.vertcat(*[to_sx(_expr(e), table, memo) for e in out]) if out else ca.SX(0, 1)
             for _, out in kern.outputs]
     return ca.Function(kern.name, ins, outs, [n for n, _ in kern.inputs], [n for n, _ in kern.outputs])
 
