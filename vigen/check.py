@@ -20,9 +20,9 @@ from .build import generate_from_folder
 from .derivative_verify import DerivativeReport, derivative_report
 from .errors import CheckFailure, StepFailure, UserError
 from .manifest import read_manifest
+from .rigid_verify import RigidReport
 from .runtime import load
 from .selfcheck import iteration_slack, quiet_numbers, unverifiable
-from .rigid_verify import RigidReport
 from .spec_model import Spec
 from .sweep_verify import SweepReport
 from .verify import Report, cross_verify, initial_data, verify

@@ -130,7 +130,8 @@ def _where(expr: object, path: str) -> tuple[object, str]:
     return expr, path
 
 
-def _sized_jac(where: tuple[object, str], f: tuple[sp.Expr, ...], xs: tuple[sp.Symbol, ...], source: str) -> tuple[sp.Expr, ...]:
+def _sized_jac(where: tuple[object, str], f: tuple[sp.Expr, ...], xs: tuple[sp.Symbol, ...],
+               source: str) -> tuple[sp.Expr, ...]:
     """:func:`_jac` after :func:`_check_size`."""
     _check_size(where, f, xs, source)
     return _jac(f, xs)

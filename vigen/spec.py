@@ -1081,7 +1081,8 @@ def _attitude(model: sm.AttitudeModel, agents: int | None, edges: int | None, re
     return Attitude(**out) if good else None
 
 
-def _attitude_rows(value: Any, key: str, agents: int, dim: int, report: _Report) -> tuple[tuple[float, ...], ...] | None:
+def _attitude_rows(value: Any, key: str, agents: int, dim: int,
+                   report: _Report) -> tuple[tuple[float, ...], ...] | None:
     """``initial.attitudes`` (unit quaternions in 3-D, angles in 2-D) or ``initial.angular_velocities``
     (3 numbers in 3-D, one in 2-D), one row per agent; quaternions are kept as written (the steppers
     normalize them)."""
@@ -1256,7 +1257,8 @@ def _spec_from_doc(doc: CommentedMap, filename: str, limits: Limits, base: str) 
                 discretization=disc, agent_force=terms["agent_force"], lagrangian=terms["lagrangian"],
                 initial=initial, horizon=None if horizon is None else float(horizon), runtime=runtime,
                 control=None if sound.get("control") is None else sound["control"].type, leaders=leaders,
-                rigid=rigid, source=filename, warnings=tuple(report.warnings), data_fields=tuple(sorted(report.origins)))
+                rigid=rigid, source=filename, warnings=tuple(report.warnings),
+                data_fields=tuple(sorted(report.origins)))
 
 
 def parse_spec_text(text: str, filename: str, limits: Limits | None = None, base: str | Path | None = None) -> Spec:
