@@ -51,6 +51,7 @@ import sympy as sp
 from numpy.typing import ArrayLike, NDArray
 
 from ...errors import StepFailure
+from ...rigid_inputs import RigidInputs
 from ...rigid_kernels import RigidKernel, RigidKernels, derive_rigid
 from ...spec_model import Spec
 from ..python.rigid_files import values_array
@@ -167,7 +168,7 @@ class _Solve:
                           residual=worst)
 
 
-class CasadiRigidStepper:
+class CasadiRigidStepper(RigidInputs):
     """The generated rigid module's API on CasADi, plus :attr:`step_function` (module docstring)."""
 
     SCHEME = "implicit"
@@ -405,50 +406,6 @@ class CasadiRigidStepper:
 
     # ------------------------------------------------------------------ the module's API
 
-    def _array(self, x: ArrayLike, shape: tuple[int, ...], what: str) -> Array:
-        a = np.array(x, dtype=np.float64)
-        if a.size != int(np.prod(shape)):
-            raise ValueError(f"{self.NAME}: {what} has shape {a.shape}; expected {shape}")
-        a = a.reshape(shape)
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"{self.NAME}: {what} is not finite")
-        return a
-
-    def _attitudes(self, attitudes: ArrayLike | None) -> Array:
-        s = self.AGENTS
-        if attitudes is None:
-            return np.tile(np.eye(3), (s, 1, 1)) if self.DIM == 3 else np.zeros((s, 1))
-        a = np.asarray(attitudes, dtype=np.float64)
-        if self.DIM == 2:
-            return self._array(a, (s, 1), "attitudes (one angle per agent)")
-        if a.shape == (s, 4):
-            return self.quat_to_matrix(self._array(a, (s, 4), "attitudes (quaternions)"))
-        R = self._array(a, (s, 3, 3), "attitudes (rotation matrices or quaternions)")
-        err = np.max(np.abs(np.einsum("sba,sbc->sac", R, R) - np.eye(3)))
-        if not err <= 1e-10 or not np.all(np.linalg.det(R) > 0):
-            raise ValueError(f"{self.NAME}: attitudes are not rotation matrices (|R^T R - I| = {err:.1e}); expected "
-                             "orthogonal matrices with determinant 1, or unit quaternions [w, x, y, z]")
-        return R
-
-    def quat_to_matrix(self, quat: ArrayLike) -> Array:
-        """Rotation matrices of unit quaternions ``[w, x, y, z]`` (the module's ``quat_to_matrix``)."""
-        qa = np.asarray(quat, dtype=np.float64)
-        if qa.shape[-1:] != (4,):
-            raise ValueError(f"{self.NAME}: quaternions have 4 components, got shape {qa.shape}")
-        norm = np.linalg.norm(qa, axis=-1, keepdims=True)
-        if not np.all(np.abs(norm - 1.0) <= 1e-6):
-            raise ValueError(f"{self.NAME}: quaternions must have unit norm (within 1e-6)")
-        qa = qa / norm
-        w, v = qa[..., 0], qa[..., 1:]
-        hv = np.zeros(v.shape[:-1] + (3, 3))
-        hv[..., 0, 1], hv[..., 0, 2] = -v[..., 2], v[..., 1]
-        hv[..., 1, 0], hv[..., 1, 2] = v[..., 2], -v[..., 0]
-        hv[..., 2, 0], hv[..., 2, 1] = -v[..., 1], v[..., 0]
-        vv = v[..., :, None] * v[..., None, :]
-        out: Array = ((w * w - np.sum(v * v, axis=-1))[..., None, None] * np.eye(3) + 2.0 * vv
-                      + 2.0 * w[..., None, None] * hv)
-        return out
-
     def _public(self, st: State) -> State:
         if self.DIM == 3:
             return State(st.t, st.q, st.p, st.R.reshape(st.R.shape[:-1] + (3, 3)) if st.R.shape[-1] == 9 else st.R,
@@ -534,10 +491,3 @@ class CasadiRigidStepper:
                          dtype=np.float64).reshape(B)
         return float(out[0]) if single else out
 
-    def orthogonality_error(self, R: ArrayLike) -> float:
-        """``max |R^T R - I|`` over the agents (and states); 0.0 in 2-D, where attitudes are angles
-        (the generated module reshapes the angles as 3 x 3 matrices there)."""
-        if self.DIM == 2:
-            return 0.0
-        Ra = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
-        return float(np.max(np.abs(np.einsum("sba,sbc->sac", Ra, Ra) - np.eye(3))))

@@ -1,0 +1,110 @@
+"""The input side of the rigid steppers' Python API, shared by the C wrapper and the CasADi stepper
+(docs/contract.md section 3.10): arrays checked for shape and finiteness, attitudes from rotation
+matrices or unit quaternions, and the orthogonality diagnostic. The generated Python module has
+the same functions of its own (``vigen/backends/python/rigid.py``, pasted: it runs without vigen)."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+Array = NDArray[np.float64]
+
+QUATERNION_TOLERANCE = 1e-6
+"""How far from 1 the norm of an input quaternion may be (it is normalized)."""
+ROTATION_TOLERANCE = 1e-10
+"""Largest ``|R^T R - I|`` of an input rotation matrix."""
+
+
+def hat(x: ArrayLike) -> Array:
+    """``hat(x) y = x cross y``: ``(..., 3) -> (..., 3, 3)``."""
+    a = np.asarray(x, dtype=np.float64)
+    out = np.zeros(a.shape[:-1] + (3, 3))
+    out[..., 0, 1], out[..., 0, 2] = -a[..., 2], a[..., 1]
+    out[..., 1, 0], out[..., 1, 2] = a[..., 2], -a[..., 0]
+    out[..., 2, 0], out[..., 2, 1] = -a[..., 1], a[..., 0]
+    return out
+
+
+class RigidInputs:
+    """Mixin of a rigid stepper with ``NAME``, ``AGENTS``, ``DIM`` and ``MOM``."""
+
+    NAME: str
+    AGENTS: int
+    DIM: int
+    MOM: int
+
+    def _array(self, x: ArrayLike, shape: tuple[int, ...], what: str) -> Array:
+        """``x`` as a contiguous float64 array of ``shape`` (ValueError: another size, not finite)."""
+        a = np.array(x, dtype=np.float64)
+        if a.size != int(np.prod(shape)):
+            raise ValueError(f"{self.NAME}: {what} has shape {a.shape}; expected {shape}")
+        a = np.ascontiguousarray(a.reshape(shape))
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{self.NAME}: {what} is not finite")
+        return a
+
+    def hat(self, x: ArrayLike) -> Array:
+        """``hat(x) y = x cross y``: ``(..., 3) -> (..., 3, 3)``."""
+        return hat(x)
+
+    def quat_to_matrix(self, quat: ArrayLike) -> Array:
+        """Rotation matrices of quaternions ``[w, x, y, z]`` (normalized first; a norm off 1 by more
+        than 1e-6 is a ValueError): ``R = (w^2 - |u|^2) I + 2 u u^T + 2 w hat(u)``."""
+        qa = np.asarray(quat, dtype=np.float64)
+        if qa.shape[-1:] != (4,):
+            raise ValueError(f"{self.NAME}: quaternions have 4 components, got shape {qa.shape}")
+        norm = np.linalg.norm(qa, axis=-1, keepdims=True)
+        if not np.all(np.abs(norm - 1.0) <= QUATERNION_TOLERANCE):
+            raise ValueError(f"{self.NAME}: quaternions must have unit norm (within 1e-6)")
+        qa = qa / norm
+        w, u = qa[..., 0], qa[..., 1:]
+        uu = u[..., :, None] * u[..., None, :]
+        out = ((w * w - np.sum(u * u, axis=-1))[..., None, None] * np.eye(3) + 2.0 * uu
+               + 2.0 * w[..., None, None] * hat(u))
+        return np.asarray(out, dtype=np.float64)
+
+    def matrix_to_quat(self, R: ArrayLike) -> Array:
+        """Unit quaternion ``[w, x, y, z]`` with ``w >= 0`` of rotation matrices (Shepperd's pivot on
+        the largest of ``1 + tr R`` and ``1 + 2 R_aa - tr R``): ``(..., 3, 3) -> (..., 4)``."""
+        Ra = np.asarray(R, dtype=np.float64)
+        flat = Ra.reshape(-1, 3, 3)
+        out = np.empty((flat.shape[0], 4))
+        for k, m in enumerate(flat):
+            tr = m[0, 0] + m[1, 1] + m[2, 2]
+            cand = [1.0 + tr, 1.0 + 2.0 * m[0, 0] - tr, 1.0 + 2.0 * m[1, 1] - tr, 1.0 + 2.0 * m[2, 2] - tr]
+            piv = int(np.argmax(cand))
+            big = 0.5 * np.sqrt(cand[piv])
+            wx, wy, wz = m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]
+            xy, xz, yz = m[0, 1] + m[1, 0], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1]
+            rows = [[4 * big * big, wx, wy, wz], [wx, 4 * big * big, xy, xz],
+                    [wy, xy, 4 * big * big, yz], [wz, xz, yz, 4 * big * big]]
+            qq = np.asarray(rows[piv]) / (4 * big)
+            out[k] = (qq if qq[0] >= 0 else -qq) / np.linalg.norm(qq)
+        return out.reshape(Ra.shape[:-2] + (4,))
+
+    def _attitudes(self, attitudes: ArrayLike | None) -> Array:
+        """Attitudes as the steppers keep them: 3-D matrices (AGENTS, 3, 3) from matrices or
+        quaternions (AGENTS, 4); 2-D angles (AGENTS, 1). None: the identity."""
+        s = self.AGENTS
+        if attitudes is None:
+            return np.tile(np.eye(3), (s, 1, 1)) if self.DIM == 3 else np.zeros((s, 1))
+        a = np.asarray(attitudes, dtype=np.float64)
+        if self.DIM == 2:
+            return self._array(a, (s, 1), "attitudes (one angle per agent)")
+        if a.shape == (s, 4):
+            return np.ascontiguousarray(self.quat_to_matrix(self._array(a, (s, 4), "attitudes (quaternions)")))
+        R = self._array(a, (s, 3, 3), "attitudes (rotation matrices or quaternions)")
+        err = np.max(np.abs(np.einsum("sba,sbc->sac", R, R) - np.eye(3)))
+        if not err <= ROTATION_TOLERANCE or not np.all(np.linalg.det(R) > 0):
+            raise ValueError(f"{self.NAME}: attitudes are not rotation matrices (|R^T R - I| = {err:.1e}); expected "
+                             "orthogonal matrices with determinant 1, or unit quaternions [w, x, y, z]")
+        return R
+
+    def orthogonality_error(self, R: ArrayLike) -> float:
+        """``max |R^T R - I|`` over the agents (and states): how far attitudes are off SO(3); 0 in
+        2-D, where attitudes are angles."""
+        if self.DIM == 2:
+            return 0.0
+        Ra = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+        return float(np.max(np.abs(np.einsum("sba,sbc->sac", Ra, Ra) - np.eye(3))))
