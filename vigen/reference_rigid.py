@@ -19,7 +19,10 @@ Potential, summed over the edges::
 
 (distance potential with gain ``kd`` (default 1), attitude alignment with gain ``ka``, and user
 edge potentials :class:`EdgePotential` given with their Euclidean derivatives ``dU/dR_i``,
-``dU/dR_j`` (``n x n``) and ``dU/dr`` (``n``)). Its forces on the positions are
+``dU/dR_j`` (``n x n``) and ``dU/dr`` (``n``)), plus an optional position potential given by its
+gradient (``RigidFormation.position_gradient``, e.g. a spec's expression potential) and an optional
+non-conservative position force ``F(q, v, t)`` (``RigidFormation.position_force``), with which the
+position step below is solved by scipy's hybr instead of the linear solve. Its forces on the positions are
 ``f_i = -dV/dq_i``; for an edge, ``-kd (|r|^2 - d^2) r - dU/dr`` on i and the opposite on j.
 The consensus force is ``F_i = -sum_{j in N_i} w_ij (v_i - v_j)``, i.e. ``F = -L_w v`` with
 ``L_w`` the weighted graph Laplacian (applied per coordinate).
