@@ -207,6 +207,8 @@ CASES = {
 @pytest.mark.parametrize("case", sorted(CASES))
 def test_generated_python_matches_the_reference(case: str, tmp_path: Path) -> None:
     module, spec = module_of(spec_text(**CASES[case]), tmp_path)  # type: ignore[arg-type]
+    long = [n for n, line in enumerate(Path(module.__file__).read_text().splitlines(), 1) if len(line) > 100]
+    assert not long, f"generated lines over 100 characters: {long}"
     rep = compare(module, spec, steps=150)
     assert rep.worst <= 1e-12, rep.line()
     assert rep.orthogonality <= 1e-13

@@ -87,7 +87,7 @@ def test_schema_names_the_structure() -> None:
     assert schema["additionalProperties"] is False
     assert set(schema["required"]) == {"name", "dimension", "agents", "graph", "potential", "force", "discretization"}
     assert set(top) == {"name", "dimension", "agents", "graph", "potential", "force", "agent_force", "lagrangian",
-                        "discretization", "initial", "horizon", "runtime", "control"}
+                        "discretization", "initial", "horizon", "runtime", "control", "attitude"}
     newton = schema["$defs"]["NewtonModel"]["properties"]
     assert newton["tolerance"]["minimum"] == 1e-15 and newton["tolerance"]["exclusiveMaximum"] == 1
     assert newton["max_iterations"]["maximum"] == 1000

@@ -269,7 +269,8 @@ def _solve_positions(k, t, q, p, fatt):
             break
     raise StepFailure(f"{NAME}: the position step's Newton solve did not converge in "
                       f"{NEWTON_MAX_ITERATIONS} iterations {_at(k)} (residual {res:.3e}); "
-                      "raise discretization.newton.max_iterations or take a smaller step", step=_next(k),
+                      "raise discretization.newton.max_iterations or take a smaller step",
+                      step=_next(k),
                       iterations=NEWTON_MAX_ITERATIONS, residual=res)
 
 
