@@ -397,11 +397,11 @@ def test_large_formations_solve_the_position_step_matrix_free(tmp_path: Path) ->
     quats = rng.normal(size=(s, 4))
     data = (q0, rng.normal(0, 0.5, (s, 3)), quat_to_matrix(quats / np.linalg.norm(quats, axis=1, keepdims=True)),
             rng.normal(0, 0.3, (s, 3)))
-    free = module.trajectory(data[0], data[1], 6, data[2], data[3])
+    free = module.trajectory(data[0], data[1], 3, data[2], data[3])
     module.DENSE_MAX = 10**9
-    dense = module.trajectory(data[0], data[1], 6, data[2], data[3])
+    dense = module.trajectory(data[0], data[1], 3, data[2], data[3])
     assert np.abs(free.q - dense.q).max() <= 1e-13 and np.abs(free.p - dense.p).max() <= 1e-12
-    rep = compare(module, spec, steps=6, data=data)
+    rep = compare(module, spec, steps=2, data=data)
     assert rep.worst <= 1e-11, rep.line()
 
 

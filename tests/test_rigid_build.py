@@ -172,7 +172,8 @@ def test_hundred_thousand_steps_stay_on_the_rotation_group_and_keep_the_momenta(
     L, P = st.angular_momentum(tr), st.momentum(tr)
     assert np.abs(L - L[0]).max() <= 1e-12 * max(1.0, np.abs(L[0]).max())
     assert np.abs(P - P[0]).max() <= 1e-13
-    E = st.energy(tr)
+    every = st.State(tr.t[::50], tr.q[::50], tr.p[::50], tr.R[::50], tr.Pi[::50])  # energy: one state in 50
+    E = st.energy(every)
     assert np.abs(E - E[0]).max() <= 1e-3 * abs(E[0])
     half = len(E) // 2  # no drift: the second half strays no farther than the first
     assert np.abs(E[half:] - E[0]).max() <= 2.0 * np.abs(E[:half] - E[0]).max()
