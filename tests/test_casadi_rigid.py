@@ -300,7 +300,7 @@ def test_start_reads_quaternions_and_matrices_and_refuses_others(tmp_path: Path)
         cas.start(q0, v0, attitudes=2 * np.tile(np.eye(3), (3, 1, 1)))
     with pytest.raises(ValueError, match="unit norm"):
         cas.start(q0, v0, attitudes=2 * np.array(QUATS))
-    with pytest.raises(ValueError, match="steps must be >= 0"):
+    with pytest.raises(ValueError, match="steps must be in 0"):
         cas.trajectory(q0, v0, -1, R0, W0)
     with pytest.raises(ValueError, match="q0 has shape"):
         cas.start(np.zeros((2, 3)), v0)

@@ -411,3 +411,39 @@ def test_a_blow_up_expression_is_refused_before_it_is_differentiated() -> None:
                            "s.yaml")
     with pytest.raises(SpecError, match="s.yaml:8: attitude.potential.expr: the derivatives .* VIGEN_MAX_JACOBIAN_OPS"):
         derive_rigid(spec)
+
+
+def test_inputs_are_checked_on_every_call(tmp_path: Path) -> None:
+    """Outside review: step() refuses attitudes that are not rotations, arrays of another shape are
+    refused (not reshaped), step counts are integers."""
+    module, spec = module_of(spec_text(), tmp_path)
+    q0, v0, R0, W0 = initial_data(spec)
+    st = module.start(q0, v0, R0, W0)
+    with pytest.raises(ValueError, match="rotation matrices"):
+        module.step(st._replace(R=2 * st.R))
+    with pytest.raises(ValueError, match="rotation matrices"):
+        module.step(st._replace(R=-st.R))
+    with pytest.raises(ValueError, match="q0 has shape"):
+        module.start(q0.reshape(9), v0, R0, W0)
+    with pytest.raises(ValueError, match="has shape"):
+        module.start(q0, v0, R0.reshape(3, 9), W0)
+    with pytest.raises(TypeError, match="integer"):
+        module.trajectory(q0, v0, 1.9, R0, W0)
+    with pytest.raises(TypeError, match="integer"):
+        module.trajectory(q0, v0, True, R0, W0)
+    with pytest.raises(ValueError, match="steps must be in"):
+        module.trajectory(q0, v0, 2**64, R0, W0)
+    with pytest.raises(ValueError, match="not finite"):
+        module.step(st._replace(t=float("nan")))
+
+
+def test_a_quaternion_typed_to_seven_digits_builds(tmp_path: Path) -> None:
+    """Outside review: a norm off 1 by 2.4e-8 is within the spec's 1e-6; the self check normalizes it."""
+    from vigen.build import build
+
+    text = spec_text().replace("[1.0, 0.0, 0.0, 0.0]", "[0.7071068, 0.7071068, 0, 0]")
+    (tmp_path / "spec.yaml").write_text(text)
+    art = build(tmp_path / "spec.yaml", tmp_path / "out")
+    assert art.name == "rig"
+    assert "energy 'paper' with rigid agents" in _error(spec_text().replace(
+        "force: trapezoidal}", "force: trapezoidal, energy: paper}"))

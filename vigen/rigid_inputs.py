@@ -37,8 +37,8 @@ class RigidInputs:
     def _array(self, x: ArrayLike, shape: tuple[int, ...], what: str) -> Array:
         """``x`` as a contiguous float64 array of ``shape`` (ValueError: another size, not finite)."""
         a = np.array(x, dtype=np.float64)
-        if a.size != int(np.prod(shape)):
-            raise ValueError(f"{self.NAME}: {what} has shape {a.shape}; expected {shape}")
+        if a.shape != tuple(shape) and not (shape[-1:] == (1,) and a.shape == tuple(shape[:-1])):
+            raise ValueError(f"{self.NAME}: {what} has shape {a.shape}; expected {tuple(shape)}")
         a = np.ascontiguousarray(a.reshape(shape))
         if not np.all(np.isfinite(a)):
             raise ValueError(f"{self.NAME}: {what} is not finite")
@@ -94,7 +94,10 @@ class RigidInputs:
             return self._array(a, (s, 1), "attitudes (one angle per agent)")
         if a.shape == (s, 4):
             return np.ascontiguousarray(self.quat_to_matrix(self._array(a, (s, 4), "attitudes (quaternions)")))
-        R = self._array(a, (s, 3, 3), "attitudes (rotation matrices or quaternions)")
+        return self._rotations(self._array(a, (s, 3, 3), "attitudes (rotation matrices or quaternions)"))
+
+    def _rotations(self, R: Array) -> Array:
+        """``R`` when every attitude is a rotation (``|R^T R - I| <= 1e-10``, det > 0), else ValueError."""
         err = np.max(np.abs(np.einsum("sba,sbc->sac", R, R) - np.eye(3)))
         if not err <= ROTATION_TOLERANCE or not np.all(np.linalg.det(R) > 0):
             raise ValueError(f"{self.NAME}: attitudes are not rotation matrices (|R^T R - I| = {err:.1e}); expected "
@@ -108,3 +111,12 @@ class RigidInputs:
             return 0.0
         Ra = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
         return float(np.max(np.abs(np.einsum("sba,sbc->sac", Ra, Ra) - np.eye(3))))
+
+    def _steps(self, steps: object) -> int:
+        """A step count: an integer in 0 .. 2^31 - 1 (TypeError for a float, a bool or a string)."""
+        if isinstance(steps, (bool, np.bool_)) or not isinstance(steps, (int, np.integer)):
+            raise TypeError(f"{self.NAME}: steps must be an integer, got {steps!r}")
+        n = int(steps)
+        if not 0 <= n < 2**31:
+            raise ValueError(f"{self.NAME}: steps must be in 0 .. 2^31 - 1, got {n}")
+        return n

@@ -157,7 +157,7 @@ def initial_data(spec: Spec, seed: int = 7) -> tuple[Array, Array, Array, Array]
         q0 = rng.uniform(-1.0, 1.0, (s, n)) * 2.0
         v0 = rng.uniform(-0.2, 0.2, (s, n))
     if ini is not None and ini.attitudes is not None:
-        R0 = (rr.quat_to_matrix(np.asarray(ini.attitudes, dtype=np.float64)) if n == 3
+        R0 = (rr.quat_to_matrix(_unit(np.asarray(ini.attitudes, dtype=np.float64))) if n == 3
               else np.asarray(ini.attitudes, dtype=np.float64)[:, 0])
     elif ini is None:
         rng = np.random.default_rng(seed + 1)

@@ -1145,6 +1145,9 @@ def _check_rigid_scheme(sound: dict[str, Any], disc: Discretization | None, repo
     if disc.start is not Start.LEGENDRE:
         where: Path_ = ("discretization", "start") if getattr(dm, "start", None) is not None else ("discretization",)
         report.error(where, f"start {disc.start.value!r} with rigid agents; expected start: legendre")
+    if disc.energy is not EnergyDefinition.DISCRETE:
+        report.error(("discretization", "energy"), f"energy {disc.energy.value!r} with rigid agents; expected no "
+                     "energy key (a rigid stepper reports the energy of each state, docs/math.md section 14)")
     for key, words in (("control", "control inputs"), ("runtime", "run-time parameters"),
                        ("lagrangian", "a user Lagrangian")):
         if sound.get(key) is not None:

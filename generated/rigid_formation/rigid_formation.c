@@ -479,6 +479,7 @@ static int rg_finite(const double *x, long count) {
     return 1;
 }
 
+/* max |x_k| (NaN if any entry is NaN): the Newton solves' stopping rules. */
 static double rg_max_abs(const double *x, long count) {
     double m = 0.0;
     long k;

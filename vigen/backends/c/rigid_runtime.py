@@ -216,6 +216,8 @@ class CRigidStepper(RigidInputs):
         q = self._array(state[1], (s, n), "q")
         p = self._array(state[2], (s, n), "p")
         R = self._array(state[3], (s, 3, 3) if n == 3 else (s, 1), "R")
+        if n == 3:
+            R = self._rotations(R)
         Pi = self._array(state[4], (s, mom), "Pi")
         if not math.isfinite(t):
             raise ValueError(f"{self.NAME}: t is not finite")
@@ -229,11 +231,7 @@ class CRigidStepper(RigidInputs):
     def trajectory(self, q0: ArrayLike, v0: ArrayLike, steps: int, attitudes: ArrayLike | None = None,
                    angular_velocities: ArrayLike | None = None, t0: float = 0.0) -> RigidState:
         """Every state ``k = 0..steps``, stacked: a ``State`` of arrays with a leading axis ``steps + 1``."""
-        steps = int(steps)
-        if steps < 0:
-            raise ValueError(f"{self.NAME}: steps must be >= 0, got {steps}")
-        if steps >= _LONG_MAX:
-            raise ValueError(f"{self.NAME}: steps must be below {_LONG_MAX}, got {steps}")
+        steps = self._steps(steps)
         t0 = float(t0)
         if not math.isfinite(t0):
             raise ValueError(f"{self.NAME}: t0 is not finite")

@@ -416,8 +416,13 @@ class CasadiRigidStepper(RigidInputs):
         if not isinstance(st, State):
             st = State(*st)
         s, n = self.AGENTS, self.DIM
-        return State(float(st.t), self._array(st.q, (s, n), "q"), self._array(st.p, (s, n), "p"),
-                     self._array(st.R, (s, self.ROT), "R"), self._array(st.Pi, (s, self.MOM), "Pi"))
+        t = float(st.t)
+        if not np.isfinite(t):
+            raise ValueError(f"{self.NAME}: t = {t!r} is not finite")
+        R = (self._rotations(self._array(st.R, (s, 3, 3), "R")).reshape(s, 9) if n == 3
+             else self._array(st.R, (s, 1), "R"))
+        return State(t, self._array(st.q, (s, n), "q"), self._array(st.p, (s, n), "p"),
+                     R, self._array(st.Pi, (s, self.MOM), "Pi"))
 
     def start(self, q0: ArrayLike, v0: ArrayLike, attitudes: ArrayLike | None = None,
               angular_velocities: ArrayLike | None = None, t0: float = 0.0) -> State:
@@ -429,6 +434,8 @@ class CasadiRigidStepper(RigidInputs):
         W = (np.zeros((s, mom)) if angular_velocities is None
              else self._array(angular_velocities, (s, mom), "angular_velocities"))
         R = self._attitudes(attitudes).reshape(s, self.ROT)
+        if not np.isfinite(float(t0)):
+            raise ValueError(f"{self.NAME}: t0 = {t0!r} is not finite")
         return self._public(State(float(t0), q, self.MASSES[:, None] * v, R, self.INERTIA * W))
 
     def step(self, state: Any) -> State:
@@ -438,9 +445,7 @@ class CasadiRigidStepper(RigidInputs):
     def trajectory(self, q0: ArrayLike, v0: ArrayLike, steps: int, attitudes: ArrayLike | None = None,
                    angular_velocities: ArrayLike | None = None, t0: float = 0.0) -> State:
         """Every state ``k = 0..steps``, stacked: a ``State`` of arrays with a leading axis ``steps + 1``."""
-        steps = int(steps)
-        if steps < 0:
-            raise ValueError(f"{self.NAME}: steps must be >= 0, got {steps}")
+        steps = self._steps(steps)
         st = self._inner(self.start(q0, v0, attitudes, angular_velocities, t0))
         out = [st]
         for k in range(steps):

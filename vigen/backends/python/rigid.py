@@ -392,9 +392,11 @@ def _advance(k, st, f0, M0):
 
 
 def _array(x, shape, what):
+    """``x`` as float64 of ``shape`` (2-D angles: the trailing axis of one may be left out)."""
     a = np.array(x, dtype=np.float64)
-    if a.size != int(np.prod(shape)):
-        raise ValueError(f"{NAME}: {what} has shape {a.shape}; expected {shape}")
+    one = shape[-1:] == (1,) and a.shape == tuple(shape[:-1])
+    if a.shape != tuple(shape) and not one:
+        raise ValueError(f"{NAME}: {what} has shape {a.shape}; expected {tuple(shape)}")
     a = a.reshape(shape)
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{NAME}: {what} is not finite")
@@ -411,7 +413,12 @@ def _attitudes(attitudes):
         return _array(a, (AGENTS, 1), "attitudes (one angle per agent)")
     if a.shape == (AGENTS, 4):
         return quat_to_matrix(_array(a, (AGENTS, 4), "attitudes (quaternions)"))
-    R = _array(a, (AGENTS, 3, 3), "attitudes (rotation matrices or quaternions)")
+    return _rotations(_array(a, (AGENTS, 3, 3), "attitudes (rotation matrices or quaternions)"))
+
+
+def _rotations(R):
+    """``R`` itself when every agent's attitude is a rotation (``|R^T R - I| <= 1e-10``, det > 0),
+    else ValueError: the scheme keeps rotations, it does not make them."""
     err = np.max(np.abs(np.einsum("sba,sbc->sac", R, R) - np.eye(3)))
     if not err <= 1e-10 or not np.all(np.linalg.det(R) > 0):
         raise ValueError(f"{NAME}: attitudes are not rotation matrices (|R^T R - I| = {err:.1e}); "
@@ -435,7 +442,11 @@ def _inner(st):
     q = _array(st.q, (AGENTS, DIM), "q")
     p = _array(st.p, (AGENTS, DIM), "p")
     R = _array(st.R, (AGENTS, 3, 3) if DIM == 3 else (AGENTS, 1), "R")
+    if DIM == 3:
+        R = _rotations(R)
     Pi = _array(st.Pi, (AGENTS, MOM), "Pi")
+    if not np.isfinite(t):
+        raise ValueError(f"{NAME}: t = {t!r} is not finite")
     return State(t, q, p, R, Pi)
 
 
@@ -462,9 +473,11 @@ def step(state):
 
 def trajectory(q0, v0, steps, attitudes=None, angular_velocities=None, t0=0.0):
     """Every state ``k = 0..steps``, stacked: a ``State`` of arrays, leading axis ``steps + 1``."""
+    if isinstance(steps, (bool, np.bool_)) or not isinstance(steps, (int, np.integer)):
+        raise TypeError(f"{NAME}: steps must be an integer, got {steps!r}")
     steps = int(steps)
-    if steps < 0:
-        raise ValueError(f"{NAME}: steps must be >= 0, got {steps}")
+    if not 0 <= steps < 2**31:
+        raise ValueError(f"{NAME}: steps must be in 0 .. 2^31 - 1, got {steps}")
     st = _inner(start(q0, v0, attitudes, angular_velocities, t0))
     out = [st]
     f, M = _forcing(st.t, st.q, st.R, st.Pi)
