@@ -408,9 +408,10 @@ def _advance(k, st, f0, M0):
 
 
 def _array(x, shape, what):
-    """``x`` as float64 of exactly ``shape`` (a trailing axis of one may be left out: 2-D angles)."""
+    """``x`` as float64 of ``shape`` (2-D angles: the trailing axis of one may be left out)."""
     a = np.array(x, dtype=np.float64)
-    if a.shape != tuple(shape) and not (shape[-1:] == (1,) and a.shape == tuple(shape[:-1])):
+    one = shape[-1:] == (1,) and a.shape == tuple(shape[:-1])
+    if a.shape != tuple(shape) and not one:
         raise ValueError(f"{NAME}: {what} has shape {a.shape}; expected {tuple(shape)}")
     a = a.reshape(shape)
     if not np.all(np.isfinite(a)):
