@@ -106,6 +106,23 @@ initial:
   attitudes: [0.1, -0.4, 0.8, 1.2]
   angular_velocities: [0.3, -0.2, 0.5, 0.0]
 """,
+    # 2-D with no iterating solve at all (no velocity force, no torque): the outside review found its
+    # C did not compile under -Werror (an unused helper)
+    "cr_plane_explicit": """name: cr_plane_explicit
+dimension: 2
+agents: [{mass: 1.0, inertia: 0.5}, {mass: 1.5, inertia: 0.7}, {mass: 0.8, inertia: 0.4}]
+graph: {edges: [[0, 1], [1, 2], [2, 0]]}
+potential: {type: distance, distance: 1.5}
+force: {type: none}
+attitude:
+  potential: {type: alignment, gain: 0.6}
+discretization: {step: 0.01, lagrangian: trapezoidal, force: trapezoidal}
+initial:
+  positions: [[0, 0], [1.4, 0.1], [0.6, 1.3]]
+  velocities: [[0.1, 0], [0, 0.2], [-0.1, 0]]
+  attitudes: [0.1, -0.4, 0.8]
+  angular_velocities: [0.3, -0.2, 0.5]
+""",
     # 3-D expression torque -c Omega (no matrix), per-edge alignment gains, no consensus
     "cr_torque": """name: cr_torque
 dimension: 3
@@ -176,7 +193,7 @@ initial:
     "cr_ring": _ring("cr_ring", 30),
 }
 
-AGREEMENT = ["cr_triangle", "cr_free", "cr_plane", "cr_torque", "cr_cubic", "cr_plane_cubic"]
+AGREEMENT = ["cr_triangle", "cr_free", "cr_plane", "cr_plane_explicit", "cr_torque", "cr_cubic", "cr_plane_cubic"]
 
 
 class Built:
