@@ -447,3 +447,9 @@ def test_a_quaternion_typed_to_seven_digits_builds(tmp_path: Path) -> None:
     assert art.name == "rig"
     assert "energy 'paper' with rigid agents" in _error(spec_text().replace(
         "force: trapezoidal}", "force: trapezoidal, energy: paper}"))
+
+
+def test_a_bad_inertia_is_one_error_not_two() -> None:
+    """Outside review: an inertia the schema refuses is not also reported as 'no rigid agents'."""
+    msg = _error(spec_text().replace("inertia: [1.0, 2.0, 2.5]", "inertia: [1.0, -2.0, 2.5]", 1))
+    assert "without rigid agents" not in msg

@@ -1190,7 +1190,8 @@ def _spec_from_doc(doc: CommentedMap, filename: str, limits: Limits, base: str) 
     initial = (_initial(sound["initial"], agents, dim, report) if sound.get("initial") is not None else None)
     inertias = _inertias(sound["agents"], dim, report) if "agents" in sound else None
     rigid: Rigid | None = None
-    if inertias is None and _has_rigid_keys(sound) and not _any_inertia(sound.get("agents")):
+    # (only when the agents were readable: a bad inertia is its own error, not "no rigid agents")
+    if inertias is None and "agents" in sound and _has_rigid_keys(sound) and not _any_inertia(sound["agents"]):
         where_r: Path_ = ("attitude",) if sound.get("attitude") is not None else ("initial",)
         report.error(where_r, "an attitude model or initial attitudes without rigid agents; expected agents with "
                               "an inertia each (agents: [{mass: m, inertia: [J1, J2, J3]}, ...])")
