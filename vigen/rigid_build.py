@@ -34,7 +34,6 @@ class RigidScheme:
 
     reason: str
     order: int = ORDER
-    scheme_class: str = "implicit"
 
 
 def reason_of(spec: Spec, kernels: RigidKernels) -> str:
@@ -82,7 +81,7 @@ def generate_rigid(spec: Spec) -> tuple[dict[str, bytes], RigidScheme, tuple[str
     from ._version import tool_versions
     from .backends.c.rigid_files import generate_rigid_c, rigid_unsupported
     from .backends.python.rigid_files import generate_python
-    from .provenance import preamble
+    from .provenance import preamble, rule_json
     from .spec import normalized_spec
 
     spec_text, data_files = normalized_spec(spec)
@@ -108,7 +107,7 @@ def generate_rigid(spec: Spec) -> tuple[dict[str, bytes], RigidScheme, tuple[str
     manifest = Manifest.create(
         name=spec.name, scheme="implicit", reason=reason, kronecker=False, order=ORDER, start=d.start.value,
         step=d.step, agents=spec.agents, dimension=spec.dimension, edges=len(spec.edges),
-        rules={k: _rule_json(r) for k, r in (("lagrangian", d.lagrangian), ("potential", d.potential_rule),
+        rules={k: rule_json(r) for k, r in (("lagrangian", d.lagrangian), ("potential", d.potential_rule),
                                              ("force", d.force))},
         preset=None, consistency={"consistent": True, "equation": "the trapezoidal split (docs/math.md 14)"},
         energy=d.energy.value, c_backend="generated" if skipped is None else f"skipped: {skipped}",
@@ -116,12 +115,6 @@ def generate_rigid(spec: Spec) -> tuple[dict[str, bytes], RigidScheme, tuple[str
     files["manifest.json"] = manifest.to_json()
     notes = () if skipped is None else (f"no C stepper: {skipped}",)
     return files, RigidScheme(reason), notes
-
-
-def _rule_json(rule: object) -> dict[str, object]:
-    from .provenance import rule_json
-
-    return rule_json(rule)
 
 
 def self_check_rigid(spec: Spec, files: dict[str, bytes]) -> list[str]:

@@ -1,12 +1,15 @@
 """The input side of the rigid steppers' Python API, shared by the C wrapper and the CasADi stepper
 (docs/contract.md section 3.10): arrays checked for shape and finiteness, attitudes from rotation
 matrices or unit quaternions, and the orthogonality diagnostic. The generated Python module has
-the same functions of its own (``vigen/backends/python/rigid.py``, pasted: it runs without vigen)."""
+the same functions of its own (``vigen/backends/python/rigid.py``, pasted: it runs without vigen);
+``hat`` and ``matrix_to_quat`` are the reference's (:mod:`vigen.reference_rigid`)."""
 
 from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from .reference_rigid import hat, matrix_to_quat
 
 Array = NDArray[np.float64]
 
@@ -14,16 +17,6 @@ QUATERNION_TOLERANCE = 1e-6
 """How far from 1 the norm of an input quaternion may be (it is normalized)."""
 ROTATION_TOLERANCE = 1e-10
 """Largest ``|R^T R - I|`` of an input rotation matrix."""
-
-
-def hat(x: ArrayLike) -> Array:
-    """``hat(x) y = x cross y``: ``(..., 3) -> (..., 3, 3)``."""
-    a = np.asarray(x, dtype=np.float64)
-    out = np.zeros(a.shape[:-1] + (3, 3))
-    out[..., 0, 1], out[..., 0, 2] = -a[..., 2], a[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = a[..., 2], -a[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -a[..., 1], a[..., 0]
-    return out
 
 
 class RigidInputs:
@@ -65,23 +58,9 @@ class RigidInputs:
         return np.asarray(out, dtype=np.float64)
 
     def matrix_to_quat(self, R: ArrayLike) -> Array:
-        """Unit quaternion ``[w, x, y, z]`` with ``w >= 0`` of rotation matrices (Shepperd's pivot on
-        the largest of ``1 + tr R`` and ``1 + 2 R_aa - tr R``): ``(..., 3, 3) -> (..., 4)``."""
-        Ra = np.asarray(R, dtype=np.float64)
-        flat = Ra.reshape(-1, 3, 3)
-        out = np.empty((flat.shape[0], 4))
-        for k, m in enumerate(flat):
-            tr = m[0, 0] + m[1, 1] + m[2, 2]
-            cand = [1.0 + tr, 1.0 + 2.0 * m[0, 0] - tr, 1.0 + 2.0 * m[1, 1] - tr, 1.0 + 2.0 * m[2, 2] - tr]
-            piv = int(np.argmax(cand))
-            big = 0.5 * np.sqrt(cand[piv])
-            wx, wy, wz = m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]
-            xy, xz, yz = m[0, 1] + m[1, 0], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1]
-            rows = [[4 * big * big, wx, wy, wz], [wx, 4 * big * big, xy, xz],
-                    [wy, xy, 4 * big * big, yz], [wz, xz, yz, 4 * big * big]]
-            qq = np.asarray(rows[piv]) / (4 * big)
-            out[k] = (qq if qq[0] >= 0 else -qq) / np.linalg.norm(qq)
-        return out.reshape(Ra.shape[:-2] + (4,))
+        """Unit quaternion ``[w, x, y, z]`` with ``w >= 0`` of rotation matrices (Shepperd's pivot):
+        ``(..., 3, 3) -> (..., 4)`` (:func:`vigen.reference_rigid.matrix_to_quat`)."""
+        return matrix_to_quat(R)
 
     def _attitudes(self, attitudes: ArrayLike | None) -> Array:
         """Attitudes as the steppers keep them: 3-D matrices (AGENTS, 3, 3) from matrices or

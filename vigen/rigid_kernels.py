@@ -85,10 +85,6 @@ def _syms(prefix: str, count: int) -> tuple[sp.Symbol, ...]:
     return tuple(sp.Symbol(f"{prefix}{k}", real=True) for k in range(count))
 
 
-def _par(prefix: str, count: int) -> tuple[sp.Symbol, ...]:
-    return tuple(sp.Symbol(f"{prefix}{k}", real=True) for k in range(count))
-
-
 def rot2(theta: sp.Symbol) -> sp.Matrix:
     """``[[cos, -sin], [sin, cos]]`` of an angle."""
     return sp.Matrix([[sp.cos(theta), -sp.sin(theta)], [sp.sin(theta), sp.cos(theta)]])
@@ -123,11 +119,6 @@ def _expr(x: object) -> sp.Expr:
 def _jac(f: tuple[sp.Expr, ...], xs: tuple[sp.Symbol, ...]) -> tuple[sp.Expr, ...]:
     """Row-major Jacobian ``df_a/dx_b``."""
     return tuple(sp.diff(fa, x) for fa in f for x in xs)
-
-
-def _where(expr: object, path: str) -> tuple[object, str]:
-    """An expression of the spec (or None) and its field path, for :func:`_check_size`."""
-    return expr, path
 
 
 def _sized_jac(where: tuple[object, str], f: tuple[sp.Expr, ...], xs: tuple[sp.Symbol, ...],
@@ -175,26 +166,26 @@ def derive_rigid(spec: Spec) -> RigidKernels:
 
     # -- positions: the spec's model, at the chord velocity u
     q, u = tuple(am.q), tuple(am.v)
-    apar = _par("pa", len(am.params))
+    apar = _syms("pa", len(am.params))
     f_agent = tuple(_expr(c).xreplace(dict(zip(am.params, apar, strict=True))) for c in am.force)
     pos_agent = RigidKernel(
         "pos_agent", "agent",
         (("q", q), ("u", u), ("t", (t,)), ("par", apar)),
-        (("f", f_agent), ("dfdu", _sized_jac(_where(spec.agent_force.expr if spec.agent_force else None,
+        (("f", f_agent), ("dfdu", _sized_jac((spec.agent_force.expr if spec.agent_force else None,
                                                        "agent_force.expr"), f_agent, u, spec.source))),
         apar, am.values)
     qi, qj, vi, vj = tuple(em.qi), tuple(em.qj), tuple(em.vi), tuple(em.vj)
     V = em.potential
     fi = tuple(-sp.diff(V, x) + c for x, c in zip(qi, em.force_i, strict=True))
     fj = tuple(-sp.diff(V, x) + c for x, c in zip(qj, em.force_j(), strict=True))
-    epar = _par("pe", len(em.params))
+    epar = _syms("pe", len(em.params))
     sub = dict(zip(em.params, epar, strict=True))
     fi = tuple(_expr(e).xreplace(sub) for e in fi)
     fj = tuple(_expr(e).xreplace(sub) for e in fj)
     pos_edge = RigidKernel(
         "pos_edge", "edge",
         (("qi", qi), ("qj", qj), ("ui", vi), ("uj", vj), ("t", (t,)), ("par", epar)),
-        (("fi", fi), ("fj", fj), ("dii", _sized_jac(_where(spec.force.expr, "force.expr"), fi, vi, spec.source)),
+        (("fi", fi), ("fj", fj), ("dii", _sized_jac((spec.force.expr, "force.expr"), fi, vi, spec.source)),
          ("dij", _jac(fi, vj)), ("dji", _jac(fj, vi)), ("djj", _jac(fj, vj))),
         epar, em.values)
 
@@ -211,7 +202,7 @@ def derive_rigid(spec: Spec) -> RigidKernels:
         notes.append("attitude potential: alignment k tr(I - R_i^T R_j)")
     elif att.potential == "expression":
         assert att.potential_expr is not None
-        upar = _par("pu", len(att.potential_parameters))
+        upar = _syms("pu", len(att.potential_parameters))
         names = {p.name: s for p, s in zip(att.potential_parameters, upar, strict=True)}
         qiv, qjv = sp.Matrix(aqi), sp.Matrix(aqj)
         U = _parse(att.potential_expr, {"R_i": Ri, "R_j": Rj, "r": qiv - qjv}, names, "scalar", n, spec.source)
@@ -219,7 +210,7 @@ def derive_rigid(spec: Spec) -> RigidKernels:
         notes.append(f"attitude potential: {att.potential_expr.text}")
     else:
         U, upar, uvals = sp.Integer(0), (), ()
-    _check_size(_where(att.potential_expr, "attitude.potential.expr"), (U,), Ri_s + Rj_s + aqi + aqj, spec.source)
+    _check_size((att.potential_expr, "attitude.potential.expr"), (U,), Ri_s + Rj_s + aqi + aqj, spec.source)
     Mi, Mj = moments(n, U, Ri_s), moments(n, U, Rj_s)
     att_edge = RigidKernel(
         "att_edge", "edge",
@@ -236,7 +227,7 @@ def derive_rigid(spec: Spec) -> RigidKernels:
         notes.append("body torque: damping -c Omega")
     elif att.force == "expression":
         assert att.force_expr is not None
-        tpar = _par("pt", len(att.force_parameters))
+        tpar = _syms("pt", len(att.force_parameters))
         names = {p.name: s for p, s in zip(att.force_parameters, tpar, strict=True)}
         variables: dict[str, sp.Expr | sp.Matrix] = {"R": rotation_of(n, R_s), "t": t}
         if n == 3:
@@ -250,7 +241,7 @@ def derive_rigid(spec: Spec) -> RigidKernels:
         notes.append(f"body torque: {att.force_expr.text}")
     else:
         tau, tpar, tvals = tuple(sp.Integer(0) for _ in W_s), (), ()
-    _check_size(_where(att.force_expr, "attitude.force.expr"), tau, W_s, spec.source)
+    _check_size((att.force_expr, "attitude.force.expr"), tau, W_s, spec.source)
     torque = RigidKernel(
         "torque", "agent",
         (("R", R_s), ("W", W_s), ("t", (t,)), ("par", tpar)),

@@ -10,7 +10,6 @@ the moments and the Lie group update stay the reference's own. :func:`compare` r
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -250,13 +249,3 @@ def compare(stepper: Any, spec: Spec, steps: int = STEPS,
         drift = max(float(np.max(np.abs(x - x[0]))) for x in kept) / size
     return RigidReport(_gap(tr.q, ref.q), _gap(tr.p, ref.p), _gap(tr.R, ref.R), _gap(tr.Pi, ref.Pi), ortho, drift,
                        steps)
-
-
-def exact_callable(spec: Spec) -> Callable[..., Any]:
-    """DOP853 of the continuous equations of the spec's formation (the reference's ``exact``)."""
-    fm = formation_of(spec)
-
-    def run(q0: Array, v0: Array, R0: Array, W0: Array, h: float, steps: int) -> tuple[Array, Array]:
-        return rr.exact(fm, q0, v0, R0, W0, h, steps)
-
-    return run
