@@ -137,17 +137,17 @@ def _position_forces(q, u, t):
 
 
 def _position_jacobian(q, u, t):
-    """``dF/du`` of :func:`_position_forces`, dense (AGENTS * DIM, AGENTS * DIM)."""
+    """``dF/du`` of :func:`_position_forces`, dense (AGENTS * DIM, AGENTS * DIM), from
+    :func:`_position_blocks`."""
     n = DIM
+    agent, edge = _position_blocks(q, u, t)
     J = np.zeros((AGENTS, n, AGENTS, n))
     idx = np.arange(AGENTS)
-    if _k_pos_agent is not None:
-        J[idx, :, idx, :] += _k_pos_agent(q, u, t, _P_POS_AGENT)[1].reshape(AGENTS, n, n)
-    if _k_pos_edge is not None and EDGE_I.size:
-        blocks = _k_pos_edge(q[EDGE_I], q[EDGE_J], u[EDGE_I], u[EDGE_J], t, _P_POS_EDGE)[2:]
+    J[idx, :, idx, :] += agent
+    if edge:
         pairs = ((EDGE_I, EDGE_I), (EDGE_I, EDGE_J), (EDGE_J, EDGE_I), (EDGE_J, EDGE_J))
-        for (a, b), blk in zip(pairs, blocks):
-            np.add.at(J, (a, slice(None), b), blk.reshape(-1, n, n))
+        for (a, b), blk in zip(pairs, edge):
+            np.add.at(J, (a, slice(None), b), blk)
     return J.reshape(AGENTS * n, AGENTS * n)
 
 
